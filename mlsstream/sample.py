@@ -1,0 +1,98 @@
+"""The sample type that every adapter yields and every sink receives.
+
+Units are fixed here, once, for the whole project: time in seconds on the
+source's clock, positions in metres.  Adapters convert on the way in.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class Flag(enum.IntFlag):
+    """What happened to a sample on its way through mlsstream.
+
+    Flags combine (``Flag.FALLBACK_DEGREE | Flag.SEGMENT_START``); ``Flag(0)``
+    means a normal, fully smoothed sample.
+    """
+
+    #: Written by the smoother at a time where the input had no sample (a bridged gap).
+    INTERPOLATED = enum.auto()
+    #: The input sample was judged an outlier and left out of every fit.
+    OUTLIER = enum.auto()
+    #: The local fit used a lower polynomial degree than asked (too few or degenerate points).
+    FALLBACK_DEGREE = enum.auto()
+    #: No reference line could be fitted (identical points); the weighted mean was used.
+    FALLBACK_MEAN = enum.auto()
+    #: No usable neighbours; the raw input position was passed through.
+    FALLBACK_RAW = enum.auto()
+    #: The query lay on its reference line, so the frame's second axis was chosen arbitrarily.
+    #: The projection does not depend on that choice; the flag is informational.
+    FRAME_ARBITRARY = enum.auto()
+    #: First sample after a reset (stream start or a gap longer than the limit).
+    SEGMENT_START = enum.auto()
+    #: A sharp corner (marked by the user or detected) at or next to this sample.
+    CORNER = enum.auto()
+    #: The position is missing (NaN); carried through unsmoothed.
+    MISSING = enum.auto()
+
+
+#: Flags that mean the output is not a full-quality smoothed value.
+FALLBACK_FLAGS = Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One timestamped 3-D position of one tracker.
+
+    Parameters
+    ----------
+    t : float
+        Time in seconds on the source's clock (the device's own timestamp when
+        it sends one, otherwise ``time.monotonic()`` taken at read time).
+    position : tuple of 3 floats
+        Position in metres.  ``nan`` components mean "no position" (an
+        occluded marker); such samples are carried with ``Flag.MISSING``.
+    tracker : str
+        Tracker, station or marker id; ``"0"`` for single-tracker sources.
+    flags : Flag
+        Processing flags, ``Flag(0)`` for a plain input sample.
+
+    Examples
+    --------
+    >>> s = Sample(0.5, (0.1, 0.2, 0.3), tracker="wand")
+    >>> s.x, s.tracker
+    (0.1, 'wand')
+    """
+
+    t: float
+    position: tuple[float, float, float]
+    tracker: str = "0"
+    flags: Flag = field(default=Flag(0))
+
+    @property
+    def x(self) -> float:
+        """East / x coordinate in metres."""
+        return self.position[0]
+
+    @property
+    def y(self) -> float:
+        """North / y coordinate in metres."""
+        return self.position[1]
+
+    @property
+    def z(self) -> float:
+        """Up / z coordinate in metres."""
+        return self.position[2]
+
+    @property
+    def is_finite(self) -> bool:
+        """True when the time and all three coordinates are finite numbers."""
+        return math.isfinite(self.t) and all(math.isfinite(c) for c in self.position)

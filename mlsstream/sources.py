@@ -1,0 +1,96 @@
+"""Sources: what the pipeline reads samples from, and the URL scheme registry.
+
+A source is named by a URL-like string ``SCHEME:SPEC``, for example
+``serial:/dev/ttyUSB0?protocol=polhemus&baudrate=115200``.  The scheme picks
+an ``open_url(spec) -> Source`` factory by a lazy ``"module:attr"`` string, so
+the core never imports an adapter (or its optional dependency) until asked.
+Third-party packages add schemes through the entry-point group
+``mlsstream.sources``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from typing import Protocol, runtime_checkable
+
+from mlsstream.errors import ConfigError
+from mlsstream.sample import Sample
+
+
+@dataclass
+class SourceStats:
+    """Counters every source keeps, so that every record is accounted for.
+
+    ``received == good + sum(rejected.values())`` holds at all times.
+    """
+
+    received: int = 0
+    good: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    reconnects: int = 0
+
+    def accept(self) -> None:
+        """Count one good record."""
+        self.received += 1
+        self.good += 1
+
+    def reject(self, reason: str) -> None:
+        """Count one rejected record under ``reason`` (a short snake_case word)."""
+        self.received += 1
+        self.rejected[reason] += 1
+
+
+@runtime_checkable
+class Source(Protocol):
+    """An iterable of samples with counters and a ``close()``."""
+
+    stats: SourceStats
+
+    def __iter__(self) -> Iterator[Sample]: ...
+
+    def close(self) -> None: ...
+
+
+#: Built-in schemes: name -> "module:factory".  Each factory takes the SPEC part.
+SCHEMES: dict[str, str] = {
+    "serial": "adapters.serialport:open_url",
+    "can": "adapters.canbus:open_url",
+    "replay": "adapters.replay:open_url",
+}
+
+
+def _registry() -> dict[str, str]:
+    schemes = dict(SCHEMES)
+    for ep in entry_points(group="mlsstream.sources"):
+        schemes.setdefault(ep.name, ep.value)
+    return schemes
+
+
+def resolve(scheme: str) -> Callable[[str], Source]:
+    """Return the ``open_url`` factory registered for ``scheme``."""
+    schemes = _registry()
+    if scheme not in schemes:
+        known = ", ".join(sorted(schemes))
+        raise ConfigError(f"source scheme must be one of {known}, got {scheme!r}")
+    module_name, _, attr = schemes[scheme].partition(":")
+    return getattr(importlib.import_module(module_name), attr)
+
+
+def open_source(url: str) -> Source:
+    """Open a source named by ``SCHEME:SPEC``.
+
+    Raises
+    ------
+    ConfigError
+        The URL has no scheme, or the scheme is unknown.
+    AdapterUnavailableError
+        The adapter's optional dependency is not installed.
+    """
+    scheme, sep, spec = url.partition(":")
+    if not sep:
+        raise ConfigError(f"source must look like SCHEME:SPEC (e.g. replay:walk.csv), got {url!r}")
+    return resolve(scheme)(spec)
