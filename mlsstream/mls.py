@@ -1,0 +1,400 @@
+"""The moving-least-squares (MLS) projection for space curves: pure numerics.
+
+This module implements the four steps of "Smoothing Space Curves with the MLS
+Projection" for one query point ``r`` against a neighbourhood of points
+``p_i``, and the space-time extension that timed tracker streams need.
+
+Legend (the paper's symbols, used in private code):
+
+``r``
+    the query point, shape (3,), metres.
+``q``
+    the foot of ``r`` on the local reference line, so ``(r - q)`` is
+    perpendicular to ``u``.
+``u``
+    the unit direction of the reference line.
+``theta(d)``
+    the Gaussian weight ``exp(-d**2 / (2 s**2))`` of a point at distance
+    ``d`` from ``q``; ``s`` is the ``bandwidth`` (a standard deviation in
+    metres).  The paper writes ``exp(-d**2 / h)``, so ``h = 2 s**2`` (square
+    metres).
+
+Steps for one query:
+
+1. reference line: minimise ``sum_i ||(p_i - q) - <p_i - q, u> u||**2
+   theta(||p_i - q||)`` over ``u`` and ``q``;
+2. local orthonormal frame ``u``, ``(r - q)/|r - q|``, ``u x (r - q)/|r - q|``
+   with origin ``q``;
+3. weighted least-squares parametric quadratic ``g(t) = (t, v(t), w(t))`` in
+   that frame, with the weights ``theta``;
+4. the projection is ``g(0)`` mapped back to world coordinates.
+
+The paper leaves the along-line coordinate of ``r`` as it is (``t = 0``), so
+noise along the direction of motion survives.  With ``times`` given, the
+along-line coordinates of the neighbours are also regressed on their
+timestamps (same weights, degree ``time_degree``) and the curve is evaluated
+at the fitted coordinate ``t*`` for ``query_time``:
+``q + t* u + v(t*) e2 + w(t*) e3``.
+
+Two solvers find the reference line.  ``"fast"`` (the default) starts from
+the weighted principal axis through the weighted centroid and iterates the
+fixed point "weights from q, weighted PCA line, q = foot of r on it"; it can
+never drift away from the data.  ``"powell"`` minimises the paper's objective
+over its four degrees of freedom (two angles for ``u``, two offsets of ``q``
+in the plane through ``r`` perpendicular to ``u``) with scipy's Powell
+method, started from the fast solution and bounded to within one bandwidth of
+``r``: the objective has a trivial minimiser at infinity (all weights
+vanish), so an unbounded search is never correct.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import minimize
+
+from mlsstream.errors import ConfigError
+from mlsstream.sample import Flag, FloatArray
+
+Solver = Literal["fast", "powell"]
+
+#: Relative tolerance of the fixed-point iteration on ``q``, in bandwidths.
+DEFAULT_TOL = 1e-10
+#: Iteration cap of the fixed-point solver.
+DEFAULT_MAX_ITER = 100
+#: Largest weighted variance (in bandwidths squared) below which points count as identical.
+_IDENTICAL_VAR = 1e-24
+#: Distance of ``r`` from its line (in bandwidths) below which the frame's second axis is undefined.
+_ON_LINE = 1e-12
+#: Singular values below this fraction of the largest make a polynomial fit rank deficient.
+_RCOND = 1e-9
+
+
+class Frame(NamedTuple):
+    """A local reference line: ``origin`` q (3,) and unit ``direction`` u (3,), metres."""
+
+    origin: FloatArray
+    direction: FloatArray
+
+
+class Projection(NamedTuple):
+    """Result of :func:`project`.
+
+    Attributes
+    ----------
+    point : (3,) ndarray
+        The projected (smoothed) position, metres.
+    frame : Frame
+        The reference line; pass it back as ``init`` to warm-start a nearby query.
+    iterations : int
+        Fixed-point iterations (``"fast"``) or objective evaluations (``"powell"``).
+    flags : Flag
+        ``Flag(0)``, or the fallbacks taken (``FALLBACK_DEGREE``, ``FALLBACK_MEAN``,
+        ``FALLBACK_RAW``, ``FRAME_ARBITRARY``).
+    objective : float
+        The paper's reference-line objective at the returned frame (square metres).
+    along : float
+        The along-line coordinate ``t*`` at which the local curve was evaluated
+        (0 without ``times``), metres from ``q``.
+    """
+
+    point: FloatArray
+    frame: Frame
+    iterations: int
+    flags: Flag
+    objective: float
+    along: float
+
+
+def gaussian_weights(sq_dist: npt.ArrayLike, bandwidth: float) -> FloatArray:
+    """Gaussian weights ``exp(-d**2 / (2 s**2))`` of squared distances ``d**2`` (m**2).
+
+    Examples
+    --------
+    >>> gaussian_weights([0.0, 4.0], 2.0).round(4).tolist()
+    [1.0, 0.6065]
+    """
+    return np.exp(-np.asarray(sq_dist, dtype=np.float64) / (2.0 * bandwidth * bandwidth))
+
+
+def line_objective(
+    points: npt.ArrayLike,
+    frame: Frame,
+    bandwidth: float,
+    weights: npt.ArrayLike | None = None,
+) -> float:
+    """The paper's reference-line objective, in square metres.
+
+    ``sum_i b_i ||(p_i - q) - <p_i - q, u> u||**2 theta(||p_i - q||)``, where
+    ``b_i`` are the optional extra ``weights`` (1 by default).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    d = p - frame.origin
+    along = d @ frame.direction
+    perp_sq = np.einsum("ij,ij->i", d, d) - along * along
+    w = gaussian_weights(np.einsum("ij,ij->i", d, d), bandwidth)
+    if weights is not None:
+        w = w * np.asarray(weights, dtype=np.float64)
+    return float(np.dot(w, np.maximum(perp_sq, 0.0)))
+
+
+def _weights_from(p: FloatArray, q: FloatArray, bandwidth: float, base: FloatArray | None):
+    """Gaussian weights about ``q`` rescaled so the nearest point has weight 1.
+
+    Rescaling by a constant changes no weighted mean or fit, and keeps the
+    weights from underflowing when every point is many bandwidths away.
+    """
+    d = p - q
+    sq = np.einsum("ij,ij->i", d, d)
+    w = np.exp(-(sq - sq.min()) / (2.0 * bandwidth * bandwidth))
+    if base is not None:
+        w = w * base
+    return w
+
+
+def _fast_line(
+    p: FloatArray,
+    r: FloatArray,
+    bandwidth: float,
+    base: FloatArray | None,
+    init: Frame | None,
+    tol: float,
+    max_iter: int,
+) -> tuple[Frame | None, FloatArray, int]:
+    """Fixed-point reference line.  Returns (frame or None if all points coincide, weights, iters)."""
+    if init is None:
+        q = r.copy()
+    else:
+        u0 = init.direction
+        q = init.origin + np.dot(r - init.origin, u0) * u0
+    frame: Frame | None = None
+    w = _weights_from(p, q, bandwidth, base)
+    for it in range(1, max_iter + 1):
+        total = w.sum()
+        c = (w @ p) / total
+        d = p - c
+        cov = (d * w[:, None]).T @ d / total
+        evals, evecs = np.linalg.eigh(cov)
+        if evals[2] <= _IDENTICAL_VAR * bandwidth * bandwidth:
+            return None, w, it
+        u = evecs[:, 2]
+        q_new = c + np.dot(r - c, u) * u
+        step = np.linalg.norm(q_new - q)
+        q = q_new
+        frame = Frame(q, u)
+        w = _weights_from(p, q, bandwidth, base)
+        if step <= tol * bandwidth:
+            return frame, w, it
+    return frame, w, max_iter
+
+
+def _perpendicular_basis(u: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Two unit vectors completing ``u`` to a right-handed orthonormal basis."""
+    k = int(np.argmin(np.abs(u)))
+    e = np.zeros(3)
+    e[k] = 1.0
+    a = np.cross(u, e)
+    a /= np.linalg.norm(a)
+    return a, np.cross(u, a)
+
+
+def _spherical_basis(gamma: float, phi: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The paper's ``u(gamma, phi)`` and a basis of the plane perpendicular to it."""
+    cg, sg, cp, sp = np.cos(gamma), np.sin(gamma), np.cos(phi), np.sin(phi)
+    u = np.array([cg * cp, cg * sp, sg])
+    ea = np.array([-sp, cp, 0.0])
+    eb = np.array([-sg * cp, -sg * sp, cg])
+    return u, ea, eb
+
+
+def _powell_line(
+    p: FloatArray, r: FloatArray, bandwidth: float, base: FloatArray | None, start: Frame
+) -> tuple[Frame, int]:
+    """Bounded Powell minimisation of the paper's objective, started from ``start``."""
+    u0 = start.direction
+    gamma0 = float(np.arcsin(np.clip(u0[2], -1.0, 1.0)))
+    phi0 = float(np.arctan2(u0[1], u0[0]))
+    _, ea, eb = _spherical_basis(gamma0, phi0)
+    a0, b0 = float(np.dot(start.origin - r, ea)), float(np.dot(start.origin - r, eb))
+
+    def unpack(x: FloatArray) -> Frame:
+        u, ea_, eb_ = _spherical_basis(x[0], x[1])
+        return Frame(r + x[2] * ea_ + x[3] * eb_, u)
+
+    def objective(x: FloatArray) -> float:
+        return line_objective(p, unpack(x), bandwidth, base)
+
+    lim = bandwidth
+    bounds = [(-np.pi, np.pi), (-2 * np.pi, 2 * np.pi), (-lim, lim), (-lim, lim)]
+    x0 = np.array([gamma0, phi0, np.clip(a0, -lim, lim), np.clip(b0, -lim, lim)])
+    res = minimize(
+        objective,
+        x0,
+        method="Powell",
+        bounds=bounds,
+        options={"xtol": 1e-10, "ftol": 1e-14, "maxfev": 20000},
+    )
+    best = res.x if res.fun <= objective(x0) else x0
+    return unpack(best), int(res.nfev)
+
+
+def _poly_fit(
+    x: FloatArray, y: FloatArray, w: FloatArray, degree: int, scale: float
+) -> tuple[FloatArray, int]:
+    """Weighted least-squares polynomial fit of ``y`` (n, k) on ``x`` (n,).
+
+    Returns the coefficients (increasing powers of ``x / scale``), shape
+    (degree_used + 1, k), and the degree actually used: lowered until the
+    weighted design matrix has full rank.
+    """
+    sw = np.sqrt(w)
+    xs = x / scale
+    for deg in range(degree, -1, -1):
+        a = np.vander(xs, deg + 1, increasing=True) * sw[:, None]
+        coef, _, rank, sv = np.linalg.lstsq(a, y * sw[:, None], rcond=None)
+        if rank == deg + 1 and (deg == 0 or sv[-1] > _RCOND * sv[0]):
+            return coef, deg
+    raise AssertionError("a degree-0 weighted fit always has rank 1")  # pragma: no cover
+
+
+def _poly_eval(coef: FloatArray, x: float, scale: float) -> FloatArray:
+    """Evaluate coefficients from :func:`_poly_fit` at ``x`` (same units as the fit's x)."""
+    powers = (x / scale) ** np.arange(coef.shape[0])
+    return powers @ coef
+
+
+def project(
+    points: npt.ArrayLike,
+    query: npt.ArrayLike,
+    *,
+    bandwidth: float,
+    degree: int = 2,
+    weights: npt.ArrayLike | None = None,
+    times: npt.ArrayLike | None = None,
+    query_time: float | None = None,
+    time_degree: int = 1,
+    solver: Solver = "fast",
+    init: Frame | None = None,
+    tol: float = DEFAULT_TOL,
+    max_iter: int = DEFAULT_MAX_ITER,
+) -> Projection:
+    """Project a point onto the moving-least-squares curve of its neighbourhood.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like
+        Neighbourhood positions in metres, finite.  ``n >= 1``.
+    query : (3,) array_like
+        The point ``r`` to project, metres.
+    bandwidth : float
+        Standard deviation ``s`` of the Gaussian weight, metres; positive.
+        The paper's ``h`` is ``2 * s**2``.
+    degree : int
+        Degree of the cross-track polynomials ``v(t), w(t)`` (the paper: 2).
+    weights : (n,) array_like, optional
+        Extra non-negative weights multiplying the Gaussian ones (time
+        kernels, robust weights).  A point with weight 0 takes no part.
+    times : (n,) array_like, optional
+        Timestamps of ``points`` in seconds.  With ``query_time`` they turn on
+        the temporal fit of the along-line coordinate.
+    query_time : float, optional
+        Time in seconds at which to evaluate the temporal fit.
+    time_degree : int
+        Degree of the along-line coordinate's fit against time.
+    solver : {"fast", "powell"}
+        Reference-line solver (see the module notes).
+    init : Frame, optional
+        Warm start for the reference line (for example the previous query's frame).
+    tol, max_iter
+        Convergence tolerance (in bandwidths) and iteration cap of the fast solver.
+
+    Returns
+    -------
+    Projection
+        ``point`` is always finite for finite input.  Degenerate
+        neighbourhoods fall back and say so in ``flags``: too few distinct
+        points for the degree (``FALLBACK_DEGREE``: lower degree), all points
+        identical (``FALLBACK_MEAN``: weighted mean), no point with positive
+        weight (``FALLBACK_RAW``: the query itself), the query on its line
+        (``FRAME_ARBITRARY``: any perpendicular axis; the result does not
+        depend on it).
+
+    Examples
+    --------
+    >>> s = np.linspace(0.0, 1.0, 21)
+    >>> line = np.column_stack([s, 2 * s, 0 * s])
+    >>> bool(np.allclose(project(line, line[10], bandwidth=0.5).point, line[10]))
+    True
+    """
+    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(query, dtype=np.float64).reshape(3)
+    s = float(bandwidth)
+    if not s > 0.0 or not np.isfinite(s):
+        raise ConfigError(f"bandwidth must be a positive number of metres, got {bandwidth!r}")
+    if degree < 0 or time_degree < 0:
+        raise ConfigError(f"degree and time_degree must be >= 0, got {degree}, {time_degree}")
+    if solver not in ("fast", "powell"):
+        raise ConfigError(f"solver must be 'fast' or 'powell', got {solver!r}")
+    base = None if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    timed = times is not None and query_time is not None
+    tau = None if not timed else np.asarray(times, dtype=np.float64).reshape(-1) - query_time
+
+    if base is not None:
+        keep = base > 0.0
+        if not keep.all():
+            p, base = p[keep], base[keep]
+            tau = None if tau is None else tau[keep]
+    if p.shape[0] == 0:
+        return Projection(
+            r.copy(), Frame(r.copy(), np.array([1.0, 0.0, 0.0])), 0, Flag.FALLBACK_RAW, 0.0, 0.0
+        )
+
+    frame, w, iterations = _fast_line(p, r, s, base, init, tol, max_iter)
+    if frame is None:
+        # Every point with weight sits at one place: nothing to fit a line to.
+        c = (w @ p) / w.sum()
+        return Projection(
+            c,
+            Frame(c, np.array([1.0, 0.0, 0.0])),
+            iterations,
+            Flag.FALLBACK_MEAN,
+            0.0,
+            float(np.dot(r - c, [1.0, 0.0, 0.0])),
+        )
+    if solver == "powell":
+        frame, iterations = _powell_line(p, r, s, base, frame)
+        w = _weights_from(p, frame.origin, s, base)
+    q, u = frame
+    if init is not None and np.dot(u, init.direction) < 0.0:
+        u = -u
+        frame = Frame(q, u)
+
+    flags = Flag(0)
+    offset = r - q
+    dist = float(np.linalg.norm(offset))
+    if dist > _ON_LINE * s:
+        e2 = offset / dist
+        e3 = np.cross(u, e2)
+    else:
+        flags |= Flag.FRAME_ARBITRARY
+        e2, e3 = _perpendicular_basis(u)
+
+    d = p - q
+    t_along = d @ u
+    cross = np.column_stack([d @ e2, d @ e3])
+    coef, used = _poly_fit(t_along, cross, w, degree, s)
+    if used < degree:
+        flags |= Flag.FALLBACK_DEGREE
+
+    t_star = 0.0
+    if tau is not None:
+        tscale = max(float(np.max(np.abs(tau))), 1e-12)
+        tcoef, tused = _poly_fit(tau, t_along[:, None], w, time_degree, tscale)
+        if tused < time_degree:
+            flags |= Flag.FALLBACK_DEGREE
+        t_star = float(tcoef[0, 0])
+    vw = _poly_eval(coef, t_star, s)
+    point = q + t_star * u + vw[0] * e2 + vw[1] * e3
+    return Projection(point, frame, iterations, flags, line_objective(p, frame, s, base), t_star)

@@ -1,0 +1,227 @@
+"""The MLS projection of one query: exactness, invariances, solvers, degenerate neighbourhoods."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mlsstream.errors import ConfigError
+from mlsstream.mls import Frame, gaussian_weights, line_objective, project
+from mlsstream.sample import Flag
+
+
+def noisy_curve(kind: str, rng: np.random.Generator, noise_spacings: float = 0.5, n: int = 600):
+    """A helix or circle sampled at n points, with isotropic noise in units of the spacing."""
+    t = np.linspace(0.0, 4 * np.pi, n)
+    if kind == "helix":
+        clean = np.column_stack([np.cos(t), np.sin(t), 0.15 * t])
+    else:
+        clean = np.column_stack([np.cos(t / 2), np.sin(t / 2), 0 * t])
+    spacing = float(np.median(np.linalg.norm(np.diff(clean, axis=0), axis=1)))
+    return clean, clean + rng.normal(0.0, noise_spacings * spacing, clean.shape), spacing
+
+
+def ball(points: np.ndarray, i: int, radius: float) -> np.ndarray:
+    return points[np.linalg.norm(points - points[i], axis=1) < radius]
+
+
+def test_gaussian_weight_is_the_papers_theta_with_h_two_s_squared():
+    s = 0.3
+    d = np.array([0.0, 0.1, 0.5, 1.0])
+    np.testing.assert_allclose(gaussian_weights(d**2, s), np.exp(-(d**2) / (2 * s**2)))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_straight_lines_in_any_orientation_come_back_unchanged(seed):
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=3)
+    u /= np.linalg.norm(u)
+    origin = rng.normal(size=3) * 10
+    s = np.sort(rng.uniform(-1.0, 1.0, 40))
+    line = origin + s[:, None] * u
+    for i in (0, 7, 20, 39):
+        got = project(line, line[i], bandwidth=0.2).point
+        assert np.linalg.norm(got - line[i]) <= 1e-9 * np.linalg.norm(line[i])
+
+
+def test_straight_line_query_off_the_data_lands_on_the_line():
+    s = np.linspace(-1, 1, 41)
+    line = np.column_stack([s, 2 * s, -s])
+    r = np.array([0.1, 0.2 + 0.05, -0.1])
+    got = project(line, r, bandwidth=0.3).point
+    # The foot of r on the line.
+    u = np.array([1.0, 2.0, -1.0]) / np.sqrt(6)
+    np.testing.assert_allclose(got, (r @ u) * u, atol=1e-12)
+
+
+@pytest.mark.parametrize("radius_in_bandwidths", [10.0, 25.0])
+def test_noise_free_circle_moves_less_than_a_thousandth_of_the_bandwidth(radius_in_bandwidths):
+    s = 0.01
+    radius = radius_in_bandwidths * s
+    theta = np.linspace(0.0, 2 * np.pi, 4000, endpoint=False)
+    circle = radius * np.column_stack([np.cos(theta), np.sin(theta), 0 * theta])
+    for i in (0, 1000, 2345):
+        got = project(ball(circle, i, 4 * s), circle[i], bandwidth=s).point
+        assert np.linalg.norm(got - circle[i]) < 1e-3 * s
+
+
+def test_rigid_motion_of_the_input_moves_the_output_alike(rng):
+    _, noisy, spacing = noisy_curve("helix", rng)
+    s = 4.5 * spacing
+    rot = Rotation.from_rotvec([0.3, -1.1, 0.7])
+    shift = np.array([3.0, -2.0, 0.5])
+    moved = rot.apply(noisy) + shift
+    for i in (100, 300, 450):
+        nb = np.linalg.norm(noisy - noisy[i], axis=1) < 3 * s
+        a = project(noisy[nb], noisy[i], bandwidth=s).point
+        b = project(moved[nb], moved[i], bandwidth=s).point
+        np.testing.assert_allclose(rot.apply(a) + shift, b, atol=1e-9 * s + 1e-12)
+
+
+def test_noisy_point_is_pulled_toward_the_curve(rng):
+    clean, noisy, spacing = noisy_curve("helix", rng, noise_spacings=1.0)
+    s = 4.5 * spacing
+    before, after = [], []
+    for i in range(50, 550, 10):
+        nb = np.linalg.norm(noisy - noisy[i], axis=1) < 3 * s
+        got = project(noisy[nb], noisy[i], bandwidth=s).point
+        # Distance to the clean curve (dense enough to use the nearest sample).
+        before.append(np.min(np.linalg.norm(clean - noisy[i], axis=1)))
+        after.append(np.min(np.linalg.norm(clean - got, axis=1)))
+    assert np.mean(after) < 0.5 * np.mean(before)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["helix", "circle"])
+def test_fast_solver_agrees_with_bounded_powell_reference(kind, rng):
+    _, noisy, spacing = noisy_curve(kind, rng, noise_spacings=0.5)
+    s = 4.5 * spacing
+    for i in range(50, 550, 50):
+        nb = ball(noisy, i, 3 * s)
+        fast = project(nb, noisy[i], bandwidth=s)
+        ref = project(nb, noisy[i], bandwidth=s, solver="powell")
+        assert fast.objective <= 1.005 * ref.objective
+        assert np.linalg.norm(fast.point - ref.point) <= 1e-3 * s
+        # The bounded reference never wanders off to the trivial minimiser.
+        assert np.linalg.norm(ref.frame.origin - noisy[i]) <= 1.5 * s
+
+
+def test_powell_reference_agrees_on_one_query(rng):
+    """A fast (default-run) version of the solver agreement check."""
+    _, noisy, spacing = noisy_curve("helix", rng, noise_spacings=0.5)
+    s = 4.5 * spacing
+    nb = ball(noisy, 300, 3 * s)
+    fast = project(nb, noisy[300], bandwidth=s)
+    ref = project(nb, noisy[300], bandwidth=s, solver="powell")
+    assert ref.objective <= fast.objective * (1 + 1e-12)
+    assert fast.objective <= 1.005 * ref.objective
+    assert np.linalg.norm(fast.point - ref.point) <= 1e-3 * s
+
+
+def test_objective_has_a_trivial_minimiser_far_from_the_data(rng):
+    """Why the Powell search is bounded: moving the line away from all points zeroes the objective."""
+    _, noisy, spacing = noisy_curve("circle", rng)
+    s = 4.5 * spacing
+    nb = ball(noisy, 200, 3 * s)
+    fit = project(nb, noisy[200], bandwidth=s)
+    far = Frame(fit.frame.origin + 100 * s * np.array([0.0, 0.0, 1.0]), fit.frame.direction)
+    assert line_objective(nb, far, s) < 1e-12 * fit.objective
+
+
+def test_warm_start_gives_the_same_answer(rng):
+    _, noisy, spacing = noisy_curve("helix", rng)
+    s = 4.5 * spacing
+    nb = ball(noisy, 300, 3 * s)
+    cold = project(nb, noisy[300], bandwidth=s)
+    prev = project(ball(noisy, 299, 3 * s), noisy[299], bandwidth=s)
+    warm = project(nb, noisy[300], bandwidth=s, init=prev.frame)
+    np.testing.assert_allclose(warm.point, cold.point, atol=1e-9 * s)
+
+
+# --- degenerate neighbourhoods: never NaN, never an exception, always flagged -------------
+
+
+def test_identical_points_fall_back_to_their_mean():
+    pts = np.tile([1.0, 2.0, 3.0], (6, 1))
+    res = project(pts, [1.5, 2.0, 3.0], bandwidth=0.1)
+    np.testing.assert_array_equal(res.point, [1.0, 2.0, 3.0])
+    assert res.flags & Flag.FALLBACK_MEAN
+
+
+def test_single_point_neighbourhood_returns_that_point():
+    res = project([[0.0, 0.0, 0.0]], [0.01, 0.0, 0.0], bandwidth=0.1)
+    np.testing.assert_array_equal(res.point, [0.0, 0.0, 0.0])
+    assert res.flags & Flag.FALLBACK_MEAN
+
+
+def test_two_points_lower_the_degree():
+    res = project([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], [0.5, 0.2, 0.0], bandwidth=1.0)
+    np.testing.assert_allclose(res.point, [0.5, 0.0, 0.0], atol=1e-12)
+    assert res.flags & Flag.FALLBACK_DEGREE
+    assert np.isfinite(res.point).all()
+
+
+def test_no_weighted_points_returns_the_raw_query():
+    res = project(np.ones((4, 3)), [0.0, 0.0, 0.0], bandwidth=0.1, weights=np.zeros(4))
+    np.testing.assert_array_equal(res.point, [0.0, 0.0, 0.0])
+    assert res.flags & Flag.FALLBACK_RAW
+
+
+def test_query_on_its_line_is_flagged_and_finite():
+    s = np.linspace(0, 1, 11)
+    line = np.column_stack([s, 0 * s, 0 * s])
+    res = project(line, line[5], bandwidth=0.3)
+    assert res.flags & Flag.FRAME_ARBITRARY
+    np.testing.assert_allclose(res.point, line[5], atol=1e-15)
+
+
+def test_far_query_does_not_underflow():
+    s = np.linspace(0, 1, 11)
+    line = np.column_stack([s, 0 * s, 0 * s])
+    res = project(line, [0.5, 1e3, 0.0], bandwidth=0.01)
+    assert np.isfinite(res.point).all()
+
+
+def test_collinear_points_with_a_stationary_blob_query_stay_finite(rng):
+    blob = rng.normal(0.0, 1e-3, (30, 3))
+    res = project(blob, blob[10], bandwidth=0.01, times=np.arange(30) / 120, query_time=10 / 120)
+    assert np.isfinite(res.point).all()
+    assert np.linalg.norm(res.point - blob.mean(axis=0)) < np.linalg.norm(blob[10] - blob.mean(0))
+
+
+@pytest.mark.parametrize("bandwidth", [0.0, -1.0, float("nan"), float("inf")])
+def test_bad_bandwidth_is_a_config_error(bandwidth):
+    with pytest.raises(ConfigError, match="bandwidth"):
+        project(np.zeros((3, 3)), np.zeros(3), bandwidth=bandwidth)
+
+
+def test_bad_solver_is_a_config_error():
+    with pytest.raises(ConfigError, match="solver"):
+        project(np.zeros((3, 3)), np.zeros(3), bandwidth=1.0, solver="newton")
+
+
+# --- the space-time extension: along-track noise ------------------------------------------
+
+
+def test_temporal_fit_removes_along_track_noise_the_paper_keeps(rng):
+    """A straight constant-speed track with noise only along it: the paper's projection keeps the
+    noise, the temporal fit of the along-line coordinate removes most of it."""
+    n = 400
+    times = np.arange(n) / 120.0
+    truth = np.column_stack([0.5 * times, 0 * times, 0 * times])
+    noisy = truth.copy()
+    noisy[:, 0] += rng.normal(0.0, 0.002, n)
+    s = 0.02
+    geo, timed = [], []
+    for i in range(50, 350):
+        sl = slice(i - 15, i + 16)
+        geo.append(project(noisy[sl], noisy[i], bandwidth=s).point - truth[i])
+        timed.append(
+            project(noisy[sl], noisy[i], bandwidth=s, times=times[sl], query_time=times[i]).point
+            - truth[i]
+        )
+    rms_geo = np.sqrt(np.mean(np.square(geo)))
+    rms_timed = np.sqrt(np.mean(np.square(timed)))
+    assert rms_geo == pytest.approx(np.sqrt(np.mean((noisy[50:350] - truth[50:350]) ** 2)))
+    assert rms_timed < 0.35 * rms_geo
