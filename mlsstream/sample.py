@@ -42,6 +42,8 @@ class Flag(enum.IntFlag):
     CORNER = enum.auto()
     #: The position is missing (NaN); carried through unsmoothed.
     MISSING = enum.auto()
+    #: The sample was rejected (duplicate or backward timestamp) and not smoothed.
+    REJECTED = enum.auto()
 
 
 #: Flags that mean the output is not a full-quality smoothed value.

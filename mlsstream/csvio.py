@@ -1,0 +1,184 @@
+"""The project's CSV path format: read strictly, write atomically.
+
+Contract
+--------
+* A header row naming the columns; ``x``, ``y``, ``z`` are required (metres),
+  ``t`` (seconds) and ``id`` (tracker) are optional; other columns are
+  ignored.  Lines starting with ``#`` are comments.
+* A row whose three coordinates are all ``nan`` (or all empty) is a missing
+  sample (an occluded marker): it is carried through, never smoothed, never a
+  neighbour, and counted.
+* Anything else that is not a finite number (text, ``inf``, a NaN in only
+  some coordinates, a NaN or empty ``t``) is bad input: :class:`InputError`
+  naming the file, the line and the problem.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from mlsstream.atomic import atomic_text_writer
+from mlsstream.errors import InputError
+from mlsstream.sample import FloatArray
+
+_COORDS = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class PathTable:
+    """A path read from CSV.
+
+    Attributes
+    ----------
+    points : (n, 3) ndarray
+        Positions in metres; missing rows are NaN.
+    times : (n,) ndarray or None
+        Seconds, when the file has a ``t`` column.
+    ids : list of str or None
+        Tracker ids, when the file has an ``id`` column.
+    lines : (n,) ndarray of int
+        The file line number of each row (for messages).
+    source : str
+        The file name, for messages.
+    """
+
+    points: FloatArray
+    times: FloatArray | None
+    ids: list[str] | None
+    lines: npt.NDArray[np.int64]
+    source: str
+
+    @property
+    def missing(self) -> int:
+        """Number of rows with no position."""
+        return int(np.count_nonzero(~np.isfinite(self.points).all(axis=1)))
+
+
+def _number(text: str, column: str, source: str, line: int) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise InputError(
+            f"column {column!r}: {text.strip()!r} is not a number", source=source, line=line
+        ) from None
+
+
+def read_path_csv(path: str | os.PathLike[str]) -> PathTable:
+    """Read a CSV path file under the contract above.
+
+    Raises
+    ------
+    InputError
+        The file is missing, empty, lacks a required column, or has a bad field.
+    """
+    source = str(path)
+    try:
+        handle = Path(path).open(newline="", encoding="utf-8")
+    except OSError as err:
+        raise InputError(f"cannot read: {err.strerror}", source=source) from None
+    with handle:
+        rows = csv.reader(handle)
+        header: list[str] | None = None
+        line = 0
+        pts: list[tuple[float, float, float]] = []
+        times: list[float] = []
+        ids: list[str] = []
+        lines: list[int] = []
+        for fields in rows:
+            line = rows.line_num
+            if not fields or (len(fields) == 1 and not fields[0].strip()):
+                continue
+            if fields[0].lstrip().startswith("#"):
+                continue
+            if header is None:
+                header = [f.strip().lower() for f in fields]
+                missing = [c for c in _COORDS if c not in header]
+                if missing:
+                    raise InputError(
+                        f"missing column(s) {', '.join(missing)}: the header must name x, y, z "
+                        f"(t and id optional), got {', '.join(header)}",
+                        source=source,
+                        line=line,
+                    )
+                col = {name: header.index(name) for name in (*_COORDS, "t", "id") if name in header}
+                continue
+            if len(fields) < len(header):
+                raise InputError(
+                    f"expected {len(header)} fields, got {len(fields)}", source=source, line=line
+                )
+            raw = [fields[col[c]].strip() for c in _COORDS]
+            if all(v == "" for v in raw):
+                xyz = (math.nan, math.nan, math.nan)
+            else:
+                xyz = tuple(_number(v, c, source, line) for v, c in zip(raw, _COORDS, strict=True))
+                nan = [math.isnan(v) for v in xyz]
+                if any(nan) and not all(nan):
+                    raise InputError(
+                        "some but not all of x, y, z are NaN (a missing sample has all three NaN)",
+                        source=source,
+                        line=line,
+                    )
+                if any(math.isinf(v) for v in xyz):
+                    raise InputError("coordinate is infinite", source=source, line=line)
+            if "t" in col:
+                t = _number(fields[col["t"]], "t", source, line)
+                if not math.isfinite(t):
+                    raise InputError(
+                        f"column 't' must be a finite number of seconds, got {t}",
+                        source=source,
+                        line=line,
+                    )
+                times.append(t)
+            if "id" in col:
+                ids.append(fields[col["id"]].strip())
+            pts.append(xyz)  # type: ignore[arg-type]
+            lines.append(line)
+    if header is None:
+        raise InputError("empty file: expected a header row naming x, y, z", source=source)
+    if not pts:
+        raise InputError("no data rows after the header", source=source)
+    return PathTable(
+        points=np.array(pts, dtype=np.float64).reshape(-1, 3),
+        times=np.array(times, dtype=np.float64) if "t" in col else None,
+        ids=ids if "id" in col else None,
+        lines=np.array(lines, dtype=np.int64),
+        source=source,
+    )
+
+
+def write_path_csv(
+    path: str | os.PathLike[str],
+    points: npt.ArrayLike,
+    *,
+    times: Sequence[float] | npt.ArrayLike | None = None,
+    ids: Sequence[str] | None = None,
+    extra: dict[str, Sequence[object]] | None = None,
+) -> None:
+    """Write a path as CSV atomically: columns ``[t,]x,y,z[,id][,extra...]``.
+
+    Floats are written with ``repr`` precision (round-trip exact); NaN as ``nan``.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    header = (["t"] if times is not None else []) + list(_COORDS)
+    header += ["id"] if ids is not None else []
+    extra = extra or {}
+    header += list(extra)
+    tt = None if times is None else np.asarray(times, dtype=np.float64)
+    with atomic_text_writer(path) as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(header)
+        for i in range(p.shape[0]):
+            row: list[object] = [] if tt is None else [repr(float(tt[i]))]
+            row += [repr(float(v)) for v in p[i]]
+            if ids is not None:
+                row.append(ids[i])
+            row += [values[i] for values in extra.values()]
+            w.writerow(row)
