@@ -98,6 +98,15 @@ class Projection(NamedTuple):
     along : float
         The along-line coordinate ``t*`` at which the local curve was evaluated
         (0 without ``times``), metres from ``q``.
+    gain : float
+        Noise gain: for independent isotropic input noise of per-axis variance
+        ``sigma**2`` (and weights that do not depend on it), the output's 3-D
+        error variance is about ``sigma**2 * gain``.  Without ``times`` the
+        along-line noise passes unchanged and contributes 1.
+    residual : float
+        Weighted mean squared distance (m**2) of the points from the fitted
+        local curve (cross-track, plus along-track against time when timed):
+        about ``3 sigma**2`` (``2 sigma**2`` untimed) when the local model fits.
     """
 
     point: FloatArray
@@ -106,6 +115,8 @@ class Projection(NamedTuple):
     flags: Flag
     objective: float
     along: float
+    gain: float
+    residual: float
 
 
 def gaussian_weights(sq_dist: npt.ArrayLike, bandwidth: float) -> FloatArray:
@@ -259,6 +270,24 @@ def _poly_fit(
     raise AssertionError("a degree-0 weighted fit always has rank 1")  # pragma: no cover
 
 
+def _noise_gain(x: FloatArray, w: FloatArray, degree: int, scale: float, x0: float) -> float:
+    """Sum of squared equivalent-kernel weights of a weighted polynomial fit evaluated at ``x0``.
+
+    For independent noise of variance ``sigma**2`` in ``y``, the fitted value at
+    ``x0`` has variance ``sigma**2 * gain``.
+    """
+    v = np.vander(x / scale, degree + 1, increasing=True)
+    m = (v * w[:, None]).T @ v
+    z = np.linalg.lstsq(m, (x0 / scale) ** np.arange(degree + 1), rcond=None)[0]
+    ell = w * (v @ z)
+    return float(ell @ ell)
+
+
+def _poly_values(coef: FloatArray, x: FloatArray, scale: float) -> FloatArray:
+    """Evaluate coefficients from :func:`_poly_fit` at many ``x``; shape (n, k)."""
+    return np.vander(x / scale, coef.shape[0], increasing=True) @ coef
+
+
 def _poly_eval(coef: FloatArray, x: float, scale: float) -> FloatArray:
     """Evaluate coefficients from :func:`_poly_fit` at ``x`` (same units as the fit's x)."""
     powers = (x / scale) ** np.arange(coef.shape[0])
@@ -348,7 +377,14 @@ def project(
             tau = None if tau is None else tau[keep]
     if p.shape[0] == 0:
         return Projection(
-            r.copy(), Frame(r.copy(), np.array([1.0, 0.0, 0.0])), 0, Flag.FALLBACK_RAW, 0.0, 0.0
+            r.copy(),
+            Frame(r.copy(), np.array([1.0, 0.0, 0.0])),
+            0,
+            Flag.FALLBACK_RAW,
+            0.0,
+            0.0,
+            3.0,
+            0.0,
         )
 
     frame, w, iterations = _fast_line(p, r, s, base, init, tol, max_iter)
@@ -361,7 +397,9 @@ def project(
             iterations,
             Flag.FALLBACK_MEAN,
             0.0,
-            float(np.dot(r - c, [1.0, 0.0, 0.0])),
+            0.0,
+            3.0 * float(w @ w) / float(w.sum()) ** 2,
+            0.0,
         )
     if solver == "powell":
         frame, iterations = _powell_line(p, r, s, base, frame)
@@ -389,12 +427,22 @@ def project(
         flags |= Flag.FALLBACK_DEGREE
 
     t_star = 0.0
+    gain_along = 1.0
     if tau is not None:
         tscale = max(float(np.max(np.abs(tau))), 1e-12)
         tcoef, tused = _poly_fit(tau, t_along[:, None], w, time_degree, tscale)
         if tused < time_degree:
             flags |= Flag.FALLBACK_DEGREE
         t_star = float(tcoef[0, 0])
+        gain_along = _noise_gain(tau, w, tused, tscale, 0.0)
     vw = _poly_eval(coef, t_star, s)
     point = q + t_star * u + vw[0] * e2 + vw[1] * e3
-    return Projection(point, frame, iterations, flags, line_objective(p, frame, s, base), t_star)
+    gain = gain_along + 2.0 * _noise_gain(t_along, w, used, s, t_star)
+    # Weighted mean squared residual of the points about the fitted local curve.
+    res_sq = np.sum((cross - _poly_values(coef, t_along, s)) ** 2, axis=1)
+    if tau is not None:
+        res_sq += (t_along - _poly_values(tcoef, tau, tscale)[:, 0]) ** 2
+    residual = float(w @ res_sq) / float(w.sum())
+    return Projection(
+        point, frame, iterations, flags, line_objective(p, frame, s, base), t_star, gain, residual
+    )

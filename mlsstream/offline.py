@@ -17,15 +17,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 
+from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
+from mlsstream.local import estimate, estimate_noise
 from mlsstream.sample import Flag, FloatArray, Sample
-from mlsstream.smoother import (
-    SmootherConfig,
-    StreamingSmoother,
-    auto_bandwidth,
-    estimate_at,
-    estimate_noise,
-)
+from mlsstream.smoother import StreamingSmoother
 
 
 @dataclass(frozen=True)
@@ -133,15 +129,16 @@ def smooth_timed(
     by_tracker: dict[str, list[int]] = {}
     for i, tid in enumerate(ids):
         by_tracker.setdefault(tid, []).append(i)
-    bandwidths, noises = {}, {}
+    noises: dict[str, float] = {}
+    scale_stats: dict[str, dict[str, float]] = {}
     for tid, rows in by_tracker.items():
         good = _valid_rows(t, p, np.asarray(rows), flags, counts)
         if good.size == 0:
             continue
-        noise = cfg.noise if cfg.noise is not None else estimate_noise(p[good])
-        bw = cfg.bandwidth if cfg.bandwidth is not None else auto_bandwidth(noise)
-        bandwidths[tid], noises[tid] = bw, noise
         tg, pg = t[good], p[good]
+        noise = cfg.noise if cfg.noise is not None else estimate_noise(tg, pg)
+        noises[tid] = noise
+        used_scales, used_bw = [], []
         # Segments: split where the gap exceeds max_gap.
         breaks = np.flatnonzero(np.diff(tg) > cfg.max_gap) + 1
         for seg in np.split(np.arange(good.size), breaks):
@@ -152,15 +149,24 @@ def smooth_timed(
             hi = np.searchsorted(ts, ts + cfg.past_span, side="right")
             for j in range(seg.size):
                 a, b = lo[j], hi[j]
-                point, f = estimate_at(ts[a:b], ps[a:b], j - a, bandwidth=bw, config=cfg)
+                est = estimate(ts[a:b], ps[a:b], j - a, noise=noise, config=cfg)
                 row = good[seg[j]]
-                out[row] = point
-                flags[row] |= int(f)
+                out[row] = est.point
+                flags[row] |= int(est.flags)
+                used_scales.append(est.time_scale)
+                used_bw.append(est.bandwidth)
                 counts["emitted"] += 1
-                if f & (Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW):
+                if est.flags & (Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW):
                     counts["fallbacks"] += 1
-    effective["bandwidth"] = bandwidths if cfg.bandwidth is None else cfg.bandwidth
-    effective["noise"] = noises if cfg.noise is None else cfg.noise
+        if used_scales:
+            scale_stats[tid] = {
+                "time_scale_median": float(np.median(used_scales)),
+                "time_scale_min": float(np.min(used_scales)),
+                "time_scale_max": float(np.max(used_scales)),
+                "bandwidth_median": float(np.median(used_bw)),
+            }
+    effective["noise"] = noises
+    effective["chosen"] = scale_stats
     return TimedResult(out, flags, effective, counts)
 
 

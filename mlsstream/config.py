@@ -1,0 +1,118 @@
+"""``SmootherConfig``: every parameter of the timed smoother, in seconds and metres, validated once."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+from mlsstream.errors import ConfigError
+
+Mode = Literal["causal", "fixed-lag", "offline"]
+MODES: tuple[str, ...] = ("causal", "fixed-lag", "offline")
+
+#: Time window half-width in time scales (Gaussian weights beyond are < 1.1 %).
+WINDOW_SCALES = 3.0
+
+
+@dataclass(frozen=True)
+class SmootherConfig:
+    """Parameters of the space-time smoother.
+
+    Parameters
+    ----------
+    mode : {"causal", "fixed-lag", "offline"}
+        ``causal``: lag 0, each sample smoothed against its past.
+        ``fixed-lag``: each sample smoothed against ``lag`` seconds of future too.
+        ``offline``: the whole recording, two-sided.
+    lag : float
+        Seconds; the fixed lag (ignored in the other modes).
+    bandwidth : float or None
+        Spatial Gaussian standard deviation in metres.  ``None`` (default):
+        per query, the larger of 3 noise standard deviations (3-D) and 1.5
+        times the time-weighted RMS distance of the window from the query.
+    time_scale : float or None
+        Standard deviation of the Gaussian time weights, seconds.  ``None``
+        (default): chosen per sample from ``min_time_scale`` ..
+        ``max_time_scale`` by the intersection-of-confidence-intervals rule
+        (the largest scale whose estimate agrees with every smaller scale's
+        within their noise), so still segments are averaged over long windows
+        and fast turns over short ones.
+    smoothness : float
+        Unit-free knob of the automatic choice: 1 is the default, larger
+        values accept more smoothing (wider windows), smaller values less.
+    min_time_scale, max_time_scale : float
+        Seconds; the range of automatic time scales.
+    degree : int
+        Degree of the cross-track polynomial (the paper: 2).
+    time_degree : int
+        Degree of the along-track coordinate's fit against time.
+    max_gap : float
+        Seconds; a longer gap between samples of one tracker starts a new segment.
+    capacity : int
+        Ring buffer size in samples per tracker (bounds the window at high rates).
+    noise : float or None
+        Known per-axis noise standard deviation in metres; ``None`` estimates it.
+    """
+
+    mode: Mode = "fixed-lag"
+    lag: float = 0.05
+    bandwidth: float | None = None
+    time_scale: float | None = None
+    smoothness: float = 1.0
+    min_time_scale: float = 0.004
+    max_time_scale: float = 0.25
+    degree: int = 2
+    time_degree: int = 2
+    max_gap: float = 0.25
+    capacity: int = 256
+    noise: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        _positive("max_gap", self.max_gap, "seconds")
+        _positive("smoothness", self.smoothness, "(unit-free)")
+        _positive("min_time_scale", self.min_time_scale, "seconds")
+        _positive("max_time_scale", self.max_time_scale, "seconds")
+        if self.min_time_scale > self.max_time_scale:
+            raise ConfigError(
+                f"min_time_scale ({self.min_time_scale}) must not exceed "
+                f"max_time_scale ({self.max_time_scale})"
+            )
+        for name, unit in (("bandwidth", "metres"), ("time_scale", "seconds"), ("noise", "metres")):
+            if getattr(self, name) is not None:
+                _positive(name, getattr(self, name), unit)
+        if not (isinstance(self.lag, int | float) and math.isfinite(self.lag) and self.lag >= 0.0):
+            raise ConfigError(f"lag must be a non-negative number of seconds, got {self.lag!r}")
+        if self.mode == "fixed-lag" and self.lag == 0.0:
+            raise ConfigError("lag must be positive in fixed-lag mode (use mode=causal for 0)")
+        for name in ("degree", "time_degree"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or not 0 <= v <= 3:
+                raise ConfigError(f"{name} must be a whole number from 0 to 3, got {v!r}")
+        if not isinstance(self.capacity, int) or self.capacity < 4:
+            raise ConfigError(
+                f"capacity must be a whole number of samples >= 4, got {self.capacity!r}"
+            )
+
+    @property
+    def effective_lag(self) -> float:
+        """The output delay in seconds: ``lag`` in fixed-lag mode, else 0."""
+        return self.lag if self.mode == "fixed-lag" else 0.0
+
+    @property
+    def past_span(self) -> float:
+        """How far back (and, offline, forward) the window reaches, seconds."""
+        scale = self.time_scale if self.time_scale is not None else self.max_time_scale
+        return WINDOW_SCALES * scale
+
+    def as_dict(self) -> dict[str, object]:
+        """The parameters as a plain dict (for reports and ``-v``)."""
+        return asdict(self)
+
+
+def _positive(name: str, value: object, unit: str) -> None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and value > 0.0):  # type: ignore[arg-type]
+        raise ConfigError(f"{name} must be a positive number {unit}, got {value!r}")
