@@ -1,0 +1,399 @@
+"""CAN and CAN FD position source on python-can, with DBC signal mapping (cantools).
+
+URL (``mlsstream run can:SPEC``; SPEC is what :func:`open_url` receives)::
+
+    can:INTERFACE/CHANNEL?OPTIONS          a live bus, any python-can interface
+    can:log:PATH?OPTIONS                   replay of a python-can log (see adapters.canlog)
+
+    can:virtual/test0?map=tracker.toml
+    can:slcan//dev/ttyACM0?bitrate=500000&raw=int16mm
+    can:socketcan/can0?fd=1&map=map.toml&dbc=vehicle.dbc
+    can:pcan/PCAN_USBBUS1?bitrate=500000&map=map.toml
+    can:log:drive.blf?map=map.toml&speed=1
+    can:log:capture.mf4?map=gnss.toml&channel=2&speed=0
+
+CHANNEL is everything after the first ``/`` (so ``slcan//dev/ttyACM0`` is the device
+``/dev/ttyACM0``).  Options:
+
+=================  ====================================================================
+``map``            TOML mapping file (:mod:`adapters.canmap`); it may name its ``dbc``
+``dbc``            DBC (or other cantools) database; overrides the mapping's ``dbc``
+``raw``            ``int16mm`` or ``float32``: fixed layout without DBC (instead of map)
+``id``             raw layout frame id, e.g. ``0x310`` (defaults: 0x310 / 0x313)
+``tracker``        tracker id of the samples (default: the mapping's, else ``0``)
+``window``         s, pairing window for split samples without counters (overrides map)
+``time``           ``frame`` (default): the frame's timestamp, i.e. the interface's hardware
+                   timestamp when it provides one (pcan, kvaser, vector, socketcan kernel
+                   stamps, logs), else python-can's host receive time; ``host``:
+                   ``time.monotonic()`` when the frame is read
+``filters``        1 (default): receive filters for the mapped ids only; 0: receive all
+``reconnect``      1 (default): reopen a lost bus with exponential back-off (0.1 s to 5 s)
+``idle_timeout``   s: end the stream after this long without a frame (default: never)
+bus options        ``bitrate``, ``data_bitrate``, ``fd``, ``tty_baudrate``,
+                   ``sleep_after_open``, ``listen_only``, ``receive_own_messages``,
+                   ``preserve_timestamps``, ``serial``, ``app_name`` go to ``can.Bus``;
+                   ``bus.NAME=VALUE`` passes any other backend keyword
+log options        ``speed`` (1 = original timing, 0 = as fast as possible),
+                   ``channel`` (keep only frames recorded on this channel, e.g. 2),
+                   ``max_gap`` (s, shorten longer recorded pauses)
+=================  ====================================================================
+
+Wire format: as described by the DBC and mapping, or the raw layouts of :mod:`adapters.canmap`.
+Frame accounting: :attr:`CanSource.stats` counts every frame (accepted, or rejected by
+reason; see :class:`adapters.canmap.SampleAssembler`), :attr:`CanSource.samples` what
+happened to assembled samples.
+
+Requires the ``can`` extra (python-can, cantools, pymap3d); ``.mf4`` logs need ``mf4``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import Any, Self
+from urllib.parse import parse_qsl
+
+from mlsstream.errors import AdapterUnavailableError, ConfigError, SourceError
+from mlsstream.sample import Sample
+from mlsstream.sources import SourceStats
+
+try:
+    import can
+except ImportError as _err:  # pragma: no cover - depends on the environment
+    raise AdapterUnavailableError("the CAN adapter", "can") from _err
+
+from adapters.canlog import paced, read_log
+from adapters.canmap import (
+    CanMapping,
+    SampleAssembler,
+    SampleCounts,
+    encode_sample,
+    load_mapping,
+    raw_mapping,
+)
+
+__all__ = ["CanSource", "encode_sample", "open_bus", "open_url"]
+
+log = logging.getLogger(__name__)
+
+#: python-can keyword arguments accepted directly as URL options.
+BUS_OPTIONS = ("bitrate", "data_bitrate", "fd", "tty_baudrate", "sleep_after_open",
+               "listen_only", "receive_own_messages", "preserve_timestamps", "serial", "app_name")
+OUR_OPTIONS = ("map", "dbc", "raw", "id", "tracker", "window", "time", "filters", "reconnect",
+               "idle_timeout")
+LOG_OPTIONS = ("speed", "channel", "max_gap")
+
+
+class CanSource:
+    """Samples from a CAN bus or a CAN log, through a :class:`SampleAssembler`.
+
+    Parameters
+    ----------
+    mapping : CanMapping
+        How frames become positions.
+    open_bus : callable, optional
+        Returns a new ``can.BusABC``; called at start and again after the bus is lost.
+    frames : iterable of can.Message, optional
+        Instead of ``open_bus``: frames to decode (a log, possibly ``paced``).
+    channel : int or str, optional
+        Keep only frames whose ``channel`` equals this (multi-bus logs); others are counted
+        as ``other_channel``.
+    time_source : {"frame", "host"}
+        Sample time from the frame timestamp, or ``time.monotonic()`` at receipt.
+    reconnect : bool
+        Reopen a lost bus (``CanError`` or ``OSError`` while receiving) after ``backoff``
+        seconds, doubling up to ``max_backoff``; each reopen counts in ``stats.reconnects``.
+    idle_timeout : float, optional
+        End iteration after this many seconds without any frame.
+    recv_timeout : float
+        Seconds per ``bus.recv`` call; bounds how quickly :meth:`close` takes effect.
+    sleep, clock : callables
+        Injectable for tests.
+    """
+
+    def __init__(self, mapping: CanMapping, *, open_bus: Callable[[], can.BusABC] | None = None,
+                 frames: Iterable[can.Message] | None = None, channel: int | str | None = None,
+                 time_source: str = "frame", reconnect: bool = True, backoff: float = 0.1,
+                 max_backoff: float = 5.0, idle_timeout: float | None = None,
+                 recv_timeout: float = 0.1, sleep: Callable[[float], None] = time.sleep,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if (open_bus is None) == (frames is None):
+            raise ConfigError("CanSource needs exactly one of open_bus or frames")
+        if time_source not in ("frame", "host"):
+            raise ConfigError(f"time must be 'frame' or 'host', got {time_source!r}")
+        if idle_timeout is not None and not idle_timeout > 0:
+            raise ConfigError(f"idle_timeout must be positive seconds, got {idle_timeout}")
+        if not 0 < backoff <= max_backoff:
+            raise ConfigError(f"backoff must be in (0, max_backoff={max_backoff}], got {backoff}")
+        self.mapping = mapping
+        self.assembler = SampleAssembler(mapping)
+        self._open_bus = open_bus
+        self._frames = frames
+        self.channel = channel
+        self.time_source = time_source
+        self.reconnect = reconnect
+        self.backoff = backoff
+        self.max_backoff = max_backoff
+        self.idle_timeout = idle_timeout
+        self.recv_timeout = recv_timeout
+        self._sleep = sleep
+        self._clock = clock
+        self._closed = threading.Event()
+        self._bus: can.BusABC | None = None
+        self._lock = threading.Lock()
+        if open_bus is not None:
+            self._bus = self._connect()  # fail fast: a bus that cannot open at start is an error
+
+    @property
+    def stats(self) -> SourceStats:
+        """Frame counters (``received == good + sum(rejected)``) and ``reconnects``."""
+        return self.assembler.frames
+
+    @property
+    def samples(self) -> SampleCounts:
+        """Sample counters: emitted, incomplete, counter gaps and implied losses."""
+        return self.assembler.samples
+
+    @property
+    def bus(self) -> can.BusABC | None:
+        """The bus currently open (None for logs or while reconnecting)."""
+        return self._bus
+
+    def _connect(self) -> can.BusABC:
+        try:
+            return self._open_bus()
+        except (can.CanError, OSError) as err:
+            raise SourceError(f"cannot open CAN bus: {err}") from err
+
+    def _drop_bus(self) -> None:
+        with self._lock:
+            bus, self._bus = self._bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError) as err:
+                log.debug("error while shutting a lost bus down: %s", err)
+
+    def _reopen(self) -> bool:
+        """Reopen the bus with back-off; False when closed meanwhile."""
+        delay = self.backoff
+        while not self._closed.is_set():
+            self._sleep(delay)
+            if self._closed.is_set():
+                break
+            try:
+                bus = self._open_bus()
+            except (can.CanError, OSError, ValueError) as err:
+                log.info("CAN bus still unavailable (%s); retrying in %.1f s", err, delay)
+                delay = min(2 * delay, self.max_backoff)
+                continue
+            with self._lock:
+                self._bus = bus
+            self.stats.reconnects += 1
+            if self._closed.is_set():
+                self._drop_bus()
+                return False
+            return True
+        return False
+
+    def _bus_frames(self) -> Iterator[can.Message]:
+        last = self._clock()
+        while not self._closed.is_set():
+            bus = self._bus
+            if bus is None:
+                if not self.reconnect or not self._reopen():
+                    return
+                last = self._clock()
+                continue
+            try:
+                msg = bus.recv(self.recv_timeout)
+            except (can.CanError, OSError) as err:
+                if self._closed.is_set():
+                    return
+                log.warning("CAN bus lost: %s", err)
+                self._drop_bus()
+                if not self.reconnect:
+                    raise SourceError(f"CAN bus lost: {err}") from err
+                continue
+            if msg is None:
+                if self.idle_timeout is not None and self._clock() - last > self.idle_timeout:
+                    return
+                continue
+            last = self._clock()
+            yield msg
+
+    def __iter__(self) -> Iterator[Sample]:
+        frames = self._bus_frames() if self._frames is None else iter(self._frames)
+        feed, host = self.assembler.feed, self.time_source == "host"
+        try:
+            for msg in frames:
+                if self.channel is not None and msg.channel != self.channel:
+                    self.stats.reject("other_channel")
+                    continue
+                sample = feed(msg, self._clock() if host else None)
+                if sample is not None:
+                    yield sample
+                if self._closed.is_set():
+                    break
+        finally:
+            self.assembler.flush()
+
+    def close(self) -> None:
+        """Stop iteration (within ``recv_timeout``) and shut the bus down; idempotent."""
+        self._closed.set()
+        self._drop_bus()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- URLs
+
+
+def _parse_value(text: str) -> Any:
+    low = text.lower()
+    if low in ("true", "yes", "on"):
+        return True
+    if low in ("false", "no", "off"):
+        return False
+    for conv in (int, float):
+        try:
+            return conv(text, 0) if conv is int else conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def _flag(options: dict[str, str], name: str, default: bool) -> bool:
+    text = options.get(name)
+    if text is None:
+        return default
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise ConfigError(f"{name} must be 0 or 1, got {text!r}")
+
+
+def _float(options: dict[str, str], name: str) -> float | None:
+    text = options.get(name)
+    if text is None:
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ConfigError(f"{name} must be a number, got {text!r}") from None
+
+
+def _mapping(options: dict[str, str]) -> CanMapping:
+    tracker = options.get("tracker")
+    if "raw" in options:
+        if "map" in options or "dbc" in options:
+            raise ConfigError("raw excludes map and dbc: choose a raw layout or a DBC mapping")
+        fid = options.get("id")
+        try:
+            frame_id = None if fid is None else int(fid, 0)
+        except ValueError:
+            raise ConfigError(f"id must be an integer such as 0x310, got {fid!r}") from None
+        mapping = raw_mapping(options["raw"], frame_id, tracker=tracker or "0")
+    elif "map" in options:
+        if "id" in options:
+            raise ConfigError("id applies only to raw layouts")
+        mapping = load_mapping(options["map"], options.get("dbc"))
+    else:
+        raise ConfigError("CAN source needs map=MAP.toml (with a DBC) or raw=int16mm|float32")
+    window = _float(options, "window")
+    if tracker is not None or window is not None:
+        from dataclasses import replace
+
+        if window is not None and not window > 0:
+            raise ConfigError(f"window must be positive seconds, got {window}")
+        mapping = replace(mapping, tracker=tracker or mapping.tracker,
+                          window=window or mapping.window)
+    return mapping
+
+
+def open_bus(interface: str, channel: str, mapping: CanMapping | None = None, *,
+             filters: bool = True, **kwargs: Any) -> can.BusABC:
+    """Open any python-can interface, with receive filters for the mapped ids.
+
+    Raises
+    ------
+    ConfigError
+        python-can rejects the interface name or an argument.
+    SourceError
+        The device cannot be opened.
+    """
+    if mapping is not None and filters:
+        kwargs["can_filters"] = mapping.can_filters()
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except can.CanInterfaceNotImplementedError as err:
+        raise ConfigError(f"CAN interface {interface!r} is not available: {err}") from err
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"CAN interface {interface!r}: {err}") from err
+    except (can.CanError, OSError) as err:
+        raise SourceError(f"cannot open CAN {interface} channel {channel!r}: {err}") from err
+
+
+def open_url(spec: str, **inject: Any) -> CanSource:
+    """Open ``INTERFACE/CHANNEL?OPTIONS`` or ``log:PATH?OPTIONS`` (see the module docstring).
+
+    ``inject`` passes ``sleep``/``clock`` (and for logs a ``pace_clock``/``pace_sleep``) through
+    to the source, for tests.
+
+    Raises
+    ------
+    ConfigError
+        A malformed spec or option (the message names it), or a bad mapping.
+    """
+    target, _, query = spec.partition("?")
+    try:
+        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError:
+        raise ConfigError(f"CAN options must look like key=value&key=value, got {query!r}") from None
+    options = dict(pairs)
+    if len(options) != len(pairs):
+        raise ConfigError(f"CAN options must not repeat, got {query!r}")
+    pace_clock = inject.pop("pace_clock", time.monotonic)
+    pace_sleep = inject.pop("pace_sleep", time.sleep)
+    is_log = target.startswith("log:")
+    allowed = set(OUR_OPTIONS) | set(LOG_OPTIONS if is_log else BUS_OPTIONS)
+    bus_extra = {k for k in options if k.startswith("bus.")} if not is_log else set()
+    unknown = sorted(set(options) - allowed - bus_extra)
+    if unknown:
+        raise ConfigError(f"unknown CAN option {unknown[0]!r}; allowed: {', '.join(sorted(allowed))}"
+                          + ("" if is_log else ", bus.NAME"))
+    mapping = _mapping(options)
+    time_source = options.get("time", "frame")
+    idle_timeout = _float(options, "idle_timeout")
+    common = {"time_source": time_source, "idle_timeout": idle_timeout, **inject}
+    if is_log:
+        path = target[len("log:"):]
+        if not path:
+            raise ConfigError("log: needs a file path, e.g. can:log:drive.blf?map=map.toml")
+        speed = _float(options, "speed")
+        max_gap = _float(options, "max_gap")
+        channel = options.get("channel")
+        frames = paced(read_log(Path(path)), 1.0 if speed is None else speed,
+                       clock=pace_clock, sleep=pace_sleep, max_gap=max_gap)
+        return CanSource(mapping, frames=frames,
+                         channel=None if channel is None else _parse_value(channel), **common)
+    interface, sep, channel = target.partition("/")
+    if not interface or not sep or not channel:
+        raise ConfigError(f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "
+                          f"slcan//dev/ttyACM0), got {target!r}")
+    kwargs = {k: _parse_value(v) for k, v in options.items() if k in BUS_OPTIONS}
+    kwargs.update({k[len("bus."):]: _parse_value(v) for k, v in options.items() if k in bus_extra})
+    filters = _flag(options, "filters", True)
+    reconnect = _flag(options, "reconnect", True)
+    return CanSource(mapping, open_bus=lambda: open_bus(interface, channel, mapping,
+                                                        filters=filters, **kwargs),
+                     reconnect=reconnect, **common)
+

@@ -1,0 +1,123 @@
+"""Replay of python-can log files with ``MessageSync``-style pacing.
+
+URL (through :func:`adapters.canbus.open_url`)::
+
+    can:log:PATH?map=MAP.toml[&dbc=DBC][&speed=1][&channel=N][&max_gap=S]
+    can:log:PATH?raw=int16mm|float32[&id=0x310][&speed=0]
+
+Formats are python-can's ``LogReader``: candump ``.log``, Vector ``.asc`` and ``.blf``,
+``.csv``, ``.db``, ``.trc``, and ASAM ``.mf4`` with the ``mf4`` extra (asammdf); any of them may be
+gzip-compressed (``.log.gz``).  Frames keep their recorded timestamps, so replaying at any speed
+yields the same samples at the same sample times as the live bus did.
+
+Pacing (:func:`paced`) uses absolute deadlines, ``start + (t_i - t_0) / speed``, so a late
+wake-up never accumulates drift; the clock and the sleep function are injectable for tests.
+
+Requires the ``can`` extra (``mf4`` for ``.mf4`` files).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
+
+try:
+    import can
+except ImportError as _err:  # pragma: no cover - depends on the environment
+    raise AdapterUnavailableError("CAN log replay", "can") from _err
+
+
+def read_log(path: str | Path) -> Iterator[can.Message]:
+    """Yield the frames of a python-can log file, in file order.
+
+    Raises
+    ------
+    InputError
+        The file is missing or its format is not one python-can reads.
+    AdapterUnavailableError
+        An ``.mf4`` file without the ``mf4`` extra.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("CAN log not found", source=str(path))
+    try:
+        reader = can.LogReader(path)
+    except ImportError as err:
+        raise AdapterUnavailableError(f"reading {path.suffix} CAN logs", "mf4") from err
+    except ValueError as err:  # unknown suffix
+        raise InputError(f"unsupported CAN log format: {err}", source=str(path)) from err
+    return _drain(reader)
+
+
+def _drain(reader: can.MessageReader) -> Iterator[can.Message]:
+    with reader:
+        yield from reader
+
+
+def paced(messages: Iterable[can.Message], speed: float = 1.0, *,
+          clock: Callable[[], float] = time.monotonic,
+          sleep: Callable[[float], None] = time.sleep,
+          max_gap: float | None = None) -> Iterator[can.Message]:
+    """Yield messages no earlier than their recorded time, scaled by ``speed``.
+
+    Parameters
+    ----------
+    messages : iterable of can.Message
+        Frames with ``timestamp`` in seconds (non-decreasing; a step back is replayed at once).
+    speed : float
+        1 = original timing, 2 = twice as fast; 0 or ``inf`` = no waiting.
+    clock, sleep : callables
+        Monotonic clock in seconds and the sleep function (inject fakes in tests).
+    max_gap : float, optional
+        Recorded gaps longer than this many seconds are shortened to it (like ``MessageSync``'s
+        ``skip``), so a logger paused for minutes does not stall the replay.
+
+    Examples
+    --------
+    >>> now = [0.0]
+    >>> frames = [can.Message(timestamp=t) for t in (10.0, 10.5, 12.0)]
+    >>> out = [now[0] for _ in paced(frames, 2.0, clock=lambda: now[0],
+    ...                                sleep=lambda d: now.__setitem__(0, now[0] + d))]
+    >>> out
+    [0.0, 0.25, 1.0]
+    """
+    if not speed >= 0:
+        raise ConfigError(f"speed must be >= 0 (0 = as fast as possible), got {speed}")
+    if max_gap is not None and not max_gap > 0:
+        raise ConfigError(f"max_gap must be positive seconds, got {max_gap}")
+    if speed == 0 or speed == float("inf"):
+        return iter(messages)
+    return _paced(iter(messages), speed, clock, sleep, max_gap)
+
+
+def _paced(messages: Iterator[can.Message], speed: float, clock: Callable[[], float],
+           sleep: Callable[[float], None], max_gap: float | None) -> Iterator[can.Message]:
+    start = log_start = previous = None
+    shift = 0.0  # recorded time removed by max_gap
+    for msg in messages:
+        if start is None:
+            start, log_start, previous = clock(), msg.timestamp, msg.timestamp
+        gap = msg.timestamp - previous
+        if max_gap is not None and gap > max_gap:
+            shift += gap - max_gap
+        previous = msg.timestamp
+        deadline = start + (msg.timestamp - log_start - shift) / speed
+        delay = deadline - clock()
+        if delay > 0:
+            sleep(delay)
+        yield msg
+
+
+def send_log(messages: Iterable[can.Message], bus: can.BusABC) -> int:
+    """Send every message to ``bus`` (e.g. ``paced(read_log(path))`` to emulate a device).
+
+    Returns the number of frames sent.
+    """
+    n = 0
+    for msg in messages:
+        bus.send(msg)
+        n += 1
+    return n

@@ -1,0 +1,723 @@
+"""CAN signal mapping: DBC loading, the x/y/z mapping config, raw layouts, the sample assembler.
+
+Pure decoding, no bus and no clock: frames (``can.Message``) in, :class:`~mlsstream.sample.Sample`
+out.  :mod:`adapters.canbus` puts a bus or a log reader in front of it.
+
+Mapping file (TOML)
+-------------------
+A ``[can.map]`` table (or ``[map]``, or the top level of the file) names, per axis, a DBC
+message (by name, or by frame id when names repeat) and a signal::
+
+    dbc = "tracker.dbc"                 # optional; relative to this file; ?dbc= overrides
+    [can.map]
+    x = { message = "TRK_POS_XY", signal = "PosX" }
+    y = { message = "TRK_POS_XY", signal = "PosY", scale = 1.0 }   # per-axis scale
+    z = { message = 785, signal = "PosZ" }                         # frame id also works
+    counter = { message = "TRK_POS_Z", signal = "Counter" }        # or a list, one per message
+    scale_to_m = 1.0      # DBC physical unit -> metres, for every axis (e.g. 0.001 for mm)
+    window = 0.05         # s; pairing window for split samples without a counter in every part
+    tracker = "0"
+    # optional:
+    # timestamp = { message = "TRK_POS_FD", signal = "TimeUs", scale = 1e-6 }  # device time, s
+    # valid = { message = "gnss_pos", signal = "PositionValid" }  # frames with 0 are rejected
+    # x = { message = "TRK_POS_MUX", signal = "PosX", mux = 0 }  # multiplexer value (optional
+    #                                 # when the DBC gives the signal exactly one)
+
+Geodetic sources use ``lat``, ``lon`` and optionally ``alt`` instead of ``x``, ``y``, ``z``
+(physical values in degrees and metres after ``scale``), plus an optional fixed
+``origin = [lat_deg, lon_deg, height_m]``; they are converted to local east-north-up metres
+about the first fix by :class:`adapters.geodesy.LocalENU`.
+
+Assembly
+--------
+Each mapped (message, multiplexer value) is a *part*.  A sample is emitted once every part has
+arrived: matched by counter value when every part carries a counter, otherwise within
+``window`` seconds of the first part.  A sample that never completes is counted ``incomplete``.
+Its time is the device ``timestamp`` signal when mapped, else the timestamp of its first frame.
+
+Raw layouts (no DBC), see :func:`raw_mapping`
+---------------------------------------------
+``int16mm``  classic frame, 8 bytes little-endian: int16 x, y, z in mm, uint8 counter, uint8
+             reserved (send 0).  Range +-32.767 m at 1 mm.
+``float32``  CAN FD frame, 12 bytes little-endian: float32 x, y, z in metres.
+
+Requires the ``can`` extra (python-can, cantools; pymap3d for geodetic mappings).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import tomllib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
+from mlsstream.sample import Sample
+from mlsstream.sources import SourceStats
+
+try:
+    import can
+    import cantools
+    from cantools.database.can import Database, Message
+except ImportError as _err:  # pragma: no cover - depends on the environment
+    raise AdapterUnavailableError("the CAN adapter", "can") from _err
+
+log = logging.getLogger(__name__)
+
+CARTESIAN_AXES = ("x", "y", "z")
+GEODETIC_AXES = ("lat", "lon", "alt")
+
+#: Raw layout names accepted by :func:`raw_mapping`, with their default frame ids.
+RAW_LAYOUTS = {"int16mm": 0x310, "float32": 0x313}
+
+_MAP_KEYS = {
+    "dbc", "x", "y", "z", "lat", "lon", "alt", "counter", "scale_to_m", "window", "tracker",
+    "timestamp", "valid", "origin",
+}  # fmt: skip
+_REF_KEYS = {"message", "signal", "scale", "mux"}
+
+
+# --------------------------------------------------------------------------- DBC loading
+
+
+def _drop_orphan_value_lines(text: str) -> tuple[str, int]:
+    """Remove ``VAL_`` and ``SIG_VALTYPE_`` lines that name an undefined (frame id, signal)."""
+    defined: set[tuple[int, str]] = set()
+    frame_id: int | None = None
+    for line in text.splitlines():
+        words = line.split()
+        if len(words) >= 2 and words[0] == "BO_":
+            frame_id = int(words[1]) if words[1].isdigit() else None
+        elif len(words) >= 2 and words[0] == "SG_" and frame_id is not None:
+            defined.add((frame_id, words[1]))
+    kept, dropped = [], 0
+    for line in text.splitlines(keepends=True):
+        m = re.match(r"\s*(VAL_|SIG_VALTYPE_)\s+(\d+)\s+(\w+)", line)
+        if m and (int(m.group(2)), m.group(3)) not in defined:
+            dropped += 1
+            continue
+        kept.append(line)
+    return "".join(kept), dropped
+
+
+def load_dbc(path: str | Path) -> Database:
+    """Load a DBC (or any cantools format) leniently, without editing the file.
+
+    cantools 45 refuses DBC files whose ``VAL_`` or ``SIG_VALTYPE_`` lines name a signal that
+    is not defined (cantools/cantools#661), even with ``strict=False``; such lines are dropped
+    from the in-memory text and the number dropped is logged.
+
+    Raises
+    ------
+    InputError
+        The file is missing or cannot be parsed.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("DBC file not found", source=str(path))
+    if path.suffix.lower() != ".dbc":
+        try:
+            return cantools.database.load_file(str(path), strict=False)
+        except Exception as err:  # cantools raises many types for unparsable files
+            raise InputError(f"cannot load CAN database: {err}", source=str(path)) from err
+    text = path.read_bytes().decode("cp1252")
+    db = Database(strict=False)
+    try:
+        db.add_dbc_string(text)
+        return db
+    except ValueError as err:
+        if "unused" not in str(err):
+            raise InputError(f"cannot parse DBC: {err}", source=str(path)) from err
+    cleaned, dropped = _drop_orphan_value_lines(text)
+    log.warning("%s: ignored %d VAL_/SIG_VALTYPE_ lines naming undefined signals", path, dropped)
+    db = Database(strict=False)
+    try:
+        db.add_dbc_string(cleaned)
+    except Exception as err:
+        raise InputError(f"cannot parse DBC: {err}", source=str(path)) from err
+    return db
+
+
+# --------------------------------------------------------------------------- mapping
+
+
+@dataclass(frozen=True, slots=True)
+class AxisSignal:
+    """One coordinate: ``value = physical DBC value * scale`` (metres, or degrees for lat/lon)."""
+
+    axis: str
+    signal: str
+    scale: float
+
+
+@dataclass(frozen=True, slots=True)
+class Part:
+    """A frame kind that carries some axes: one message, or one multiplexer value of it."""
+
+    frame_id: int
+    message: str
+    mux: int | None
+    mux_signal: str | None
+    axes: tuple[AxisSignal, ...]
+    counter: str | None = None
+    counter_modulo: int = 256
+    valid: tuple[str, ...] = ()
+    timestamp: str | None = None
+    timestamp_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class CanMapping:
+    """A validated mapping from CAN frames to positions; build with :func:`load_mapping`.
+
+    Attributes
+    ----------
+    db : cantools Database
+        The messages the parts refer to.
+    parts : tuple of Part
+        Every (message, multiplexer value) that carries a coordinate.
+    geodetic : bool
+        Axes are ``lat``/``lon``/``alt`` (degrees, degrees, metres), converted to ENU.
+    window : float
+        Seconds within which the parts of a sample without a counter must arrive.
+    """
+
+    db: Database
+    parts: tuple[Part, ...]
+    geodetic: bool = False
+    origin: tuple[float, float, float] | None = None
+    window: float = 0.05
+    tracker: str = "0"
+    description: str = ""
+
+    @property
+    def frame_ids(self) -> frozenset[int]:
+        """The arbitration ids that carry mapped signals."""
+        return frozenset(p.frame_id for p in self.parts)
+
+    @property
+    def counted(self) -> bool:
+        """True when every part carries a counter, so parts are matched by counter value."""
+        return all(p.counter is not None for p in self.parts)
+
+    def message(self, frame_id: int) -> Message:
+        """The DBC message of a mapped frame id."""
+        return self.db.get_message_by_frame_id(frame_id)
+
+    def can_filters(self) -> list[dict[str, Any]]:
+        """python-can receive filters that pass only the mapped ids."""
+        filters = []
+        for frame_id in sorted(self.frame_ids):
+            extended = bool(self.message(frame_id).is_extended_frame)
+            mask = 0x1FFFFFFF if extended else 0x7FF
+            filters.append({"can_id": frame_id, "can_mask": mask, "extended": extended})
+        return filters
+
+
+def _find_message(db: Database, ref: object, where: str) -> Message:
+    if isinstance(ref, bool) or not isinstance(ref, int | str):
+        raise ConfigError(f"{where}.message must be a message name or frame id, got {ref!r}")
+    if isinstance(ref, str) and re.fullmatch(r"0[xX][0-9a-fA-F]+|\d+", ref):
+        ref = int(ref, 0)
+    if isinstance(ref, int):
+        try:
+            return db.get_message_by_frame_id(ref)
+        except KeyError:
+            raise ConfigError(f"{where}.message: no message with frame id {ref} "
+                              f"(0x{ref:X}) in the DBC") from None
+    same = [m for m in db.messages if m.name == ref]
+    if not same:
+        raise ConfigError(f"{where}.message: no message named {ref!r} in the DBC")
+    if len(same) > 1:
+        ids = ", ".join(str(m.frame_id) for m in same)
+        raise ConfigError(f"{where}.message: {ref!r} names several messages (frame ids {ids}); "
+                          "give the frame id instead")
+    return same[0]
+
+
+def _ref(db: Database, table: object, where: str) -> tuple[Message, Any, dict[str, Any]]:
+    """Resolve ``{message, signal, ...}`` to the message and the signal object."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where} must be a table like {{ message = ..., signal = ... }}, "
+                          f"got {table!r}")
+    unknown = set(table) - _REF_KEYS
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: "
+                          f"{sorted(_REF_KEYS)}")
+    if "message" not in table or "signal" not in table:
+        raise ConfigError(f"{where} needs both 'message' and 'signal'")
+    message = _find_message(db, table["message"], where)
+    name = table["signal"]
+    signal = next((s for s in message.signals if s.name == name), None)
+    if signal is None:
+        raise ConfigError(f"{where}.signal: signal {name!r} not found in message "
+                          f"{message.name!r} (frame id {message.frame_id}) of the DBC")
+    return message, signal, dict(table)
+
+
+def _number(value: object, where: str, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(f"{where} must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ConfigError(f"{where} must be positive, got {value!r}")
+    return float(value)
+
+
+def _ref_list(value: object) -> list[object]:
+    return list(value) if isinstance(value, list) else [value]
+
+
+def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str = "") -> CanMapping:
+    """Validate a mapping table (see the module docstring) against a database.
+
+    Raises
+    ------
+    ConfigError
+        A key is unknown, a message or signal is missing from the DBC (the message names it),
+        a multiplexer value does not select the signal, or a number breaks its rule.
+    """
+    unknown = set(cfg) - _MAP_KEYS
+    if unknown:
+        raise ConfigError(f"can.map: unknown key(s) {sorted(unknown)}; allowed: {sorted(_MAP_KEYS)}")
+    geodetic = "lat" in cfg or "lon" in cfg
+    names = GEODETIC_AXES if geodetic else CARTESIAN_AXES
+    other = CARTESIAN_AXES if geodetic else GEODETIC_AXES
+    mixed = [a for a in other if a in cfg]
+    if mixed:
+        raise ConfigError(f"can.map: use either x/y/z or lat/lon/alt, not both (got {mixed})")
+    required = ("lat", "lon") if geodetic else CARTESIAN_AXES
+    missing = [a for a in required if a not in cfg]
+    if missing:
+        raise ConfigError(f"can.map: missing axis {missing[0]!r} (need {', '.join(required)})")
+    scale_to_m = _number(cfg.get("scale_to_m", 1.0), "can.map.scale_to_m", positive=True)
+
+    parts: dict[tuple[int, int | None], dict[str, Any]] = {}
+    for axis in names:
+        if axis not in cfg:
+            continue
+        where = f"can.map.{axis}"
+        message, signal, table = _ref(db, cfg[axis], where)
+        scale = _number(table.get("scale", 1.0), f"{where}.scale")
+        if scale == 0:
+            raise ConfigError(f"{where}.scale must be non-zero, got 0")
+        if not geodetic or axis == "alt":
+            scale *= scale_to_m
+        mux = table.get("mux")
+        mux_signal = None
+        if signal.multiplexer_ids:
+            mux_signal = signal.multiplexer_signal
+            if mux is None:
+                if len(signal.multiplexer_ids) != 1:
+                    raise ConfigError(f"{where}.mux: signal {signal.name!r} is multiplexed by "
+                                      f"values {signal.multiplexer_ids}; choose one")
+                mux = signal.multiplexer_ids[0]
+            if isinstance(mux, bool) or not isinstance(mux, int) or mux not in signal.multiplexer_ids:
+                raise ConfigError(f"{where}.mux must be one of {signal.multiplexer_ids} for "
+                                  f"signal {signal.name!r}, got {mux!r}")
+        elif mux is not None:
+            raise ConfigError(f"{where}.mux: signal {signal.name!r} is not multiplexed")
+        part = parts.setdefault((message.frame_id, mux), {
+            "message": message, "mux": mux, "mux_signal": mux_signal, "axes": [],
+            "valid": [], "counter": None, "timestamp": None, "timestamp_scale": 1.0})
+        part["axes"].append(AxisSignal(axis, signal.name, scale))
+
+    def parts_of(message: Message, signal: Any, where: str) -> list[dict[str, Any]]:
+        hits = [p for (fid, mux), p in parts.items() if fid == message.frame_id
+                and (not signal.multiplexer_ids or mux in signal.multiplexer_ids)]
+        if not hits:
+            raise ConfigError(f"{where}: message {message.name!r} carries no mapped axis")
+        return hits
+
+    for i, table in enumerate(_ref_list(cfg.get("counter", []))):
+        where = "can.map.counter" + (f"[{i}]" if isinstance(cfg.get("counter"), list) else "")
+        message, signal, _ = _ref(db, table, where)
+        if signal.is_float or signal.scale != 1 or signal.offset != 0:
+            raise ConfigError(f"{where}: counter {signal.name!r} must be an unscaled integer signal")
+        for p in parts_of(message, signal, where):
+            p["counter"], p["counter_modulo"] = signal.name, 2 ** signal.length
+    for i, table in enumerate(_ref_list(cfg.get("valid", []))):
+        where = "can.map.valid" + (f"[{i}]" if isinstance(cfg.get("valid"), list) else "")
+        message, signal, _ = _ref(db, table, where)
+        for p in parts_of(message, signal, where):
+            p["valid"].append(signal.name)
+    if "timestamp" in cfg:
+        message, signal, table = _ref(db, cfg["timestamp"], "can.map.timestamp")
+        ts_scale = _number(table.get("scale", 1.0), "can.map.timestamp.scale", positive=True)
+        for p in parts_of(message, signal, "can.map.timestamp"):
+            p["timestamp"], p["timestamp_scale"] = signal.name, ts_scale
+
+    origin = cfg.get("origin")
+    if origin is not None:
+        if not geodetic:
+            raise ConfigError("can.map.origin applies only to lat/lon/alt mappings")
+        if not isinstance(origin, list) or len(origin) != 3:
+            raise ConfigError(f"can.map.origin must be [lat_deg, lon_deg, height_m], got {origin!r}")
+        origin = tuple(_number(v, "can.map.origin") for v in origin)
+    window = _number(cfg.get("window", 0.05), "can.map.window", positive=True)
+    tracker = str(cfg.get("tracker", "0"))
+    built = tuple(
+        Part(frame_id=p["message"].frame_id, message=p["message"].name, mux=p["mux"],
+             mux_signal=p["mux_signal"], axes=tuple(p["axes"]), counter=p["counter"],
+             counter_modulo=p.get("counter_modulo", 256), valid=tuple(p["valid"]),
+             timestamp=p["timestamp"], timestamp_scale=p["timestamp_scale"])
+        for p in parts.values())
+    return CanMapping(db=db, parts=built, geodetic=geodetic, origin=origin, window=window,
+                      tracker=tracker, description=description)
+
+
+def load_mapping(map_path: str | Path, dbc_path: str | Path | None = None) -> CanMapping:
+    """Load a TOML mapping file and its DBC, validating everything once.
+
+    Parameters
+    ----------
+    map_path : path
+        TOML file with a ``[can.map]`` table (see the module docstring).
+    dbc_path : path, optional
+        DBC file; defaults to the mapping's ``dbc`` key, relative to the TOML file.
+
+    Raises
+    ------
+    ConfigError
+        No DBC given, or the mapping breaks a rule (names the key and signal).
+    InputError
+        A file is missing or unparsable.
+    """
+    map_path = Path(map_path)
+    if not map_path.is_file():
+        raise InputError("mapping file not found", source=str(map_path))
+    try:
+        doc = tomllib.loads(map_path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise InputError(f"invalid TOML: {err}", source=str(map_path)) from err
+    cfg = doc.get("can", {}).get("map") if isinstance(doc.get("can"), dict) else None
+    if cfg is None:
+        cfg = doc.get("map", doc)
+    cfg = dict(cfg)
+    dbc_key = cfg.pop("dbc", None) or doc.get("dbc")
+    cfg.pop("dbc", None)
+    if dbc_path is None:
+        if dbc_key is None:
+            raise ConfigError(f"{map_path}: no DBC given (set dbc = \"file.dbc\" or ?dbc=PATH)")
+        dbc_path = map_path.parent / str(dbc_key)
+    return mapping_from_dict(cfg, load_dbc(dbc_path), description=f"{map_path} + {dbc_path}")
+
+
+def raw_mapping(layout: str, frame_id: int | None = None, *, tracker: str = "0") -> CanMapping:
+    """A mapping for a fixed raw layout without DBC (see the module docstring).
+
+    Parameters
+    ----------
+    layout : {"int16mm", "float32"}
+        Frame layout.
+    frame_id : int, optional
+        Arbitration id; default 0x310 (int16mm) or 0x313 (float32).  Ids above 0x7FF are
+        extended.
+
+    Examples
+    --------
+    >>> m = raw_mapping("int16mm")
+    >>> hex(m.parts[0].frame_id), m.parts[0].counter
+    ('0x310', 'Counter')
+    """
+    if layout not in RAW_LAYOUTS:
+        raise ConfigError(f"raw must be one of {', '.join(RAW_LAYOUTS)}, got {layout!r}")
+    fid = RAW_LAYOUTS[layout] if frame_id is None else int(frame_id)
+    if not 0 <= fid <= 0x1FFFFFFF:
+        raise ConfigError(f"id must be a CAN id in 0..0x1FFFFFFF, got {fid}")
+    extended = fid > 0x7FF
+    dbc_id = fid | 0x80000000 if extended else fid
+    if layout == "int16mm":
+        body = (f"BO_ {dbc_id} RAW_INT16MM: 8 Vector__XXX\n"
+                + "".join(f' SG_ {a} : {16 * i}|16@1- (0.001,0) [-32.768|32.767] "m" Vector__XXX\n'
+                          for i, a in enumerate("XYZ"))
+                + ' SG_ Counter : 48|8@1+ (1,0) [0|255] "" Vector__XXX\n'
+                + ' SG_ Reserved : 56|8@1+ (1,0) [0|255] "" Vector__XXX\n')
+        cfg = {a.lower(): {"message": fid, "signal": a} for a in "XYZ"}
+        cfg["counter"] = {"message": fid, "signal": "Counter"}
+    else:
+        fmt = 15 if extended else 14
+        body = (f"BO_ {dbc_id} RAW_FLOAT32: 12 Vector__XXX\n"
+                + "".join(f' SG_ {a} : {32 * i}|32@1- (1,0) [0|0] "m" Vector__XXX\n'
+                          for i, a in enumerate("XYZ"))
+                + 'BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","r","r","r","r",'
+                  '"r","r","r","r","r","r","r","r","StandardCAN_FD","ExtendedCAN_FD";\n'
+                + 'BA_DEF_DEF_ "VFrameFormat" "StandardCAN";\n'
+                + f'BA_ "VFrameFormat" BO_ {dbc_id} {fmt};\n'
+                + "".join(f"SIG_VALTYPE_ {dbc_id} {a} : 1;\n" for a in "XYZ"))
+        cfg = {a.lower(): {"message": fid, "signal": a} for a in "XYZ"}
+    db = Database(strict=False)
+    db.add_dbc_string(f'VERSION ""\nNS_ :\nBS_:\nBU_:\n{body}')
+    cfg["tracker"] = tracker
+    return mapping_from_dict(cfg, db, description=f"raw {layout} id 0x{fid:X}")
+
+
+# --------------------------------------------------------------------------- assembler
+
+
+@dataclass
+class SampleCounts:
+    """What happened to assembled samples (frames are counted in :class:`SourceStats`).
+
+    Attributes
+    ----------
+    emitted : int
+        Samples returned.
+    incomplete : int
+        Samples abandoned because a part never arrived (counter changed, window expired,
+        a part repeated before completion, or the stream ended).
+    counter_gaps, lost : int
+        Times the counter skipped, and the number of samples the skips imply were lost.
+    non_increasing_time : int
+        Complete samples dropped because their time did not increase.
+    """
+
+    emitted: int = 0
+    incomplete: int = 0
+    counter_gaps: int = 0
+    lost: int = 0
+    non_increasing_time: int = 0
+
+
+@dataclass
+class _Pending:
+    t: float
+    counter: int | None
+    values: dict[str, float] = field(default_factory=dict)
+    parts: set[int] = field(default_factory=set)
+    device_t: float | None = None
+
+
+class SampleAssembler:
+    """Turn CAN frames into samples according to a :class:`CanMapping` (pure; no I/O).
+
+    ``frames`` counts every frame fed: accepted when it contributed a part, otherwise rejected
+    under one of ``error_frame``, ``remote_frame``, ``unknown_id``, ``truncated`` (shorter than
+    the DBC length), ``wrong_dlc`` (longer), ``decode_error``, ``unmapped_mux``,
+    ``non_finite``, ``invalid`` (a mapped validity signal is 0) or ``counter_repeat``.
+    ``samples`` counts the outcome of assembled samples.
+
+    Examples
+    --------
+    >>> m = raw_mapping("int16mm")
+    >>> a = SampleAssembler(m)
+    >>> frame = encode_sample(m, Sample(1.0, (0.1, -0.2, 1.5)), counter=7)[0]
+    >>> a.feed(frame).position
+    (0.1, -0.2, 1.5)
+    """
+
+    def __init__(self, mapping: CanMapping) -> None:
+        self.mapping = mapping
+        self.frames = SourceStats()
+        self.samples = SampleCounts()
+        self._by_id: dict[int, tuple[Message, list[tuple[int, Part]]]] = {}
+        for i, part in enumerate(mapping.parts):
+            msg = mapping.message(part.frame_id)
+            self._by_id.setdefault(part.frame_id, (msg, []))[1].append((i, part))
+        self._counted = mapping.counted
+        self._n_parts = len(mapping.parts)
+        self._pending: _Pending | None = None
+        self._last_counter: int | None = None
+        self._last_t = -math.inf
+        self._enu = None
+        if mapping.geodetic:
+            from adapters.geodesy import LocalENU
+
+            self._enu = LocalENU(mapping.origin)
+
+    def feed(self, msg: can.Message, t: float | None = None) -> Sample | None:
+        """Account for one frame; return a sample when it completes one.
+
+        Parameters
+        ----------
+        msg : can.Message
+            The frame.
+        t : float, optional
+            Receive time in seconds; defaults to ``msg.timestamp``.
+        """
+        if msg.is_error_frame:
+            self.frames.reject("error_frame")
+            return None
+        if msg.is_remote_frame:
+            self.frames.reject("remote_frame")
+            return None
+        entry = self._by_id.get(msg.arbitration_id)
+        if entry is None:
+            self.frames.reject("unknown_id")
+            return None
+        message, parts = entry
+        n = len(msg.data)
+        if n != message.length:
+            self.frames.reject("truncated" if n < message.length else "wrong_dlc")
+            return None
+        try:
+            values = message.decode(bytes(msg.data), decode_choices=False)
+        except (cantools.database.DecodeError, ValueError, KeyError):
+            self.frames.reject("decode_error")
+            return None
+        index, part = self._select(parts, values)
+        if part is None:
+            self.frames.reject("unmapped_mux")
+            return None
+        for name in part.valid:
+            if not values.get(name):
+                self.frames.reject("invalid")
+                return None
+        coords = {}
+        for ax in part.axes:
+            v = values[ax.signal] * ax.scale
+            if not math.isfinite(v):
+                self.frames.reject("non_finite")
+                return None
+            coords[ax.axis] = v
+        t = msg.timestamp if t is None else t
+        counter = int(values[part.counter]) if part.counter is not None else None
+        return self._add(index, part, coords, counter, t, values)
+
+    @staticmethod
+    def _select(parts: list[tuple[int, Part]], values: dict[str, Any]) -> tuple[int, Part | None]:
+        for index, part in parts:
+            if part.mux is None or values.get(part.mux_signal) == part.mux:
+                return index, part
+        return -1, None
+
+    def _add(self, index: int, part: Part, coords: dict[str, float], counter: int | None,
+             t: float, values: dict[str, Any]) -> Sample | None:
+        if counter is not None and counter == self._last_counter:
+            self.frames.reject("counter_repeat")
+            return None
+        pend = self._pending
+        if pend is not None:
+            if self._counted:
+                if counter != pend.counter:
+                    self._abandon()
+                elif index in pend.parts:
+                    self.frames.reject("counter_repeat")
+                    return None
+            elif t - pend.t > self.mapping.window or index in pend.parts:
+                self._abandon()
+        if self._pending is None:
+            self._pending = _Pending(t=t, counter=counter)
+        pend = self._pending
+        self.frames.accept()
+        pend.parts.add(index)
+        pend.values.update(coords)
+        if counter is not None:
+            pend.counter = counter
+        if part.timestamp is not None:
+            pend.device_t = float(values[part.timestamp]) * part.timestamp_scale
+        if len(pend.parts) < self._n_parts:
+            return None
+        self._pending = None
+        return self._emit(pend, part)
+
+    def _emit(self, pend: _Pending, part: Part) -> Sample | None:
+        t = pend.t if pend.device_t is None else pend.device_t
+        if t <= self._last_t:
+            self.samples.non_increasing_time += 1
+            return None
+        if pend.counter is not None:
+            if self._last_counter is not None:
+                gap = (pend.counter - self._last_counter) % part.counter_modulo
+                if gap > 1:
+                    self.samples.counter_gaps += 1
+                    self.samples.lost += gap - 1
+            self._last_counter = pend.counter
+        self._last_t = t
+        v = pend.values
+        if self._enu is not None:
+            position = self._enu.to_enu(v["lat"], v["lon"], v.get("alt", 0.0))
+        else:
+            position = (v["x"], v["y"], v["z"])
+        self.samples.emitted += 1
+        return Sample(t, position, tracker=self.mapping.tracker)
+
+    def _abandon(self) -> None:
+        self._pending = None
+        self.samples.incomplete += 1
+
+    def flush(self) -> None:
+        """End of stream: count a pending partial sample as incomplete."""
+        if self._pending is not None:
+            self._abandon()
+
+    def feed_all(self, frames: Iterable[can.Message]) -> list[Sample]:
+        """Feed many frames and flush; return the samples (convenience for tests and logs)."""
+        out = [s for s in map(self.feed, frames) if s is not None]
+        self.flush()
+        return out
+
+
+# --------------------------------------------------------------------------- encoder
+
+
+def _default(signal: Any) -> float:
+    lo, hi = signal.minimum, signal.maximum
+    if lo is not None and lo > 0:
+        return lo
+    if hi is not None and hi < 0:
+        return hi
+    return 0
+
+
+def encode_sample(mapping: CanMapping, sample: Sample, counter: int = 0, *,
+                  origin: tuple[float, float, float] | None = None) -> list[can.Message]:
+    """Encode one sample as the frames a device with this mapping would send.
+
+    Parameters
+    ----------
+    mapping : CanMapping
+        The layout (DBC mapping or :func:`raw_mapping`).
+    sample : Sample
+        Position in metres (ENU metres about ``origin`` for geodetic mappings); ``sample.t``
+        becomes the frames' timestamp (and the device timestamp signal, if mapped).
+    counter : int
+        Sample counter, written modulo the counter signal's range into every part with one.
+    origin : (lat_deg, lon_deg, height_m), optional
+        Geodetic mappings only: the ENU origin; defaults to the mapping's ``origin``.
+
+    Returns
+    -------
+    list of can.Message
+        One frame per part, in mapping order.  Unmapped signals are sent as 0 (or the
+        nearest limit of their range), validity signals as 1.
+    """
+    coords: dict[str, float]
+    if mapping.geodetic:
+        origin = origin or mapping.origin
+        if origin is None:
+            raise ConfigError("encode_sample needs origin=(lat, lon, h) for a geodetic mapping")
+        import pymap3d
+
+        lat, lon, h = pymap3d.enu2geodetic(*sample.position, *origin)
+        coords = {"lat": float(lat), "lon": float(lon), "alt": float(h)}
+    else:
+        coords = dict(zip(CARTESIAN_AXES, sample.position, strict=True))
+    frames = []
+    for part in mapping.parts:
+        message = mapping.message(part.frame_id)
+        data: dict[str, float] = {}
+        for sig in message.signals:
+            if sig.multiplexer_ids and part.mux not in sig.multiplexer_ids:
+                continue
+            data[sig.name] = _default(sig)
+        if part.mux_signal is not None:
+            data[part.mux_signal] = part.mux
+        for ax in part.axes:
+            data[ax.signal] = coords[ax.axis] / ax.scale
+        for name in part.valid:
+            data[name] = 1
+        if part.counter is not None:
+            data[part.counter] = counter % part.counter_modulo
+        if part.timestamp is not None:
+            data[part.timestamp] = sample.t / part.timestamp_scale
+        payload = message.encode(data, strict=False)
+        frames.append(can.Message(
+            timestamp=sample.t, arbitration_id=part.frame_id,
+            is_extended_id=bool(message.is_extended_frame), is_fd=bool(message.is_fd),
+            bitrate_switch=bool(message.is_fd), data=payload))
+    return frames
+
