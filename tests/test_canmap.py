@@ -1,0 +1,341 @@
+"""Mapping config, DBC loading and the pure SampleAssembler (no bus)."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import pytest
+
+pytest.importorskip("can")
+pytest.importorskip("cantools")
+
+import can
+
+from adapters.canmap import (
+    SampleAssembler,
+    encode_sample,
+    load_dbc,
+    load_mapping,
+    mapping_from_dict,
+    raw_mapping,
+)
+from mlsstream.errors import ConfigError, InputError
+from mlsstream.sample import Sample
+from tests.canfixtures import MAPS, TRACKER_DBC, helix, write_tracker_files
+
+
+def frames_for(mapping, points, *, spacing=0.0002, first_counter=0):
+    """Encode points as a device would: parts ``spacing`` s apart, counters increasing."""
+    out = []
+    for i, (t, p) in enumerate(points):
+        for k, f in enumerate(encode_sample(mapping, Sample(t, p), counter=first_counter + i)):
+            f.timestamp = t + k * spacing
+            out.append(f)
+    return out
+
+
+def quantum(layout):
+    return {"split": 1e-4, "counted": 1e-3, "mux": 1e-3, "fd": 1e-6}[layout]
+
+
+@pytest.mark.parametrize("layout", sorted(MAPS))
+def test_round_trip_every_layout(tmp_path, layout):
+    dbc, toml = write_tracker_files(tmp_path, layout)
+    mapping = load_mapping(toml, dbc)
+    points = helix(60)
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all(frames_for(mapping, points))
+    assert len(samples) == len(points)
+    for s, (t, p) in zip(samples, points, strict=True):
+        assert s.t == pytest.approx(t, abs=1e-6)
+        assert s.position == pytest.approx(p, abs=quantum(layout) / 2 + 1e-9)
+    assert asm.frames.rejected == {}
+    assert asm.frames.good == asm.frames.received == len(points) * len(mapping.parts)
+    assert asm.samples.emitted == len(points) and asm.samples.incomplete == 0
+
+
+def test_mapping_file_may_name_its_dbc(tmp_path):
+    write_tracker_files(tmp_path, "fd")
+    toml = tmp_path / "own.toml"
+    toml.write_text('dbc = "tracker.dbc"\n' + MAPS["fd"])
+    mapping = load_mapping(toml)
+    assert mapping.parts[0].message == "TRK_POS_FD"
+    assert mapping.message(787).is_fd
+
+
+def test_mux_value_taken_from_dbc_when_omitted(tmp_path):
+    dbc, toml = write_tracker_files(tmp_path, "mux")
+    mapping = load_mapping(toml, dbc)
+    assert sorted(p.mux for p in mapping.parts) == [0, 1, 2]  # z gave no mux: DBC says m2
+
+
+def test_encoded_bytes_match_protocols_doc(tmp_path):
+    """The byte examples of protocols.md 4.11, through our encoder."""
+    dbc, toml = write_tracker_files(tmp_path, "split")
+    db = load_dbc(dbc)
+    xy = db.get_message_by_name("TRK_POS_XY")
+    assert xy.encode({"PosX": 1.2345, "PosY": -0.5}).hex(" ") == "39 30 00 00 78 ec ff ff"
+    mux = mapping_from_dict(
+        {"x": {"message": "TRK_POS_MUX", "signal": "PosX"},
+         "y": {"message": "TRK_POS_MUX", "signal": "PosY"},
+         "z": {"message": "TRK_POS_MUX", "signal": "PosZ"}}, db)
+    frames = encode_sample(mux, Sample(0.0, (0.0, 2.5, 0.0)))
+    assert frames[1].data.hex(" ") == "01 c4 09 00 00 00 00 00"
+
+
+def test_orphan_value_tables_load_without_editing_the_file(tmp_path, caplog):
+    dbc, toml = write_tracker_files(tmp_path, "split", orphans=True)
+    before = dbc.read_bytes()
+    import cantools
+
+    with pytest.raises(cantools.database.UnsupportedDatabaseFormatError):
+        cantools.database.load_file(str(dbc), strict=False)  # the cantools strictness
+    db = load_dbc(dbc)
+    assert dbc.read_bytes() == before
+    assert "ignored 3 VAL_/SIG_VALTYPE_ lines" in caplog.text
+    # the defined value table survives; the orphans are gone
+    z = db.get_message_by_name("TRK_POS_Z")
+    assert z.get_signal_by_name("Counter").choices[0] == "start"
+    assert load_mapping(toml, dbc).frame_ids == {784, 785}
+
+
+@pytest.mark.parametrize(("cfg", "fragment"), [
+    ({"x": {"message": "TRK_POS_XY", "signal": "PosQ"}}, "signal 'PosQ' not found in message"),
+    ({"x": {"message": "NOPE", "signal": "PosX"}}, "no message named 'NOPE'"),
+    ({"x": {"message": 4000, "signal": "PosX"}}, "no message with frame id 4000"),
+    ({"x": {"message": "TRK_POS_MUX", "signal": "PosX", "mux": 1}}, "mux must be one of [0]"),
+    ({"x": {"message": "TRK_POS_XY", "signal": "PosX", "mux": 1}}, "is not multiplexed"),
+    ({"x": {"message": "TRK_POS_XY", "signal": "PosX", "gain": 2}}, "unknown key(s) ['gain']"),
+    ({"scale_to_m": 0}, "scale_to_m must be positive"),
+    ({"window": -1}, "window must be positive"),
+    ({"speed": 1}, "unknown key(s) ['speed']"),
+    ({"counter": {"message": "TRK_POS_FD", "signal": "TimeUs"}}, "carries no mapped axis"),
+])
+def test_bad_mapping_is_one_clear_config_error(tmp_path, cfg, fragment):
+    db = load_dbc(write_tracker_files(tmp_path, "split")[0])
+    base = {"x": {"message": "TRK_POS_XY", "signal": "PosX"},
+            "y": {"message": "TRK_POS_XY", "signal": "PosY"},
+            "z": {"message": "TRK_POS_Z", "signal": "PosZ"}}
+    with pytest.raises(ConfigError) as err:
+        mapping_from_dict({**base, **cfg}, db)
+    assert fragment in str(err.value)
+
+
+def test_missing_axis_and_missing_files(tmp_path):
+    db = load_dbc(write_tracker_files(tmp_path, "split")[0])
+    with pytest.raises(ConfigError, match="missing axis 'z'"):
+        mapping_from_dict({"x": {"message": "TRK_POS_XY", "signal": "PosX"},
+                           "y": {"message": "TRK_POS_XY", "signal": "PosY"}}, db)
+    with pytest.raises(InputError, match="DBC file not found"):
+        load_dbc(tmp_path / "absent.dbc")
+    with pytest.raises(ConfigError, match="no DBC given"):
+        load_mapping(tmp_path / "split.toml")
+
+
+def test_duplicate_message_names_need_a_frame_id(tmp_path):
+    text = TRACKER_DBC.replace("BO_ 789 TRK_POS_ZC", "BO_ 789 TRK_POS_Z")
+    (tmp_path / "dup.dbc").write_text(text)
+    db = load_dbc(tmp_path / "dup.dbc")
+    cfg = {"x": {"message": "TRK_POS_XY", "signal": "PosX"},
+           "y": {"message": "TRK_POS_XY", "signal": "PosY"},
+           "z": {"message": "TRK_POS_Z", "signal": "PosZ"}}
+    with pytest.raises(ConfigError, match=r"names several messages \(frame ids 785, 789\)"):
+        mapping_from_dict(cfg, db)
+    cfg["z"]["message"] = "0x311"
+    assert mapping_from_dict(cfg, db).frame_ids == {784, 785}
+
+
+# ------------------------------------------------------------------ raw layouts
+
+
+def test_raw_int16mm_layout_is_the_documented_struct():
+    mapping = raw_mapping("int16mm")
+    (frame,) = encode_sample(mapping, Sample(2.0, (1.234, -0.5, 32.767)), counter=300)
+    assert frame.arbitration_id == 0x310 and not frame.is_extended_id and not frame.is_fd
+    assert bytes(frame.data) == struct.pack("<hhhBB", 1234, -500, 32767, 300 % 256, 0)
+    # a device writing the struct by hand is decoded to metres
+    data = struct.pack("<hhhBB", -32768, 7, 12, 9, 0)
+    sample = SampleAssembler(mapping).feed(can.Message(timestamp=5.0, arbitration_id=0x310,
+                                                       is_extended_id=False, data=data))
+    assert sample.position == pytest.approx((-32.768, 0.007, 0.012))
+
+
+def test_raw_float32_layout_is_three_le_floats_in_one_fd_frame():
+    mapping = raw_mapping("float32", 0x18FF0010)
+    (frame,) = encode_sample(mapping, Sample(2.0, (1.5, -2.25, 1e3)))
+    assert frame.is_fd and frame.is_extended_id and len(frame.data) == 12
+    assert struct.unpack("<fff", bytes(frame.data)) == (1.5, -2.25, 1000.0)
+    assert mapping.can_filters() == [{"can_id": 0x18FF0010, "can_mask": 0x1FFFFFFF,
+                                      "extended": True}]
+
+
+def test_raw_layout_name_is_checked():
+    with pytest.raises(ConfigError, match="raw must be one of int16mm, float32"):
+        raw_mapping("int12")
+
+
+# ------------------------------------------------------------------ faults
+
+
+def test_frame_faults_are_counted_by_reason_and_never_raise(tmp_path):
+    dbc, toml = write_tracker_files(tmp_path, "mux")
+    mapping = load_mapping(toml, dbc)
+    good = frames_for(mapping, helix(10))
+    x0 = good[0]
+    bad = [
+        can.Message(timestamp=1.0, arbitration_id=0x123, is_extended_id=False, data=b"\x00" * 8),
+        can.Message(timestamp=1.0, arbitration_id=786, is_extended_id=False, data=b"\x00" * 5),
+        can.Message(timestamp=1.0, arbitration_id=786, is_extended_id=False, data=b"\x00" * 12),
+        can.Message(timestamp=1.0, is_error_frame=True),
+        can.Message(timestamp=1.0, arbitration_id=786, is_extended_id=False,
+                    is_remote_frame=True, dlc=8),
+        can.Message(timestamp=1.0, arbitration_id=786, is_extended_id=False,
+                    data=b"\x03" + bytes(x0.data[1:])),  # multiplexer value 3 is not in the DBC
+    ]
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all([*bad, *good])
+    assert len(samples) == 10
+    assert asm.frames.rejected == {"unknown_id": 1, "truncated": 1, "wrong_dlc": 1,
+                                   "error_frame": 1, "remote_frame": 1, "decode_error": 1}
+    assert asm.frames.received == asm.frames.good + sum(asm.frames.rejected.values()) == 36
+
+
+def test_multiplexer_value_not_in_the_mapping_is_counted(tmp_path):
+    db = load_dbc(write_tracker_files(tmp_path, "mux")[0])
+    mapping = mapping_from_dict({"x": {"message": "TRK_POS_MUX", "signal": "PosX"},
+                                 "y": {"message": "TRK_POS_MUX", "signal": "PosY"},
+                                 "z": {"message": "TRK_POS_Z", "signal": "PosZ"}}, db)
+    full = load_mapping(tmp_path / "mux.toml", tmp_path / "tracker.dbc")
+    z_by_mux = [f for f in frames_for(full, helix(3)) if f.data[0] == 2]
+    asm = SampleAssembler(mapping)
+    assert asm.feed_all(frames_for(mapping, helix(3)) + z_by_mux) != []
+    assert asm.frames.rejected == {"unmapped_mux": 3}
+
+
+def test_counter_skips_and_repeats(tmp_path):
+    dbc, toml = write_tracker_files(tmp_path, "counted")
+    mapping = load_mapping(toml, dbc)
+    points = helix(20)
+    frames = frames_for(mapping, points, first_counter=250)  # wraps 255 -> 0
+    del frames[10:14]            # samples 5 and 6 lost entirely: one gap of 2
+    frames.insert(20, frames[19])  # Z part of a sample repeated: counter_repeat
+    frames.insert(4, frames[4])    # XY repeated before its Z: counter_repeat too
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all(frames)
+    assert len(samples) == 18
+    assert asm.frames.rejected == {"counter_repeat": 2}
+    assert asm.samples.counter_gaps == 1 and asm.samples.lost == 2
+    assert asm.samples.incomplete == 0
+    assert [s.t for s in samples] == pytest.approx([t for i, (t, _) in enumerate(points)
+                                                    if i not in (5, 6)])
+
+
+def test_counted_parts_pair_only_on_equal_counters(tmp_path):
+    dbc, toml = write_tracker_files(tmp_path, "counted")
+    mapping = load_mapping(toml, dbc)
+    frames = frames_for(mapping, helix(6))
+    # drop the Z of sample 1 and the XY of sample 3: their partners are incomplete samples
+    frames = [f for i, f in enumerate(frames) if i not in (3, 6)]
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all(frames)
+    assert len(samples) == 4 and asm.samples.incomplete == 2
+    # no sample mixes two counters: every position is one of the originals
+    originals = [p for _, p in helix(6)]
+    for s in samples:
+        assert any(all(abs(a - b) < 1e-3 for a, b in zip(s.position, p, strict=True))
+                   for p in originals)
+
+
+def test_window_pairing_without_counter_in_every_part(tmp_path):
+    dbc, toml = write_tracker_files(tmp_path, "split")  # window = 5 ms, counter only in Z
+    mapping = load_mapping(toml, dbc)
+    assert not mapping.counted
+    by_sample = [frames_for(mapping, [p], spacing=0.001, first_counter=i)
+                 for i, p in enumerate(helix(10))]
+    by_sample[2][1].timestamp += 0.007  # Z of sample 2 arrives 8 ms after its XY: too late
+    del by_sample[3][0]                 # XY of sample 3 lost: Z3 replaces the stale Z2
+    by_sample[6].insert(0, by_sample[6][0])  # XY of sample 6 twice before its Z
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all([f for fs in by_sample for f in fs])
+    assert [round(s.t, 3) for s in samples] == [1000.0, 1000.01, *(round(1000 + i / 100, 3)
+                                                                   for i in range(4, 10))]
+    # XY2 expired, Z2 replaced by Z3, Z3 expired before XY4, first XY6 replaced by the second
+    assert asm.samples.incomplete == 4
+    assert asm.samples.counter_gaps == 1 and asm.samples.lost == 2  # Z counters 2, 3 unpaired
+    assert asm.frames.rejected == {}
+
+
+def test_incomplete_tail_and_non_finite_values():
+    mapping = raw_mapping("float32")
+    frames = frames_for(mapping, helix(3))
+    nan = can.Message(timestamp=2000.0, arbitration_id=0x313, is_extended_id=False, is_fd=True,
+                      data=struct.pack("<fff", 1.0, math.nan, 0.0))
+    asm = SampleAssembler(mapping)
+    assert len(asm.feed_all([*frames, nan])) == 3
+    assert asm.frames.rejected == {"non_finite": 1}
+
+
+def test_time_must_increase():
+    mapping = raw_mapping("int16mm")
+    frames = frames_for(mapping, helix(5))
+    frames[3].timestamp = frames[1].timestamp
+    asm = SampleAssembler(mapping)
+    assert len(asm.feed_all(frames)) == 4
+    assert asm.samples.non_increasing_time == 1
+
+
+# ------------------------------------------------------------------ geodetic
+
+
+def test_geodetic_mapping_converts_to_local_enu(tmp_path):
+    dbc = tmp_path / "gnss.dbc"
+    dbc.write_text("""VERSION ""
+NS_ :
+BS_:
+BU_:
+BO_ 19 gnss_pos: 8 Vector__XXX
+ SG_ PositionAccuracy : 58|6@1+ (1,0) [0|63] "m" Vector__XXX
+ SG_ Latitude : 1|28@1+ (1E-006,-90) [-90|90] "deg" Vector__XXX
+ SG_ Longitude : 29|29@1+ (1E-006,-180) [-180|180] "deg" Vector__XXX
+ SG_ PositionValid : 0|1@1+ (1,0) [0|1] "" Vector__XXX
+BO_ 20 gnss_altitude: 4 Vector__XXX
+ SG_ AltitudeValid : 0|1@1+ (1,0) [0|1] "" Vector__XXX
+ SG_ Altitude : 1|18@1+ (0.1,-6000) [-6000|20000] "m" Vector__XXX
+VAL_ 19 PositionValid 0 "Invalid" 1 "Valid" ;
+VAL_ 3 PositionValid 0 "Invalid" 1 "Valid" ;
+""")
+    toml = tmp_path / "gnss.toml"
+    toml.write_text("""[can.map]
+lat = { message = "gnss_pos", signal = "Latitude" }
+lon = { message = "gnss_pos", signal = "Longitude" }
+alt = { message = 20, signal = "Altitude" }
+valid = [{ message = 19, signal = "PositionValid" }, { message = 20, signal = "AltitudeValid" }]
+window = 0.01
+""")
+    mapping = load_mapping(toml, dbc)
+    db = mapping.db
+    pos, alt = db.get_message_by_frame_id(19), db.get_message_by_frame_id(20)
+
+    def fix(t, lat, lon, h, valid=1):
+        return [can.Message(timestamp=t, arbitration_id=19, is_extended_id=False,
+                            data=pos.encode({"Latitude": lat, "Longitude": lon,
+                                             "PositionValid": valid, "PositionAccuracy": 1})),
+                can.Message(timestamp=t + 0.0003, arbitration_id=20, is_extended_id=False,
+                            data=alt.encode({"Altitude": h, "AltitudeValid": 1}))]
+
+    frames = [*fix(1.0, 56.070409, 10.160099, 92.2), *fix(2.0, 56.070419, 10.160099, 93.2),
+              *fix(3.0, 1.0, 1.0, 0.0, valid=0), *fix(4.0, 56.070409, 10.160199, 92.2)]
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all(frames)
+    assert [s.t for s in samples] == [1.0, 2.0, 4.0]
+    assert samples[0].position == pytest.approx((0, 0, 0), abs=1e-6)
+    e, n, u = samples[1].position
+    assert n == pytest.approx(1.113, abs=0.002) and abs(e) < 1e-3 and u == pytest.approx(1.0, abs=1e-3)
+    e, n, u = samples[2].position  # 1e-4 deg of longitude at 56 N: N(lat) cos(lat) dlon
+    lat = math.radians(56.070409)
+    e2 = 1 / 298.257223563 * (2 - 1 / 298.257223563)
+    prime_vertical = 6378137.0 / math.sqrt(1 - e2 * math.sin(lat) ** 2)
+    # both longitudes are quantised to 1e-6 deg (about 0.06 m here) by the DBC scale
+    assert e == pytest.approx(prime_vertical * math.cos(lat) * math.radians(1e-4), abs=0.07)
+    assert asm.frames.rejected == {"invalid": 1} and asm.samples.incomplete == 1
