@@ -132,7 +132,7 @@ class CanSource:
         self.assembler = SampleAssembler(mapping)
         self._open_bus = open_bus
         self._frames = frames
-        self.channel = channel
+        self.channel = None if channel is None else str(channel)
         self.time_source = time_source
         self.reconnect = reconnect
         self.backoff = backoff
@@ -230,7 +230,7 @@ class CanSource:
         feed, host = self.assembler.feed, self.time_source == "host"
         try:
             for msg in frames:
-                if self.channel is not None and msg.channel != self.channel:
+                if self.channel is not None and str(msg.channel) != self.channel:
                     self.stats.reject("other_channel")
                     continue
                 sample = feed(msg, self._clock() if host else None)
@@ -384,7 +384,7 @@ def open_url(spec: str, **inject: Any) -> CanSource:
         frames = paced(read_log(Path(path)), 1.0 if speed is None else speed,
                        clock=pace_clock, sleep=pace_sleep, max_gap=max_gap)
         return CanSource(mapping, frames=frames,
-                         channel=None if channel is None else _parse_value(channel), **common)
+                         channel=channel, **common)
     interface, sep, channel = target.partition("/")
     if not interface or not sep or not channel:
         raise ConfigError(f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "

@@ -1,0 +1,150 @@
+"""Replay of python-can logs: pacing with an injected clock, every log format, channel filter."""
+
+from __future__ import annotations
+
+import pytest
+
+pytest.importorskip("can")
+pytest.importorskip("cantools")
+
+import can
+import numpy as np
+
+from adapters.canbus import open_url
+from adapters.canlog import paced, read_log
+from adapters.canmap import encode_sample, load_mapping, raw_mapping
+from mlsstream.errors import ConfigError, InputError
+from mlsstream.sample import Sample
+from tests.canfixtures import helix, write_tracker_files
+
+
+class FakeClock:
+    """A monotonic clock that only moves when slept on; ``late`` adds a wake-up delay."""
+
+    def __init__(self, late=None):
+        self.now = 100.0
+        self.late = late or (lambda: 0.0)
+        self.requests: list[float] = []
+
+    def clock(self) -> float:
+        return self.now
+
+    def sleep(self, delay: float) -> None:
+        self.requests.append(delay)
+        self.now += delay + self.late()
+
+
+def write_log(path, frames):
+    with can.Logger(str(path)) as writer:
+        for f in frames:
+            writer.on_message_received(f)
+    return path
+
+
+def irregular_frames(rng, n=100, *, mapping=None, channel=None):
+    """Frames of a helix with seeded irregular gaps of 1 to 20 ms."""
+    mapping = mapping or raw_mapping("int16mm")
+    t = 1_700_000_000.0 + np.cumsum(rng.uniform(0.001, 0.020, n))
+    out = []
+    for i, ti in enumerate(t):
+        (f,) = encode_sample(mapping, Sample(float(ti), helix(n)[i][1]), counter=i)
+        f.channel = channel
+        out.append(f)
+    return out
+
+
+def test_original_timing_with_absolute_deadlines(tmp_path, rng):
+    frames = irregular_frames(rng)
+    path = write_log(tmp_path / "rig.log", frames)
+    # the wake-ups are late by 0..3 ms each, as on a loaded machine
+    late = np.random.default_rng(7).uniform(0.0, 0.003, 1000)
+    clock = FakeClock(late=iter(late).__next__)
+    source = open_url(f"log:{path}?raw=int16mm&speed=1", pace_clock=clock.clock,
+                      pace_sleep=clock.sleep)
+    arrivals, times = [], []
+    for s in source:
+        arrivals.append(clock.now)
+        times.append(s.t)
+    original = np.array([f.timestamp for f in frames])
+    assert times == pytest.approx(list(original), abs=1e-6)  # candump keeps us timestamps
+    arrivals = np.array(arrivals)
+    ideal = arrivals[0] + (original - original[0])
+    lag = arrivals - ideal
+    # never early, late only by the last wake-up: no drift accumulates over 100 frames
+    assert lag.min() >= -1e-9 and lag.max() <= 0.003 + 1e-9
+    gaps = np.diff(arrivals) - np.diff(original)
+    assert np.abs(gaps).max() < 0.0035  # inter-frame delays within a few ms
+    assert source.stats.good == 100 and source.samples.emitted == 100
+
+
+def test_speed_scales_the_delays(tmp_path, rng):
+    frames = irregular_frames(rng, 30)
+    path = write_log(tmp_path / "rig.log", frames)
+    clock = FakeClock()
+    arrivals = [clock.now for _ in open_url(f"log:{path}?raw=int16mm&speed=4",
+                                           pace_clock=clock.clock, pace_sleep=clock.sleep)]
+    original = np.array([f.timestamp for f in frames])
+    assert np.diff(arrivals) == pytest.approx(np.diff(original) / 4, abs=1e-6)
+
+
+def test_speed_zero_never_sleeps_and_max_gap_caps_pauses(tmp_path, rng):
+    frames = irregular_frames(rng, 20)
+    for f in frames[10:]:
+        f.timestamp += 3600.0  # the logger was paused for an hour
+    path = write_log(tmp_path / "rig.log", frames)
+    clock = FakeClock()
+    assert len(list(open_url(f"log:{path}?raw=int16mm&speed=0", pace_clock=clock.clock,
+                             pace_sleep=clock.sleep))) == 20
+    assert clock.requests == []
+    start = clock.now
+    samples = list(open_url(f"log:{path}?raw=int16mm&max_gap=0.5", pace_clock=clock.clock,
+                            pace_sleep=clock.sleep))
+    assert len(samples) == 20
+    pause = frames[10].timestamp - frames[9].timestamp
+    span = frames[-1].timestamp - frames[0].timestamp
+    assert clock.now - start == pytest.approx(span - pause + 0.5, abs=1e-6)
+    assert samples[10].t - samples[9].t > 3600  # sample times keep the recorded clock
+
+
+def test_paced_rejects_bad_arguments():
+    with pytest.raises(ConfigError, match="speed must be >= 0"):
+        paced([], -1.0)
+    with pytest.raises(ConfigError, match="max_gap must be positive"):
+        paced([], 1.0, max_gap=0)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv", ".mf4"])
+def test_every_log_format_drives_the_same_pipeline(tmp_path, suffix):
+    if suffix == ".mf4":
+        pytest.importorskip("asammdf")
+    dbc, toml = write_tracker_files(tmp_path, "fd")  # CAN FD, float signals, device time
+    mapping = load_mapping(toml, dbc)
+    points = helix(40)
+    frames = [f for t, p in points for f in encode_sample(mapping, Sample(t, p))]
+    path = write_log(tmp_path / f"rig{suffix}", frames)
+    source = open_url(f"log:{path}?map={toml}&dbc={dbc}&speed=0")
+    samples = list(source)
+    assert len(samples) == 40, source.stats
+    for s, (t, p) in zip(samples, points, strict=True):
+        assert s.t == pytest.approx(t, abs=1e-6)  # from the TimeUs signal, not the log clock
+        assert s.position == pytest.approx(p, abs=1e-6)
+    assert source.stats.rejected == {}
+
+
+def test_channel_filter_counts_other_buses(tmp_path, rng):
+    bus1 = irregular_frames(rng, 10, channel="can1")
+    bus2 = irregular_frames(np.random.default_rng(3), 10, channel="can2")
+    merged = sorted(bus1 + bus2, key=lambda f: f.timestamp)
+    path = write_log(tmp_path / "two.log", merged)
+    source = open_url(f"log:{path}?raw=int16mm&speed=0&channel=can2")
+    samples = list(source)
+    assert [s.t for s in samples] == pytest.approx([f.timestamp for f in bus2], abs=1e-6)
+    assert source.stats.rejected == {"other_channel": 10}
+
+
+def test_missing_or_unknown_log_is_input_error(tmp_path):
+    with pytest.raises(InputError, match="CAN log not found"):
+        open_url(f"log:{tmp_path / 'none.log'}?raw=int16mm")
+    (tmp_path / "x.foo").write_text("")
+    with pytest.raises(InputError, match="unsupported CAN log format"):
+        read_log(tmp_path / "x.foo")
