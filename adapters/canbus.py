@@ -218,6 +218,9 @@ class CanSource:
                 if not self.reconnect:
                     raise SourceError(f"CAN bus lost: {err}") from err
                 continue
+            except (ValueError, IndexError):  # e.g. python-can's slcan parser on a garbled line
+                self.stats.reject("malformed_frame")
+                continue
             if msg is None:
                 if self.idle_timeout is not None and self._clock() - last > self.idle_timeout:
                     return
@@ -381,6 +384,8 @@ def open_url(spec: str, **inject: Any) -> CanSource:
         speed = _float(options, "speed")
         max_gap = _float(options, "max_gap")
         channel = options.get("channel")
+        if speed is not None and not speed >= 0:
+            raise ConfigError(f"speed must be >= 0 (0 = as fast as possible), got {speed}")
         frames = paced(read_log(Path(path)), 1.0 if speed is None else speed,
                        clock=pace_clock, sleep=pace_sleep, max_gap=max_gap)
         return CanSource(mapping, frames=frames,

@@ -545,7 +545,7 @@ class SampleAssembler:
             self.frames.reject("remote_frame")
             return None
         entry = self._by_id.get(msg.arbitration_id)
-        if entry is None:
+        if entry is None or msg.is_extended_id != entry[0].is_extended_frame:
             self.frames.reject("unknown_id")
             return None
         message, parts = entry

@@ -71,10 +71,12 @@ def test_original_timing_with_absolute_deadlines(tmp_path, rng):
     ideal = arrivals[0] + (original - original[0])
     lag = arrivals - ideal
     # never early, late only by the last wake-up: no drift accumulates over 100 frames
-    assert lag.min() >= -1e-9 and lag.max() <= 0.003 + 1e-9
+    assert lag.min() >= -1e-9
+    assert lag.max() <= 0.003 + 1e-9
     gaps = np.diff(arrivals) - np.diff(original)
     assert np.abs(gaps).max() < 0.0035  # inter-frame delays within a few ms
-    assert source.stats.good == 100 and source.samples.emitted == 100
+    assert source.stats.good == 100
+    assert source.samples.emitted == 100
 
 
 def test_speed_scales_the_delays(tmp_path, rng):

@@ -52,7 +52,8 @@ def test_round_trip_every_layout(tmp_path, layout):
         assert s.position == pytest.approx(p, abs=quantum(layout) / 2 + 1e-9)
     assert asm.frames.rejected == {}
     assert asm.frames.good == asm.frames.received == len(points) * len(mapping.parts)
-    assert asm.samples.emitted == len(points) and asm.samples.incomplete == 0
+    assert asm.samples.emitted == len(points)
+    assert asm.samples.incomplete == 0
 
 
 def test_mapping_file_may_name_its_dbc(tmp_path):
@@ -72,7 +73,7 @@ def test_mux_value_taken_from_dbc_when_omitted(tmp_path):
 
 def test_encoded_bytes_match_protocols_doc(tmp_path):
     """The byte examples of protocols.md 4.11, through our encoder."""
-    dbc, toml = write_tracker_files(tmp_path, "split")
+    dbc, _toml = write_tracker_files(tmp_path, "split")
     db = load_dbc(dbc)
     xy = db.get_message_by_name("TRK_POS_XY")
     assert xy.encode({"PosX": 1.2345, "PosY": -0.5}).hex(" ") == "39 30 00 00 78 ec ff ff"
@@ -152,7 +153,9 @@ def test_duplicate_message_names_need_a_frame_id(tmp_path):
 def test_raw_int16mm_layout_is_the_documented_struct():
     mapping = raw_mapping("int16mm")
     (frame,) = encode_sample(mapping, Sample(2.0, (1.234, -0.5, 32.767)), counter=300)
-    assert frame.arbitration_id == 0x310 and not frame.is_extended_id and not frame.is_fd
+    assert frame.arbitration_id == 0x310
+    assert not frame.is_extended_id
+    assert not frame.is_fd
     assert bytes(frame.data) == struct.pack("<hhhBB", 1234, -500, 32767, 300 % 256, 0)
     # a device writing the struct by hand is decoded to metres
     data = struct.pack("<hhhBB", -32768, 7, 12, 9, 0)
@@ -164,7 +167,9 @@ def test_raw_int16mm_layout_is_the_documented_struct():
 def test_raw_float32_layout_is_three_le_floats_in_one_fd_frame():
     mapping = raw_mapping("float32", 0x18FF0010)
     (frame,) = encode_sample(mapping, Sample(2.0, (1.5, -2.25, 1e3)))
-    assert frame.is_fd and frame.is_extended_id and len(frame.data) == 12
+    assert frame.is_fd
+    assert frame.is_extended_id
+    assert len(frame.data) == 12
     assert struct.unpack("<fff", bytes(frame.data)) == (1.5, -2.25, 1000.0)
     assert mapping.can_filters() == [{"can_id": 0x18FF0010, "can_mask": 0x1FFFFFFF,
                                       "extended": True}]
@@ -225,7 +230,8 @@ def test_counter_skips_and_repeats(tmp_path):
     samples = asm.feed_all(frames)
     assert len(samples) == 18
     assert asm.frames.rejected == {"counter_repeat": 2}
-    assert asm.samples.counter_gaps == 1 and asm.samples.lost == 2
+    assert asm.samples.counter_gaps == 1
+    assert asm.samples.lost == 2
     assert asm.samples.incomplete == 0
     assert [s.t for s in samples] == pytest.approx([t for i, (t, _) in enumerate(points)
                                                     if i not in (5, 6)])
@@ -239,7 +245,8 @@ def test_counted_parts_pair_only_on_equal_counters(tmp_path):
     frames = [f for i, f in enumerate(frames) if i not in (3, 6)]
     asm = SampleAssembler(mapping)
     samples = asm.feed_all(frames)
-    assert len(samples) == 4 and asm.samples.incomplete == 2
+    assert len(samples) == 4
+    assert asm.samples.incomplete == 2
     # no sample mixes two counters: every position is one of the originals
     originals = [p for _, p in helix(6)]
     for s in samples:
@@ -262,7 +269,8 @@ def test_window_pairing_without_counter_in_every_part(tmp_path):
                                                                    for i in range(4, 10))]
     # XY2 expired, Z2 replaced by Z3, Z3 expired before XY4, first XY6 replaced by the second
     assert asm.samples.incomplete == 4
-    assert asm.samples.counter_gaps == 1 and asm.samples.lost == 2  # Z counters 2, 3 unpaired
+    assert asm.samples.counter_gaps == 1
+    assert asm.samples.lost == 2
     assert asm.frames.rejected == {}
 
 
@@ -331,11 +339,14 @@ window = 0.01
     assert [s.t for s in samples] == [1.0, 2.0, 4.0]
     assert samples[0].position == pytest.approx((0, 0, 0), abs=1e-6)
     e, n, u = samples[1].position
-    assert n == pytest.approx(1.113, abs=0.002) and abs(e) < 1e-3 and u == pytest.approx(1.0, abs=1e-3)
+    assert n == pytest.approx(1.113, abs=0.002)
+    assert abs(e) < 1e-3
+    assert u == pytest.approx(1.0, abs=1e-3)
     e, n, u = samples[2].position  # 1e-4 deg of longitude at 56 N: N(lat) cos(lat) dlon
     lat = math.radians(56.070409)
     e2 = 1 / 298.257223563 * (2 - 1 / 298.257223563)
     prime_vertical = 6378137.0 / math.sqrt(1 - e2 * math.sin(lat) ** 2)
     # both longitudes are quantised to 1e-6 deg (about 0.06 m here) by the DBC scale
     assert e == pytest.approx(prime_vertical * math.cos(lat) * math.radians(1e-4), abs=0.07)
-    assert asm.frames.rejected == {"invalid": 1} and asm.samples.incomplete == 1
+    assert asm.frames.rejected == {"invalid": 1}
+    assert asm.samples.incomplete == 1

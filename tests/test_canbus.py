@@ -1,0 +1,287 @@
+"""CanSource on python-can's ``virtual`` bus and on a fake SLCAN device driven by the real
+``slcan`` interface: round trips, filters, fault counts, reconnect, URL options."""
+
+from __future__ import annotations
+
+import itertools
+import struct
+import uuid
+
+import pytest
+
+pytest.importorskip("can")
+pytest.importorskip("cantools")
+pytest.importorskip("serial")
+
+import can
+from can.interfaces import virtual
+
+from adapters.canbus import CanSource, open_url
+from adapters.canmap import encode_sample, load_mapping, raw_mapping
+from mlsstream.errors import ConfigError, SourceError
+from mlsstream.sample import Sample
+from mlsstream.sources import open_source
+from tests.canfixtures import MAPS, helix, write_tracker_files
+from tests.fakes_slcan import FakeSlcan
+
+QUANTUM = {"split": 1e-4, "counted": 1e-3, "mux": 1e-3, "fd": 1e-6, "int16mm": 1e-3,
+           "float32": 1e-6}
+
+
+@pytest.fixture
+def vchannel():
+    """A unique virtual channel; fails the test if a bus on it was left open."""
+    name = f"mls-{uuid.uuid4().hex[:8]}"
+    yield name
+    assert name not in virtual.channels, "a virtual bus was not shut down"
+
+
+@pytest.fixture
+def device(tmp_path):
+    with FakeSlcan(link=tmp_path / "ttyCAN") as dev:
+        yield dev
+
+
+def sender(channel):
+    return can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+
+
+def layout_spec(tmp_path, layout):
+    """(URL options, mapping) for a DBC layout or a raw layout."""
+    if layout in MAPS:
+        dbc, toml = write_tracker_files(tmp_path, layout)
+        return f"map={toml}&dbc={dbc}", load_mapping(toml, dbc)
+    return f"raw={layout}", raw_mapping(layout)
+
+
+def encoded(mapping, points, spacing=0.0002):
+    frames = []
+    for i, (t, p) in enumerate(points):
+        for k, f in enumerate(encode_sample(mapping, Sample(t, p), counter=i)):
+            f.timestamp = t + k * spacing
+            frames.append(f)
+    return frames
+
+
+def check_round_trip(samples, points, layout, *, times=True):
+    assert len(samples) == len(points)
+    for s, (t, p) in zip(samples, points, strict=True):
+        if times:
+            assert s.t == pytest.approx(t, abs=1e-6)
+        assert s.position == pytest.approx(p, abs=QUANTUM[layout] / 2 + 1e-9)
+
+
+# ------------------------------------------------------------------ virtual bus
+
+
+@pytest.mark.parametrize("layout", ["split", "counted", "mux", "fd", "int16mm", "float32"])
+def test_virtual_bus_round_trip(tmp_path, vchannel, layout):
+    options, mapping = layout_spec(tmp_path, layout)
+    points = helix(50)
+    with open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3&fd=1") as source, \
+            sender(vchannel) as tx:
+        for f in encoded(mapping, points):
+            tx.send(f)
+        samples = list(source)
+    # preserved frame timestamps stand in for hardware receive stamps: they become sample times
+    check_round_trip(samples, points, layout)
+    assert source.stats.good == source.stats.received == len(points) * len(mapping.parts)
+
+
+def test_receive_filters_pass_only_mapped_ids(tmp_path, vchannel):
+    options, mapping = layout_spec(tmp_path, "split")
+    noise = [can.Message(timestamp=999.0, arbitration_id=i, is_extended_id=False, data=b"\1" * 8)
+             for i in (0x100, 0x312, 0x7FF)]
+    noise.append(can.Message(timestamp=999.0, arbitration_id=0x310, is_extended_id=True,
+                             data=b"\1" * 8))  # same number, extended id: not ours
+    for filters, expected in (("1", {}), ("0", {"unknown_id": 4})):
+        with open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3&filters={filters}") as src, \
+                sender(vchannel) as tx:
+            for f in noise + encoded(mapping, helix(5)):
+                tx.send(f)
+            assert len(list(src)) == 5
+        assert src.stats.rejected == expected
+        assert src.bus is None
+
+
+def test_fault_counts_on_the_virtual_bus(tmp_path, vchannel):
+    options, mapping = layout_spec(tmp_path, "counted")
+    points = helix(30)
+    frames = encoded(mapping, points)
+    short = frames[1].__class__(timestamp=0.0, arbitration_id=frames[1].arbitration_id,
+                                is_extended_id=False, data=bytes(frames[1].data[:5]))
+    long_ = can.Message(timestamp=0.0, arbitration_id=frames[1].arbitration_id,
+                        is_extended_id=False, is_fd=True, data=bytes(frames[1].data) + b"\0" * 4)
+    faults = [
+        (2, can.Message(timestamp=0.0, arbitration_id=0x55, is_extended_id=False, data=b"x")),
+        (4, short), (6, long_),
+        (8, can.Message(timestamp=0.0, is_error_frame=True, arbitration_id=0x20000004,
+                        data=b"\0" * 8)),
+    ]
+    for index, fault in reversed(faults):
+        fault.timestamp = frames[index].timestamp
+        frames.insert(index, fault)
+    del frames[30:34]                    # two samples lost: counter skips by 3
+    frames.insert(40, frames[40])        # one frame repeated
+    with open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3&filters=0") as source, \
+            sender(vchannel) as tx:
+        for f in frames:
+            tx.send(f)
+        samples = list(source)
+    assert len(samples) == 28
+    assert source.stats.rejected == {"unknown_id": 1, "truncated": 1, "wrong_dlc": 1,
+                                     "error_frame": 1, "counter_repeat": 1}
+    assert source.samples.counter_gaps == 1
+    assert source.samples.lost == 2
+    assert source.stats.received == len(frames)
+
+
+def test_host_time_uses_the_injected_monotonic_clock(vchannel):
+    ticks = itertools.count(50.0, 0.25)
+    mapping = raw_mapping("int16mm")
+    with open_url(f"virtual/{vchannel}?raw=int16mm&time=host&idle_timeout=0.3",
+                  clock=lambda: next(ticks)) as source, sender(vchannel) as tx:
+        for f in encoded(mapping, helix(4)):
+            tx.send(f)
+        samples = list(itertools.islice(source, 4))
+    times = [s.t for s in samples]
+    assert all(b - a == pytest.approx(0.25, abs=1e-9) or b - a > 0.25
+               for a, b in itertools.pairwise(times))
+    assert all(50.0 <= t < 100.0 for t in times)  # host clock, not the frame's epoch stamp
+
+
+def test_registry_opens_can_urls(vchannel):
+    source = open_source(f"can:virtual/{vchannel}?raw=float32&tracker=wand&idle_timeout=0.2")
+    try:
+        assert isinstance(source, CanSource)
+        with sender(vchannel) as tx:
+            tx.send(encode_sample(raw_mapping("float32"), Sample(1.0, (1.0, 2.0, 3.0)))[0])
+            (sample,) = list(source)
+        assert sample.tracker == "wand"
+        assert sample.position == (1.0, 2.0, 3.0)
+    finally:
+        source.close()
+
+
+@pytest.mark.parametrize(("spec", "fragment"), [
+    ("virtual/x?raw=int16mm&bitrat=500000", "unknown CAN option 'bitrat'"),
+    ("virtual/x?bitrate=500000", "needs map=MAP.toml"),
+    ("virtual/x?raw=int16mm&map=m.toml", "raw excludes map and dbc"),
+    ("virtual/x?raw=int16mm&id=zz", "id must be an integer"),
+    ("virtual/x?raw=int16mm&time=gps", "time must be 'frame' or 'host'"),
+    ("virtual/x?raw=int16mm&filters=maybe", "filters must be 0 or 1"),
+    ("virtual/x?raw=int16mm&window=-2", "window must be positive"),
+    ("virtual?raw=int16mm", "INTERFACE/CHANNEL"),
+    ("nosuchiface/0?raw=int16mm", "CAN interface 'nosuchiface'"),
+    ("log:x.log?raw=int16mm&bitrate=5", "unknown CAN option 'bitrate'"),
+    ("log:x.log?raw=int16mm&speed=-1", "speed must be >= 0"),
+    ("virtual/x?raw=int16mm&raw=float32", "must not repeat"),
+])
+def test_bad_urls_name_the_option(spec, fragment):
+    with pytest.raises(ConfigError) as err:
+        open_url(spec).close()
+    assert fragment in str(err.value)
+
+
+def test_missing_signal_is_a_config_error_at_start(tmp_path):
+    dbc, toml = write_tracker_files(tmp_path, "split")
+    toml.write_text(toml.read_text().replace('"PosZ"', '"PosZed"'))
+    with pytest.raises(ConfigError, match="signal 'PosZed' not found in message 'TRK_POS_Z'"):
+        open_url(f"virtual/x?map={toml}&dbc={dbc}")
+
+
+# ------------------------------------------------------------------ SLCAN over a pty
+
+
+def slcan_url(device, options):
+    return f"slcan/{device.path}?bitrate=500000&sleep_after_open=0&idle_timeout=1.0&{options}"
+
+
+@pytest.mark.parametrize("layout", ["int16mm", "split", "mux", "fd"])
+def test_slcan_round_trip(tmp_path, device, layout):
+    options, mapping = layout_spec(tmp_path, layout)
+    points = helix(40)
+    device.send(encoded(mapping, points))
+    with open_url(slcan_url(device, options)) as source:
+        samples = list(itertools.islice(source, len(points)))
+    # SLCAN without device timestamps: python-can stamps frames on receipt, so only the
+    # device timestamp signal (fd layout) reproduces the original times
+    check_round_trip(samples, points, layout, times=layout == "fd")
+    assert all(b.t > a.t for a, b in itertools.pairwise(samples))
+    assert device.commands[:3] == [b"C", b"S6", b""]
+    assert b"O" in device.commands
+    assert source.stats.rejected == {}
+
+
+def test_slcan_struct_written_by_hand(device):
+    """A microcontroller that packs <hhhBB itself, as documented for raw=int16mm."""
+    for i in range(5):
+        payload = struct.pack("<hhhBB", 100 * i, -200, 1500 + i, i, 0)
+        device.send_raw(b"t310%d%s\r" % (len(payload), payload.hex().upper().encode()))
+    with open_url(slcan_url(device, "raw=int16mm")) as source:
+        samples = list(itertools.islice(source, 5))
+    expected = [(0.1 * i, -0.2, 1.5 + 0.001 * i) for i in range(5)]
+    for s, p in zip(samples, expected, strict=True):
+        assert s.position == pytest.approx(p)
+
+
+def test_slcan_garbled_lines_are_counted(device):
+    mapping = raw_mapping("int16mm")
+    frames = encoded(mapping, helix(10))
+    device.send(frames[:3])
+    device.send_raw(b"tZZZ8\r")          # python-can's parser raises ValueError
+    device.send_raw(b"t31\r")            # ... and IndexError
+    device.send_raw(b"t3108001122\r")    # DLC 8 with 3 data bytes
+    device.send_raw(b"r3108\r")          # remote frame
+    device.send(frames[3:])
+    with open_url(slcan_url(device, "raw=int16mm")) as source:
+        samples = list(source)
+    assert len(samples) == 10
+    assert source.stats.rejected == {"malformed_frame": 2, "truncated": 1, "remote_frame": 1}
+
+
+def test_slcan_device_unplugged_and_replugged(device):
+    mapping = raw_mapping("int16mm")
+    points = helix(20)
+    frames = encoded(mapping, points)
+    device.send(frames[:10])
+    delays = []
+
+    def sleep(delay):
+        delays.append(delay)
+        if len(delays) == 3:  # the adapter re-enumerates after the third retry
+            device.replug()
+            device.send(frames[10:])
+
+    source = open_url(slcan_url(device, "raw=int16mm"), sleep=sleep)
+    samples = []
+    try:
+        for s in source:
+            samples.append(s)
+            if len(samples) == 10:
+                device.unplug()
+            if len(samples) == 20:
+                break
+    finally:
+        source.close()
+    check_round_trip(samples, points, "int16mm", times=False)
+    assert delays == pytest.approx([0.1, 0.2, 0.4])  # exponential back-off
+    assert source.stats.reconnects == 1
+    assert device.commands.count(b"O") >= 2  # the reopened bus opened the channel again
+
+
+def test_bus_that_cannot_open_at_start_is_a_source_error(tmp_path):
+    with pytest.raises(SourceError, match="cannot open CAN slcan channel"):
+        open_url(f"slcan/{tmp_path / 'ttyNONE'}?raw=int16mm&sleep_after_open=0")
+
+
+def test_reconnect_disabled_raises_source_error(device):
+    device.send(encoded(raw_mapping("int16mm"), helix(2)))
+    source = open_url(slcan_url(device, "raw=int16mm&reconnect=0"))
+    it = iter(source)
+    next(it)
+    next(it)
+    device.unplug()
+    with pytest.raises(SourceError, match="CAN bus lost"):
+        next(it)
+    source.close()
