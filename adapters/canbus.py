@@ -22,10 +22,13 @@ CHANNEL is everything after the first ``/`` (so ``slcan//dev/ttyACM0`` is the de
 ``id``             raw layout frame id, e.g. ``0x310`` (defaults: 0x310 / 0x313)
 ``tracker``        tracker id of the samples (default: the mapping's, else ``0``)
 ``window``         s, pairing window for split samples without counters (overrides map)
-``time``           ``frame`` (default): the frame's timestamp, i.e. the interface's hardware
-                   timestamp when it provides one (pcan, kvaser, vector, socketcan kernel
-                   stamps, logs), else python-can's host receive time; ``host``:
-                   ``time.monotonic()`` when the frame is read
+``time``           ``auto`` (default): ``host`` for interfaces that python-can stamps in
+                   software with ``time.time()`` (slcan, iscan, robotell, cantact,
+                   udp_multicast), else ``frame``; ``frame``: the frame's timestamp, i.e. the
+                   interface's hardware or kernel timestamp (pcan, kvaser, vector, ixxat, etas,
+                   gs_usb, socketcan), the recorded time in logs, the sender's time on
+                   ``virtual``; ``host``: ``time.monotonic()`` when the frame is read.  A
+                   mapped device ``timestamp`` signal overrides all three
 ``filters``        1 (default): receive filters for the mapped ids only; 0: receive all
 ``reconnect``      1 (default): reopen a lost bus with exponential back-off (0.1 s to 5 s)
 ``idle_timeout``   s: end the stream after this long without a frame (default: never)
@@ -39,9 +42,13 @@ log options        ``speed`` (1 = original timing, 0 = as fast as possible),
 =================  ====================================================================
 
 Wire format: as described by the DBC and mapping, or the raw layouts of :mod:`adapters.canmap`.
-Frame accounting: :attr:`CanSource.stats` counts every frame (accepted, or rejected by
-reason; see :class:`adapters.canmap.SampleAssembler`), :attr:`CanSource.samples` what
-happened to assembled samples.
+Frame accounting: :attr:`CanSource.stats` counts every frame: accepted (it contributed to a
+sample), or rejected by reason: those of :class:`adapters.canmap.SampleAssembler`
+(``unknown_id``, ``truncated``, ``wrong_dlc``, ``error_frame``, ``counter_repeat``, ...) plus
+``malformed_frame`` (the interface could not parse what the device sent) and
+``other_channel`` (log frames of another bus); ``stats.reconnects`` counts reopened buses.
+:attr:`CanSource.samples` counts assembled samples: emitted, incomplete, counter gaps and
+the samples they imply were lost.
 
 Requires the ``can`` extra (python-can, cantools, pymap3d); ``.mf4`` logs need ``mf4``.
 """
@@ -82,6 +89,8 @@ log = logging.getLogger(__name__)
 #: python-can keyword arguments accepted directly as URL options.
 BUS_OPTIONS = ("bitrate", "data_bitrate", "fd", "tty_baudrate", "sleep_after_open",
                "listen_only", "receive_own_messages", "preserve_timestamps", "serial", "app_name")
+#: Interfaces whose frames python-can stamps with the host's ``time.time()`` on receipt.
+SOFTWARE_STAMPED = frozenset({"slcan", "iscan", "robotell", "cantact", "udp_multicast"})
 OUR_OPTIONS = ("map", "dbc", "raw", "id", "tracker", "window", "time", "filters", "reconnect",
                "idle_timeout")
 LOG_OPTIONS = ("speed", "channel", "max_gap")
@@ -374,9 +383,12 @@ def open_url(spec: str, **inject: Any) -> CanSource:
         raise ConfigError(f"unknown CAN option {unknown[0]!r}; allowed: {', '.join(sorted(allowed))}"
                           + ("" if is_log else ", bus.NAME"))
     mapping = _mapping(options)
-    time_source = options.get("time", "frame")
+    time_source = options.get("time", "auto")
+    if time_source not in ("auto", "frame", "host"):
+        raise ConfigError(f"time must be 'auto', 'frame' or 'host', got {time_source!r}")
     idle_timeout = _float(options, "idle_timeout")
-    common = {"time_source": time_source, "idle_timeout": idle_timeout, **inject}
+    common = {"time_source": "frame" if time_source == "auto" else time_source,
+              "idle_timeout": idle_timeout, **inject}
     if is_log:
         path = target[len("log:"):]
         if not path:
@@ -394,6 +406,8 @@ def open_url(spec: str, **inject: Any) -> CanSource:
     if not interface or not sep or not channel:
         raise ConfigError(f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "
                           f"slcan//dev/ttyACM0), got {target!r}")
+    if time_source == "auto":
+        common["time_source"] = "host" if interface in SOFTWARE_STAMPED else "frame"
     kwargs = {k: _parse_value(v) for k, v in options.items() if k in BUS_OPTIONS}
     kwargs.update({k[len("bus."):]: _parse_value(v) for k, v in options.items() if k in bus_extra})
     filters = _flag(options, "filters", True)

@@ -49,6 +49,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+import struct
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -714,7 +715,11 @@ def encode_sample(mapping: CanMapping, sample: Sample, counter: int = 0, *,
             data[part.counter] = counter % part.counter_modulo
         if part.timestamp is not None:
             data[part.timestamp] = sample.t / part.timestamp_scale
-        payload = message.encode(data, strict=False)
+        try:
+            payload = message.encode(data, strict=False)
+        except (OverflowError, cantools.database.EncodeError, struct.error) as err:
+            raise ValueError(f"sample at t={sample.t} does not fit message {message.name!r}: "
+                             f"{err}") from err
         frames.append(can.Message(
             timestamp=sample.t, arbitration_id=part.frame_id,
             is_extended_id=bool(message.is_extended_frame), is_fd=bool(message.is_fd),

@@ -112,5 +112,5 @@ def helix(n: int, rate: float = 100.0, t0: float = 1000.0) -> list[tuple[float, 
     for i in itertools.islice(itertools.count(), n):
         t = t0 + i / rate
         a = 2 * math.pi * i / 50
-        out.append((t, (0.5 * math.cos(a), 0.5 * math.sin(a), 0.2 + 0.01 * i)))
+        out.append((t, (0.5 * math.cos(a), 0.5 * math.sin(a), 0.2 + 0.01 * (i % 500))))
     return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import struct
+import time
 import uuid
 
 import pytest
@@ -168,7 +169,7 @@ def test_registry_opens_can_urls(vchannel):
     ("virtual/x?bitrate=500000", "needs map=MAP.toml"),
     ("virtual/x?raw=int16mm&map=m.toml", "raw excludes map and dbc"),
     ("virtual/x?raw=int16mm&id=zz", "id must be an integer"),
-    ("virtual/x?raw=int16mm&time=gps", "time must be 'frame' or 'host'"),
+    ("virtual/x?raw=int16mm&time=gps", "time must be 'auto', 'frame' or 'host'"),
     ("virtual/x?raw=int16mm&filters=maybe", "filters must be 0 or 1"),
     ("virtual/x?raw=int16mm&window=-2", "window must be positive"),
     ("virtual?raw=int16mm", "INTERFACE/CHANNEL"),
@@ -204,9 +205,11 @@ def test_slcan_round_trip(tmp_path, device, layout):
     device.send(encoded(mapping, points))
     with open_url(slcan_url(device, options)) as source:
         samples = list(itertools.islice(source, len(points)))
-    # SLCAN without device timestamps: python-can stamps frames on receipt, so only the
-    # device timestamp signal (fd layout) reproduces the original times
+    # SLCAN has no hardware stamps: sample times come from the host's monotonic clock, except
+    # with a mapped device timestamp signal (fd layout), which reproduces the original times
     check_round_trip(samples, points, layout, times=layout == "fd")
+    if layout != "fd":
+        assert abs(samples[0].t - time.monotonic()) < 60
     assert all(b.t > a.t for a, b in itertools.pairwise(samples))
     assert device.commands[:3] == [b"C", b"S6", b""]
     assert b"O" in device.commands
