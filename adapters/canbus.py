@@ -82,7 +82,7 @@ from adapters.canmap import (
     raw_mapping,
 )
 
-__all__ = ["CanSource", "encode_sample", "open_bus", "open_url"]
+__all__ = ["CanSource", "encode_sample", "open_bus", "open_sender", "open_url"]
 
 log = logging.getLogger(__name__)
 
@@ -354,6 +354,38 @@ def open_bus(interface: str, channel: str, mapping: CanMapping | None = None, *,
         raise SourceError(f"cannot open CAN {interface} channel {channel!r}: {err}") from err
 
 
+def _split(spec: str) -> tuple[str, dict[str, str]]:
+    """``TARGET?k=v&...`` -> (TARGET, options), checking the option names."""
+    target, _, query = spec.partition("?")
+    try:
+        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError:
+        raise ConfigError(f"CAN options must look like key=value&key=value, got {query!r}") from None
+    options = dict(pairs)
+    if len(options) != len(pairs):
+        raise ConfigError(f"CAN options must not repeat, got {query!r}")
+    is_log = target.startswith("log:")
+    allowed = set(OUR_OPTIONS) | set(LOG_OPTIONS if is_log else BUS_OPTIONS)
+    bus_extra = {k for k in options if k.startswith("bus.")} if not is_log else set()
+    unknown = sorted(set(options) - allowed - bus_extra)
+    if unknown:
+        raise ConfigError(f"unknown CAN option {unknown[0]!r}; allowed: {', '.join(sorted(allowed))}"
+                          + ("" if is_log else ", bus.NAME"))
+    return target, options
+
+
+def _bus_target(target: str, options: dict[str, str]) -> tuple[str, str, dict[str, Any]]:
+    """(interface, channel, can.Bus keyword arguments) of ``INTERFACE/CHANNEL``."""
+    interface, sep, channel = target.partition("/")
+    if not interface or not sep or not channel:
+        raise ConfigError(f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "
+                          f"slcan//dev/ttyACM0), got {target!r}")
+    kwargs = {k: _parse_value(v) for k, v in options.items() if k in BUS_OPTIONS}
+    kwargs.update({k[len("bus."):]: _parse_value(v) for k, v in options.items()
+                   if k.startswith("bus.")})
+    return interface, channel, kwargs
+
+
 def open_url(spec: str, **inject: Any) -> CanSource:
     """Open ``INTERFACE/CHANNEL?OPTIONS`` or ``log:PATH?OPTIONS`` (see the module docstring).
 
@@ -364,24 +396,14 @@ def open_url(spec: str, **inject: Any) -> CanSource:
     ------
     ConfigError
         A malformed spec or option (the message names it), or a bad mapping.
+    InputError
+        A mapping, DBC or log file is missing or unreadable.
+    SourceError
+        The bus cannot be opened.
     """
-    target, _, query = spec.partition("?")
-    try:
-        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
-    except ValueError:
-        raise ConfigError(f"CAN options must look like key=value&key=value, got {query!r}") from None
-    options = dict(pairs)
-    if len(options) != len(pairs):
-        raise ConfigError(f"CAN options must not repeat, got {query!r}")
+    target, options = _split(spec)
     pace_clock = inject.pop("pace_clock", time.monotonic)
     pace_sleep = inject.pop("pace_sleep", time.sleep)
-    is_log = target.startswith("log:")
-    allowed = set(OUR_OPTIONS) | set(LOG_OPTIONS if is_log else BUS_OPTIONS)
-    bus_extra = {k for k in options if k.startswith("bus.")} if not is_log else set()
-    unknown = sorted(set(options) - allowed - bus_extra)
-    if unknown:
-        raise ConfigError(f"unknown CAN option {unknown[0]!r}; allowed: {', '.join(sorted(allowed))}"
-                          + ("" if is_log else ", bus.NAME"))
     mapping = _mapping(options)
     time_source = options.get("time", "auto")
     if time_source not in ("auto", "frame", "host"):
@@ -389,30 +411,44 @@ def open_url(spec: str, **inject: Any) -> CanSource:
     idle_timeout = _float(options, "idle_timeout")
     common = {"time_source": "frame" if time_source == "auto" else time_source,
               "idle_timeout": idle_timeout, **inject}
-    if is_log:
+    if target.startswith("log:"):
         path = target[len("log:"):]
         if not path:
             raise ConfigError("log: needs a file path, e.g. can:log:drive.blf?map=map.toml")
         speed = _float(options, "speed")
         max_gap = _float(options, "max_gap")
-        channel = options.get("channel")
         if speed is not None and not speed >= 0:
             raise ConfigError(f"speed must be >= 0 (0 = as fast as possible), got {speed}")
         frames = paced(read_log(Path(path)), 1.0 if speed is None else speed,
                        clock=pace_clock, sleep=pace_sleep, max_gap=max_gap)
-        return CanSource(mapping, frames=frames,
-                         channel=channel, **common)
-    interface, sep, channel = target.partition("/")
-    if not interface or not sep or not channel:
-        raise ConfigError(f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "
-                          f"slcan//dev/ttyACM0), got {target!r}")
+        return CanSource(mapping, frames=frames, channel=options.get("channel"), **common)
+    interface, channel, kwargs = _bus_target(target, options)
     if time_source == "auto":
         common["time_source"] = "host" if interface in SOFTWARE_STAMPED else "frame"
-    kwargs = {k: _parse_value(v) for k, v in options.items() if k in BUS_OPTIONS}
-    kwargs.update({k[len("bus."):]: _parse_value(v) for k, v in options.items() if k in bus_extra})
     filters = _flag(options, "filters", True)
     reconnect = _flag(options, "reconnect", True)
     return CanSource(mapping, open_bus=lambda: open_bus(interface, channel, mapping,
                                                         filters=filters, **kwargs),
                      reconnect=reconnect, **common)
 
+
+def open_sender(spec: str) -> tuple[can.BusABC, CanMapping]:
+    """Open the bus of ``INTERFACE/CHANNEL?OPTIONS`` for sending, as a device emulator would.
+
+    Returns the bus (no receive filters; the caller shuts it down) and the mapping, so that
+    ``for f in encode_sample(mapping, sample, counter): bus.send(f)`` plays the device.
+    Receive-side options (``time``, ``filters``, ``reconnect``, ``idle_timeout``, ``window``)
+    are accepted and ignored.
+
+    Examples
+    --------
+    >>> bus, mapping = open_sender("virtual/doc-example?raw=int16mm")
+    >>> bus.send(encode_sample(mapping, Sample(0.0, (0.1, 0.2, 0.3)), counter=1)[0])
+    >>> bus.shutdown()
+    """
+    target, options = _split(spec)
+    if target.startswith("log:"):
+        raise ConfigError("a log: URL cannot be a sender; give INTERFACE/CHANNEL")
+    mapping = _mapping(options)
+    interface, channel, kwargs = _bus_target(target, options)
+    return open_bus(interface, channel, filters=False, **kwargs), mapping

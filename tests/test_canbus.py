@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import struct
+import threading
 import time
 import uuid
 
@@ -17,7 +18,7 @@ pytest.importorskip("serial")
 import can
 from can.interfaces import virtual
 
-from adapters.canbus import CanSource, open_url
+from adapters.canbus import CanSource, open_sender, open_url
 from adapters.canmap import encode_sample, load_mapping, raw_mapping
 from mlsstream.errors import ConfigError, SourceError
 from mlsstream.sample import Sample
@@ -288,3 +289,40 @@ def test_reconnect_disabled_raises_source_error(device):
     with pytest.raises(SourceError, match="CAN bus lost"):
         next(it)
     source.close()
+
+
+def test_open_sender_emulates_the_device_for_open_url(tmp_path, vchannel):
+    options, _ = layout_spec(tmp_path, "mux")
+    points = helix(25)
+    with open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3") as source:
+        bus, mapping = open_sender(f"virtual/{vchannel}?{options}&bus.preserve_timestamps=1")
+        try:
+            for i, (t, p) in enumerate(points):
+                for f in encode_sample(mapping, Sample(t, p), counter=i):
+                    bus.send(f)
+        finally:
+            bus.shutdown()
+        samples = list(source)
+    check_round_trip(samples, points, "mux")
+
+
+def test_close_from_another_thread_ends_a_live_stream(vchannel):
+    source = open_url(f"virtual/{vchannel}?raw=int16mm")  # no idle timeout: runs until closed
+    done = threading.Event()
+    got = []
+
+    def consume():
+        got.extend(source)
+        done.set()
+
+    thread = threading.Thread(target=consume, daemon=True)
+    thread.start()
+    with sender(vchannel) as tx:
+        for f in encoded(raw_mapping("int16mm"), helix(3)):
+            tx.send(f)
+        deadline = time.monotonic() + 10
+        while len(source.stats.rejected) + source.stats.good < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    source.close()
+    assert done.wait(timeout=10)
+    assert len(got) == 3

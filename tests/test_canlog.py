@@ -150,3 +150,27 @@ def test_missing_or_unknown_log_is_input_error(tmp_path):
     (tmp_path / "x.foo").write_text("")
     with pytest.raises(InputError, match="unsupported CAN log format"):
         read_log(tmp_path / "x.foo")
+
+
+def test_a_recorded_rig_drives_a_live_bus_source(tmp_path, rng):
+    """send_log(paced(read_log(...))) onto the virtual bus gives the live source the same
+    samples as decoding the log directly."""
+    import uuid
+
+    from adapters.canlog import send_log
+
+    dbc, toml = write_tracker_files(tmp_path, "counted")
+    mapping = load_mapping(toml, dbc)
+    frames = [f for i, (t, p) in enumerate(helix(30))
+              for f in encode_sample(mapping, Sample(t, p), counter=i)]
+    path = write_log(tmp_path / "rig.blf", frames)
+    direct = list(open_url(f"log:{path}?map={toml}&dbc={dbc}&speed=0"))
+    channel = f"mls-{uuid.uuid4().hex[:8]}"
+    clock = FakeClock()
+    with open_url(f"virtual/{channel}?map={toml}&dbc={dbc}&idle_timeout=0.3") as live, \
+            can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as tx:
+        sent = send_log(paced(read_log(path), 1.0, clock=clock.clock, sleep=clock.sleep), tx)
+        samples = list(live)
+    assert sent == 60
+    assert samples == direct
+    assert clock.now - 100.0 == pytest.approx(frames[-1].timestamp - frames[0].timestamp)
