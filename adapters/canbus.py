@@ -59,6 +59,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Self
 from urllib.parse import parse_qsl
@@ -113,8 +114,11 @@ class CanSource:
     time_source : {"frame", "host"}
         Sample time from the frame timestamp, or ``time.monotonic()`` at receipt.
     reconnect : bool
-        Reopen a lost bus (``CanError`` or ``OSError`` while receiving) after ``backoff``
-        seconds, doubling up to ``max_backoff``; each reopen counts in ``stats.reconnects``.
+        Reopen a lost bus (``CanError`` or ``OSError`` while receiving); otherwise the loss
+        raises :class:`SourceError`.
+    backoff, max_backoff : float
+        Seconds before the first reopen attempt, doubled after each failure up to
+        ``max_backoff``; each successful reopen counts in ``stats.reconnects``.
     idle_timeout : float, optional
         End iteration after this many seconds without any frame.
     recv_timeout : float
@@ -322,8 +326,6 @@ def _mapping(options: dict[str, str]) -> CanMapping:
         raise ConfigError("CAN source needs map=MAP.toml (with a DBC) or raw=int16mm|float32")
     window = _float(options, "window")
     if tracker is not None or window is not None:
-        from dataclasses import replace
-
         if window is not None and not window > 0:
             raise ConfigError(f"window must be positive seconds, got {window}")
         mapping = replace(mapping, tracker=tracker or mapping.tracker,

@@ -204,7 +204,8 @@ def test_slcan_round_trip(tmp_path, device, layout):
     options, mapping = layout_spec(tmp_path, layout)
     points = helix(40)
     device.send(encoded(mapping, points))
-    with open_url(slcan_url(device, options)) as source:
+    # host receive stamps jitter with the scheduler: pair split parts within 0.5 s, not 5 ms
+    with open_url(slcan_url(device, f"{options}&window=0.5")) as source:
         samples = list(itertools.islice(source, len(points)))
     # SLCAN has no hardware stamps: sample times come from the host's monotonic clock, except
     # with a mapped device timestamp signal (fd layout), which reproduces the original times
