@@ -124,14 +124,15 @@ class CanSource:
     recv_timeout : float
         Seconds per ``bus.recv`` call; bounds how quickly :meth:`close` takes effect.
     sleep, clock : callables
-        Injectable for tests.
+        Back-off sleep (default: an interruptible wait that :meth:`close` ends) and the
+        monotonic clock for ``time_source="host"`` and ``idle_timeout``; injectable for tests.
     """
 
     def __init__(self, mapping: CanMapping, *, open_bus: Callable[[], can.BusABC] | None = None,
                  frames: Iterable[can.Message] | None = None, channel: int | str | None = None,
                  time_source: str = "frame", reconnect: bool = True, backoff: float = 0.1,
                  max_backoff: float = 5.0, idle_timeout: float | None = None,
-                 recv_timeout: float = 0.1, sleep: Callable[[float], None] = time.sleep,
+                 recv_timeout: float = 0.1, sleep: Callable[[float], object] | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if (open_bus is None) == (frames is None):
             raise ConfigError("CanSource needs exactly one of open_bus or frames")
@@ -152,9 +153,9 @@ class CanSource:
         self.max_backoff = max_backoff
         self.idle_timeout = idle_timeout
         self.recv_timeout = recv_timeout
-        self._sleep = sleep
         self._clock = clock
         self._closed = threading.Event()
+        self._sleep = self._closed.wait if sleep is None else sleep  # close() cuts a back-off
         self._bus: can.BusABC | None = None
         self._lock = threading.Lock()
         if open_bus is not None:

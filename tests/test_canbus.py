@@ -327,3 +327,46 @@ def test_close_from_another_thread_ends_a_live_stream(vchannel):
     source.close()
     assert done.wait(timeout=10)
     assert len(got) == 3
+
+
+# ------------------------------------------------------------------ real interfaces (skip here)
+
+
+def _socketcan_available() -> bool:
+    import socket
+
+    try:
+        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except (OSError, AttributeError):
+        return False  # protocols.md 4.4: hasattr(socket, "AF_CAN") is no guard
+    sock.close()
+    return True
+
+
+@pytest.mark.skipif(not _socketcan_available(), reason="no SocketCAN in this kernel")
+def test_socketcan_vcan_round_trip():
+    try:
+        source = open_url("socketcan/vcan0?raw=int16mm&idle_timeout=0.5")
+    except SourceError as err:
+        pytest.skip(f"vcan0 is not set up: {err}")
+    mapping = raw_mapping("int16mm")
+    with source, can.Bus(interface="socketcan", channel="vcan0") as tx:
+        for f in encoded(mapping, helix(10)):
+            tx.send(f)
+        samples = list(source)
+    check_round_trip(samples, helix(10), "int16mm", times=False)
+
+
+@pytest.mark.hardware
+def test_real_device_from_environment():
+    """MLSSTREAM_CAN_CHANNEL=can:URL-SPEC of a device that is sending positions."""
+    import os
+
+    spec = os.environ.get("MLSSTREAM_CAN_CHANNEL")
+    if not spec:
+        pytest.skip("set MLSSTREAM_CAN_CHANNEL, e.g. 'slcan//dev/ttyACM0?bitrate=500000&raw=int16mm'")
+    spec = spec.removeprefix("can:")
+    with open_url(spec + ("&" if "?" in spec else "?") + "idle_timeout=5") as source:
+        samples = list(itertools.islice(source, 20))
+    assert samples
+    assert all(s.is_finite for s in samples)

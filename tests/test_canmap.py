@@ -350,3 +350,43 @@ window = 0.01
     assert e == pytest.approx(prime_vertical * math.cos(lat) * math.radians(1e-4), abs=0.07)
     assert asm.frames.rejected == {"invalid": 1}
     assert asm.samples.incomplete == 1
+
+
+def test_geodetic_encode_decode_round_trip():
+    import cantools
+
+    db = cantools.database.Database(strict=False)
+    db.add_dbc_string("""VERSION ""
+NS_ :
+BS_:
+BU_:
+BO_ 1280 GPS_LATLON: 8 Vector__XXX
+ SG_ Lat : 7|32@0- (1E-007,0) [-90|90] "deg" Vector__XXX
+ SG_ Lon : 39|32@0- (1E-007,0) [-180|180] "deg" Vector__XXX
+BO_ 1281 GPS_ALT: 8 Vector__XXX
+ SG_ AltCm : 0|32@1- (1,0) [-2147483648|2147483647] "cm" Vector__XXX
+ SG_ Seq : 32|8@1+ (1,0) [0|255] "" Vector__XXX
+ SG_ Seq2 : 40|8@1+ (1,0) [0|255] "" Vector__XXX
+""")  # Motorola (big-endian) lat/lon in 1e-7 deg, altitude in cm
+    origin = (41.5749659, -93.7505719, 246.719)
+    mapping = mapping_from_dict({
+        "lat": {"message": "GPS_LATLON", "signal": "Lat"},
+        "lon": {"message": "GPS_LATLON", "signal": "Lon"},
+        "alt": {"message": "GPS_ALT", "signal": "AltCm", "scale": 0.01},
+        "origin": list(origin)}, db)
+    asm = SampleAssembler(mapping)
+    enu = [(10.0 * i, -5.0 * i, 0.5 * i) for i in range(5)]
+    frames = []
+    for i, p in enumerate(enu):
+        for k, f in enumerate(encode_sample(mapping, Sample(float(i), p))):
+            f.timestamp = i + k * 1e-3
+            frames.append(f)
+    samples = asm.feed_all(frames)
+    assert len(samples) == 5
+    for s, p in zip(samples, enu, strict=True):
+        # 1e-7 deg is 1.1 cm north, 0.8 cm east here; altitude to 1 cm
+        assert s.position == pytest.approx(p, abs=0.012)
+    no_origin = mapping_from_dict({"lat": {"message": "GPS_LATLON", "signal": "Lat"},
+                                   "lon": {"message": "GPS_LATLON", "signal": "Lon"}}, db)
+    with pytest.raises(ConfigError, match="needs origin"):
+        encode_sample(no_origin, Sample(0.0, (0.0, 0.0, 0.0)))
