@@ -394,12 +394,13 @@ def load_mapping(map_path: str | Path, dbc_path: str | Path | None = None) -> Ca
         doc = tomllib.loads(map_path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as err:
         raise InputError(f"invalid TOML: {err}", source=str(map_path)) from err
-    cfg = doc.get("can", {}).get("map") if isinstance(doc.get("can"), dict) else None
-    if cfg is None:
-        cfg = doc.get("map", doc)
+    can_table = doc.get("can") if isinstance(doc.get("can"), dict) else {}
+    cfg = can_table.get("map", doc.get("map", doc))
+    if not isinstance(cfg, dict):
+        raise ConfigError(f"{map_path}: can.map must be a table, got {cfg!r}")
     cfg = dict(cfg)
-    dbc_key = cfg.pop("dbc", None) or doc.get("dbc")
-    cfg.pop("dbc", None)
+    # the DBC may be named in the map table, in [can], or at the top level
+    dbc_key = cfg.pop("dbc", None) or can_table.get("dbc") or doc.get("dbc")
     if dbc_path is None:
         if dbc_key is None:
             raise ConfigError(f"{map_path}: no DBC given (set dbc = \"file.dbc\" or ?dbc=PATH)")
