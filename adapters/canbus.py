@@ -42,7 +42,7 @@ log options        ``speed`` (1 = original timing, 0 = as fast as possible),
 =================  ====================================================================
 
 Wire format: as described by the DBC and mapping, or the raw layouts of :mod:`adapters.canmap`.
-Frame accounting: :attr:`CanSource.stats` counts every frame: accepted (it contributed to a
+Frame accounting: :attr:`CanSource.stats` counts every frame: accepted (it decoded into a part of a
 sample), or rejected by reason: those of :class:`adapters.canmap.SampleAssembler`
 (``unknown_id``, ``truncated``, ``wrong_dlc``, ``error_frame``, ``counter_repeat``, ...) plus
 ``malformed_frame`` (the interface could not parse what the device sent) and
