@@ -16,6 +16,7 @@ Contract
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 from collections.abc import Sequence
@@ -81,66 +82,67 @@ def read_path_csv(path: str | os.PathLike[str]) -> PathTable:
     """
     source = str(path)
     try:
-        handle = Path(path).open(newline="", encoding="utf-8")
+        text = Path(path).read_text(encoding="utf-8")
     except OSError as err:
         raise InputError(f"cannot read: {err.strerror}", source=source) from None
-    with handle:
-        rows = csv.reader(handle)
-        header: list[str] | None = None
-        line = 0
-        pts: list[tuple[float, float, float]] = []
-        times: list[float] = []
-        ids: list[str] = []
-        lines: list[int] = []
-        for fields in rows:
-            line = rows.line_num
-            if not fields or (len(fields) == 1 and not fields[0].strip()):
-                continue
-            if fields[0].lstrip().startswith("#"):
-                continue
-            if header is None:
-                header = [f.strip().lower() for f in fields]
-                missing = [c for c in _COORDS if c not in header]
-                if missing:
-                    raise InputError(
-                        f"missing column(s) {', '.join(missing)}: the header must name x, y, z "
-                        f"(t and id optional), got {', '.join(header)}",
-                        source=source,
-                        line=line,
-                    )
-                col = {name: header.index(name) for name in (*_COORDS, "t", "id") if name in header}
-                continue
-            if len(fields) < len(header):
+    except UnicodeDecodeError:
+        raise InputError("not a UTF-8 text file", source=source) from None
+    rows = csv.reader(io.StringIO(text, newline=""))
+    header: list[str] | None = None
+    line = 0
+    pts: list[tuple[float, float, float]] = []
+    times: list[float] = []
+    ids: list[str] = []
+    lines: list[int] = []
+    for fields in rows:
+        line = rows.line_num
+        if not fields or (len(fields) == 1 and not fields[0].strip()):
+            continue
+        if fields[0].lstrip().startswith("#"):
+            continue
+        if header is None:
+            header = [f.strip().lower() for f in fields]
+            missing = [c for c in _COORDS if c not in header]
+            if missing:
                 raise InputError(
-                    f"expected {len(header)} fields, got {len(fields)}", source=source, line=line
+                    f"missing column(s) {', '.join(missing)}: the header must name x, y, z "
+                    f"(t and id optional), got {', '.join(header)}",
+                    source=source,
+                    line=line,
                 )
-            raw = [fields[col[c]].strip() for c in _COORDS]
-            if all(v == "" for v in raw):
-                xyz = (math.nan, math.nan, math.nan)
-            else:
-                xyz = tuple(_number(v, c, source, line) for v, c in zip(raw, _COORDS, strict=True))
-                nan = [math.isnan(v) for v in xyz]
-                if any(nan) and not all(nan):
-                    raise InputError(
-                        "some but not all of x, y, z are NaN (a missing sample has all three NaN)",
-                        source=source,
-                        line=line,
-                    )
-                if any(math.isinf(v) for v in xyz):
-                    raise InputError("coordinate is infinite", source=source, line=line)
-            if "t" in col:
-                t = _number(fields[col["t"]], "t", source, line)
-                if not math.isfinite(t):
-                    raise InputError(
-                        f"column 't' must be a finite number of seconds, got {t}",
-                        source=source,
-                        line=line,
-                    )
-                times.append(t)
-            if "id" in col:
-                ids.append(fields[col["id"]].strip())
-            pts.append(xyz)  # type: ignore[arg-type]
-            lines.append(line)
+            col = {name: header.index(name) for name in (*_COORDS, "t", "id") if name in header}
+            continue
+        if len(fields) < len(header):
+            raise InputError(
+                f"expected {len(header)} fields, got {len(fields)}", source=source, line=line
+            )
+        raw = [fields[col[c]].strip() for c in _COORDS]
+        if all(v == "" for v in raw):
+            xyz = (math.nan, math.nan, math.nan)
+        else:
+            xyz = tuple(_number(v, c, source, line) for v, c in zip(raw, _COORDS, strict=True))
+            nan = [math.isnan(v) for v in xyz]
+            if any(nan) and not all(nan):
+                raise InputError(
+                    "some but not all of x, y, z are NaN (a missing sample has all three NaN)",
+                    source=source,
+                    line=line,
+                )
+            if any(math.isinf(v) for v in xyz):
+                raise InputError("coordinate is infinite", source=source, line=line)
+        if "t" in col:
+            t = _number(fields[col["t"]], "t", source, line)
+            if not math.isfinite(t):
+                raise InputError(
+                    f"column 't' must be a finite number of seconds, got {t}",
+                    source=source,
+                    line=line,
+                )
+            times.append(t)
+        if "id" in col:
+            ids.append(fields[col["id"]].strip())
+        pts.append(xyz)  # type: ignore[arg-type]
+        lines.append(line)
     if header is None:
         raise InputError("empty file: expected a header row naming x, y, z", source=source)
     if not pts:

@@ -158,7 +158,6 @@ def estimate(
     tau_all = times - times[k]
     floor = noise_bandwidth(noise) if config.bandwidth is None else config.bandwidth
     gamma = GAMMA * config.smoothness
-    accepted: list[tuple[FloatArray, float]] = []
     best: LocalEstimate | None = None
     for h in time_scales(times, config):
         lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h, side="left"))
