@@ -37,7 +37,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mlsstream.config import WINDOW_SCALES, SmootherConfig
-from mlsstream.mls import project
+from mlsstream.mls import Frame, project
 from mlsstream.sample import Flag, FloatArray
 
 #: Automatic bandwidth floor: this many 3-D noise standard deviations.
@@ -159,6 +159,7 @@ def estimate(
     floor = noise_bandwidth(noise) if config.bandwidth is None else config.bandwidth
     gamma = GAMMA * config.smoothness
     best: LocalEstimate | None = None
+    init: Frame | None = None
     for h in time_scales(times, config):
         lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h, side="left"))
         hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h, side="right"))
@@ -180,7 +181,10 @@ def estimate(
             times=tau,
             query_time=0.0,
             time_degree=config.time_degree,
+            init=init,
         )
+        if not res.flags & Flag.FALLBACK_MEAN:
+            init = res.frame  # warm start of the next, larger scale
         n_eff = float(w.sum()) ** 2 / float(w @ w)
         expected = 3.0 * noise * noise
         if best is not None and res.residual > expected * (

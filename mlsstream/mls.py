@@ -61,15 +61,15 @@ from mlsstream.sample import Flag, FloatArray
 Solver = Literal["fast", "powell"]
 
 #: Relative tolerance of the fixed-point iteration on ``q``, in bandwidths.
-DEFAULT_TOL = 1e-10
+DEFAULT_TOL = 1e-8
 #: Iteration cap of the fixed-point solver.
 DEFAULT_MAX_ITER = 100
 #: Largest weighted variance (in bandwidths squared) below which points count as identical.
 _IDENTICAL_VAR = 1e-24
 #: Distance of ``r`` from its line (in bandwidths) below which the frame's second axis is undefined.
 _ON_LINE = 1e-12
-#: Singular values below this fraction of the largest make a polynomial fit rank deficient.
-_RCOND = 1e-9
+#: Normal-matrix eigenvalues below this fraction of the largest make a polynomial fit rank deficient.
+_RCOND = 1e-12
 
 
 class Frame(NamedTuple):
@@ -252,35 +252,30 @@ def _powell_line(
 
 
 def _poly_fit(
-    x: FloatArray, y: FloatArray, w: FloatArray, degree: int, scale: float
-) -> tuple[FloatArray, int]:
-    """Weighted least-squares polynomial fit of ``y`` (n, k) on ``x`` (n,).
+    x: FloatArray, y: FloatArray, w: FloatArray, degree: int, scale: float, x0: float = 0.0
+) -> tuple[FloatArray, int, float]:
+    """Weighted least-squares polynomial fit of ``y`` (n, k) on ``x`` (n,), by normal equations.
 
     Returns the coefficients (increasing powers of ``x / scale``), shape
-    (degree_used + 1, k), and the degree actually used: lowered until the
-    weighted design matrix has full rank.
-    """
-    sw = np.sqrt(w)
-    xs = x / scale
-    for deg in range(degree, -1, -1):
-        a = np.vander(xs, deg + 1, increasing=True) * sw[:, None]
-        coef, _, rank, sv = np.linalg.lstsq(a, y * sw[:, None], rcond=None)
-        if rank == deg + 1 and (deg == 0 or sv[-1] > _RCOND * sv[0]):
-            return coef, deg
-    raise AssertionError("a degree-0 weighted fit always has rank 1")  # pragma: no cover
-
-
-def _noise_gain(x: FloatArray, w: FloatArray, degree: int, scale: float, x0: float) -> float:
-    """Sum of squared equivalent-kernel weights of a weighted polynomial fit evaluated at ``x0``.
-
-    For independent noise of variance ``sigma**2`` in ``y``, the fitted value at
+    (degree_used + 1, k); the degree actually used, lowered while the
+    weighted normal matrix is rank deficient (its smallest eigenvalue at most
+    ``1e-12`` of its largest); and the noise gain of the fit evaluated at
+    ``x0``: the sum of squared equivalent-kernel weights, so that for
+    independent noise of variance ``sigma**2`` in ``y`` the fitted value at
     ``x0`` has variance ``sigma**2 * gain``.
     """
-    v = np.vander(x / scale, degree + 1, increasing=True)
-    m = (v * w[:, None]).T @ v
-    z = np.linalg.lstsq(m, (x0 / scale) ** np.arange(degree + 1), rcond=None)[0]
-    ell = w * (v @ z)
-    return float(ell @ ell)
+    xs = x / scale
+    for deg in range(degree, -1, -1):
+        v = np.vander(xs, deg + 1, increasing=True)
+        vw = v * w[:, None]
+        m = vw.T @ v
+        ev = np.linalg.eigvalsh(m)
+        if deg == 0 or ev[0] > _RCOND * ev[-1]:
+            coef = np.linalg.solve(m, vw.T @ y)
+            z = np.linalg.solve(m, (x0 / scale) ** np.arange(deg + 1))
+            ell = vw @ z
+            return coef, deg, float(ell @ ell)
+    raise AssertionError("a degree-0 weighted fit is never rank deficient")  # pragma: no cover
 
 
 def _poly_values(coef: FloatArray, x: FloatArray, scale: float) -> FloatArray:
@@ -422,22 +417,21 @@ def project(
     d = p - q
     t_along = d @ u
     cross = np.column_stack([d @ e2, d @ e3])
-    coef, used = _poly_fit(t_along, cross, w, degree, s)
-    if used < degree:
-        flags |= Flag.FALLBACK_DEGREE
 
     t_star = 0.0
     gain_along = 1.0
     if tau is not None:
         tscale = max(float(np.max(np.abs(tau))), 1e-12)
-        tcoef, tused = _poly_fit(tau, t_along[:, None], w, time_degree, tscale)
+        tcoef, tused, gain_along = _poly_fit(tau, t_along[:, None], w, time_degree, tscale)
         if tused < time_degree:
             flags |= Flag.FALLBACK_DEGREE
         t_star = float(tcoef[0, 0])
-        gain_along = _noise_gain(tau, w, tused, tscale, 0.0)
+    coef, used, gain_cross = _poly_fit(t_along, cross, w, degree, s, t_star)
+    if used < degree:
+        flags |= Flag.FALLBACK_DEGREE
     vw = _poly_eval(coef, t_star, s)
     point = q + t_star * u + vw[0] * e2 + vw[1] * e3
-    gain = gain_along + 2.0 * _noise_gain(t_along, w, used, s, t_star)
+    gain = gain_along + 2.0 * gain_cross
     # Weighted mean squared residual of the points about the fitted local curve.
     res_sq = np.sum((cross - _poly_values(coef, t_along, s)) ** 2, axis=1)
     if tau is not None:

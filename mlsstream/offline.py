@@ -21,7 +21,7 @@ from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
 from mlsstream.local import estimate, estimate_noise
 from mlsstream.sample import Flag, FloatArray, Sample
-from mlsstream.smoother import StreamingSmoother
+from mlsstream.smoother import ENGINES, StreamingSmoother
 
 
 @dataclass(frozen=True)
@@ -85,6 +85,7 @@ def smooth_timed(
     *,
     trackers: Sequence[object] | None = None,
     config: SmootherConfig | None = None,
+    engine: str = "compiled",
     **params: object,
 ) -> TimedResult:
     """Smooth a timed recording; one output row per input row.
@@ -100,6 +101,8 @@ def smooth_timed(
     config : SmootherConfig, optional
         Parameters; keyword arguments override its fields (``mode="offline"``
         by default here, ``lag``, ``bandwidth``, ``time_scale``, ...).
+    engine : {"compiled", "reference"}
+        The numba kernel (default) or the slow numpy reference it is tested against.
 
     Returns
     -------
@@ -122,8 +125,10 @@ def smooth_timed(
     flags = np.zeros(n, dtype=np.int64)
     counts = {"emitted": 0, "missing": 0, "rejected": 0, "segments": 0, "fallbacks": 0}
     effective: dict[str, object] = cfg.as_dict()
+    if engine not in ENGINES:
+        raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if cfg.mode != "offline":
-        _stream(cfg, t, p, ids, out, flags, counts)
+        _stream(cfg, t, p, ids, out, flags, counts, engine)
         return TimedResult(out, flags, effective, counts)
 
     by_tracker: dict[str, list[int]] = {}
@@ -145,19 +150,14 @@ def smooth_timed(
             counts["segments"] += 1
             flags[good[seg[0]]] |= int(Flag.SEGMENT_START)
             ts, ps = tg[seg], pg[seg]
-            lo = np.searchsorted(ts, ts - cfg.past_span, side="left")
-            hi = np.searchsorted(ts, ts + cfg.past_span, side="right")
-            for j in range(seg.size):
-                a, b = lo[j], hi[j]
-                est = estimate(ts[a:b], ps[a:b], j - a, noise=noise, config=cfg)
-                row = good[seg[j]]
-                out[row] = est.point
-                flags[row] |= int(est.flags)
-                used_scales.append(est.time_scale)
-                used_bw.append(est.bandwidth)
-                counts["emitted"] += 1
-                if est.flags & (Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW):
-                    counts["fallbacks"] += 1
+            seg_out, seg_flags, seg_scales, seg_bw = _offline_segment(ts, ps, noise, cfg, engine)
+            rows_out = good[seg]
+            out[rows_out] = seg_out
+            flags[rows_out] |= seg_flags
+            used_scales.extend(seg_scales)
+            used_bw.extend(seg_bw)
+            counts["emitted"] += seg.size
+            counts["fallbacks"] += int(np.count_nonzero(seg_flags & _FALLBACKS))
         if used_scales:
             scale_stats[tid] = {
                 "time_scale_median": float(np.median(used_scales)),
@@ -170,9 +170,37 @@ def smooth_timed(
     return TimedResult(out, flags, effective, counts)
 
 
-def _stream(cfg, t, p, ids, out, flags, counts) -> None:
+_FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
+
+
+def _offline_segment(ts, ps, noise, cfg, engine):
+    """Two-sided smoothing of one gap-free segment: (points, flags, time scales, bandwidths)."""
+    if engine == "compiled":
+        from mlsstream import kernel
+
+        return kernel.smooth_segment(ts, ps, noise=noise, config=cfg)
+    n = ts.size
+    out = np.empty((n, 3))
+    flags = np.zeros(n, dtype=np.int64)
+    scales = np.empty(n)
+    bws = np.empty(n)
+    lo = np.searchsorted(ts, ts - cfg.past_span, side="left")
+    hi = np.searchsorted(ts, ts + cfg.past_span, side="right")
+    for j in range(n):
+        a, b = lo[j], hi[j]
+        est = estimate(ts[a:b], ps[a:b], j - a, noise=noise, config=cfg)
+        out[j], flags[j], scales[j], bws[j] = (
+            est.point,
+            int(est.flags),
+            est.time_scale,
+            est.bandwidth,
+        )
+    return out, flags, scales, bws
+
+
+def _stream(cfg, t, p, ids, out, flags, counts, engine) -> None:
     """Causal and fixed-lag: run the streaming smoother and put each output on its row."""
-    sm = StreamingSmoother(cfg)
+    sm = StreamingSmoother(cfg, engine=engine)
     row_of: dict[tuple[str, float], int] = {}
     last: dict[str, float] = {}
     outputs: list[Sample] = []

@@ -37,6 +37,12 @@ from mlsstream.local import estimate, estimate_noise
 from mlsstream.ring import RingBuffer
 from mlsstream.sample import Flag, Sample
 
+#: Tolerance (seconds) of the lag comparison, so that 0.01 + 0.05 counts as 0.06.
+TIME_EPS = 1e-9
+
+#: Implementations of the local estimate.
+ENGINES = ("compiled", "reference")
+
 
 @dataclass
 class SmootherStats:
@@ -70,6 +76,9 @@ class StreamingSmoother:
     ----------
     config : SmootherConfig, optional
         All parameters; keyword arguments override its fields.
+    engine : {"compiled", "reference"}
+        ``compiled`` (default): the numba kernel of :mod:`mlsstream.kernel`;
+        ``reference``: the slow, obvious numpy implementation it is tested against.
     **params
         Fields of :class:`SmootherConfig` (``mode``, ``lag``, ``bandwidth``, ...).
 
@@ -89,7 +98,12 @@ class StreamingSmoother:
     [(0.0, 0.0, 0.0)]
     """
 
-    def __init__(self, config: SmootherConfig | None = None, **params: object) -> None:
+    def __init__(
+        self, config: SmootherConfig | None = None, *, engine: str = "compiled", **params: object
+    ) -> None:
+        if engine not in ENGINES:
+            raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+        self.engine = engine
         base = config or SmootherConfig()
         if base.mode == "offline" and "mode" not in params:
             params["mode"] = "fixed-lag"
@@ -101,6 +115,12 @@ class StreamingSmoother:
             )
         self.stats = SmootherStats()
         self._tracks: dict[str, _Track] = {}
+        self._workspace = None
+        if engine == "compiled":
+            from mlsstream import kernel
+
+            self._workspace = kernel.Workspace(self.config.capacity)
+            self._kernel_estimate = kernel.estimate
 
     def reset(self) -> None:
         """Forget all trackers (pending samples are dropped without output)."""
@@ -166,7 +186,7 @@ class StreamingSmoother:
         """Emit the pending samples whose lag has elapsed at time ``now``."""
         lag = self.config.effective_lag
         out = []
-        while tr.pending and tr.pending[0].t + lag <= now:
+        while tr.pending and tr.pending[0].t + lag <= now + TIME_EPS:
             s = tr.pending.popleft()
             out.append(self._smooth(tr, s))
         return out
@@ -175,12 +195,18 @@ class StreamingSmoother:
         cfg = self.config
         times, points = tr.ring.window()
         lo = int(np.searchsorted(times, s.t - cfg.past_span, side="left"))
-        hi = int(np.searchsorted(times, s.t + cfg.effective_lag, side="right"))
+        hi = int(np.searchsorted(times, s.t + cfg.effective_lag + TIME_EPS, side="right"))
         t_w, p_w = times[lo:hi], points[lo:hi]
         k = int(np.searchsorted(t_w, s.t))
         noise = cfg.noise if cfg.noise is not None else estimate_noise(t_w, p_w)
-        est = estimate(t_w, p_w, k, noise=noise, config=cfg)
-        point, flags = est.point, est.flags
+        if self._workspace is None:
+            est = estimate(t_w, p_w, k, noise=noise, config=cfg)
+            point, flags = est.point, est.flags
+        else:
+            point, f, _h, _s, _g = self._kernel_estimate(
+                t_w, p_w, k, noise=noise, config=cfg, workspace=self._workspace
+            )
+            flags = Flag(f)
         self.stats.emitted += 1
         if flags & (Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW):
             self.stats.fallbacks += 1

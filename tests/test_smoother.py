@@ -1,0 +1,243 @@
+"""Timed smoothing: ring buffer, streaming equals batch, modes, noise along and across, trackers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mlsstream.config import SmootherConfig
+from mlsstream.errors import ConfigError
+from mlsstream.offline import smooth_timed
+from mlsstream.ring import RingBuffer
+from mlsstream.sample import Flag, Sample
+from mlsstream.smoother import StreamingSmoother
+from tests.motions import along_cross, helix, jitter, noisy, reaches, rms, still
+
+SIGMA = 0.002
+
+
+# --- ring buffer -----------------------------------------------------------------------------
+
+
+@settings(max_examples=60, deadline=None)
+@given(capacity=st.integers(1, 12), n=st.integers(0, 40), count=st.integers(0, 15))
+def test_ring_window_is_the_tail_of_everything_appended(capacity, n, count):
+    rb = RingBuffer(capacity)
+    times = np.arange(n, dtype=float)
+    pts = np.column_stack([times, -times, 2 * times])
+    for t, p in zip(times, pts, strict=True):
+        rb.append(t, p)
+    got_t, got_p = rb.window(count)
+    k = min(count, capacity, n)
+    np.testing.assert_array_equal(got_t, times[n - k :] if k else times[:0])
+    np.testing.assert_array_equal(got_p, pts[n - k :] if k else pts[:0])
+
+
+def test_ring_window_is_a_read_only_view_without_copy():
+    rb = RingBuffer(4)
+    for k in range(6):
+        rb.append(float(k), (k, 0, 0))
+    t, p = rb.window()
+    assert np.shares_memory(t, rb._t) and np.shares_memory(p, rb._p)
+    with pytest.raises(ValueError, match="read-only"):
+        t[0] = 1.0
+
+
+def test_ring_span_forgets_old_samples():
+    rb = RingBuffer(100, span=0.5)
+    for k in range(20):
+        rb.append(k * 0.1, (k, 0, 0))
+    t, _ = rb.window()
+    np.testing.assert_allclose(t, np.arange(14, 20) * 0.1)
+
+
+# --- streaming equals batch --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("mode", "lag"), [("causal", 0.0), ("fixed-lag", 0.05)])
+def test_streaming_one_by_one_and_in_random_chunks_equals_the_batch_call(mode, lag, rng):
+    t, clean = reaches()
+    t, clean = t[:500], clean[:500]
+    pts = noisy(clean, SIGMA, 1)
+    batch = smooth_timed(t, pts, mode=mode, lag=lag)
+    samples = [Sample(float(a), tuple(b)) for a, b in zip(t, pts, strict=True)]
+
+    one = StreamingSmoother(mode=mode, lag=lag)
+    out1 = [o for s in samples for o in one.update(s)] + one.flush()
+
+    chunked = StreamingSmoother(mode=mode, lag=lag)
+    out2, i = [], 0
+    while i < len(samples):
+        step = int(rng.integers(1, 40))
+        out2 += chunked.update_many(samples[i : i + step])
+        i += step
+    out2 += chunked.flush()
+
+    for out in (out1, out2):
+        assert [s.t for s in out] == list(t)
+        np.testing.assert_allclose([s.position for s in out], batch.points, rtol=0, atol=1e-9)
+
+
+def test_compiled_engine_equals_the_reference_implementation():
+    t, clean = reaches(count=2)
+    pts = noisy(clean, SIGMA, 2)
+    for mode, lag in (("offline", 0.0), ("fixed-lag", 0.05), ("causal", 0.0)):
+        fast = smooth_timed(t, pts, mode=mode, lag=lag)
+        ref = smooth_timed(t, pts, mode=mode, lag=lag, engine="reference")
+        np.testing.assert_allclose(fast.points, ref.points, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(fast.flags, ref.flags)
+
+
+def test_fixed_lag_output_is_emitted_exactly_lag_seconds_late():
+    t = np.arange(100) / 100.0
+    sm = StreamingSmoother(mode="fixed-lag", lag=0.05)
+    emitted_at = {}
+    for tk in t:
+        for out in sm.update(Sample(float(tk), (float(tk), 0.0, 0.0))):
+            emitted_at[out.t] = tk
+    for tk, when in emitted_at.items():
+        assert when == pytest.approx(tk + 0.05, abs=1e-12)
+    tail = sm.flush()
+    assert [s.t for s in tail] == pytest.approx(list(t[-5:]))
+
+
+# --- what the smoothing achieves ---------------------------------------------------------------
+
+
+def test_still_tracker_jitter_drops_4x_at_50ms_lag_and_2x_causal():
+    t, clean = still()
+    pts = noisy(clean, SIGMA, 3)
+    j_in = jitter(pts[100:])
+    fixed = smooth_timed(t, pts, mode="fixed-lag", lag=0.05).points
+    causal = smooth_timed(t, pts, mode="causal").points
+    assert j_in / jitter(fixed[100:]) >= 4.0
+    assert j_in / jitter(causal[100:]) >= 2.0
+
+
+@pytest.mark.parametrize("motion", [helix, reaches])
+def test_error_drops_along_and_across_the_motion_in_every_mode(motion):
+    t, clean = motion()
+    pts = noisy(clean, SIGMA, 4)
+    raw_along, raw_cross = along_cross(t, clean, pts)
+    for mode, lag in (("offline", 0.0), ("fixed-lag", 0.05)):
+        out = smooth_timed(t, pts, mode=mode, lag=lag).points
+        along, cross = along_cross(t, clean, out)
+        assert along < 0.75 * raw_along, mode
+        assert cross < 0.6 * raw_cross, mode
+    # Causal: the noise across the path drops, but along it the lag of a one-sided fit
+    # (or the noise of extrapolating it) eats the gain: at most 20 % worse, never better
+    # by much on these motions.  This is the known weak spot the benchmark tracks.
+    causal = smooth_timed(t, pts, mode="causal").points
+    along, cross = along_cross(t, clean, causal)
+    assert cross < 0.7 * raw_cross
+    assert along < 1.2 * raw_along
+    assert rms(causal - clean) < 0.85 * rms(pts - clean)
+    offline = smooth_timed(t, pts).points
+    assert rms(pts - clean) / rms(offline - clean) >= 3.0
+
+
+def test_irregular_timestamps_cost_little(rng):
+    t, clean = helix()
+    pts = noisy(clean, SIGMA, 5)
+    regular = rms(smooth_timed(t, pts).points - clean)
+    dt = np.diff(t).mean()
+    jittered = np.cumsum(np.r_[0.0, dt * rng.uniform(0.8, 1.2, t.size - 1)])
+    radius, w = 0.15, 0.85 / 0.15
+    clean_j = np.column_stack(
+        [radius * np.cos(w * jittered), radius * np.sin(w * jittered), 0.05 * jittered]
+    )
+    pts_j = noisy(clean_j, SIGMA, 5)
+    irregular = rms(smooth_timed(jittered, pts_j).points - clean_j)
+    assert irregular <= 1.15 * regular
+
+
+@pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 0.05)])
+def test_two_interleaved_trackers_are_smoothed_as_if_alone(mode, lag):
+    t, a = reaches(count=2)
+    b = a[::-1] + 0.5
+    pa, pb = noisy(a, SIGMA, 6), noisy(b, SIGMA, 7)
+    tb = t + 0.003  # interleaved, not simultaneous
+    times = np.column_stack([t, tb]).ravel()
+    points = np.stack([pa, pb], axis=1).reshape(-1, 3)
+    ids = ["a", "b"] * t.size
+    both = smooth_timed(times, points, trackers=ids, mode=mode, lag=lag).points
+    alone_a = smooth_timed(t, pa, mode=mode, lag=lag).points
+    alone_b = smooth_timed(tb, pb, mode=mode, lag=lag).points
+    np.testing.assert_allclose(both[0::2], alone_a, atol=1e-12)
+    np.testing.assert_allclose(both[1::2], alone_b, atol=1e-12)
+
+
+# --- timestamps, gaps, accounting ----------------------------------------------------------
+
+
+def test_bad_timestamps_and_missing_positions_are_rejected_and_counted():
+    sm = StreamingSmoother(mode="fixed-lag", lag=0.02)
+    feed = [
+        Sample(0.00, (0, 0, 0)),
+        Sample(0.01, (0.001, 0, 0)),
+        Sample(0.01, (9, 9, 9)),  # duplicate time
+        Sample(0.005, (9, 9, 9)),  # backwards
+        Sample(0.02, (float("nan"),) * 3),  # missing
+        Sample(float("nan"), (0, 0, 0)),  # no time
+        Sample(0.03, (0.003, 0, 0)),
+    ]
+    out = sm.update_many(feed) + sm.flush()
+    assert sm.stats.rejected == {"non_increasing_time": 2, "missing": 1, "non_finite_time": 1}
+    assert sm.stats.received == len(feed)
+    assert sm.stats.emitted == len(out) == 3
+    assert sm.stats.received == sm.stats.emitted + sum(sm.stats.rejected.values())
+    assert all(np.isfinite(s.position).all() for s in out)
+
+
+def test_gap_longer_than_the_limit_starts_a_new_segment():
+    t = np.r_[np.arange(50) / 100.0, 2.0 + np.arange(50) / 100.0]
+    pts = np.column_stack([t, 0 * t, 0 * t])
+    res = smooth_timed(t, pts, mode="fixed-lag", lag=0.03, max_gap=0.25)
+    starts = np.flatnonzero(res.flags & int(Flag.SEGMENT_START))
+    np.testing.assert_array_equal(starts, [0, 50])
+    assert res.counts["segments"] == 2
+
+
+def test_nan_rows_offline_are_carried_through_flagged():
+    t, clean = reaches(count=1)
+    pts = noisy(clean, SIGMA, 8)
+    pts[[20, 21, 60]] = np.nan
+    res = smooth_timed(t, pts)
+    assert np.isnan(res.points[[20, 21, 60]]).all()
+    assert all(res.flags[[20, 21, 60]] & int(Flag.MISSING))
+    assert np.isfinite(np.delete(res.points, [20, 21, 60], axis=0)).all()
+    assert res.counts["missing"] == 3
+
+
+def test_automatic_parameters_are_reported():
+    t, clean = still(600)
+    res = smooth_timed(t, noisy(clean, SIGMA, 9))
+    assert res.params["noise"]["0"] == pytest.approx(SIGMA, rel=0.15)
+    chosen = res.params["chosen"]["0"]
+    assert 0.0 < chosen["time_scale_min"] <= chosen["time_scale_max"] <= 0.25
+    assert chosen["bandwidth_median"] > 0.0
+
+
+@pytest.mark.parametrize(
+    ("params", "word"),
+    [
+        ({"mode": "sideways"}, "mode"),
+        ({"lag": -1.0}, "lag"),
+        ({"mode": "fixed-lag", "lag": 0.0}, "lag"),
+        ({"bandwidth": 0.0}, "bandwidth"),
+        ({"time_scale": -1}, "time_scale"),
+        ({"degree": 5}, "degree"),
+        ({"max_gap": 0}, "max_gap"),
+        ({"smoothness": 0}, "smoothness"),
+    ],
+)
+def test_bad_parameters_name_themselves(params, word):
+    with pytest.raises(ConfigError, match=word):
+        SmootherConfig(**params)
+
+
+def test_streaming_refuses_offline_mode():
+    with pytest.raises(ConfigError, match="mode"):
+        StreamingSmoother(mode="offline")
