@@ -1,0 +1,285 @@
+"""CSV position lines, the contract for microcontrollers and bridges (protocol ``csv``).
+
+URL (see :mod:`adapters.serialport`): ``serial:/dev/ttyACM0?protocol=csv&units=mm&checksum=required``.
+
+Wire format, one ASCII line per sample, ``\\n`` or ``\\r\\n`` terminated::
+
+    t,x,y,z[,id][*HH]        e.g.  0.008333,0.1012,-0.0031,1.2040,1*10
+    x,y,z[*HH]               the host receive time is used
+
+* ``t``: device time in seconds; may be left empty (host time is used then).
+* ``x, y, z``: floats in ``units`` (``m`` default, ``mm``, ``cm``, ``in``).
+* ``id``: optional tracker id (letters, digits, ``_.:-``, up to 32 characters).
+* ``*HH``: optional checksum, XOR of every byte before the ``*`` as two hex digits.
+* Lines starting with ``#``, blank lines and header lines (``t,x,y,z``) are skipped
+  without being counted.
+
+Rejected (and counted) lines: ``line_too_long``, ``not_ascii``, ``bad_field_count``,
+``not_numeric``, ``non_finite``, ``out_of_range``, ``bad_id``, ``bad_checksum``,
+``missing_checksum`` (with ``checksum=required``), ``non_increasing_time``
+(per tracker, device times only).
+
+Extra: none beyond ``serial`` for the port; the decoder itself is pure Python.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from adapters.framing import (
+    Decoded,
+    LineFramer,
+    RecordError,
+    TimeGate,
+    check_position,
+    parse_float,
+    parse_int,
+    unit_scale,
+)
+from mlsstream.errors import ConfigError
+from mlsstream.sample import Sample
+
+CHECKSUM_MODES = ("auto", "required", "off")
+_ID = re.compile(r"[A-Za-z0-9_.:\-]{1,32}")
+_HEADER_FIELD = re.compile(r"[A-Za-z_][A-Za-z0-9_ ]*")
+_HEX = frozenset(b"0123456789abcdefABCDEF")
+
+
+@dataclass(frozen=True, slots=True)
+class CsvRecord:
+    """One parsed CSV line, already in metres.
+
+    Attributes
+    ----------
+    t : float or None
+        Device time in seconds, None when the line carries none.
+    position : tuple of 3 floats
+        Metres.
+    tracker : str or None
+        The line's id field, None when absent or empty.
+    """
+
+    t: float | None
+    position: tuple[float, float, float]
+    tracker: str | None
+
+
+def xor_checksum(data: bytes) -> int:
+    """XOR of all bytes (the NMEA-style checksum).
+
+    Examples
+    --------
+    >>> f"{xor_checksum(b'0.008333,0.1012,-0.0031,1.2040,1'):02X}"
+    '10'
+    """
+    c = 0
+    for b in data:
+        c ^= b
+    return c
+
+
+def format_line(
+    t: float | None,
+    position_m: tuple[float, float, float],
+    tracker: str | None = None,
+    *,
+    units: str = "m",
+    checksum: bool = False,
+    precision: int = 6,
+) -> bytes:
+    """Encode one sample as a CSV line (with ``\\r\\n``).
+
+    Parameters
+    ----------
+    t : float or None
+        Device time in seconds; None leaves the field empty (host time is used).
+    position_m : tuple of 3 floats
+        Position in metres, written in ``units``.
+    tracker : str, optional
+        Id field; omitted when None.
+    units : str
+        ``m``, ``mm``, ``cm`` or ``in``.
+    checksum : bool
+        Append ``*HH``.
+    precision : int
+        Digits after the decimal point for the coordinates and the time.
+
+    Examples
+    --------
+    >>> format_line(0.5, (0.1, 0.2, 0.3), "1", units="mm", precision=1)
+    b'0.5,100.0,200.0,300.0,1\\r\\n'
+    """
+    scale = unit_scale(units)
+    fields = ["" if t is None else f"{t:.{precision}f}"]
+    fields += [f"{c / scale:.{precision}f}" for c in position_m]
+    if tracker is not None:
+        fields.append(tracker)
+    body = ",".join(fields).encode("ascii")
+    if checksum:
+        body += b"*%02X" % xor_checksum(body)
+    return body + b"\r\n"
+
+
+def _split_checksum(line: bytes, mode: str) -> bytes:
+    star = line.rfind(b"*")
+    if star < 0:
+        if mode == "required":
+            raise RecordError("missing_checksum")
+        return line
+    body, hh = line[:star], line[star + 1 :]
+    if mode == "off":
+        raise RecordError("not_numeric", "'*' in line with checksum=off")
+    if len(hh) != 2 or not _HEX.issuperset(hh):
+        raise RecordError("bad_checksum", f"malformed checksum {hh!r}")
+    if int(hh, 16) != xor_checksum(body):
+        raise RecordError("bad_checksum", f"{hh!r} != {xor_checksum(body):02X}")
+    return body
+
+
+def parse_csv_line(
+    line: bytes, *, scale: float = 1.0, checksum: str = "auto", max_abs_m: float = 1e5
+) -> CsvRecord | None:
+    """Parse one line (without its terminator).
+
+    Parameters
+    ----------
+    line : bytes
+        One line as received, ``\\r\\n`` stripped.
+    scale : float
+        Metres per unit of the coordinates.
+    checksum : {"auto", "required", "off"}
+        ``auto`` verifies a ``*HH`` suffix when present.
+    max_abs_m : float
+        Largest plausible absolute coordinate, metres.
+
+    Returns
+    -------
+    CsvRecord or None
+        None for comments, blank and header lines.
+
+    Raises
+    ------
+    RecordError
+        The line is malformed; ``reason`` names the failed check.
+
+    Examples
+    --------
+    >>> parse_csv_line(b"0.5,1,2,3,wand", scale=0.001)
+    CsvRecord(t=0.5, position=(0.001, 0.002, 0.003), tracker='wand')
+    """
+    stripped = line.strip()
+    if not stripped or stripped.startswith(b"#"):
+        return None
+    if not stripped.isascii():
+        raise RecordError("not_ascii")
+    body = _split_checksum(stripped, checksum)
+    fields = body.decode("ascii").split(",")
+    n = len(fields)
+    if n not in (3, 4, 5):
+        raise RecordError("bad_field_count", f"{n} fields")
+    if all(_HEADER_FIELD.fullmatch(f.strip()) for f in fields):
+        return None
+    off = 0 if n == 3 else 1
+    try:
+        t = None if n == 3 or not fields[0].strip() else float(fields[0])
+        position = (
+            float(fields[off]) * scale,
+            float(fields[off + 1]) * scale,
+            float(fields[off + 2]) * scale,
+        )
+    except ValueError:
+        raise RecordError("not_numeric", body.decode("ascii")) from None
+    if "_" in body.decode("ascii"):  # float() accepts 1_000; our contract does not
+        raise RecordError("not_numeric", "underscore in number")
+    check_position(position, max_abs_m)
+    tracker = None
+    if n == 5:
+        tracker = fields[4].strip() or None
+        if tracker is not None and not _ID.fullmatch(tracker):
+            raise RecordError("bad_id", repr(tracker))
+    return CsvRecord(t, position, tracker)
+
+
+class CsvDecoder:
+    """Stateful decoder of a CSV line stream (see the module docstring).
+
+    Parameters
+    ----------
+    units : str
+        Unit of the coordinates: ``m``, ``mm``, ``cm`` or ``in``.
+    checksum : {"auto", "required", "off"}
+        Checksum policy.
+    tracker : str
+        Tracker id of lines without an id field.
+    max_line : int
+        Longest accepted line in bytes.
+    max_abs_m : float
+        Largest plausible absolute coordinate in metres.
+    """
+
+    def __init__(
+        self,
+        units: str = "m",
+        checksum: str = "auto",
+        tracker: str = "0",
+        max_line: int = 256,
+        max_abs_m: float = 1e5,
+    ) -> None:
+        self.scale = unit_scale(units)
+        if checksum not in CHECKSUM_MODES:
+            raise ConfigError(
+                f"checksum must be one of {', '.join(CHECKSUM_MODES)}, got {checksum!r}"
+            )
+        self.units = units
+        self.checksum = checksum
+        self.tracker = tracker
+        self.max_abs_m = max_abs_m
+        self._framer = LineFramer(max_line)
+        self._times = TimeGate()
+
+    OPTIONS = ("units", "checksum", "tracker", "max_line", "max_abs_m")
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, str]) -> CsvDecoder:
+        """Build from URL query options (strings); see :data:`OPTIONS`."""
+        kw: dict = {}
+        for key in ("units", "checksum", "tracker"):
+            if key in options:
+                kw[key] = options[key]
+        if "max_line" in options:
+            kw["max_line"] = parse_int("max_line", options["max_line"], minimum=8)
+        if "max_abs_m" in options:
+            kw["max_abs_m"] = parse_float("max_abs_m", options["max_abs_m"], positive=True)
+        return cls(**kw)
+
+    def feed(self, data: bytes, t_read: float) -> Decoded:
+        """Consume bytes received at host time ``t_read``; return samples and rejections."""
+        lines, rejects = self._framer.push(data)
+        out = Decoded(rejects=rejects)
+        for line in lines:
+            try:
+                rec = parse_csv_line(
+                    line, scale=self.scale, checksum=self.checksum, max_abs_m=self.max_abs_m
+                )
+                if rec is None:
+                    continue
+                tracker = rec.tracker or self.tracker
+                if rec.t is None:
+                    t = self._times.host(tracker, t_read)
+                else:
+                    t = self._times.device(tracker, rec.t)
+            except RecordError as rej:
+                out.rejects.append(rej.reason)
+                continue
+            out.samples.append(Sample(t, rec.position, tracker))
+        return out
+
+    def flush(self, t_read: float) -> Decoded:
+        """Drop a partial line (after a disconnect): nothing else is pending."""
+        return Decoded(rejects=self._framer.reset())
+
+    def setup_commands(self) -> list[bytes]:
+        """CSV devices need no set-up."""
+        return []

@@ -1,0 +1,316 @@
+"""Shared pieces of the serial decoders: results, line reassembly, time and value gates.
+
+Every serial protocol in :mod:`adapters` is a *decoder*: a pure object (no
+I/O, no clock reads) that is fed raw bytes as they arrive and returns the
+samples it completed plus one rejection reason per unusable record.  The
+same decoder runs behind :class:`adapters.serialport.SerialSource`, in
+tests fed by hand, and in benchmarks.
+
+Accounting rules, the same for every protocol:
+
+* a line protocol (CSV, NMEA, Fastrak ASCII) rejects each bad line once,
+  under the reason of its first failed check;
+* a binary protocol (Liberty/Patriot, Fastrak binary, MAVLink) resynchronises
+  byte by byte after a failed candidate record; each run of unusable bytes
+  between two good records counts as *one* rejected record, under the reason
+  of the first failed check in it (``"garbage"`` when nothing record-like was
+  found there);
+* :meth:`Decoder.flush` (called on a disconnect or at the end of a capture)
+  decodes what can still be decoded, drops a half-received record and reports
+  it as ``"truncated"``, and leaves the decoder ready for a fresh stream.
+
+Only this module's standard-library imports are needed: no extra.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from mlsstream.errors import ConfigError, FrameError
+from mlsstream.sample import Sample
+
+
+class RecordError(FrameError):
+    """A record failed a check; ``reason`` is the short snake_case word that is counted.
+
+    Parameters
+    ----------
+    reason : str
+        Counter key, e.g. ``"bad_checksum"``.
+    detail : str, optional
+        Human-readable context (the value that failed).
+    """
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+@dataclass
+class Decoded:
+    """What one :meth:`Decoder.feed` call produced.
+
+    Attributes
+    ----------
+    samples : list of Sample
+        Completed samples, in arrival order.
+    rejects : list of str
+        One reason per rejected record, in arrival order.
+    """
+
+    samples: list[Sample] = field(default_factory=list)
+    rejects: list[str] = field(default_factory=list)
+
+    def extend(self, other: Decoded) -> None:
+        """Append another result to this one."""
+        self.samples.extend(other.samples)
+        self.rejects.extend(other.rejects)
+
+
+class Decoder(Protocol):
+    """A protocol decoder: bytes in, samples and rejection reasons out."""
+
+    def feed(self, data: bytes, t_read: float) -> Decoded:
+        """Consume ``data``, which arrived at host time ``t_read`` (seconds, monotonic)."""
+        ...
+
+    def flush(self, t_read: float) -> Decoded:
+        """End of a byte stream: finish what can be finished, drop the rest, start afresh."""
+        ...
+
+    def setup_commands(self) -> list[bytes]:
+        """Bytes to send to the device after each (re)open; usually empty."""
+        ...
+
+
+def decode_all(decoder: Decoder, chunks: Iterable[bytes], t_read: float = 0.0) -> Decoded:
+    """Feed every chunk to ``decoder`` and then flush it; return everything it produced.
+
+    A convenience for tests, benchmarks and offline decoding of captures.
+
+    Parameters
+    ----------
+    decoder : Decoder
+        Any protocol decoder.
+    chunks : iterable of bytes
+        The byte stream, split anywhere.
+    t_read : float
+        Host time stamped on chunks (used only by samples without a device time).
+    """
+    out = Decoded()
+    for chunk in chunks:
+        out.extend(decoder.feed(chunk, t_read))
+    out.extend(decoder.flush(t_read))
+    return out
+
+
+class LineFramer:
+    """Reassemble ``\\n``-terminated lines from arbitrary chunks.
+
+    Parameters
+    ----------
+    max_length : int
+        Longest acceptable line in bytes, terminator excluded.  A longer line
+        is rejected once as ``"line_too_long"`` and skipped up to its ``\\n``,
+        without ever buffering more than ``max_length`` bytes.
+
+    Examples
+    --------
+    >>> f = LineFramer(16)
+    >>> f.push(b"0.1,1,2,")
+    ([], [])
+    >>> f.push(b"3\\r\\nabc")
+    ([b'0.1,1,2,3'], [])
+    """
+
+    def __init__(self, max_length: int) -> None:
+        if max_length < 1:
+            raise ConfigError(f"max_length must be at least 1, got {max_length}")
+        self.max_length = max_length
+        self._buf = bytearray()
+        self._skipping = False
+
+    def push(self, data: bytes) -> tuple[list[bytes], list[str]]:
+        """Add ``data``; return the complete lines (without ``\\r\\n``) and rejections."""
+        lines: list[bytes] = []
+        rejects: list[str] = []
+        start = 0
+        n = len(data)
+        while start < n:
+            end = data.find(b"\n", start)
+            if end < 0:
+                if not self._skipping:
+                    self._buf += data[start:]
+                    if len(self._buf) > self.max_length + 1:  # +1: a pending '\r'
+                        rejects.append("line_too_long")
+                        self._buf.clear()
+                        self._skipping = True
+                break
+            if self._skipping:
+                self._skipping = False
+            else:
+                self._buf += data[start:end]
+                line = bytes(self._buf).rstrip(b"\r")
+                self._buf.clear()
+                if len(line) > self.max_length:
+                    rejects.append("line_too_long")
+                else:
+                    lines.append(line)
+            start = end + 1
+        return lines, rejects
+
+    def reset(self) -> list[str]:
+        """Drop a partial line; return ``["truncated"]`` when there was one."""
+        had = bool(self._buf.strip())
+        self._buf.clear()
+        self._skipping = False
+        return ["truncated"] if had else []
+
+
+class TimeGate:
+    """Keep each tracker's timestamps strictly increasing.
+
+    Device timestamps that do not increase are rejected (``"non_increasing_time"``).
+    Host timestamps (several samples stamped by one read) are nudged forward
+    by the smallest float step instead, since the order is known to be right.
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[str, float] = {}
+
+    def device(self, tracker: str, t: float) -> float:
+        """Return ``t`` if it increases for ``tracker``; raise :class:`RecordError` otherwise."""
+        if not math.isfinite(t):
+            raise RecordError("non_finite", f"time {t}")
+        last = self._last.get(tracker)
+        if last is not None and t <= last:
+            raise RecordError("non_increasing_time", f"{t} after {last}")
+        self._last[tracker] = t
+        return t
+
+    def host(self, tracker: str, t: float) -> float:
+        """Return ``t``, or the next float after the tracker's last time when not larger."""
+        last = self._last.get(tracker)
+        if last is not None and t <= last:
+            t = math.nextafter(last, math.inf)
+        self._last[tracker] = t
+        return t
+
+
+def check_position(position: tuple[float, float, float], max_abs_m: float) -> None:
+    """Raise :class:`RecordError` unless all coordinates are finite and within ``max_abs_m``.
+
+    Parameters
+    ----------
+    position : tuple of 3 floats
+        Metres.
+    max_abs_m : float
+        Largest plausible absolute coordinate in metres.
+    """
+    x, y, z = position
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise RecordError("non_finite", str(position))
+    if abs(x) > max_abs_m or abs(y) > max_abs_m or abs(z) > max_abs_m:
+        raise RecordError("out_of_range", f"{position} beyond {max_abs_m} m")
+
+
+class RegionCounter:
+    """Bookkeeping of the binary-framer accounting rule (see the module docstring).
+
+    Call :meth:`skipped` when bytes are thrown away, :meth:`failed` when a
+    candidate record fails a check, and :meth:`good` before a good record;
+    each returns the rejection reasons to report at that point.
+    """
+
+    def __init__(self) -> None:
+        self._garbage = False
+        self._reason: str | None = None
+
+    def skipped(self) -> None:
+        """Some bytes were discarded while hunting for a record start."""
+        if self._reason is None:
+            self._garbage = True
+
+    def failed(self, reason: str) -> list[str]:
+        """A candidate failed; the first failure of a bad region is reported."""
+        if self._reason is not None:
+            return []
+        self._reason = reason
+        self._garbage = False
+        return [reason]
+
+    def good(self) -> list[str]:
+        """A good record starts here: close the bad region, if any."""
+        out = ["garbage"] if self._garbage else []
+        self._garbage = False
+        self._reason = None
+        return out
+
+    def flush(self, partial: bool) -> list[str]:
+        """End of stream (or disconnect), with or without a half-received record pending."""
+        if self._reason is not None:
+            out: list[str] = []
+        elif partial:
+            out = ["truncated"]
+        elif self._garbage:
+            out = ["garbage"]
+        else:
+            out = []
+        self._garbage = False
+        self._reason = None
+        return out
+
+
+UNITS_TO_M: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+
+
+def unit_scale(units: str, allowed: Iterable[str] = UNITS_TO_M) -> float:
+    """Metres per unit for ``units``; ConfigError naming the choices otherwise.
+
+    Examples
+    --------
+    >>> unit_scale("in")
+    0.0254
+    """
+    allowed = tuple(allowed)
+    if units not in allowed:
+        raise ConfigError(f"units must be one of {', '.join(allowed)}, got {units!r}")
+    return UNITS_TO_M[units]
+
+
+def parse_bool(name: str, value: str | bool) -> bool:
+    """Parse a URL option as a boolean (``1/0, true/false, yes/no, on/off``)."""
+    if isinstance(value, bool):
+        return value
+    v = value.strip().lower()
+    if v in ("1", "true", "yes", "on", ""):
+        return True
+    if v in ("0", "false", "no", "off"):
+        return False
+    raise ConfigError(f"{name} must be a boolean (true/false, 1/0), got {value!r}")
+
+
+def parse_float(name: str, value: str | float, *, positive: bool = False) -> float:
+    """Parse a URL option as a finite float (positive when asked)."""
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(f) or (positive and f <= 0):
+        rule = "a positive finite number" if positive else "a finite number"
+        raise ConfigError(f"{name} must be {rule}, got {value!r}")
+    return f
+
+
+def parse_int(name: str, value: str | int, *, minimum: int | None = None) -> int:
+    """Parse a URL option as an int (at least ``minimum`` when given)."""
+    try:
+        i = int(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be an integer, got {value!r}") from None
+    if minimum is not None and i < minimum:
+        raise ConfigError(f"{name} must be at least {minimum}, got {value!r}")
+    return i

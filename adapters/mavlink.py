@@ -1,0 +1,270 @@
+"""MAVLink positions from autopilots and mocap bridges (protocol ``mavlink``).
+
+URL (see :mod:`adapters.serialport`): ``serial:/dev/ttyACM0?protocol=mavlink&baudrate=57600&enu=1``.
+
+Options: ``enu=1`` converts NED to ENU, (east, north, up) = (y, x, -z);
+``messages`` = comma-separated subset of ``LOCAL_POSITION_NED,ATT_POS_MOCAP``
+(default both); ``max_abs_m`` (default 1e5).
+
+Wire format: MAVLink 1 (``0xFE``, 6-byte header) and MAVLink 2 (``0xFD``, 10-byte
+header, optional 13-byte signature) frames with a CRC-16/MCRF4XX over the
+frame and the message's CRC_EXTRA (../shared/docs/protocols.md section 2.5).
+Decoding and CRC checking are pymavlink's (``MAVLink.decode``, ``common``
+dialect).  Framing is ours: pymavlink's own stream parser consumes a whole
+claimed frame length after a stray start byte in line noise, swallowing the
+good frames behind it (a verified pitfall), whereas this framer checks the
+header against the message table and, after any failed candidate, resumes one
+byte later.
+
+* LOCAL_POSITION_NED (id 32): time = ``time_boot_ms`` / 1000 s; position x, y, z (m, NED).
+* ATT_POS_MOCAP (id 138): time = ``time_usec`` / 1e6 s; position x, y, z (m, NED).
+* Tracker id: ``"<system>.<component>:local"`` or ``"<system>.<component>:mocap"``
+  (the two messages run on different clocks).
+
+Rejections: ``bad_crc``, ``bad_length``, ``bad_flags``, ``unknown_message``,
+``bad_frame``, ``unused_message`` (a good frame of another type), ``non_finite``,
+``out_of_range``, ``non_increasing_time``, ``garbage``, ``truncated``.
+
+Extra: ``mavlink`` (pymavlink).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping, Sequence
+
+from adapters.framing import (
+    Decoded,
+    RecordError,
+    RegionCounter,
+    TimeGate,
+    check_position,
+    parse_bool,
+    parse_float,
+)
+from mlsstream.errors import AdapterUnavailableError, ConfigError
+from mlsstream.sample import Sample
+
+MESSAGES = ("LOCAL_POSITION_NED", "ATT_POS_MOCAP")
+_START = re.compile(b"[\xfd\xfe]")
+_SIGNATURE_LEN = 13
+
+
+def _dialects():
+    try:
+        from pymavlink.dialects.v10 import common as v1
+        from pymavlink.dialects.v20 import common as v2
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise AdapterUnavailableError("the MAVLink decoder (pymavlink)", "mavlink") from err
+    return v1, v2
+
+
+class MavlinkEncoder:
+    """Encode position messages with pymavlink, one sequence counter per encoder.
+
+    Parameters
+    ----------
+    system, component : int
+        Source system and component ids.
+    version : {1, 2}
+        MAVLink protocol version of the frames.
+
+    Examples
+    --------
+    >>> enc = MavlinkEncoder()
+    >>> frame = enc.local_position_ned(1000, (1.0, 2.0, -3.0))
+    >>> frame[0] == 0xFD, frame[7]
+    (True, 32)
+    """
+
+    def __init__(self, system: int = 1, component: int = 1, version: int = 2) -> None:
+        if version not in (1, 2):
+            raise ConfigError(f"version must be 1 or 2, got {version}")
+        v1, v2 = _dialects()
+        dialect = v2 if version == 2 else v1
+        self._mav = dialect.MAVLink(None, srcSystem=system, srcComponent=component)
+
+    def local_position_ned(
+        self,
+        time_boot_ms: int,
+        position_ned_m: tuple[float, float, float],
+        velocity_ned_ms: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> bytes:
+        """One LOCAL_POSITION_NED frame (time in ms since boot, metres, m/s)."""
+        msg = self._mav.local_position_ned_encode(time_boot_ms, *position_ned_m, *velocity_ned_ms)
+        return bytes(msg.pack(self._mav))
+
+    def att_pos_mocap(
+        self,
+        time_usec: int,
+        position_ned_m: tuple[float, float, float],
+        quaternion: Sequence[float] = (1.0, 0.0, 0.0, 0.0),
+    ) -> bytes:
+        """One ATT_POS_MOCAP frame (time in microseconds, quaternion w, x, y, z, metres)."""
+        msg = self._mav.att_pos_mocap_encode(time_usec, list(quaternion), *position_ned_m)
+        return bytes(msg.pack(self._mav))
+
+    def heartbeat(self) -> bytes:
+        """One HEARTBEAT frame (a message the decoder counts as unused)."""
+        msg = self._mav.heartbeat_encode(6, 8, 0, 0, 0)  # GCS, invalid autopilot
+        return bytes(msg.pack(self._mav))
+
+
+def _reason(message: str) -> str:
+    text = message.lower()
+    if "crc" in text:
+        return "bad_crc"
+    if "length" in text:
+        return "bad_length"
+    return "bad_frame"
+
+
+class MavlinkDecoder:
+    """Stateful decoder of a MAVLink byte stream into position samples.
+
+    Parameters
+    ----------
+    enu : bool
+        Convert NED to ENU.
+    messages : sequence of str
+        Message types that become samples.
+    max_abs_m : float
+        Largest plausible absolute coordinate in metres.
+    """
+
+    OPTIONS = ("enu", "messages", "max_abs_m")
+
+    def __init__(
+        self,
+        enu: bool = False,
+        messages: Sequence[str] = MESSAGES,
+        max_abs_m: float = 1e5,
+    ) -> None:
+        unknown = [m for m in messages if m not in MESSAGES]
+        if unknown or not messages:
+            raise ConfigError(
+                f"messages must be drawn from {', '.join(MESSAGES)}, got {list(messages)}"
+            )
+        _v1, v2 = _dialects()
+        self._v2 = v2
+        self._mav = v2.MAVLink(None)
+        self._map = v2.mavlink_map
+        self._ids = {
+            v2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "local",
+            v2.MAVLINK_MSG_ID_ATT_POS_MOCAP: "mocap",
+        }
+        wanted = {"LOCAL_POSITION_NED": "local", "ATT_POS_MOCAP": "mocap"}
+        self._wanted = {wanted[m] for m in messages}
+        self.enu = enu
+        self.messages = tuple(messages)
+        self.max_abs_m = max_abs_m
+        self._buf = bytearray()
+        self._region = RegionCounter()
+        self._times = TimeGate()
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, str]) -> MavlinkDecoder:
+        """Build from URL query options (strings)."""
+        kw: dict = {}
+        if "enu" in options:
+            kw["enu"] = parse_bool("enu", options["enu"])
+        if "messages" in options:
+            kw["messages"] = tuple(m.strip().upper() for m in options["messages"].split(","))
+        if "max_abs_m" in options:
+            kw["max_abs_m"] = parse_float("max_abs_m", options["max_abs_m"], positive=True)
+        return cls(**kw)
+
+    def setup_commands(self) -> list[bytes]:
+        """Autopilots stream by themselves: no set-up."""
+        return []
+
+    def _frame_length(self, pos: int, n: int) -> int | str | None:
+        """Length of the frame starting at ``pos``, a rejection reason, or None (need bytes)."""
+        buf = self._buf
+        v2 = buf[pos] == 0xFD
+        hlen = 10 if v2 else 6
+        if n - pos < hlen:
+            return None
+        plen = buf[pos + 1]
+        if v2:
+            flags = buf[pos + 2]
+            if flags & ~1:
+                return "bad_flags"
+            msgid = buf[pos + 7] | (buf[pos + 8] << 8) | (buf[pos + 9] << 16)
+        else:
+            msgid = buf[pos + 5]
+        cls = self._map.get(msgid)
+        if cls is None:
+            return "unknown_message"
+        if plen > cls.unpacker.size or plen == 0:
+            return "bad_length"
+        return hlen + plen + 2 + (_SIGNATURE_LEN if v2 and buf[pos + 2] & 1 else 0)
+
+    def feed(self, data: bytes, t_read: float, *, final: bool = False) -> Decoded:
+        """Consume bytes; return the samples completed and the rejections.
+
+        With ``final`` a candidate that still lacks bytes is given up (counted
+        ``truncated``) and the bytes behind it are searched for frames.
+        """
+        out = Decoded()
+        buf = self._buf
+        buf += data
+        pos, n = 0, len(buf)
+        while True:
+            m = _START.search(buf, pos)
+            if m is None:
+                if n > pos:
+                    self._region.skipped()
+                pos = n
+                break
+            if m.start() > pos:
+                self._region.skipped()
+            pos = m.start()
+            flen = self._frame_length(pos, n)
+            if flen is not None and not isinstance(flen, int):
+                out.rejects += self._region.failed(flen)
+                pos += 1
+                continue
+            if flen is None or n - pos < flen:
+                if not final:
+                    break
+                out.rejects += self._region.failed("truncated")
+                pos += 1
+                continue
+            try:
+                msg = self._mav.decode(bytearray(buf[pos : pos + flen]))
+            except self._v2.MAVError as err:
+                out.rejects += self._region.failed(_reason(err.message))
+                pos += 1
+                continue
+            out.rejects += self._region.good()
+            pos += flen
+            self._emit(msg, out)
+        del buf[:pos]
+        return out
+
+    def _emit(self, msg, out: Decoded) -> None:
+        kind = self._ids.get(msg.get_msgId())
+        if kind is None or kind not in self._wanted:
+            out.rejects.append("unused_message")
+            return
+        t = msg.time_boot_ms / 1000.0 if kind == "local" else msg.time_usec / 1000000.0
+        x, y, z = msg.x, msg.y, msg.z
+        position = (y, x, -z) if self.enu else (x, y, z)
+        tracker = f"{msg.get_srcSystem()}.{msg.get_srcComponent()}:{kind}"
+        try:
+            check_position(position, self.max_abs_m)
+            t = self._times.device(tracker, t)
+        except RecordError as rej:
+            out.rejects.append(rej.reason)
+            return
+        out.samples.append(
+            Sample(t, (float(position[0]), float(position[1]), float(position[2])), tracker)
+        )
+
+    def flush(self, t_read: float) -> Decoded:
+        """End of stream: decode what is complete behind any false start, drop the rest."""
+        out = self.feed(b"", t_read, final=True)
+        out.rejects += self._region.flush(False)
+        self._buf.clear()
+        return out

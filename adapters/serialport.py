@@ -1,0 +1,413 @@
+"""Serial-port source: any pyserial port or URL, one protocol decoder, reconnection (scheme ``serial``).
+
+URL format (the part after ``serial:``)::
+
+    PORT[?OPTION=VALUE&...]
+
+    serial:/dev/ttyUSB0?protocol=polhemus&baudrate=115200&units=in
+    serial:/dev/ttyACM0?protocol=csv&units=mm&checksum=required
+    serial:loop://?protocol=csv
+    serial:socket://127.0.0.1:7000?protocol=nmea&logging=debug
+    serial:rfc2217://10.0.0.5:2217?protocol=mavlink&ign_set_control&enu=1
+
+``PORT`` is handed to :func:`serial.serial_for_url`, so a device path,
+``loop://``, ``socket://host:port``, ``rfc2217://host:port``, ``spy://...``
+all work.  The query is split by one rule: **options whose names are ours (the
+table below, plus the chosen protocol's options) are taken out; every other
+option is left on the URL for pyserial's own URL handler** (``logging``,
+``timeout`` and ``ign_set_control`` of ``rfc2217://``, ``file`` of ``spy://``,
+...).  pyserial rejects options it does not know either, so a misspelt
+option always fails with a message naming it.  A plain device path has no
+pyserial options, so an unknown option on one is reported directly.
+
+Ours (all layers):
+
+==============  =========================================================  =========
+option          meaning                                                    default
+==============  =========================================================  =========
+protocol        ``csv``, ``nmea``, ``polhemus`` or ``mavlink``              ``csv``
+baudrate        bits per second                                            115200
+bytesize        5, 6, 7, 8                                                 8
+parity          ``N``, ``E``, ``O``, ``M``, ``S``                          ``N``
+stopbits        1, 1.5, 2                                                  1
+rtscts          hardware flow control                                      0
+xonxoff         software flow control                                      0
+reconnect       reopen the port after it disappears                        1
+backoff         first wait before reopening, seconds (doubles each try)    0.1
+backoff_max     longest wait between reopening attempts, seconds           5
+command_gap     pause after each set-up command, seconds                   0.05
+==============  =========================================================  =========
+
+Protocol options: ``csv`` (:mod:`adapters.csvlines`) ``units, checksum, tracker,
+max_line, max_abs_m``; ``nmea`` (:mod:`adapters.nmea`) ``quality, origin,
+tracker, max_line``; ``polhemus`` (:mod:`adapters.polhemus`) ``variant, units,
+items, stations, setup, max_abs_m``; ``mavlink`` (:mod:`adapters.mavlink`)
+``enu, messages, max_abs_m``.
+
+Behaviour: reads whatever bytes have arrived, stamps them with
+``time.monotonic()`` at read time (the host time samples without a device
+timestamp get), and hands them to the decoder.  When the device disappears
+(``SerialException``/``OSError``: a closed pty, an unplugged adapter), the
+samples already decoded have been yielded, the half record is counted
+``truncated``, and the port is reopened with exponential back-off (set-up
+commands are sent again).  ``stats`` counts good and rejected records by
+reason and the reconnections.
+
+Extra: ``serial`` (pyserial), plus the protocol's (``nmea``, ``mavlink``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any, Self
+from urllib.parse import parse_qsl, urlencode
+
+from adapters.framing import Decoded, Decoder, parse_bool, parse_float, parse_int
+from mlsstream.errors import AdapterUnavailableError, ConfigError, SourceError
+from mlsstream.sample import Sample
+from mlsstream.sources import SourceStats
+
+try:
+    import serial
+except ImportError:  # pragma: no cover - depends on the environment
+    serial = None
+
+#: protocol name -> "module:decoder class"; each class has ``OPTIONS`` and ``from_options``.
+PROTOCOLS: dict[str, str] = {
+    "csv": "adapters.csvlines:CsvDecoder",
+    "nmea": "adapters.nmea:NmeaDecoder",
+    "polhemus": "adapters.polhemus:PolhemusDecoder",
+    "mavlink": "adapters.mavlink:MavlinkDecoder",
+}
+
+#: Options of the source itself (see the module docstring).
+SOURCE_OPTIONS = (
+    "protocol",
+    "baudrate",
+    "bytesize",
+    "parity",
+    "stopbits",
+    "rtscts",
+    "xonxoff",
+    "reconnect",
+    "backoff",
+    "backoff_max",
+    "command_gap",
+)
+
+
+def decoder_class(protocol: str) -> Any:
+    """The decoder class registered for ``protocol`` (ConfigError when unknown)."""
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    module, _, attr = PROTOCOLS[protocol].partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def make_decoder(protocol: str, options: Mapping[str, str] | None = None) -> Decoder:
+    """Build the decoder of ``protocol`` from string options (as found in a URL).
+
+    Examples
+    --------
+    >>> make_decoder("csv", {"units": "mm"}).scale
+    0.001
+    """
+    return decoder_class(protocol).from_options(dict(options or {}))
+
+
+def _require_serial() -> None:
+    if serial is None:
+        raise AdapterUnavailableError("the serial source (pyserial)", "serial")
+
+
+class SerialSource:
+    """Samples from a serial port (or pyserial URL), decoded by one protocol decoder.
+
+    Parameters
+    ----------
+    port : str
+        Device path or pyserial URL (with pyserial's own ``?options``, if any).
+    decoder : Decoder or str
+        A decoder object, or a protocol name (decoder with default options).
+    baudrate : int
+        Bits per second.
+    serial_options : mapping, optional
+        More :func:`serial.serial_for_url` keyword arguments (``bytesize``,
+        ``parity``, ``stopbits``, ``rtscts``, ``xonxoff``, ...).
+    reconnect : bool
+        Reopen the port after it disappears; otherwise iteration ends there.
+    backoff, backoff_max : float
+        First and longest wait between reopening attempts, seconds; the wait
+        doubles after each failed attempt and starts over after a success.
+    command_gap : float
+        Pause after each set-up command, seconds.
+    read_timeout : float
+        Longest blocking read, seconds; also how quickly :meth:`close` is noticed.
+    read_size : int
+        Largest read, bytes.
+    on_open : callable, optional
+        Called with no argument after each successful (re)open and set-up.
+    clock : callable
+        Host clock stamping reads (seconds); ``time.monotonic`` by default.
+    sleep : callable, optional
+        Waits ``seconds`` (back-off and command gaps); default: a wait that
+        :meth:`close` interrupts.
+
+    Raises
+    ------
+    SourceError
+        The port cannot be opened the first time.
+    ConfigError
+        pyserial refused a setting or URL option.
+
+    Examples
+    --------
+    >>> src = SerialSource("loop://", "csv")
+    >>> src.write(b"0.5,1,2,3\\n")
+    >>> next(iter(src))
+    Sample(t=0.5, position=(1.0, 2.0, 3.0), tracker='0', flags=<Flag: 0>)
+    >>> src.close()
+    """
+
+    def __init__(
+        self,
+        port: str,
+        decoder: Decoder | str = "csv",
+        *,
+        baudrate: int = 115200,
+        serial_options: Mapping[str, Any] | None = None,
+        reconnect: bool = True,
+        backoff: float = 0.1,
+        backoff_max: float = 5.0,
+        command_gap: float = 0.05,
+        read_timeout: float = 0.1,
+        read_size: int = 4096,
+        on_open: Callable[[], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], Any] | None = None,
+    ) -> None:
+        _require_serial()
+        if backoff <= 0 or backoff_max < backoff:
+            raise ConfigError(
+                f"backoff must be positive and at most backoff_max ({backoff_max}), got {backoff}"
+            )
+        if command_gap < 0:
+            raise ConfigError(f"command_gap must be non-negative, got {command_gap}")
+        self.port = port
+        self.decoder: Decoder = make_decoder(decoder) if isinstance(decoder, str) else decoder
+        self.baudrate = baudrate
+        self.serial_options = dict(serial_options or {})
+        self.reconnect = reconnect
+        self.backoff = backoff
+        self.backoff_max = backoff_max
+        self.command_gap = command_gap
+        self.read_timeout = read_timeout
+        self.read_size = read_size
+        self.on_open = on_open
+        self.clock = clock
+        self.stats = SourceStats()
+        self._closed = threading.Event()
+        self._sleep = sleep if sleep is not None else self._closed.wait
+        self._lock = threading.Lock()
+        self._iterating = False
+        self._delay = backoff
+        self._serial: Any = None
+        try:
+            self._open()
+        except (serial.SerialException, OSError) as err:
+            raise SourceError(f"cannot open serial port {port!r}: {err}") from err
+
+    def __repr__(self) -> str:
+        return (
+            f"SerialSource({self.port!r}, {type(self.decoder).__name__}, baudrate={self.baudrate})"
+        )
+
+    # -- port handling
+
+    def _open(self) -> None:
+        kwargs = {"baudrate": self.baudrate, "timeout": self.read_timeout, "write_timeout": 2.0}
+        kwargs.update(self.serial_options)
+        if "://" not in self.port and os.name == "posix":
+            kwargs.setdefault("exclusive", True)
+        try:
+            port = serial.serial_for_url(self.port, **kwargs)
+        except ValueError as err:
+            raise ConfigError(f"serial port {self.port!r}: {err}") from err
+        try:
+            for command in self.decoder.setup_commands():
+                port.write(command)
+                port.flush()
+                if self.command_gap:
+                    self._sleep(self.command_gap)
+        except (serial.SerialException, OSError):
+            port.close()
+            raise
+        self._serial = port
+        self._delay = self.backoff
+        if self.on_open is not None:
+            self.on_open()
+
+    def _lose_port(self) -> Decoded:
+        port, self._serial = self._serial, None
+        if port is not None:
+            with contextlib.suppress(serial.SerialException, OSError):
+                port.close()
+        return self.decoder.flush(self.clock())
+
+    def write(self, data: bytes) -> None:
+        """Send bytes to the device (commands; or test data on ``loop://``)."""
+        if self._serial is None:
+            raise SourceError(f"serial port {self.port!r} is not open")
+        try:
+            self._serial.write(data)
+        except (serial.SerialException, OSError) as err:
+            raise SourceError(f"write to {self.port!r} failed: {err}") from err
+
+    @property
+    def is_open(self) -> bool:
+        """True while the port is open (False between a loss and the reconnection)."""
+        return self._serial is not None
+
+    # -- iteration
+
+    def _account(self, decoded: Decoded) -> list[Sample]:
+        for reason in decoded.rejects:
+            self.stats.reject(reason)
+        for _ in decoded.samples:
+            self.stats.accept()
+        return decoded.samples
+
+    def __iter__(self) -> Iterator[Sample]:
+        with self._lock:
+            if self._iterating:
+                raise RuntimeError("a SerialSource can be iterated by one consumer at a time")
+            self._iterating = True
+        try:
+            yield from self._run()
+        finally:
+            self._iterating = False
+            if self._closed.is_set():
+                self._lose_port()
+
+    def _run(self) -> Iterator[Sample]:
+        while not self._closed.is_set():
+            if self._serial is None:
+                if not self.reconnect:
+                    return
+                try:
+                    self._open()
+                except (serial.SerialException, OSError):
+                    self._sleep(self._delay)
+                    self._delay = min(2.0 * self._delay, self.backoff_max)
+                    continue
+                self.stats.reconnects += 1
+            try:
+                port = self._serial
+                data = port.read(min(max(1, port.in_waiting), self.read_size))
+            except (serial.SerialException, OSError, TypeError, AttributeError):
+                # TypeError/AttributeError: pyserial internals after a concurrent close
+                yield from self._account(self._lose_port())
+                continue
+            if data:
+                yield from self._account(self.decoder.feed(data, self.clock()))
+        self._lose_port()
+
+    def close(self) -> None:
+        """Stop iteration (within ``read_timeout``) and close the port."""
+        self._closed.set()
+        if not self._iterating:
+            self._lose_port()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def split_spec(
+    spec: str, protocol_options: tuple[str, ...] | None = None
+) -> tuple[str, dict[str, str], dict[str, str]]:
+    """Split ``PORT?query`` into (pyserial URL, our source options, protocol options).
+
+    Options not ours stay on the URL for pyserial (see the module docstring).
+
+    Examples
+    --------
+    >>> split_spec("loop://?protocol=csv&units=mm&logging=debug")
+    ('loop://?logging=debug', {'protocol': 'csv'}, {'units': 'mm'})
+    """
+    port, _, query = spec.partition("?")
+    if not port:
+        raise ConfigError(f"serial source needs a port before '?', got {spec!r}")
+    pairs = parse_qsl(query, keep_blank_values=True)
+    keys = [k for k, _ in pairs]
+    dup = {k for k in keys if keys.count(k) > 1}
+    if dup:
+        raise ConfigError(f"serial option {min(dup)!r} is given more than once in {spec!r}")
+    values = dict(pairs)
+    protocol = values.get("protocol", "csv")
+    if protocol_options is None:
+        protocol_options = tuple(decoder_class(protocol).OPTIONS)
+    ours = {k: v for k, v in pairs if k in SOURCE_OPTIONS}
+    proto = {k: v for k, v in pairs if k in protocol_options and k not in SOURCE_OPTIONS}
+    rest = [(k, v) for k, v in pairs if k not in ours and k not in proto]
+    if rest and "://" not in port:
+        known = ", ".join(SOURCE_OPTIONS + tuple(protocol_options))
+        raise ConfigError(
+            f"unknown serial option {rest[0][0]!r} for port {port!r} (protocol {protocol}); "
+            f"options are: {known}"
+        )
+    if rest:
+        # pyserial URL flags such as ``ign_set_control`` take no value
+        query_rest = "&".join(k if v == "" else urlencode({k: v}) for k, v in rest)
+        port = f"{port}?{query_rest}"
+    return port, ours, proto
+
+
+def open_url(spec: str) -> SerialSource:
+    """Open a :class:`SerialSource` from the ``serial:`` URL spec (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        Unknown protocol or option, or a value breaking its rule.
+    SourceError
+        The port cannot be opened.
+    """
+    _require_serial()
+    port, ours, proto = split_spec(spec)
+    decoder = make_decoder(ours.get("protocol", "csv"), proto)
+    options: dict[str, Any] = {}
+    if "bytesize" in ours:
+        options["bytesize"] = parse_int("bytesize", ours["bytesize"], minimum=5)
+        if options["bytesize"] > 8:
+            raise ConfigError(f"bytesize must be 5 to 8, got {ours['bytesize']!r}")
+    if "parity" in ours:
+        if ours["parity"].upper() not in ("N", "E", "O", "M", "S"):
+            raise ConfigError(f"parity must be one of N, E, O, M, S, got {ours['parity']!r}")
+        options["parity"] = ours["parity"].upper()
+    if "stopbits" in ours:
+        stop = parse_float("stopbits", ours["stopbits"])
+        if stop not in (1, 1.5, 2):
+            raise ConfigError(f"stopbits must be 1, 1.5 or 2, got {ours['stopbits']!r}")
+        options["stopbits"] = int(stop) if stop != 1.5 else 1.5
+    for flag in ("rtscts", "xonxoff"):
+        if flag in ours:
+            options[flag] = parse_bool(flag, ours[flag])
+    kw: dict[str, Any] = {}
+    if "baudrate" in ours:
+        kw["baudrate"] = parse_int("baudrate", ours["baudrate"], minimum=1)
+    if "reconnect" in ours:
+        kw["reconnect"] = parse_bool("reconnect", ours["reconnect"])
+    for name in ("backoff", "backoff_max"):
+        if name in ours:
+            kw[name] = parse_float(name, ours[name], positive=True)
+    if "command_gap" in ours:
+        kw["command_gap"] = parse_float("command_gap", ours["command_gap"])
+    return SerialSource(port, decoder, serial_options=options, **kw)
