@@ -211,6 +211,7 @@ class SerialSource:
         self.on_open = on_open
         self.clock = clock
         self.stats = SourceStats()
+        self.bytes_read = 0
         self._closed = threading.Event()
         self._sleep = sleep if sleep is not None else self._closed.wait
         self._lock = threading.Lock()
@@ -314,6 +315,7 @@ class SerialSource:
                 yield from self._account(self._lose_port())
                 continue
             if data:
+                self.bytes_read += len(data)
                 yield from self._account(self.decoder.feed(data, self.clock()))
         self._lose_port()
 

@@ -1,0 +1,257 @@
+"""Fake devices for hardware-free tests: a serial device on a pty, and a sample collector.
+
+``PtyDevice`` is the device side of a pseudo-terminal, reachable through a
+stable symlink (like ``/dev/serial/by-id/...``), so that it can be unplugged
+(pty closed, link removed: the host sees a real disconnect) and plugged in
+again (a new pty behind the same path).  Tests write real protocol bytes with
+``write``; the code under test opens ``device.path`` with real pyserial.
+
+``Collector`` drains any iterable source in a background thread, so a test
+can drive the fake device from its own thread and wait for counts, with
+generous timeouts, never asserting on wall-clock time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import pty
+import select
+import struct
+import termios
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+#: Generous default timeout for waits in tests (a loaded 2-core CI machine).
+TIMEOUT = 20.0
+
+
+class PtyDevice:
+    """The device end of a pty behind the symlink ``directory/name``.
+
+    Parameters
+    ----------
+    directory : Path
+        Where the symlink goes (a test's ``tmp_path``).
+    name : str
+        Symlink name.
+    """
+
+    def __init__(self, directory: Path, name: str = "ttyFAKE0") -> None:
+        self.link = Path(directory) / name
+        self.host_ready = threading.Event()
+        self._lock = threading.Lock()
+        self._master = -1
+        self.written = 0  # bytes written over all plugs
+        self.plug()
+
+    # -- plugging
+
+    def plug(self) -> None:
+        """Create a fresh pty (raw at once) and point the symlink at it."""
+        master, slave = pty.openpty()
+        tty.setraw(slave)  # raw before anything is written (no echo, no CRLF mapping)
+        device = os.ttyname(slave)
+        self.device = device
+        os.close(slave)  # the master reports POLLHUP until the host opens the slave
+        tmp = self.link.with_name(self.link.name + ".new")
+        tmp.unlink(missing_ok=True)
+        os.symlink(device, tmp)
+        with self._lock:
+            self._master = master
+        os.replace(tmp, self.link)
+
+    def queued(self) -> int:
+        """Bytes written to the host that it has not read yet."""
+        fd = os.open(self.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        try:
+            return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+        finally:
+            os.close(fd)
+
+    def drain(self, until: Callable[[], bool] | None = None, timeout: float = TIMEOUT) -> None:
+        """Wait until the host has read everything written (closing a pty drops unread bytes).
+
+        Parameters
+        ----------
+        until : callable, optional
+            Exact condition, e.g. ``lambda: source.bytes_read >= device.written``.
+            Without it, wait until nothing is queued for the host in 5 checks
+            20 ms apart: a pty hands written bytes over asynchronously, so one
+            empty check right after a write proves nothing.
+        """
+        deadline = time.monotonic() + timeout
+        empty = 0
+        while (not until()) if until is not None else empty < 5:
+            if time.monotonic() > deadline:
+                raise TimeoutError("the host did not read what was written")
+            time.sleep(0.02)
+            if until is None:
+                empty = empty + 1 if self.queued() == 0 else 0
+
+    def unplug(self, drain: bool = True, until: Callable[[], bool] | None = None) -> None:
+        """Close the pty and remove the symlink: the host's next read fails.
+
+        With ``drain`` (default) wait first until the host has read what was
+        written (see :meth:`drain`), so that a test knows which bytes it got.
+        """
+        if drain and self._master >= 0:
+            self.drain(until)
+        self.link.unlink(missing_ok=True)
+        with self._lock:
+            master, self._master = self._master, -1
+        if master >= 0:
+            with contextlib.suppress(OSError):
+                os.close(master)
+
+    close = unplug
+
+    @property
+    def path(self) -> str:
+        """The stable path the host opens."""
+        return str(self.link)
+
+    # -- host state
+
+    def mark_host_ready(self) -> None:
+        """Pass as ``SerialSource(on_open=...)``: the host has opened (and flushed) the port."""
+        self.host_ready.set()
+
+    def wait_host_ready(self, timeout: float = TIMEOUT) -> None:
+        """Wait for :meth:`mark_host_ready`, then clear it for the next (re)open."""
+        if not self.host_ready.wait(timeout):
+            raise TimeoutError("the host never opened the port")
+        self.host_ready.clear()
+
+    def host_has_open(self) -> bool:
+        """True when some process has the slave side open (no POLLHUP on the master)."""
+        with self._lock:
+            if self._master < 0:
+                return False
+            poller = select.poll()
+            poller.register(self._master, select.POLLHUP)
+            events = poller.poll(0)
+        return not any(ev & select.POLLHUP for _, ev in events)
+
+    # -- I/O
+
+    def write(self, data: bytes, timeout: float = TIMEOUT) -> None:
+        """Write all of ``data`` to the host (blocking while the pty buffer is full)."""
+        view = memoryview(data)
+        deadline = time.monotonic() + timeout
+        while view:
+            with self._lock:
+                master = self._master
+            if master < 0:
+                raise OSError("device is unplugged")
+            _, writable, _ = select.select([], [master], [], 0.05)
+            if writable:
+                n = os.write(master, view)
+                self.written += n
+                view = view[n:]
+            elif time.monotonic() > deadline:
+                raise TimeoutError("the host stopped reading")
+
+    def write_split(self, data: bytes, sizes: Iterable[int]) -> None:
+        """Write ``data`` in pieces of the given sizes (cycled), to split records anywhere."""
+        sizes = list(sizes)
+        pos, k = 0, 0
+        while pos < len(data):
+            n = max(1, sizes[k % len(sizes)])
+            self.write(data[pos : pos + n])
+            pos += n
+            k += 1
+
+    def read(self, timeout: float = 1.0) -> bytes:
+        """Bytes the host sent (commands), waiting up to ``timeout`` for the first."""
+        with self._lock:
+            master = self._master
+        if master < 0:
+            return b""
+        readable, _, _ = select.select([master], [], [], timeout)
+        if not readable:
+            return b""
+        try:
+            return os.read(master, 4096)
+        except OSError:  # EIO: nobody has the slave open
+            return b""
+
+    def read_until(self, marker: bytes, timeout: float = TIMEOUT) -> bytes:
+        """Bytes the host sent, up to and including ``marker``."""
+        got = b""
+        deadline = time.monotonic() + timeout
+        while marker not in got:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"host sent {got!r}, never {marker!r}")
+            got += self.read(0.1)
+        return got
+
+
+class Collector:
+    """Iterate a source in a background thread and keep what it yields.
+
+    Parameters
+    ----------
+    source : iterable
+        Anything iterable (a SerialSource); closed with ``close()`` by :meth:`stop`.
+    """
+
+    def __init__(self, source: Any) -> None:
+        self.source = source
+        self.items: list[Any] = []
+        self.error: BaseException | None = None
+        self._cond = threading.Condition()
+        self.done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="Collector", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            for item in self.source:
+                with self._cond:
+                    self.items.append(item)
+                    self._cond.notify_all()
+        except BaseException as err:  # noqa: BLE001 - re-raised by stop()/join()
+            self.error = err
+        finally:
+            self.done.set()
+            with self._cond:
+                self._cond.notify_all()
+
+    def wait_for(self, predicate: Callable[[list[Any]], bool], timeout: float = TIMEOUT) -> bool:
+        """Wait until ``predicate(items)`` holds (or the source ends); return whether it holds."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not predicate(self.items):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self.done.is_set():
+                    return predicate(self.items)
+                self._cond.wait(min(remaining, 0.1))
+            return True
+
+    def wait_count(self, n: int, timeout: float = TIMEOUT) -> bool:
+        """Wait for at least ``n`` items."""
+        return self.wait_for(lambda items: len(items) >= n, timeout)
+
+    def stop(self, timeout: float = TIMEOUT) -> list[Any]:
+        """Close the source, wait for the thread, re-raise its error; return the items."""
+        self.source.close()
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            raise TimeoutError("the source did not stop after close()")
+        if self.error is not None:
+            raise self.error
+        return list(self.items)
+
+    def join(self, timeout: float = TIMEOUT) -> list[Any]:
+        """Wait for the source to end by itself; return the items."""
+        if not self.done.wait(timeout):
+            raise TimeoutError("the source did not end")
+        if self.error is not None:
+            raise self.error
+        return list(self.items)

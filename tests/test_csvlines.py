@@ -1,0 +1,226 @@
+"""CSV line protocol: pure parser, stream decoder, fuzzing, and real pyserial on a pty."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+
+import pytest
+
+pytest.importorskip("serial")
+
+import itertools
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from adapters.csvlines import CsvDecoder, format_line, parse_csv_line, xor_checksum
+from adapters.framing import RecordError, decode_all
+from adapters.serialport import SerialSource
+from tests.fakes import Collector, PtyDevice
+
+
+def test_checksum_matches_the_documented_example():
+    line = b"0.008333,0.1012,-0.0031,1.2040,1*10"
+    rec = parse_csv_line(line, checksum="required")
+    assert rec.t == pytest.approx(0.008333)
+    assert rec.position == pytest.approx((0.1012, -0.0031, 1.2040))
+    assert rec.tracker == "1"
+    assert xor_checksum(b"0.008333,0.1012,-0.0031,1.2040,1") == 0x10
+
+
+@pytest.mark.parametrize(
+    ("units", "scale"), [("m", 1.0), ("mm", 1e-3), ("cm", 1e-2), ("in", 0.0254)]
+)
+def test_units_round_trip(units, scale):
+    line = format_line(1.25, (0.5, -0.25, 2.0), "w", units=units, precision=9)
+    rec = parse_csv_line(line.rstrip(b"\r\n"), scale=scale)
+    assert rec.position == pytest.approx((0.5, -0.25, 2.0), abs=1e-9)
+    assert rec.t == 1.25
+
+
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [
+        (b"1,2", "bad_field_count"),
+        (b"1,2,3,4,5,6", "bad_field_count"),
+        (b"0.1,a,2,3", "not_numeric"),
+        (b"0.1,1_000,2,3", "not_numeric"),
+        (b"0.1,nan,2,3", "non_finite"),
+        (b"0.1,1,inf,3", "non_finite"),
+        (b"0.1,1e9,2,3", "out_of_range"),
+        (b"0.1,1,2,3,bad id!", "bad_id"),
+        (b"0.1,1,2,3*00", "bad_checksum"),
+        (b"0.1,1,2,3*zz", "bad_checksum"),
+        (b"0.1,\xff,2,3", "not_ascii"),
+    ],
+)
+def test_malformed_lines_name_their_reason(line, reason):
+    with pytest.raises(RecordError) as info:
+        parse_csv_line(line)
+    assert info.value.reason == reason
+
+
+def test_checksum_modes():
+    good = format_line(0.1, (1.0, 2.0, 3.0), checksum=True).strip()
+    plain = format_line(0.1, (1.0, 2.0, 3.0)).strip()
+    assert parse_csv_line(good, checksum="required") is not None
+    assert parse_csv_line(plain, checksum="auto") is not None
+    with pytest.raises(RecordError, match="missing_checksum"):
+        parse_csv_line(plain, checksum="required")
+
+
+@pytest.mark.parametrize("line", [b"", b"   ", b"# comment", b"t,x,y,z", b"time, x, y, z, id"])
+def test_comments_blank_and_header_lines_are_skipped(line):
+    assert parse_csv_line(line) is None
+
+
+def test_host_time_when_the_line_has_none_and_times_stay_increasing():
+    dec = CsvDecoder()
+    out = dec.feed(b"1,2,3\n,4,5,6\n7,8,9\n", 100.0)
+    assert [s.position for s in out.samples] == [(1, 2, 3), (4, 5, 6), (7, 8, 9)]
+    times = [s.t for s in out.samples]
+    assert times[0] == 100.0
+    assert all(b > a for a, b in itertools.pairwise(times))
+    assert all(t - 100.0 < 1e-9 for t in times)
+
+
+def fault_stream(n_good: int = 40) -> tuple[bytes, list[tuple], Counter]:
+    """Good lines interleaved with every kind of bad input; returns (bytes, good, expected rejects)."""
+    good, parts, expected = [], [b"# device boot\r\n", b"t,x,y,z,id\r\n"], Counter()
+    faults = [
+        (b"0.5,1,2*7F\r\n", "bad_checksum"),
+        (b"1.0,2.0,\r\n", "not_numeric"),  # truncated record
+        (b"\x8f\x00\xfe\x13garbage\x07\r\n", "not_ascii"),  # random bytes
+        (b"9.0,nan,0,0\r\n", "non_finite"),
+        (b"9.0,1e12,0,0\r\n", "out_of_range"),
+        (b"1" * 400 + b"\r\n", "line_too_long"),
+        (b"0.0,0,0,0,a\r\n", "non_increasing_time"),  # tracker a went back in time
+    ]
+    for i in range(n_good):
+        t = 0.01 * (i + 1)
+        pos = (0.001 * i, -0.002 * i, 1.0 + 0.0005 * i)
+        tracker = "a" if i % 2 else "b"
+        parts.append(format_line(t, pos, tracker, units="mm", checksum=i % 3 == 0, precision=6))
+        good.append((t, pos, tracker))
+        if i % 5 == 4:
+            line, reason = faults[(i // 5) % len(faults)]
+            parts.append(line)
+            expected[reason] += 1
+    return b"".join(parts), good, expected
+
+
+def check_samples(samples, good, abs_tol=1e-9):
+    assert len(samples) == len(good)
+    for s, (t, pos, tracker) in zip(samples, good, strict=True):
+        assert s.t == pytest.approx(t)
+        assert s.position == pytest.approx(pos, abs=abs_tol)
+        assert s.tracker == tracker
+
+
+def test_decoder_counts_every_fault_by_reason_in_any_split(rng):
+    data, good, expected = fault_stream()
+    for _ in range(5):
+        cuts = sorted(rng.choice(len(data), size=30, replace=False))
+        chunks = [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+        out = decode_all(CsvDecoder(units="mm"), chunks)
+        check_samples(out.samples, good)
+        assert Counter(out.rejects) == expected
+
+
+def test_partial_line_at_disconnect_is_counted_truncated():
+    dec = CsvDecoder()
+    assert dec.feed(b"0.1,1,2,3\n0.2,1,", 0.0).samples
+    assert dec.flush(0.0).rejects == ["truncated"]
+    assert dec.feed(b"0.3,1,2,3\n", 0.0).samples[0].t == 0.3
+
+
+# --------------------------------------------------------------------------- fuzzing
+
+_lines = st.lists(
+    st.tuples(
+        st.floats(-100, 100, allow_nan=False),
+        st.floats(-100, 100, allow_nan=False),
+        st.floats(-100, 100, allow_nan=False),
+    ),
+    min_size=1,
+    max_size=8,
+)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.binary(max_size=2000), split=st.integers(1, 64))
+def test_fuzz_arbitrary_bytes_never_raise(data, split):
+    dec = CsvDecoder(max_line=64)
+    for chunk in (data[i : i + split] for i in range(0, len(data), split)):
+        out = dec.feed(chunk, 0.0)
+        assert all(s.is_finite for s in out.samples)
+    dec.flush(0.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(positions=_lines, garbage=st.lists(st.binary(max_size=80), min_size=1, max_size=9))
+def test_fuzz_every_valid_line_in_garbage_is_found(positions, garbage):
+    # The line protocol resynchronises at line ends, so each record starts a fresh line.
+    parts, good = [], []
+    for i, pos in enumerate(positions):
+        parts.append(garbage[i % len(garbage)] + b"\n")
+        line = format_line(float(i + 1), pos, "k", checksum=True, precision=9)
+        parts.append(line)
+        good.append((float(i + 1), pos, "k"))
+    parts.append(garbage[-1])
+    out = decode_all(CsvDecoder(checksum="required"), [b"".join(parts)])
+    check_samples(out.samples, good, abs_tol=1e-8)
+
+
+# --------------------------------------------------------------------------- real pyserial on a pty
+
+
+def test_pty_round_trip_with_splits_noise_and_faults(tmp_path):
+    data, good, expected = fault_stream(200)
+    dev = PtyDevice(tmp_path)
+    src = SerialSource(
+        dev.path, CsvDecoder(units="mm"), reconnect=False, on_open=dev.mark_host_ready
+    )
+    col = Collector(src)
+    dev.wait_host_ready()
+    dev.write_split(data, [1, 17, 3, 250, 64, 9])
+    dev.unplug(until=lambda: src.bytes_read >= dev.written)
+    samples = col.join()
+    check_samples(samples, good)
+    assert src.stats.rejected == expected
+    assert src.stats.good == len(good)
+    assert src.stats.received == len(good) + sum(expected.values())
+
+
+def test_pty_reconnects_after_the_device_disappears(tmp_path):
+    dev = PtyDevice(tmp_path)
+    waits = []
+    src = SerialSource(
+        dev.path,
+        "csv",
+        on_open=dev.mark_host_ready,
+        backoff=0.01,
+        backoff_max=0.04,
+        sleep=lambda s: (waits.append(s), time.sleep(s)),
+    )
+    col = Collector(src)
+    dev.wait_host_ready()
+    dev.write(b"".join(format_line(0.1 * k, (k, 0, 0)) for k in range(1, 11)))
+    dev.write(b"1.5,9,9")  # half a line, then the cable is pulled
+    dev.unplug(until=lambda: src.bytes_read >= dev.written)
+    assert col.wait_count(10), (col.items, col.error, src.stats)
+    # unplugged for a while: several failed attempts with growing waits
+    assert col.wait_for(lambda _: len(waits) >= 4)
+    dev.plug()
+    dev.wait_host_ready()
+    dev.write(b"".join(format_line(0.1 * k, (k, 0, 0)) for k in range(11, 21)))
+    assert col.wait_count(20)
+    samples = col.stop()
+    assert [s.position[0] for s in samples] == list(range(1, 21))
+    assert src.stats.reconnects == 1
+    assert src.stats.rejected == Counter(truncated=1)
+    assert waits[:3] == [0.01, 0.02, 0.04]
+    assert max(waits) == 0.04
+    assert all(math.isfinite(s.t) for s in samples)
