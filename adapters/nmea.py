@@ -28,6 +28,7 @@ Extra: ``nmea`` (pynmea2, pymap3d).
 
 from __future__ import annotations
 
+import datetime
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -154,6 +155,8 @@ def parse_gga(sentence: str) -> GgaFix:
         raise RecordError("bad_field", sentence) from None
     if stamp is None:
         raise RecordError("no_time")
+    if not isinstance(stamp, datetime.time):  # pynmea2 hands back unparsable text as is
+        raise RecordError("bad_field", f"time {stamp!r}")
     if altitude is None:
         raise RecordError("no_altitude")
     altitude = float(altitude)

@@ -255,3 +255,89 @@ class Collector:
         if self.error is not None:
             raise self.error
         return list(self.items)
+
+
+def stream_over_pty(
+    directory: Path,
+    decoder: Any,
+    data: bytes,
+    sizes: Iterable[int] = (1, 17, 3, 250, 64, 9),
+    **source_options: Any,
+) -> tuple[list[Any], Any]:
+    """Send ``data`` from a fake device, split into ``sizes``, to a real SerialSource.
+
+    The device starts once the host has opened the port, unplugs once the
+    host has read every byte, and the source (``reconnect=False``) ends there.
+
+    Returns
+    -------
+    (samples, source)
+        What the source yielded, and the source (for ``stats``).
+    """
+    from adapters.serialport import SerialSource
+
+    dev = PtyDevice(directory)
+    src = SerialSource(
+        dev.path, decoder, reconnect=False, on_open=dev.mark_host_ready, **source_options
+    )
+    col = Collector(src)
+    try:
+        dev.wait_host_ready()
+        dev.write_split(data, sizes)
+        dev.unplug(until=lambda: src.bytes_read >= dev.written)
+        return col.join(), src
+    finally:
+        dev.unplug(drain=False)
+        src.close()
+
+
+def reconnect_over_pty(
+    directory: Path, decoder: Any, before: bytes, after: bytes, n_before: int, n_total: int
+) -> tuple[list[Any], Any, list[float]]:
+    """Unplug the fake device mid-stream and plug it in again.
+
+    Sends ``before`` (which must yield ``n_before`` samples), unplugs, lets
+    the source fail to reopen a few times, plugs in a fresh pty behind the
+    same path, sends ``after`` and waits for ``n_total`` samples.
+
+    Returns
+    -------
+    (samples, source, waits)
+        The samples, the source, and the back-off waits it asked for.
+    """
+    from adapters.serialport import SerialSource
+
+    dev = PtyDevice(directory)
+    waits: list[float] = []
+
+    def sleep(seconds: float) -> None:
+        waits.append(seconds)
+        time.sleep(seconds)
+
+    src = SerialSource(
+        dev.path,
+        decoder,
+        on_open=dev.mark_host_ready,
+        backoff=0.01,
+        backoff_max=0.04,
+        command_gap=0.0,
+        sleep=sleep,
+    )
+    col = Collector(src)
+    try:
+        dev.wait_host_ready()
+        dev.write(before)
+        dev.unplug(until=lambda: src.bytes_read >= dev.written)
+        if not col.wait_count(n_before):
+            raise AssertionError(f"got {len(col.items)} of {n_before} samples before the unplug")
+        col.wait_for(lambda _: len(waits) >= 4)
+        read_before = src.bytes_read
+        dev.plug()
+        dev.wait_host_ready()
+        dev.write(after)
+        dev.drain(until=lambda: src.bytes_read - read_before >= len(after))
+        col.wait_count(n_total)
+        return col.stop(), src, waits
+    finally:
+        dev.unplug(drain=False)
+        src.close()

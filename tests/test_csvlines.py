@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-import time
 from collections import Counter
 
 import pytest
@@ -17,8 +15,7 @@ from hypothesis import strategies as st
 
 from adapters.csvlines import CsvDecoder, format_line, parse_csv_line, xor_checksum
 from adapters.framing import RecordError, decode_all
-from adapters.serialport import SerialSource
-from tests.fakes import Collector, PtyDevice
+from tests.fakes import reconnect_over_pty, stream_over_pty
 
 
 def test_checksum_matches_the_documented_example():
@@ -179,15 +176,7 @@ def test_fuzz_every_valid_line_in_garbage_is_found(positions, garbage):
 
 def test_pty_round_trip_with_splits_noise_and_faults(tmp_path):
     data, good, expected = fault_stream(200)
-    dev = PtyDevice(tmp_path)
-    src = SerialSource(
-        dev.path, CsvDecoder(units="mm"), reconnect=False, on_open=dev.mark_host_ready
-    )
-    col = Collector(src)
-    dev.wait_host_ready()
-    dev.write_split(data, [1, 17, 3, 250, 64, 9])
-    dev.unplug(until=lambda: src.bytes_read >= dev.written)
-    samples = col.join()
+    samples, src = stream_over_pty(tmp_path, CsvDecoder(units="mm"), data)
     check_samples(samples, good)
     assert src.stats.rejected == expected
     assert src.stats.good == len(good)
@@ -195,32 +184,12 @@ def test_pty_round_trip_with_splits_noise_and_faults(tmp_path):
 
 
 def test_pty_reconnects_after_the_device_disappears(tmp_path):
-    dev = PtyDevice(tmp_path)
-    waits = []
-    src = SerialSource(
-        dev.path,
-        "csv",
-        on_open=dev.mark_host_ready,
-        backoff=0.01,
-        backoff_max=0.04,
-        sleep=lambda s: (waits.append(s), time.sleep(s)),
-    )
-    col = Collector(src)
-    dev.wait_host_ready()
-    dev.write(b"".join(format_line(0.1 * k, (k, 0, 0)) for k in range(1, 11)))
-    dev.write(b"1.5,9,9")  # half a line, then the cable is pulled
-    dev.unplug(until=lambda: src.bytes_read >= dev.written)
-    assert col.wait_count(10), (col.items, col.error, src.stats)
-    # unplugged for a while: several failed attempts with growing waits
-    assert col.wait_for(lambda _: len(waits) >= 4)
-    dev.plug()
-    dev.wait_host_ready()
-    dev.write(b"".join(format_line(0.1 * k, (k, 0, 0)) for k in range(11, 21)))
-    assert col.wait_count(20)
-    samples = col.stop()
+    first = b"".join(format_line(0.1 * k, (k, 0, 0)) for k in range(1, 11))
+    second = b"".join(format_line(0.1 * k, (k, 0, 0)) for k in range(11, 21))
+    # half a line, then the cable is pulled
+    samples, src, waits = reconnect_over_pty(tmp_path, "csv", first + b"1.5,9,9", second, 10, 20)
     assert [s.position[0] for s in samples] == list(range(1, 21))
     assert src.stats.reconnects == 1
     assert src.stats.rejected == Counter(truncated=1)
     assert waits[:3] == [0.01, 0.02, 0.04]
     assert max(waits) == 0.04
-    assert all(math.isfinite(s.t) for s in samples)

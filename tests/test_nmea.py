@@ -1,0 +1,316 @@
+"""NMEA GGA: parser, ENU conversion, gpsd's real captures and reference decodes, pty tests."""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from collections import Counter
+
+import pytest
+
+pytest.importorskip("serial")
+pytest.importorskip("pynmea2")
+pymap3d = pytest.importorskip("pymap3d")
+
+import itertools
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from adapters.csvlines import xor_checksum
+from adapters.framing import RecordError, decode_all
+from adapters.nmea import NmeaDecoder, format_gga, parse_gga
+from adapters.serialcapture import PtyPlayer, chunks_from_bytes
+from adapters.serialport import SerialSource
+from tests.fakes import Collector, reconnect_over_pty, stream_over_pty
+
+EXAMPLE = (
+    "$GNGGA,132819.60,4134.49795459,N,09345.03431408,W,2,10,0.9,278.161,M,-31.442,M,6.6,0133*6A"
+)
+
+
+def sentence(body: str) -> str:
+    """``$body*HH`` with a correct checksum (so that only the tested fault is present)."""
+    return f"${body}*{xor_checksum(body.encode()):02X}"
+
+
+def test_worked_example_from_protocols_md():
+    fix = parse_gga(EXAMPLE)
+    assert fix.lat_deg == pytest.approx(41 + 34.49795459 / 60, abs=1e-12)
+    assert fix.lon_deg == pytest.approx(-(93 + 45.03431408 / 60), abs=1e-12)
+    assert fix.height_m == pytest.approx(246.719)
+    assert fix.quality == 2
+    assert fix.talker == "GN"
+    assert fix.time_of_day == pytest.approx(13 * 3600 + 28 * 60 + 19.6)
+
+
+@pytest.mark.parametrize(
+    ("text", "reason"),
+    [
+        (EXAMPLE[:-2] + "6B", "bad_checksum"),
+        (EXAMPLE[:-3], "missing_checksum"),
+        (sentence("GPGGA,,,,,,0,00,99.99,,,,,,"), "no_fix"),
+        (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,0,08,0.9,545.4,M,46.9,M,,"), "no_fix"),
+        (sentence("GPGGA,120000.00,,N,,E,1,08,0.9,545.4,M,46.9,M,,"), "no_fix"),
+        (
+            sentence("GPRMC,120000.00,A,4807.038,N,01131.000,E,0.0,0.0,010120,,,A"),
+            "unused_sentence",
+        ),
+        (
+            sentence("GPGGA,120000.00,4867.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"),
+            "out_of_range",
+        ),
+        (
+            sentence("GPGGA,120000.00,9107.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"),
+            "out_of_range",
+        ),
+        (
+            sentence("GPGGA,120000.00,4807.038,N,19131.000,E,1,08,0.9,545.4,M,46.9,M,,"),
+            "out_of_range",
+        ),
+        (
+            sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,9e9,M,46.9,M,,"),
+            "out_of_range",
+        ),
+        (sentence("GPGGA,120000.00,nan,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"), "bad_field"),
+        (sentence("GPGGA,120000.00,48nan,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"), "non_finite"),
+        (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,nan,M,46.9,M,,"), "non_finite"),
+        (sentence("GPGGA,120000.00,4807.038,X,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"), "bad_field"),
+        (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,,M,46.9,M,,"), "no_altitude"),
+        (sentence("GPGGA,,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"), "no_time"),
+        (sentence("GPGGA,12xx00.00,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"), "bad_field"),
+    ],
+)
+def test_bad_sentences_name_their_reason(text, reason):
+    with pytest.raises(RecordError) as info:
+        parse_gga(text)
+    assert info.value.reason == reason
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    lat=st.floats(-89.99, 89.99),
+    lon=st.floats(-179.99, 179.99),
+    alt=st.floats(-400, 9000),
+    sep=st.floats(-100, 100),
+    tod=st.floats(0, 86399.99),
+    talker=st.sampled_from(["GP", "GN", "GL", "GA", "GB"]),
+)
+def test_format_then_parse_round_trip(lat, lon, alt, sep, tod, talker):
+    fix = parse_gga(format_gga(tod, lat, lon, alt, geoid_sep_m=sep, talker=talker).decode().strip())
+    assert fix.lat_deg == pytest.approx(lat, abs=1e-9)  # 8 decimals of minutes
+    assert fix.lon_deg == pytest.approx(lon, abs=1e-9)
+    assert fix.height_m == pytest.approx(alt + round(sep, 3), abs=1e-3)
+    assert fix.talker == talker
+    assert fix.time_of_day == pytest.approx(round(tod, 2) % 86400, abs=1e-6)
+
+
+def test_enu_check_values_and_origin_at_first_fix():
+    dec = NmeaDecoder()
+    rows = [
+        format_gga(100.0, 56.0, 10.0, 50.0),
+        format_gga(101.0, 56.0 + 1e-5, 10.0, 50.0),
+        format_gga(102.0, 56.0, 10.0, 51.0),
+    ]
+    out = dec.feed(b"".join(rows), 0.0)
+    assert [s.t for s in out.samples] == [100.0, 101.0, 102.0]
+    assert out.samples[0].position == (0.0, 0.0, 0.0)
+    e, n, _u = out.samples[1].position
+    assert n == pytest.approx(1.113, abs=1e-3)
+    assert abs(e) < 1e-6
+    assert out.samples[2].position == pytest.approx((0.0, 0.0, 1.0), abs=1e-6)
+
+
+def test_ellipsoidal_height_uses_the_geoid_separation():
+    dec = NmeaDecoder(origin=(41.0, -93.0, 0.0))
+    s = dec.feed(format_gga(1.0, 41.0, -93.0, 278.161, geoid_sep_m=-31.442), 0.0).samples[0]
+    assert s.z == pytest.approx(246.719, abs=1e-6)
+
+
+def test_time_unwraps_across_midnight_and_quality_gate():
+    dec = NmeaDecoder(qualities={4, 5})
+    data = b"".join(
+        [
+            format_gga(86399.8, 1.0, 2.0, 3.0, quality=4),
+            format_gga(86399.9, 1.0, 2.0, 3.0, quality=1),  # excluded quality
+            format_gga(0.1, 1.0, 2.0, 3.0, quality=5),
+        ]
+    )
+    out = dec.feed(data, 0.0)
+    assert [round(s.t, 6) for s in out.samples] == [86399.8, 86400.1]
+    assert out.rejects == ["quality_excluded"]
+
+
+def test_mixing_sentences_with_and_without_separation_is_refused():
+    dec = NmeaDecoder()
+    out = dec.feed(
+        format_gga(1.0, 1.0, 2.0, 3.0, geoid_sep_m=40.0)
+        + format_gga(2.0, 1.0, 2.0, 3.0, geoid_sep_m=None),
+        0.0,
+    )
+    assert len(out.samples) == 1
+    assert out.rejects == ["inconsistent_geoid_separation"]
+
+
+def fault_stream(n_good: int = 60) -> tuple[bytes, list[float], Counter]:
+    parts, times, expected = [], [], Counter()
+    faults = [
+        (EXAMPLE[:-2].encode() + b"00\r\n", "bad_checksum"),
+        (format_gga(5.0, 1.0, 2.0, 3.0)[:30], "truncated"),  # cut, next sentence follows
+        (b"\xb5\x62\x01\x22\x14\x00" + bytes(range(200, 240)), "garbage"),  # UBX-like binary
+        (sentence("GPGGA,,,,,,0,00,99.99,,,,,,").encode() + b"\r\n", "no_fix"),
+        (b"$GPGGA," + b"9" * 300 + b"\r\n", "line_too_long"),
+        (sentence("GNGSA,A,3,01,02,,,,,,,,,,,1.0,1.0,1.0").encode() + b"\r\n", "unused_sentence"),
+        (format_gga(0.5, 1.0, 2.0, 3.0), "non_increasing_time"),
+    ]
+    for i in range(n_good):
+        t = 1000.0 + 0.1 * i
+        parts.append(
+            format_gga(
+                t,
+                41.5 + 1e-6 * i,
+                -93.75 - 1e-6 * i,
+                270.0 + 0.01 * i,
+                geoid_sep_m=-31.4,
+                quality=4,
+                talker="GN",
+            )
+        )
+        times.append(round(t, 2))
+        if i % 6 == 5:
+            fault, reason = faults[(i // 6) % len(faults)]
+            parts.append(fault)
+            expected[reason] += 1
+    return b"".join(parts), times, expected
+
+
+def test_decoder_counts_every_fault_in_any_split(rng):
+    data, times, expected = fault_stream()
+    for _ in range(5):
+        cuts = sorted(rng.choice(len(data), size=40, replace=False))
+        chunks = [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+        out = decode_all(NmeaDecoder(), chunks)
+        assert [round(s.t, 2) for s in out.samples] == times
+        assert Counter(out.rejects) == expected
+
+
+# --------------------------------------------------------------------------- fuzzing
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=2000), split=st.integers(1, 64))
+def test_fuzz_arbitrary_bytes_never_raise(data, split):
+    dec = NmeaDecoder()
+    for i in range(0, len(data), split):
+        assert all(s.is_finite for s in dec.feed(data[i : i + split], 0.0).samples)
+    dec.flush(0.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    fixes=st.lists(st.tuples(st.floats(-80, 80), st.floats(-170, 170)), min_size=1, max_size=6),
+    garbage=st.lists(st.binary(max_size=120), min_size=1, max_size=7),
+    split=st.integers(1, 50),
+)
+def test_fuzz_every_valid_sentence_in_garbage_is_found(fixes, garbage, split):
+    # NMEA resynchronises on '$', so a sentence may follow garbage directly
+    parts, expect = [], []
+    for i, (lat, lon) in enumerate(fixes):
+        parts += [garbage[i % len(garbage)], format_gga(10.0 + i, lat, lon, 100.0)]
+        expect.append(10.0 + i)
+    parts.append(garbage[-1])
+    data = b"".join(parts)
+    out = decode_all(NmeaDecoder(), [data[i : i + split] for i in range(0, len(data), split)])
+    assert [s.t for s in out.samples] == expect
+
+
+# --------------------------------------------------------------------------- gpsd's real captures
+
+
+def gpsd_reference(chk_path) -> list[tuple[str, list[dict]]]:
+    """(GGA sentence, TPV reports gpsd emitted before the next GGA) pairs from a ``.chk`` file."""
+    windows: list[tuple[str, list[dict]]] = []
+    for line in chk_path.read_text().splitlines():
+        if line.startswith("$") and line[3:6] == "GGA":
+            windows.append((line, []))
+        elif line.startswith("{") and windows:
+            report = json.loads(line)
+            if report.get("class") == "TPV" and "lat" in report:
+                windows[-1][1].append(report)
+    return windows
+
+
+def test_nmea_rtk_log_matches_gpsd_reference_decode(shared_data):
+    folder = shared_data("gpsd_serial")
+    data = (folder / "nmea-rtk.log").read_bytes()
+    windows = gpsd_reference(folder / "nmea-rtk.log.chk")
+    assert len(windows) == 122
+    dec = NmeaDecoder()
+    out = decode_all(dec, [data[i : i + 512] for i in range(0, len(data), 512)])
+    assert len(out.samples) == len(windows)
+    # the comment header is the only non-sentence text; RMC sentences are unused
+    assert Counter(out.rejects) == Counter(garbage=1, unused_sentence=122)
+    lat0, lon0, h0 = dec.enu.origin
+    checked = 0
+    for sample, (gga, reports) in zip(out.samples, windows, strict=True):
+        fix = parse_gga(gga)
+        # back from local ENU to geodetic, through pymap3d's inverse
+        lat, lon, h = pymap3d.enu2geodetic(*sample.position, lat0, lon0, h0)
+        assert reports, gga
+        for rep in reports:
+            assert fix.lat_deg == pytest.approx(rep["lat"], abs=1e-7)
+            assert fix.lon_deg == pytest.approx(rep["lon"], abs=1e-7)
+            assert fix.height_m == pytest.approx(rep["altHAE"], abs=1e-3)
+            assert lat == pytest.approx(rep["lat"], abs=1e-7)
+            assert lon == pytest.approx(rep["lon"], abs=1e-7)
+            assert h == pytest.approx(rep["altHAE"], abs=1e-3)
+            checked += 1
+    assert checked == 123
+    times = [s.t for s in out.samples]
+    assert all(b > a for a, b in itertools.pairwise(times))
+
+
+def test_ublox_mixed_binary_and_nmea_resynchronises(shared_data):
+    data = (shared_data("gpsd_serial") / "ublox-zed-f9p_hpg1.11.log").read_bytes()
+    out = decode_all(NmeaDecoder(), [data[i : i + 1000] for i in range(0, len(data), 1000)])
+    assert len(out.samples) == 655  # every GGA fix (SOURCE.md), none lost to the UBX frames
+    assert out.rejects.count("garbage") > 600
+    assert all(s.is_finite for s in out.samples)
+
+
+def test_gpsd_capture_replayed_through_a_pty(shared_data):
+    data = (shared_data("gpsd_serial") / "nmea-rtk.log").read_bytes()
+    expected = decode_all(NmeaDecoder(), [data]).samples
+    ready = threading.Event()
+    chunks = chunks_from_bytes(data, baudrate=115200, chunk_size=97)
+    player = PtyPlayer(chunks, speed=math.inf, ready=ready)
+    src = SerialSource(player.path, "nmea", reconnect=False, on_open=ready.set)
+    player.start()
+    got = Collector(src).join()
+    player.join(10)
+    assert got == expected
+
+
+# --------------------------------------------------------------------------- real pyserial on a pty
+
+
+def test_pty_round_trip_with_faults(tmp_path):
+    data, times, expected = fault_stream(120)
+    samples, src = stream_over_pty(tmp_path, NmeaDecoder(), data)
+    assert [round(s.t, 2) for s in samples] == times
+    assert src.stats.rejected == expected
+    assert src.stats.good == len(times)
+
+
+def test_pty_reconnection(tmp_path):
+    first = b"".join(format_gga(10.0 + i, 1.0, 2.0, 3.0) for i in range(8))
+    second = b"".join(format_gga(20.0 + i, 1.0, 2.0 + 1e-6 * i, 3.0) for i in range(8))
+    samples, src, _ = reconnect_over_pty(
+        tmp_path, "nmea", first + first[:25] + b"\x00", second, 8, 16
+    )
+    assert [s.t for s in samples] == [10.0 + i for i in range(8)] + [20.0 + i for i in range(8)]
+    assert src.stats.reconnects == 1
+    assert src.stats.rejected == Counter(truncated=1)
+    # the ENU origin survives the reconnection
+    assert samples[8].position == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
