@@ -231,14 +231,16 @@ class SerialSource:
     # -- port handling
 
     def _open(self) -> None:
-        kwargs = {"baudrate": self.baudrate, "timeout": self.read_timeout, "write_timeout": 2.0}
+        kwargs: dict[str, Any] = {"baudrate": self.baudrate, "timeout": self.read_timeout}
+        if not self.port.startswith("rfc2217://"):  # pyserial 3.5: not supported there
+            kwargs["write_timeout"] = 2.0
         kwargs.update(self.serial_options)
         if "://" not in self.port and os.name == "posix":
             kwargs.setdefault("exclusive", True)
         try:
             port = serial.serial_for_url(self.port, **kwargs)
-        except ValueError as err:
-            raise ConfigError(f"serial port {self.port!r}: {err}") from err
+        except (ValueError, KeyError) as err:  # KeyError: pyserial 3.5 loop:// on a bad option
+            raise ConfigError(f"serial port {self.port!r} refused by pyserial: {err!r}") from err
         try:
             for command in self.decoder.setup_commands():
                 port.write(command)

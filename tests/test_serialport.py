@@ -1,0 +1,220 @@
+"""SerialSource and the ``serial:`` URL: option rule, pyserial URL handlers, lifecycle, bad ports."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from collections import Counter
+
+import pytest
+
+serial = pytest.importorskip("serial")
+
+from adapters.csvlines import CsvDecoder, format_line
+from adapters.serialport import SerialSource, open_url, split_spec
+from mlsstream.errors import ConfigError, SourceError
+from mlsstream.sources import Source, open_source
+from tests.fakes import Collector, PtyDevice
+
+
+def test_split_rule_ours_out_pyserials_stay():
+    assert split_spec("/dev/ttyUSB0?protocol=polhemus&baudrate=115200&units=in") == (
+        "/dev/ttyUSB0",
+        {"protocol": "polhemus", "baudrate": "115200"},
+        {"units": "in"},
+    )
+    port, ours, proto = split_spec(
+        "rfc2217://127.0.0.1:2217?protocol=mavlink&ign_set_control&timeout=3&enu=1"
+    )
+    assert port == "rfc2217://127.0.0.1:2217?ign_set_control&timeout=3"
+    assert ours == {"protocol": "mavlink"}
+    assert proto == {"enu": "1"}
+
+
+@pytest.mark.parametrize(
+    ("spec", "words"),
+    [
+        ("/dev/ttyUSB0?protocl=csv", ["protocl", "options are"]),
+        ("/dev/ttyUSB0?protocol=nmea&units=mm", ["units"]),  # a csv option on an nmea port
+        ("loop://?protocol=xml", ["protocol", "csv, nmea"]),
+        ("loop://?baudrate=fast", ["baudrate", "integer"]),
+        ("loop://?units=furlong", ["units", "m, cm, mm, in"]),
+        ("loop://?checksum=maybe", ["checksum", "auto"]),
+        ("loop://?protocol=polhemus&variant=isotrak", ["variant", "liberty"]),
+        ("loop://?protocol=polhemus&items=2,99", ["items", "99"]),
+        ("loop://?protocol=mavlink&messages=HEARTBEAT", ["messages", "LOCAL_POSITION_NED"]),
+        ("loop://?protocol=nmea&origin=1,2", ["origin", "lat,lon,height"]),
+        ("loop://?parity=X", ["parity"]),
+        ("loop://?stopbits=3", ["stopbits"]),
+        ("loop://?backoff=-1", ["backoff", "positive"]),
+        ("loop://?reconnect=perhaps", ["reconnect", "boolean"]),
+        ("loop://?units=mm&units=m", ["units", "more than once"]),
+        ("loop://?bogus=1", ["loop://?bogus=1", "pyserial"]),  # left for pyserial, refused
+    ],
+)
+def test_bad_options_name_the_parameter(spec, words):
+    with pytest.raises(ConfigError) as info:
+        open_url(spec)
+    message = str(info.value)
+    assert all(w in message for w in words), message
+    assert "\n" not in message
+
+
+def test_registry_opens_a_loop_url():
+    src = open_source("serial:loop://?protocol=csv&units=mm&baudrate=9600")
+    try:
+        assert isinstance(src, Source)
+        assert src.baudrate == 9600
+        assert isinstance(src.decoder, CsvDecoder)
+        assert src.decoder.scale == 0.001
+        src.write(format_line(0.5, (0.001, 0.002, 0.003), units="mm"))
+        sample = next(iter(src))
+        assert sample.position == pytest.approx((0.001, 0.002, 0.003))
+    finally:
+        src.close()
+
+
+def test_missing_port_is_a_source_error(tmp_path):
+    with pytest.raises(SourceError, match="cannot open serial port"):
+        open_url(f"{tmp_path}/ttyNONE?protocol=csv")
+
+
+def test_socket_url_through_a_local_tcp_server():
+    """``socket://`` (ser2net-style).  pyserial's open discards what already arrived
+    (pitfall 2), so the server sends once the source reports the port open."""
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    lines = b"".join(format_line(0.01 * k, (k, 0, 0)) for k in range(1, 101))
+
+    ready = threading.Event()
+
+    def serve():
+        conn, _ = server.accept()
+        with conn:
+            ready.wait(10)
+            conn.sendall(lines[:777])
+            conn.sendall(lines[777:])
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    src = SerialSource(f"socket://127.0.0.1:{port}", "csv", reconnect=False, on_open=ready.set)
+    samples = Collector(src).join()
+    thread.join(10)
+    server.close()
+    assert [s.x for s in samples] == list(range(1, 101))
+    assert src.stats.rejected == Counter()
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:serial.rfc2217")  # setDaemon, setName
+def test_rfc2217_remote_port():
+    """``rfc2217://`` against pyserial's own in-process PortManager, backed by loop://."""
+    from serial import rfc2217
+
+    backend = serial.serial_for_url("loop://", timeout=0.05)
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    port = server.getsockname()[1]
+    stop = threading.Event()
+
+    class Conn:  # PortManager's connection needs .write()
+        def __init__(self, sock):
+            self.sock = sock
+
+        def write(self, data):
+            self.sock.sendall(data)
+
+    def serve():
+        sock, _ = server.accept()
+        sock.settimeout(0.05)
+        manager = rfc2217.PortManager(backend, Conn(sock))
+        while not stop.is_set():
+            try:
+                data = sock.recv(1024)
+            except TimeoutError:
+                data = None
+            if data == b"":
+                break
+            if data:
+                backend.write(b"".join(manager.filter(data)))
+            pending = backend.read(backend.in_waiting or 0)
+            if pending:
+                sock.sendall(b"".join(manager.escape(pending)))
+        sock.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    src = open_url(f"rfc2217://127.0.0.1:{port}?protocol=csv&baudrate=57600")
+    try:
+        assert backend.baudrate == 57600  # the baud rate travelled over RFC 2217
+        src.write(b"".join(format_line(0.1 * k, (k, 0, 0)) for k in range(1, 6)))
+        col = Collector(src)
+        assert col.wait_count(5)
+        assert [s.x for s in col.stop()] == [1, 2, 3, 4, 5]
+    finally:
+        stop.set()
+        src.close()
+        thread.join(10)
+        server.close()
+
+
+def test_device_sending_before_the_port_opens(tmp_path):
+    """Bytes sent before the open are flushed (pitfall 2); the stream is picked up mid-record."""
+    dev = PtyDevice(tmp_path)
+    dev.write(b"0.001,9,9,9\n0.002,9,9")  # before anyone opened the port
+    stop = threading.Event()
+    first_after_ready = []
+
+    def device():  # streams continuously, like a real tracker, split mid-line
+        k = 0
+        while not stop.is_set():
+            k += 1
+            if dev.host_ready.is_set() and not first_after_ready:
+                first_after_ready.append(k)
+            line = format_line(0.01 * k, (1000 + k, 0, 0))
+            try:
+                dev.write(line[:5])
+                dev.write(line[5:])
+            except OSError:
+                return
+            if k >= 400:
+                return
+
+    thread = threading.Thread(target=device, daemon=True)
+    thread.start()
+    src = SerialSource(dev.path, "csv", reconnect=False, on_open=dev.mark_host_ready)
+    col = Collector(src)
+    thread.join(30)
+    dev.unplug()  # once nothing is left queued for the host
+    samples = col.join()
+    xs = [int(s.x) - 1000 for s in samples]
+    assert xs == sorted(xs)
+    assert -991 not in xs  # the bytes sent before the open never arrive (pitfall 2)
+    start = first_after_ready[0]
+    assert set(range(start, 401)) <= set(xs)  # everything sent after the open arrived
+    assert src.stats.rejected.total() <= 1  # at most the record cut by the open
+    assert src.stats.received == len(samples) + src.stats.rejected.total()
+
+
+def test_close_from_another_thread_stops_iteration(tmp_path):
+    dev = PtyDevice(tmp_path)
+    src = SerialSource(dev.path, "csv", on_open=dev.mark_host_ready)
+    col = Collector(src)
+    dev.wait_host_ready()
+    dev.write(format_line(1.0, (1, 2, 3)))
+    assert col.wait_count(1)
+    assert col.stop() == col.items
+    assert not src.is_open
+    dev.unplug(drain=False)
+
+
+def test_one_consumer_at_a_time():
+    src = SerialSource("loop://", "csv")
+    first = iter(src)
+    src.write(b"1,2,3\n")
+    next(first)
+    with pytest.raises(RuntimeError, match="one consumer"):
+        next(iter(src))
+    src.close()
