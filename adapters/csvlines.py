@@ -182,6 +182,9 @@ def parse_csv_line(
     if all(_HEADER_FIELD.fullmatch(f.strip()) for f in fields):
         return None
     off = 0 if n == 3 else 1
+    numeric = fields[: off + 3]
+    if any("_" in f for f in numeric):  # float() accepts 1_000; our contract does not
+        raise RecordError("not_numeric", "underscore in number")
     try:
         t = None if n == 3 or not fields[0].strip() else float(fields[0])
         position = (
@@ -191,8 +194,6 @@ def parse_csv_line(
         )
     except ValueError:
         raise RecordError("not_numeric", body.decode("ascii")) from None
-    if "_" in body.decode("ascii"):  # float() accepts 1_000; our contract does not
-        raise RecordError("not_numeric", "underscore in number")
     check_position(position, max_abs_m)
     tracker = None
     if n == 5:

@@ -544,3 +544,54 @@ class PtyPlayer:
 def iter_chunks(path: str | Path) -> Iterator[Chunk]:
     """Iterate the chunks of a capture file."""
     yield from read_capture(path).chunks
+
+
+class CaptureSource:
+    """Decode a capture offline, as a source: no pty, no pacing, fully repeatable.
+
+    Each chunk's capture time stands in for the host read time, so samples
+    without a device timestamp get the times at which their bytes arrived
+    while recording (seconds since the capture started).
+
+    Parameters
+    ----------
+    capture : Capture, str or Path
+        A capture, or the path of a capture file.
+    decoder : Decoder
+        Any protocol decoder (see :func:`adapters.serialport.make_decoder`).
+
+    Examples
+    --------
+    >>> from adapters.csvlines import CsvDecoder
+    >>> cap = Capture({}, [Chunk(0.25, b"1,2,"), Chunk(0.5, b"3\\n4,5,6\\n")])
+    >>> [(s.t, s.position) for s in CaptureSource(cap, CsvDecoder())]
+    [(0.5, (1.0, 2.0, 3.0)), (0.5000000000000001, (4.0, 5.0, 6.0))]
+    """
+
+    def __init__(self, capture: Capture | str | Path, decoder: Any) -> None:
+        from mlsstream.sources import SourceStats
+
+        self.capture = capture if isinstance(capture, Capture) else read_capture(capture)
+        self.decoder = decoder
+        self.stats = SourceStats()
+        self._closed = False
+
+    def _account(self, decoded: Any) -> list[Any]:
+        for reason in decoded.rejects:
+            self.stats.reject(reason)
+        for _ in decoded.samples:
+            self.stats.accept()
+        return decoded.samples
+
+    def __iter__(self) -> Iterator[Any]:
+        t = 0.0
+        for chunk in self.capture.chunks:
+            if self._closed:
+                return
+            t = chunk.t
+            yield from self._account(self.decoder.feed(chunk.data, t))
+        yield from self._account(self.decoder.flush(t))
+
+    def close(self) -> None:
+        """Stop iteration at the next chunk."""
+        self._closed = True

@@ -68,6 +68,11 @@ def test_checksum_modes():
         parse_csv_line(plain, checksum="required")
 
 
+def test_tracker_ids_may_hold_underscores_and_dots():
+    rec = parse_csv_line(b"0.1,1,2,3,left_hand.2")
+    assert rec.tracker == "left_hand.2"
+
+
 @pytest.mark.parametrize("line", [b"", b"   ", b"# comment", b"t,x,y,z", b"time, x, y, z, id"])
 def test_comments_blank_and_header_lines_are_skipped(line):
     assert parse_csv_line(line) is None

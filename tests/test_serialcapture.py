@@ -9,11 +9,12 @@ import pytest
 
 pytest.importorskip("serial")
 
-from adapters.csvlines import format_line
+from adapters.csvlines import CsvDecoder, format_line
 from adapters.framing import decode_all
 from adapters.polhemus import PolhemusDecoder, encode_liberty
 from adapters.serialcapture import (
     MAGIC,
+    CaptureSource,
     CaptureWriter,
     Chunk,
     PtyPlayer,
@@ -194,3 +195,16 @@ def test_player_feeds_a_csv_source_at_pace_with_injected_clock(tmp_path):
     got = Collector(src).join()
     assert [s.t for s in got] == [float(k) for k in range(1, 11)]
     assert fake.sleeps == pytest.approx([0.0005] * 10)  # the capture's gaps at 1000x
+
+
+def test_capture_source_decodes_offline_with_capture_times(tmp_path):
+    lines = [format_line(None, (k, 0, 0)) for k in range(1, 6)]
+    chunks = [Chunk(0.1 * k, line) for k, line in enumerate(lines)]
+    chunks.insert(2, Chunk(0.15, b"\xff\xfe garbage\n"))
+    write_capture(tmp_path / "c.mlscap", chunks)
+    src = CaptureSource(tmp_path / "c.mlscap", CsvDecoder())
+    got = list(src)
+    assert [s.x for s in got] == [1, 2, 3, 4, 5]
+    assert [s.t for s in got] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
+    assert src.stats.good == 5
+    assert src.stats.rejected == {"not_ascii": 1}
