@@ -36,6 +36,7 @@ reconnect       reopen the port after it disappears                        1
 backoff         first wait before reopening, seconds (doubles each try)    0.1
 backoff_max     longest wait between reopening attempts, seconds           5
 command_gap     pause after each set-up command, seconds                   0.05
+strict          raise FrameError at the first rejected record              0
 ==============  =========================================================  =========
 
 Protocol options: ``csv`` (:mod:`adapters.csvlines`) ``units, checksum, tracker,
@@ -68,7 +69,7 @@ from typing import Any, Self
 from urllib.parse import parse_qsl, urlencode
 
 from adapters.framing import Decoded, Decoder, parse_bool, parse_float, parse_int
-from mlsstream.errors import AdapterUnavailableError, ConfigError, SourceError
+from mlsstream.errors import AdapterUnavailableError, ConfigError, FrameError, SourceError
 from mlsstream.sample import Sample
 from mlsstream.sources import SourceStats
 
@@ -98,6 +99,7 @@ SOURCE_OPTIONS = (
     "backoff",
     "backoff_max",
     "command_gap",
+    "strict",
 )
 
 
@@ -154,6 +156,10 @@ class SerialSource:
         Called with no argument after each successful (re)open and set-up.
     clock : callable
         Host clock stamping reads (seconds); ``time.monotonic`` by default.
+    strict : bool
+        Raise :class:`mlsstream.errors.FrameError` after delivering the
+        samples of the read that held a rejected record (for debugging a
+        device set-up); by default rejections are only counted.
     sleep : callable, optional
         Waits ``seconds`` (back-off and command gaps); default: a wait that
         :meth:`close` interrupts.
@@ -190,6 +196,7 @@ class SerialSource:
         on_open: Callable[[], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], Any] | None = None,
+        strict: bool = False,
     ) -> None:
         _require_serial()
         if backoff <= 0 or backoff_max < backoff:
@@ -210,6 +217,7 @@ class SerialSource:
         self.read_size = read_size
         self.on_open = on_open
         self.clock = clock
+        self.strict = strict
         self.stats = SourceStats()
         self.bytes_read = 0
         self._closed = threading.Event()
@@ -278,12 +286,15 @@ class SerialSource:
 
     # -- iteration
 
-    def _account(self, decoded: Decoded) -> list[Sample]:
+    def _deliver(self, decoded: Decoded) -> Iterator[Sample]:
         for reason in decoded.rejects:
             self.stats.reject(reason)
         for _ in decoded.samples:
             self.stats.accept()
-        return decoded.samples
+        yield from decoded.samples
+        if self.strict and decoded.rejects:
+            reason = decoded.rejects[0]
+            raise FrameError(f"{self.port}: rejected record ({reason}); {self.stats}")
 
     def __iter__(self) -> Iterator[Sample]:
         with self._lock:
@@ -314,11 +325,11 @@ class SerialSource:
                 data = port.read(min(max(1, port.in_waiting), self.read_size))
             except (serial.SerialException, OSError, TypeError, AttributeError):
                 # TypeError/AttributeError: pyserial internals after a concurrent close
-                yield from self._account(self._lose_port())
+                yield from self._deliver(self._lose_port())
                 continue
             if data:
                 self.bytes_read += len(data)
-                yield from self._account(self.decoder.feed(data, self.clock()))
+                yield from self._deliver(self.decoder.feed(data, self.clock()))
         self._lose_port()
 
     def close(self) -> None:
@@ -414,4 +425,6 @@ def open_url(spec: str) -> SerialSource:
             kw[name] = parse_float(name, ours[name], positive=True)
     if "command_gap" in ours:
         kw["command_gap"] = parse_float("command_gap", ours["command_gap"])
+    if "strict" in ours:
+        kw["strict"] = parse_bool("strict", ours["strict"])
     return SerialSource(port, decoder, serial_options=options, **kw)

@@ -12,7 +12,7 @@ serial = pytest.importorskip("serial")
 
 from adapters.csvlines import CsvDecoder, format_line
 from adapters.serialport import SerialSource, open_url, split_spec
-from mlsstream.errors import ConfigError, SourceError
+from mlsstream.errors import ConfigError, FrameError, SourceError
 from mlsstream.sources import Source, open_source
 from tests.fakes import Collector, PtyDevice
 
@@ -217,4 +217,15 @@ def test_one_consumer_at_a_time():
     next(first)
     with pytest.raises(RuntimeError, match="one consumer"):
         next(iter(src))
+    src.close()
+
+
+def test_strict_mode_raises_after_the_read_holding_a_rejected_record():
+    src = open_url("loop://?protocol=csv&strict=1")
+    src.write(b"1,2,3\n1,2,nan\n4,5,6\n")
+    got = []
+    with pytest.raises(FrameError, match="non_finite"):
+        got.extend(src)  # the good samples of that read come first
+    assert [s.position for s in got] == [(1.0, 2.0, 3.0), (4.0, 5.0, 6.0)]
+    assert src.stats.rejected == {"non_finite": 1}
     src.close()
