@@ -2,12 +2,14 @@
 
 Usage::
 
-    python scripts/bench_serial.py [--records 20000] [--chunk 4096] [--repeat 3]
+    python scripts/bench_serial.py [--records 20000] [--chunk 4096] [--repeat 3] [--pty]
 
 Each protocol's stream is built with the project's own encoders (two trackers,
 realistic values), split into ``--chunk``-byte reads as a serial port would
 return them, and fed to a fresh decoder; the best of ``--repeat`` runs is
-reported.  Pin to one core with ``taskset -c 0`` for a strict single-core
+reported.  ``--pty`` also measures the whole live path: a writer thread
+feeding a pseudo-terminal as fast as it drains, read by a real
+``SerialSource`` (pyserial), decoded and counted.  Pin to one core with ``taskset -c 0`` for a strict single-core
 figure (the decoders are single-threaded either way).
 """
 
@@ -95,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--records", type=int, default=20000)
     parser.add_argument("--chunk", type=int, default=4096)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--pty", action="store_true", help="also time SerialSource over a pty")
     args = parser.parse_args(argv)
     print(f"{'protocol':24s} {'records/s':>12s} {'MB/s':>8s} {'bytes/rec':>9s}")
     for name, cls, options, data in streams(args.records):
@@ -113,7 +116,36 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{name:24s} {rate:12,.0f} {len(data) / best / 1e6:8.2f} {len(data) / args.records:9.1f}"
         )
+        if args.pty:
+            rate = pty_rate(cls(**options), data, args.records)
+            print(
+                f"{'  same over a pty':24s} {rate:12,.0f} {len(data) / args.records * rate / 1e6:8.2f}"
+            )
     return 0
+
+
+def pty_rate(decoder, data: bytes, n: int) -> float:
+    """Records per second through a real SerialSource reading a pty fed by a thread."""
+    import math
+    import threading
+
+    from adapters.serialcapture import PtyPlayer, chunks_from_bytes
+    from adapters.serialport import SerialSource
+
+    ready = threading.Event()
+    player = PtyPlayer(chunks_from_bytes(data, chunk_size=4096), speed=math.inf, ready=ready)
+    src = SerialSource(player.path, decoder, reconnect=False, on_open=ready.set)
+    player.start()
+    t0 = time.perf_counter()
+    got, t_last = 0, t0
+    for _ in src:  # the pty closes ~0.1 s after the last byte: time to the last sample
+        got += 1
+        t_last = time.perf_counter()
+    elapsed = t_last - t0
+    player.join(10)
+    if got != n:
+        raise SystemExit(f"over a pty: decoded {got} of {n} records")
+    return n / elapsed
 
 
 if __name__ == "__main__":
