@@ -264,6 +264,28 @@ def test_fuzz_every_fastrak_record_in_garbage_is_found(positions, garbage):
     assert all(any(g == pytest.approx(w, abs=F32) for g in it) for w in want)
 
 
+@settings(max_examples=200, deadline=None)
+@given(
+    positions=st.lists(st.tuples(*[st.floats(-0.5, 0.5)] * 3), min_size=1, max_size=6),
+    garbage=st.lists(st.binary(max_size=100), min_size=1, max_size=7),
+    split=st.integers(1, 50),
+)
+def test_fuzz_every_fastrak_ascii_record_in_garbage_is_found(positions, garbage, split):
+    # a line protocol: each record starts a fresh line (garbage on its own lines)
+    parts = []
+    for i, pos in enumerate(positions):
+        parts += [garbage[i % len(garbage)], b"\n", format_fastrak_ascii(1 + i % 4, pos)]
+    parts.append(garbage[-1])
+    data = b"".join(parts)
+    dec = PolhemusDecoder(variant="fastrak-ascii")
+    out = decode_all(dec, [data[i : i + split] for i in range(0, len(data), split)])
+    got = [(s.tracker, s.position) for s in out.samples]
+    want = [str(1 + i % 4) for i in range(len(positions))]
+    assert [t for t, _ in got] == want
+    for (_, g), pos in zip(got, positions, strict=True):
+        assert g == pytest.approx(pos, abs=0.006 * 0.0254)  # 0.01 inch resolution
+
+
 # --------------------------------------------------------------------------- real pyserial on a pty
 
 
