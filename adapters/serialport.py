@@ -286,12 +286,15 @@ class SerialSource:
 
     # -- iteration
 
-    def _deliver(self, decoded: Decoded) -> Iterator[Sample]:
+    def _count(self, decoded: Decoded) -> Decoded:
         for reason in decoded.rejects:
             self.stats.reject(reason)
         for _ in decoded.samples:
             self.stats.accept()
-        yield from decoded.samples
+        return decoded
+
+    def _deliver(self, decoded: Decoded) -> Iterator[Sample]:
+        yield from self._count(decoded).samples
         if self.strict and decoded.rejects:
             reason = decoded.rejects[0]
             raise FrameError(f"{self.port}: rejected record ({reason}); {self.stats}")
@@ -306,7 +309,7 @@ class SerialSource:
         finally:
             self._iterating = False
             if self._closed.is_set():
-                self._lose_port()
+                self._count(self._lose_port())  # consumer gone: count what was pending
 
     def _run(self) -> Iterator[Sample]:
         while not self._closed.is_set():
@@ -323,20 +326,19 @@ class SerialSource:
             try:
                 port = self._serial
                 data = port.read(min(max(1, port.in_waiting), self.read_size))
-            except (serial.SerialException, OSError, TypeError, AttributeError):
-                # TypeError/AttributeError: pyserial internals after a concurrent close
+            except (serial.SerialException, OSError):
                 yield from self._deliver(self._lose_port())
                 continue
             if data:
                 self.bytes_read += len(data)
                 yield from self._deliver(self.decoder.feed(data, self.clock()))
-        self._lose_port()
+        yield from self._deliver(self._lose_port())  # closed: what the decoder still holds
 
     def close(self) -> None:
         """Stop iteration (within ``read_timeout``) and close the port."""
         self._closed.set()
         if not self._iterating:
-            self._lose_port()
+            self._count(self._lose_port())
 
     def __enter__(self) -> Self:
         return self

@@ -229,3 +229,21 @@ def test_strict_mode_raises_after_the_read_holding_a_rejected_record():
     assert [s.position for s in got] == [(1.0, 2.0, 3.0), (4.0, 5.0, 6.0)]
     assert src.stats.rejected == {"non_finite": 1}
     src.close()
+
+
+def test_close_delivers_what_the_decoder_still_holds():
+    """Frames stuck behind a false start come out when the source is closed, and are counted."""
+    pytest.importorskip("pymavlink")
+    from adapters.mavlink import MavlinkEncoder
+
+    enc = MavlinkEncoder()
+    frames = b"".join(enc.att_pos_mocap(k, (k, 0, 0)) for k in (1, 2))
+    false_start = bytes([0xFD, 120, 0, 0, 0, 1, 1, 138, 0, 0])  # claims 132 bytes
+    src = open_url("loop://?protocol=mavlink")
+    src.write(false_start + frames)
+    col = Collector(src)
+    assert col.wait_for(lambda _: src.bytes_read == len(false_start) + len(frames))
+    samples = col.stop()
+    assert [s.x for s in samples] == [1.0, 2.0]
+    assert src.stats.rejected == {"truncated": 1}
+    assert src.stats.good == 2
