@@ -264,7 +264,7 @@ def stream_over_pty(
     sizes: Iterable[int] = (1, 17, 3, 250, 64, 9),
     **source_options: Any,
 ) -> tuple[list[Any], Any]:
-    """Send ``data`` from a fake device, split into ``sizes``, to a real SerialSource.
+    """Send ``data`` from a fake device thread, split into ``sizes``, to a real SerialSource.
 
     The device starts once the host has opened the port, unplugs once the
     host has read every byte, and the source (``reconnect=False``) ends there.
@@ -277,15 +277,30 @@ def stream_over_pty(
     from adapters.serialport import SerialSource
 
     dev = PtyDevice(directory)
+    errors: list[BaseException] = []
+    holder: dict[str, Any] = {}
+
+    def device() -> None:  # the fake device's own thread
+        try:
+            dev.wait_host_ready()
+            dev.write_split(data, sizes)
+            dev.unplug(until=lambda: holder["src"].bytes_read >= dev.written)
+        except BaseException as err:  # noqa: BLE001 - re-raised in the test's thread
+            errors.append(err)
+            dev.unplug(drain=False)
+
+    thread = threading.Thread(target=device, name="PtyDevice", daemon=True)
+    thread.start()
     src = SerialSource(
         dev.path, decoder, reconnect=False, on_open=dev.mark_host_ready, **source_options
     )
-    col = Collector(src)
+    holder["src"] = src
     try:
-        dev.wait_host_ready()
-        dev.write_split(data, sizes)
-        dev.unplug(until=lambda: src.bytes_read >= dev.written)
-        return col.join(), src
+        samples = Collector(src).join()
+        thread.join(TIMEOUT)
+        if errors:
+            raise errors[0]
+        return samples, src
     finally:
         dev.unplug(drain=False)
         src.close()
