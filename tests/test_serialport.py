@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 from collections import Counter
 
 import pytest
@@ -163,7 +164,11 @@ def test_rfc2217_remote_port():
 def test_device_sending_before_the_port_opens(tmp_path):
     """Bytes sent before the open are flushed (pitfall 2); the stream is picked up mid-record."""
     dev = PtyDevice(tmp_path)
-    dev.write(b"0.001,9,9,9\n0.002,9,9")  # before anyone opened the port
+    early = b"0.001,9,9,9\n0.002,9,9"
+    dev.write(early)  # before anyone opened the port
+    deadline = time.monotonic() + 20  # a pty hands bytes over asynchronously: let them land
+    while dev.queued() < len(early) and time.monotonic() < deadline:
+        time.sleep(0.01)
     stop = threading.Event()
     first_after_ready = []
 
