@@ -88,12 +88,32 @@ __all__ = ["CanSource", "encode_sample", "open_bus", "open_sender", "open_url"]
 log = logging.getLogger(__name__)
 
 #: python-can keyword arguments accepted directly as URL options.
-BUS_OPTIONS = ("bitrate", "data_bitrate", "fd", "tty_baudrate", "sleep_after_open",
-               "listen_only", "receive_own_messages", "preserve_timestamps", "serial", "app_name")
+BUS_OPTIONS = (
+    "bitrate",
+    "data_bitrate",
+    "fd",
+    "tty_baudrate",
+    "sleep_after_open",
+    "listen_only",
+    "receive_own_messages",
+    "preserve_timestamps",
+    "serial",
+    "app_name",
+)
 #: Interfaces whose frames python-can stamps with the host's ``time.time()`` on receipt.
 SOFTWARE_STAMPED = frozenset({"slcan", "iscan", "robotell", "cantact", "udp_multicast"})
-OUR_OPTIONS = ("map", "dbc", "raw", "id", "tracker", "window", "time", "filters", "reconnect",
-               "idle_timeout")
+OUR_OPTIONS = (
+    "map",
+    "dbc",
+    "raw",
+    "id",
+    "tracker",
+    "window",
+    "time",
+    "filters",
+    "reconnect",
+    "idle_timeout",
+)
 LOG_OPTIONS = ("speed", "channel", "max_gap")
 
 
@@ -128,12 +148,22 @@ class CanSource:
         monotonic clock for ``time_source="host"`` and ``idle_timeout``; injectable for tests.
     """
 
-    def __init__(self, mapping: CanMapping, *, open_bus: Callable[[], can.BusABC] | None = None,
-                 frames: Iterable[can.Message] | None = None, channel: int | str | None = None,
-                 time_source: str = "frame", reconnect: bool = True, backoff: float = 0.1,
-                 max_backoff: float = 5.0, idle_timeout: float | None = None,
-                 recv_timeout: float = 0.1, sleep: Callable[[float], object] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        mapping: CanMapping,
+        *,
+        open_bus: Callable[[], can.BusABC] | None = None,
+        frames: Iterable[can.Message] | None = None,
+        channel: int | str | None = None,
+        time_source: str = "frame",
+        reconnect: bool = True,
+        backoff: float = 0.1,
+        max_backoff: float = 5.0,
+        idle_timeout: float | None = None,
+        recv_timeout: float = 0.1,
+        sleep: Callable[[float], object] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         if (open_bus is None) == (frames is None):
             raise ConfigError("CanSource needs exactly one of open_bus or frames")
         if time_source not in ("frame", "host"):
@@ -329,13 +359,20 @@ def _mapping(options: dict[str, str]) -> CanMapping:
     if tracker is not None or window is not None:
         if window is not None and not window > 0:
             raise ConfigError(f"window must be positive seconds, got {window}")
-        mapping = replace(mapping, tracker=tracker or mapping.tracker,
-                          window=window or mapping.window)
+        mapping = replace(
+            mapping, tracker=tracker or mapping.tracker, window=window or mapping.window
+        )
     return mapping
 
 
-def open_bus(interface: str, channel: str, mapping: CanMapping | None = None, *,
-             filters: bool = True, **kwargs: Any) -> can.BusABC:
+def open_bus(
+    interface: str,
+    channel: str,
+    mapping: CanMapping | None = None,
+    *,
+    filters: bool = True,
+    **kwargs: Any,
+) -> can.BusABC:
     """Open any python-can interface, with receive filters for the mapped ids.
 
     Raises
@@ -363,7 +400,9 @@ def _split(spec: str) -> tuple[str, dict[str, str]]:
     try:
         pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
     except ValueError:
-        raise ConfigError(f"CAN options must look like key=value&key=value, got {query!r}") from None
+        raise ConfigError(
+            f"CAN options must look like key=value&key=value, got {query!r}"
+        ) from None
     options = dict(pairs)
     if len(options) != len(pairs):
         raise ConfigError(f"CAN options must not repeat, got {query!r}")
@@ -372,8 +411,10 @@ def _split(spec: str) -> tuple[str, dict[str, str]]:
     bus_extra = {k for k in options if k.startswith("bus.")} if not is_log else set()
     unknown = sorted(set(options) - allowed - bus_extra)
     if unknown:
-        raise ConfigError(f"unknown CAN option {unknown[0]!r}; allowed: {', '.join(sorted(allowed))}"
-                          + ("" if is_log else ", bus.NAME"))
+        raise ConfigError(
+            f"unknown CAN option {unknown[0]!r}; allowed: {', '.join(sorted(allowed))}"
+            + ("" if is_log else ", bus.NAME")
+        )
     return target, options
 
 
@@ -381,11 +422,14 @@ def _bus_target(target: str, options: dict[str, str]) -> tuple[str, str, dict[st
     """(interface, channel, can.Bus keyword arguments) of ``INTERFACE/CHANNEL``."""
     interface, sep, channel = target.partition("/")
     if not interface or not sep or not channel:
-        raise ConfigError(f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "
-                          f"slcan//dev/ttyACM0), got {target!r}")
+        raise ConfigError(
+            f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "
+            f"slcan//dev/ttyACM0), got {target!r}"
+        )
     kwargs = {k: _parse_value(v) for k, v in options.items() if k in BUS_OPTIONS}
-    kwargs.update({k[len("bus."):]: _parse_value(v) for k, v in options.items()
-                   if k.startswith("bus.")})
+    kwargs.update(
+        {k[len("bus.") :]: _parse_value(v) for k, v in options.items() if k.startswith("bus.")}
+    )
     return interface, channel, kwargs
 
 
@@ -412,27 +456,38 @@ def open_url(spec: str, **inject: Any) -> CanSource:
     if time_source not in ("auto", "frame", "host"):
         raise ConfigError(f"time must be 'auto', 'frame' or 'host', got {time_source!r}")
     idle_timeout = _float(options, "idle_timeout")
-    common = {"time_source": "frame" if time_source == "auto" else time_source,
-              "idle_timeout": idle_timeout, **inject}
+    common = {
+        "time_source": "frame" if time_source == "auto" else time_source,
+        "idle_timeout": idle_timeout,
+        **inject,
+    }
     if target.startswith("log:"):
-        path = target[len("log:"):]
+        path = target[len("log:") :]
         if not path:
             raise ConfigError("log: needs a file path, e.g. can:log:drive.blf?map=map.toml")
         speed = _float(options, "speed")
         max_gap = _float(options, "max_gap")
         if speed is not None and not speed >= 0:
             raise ConfigError(f"speed must be >= 0 (0 = as fast as possible), got {speed}")
-        frames = paced(read_log(Path(path)), 1.0 if speed is None else speed,
-                       clock=pace_clock, sleep=pace_sleep, max_gap=max_gap)
+        frames = paced(
+            read_log(Path(path)),
+            1.0 if speed is None else speed,
+            clock=pace_clock,
+            sleep=pace_sleep,
+            max_gap=max_gap,
+        )
         return CanSource(mapping, frames=frames, channel=options.get("channel"), **common)
     interface, channel, kwargs = _bus_target(target, options)
     if time_source == "auto":
         common["time_source"] = "host" if interface in SOFTWARE_STAMPED else "frame"
     filters = _flag(options, "filters", True)
     reconnect = _flag(options, "reconnect", True)
-    return CanSource(mapping, open_bus=lambda: open_bus(interface, channel, mapping,
-                                                        filters=filters, **kwargs),
-                     reconnect=reconnect, **common)
+    return CanSource(
+        mapping,
+        open_bus=lambda: open_bus(interface, channel, mapping, filters=filters, **kwargs),
+        reconnect=reconnect,
+        **common,
+    )
 
 
 def open_sender(spec: str) -> tuple[can.BusABC, CanMapping]:

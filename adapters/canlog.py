@@ -57,10 +57,14 @@ def _drain(reader: can.MessageReader) -> Iterator[can.Message]:
         yield from reader
 
 
-def paced(messages: Iterable[can.Message], speed: float = 1.0, *,
-          clock: Callable[[], float] = time.monotonic,
-          sleep: Callable[[float], None] = time.sleep,
-          max_gap: float | None = None) -> Iterator[can.Message]:
+def paced(
+    messages: Iterable[can.Message],
+    speed: float = 1.0,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+    max_gap: float | None = None,
+) -> Iterator[can.Message]:
     """Yield messages no earlier than their recorded time, scaled by ``speed``.
 
     Parameters
@@ -93,8 +97,13 @@ def paced(messages: Iterable[can.Message], speed: float = 1.0, *,
     return _paced(iter(messages), speed, clock, sleep, max_gap)
 
 
-def _paced(messages: Iterator[can.Message], speed: float, clock: Callable[[], float],
-           sleep: Callable[[float], None], max_gap: float | None) -> Iterator[can.Message]:
+def _paced(
+    messages: Iterator[can.Message],
+    speed: float,
+    clock: Callable[[], float],
+    sleep: Callable[[float], None],
+    max_gap: float | None,
+) -> Iterator[can.Message]:
     start = log_start = previous = None
     shift = 0.0  # recorded time removed by max_gap
     for msg in messages:

@@ -228,35 +228,42 @@ def _find_message(db: Database, ref: object, where: str) -> Message:
         try:
             return db.get_message_by_frame_id(ref)
         except KeyError:
-            raise ConfigError(f"{where}.message: no message with frame id {ref} "
-                              f"(0x{ref:X}) in the DBC") from None
+            raise ConfigError(
+                f"{where}.message: no message with frame id {ref} (0x{ref:X}) in the DBC"
+            ) from None
     same = [m for m in db.messages if m.name == ref]
     if not same:
         raise ConfigError(f"{where}.message: no message named {ref!r} in the DBC")
     if len(same) > 1:
         ids = ", ".join(str(m.frame_id) for m in same)
-        raise ConfigError(f"{where}.message: {ref!r} names several messages (frame ids {ids}); "
-                          "give the frame id instead")
+        raise ConfigError(
+            f"{where}.message: {ref!r} names several messages (frame ids {ids}); "
+            "give the frame id instead"
+        )
     return same[0]
 
 
 def _ref(db: Database, table: object, where: str) -> tuple[Message, Any, dict[str, Any]]:
     """Resolve ``{message, signal, ...}`` to the message and the signal object."""
     if not isinstance(table, Mapping):
-        raise ConfigError(f"{where} must be a table like {{ message = ..., signal = ... }}, "
-                          f"got {table!r}")
+        raise ConfigError(
+            f"{where} must be a table like {{ message = ..., signal = ... }}, got {table!r}"
+        )
     unknown = set(table) - _REF_KEYS
     if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; allowed: "
-                          f"{sorted(_REF_KEYS)}")
+        raise ConfigError(
+            f"{where}: unknown key(s) {sorted(unknown)}; allowed: {sorted(_REF_KEYS)}"
+        )
     if "message" not in table or "signal" not in table:
         raise ConfigError(f"{where} needs both 'message' and 'signal'")
     message = _find_message(db, table["message"], where)
     name = table["signal"]
     signal = next((s for s in message.signals if s.name == name), None)
     if signal is None:
-        raise ConfigError(f"{where}.signal: signal {name!r} not found in message "
-                          f"{message.name!r} (frame id {message.frame_id}) of the DBC")
+        raise ConfigError(
+            f"{where}.signal: signal {name!r} not found in message "
+            f"{message.name!r} (frame id {message.frame_id}) of the DBC"
+        )
     return message, signal, dict(table)
 
 
@@ -283,7 +290,9 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
     """
     unknown = set(cfg) - _MAP_KEYS
     if unknown:
-        raise ConfigError(f"can.map: unknown key(s) {sorted(unknown)}; allowed: {sorted(_MAP_KEYS)}")
+        raise ConfigError(
+            f"can.map: unknown key(s) {sorted(unknown)}; allowed: {sorted(_MAP_KEYS)}"
+        )
     geodetic = "lat" in cfg or "lon" in cfg
     names = GEODETIC_AXES if geodetic else CARTESIAN_AXES
     other = CARTESIAN_AXES if geodetic else GEODETIC_AXES
@@ -313,22 +322,44 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
             mux_signal = signal.multiplexer_signal
             if mux is None:
                 if len(signal.multiplexer_ids) != 1:
-                    raise ConfigError(f"{where}.mux: signal {signal.name!r} is multiplexed by "
-                                      f"values {signal.multiplexer_ids}; choose one")
+                    raise ConfigError(
+                        f"{where}.mux: signal {signal.name!r} is multiplexed by "
+                        f"values {signal.multiplexer_ids}; choose one"
+                    )
                 mux = signal.multiplexer_ids[0]
-            if isinstance(mux, bool) or not isinstance(mux, int) or mux not in signal.multiplexer_ids:
-                raise ConfigError(f"{where}.mux must be one of {signal.multiplexer_ids} for "
-                                  f"signal {signal.name!r}, got {mux!r}")
+            if (
+                isinstance(mux, bool)
+                or not isinstance(mux, int)
+                or mux not in signal.multiplexer_ids
+            ):
+                raise ConfigError(
+                    f"{where}.mux must be one of {signal.multiplexer_ids} for "
+                    f"signal {signal.name!r}, got {mux!r}"
+                )
         elif mux is not None:
             raise ConfigError(f"{where}.mux: signal {signal.name!r} is not multiplexed")
-        part = parts.setdefault((message.frame_id, mux), {
-            "message": message, "mux": mux, "mux_signal": mux_signal, "axes": [],
-            "valid": [], "counter": None, "timestamp": None, "timestamp_scale": 1.0})
+        part = parts.setdefault(
+            (message.frame_id, mux),
+            {
+                "message": message,
+                "mux": mux,
+                "mux_signal": mux_signal,
+                "axes": [],
+                "valid": [],
+                "counter": None,
+                "timestamp": None,
+                "timestamp_scale": 1.0,
+            },
+        )
         part["axes"].append(AxisSignal(axis, signal.name, scale))
 
     def parts_of(message: Message, signal: Any, where: str) -> list[dict[str, Any]]:
-        hits = [p for (fid, mux), p in parts.items() if fid == message.frame_id
-                and (not signal.multiplexer_ids or mux in signal.multiplexer_ids)]
+        hits = [
+            p
+            for (fid, mux), p in parts.items()
+            if fid == message.frame_id
+            and (not signal.multiplexer_ids or mux in signal.multiplexer_ids)
+        ]
         if not hits:
             raise ConfigError(f"{where}: message {message.name!r} carries no mapped axis")
         return hits
@@ -337,9 +368,11 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
         where = "can.map.counter" + (f"[{i}]" if isinstance(cfg.get("counter"), list) else "")
         message, signal, _ = _ref(db, table, where)
         if signal.is_float or signal.scale != 1 or signal.offset != 0:
-            raise ConfigError(f"{where}: counter {signal.name!r} must be an unscaled integer signal")
+            raise ConfigError(
+                f"{where}: counter {signal.name!r} must be an unscaled integer signal"
+            )
         for p in parts_of(message, signal, where):
-            p["counter"], p["counter_modulo"] = signal.name, 2 ** signal.length
+            p["counter"], p["counter_modulo"] = signal.name, 2**signal.length
     for i, table in enumerate(_ref_list(cfg.get("valid", []))):
         where = "can.map.valid" + (f"[{i}]" if isinstance(cfg.get("valid"), list) else "")
         message, signal, _ = _ref(db, table, where)
@@ -356,18 +389,36 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
         if not geodetic:
             raise ConfigError("can.map.origin applies only to lat/lon/alt mappings")
         if not isinstance(origin, list) or len(origin) != 3:
-            raise ConfigError(f"can.map.origin must be [lat_deg, lon_deg, height_m], got {origin!r}")
+            raise ConfigError(
+                f"can.map.origin must be [lat_deg, lon_deg, height_m], got {origin!r}"
+            )
         origin = tuple(_number(v, "can.map.origin") for v in origin)
     window = _number(cfg.get("window", 0.05), "can.map.window", positive=True)
     tracker = str(cfg.get("tracker", "0"))
     built = tuple(
-        Part(frame_id=p["message"].frame_id, message=p["message"].name, mux=p["mux"],
-             mux_signal=p["mux_signal"], axes=tuple(p["axes"]), counter=p["counter"],
-             counter_modulo=p.get("counter_modulo", 256), valid=tuple(p["valid"]),
-             timestamp=p["timestamp"], timestamp_scale=p["timestamp_scale"])
-        for p in parts.values())
-    return CanMapping(db=db, parts=built, geodetic=geodetic, origin=origin, window=window,
-                      tracker=tracker, description=description)
+        Part(
+            frame_id=p["message"].frame_id,
+            message=p["message"].name,
+            mux=p["mux"],
+            mux_signal=p["mux_signal"],
+            axes=tuple(p["axes"]),
+            counter=p["counter"],
+            counter_modulo=p.get("counter_modulo", 256),
+            valid=tuple(p["valid"]),
+            timestamp=p["timestamp"],
+            timestamp_scale=p["timestamp_scale"],
+        )
+        for p in parts.values()
+    )
+    return CanMapping(
+        db=db,
+        parts=built,
+        geodetic=geodetic,
+        origin=origin,
+        window=window,
+        tracker=tracker,
+        description=description,
+    )
 
 
 def load_mapping(map_path: str | Path, dbc_path: str | Path | None = None) -> CanMapping:
@@ -403,7 +454,7 @@ def load_mapping(map_path: str | Path, dbc_path: str | Path | None = None) -> Ca
     dbc_key = cfg.pop("dbc", None) or can_table.get("dbc") or doc.get("dbc")
     if dbc_path is None:
         if dbc_key is None:
-            raise ConfigError(f"{map_path}: no DBC given (set dbc = \"file.dbc\" or ?dbc=PATH)")
+            raise ConfigError(f'{map_path}: no DBC given (set dbc = "file.dbc" or ?dbc=PATH)')
         dbc_path = map_path.parent / str(dbc_key)
     return mapping_from_dict(cfg, load_dbc(dbc_path), description=f"{map_path} + {dbc_path}")
 
@@ -433,23 +484,31 @@ def raw_mapping(layout: str, frame_id: int | None = None, *, tracker: str = "0")
     extended = fid > 0x7FF
     dbc_id = fid | 0x80000000 if extended else fid
     if layout == "int16mm":
-        body = (f"BO_ {dbc_id} RAW_INT16MM: 8 Vector__XXX\n"
-                + "".join(f' SG_ {a} : {16 * i}|16@1- (0.001,0) [-32.768|32.767] "m" Vector__XXX\n'
-                          for i, a in enumerate("XYZ"))
-                + ' SG_ Counter : 48|8@1+ (1,0) [0|255] "" Vector__XXX\n'
-                + ' SG_ Reserved : 56|8@1+ (1,0) [0|255] "" Vector__XXX\n')
+        body = (
+            f"BO_ {dbc_id} RAW_INT16MM: 8 Vector__XXX\n"
+            + "".join(
+                f' SG_ {a} : {16 * i}|16@1- (0.001,0) [-32.768|32.767] "m" Vector__XXX\n'
+                for i, a in enumerate("XYZ")
+            )
+            + ' SG_ Counter : 48|8@1+ (1,0) [0|255] "" Vector__XXX\n'
+            + ' SG_ Reserved : 56|8@1+ (1,0) [0|255] "" Vector__XXX\n'
+        )
         cfg = {a.lower(): {"message": fid, "signal": a} for a in "XYZ"}
         cfg["counter"] = {"message": fid, "signal": "Counter"}
     else:
         fmt = 15 if extended else 14
-        body = (f"BO_ {dbc_id} RAW_FLOAT32: 12 Vector__XXX\n"
-                + "".join(f' SG_ {a} : {32 * i}|32@1- (1,0) [0|0] "m" Vector__XXX\n'
-                          for i, a in enumerate("XYZ"))
-                + 'BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","r","r","r","r",'
-                  '"r","r","r","r","r","r","r","r","StandardCAN_FD","ExtendedCAN_FD";\n'
-                + 'BA_DEF_DEF_ "VFrameFormat" "StandardCAN";\n'
-                + f'BA_ "VFrameFormat" BO_ {dbc_id} {fmt};\n'
-                + "".join(f"SIG_VALTYPE_ {dbc_id} {a} : 1;\n" for a in "XYZ"))
+        body = (
+            f"BO_ {dbc_id} RAW_FLOAT32: 12 Vector__XXX\n"
+            + "".join(
+                f' SG_ {a} : {32 * i}|32@1- (1,0) [0|0] "m" Vector__XXX\n'
+                for i, a in enumerate("XYZ")
+            )
+            + 'BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","r","r","r","r",'
+            '"r","r","r","r","r","r","r","r","StandardCAN_FD","ExtendedCAN_FD";\n'
+            + 'BA_DEF_DEF_ "VFrameFormat" "StandardCAN";\n'
+            + f'BA_ "VFrameFormat" BO_ {dbc_id} {fmt};\n'
+            + "".join(f"SIG_VALTYPE_ {dbc_id} {a} : 1;\n" for a in "XYZ")
+        )
         cfg = {a.lower(): {"message": fid, "signal": a} for a in "XYZ"}
     db = Database(strict=False)
     db.add_dbc_string(f'VERSION ""\nNS_ :\nBS_:\nBU_:\n{body}')
@@ -586,8 +645,15 @@ class SampleAssembler:
                 return index, part
         return -1, None
 
-    def _add(self, index: int, part: Part, coords: dict[str, float], counter: int | None,
-             t: float, values: dict[str, Any]) -> Sample | None:
+    def _add(
+        self,
+        index: int,
+        part: Part,
+        coords: dict[str, float],
+        counter: int | None,
+        t: float,
+        values: dict[str, Any],
+    ) -> Sample | None:
         if counter is not None and counter == self._last_counter:
             self.frames.reject("counter_repeat")
             return None
@@ -665,8 +731,13 @@ def _default(signal: Any) -> float:
     return 0
 
 
-def encode_sample(mapping: CanMapping, sample: Sample, counter: int = 0, *,
-                  origin: tuple[float, float, float] | None = None) -> list[can.Message]:
+def encode_sample(
+    mapping: CanMapping,
+    sample: Sample,
+    counter: int = 0,
+    *,
+    origin: tuple[float, float, float] | None = None,
+) -> list[can.Message]:
     """Encode one sample as the frames a device with this mapping would send.
 
     Parameters
@@ -719,11 +790,17 @@ def encode_sample(mapping: CanMapping, sample: Sample, counter: int = 0, *,
         try:
             payload = message.encode(data, strict=False)
         except (OverflowError, cantools.database.EncodeError, struct.error) as err:
-            raise ValueError(f"sample at t={sample.t} does not fit message {message.name!r}: "
-                             f"{err}") from err
-        frames.append(can.Message(
-            timestamp=sample.t, arbitration_id=part.frame_id,
-            is_extended_id=bool(message.is_extended_frame), is_fd=bool(message.is_fd),
-            bitrate_switch=bool(message.is_fd), data=payload))
+            raise ValueError(
+                f"sample at t={sample.t} does not fit message {message.name!r}: {err}"
+            ) from err
+        frames.append(
+            can.Message(
+                timestamp=sample.t,
+                arbitration_id=part.frame_id,
+                is_extended_id=bool(message.is_extended_frame),
+                is_fd=bool(message.is_fd),
+                bitrate_switch=bool(message.is_fd),
+                data=payload,
+            )
+        )
     return frames
-

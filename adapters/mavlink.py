@@ -21,6 +21,13 @@ byte later.
 * Tracker id: ``"<system>.<component>:local"`` or ``"<system>.<component>:mocap"``
   (the two messages run on different clocks).
 
+Telemetry logs (``.tlog``, as QGroundControl and MAVProxy write them: each
+record an 8-byte big-endian microsecond Unix timestamp, then one raw frame):
+:func:`tlog_chunks` turns one into capture chunks, so that
+:class:`adapters.serialcapture.CaptureSource` decodes it offline and
+:class:`adapters.serialcapture.PtyPlayer` replays it at its original pacing;
+:func:`write_tlog` writes one.
+
 Rejections: ``bad_crc``, ``bad_length``, ``bad_flags``, ``unknown_message``,
 ``bad_frame``, ``unused_message`` (a good frame of another type), ``non_finite``,
 ``out_of_range``, ``non_increasing_time``, ``garbage``, ``truncated``.
@@ -30,8 +37,12 @@ Extra: ``mavlink`` (pymavlink).
 
 from __future__ import annotations
 
+import os
 import re
-from collections.abc import Mapping, Sequence
+import struct
+import tempfile
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 
 from adapters.framing import (
     Decoded,
@@ -42,7 +53,8 @@ from adapters.framing import (
     parse_bool,
     parse_float,
 )
-from mlsstream.errors import AdapterUnavailableError, ConfigError
+from adapters.serialcapture import Chunk
+from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Sample
 
 MESSAGES = ("LOCAL_POSITION_NED", "ATT_POS_MOCAP")
@@ -268,3 +280,62 @@ class MavlinkDecoder:
         out.rejects += self._region.flush(False)
         self._buf.clear()
         return out
+
+
+_TLOG_STAMP = struct.Struct(">Q")
+
+
+def write_tlog(path: str | Path, records: Iterable[tuple[float, bytes]]) -> None:
+    """Write a ``.tlog`` (atomically): ``(unix_time_s, frame)`` pairs, frames as encoded.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "flight.tlog"
+    >>> enc = MavlinkEncoder()
+    >>> write_tlog(p, [(1.7e9, enc.local_position_ned(1, (1.0, 0.0, 0.0))),
+    ...                (1.7e9 + 0.1, enc.local_position_ned(101, (2.0, 0.0, 0.0)))])
+    >>> [(round(c.t, 6), len(c.data)) for c in tlog_chunks(p)]
+    [(0.0, 20), (0.1, 20)]
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            for t, frame in records:
+                f.write(_TLOG_STAMP.pack(round(t * 1e6)) + frame)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def tlog_chunks(path: str | Path) -> list[Chunk]:
+    """Read a ``.tlog`` into chunks (one frame each, ``t`` = seconds since the first record).
+
+    A record cut short at the end of the file is dropped.
+
+    Raises
+    ------
+    InputError
+        A record does not start with a MAVLink start byte (not a tlog).
+    """
+    raw = Path(path).read_bytes()
+    chunks: list[Chunk] = []
+    off, t0 = 0, None
+    while len(raw) - off >= 8 + 3:
+        (usec,) = _TLOG_STAMP.unpack_from(raw, off)
+        start = off + 8
+        magic, plen = raw[start], raw[start + 1]
+        if magic == 0xFD:
+            flen = 12 + plen + (_SIGNATURE_LEN if raw[start + 2] & 1 else 0)
+        elif magic == 0xFE:
+            flen = 8 + plen
+        else:
+            raise InputError(f"no MAVLink frame at byte {start} (not a .tlog)", source=str(path))
+        if len(raw) - start < flen:
+            break
+        t0 = usec if t0 is None else t0
+        chunks.append(Chunk((usec - t0) / 1e6, raw[start : start + flen]))
+        off = start + flen
+    return chunks

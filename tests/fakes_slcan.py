@@ -34,8 +34,11 @@ def slcan_line(msg: can.Message) -> bytes:
         dlc = str(msg.dlc)
     else:
         if msg.is_fd:
-            kind = ("B" if msg.bitrate_switch else "D") if msg.is_extended_id else (
-                "b" if msg.bitrate_switch else "d")
+            kind = (
+                ("B" if msg.bitrate_switch else "D")
+                if msg.is_extended_id
+                else ("b" if msg.bitrate_switch else "d")
+            )
             dlc = f"{len2dlc(len(msg.data)):X}"
         else:
             kind = "T" if msg.is_extended_id else "t"

@@ -26,8 +26,14 @@ from mlsstream.sources import open_source
 from tests.canfixtures import MAPS, helix, write_tracker_files
 from tests.fakes_slcan import FakeSlcan
 
-QUANTUM = {"split": 1e-4, "counted": 1e-3, "mux": 1e-3, "fd": 1e-6, "int16mm": 1e-3,
-           "float32": 1e-6}
+QUANTUM = {
+    "split": 1e-4,
+    "counted": 1e-3,
+    "mux": 1e-3,
+    "fd": 1e-6,
+    "int16mm": 1e-3,
+    "float32": 1e-6,
+}
 
 
 @pytest.fixture
@@ -80,8 +86,10 @@ def check_round_trip(samples, points, layout, *, times=True):
 def test_virtual_bus_round_trip(tmp_path, vchannel, layout):
     options, mapping = layout_spec(tmp_path, layout)
     points = helix(50)
-    with open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3&fd=1") as source, \
-            sender(vchannel) as tx:
+    with (
+        open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3&fd=1") as source,
+        sender(vchannel) as tx,
+    ):
         for f in encoded(mapping, points):
             tx.send(f)
         samples = list(source)
@@ -92,13 +100,18 @@ def test_virtual_bus_round_trip(tmp_path, vchannel, layout):
 
 def test_receive_filters_pass_only_mapped_ids(tmp_path, vchannel):
     options, mapping = layout_spec(tmp_path, "split")
-    noise = [can.Message(timestamp=999.0, arbitration_id=i, is_extended_id=False, data=b"\1" * 8)
-             for i in (0x100, 0x312, 0x7FF)]
-    noise.append(can.Message(timestamp=999.0, arbitration_id=0x310, is_extended_id=True,
-                             data=b"\1" * 8))  # same number, extended id: not ours
+    noise = [
+        can.Message(timestamp=999.0, arbitration_id=i, is_extended_id=False, data=b"\1" * 8)
+        for i in (0x100, 0x312, 0x7FF)
+    ]
+    noise.append(
+        can.Message(timestamp=999.0, arbitration_id=0x310, is_extended_id=True, data=b"\1" * 8)
+    )  # same number, extended id: not ours
     for filters, expected in (("1", {}), ("0", {"unknown_id": 4})):
-        with open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3&filters={filters}") as src, \
-                sender(vchannel) as tx:
+        with (
+            open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3&filters={filters}") as src,
+            sender(vchannel) as tx,
+        ):
             for f in noise + encoded(mapping, helix(5)):
                 tx.send(f)
             assert len(list(src)) == 5
@@ -110,29 +123,50 @@ def test_fault_counts_on_the_virtual_bus(tmp_path, vchannel):
     options, mapping = layout_spec(tmp_path, "counted")
     points = helix(30)
     frames = encoded(mapping, points)
-    short = frames[1].__class__(timestamp=0.0, arbitration_id=frames[1].arbitration_id,
-                                is_extended_id=False, data=bytes(frames[1].data[:5]))
-    long_ = can.Message(timestamp=0.0, arbitration_id=frames[1].arbitration_id,
-                        is_extended_id=False, is_fd=True, data=bytes(frames[1].data) + b"\0" * 4)
+    short = frames[1].__class__(
+        timestamp=0.0,
+        arbitration_id=frames[1].arbitration_id,
+        is_extended_id=False,
+        data=bytes(frames[1].data[:5]),
+    )
+    long_ = can.Message(
+        timestamp=0.0,
+        arbitration_id=frames[1].arbitration_id,
+        is_extended_id=False,
+        is_fd=True,
+        data=bytes(frames[1].data) + b"\0" * 4,
+    )
     faults = [
         (2, can.Message(timestamp=0.0, arbitration_id=0x55, is_extended_id=False, data=b"x")),
-        (4, short), (6, long_),
-        (8, can.Message(timestamp=0.0, is_error_frame=True, arbitration_id=0x20000004,
-                        data=b"\0" * 8)),
+        (4, short),
+        (6, long_),
+        (
+            8,
+            can.Message(
+                timestamp=0.0, is_error_frame=True, arbitration_id=0x20000004, data=b"\0" * 8
+            ),
+        ),
     ]
     for index, fault in reversed(faults):
         fault.timestamp = frames[index].timestamp
         frames.insert(index, fault)
-    del frames[30:34]                    # two samples lost: counter skips by 3
-    frames.insert(40, frames[40])        # one frame repeated
-    with open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3&filters=0") as source, \
-            sender(vchannel) as tx:
+    del frames[30:34]  # two samples lost: counter skips by 3
+    frames.insert(40, frames[40])  # one frame repeated
+    with (
+        open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3&filters=0") as source,
+        sender(vchannel) as tx,
+    ):
         for f in frames:
             tx.send(f)
         samples = list(source)
     assert len(samples) == 28
-    assert source.stats.rejected == {"unknown_id": 1, "truncated": 1, "wrong_dlc": 1,
-                                     "error_frame": 1, "counter_repeat": 1}
+    assert source.stats.rejected == {
+        "unknown_id": 1,
+        "truncated": 1,
+        "wrong_dlc": 1,
+        "error_frame": 1,
+        "counter_repeat": 1,
+    }
     assert source.samples.counter_gaps == 1
     assert source.samples.lost == 2
     assert source.stats.received == len(frames)
@@ -141,14 +175,19 @@ def test_fault_counts_on_the_virtual_bus(tmp_path, vchannel):
 def test_host_time_uses_the_injected_monotonic_clock(vchannel):
     ticks = itertools.count(50.0, 0.25)
     mapping = raw_mapping("int16mm")
-    with open_url(f"virtual/{vchannel}?raw=int16mm&time=host&idle_timeout=0.3",
-                  clock=lambda: next(ticks)) as source, sender(vchannel) as tx:
+    with (
+        open_url(
+            f"virtual/{vchannel}?raw=int16mm&time=host&idle_timeout=0.3", clock=lambda: next(ticks)
+        ) as source,
+        sender(vchannel) as tx,
+    ):
         for f in encoded(mapping, helix(4)):
             tx.send(f)
         samples = list(itertools.islice(source, 4))
     times = [s.t for s in samples]
-    assert all(b - a == pytest.approx(0.25, abs=1e-9) or b - a > 0.25
-               for a, b in itertools.pairwise(times))
+    assert all(
+        b - a == pytest.approx(0.25, abs=1e-9) or b - a > 0.25 for a, b in itertools.pairwise(times)
+    )
     assert all(50.0 <= t < 100.0 for t in times)  # host clock, not the frame's epoch stamp
 
 
@@ -165,20 +204,23 @@ def test_registry_opens_can_urls(vchannel):
         source.close()
 
 
-@pytest.mark.parametrize(("spec", "fragment"), [
-    ("virtual/x?raw=int16mm&bitrat=500000", "unknown CAN option 'bitrat'"),
-    ("virtual/x?bitrate=500000", "needs map=MAP.toml"),
-    ("virtual/x?raw=int16mm&map=m.toml", "raw excludes map and dbc"),
-    ("virtual/x?raw=int16mm&id=zz", "id must be an integer"),
-    ("virtual/x?raw=int16mm&time=gps", "time must be 'auto', 'frame' or 'host'"),
-    ("virtual/x?raw=int16mm&filters=maybe", "filters must be 0 or 1"),
-    ("virtual/x?raw=int16mm&window=-2", "window must be positive"),
-    ("virtual?raw=int16mm", "INTERFACE/CHANNEL"),
-    ("nosuchiface/0?raw=int16mm", "CAN interface 'nosuchiface'"),
-    ("log:x.log?raw=int16mm&bitrate=5", "unknown CAN option 'bitrate'"),
-    ("log:x.log?raw=int16mm&speed=-1", "speed must be >= 0"),
-    ("virtual/x?raw=int16mm&raw=float32", "must not repeat"),
-])
+@pytest.mark.parametrize(
+    ("spec", "fragment"),
+    [
+        ("virtual/x?raw=int16mm&bitrat=500000", "unknown CAN option 'bitrat'"),
+        ("virtual/x?bitrate=500000", "needs map=MAP.toml"),
+        ("virtual/x?raw=int16mm&map=m.toml", "raw excludes map and dbc"),
+        ("virtual/x?raw=int16mm&id=zz", "id must be an integer"),
+        ("virtual/x?raw=int16mm&time=gps", "time must be 'auto', 'frame' or 'host'"),
+        ("virtual/x?raw=int16mm&filters=maybe", "filters must be 0 or 1"),
+        ("virtual/x?raw=int16mm&window=-2", "window must be positive"),
+        ("virtual?raw=int16mm", "INTERFACE/CHANNEL"),
+        ("nosuchiface/0?raw=int16mm", "CAN interface 'nosuchiface'"),
+        ("log:x.log?raw=int16mm&bitrate=5", "unknown CAN option 'bitrate'"),
+        ("log:x.log?raw=int16mm&speed=-1", "speed must be >= 0"),
+        ("virtual/x?raw=int16mm&raw=float32", "must not repeat"),
+    ],
+)
 def test_bad_urls_name_the_option(spec, fragment):
     with pytest.raises(ConfigError) as err:
         open_url(spec).close()
@@ -234,10 +276,10 @@ def test_slcan_garbled_lines_are_counted(device):
     mapping = raw_mapping("int16mm")
     frames = encoded(mapping, helix(10))
     device.send(frames[:3])
-    device.send_raw(b"tZZZ8\r")          # python-can's parser raises ValueError
-    device.send_raw(b"t31\r")            # ... and IndexError
-    device.send_raw(b"t3108001122\r")    # DLC 8 with 3 data bytes
-    device.send_raw(b"r3108\r")          # remote frame
+    device.send_raw(b"tZZZ8\r")  # python-can's parser raises ValueError
+    device.send_raw(b"t31\r")  # ... and IndexError
+    device.send_raw(b"t3108001122\r")  # DLC 8 with 3 data bytes
+    device.send_raw(b"r3108\r")  # remote frame
     device.send(frames[3:])
     with open_url(slcan_url(device, "raw=int16mm")) as source:
         samples = list(source)
@@ -364,7 +406,9 @@ def test_real_device_from_environment():
 
     spec = os.environ.get("MLSSTREAM_CAN_CHANNEL")
     if not spec:
-        pytest.skip("set MLSSTREAM_CAN_CHANNEL, e.g. 'slcan//dev/ttyACM0?bitrate=500000&raw=int16mm'")
+        pytest.skip(
+            "set MLSSTREAM_CAN_CHANNEL, e.g. 'slcan//dev/ttyACM0?bitrate=500000&raw=int16mm'"
+        )
     spec = spec.removeprefix("can:")
     with open_url(spec + ("&" if "?" in spec else "?") + "idle_timeout=5") as source:
         samples = list(itertools.islice(source, 20))

@@ -59,8 +59,9 @@ def test_original_timing_with_absolute_deadlines(tmp_path, rng):
     # the wake-ups are late by 0..3 ms each, as on a loaded machine
     late = np.random.default_rng(7).uniform(0.0, 0.003, 1000)
     clock = FakeClock(late=iter(late).__next__)
-    source = open_url(f"log:{path}?raw=int16mm&speed=1", pace_clock=clock.clock,
-                      pace_sleep=clock.sleep)
+    source = open_url(
+        f"log:{path}?raw=int16mm&speed=1", pace_clock=clock.clock, pace_sleep=clock.sleep
+    )
     arrivals, times = [], []
     for s in source:
         arrivals.append(clock.now)
@@ -83,8 +84,12 @@ def test_speed_scales_the_delays(tmp_path, rng):
     frames = irregular_frames(rng, 30)
     path = write_log(tmp_path / "rig.log", frames)
     clock = FakeClock()
-    arrivals = [clock.now for _ in open_url(f"log:{path}?raw=int16mm&speed=4",
-                                           pace_clock=clock.clock, pace_sleep=clock.sleep)]
+    arrivals = [
+        clock.now
+        for _ in open_url(
+            f"log:{path}?raw=int16mm&speed=4", pace_clock=clock.clock, pace_sleep=clock.sleep
+        )
+    ]
     original = np.array([f.timestamp for f in frames])
     assert np.diff(arrivals) == pytest.approx(np.diff(original) / 4, abs=1e-6)
 
@@ -95,12 +100,25 @@ def test_speed_zero_never_sleeps_and_max_gap_caps_pauses(tmp_path, rng):
         f.timestamp += 3600.0  # the logger was paused for an hour
     path = write_log(tmp_path / "rig.log", frames)
     clock = FakeClock()
-    assert len(list(open_url(f"log:{path}?raw=int16mm&speed=0", pace_clock=clock.clock,
-                             pace_sleep=clock.sleep))) == 20
+    assert (
+        len(
+            list(
+                open_url(
+                    f"log:{path}?raw=int16mm&speed=0",
+                    pace_clock=clock.clock,
+                    pace_sleep=clock.sleep,
+                )
+            )
+        )
+        == 20
+    )
     assert clock.requests == []
     start = clock.now
-    samples = list(open_url(f"log:{path}?raw=int16mm&max_gap=0.5", pace_clock=clock.clock,
-                            pace_sleep=clock.sleep))
+    samples = list(
+        open_url(
+            f"log:{path}?raw=int16mm&max_gap=0.5", pace_clock=clock.clock, pace_sleep=clock.sleep
+        )
+    )
     assert len(samples) == 20
     pause = frames[10].timestamp - frames[9].timestamp
     span = frames[-1].timestamp - frames[0].timestamp
@@ -161,14 +179,19 @@ def test_a_recorded_rig_drives_a_live_bus_source(tmp_path, rng):
 
     dbc, toml = write_tracker_files(tmp_path, "counted")
     mapping = load_mapping(toml, dbc)
-    frames = [f for i, (t, p) in enumerate(helix(30))
-              for f in encode_sample(mapping, Sample(t, p), counter=i)]
+    frames = [
+        f
+        for i, (t, p) in enumerate(helix(30))
+        for f in encode_sample(mapping, Sample(t, p), counter=i)
+    ]
     path = write_log(tmp_path / "rig.blf", frames)
     direct = list(open_url(f"log:{path}?map={toml}&dbc={dbc}&speed=0"))
     channel = f"mls-{uuid.uuid4().hex[:8]}"
     clock = FakeClock()
-    with open_url(f"virtual/{channel}?map={toml}&dbc={dbc}&idle_timeout=0.3") as live, \
-            can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as tx:
+    with (
+        open_url(f"virtual/{channel}?map={toml}&dbc={dbc}&idle_timeout=0.3") as live,
+        can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as tx,
+    ):
         sent = send_log(paced(read_log(path), 1.0, clock=clock.clock, sleep=clock.sleep), tx)
         samples = list(live)
     assert sent == 60

@@ -78,9 +78,13 @@ def test_encoded_bytes_match_protocols_doc(tmp_path):
     xy = db.get_message_by_name("TRK_POS_XY")
     assert xy.encode({"PosX": 1.2345, "PosY": -0.5}).hex(" ") == "39 30 00 00 78 ec ff ff"
     mux = mapping_from_dict(
-        {"x": {"message": "TRK_POS_MUX", "signal": "PosX"},
-         "y": {"message": "TRK_POS_MUX", "signal": "PosY"},
-         "z": {"message": "TRK_POS_MUX", "signal": "PosZ"}}, db)
+        {
+            "x": {"message": "TRK_POS_MUX", "signal": "PosX"},
+            "y": {"message": "TRK_POS_MUX", "signal": "PosY"},
+            "z": {"message": "TRK_POS_MUX", "signal": "PosZ"},
+        },
+        db,
+    )
     frames = encode_sample(mux, Sample(0.0, (0.0, 2.5, 0.0)))
     assert frames[1].data.hex(" ") == "01 c4 09 00 00 00 00 00"
 
@@ -101,23 +105,28 @@ def test_orphan_value_tables_load_without_editing_the_file(tmp_path, caplog):
     assert load_mapping(toml, dbc).frame_ids == {784, 785}
 
 
-@pytest.mark.parametrize(("cfg", "fragment"), [
-    ({"x": {"message": "TRK_POS_XY", "signal": "PosQ"}}, "signal 'PosQ' not found in message"),
-    ({"x": {"message": "NOPE", "signal": "PosX"}}, "no message named 'NOPE'"),
-    ({"x": {"message": 4000, "signal": "PosX"}}, "no message with frame id 4000"),
-    ({"x": {"message": "TRK_POS_MUX", "signal": "PosX", "mux": 1}}, "mux must be one of [0]"),
-    ({"x": {"message": "TRK_POS_XY", "signal": "PosX", "mux": 1}}, "is not multiplexed"),
-    ({"x": {"message": "TRK_POS_XY", "signal": "PosX", "gain": 2}}, "unknown key(s) ['gain']"),
-    ({"scale_to_m": 0}, "scale_to_m must be positive"),
-    ({"window": -1}, "window must be positive"),
-    ({"speed": 1}, "unknown key(s) ['speed']"),
-    ({"counter": {"message": "TRK_POS_FD", "signal": "TimeUs"}}, "carries no mapped axis"),
-])
+@pytest.mark.parametrize(
+    ("cfg", "fragment"),
+    [
+        ({"x": {"message": "TRK_POS_XY", "signal": "PosQ"}}, "signal 'PosQ' not found in message"),
+        ({"x": {"message": "NOPE", "signal": "PosX"}}, "no message named 'NOPE'"),
+        ({"x": {"message": 4000, "signal": "PosX"}}, "no message with frame id 4000"),
+        ({"x": {"message": "TRK_POS_MUX", "signal": "PosX", "mux": 1}}, "mux must be one of [0]"),
+        ({"x": {"message": "TRK_POS_XY", "signal": "PosX", "mux": 1}}, "is not multiplexed"),
+        ({"x": {"message": "TRK_POS_XY", "signal": "PosX", "gain": 2}}, "unknown key(s) ['gain']"),
+        ({"scale_to_m": 0}, "scale_to_m must be positive"),
+        ({"window": -1}, "window must be positive"),
+        ({"speed": 1}, "unknown key(s) ['speed']"),
+        ({"counter": {"message": "TRK_POS_FD", "signal": "TimeUs"}}, "carries no mapped axis"),
+    ],
+)
 def test_bad_mapping_is_one_clear_config_error(tmp_path, cfg, fragment):
     db = load_dbc(write_tracker_files(tmp_path, "split")[0])
-    base = {"x": {"message": "TRK_POS_XY", "signal": "PosX"},
-            "y": {"message": "TRK_POS_XY", "signal": "PosY"},
-            "z": {"message": "TRK_POS_Z", "signal": "PosZ"}}
+    base = {
+        "x": {"message": "TRK_POS_XY", "signal": "PosX"},
+        "y": {"message": "TRK_POS_XY", "signal": "PosY"},
+        "z": {"message": "TRK_POS_Z", "signal": "PosZ"},
+    }
     with pytest.raises(ConfigError) as err:
         mapping_from_dict({**base, **cfg}, db)
     assert fragment in str(err.value)
@@ -126,8 +135,13 @@ def test_bad_mapping_is_one_clear_config_error(tmp_path, cfg, fragment):
 def test_missing_axis_and_missing_files(tmp_path):
     db = load_dbc(write_tracker_files(tmp_path, "split")[0])
     with pytest.raises(ConfigError, match="missing axis 'z'"):
-        mapping_from_dict({"x": {"message": "TRK_POS_XY", "signal": "PosX"},
-                           "y": {"message": "TRK_POS_XY", "signal": "PosY"}}, db)
+        mapping_from_dict(
+            {
+                "x": {"message": "TRK_POS_XY", "signal": "PosX"},
+                "y": {"message": "TRK_POS_XY", "signal": "PosY"},
+            },
+            db,
+        )
     with pytest.raises(InputError, match="DBC file not found"):
         load_dbc(tmp_path / "absent.dbc")
     with pytest.raises(ConfigError, match="no DBC given"):
@@ -138,9 +152,11 @@ def test_duplicate_message_names_need_a_frame_id(tmp_path):
     text = TRACKER_DBC.replace("BO_ 789 TRK_POS_ZC", "BO_ 789 TRK_POS_Z")
     (tmp_path / "dup.dbc").write_text(text)
     db = load_dbc(tmp_path / "dup.dbc")
-    cfg = {"x": {"message": "TRK_POS_XY", "signal": "PosX"},
-           "y": {"message": "TRK_POS_XY", "signal": "PosY"},
-           "z": {"message": "TRK_POS_Z", "signal": "PosZ"}}
+    cfg = {
+        "x": {"message": "TRK_POS_XY", "signal": "PosX"},
+        "y": {"message": "TRK_POS_XY", "signal": "PosY"},
+        "z": {"message": "TRK_POS_Z", "signal": "PosZ"},
+    }
     with pytest.raises(ConfigError, match=r"names several messages \(frame ids 785, 789\)"):
         mapping_from_dict(cfg, db)
     cfg["z"]["message"] = "0x311"
@@ -159,8 +175,9 @@ def test_raw_int16mm_layout_is_the_documented_struct():
     assert bytes(frame.data) == struct.pack("<hhhBB", 1234, -500, 32767, 300 % 256, 0)
     # a device writing the struct by hand is decoded to metres
     data = struct.pack("<hhhBB", -32768, 7, 12, 9, 0)
-    sample = SampleAssembler(mapping).feed(can.Message(timestamp=5.0, arbitration_id=0x310,
-                                                       is_extended_id=False, data=data))
+    sample = SampleAssembler(mapping).feed(
+        can.Message(timestamp=5.0, arbitration_id=0x310, is_extended_id=False, data=data)
+    )
     assert sample.position == pytest.approx((-32.768, 0.007, 0.012))
 
 
@@ -171,8 +188,9 @@ def test_raw_float32_layout_is_three_le_floats_in_one_fd_frame():
     assert frame.is_extended_id
     assert len(frame.data) == 12
     assert struct.unpack("<fff", bytes(frame.data)) == (1.5, -2.25, 1000.0)
-    assert mapping.can_filters() == [{"can_id": 0x18FF0010, "can_mask": 0x1FFFFFFF,
-                                      "extended": True}]
+    assert mapping.can_filters() == [
+        {"can_id": 0x18FF0010, "can_mask": 0x1FFFFFFF, "extended": True}
+    ]
 
 
 def test_raw_layout_name_is_checked():
@@ -193,24 +211,40 @@ def test_frame_faults_are_counted_by_reason_and_never_raise(tmp_path):
         can.Message(timestamp=1.0, arbitration_id=786, is_extended_id=False, data=b"\x00" * 5),
         can.Message(timestamp=1.0, arbitration_id=786, is_extended_id=False, data=b"\x00" * 12),
         can.Message(timestamp=1.0, is_error_frame=True),
-        can.Message(timestamp=1.0, arbitration_id=786, is_extended_id=False,
-                    is_remote_frame=True, dlc=8),
-        can.Message(timestamp=1.0, arbitration_id=786, is_extended_id=False,
-                    data=b"\x03" + bytes(x0.data[1:])),  # multiplexer value 3 is not in the DBC
+        can.Message(
+            timestamp=1.0, arbitration_id=786, is_extended_id=False, is_remote_frame=True, dlc=8
+        ),
+        can.Message(
+            timestamp=1.0,
+            arbitration_id=786,
+            is_extended_id=False,
+            data=b"\x03" + bytes(x0.data[1:]),
+        ),  # multiplexer value 3 is not in the DBC
     ]
     asm = SampleAssembler(mapping)
     samples = asm.feed_all([*bad, *good])
     assert len(samples) == 10
-    assert asm.frames.rejected == {"unknown_id": 1, "truncated": 1, "wrong_dlc": 1,
-                                   "error_frame": 1, "remote_frame": 1, "decode_error": 1}
+    assert asm.frames.rejected == {
+        "unknown_id": 1,
+        "truncated": 1,
+        "wrong_dlc": 1,
+        "error_frame": 1,
+        "remote_frame": 1,
+        "decode_error": 1,
+    }
     assert asm.frames.received == asm.frames.good + sum(asm.frames.rejected.values()) == 36
 
 
 def test_multiplexer_value_not_in_the_mapping_is_counted(tmp_path):
     db = load_dbc(write_tracker_files(tmp_path, "mux")[0])
-    mapping = mapping_from_dict({"x": {"message": "TRK_POS_MUX", "signal": "PosX"},
-                                 "y": {"message": "TRK_POS_MUX", "signal": "PosY"},
-                                 "z": {"message": "TRK_POS_Z", "signal": "PosZ"}}, db)
+    mapping = mapping_from_dict(
+        {
+            "x": {"message": "TRK_POS_MUX", "signal": "PosX"},
+            "y": {"message": "TRK_POS_MUX", "signal": "PosY"},
+            "z": {"message": "TRK_POS_Z", "signal": "PosZ"},
+        },
+        db,
+    )
     full = load_mapping(tmp_path / "mux.toml", tmp_path / "tracker.dbc")
     z_by_mux = [f for f in frames_for(full, helix(3)) if f.data[0] == 2]
     asm = SampleAssembler(mapping)
@@ -223,9 +257,9 @@ def test_counter_skips_and_repeats(tmp_path):
     mapping = load_mapping(toml, dbc)
     points = helix(20)
     frames = frames_for(mapping, points, first_counter=250)  # wraps 255 -> 0
-    del frames[10:14]            # samples 5 and 6 lost entirely: one gap of 2
+    del frames[10:14]  # samples 5 and 6 lost entirely: one gap of 2
     frames.insert(20, frames[19])  # Z part of a sample repeated: counter_repeat
-    frames.insert(4, frames[4])    # XY repeated before its Z: counter_repeat too
+    frames.insert(4, frames[4])  # XY repeated before its Z: counter_repeat too
     asm = SampleAssembler(mapping)
     samples = asm.feed_all(frames)
     assert len(samples) == 18
@@ -233,8 +267,9 @@ def test_counter_skips_and_repeats(tmp_path):
     assert asm.samples.counter_gaps == 1
     assert asm.samples.lost == 2
     assert asm.samples.incomplete == 0
-    assert [s.t for s in samples] == pytest.approx([t for i, (t, _) in enumerate(points)
-                                                    if i not in (5, 6)])
+    assert [s.t for s in samples] == pytest.approx(
+        [t for i, (t, _) in enumerate(points) if i not in (5, 6)]
+    )
 
 
 def test_counted_parts_pair_only_on_equal_counters(tmp_path):
@@ -250,23 +285,28 @@ def test_counted_parts_pair_only_on_equal_counters(tmp_path):
     # no sample mixes two counters: every position is one of the originals
     originals = [p for _, p in helix(6)]
     for s in samples:
-        assert any(all(abs(a - b) < 1e-3 for a, b in zip(s.position, p, strict=True))
-                   for p in originals)
+        assert any(
+            all(abs(a - b) < 1e-3 for a, b in zip(s.position, p, strict=True)) for p in originals
+        )
 
 
 def test_window_pairing_without_counter_in_every_part(tmp_path):
     dbc, toml = write_tracker_files(tmp_path, "split")  # window = 5 ms, counter only in Z
     mapping = load_mapping(toml, dbc)
     assert not mapping.counted
-    by_sample = [frames_for(mapping, [p], spacing=0.001, first_counter=i)
-                 for i, p in enumerate(helix(10))]
+    by_sample = [
+        frames_for(mapping, [p], spacing=0.001, first_counter=i) for i, p in enumerate(helix(10))
+    ]
     by_sample[2][1].timestamp += 0.007  # Z of sample 2 arrives 8 ms after its XY: too late
-    del by_sample[3][0]                 # XY of sample 3 lost: Z3 replaces the stale Z2
+    del by_sample[3][0]  # XY of sample 3 lost: Z3 replaces the stale Z2
     by_sample[6].insert(0, by_sample[6][0])  # XY of sample 6 twice before its Z
     asm = SampleAssembler(mapping)
     samples = asm.feed_all([f for fs in by_sample for f in fs])
-    assert [round(s.t, 3) for s in samples] == [1000.0, 1000.01, *(round(1000 + i / 100, 3)
-                                                                   for i in range(4, 10))]
+    assert [round(s.t, 3) for s in samples] == [
+        1000.0,
+        1000.01,
+        *(round(1000 + i / 100, 3) for i in range(4, 10)),
+    ]
     # XY2 expired, Z2 replaced by Z3, Z3 expired before XY4, first XY6 replaced by the second
     assert asm.samples.incomplete == 4
     assert asm.samples.counter_gaps == 1
@@ -277,8 +317,13 @@ def test_window_pairing_without_counter_in_every_part(tmp_path):
 def test_incomplete_tail_and_non_finite_values():
     mapping = raw_mapping("float32")
     frames = frames_for(mapping, helix(3))
-    nan = can.Message(timestamp=2000.0, arbitration_id=0x313, is_extended_id=False, is_fd=True,
-                      data=struct.pack("<fff", 1.0, math.nan, 0.0))
+    nan = can.Message(
+        timestamp=2000.0,
+        arbitration_id=0x313,
+        is_extended_id=False,
+        is_fd=True,
+        data=struct.pack("<fff", 1.0, math.nan, 0.0),
+    )
     asm = SampleAssembler(mapping)
     assert len(asm.feed_all([*frames, nan])) == 3
     assert asm.frames.rejected == {"non_finite": 1}
@@ -326,14 +371,34 @@ window = 0.01
     pos, alt = db.get_message_by_frame_id(19), db.get_message_by_frame_id(20)
 
     def fix(t, lat, lon, h, valid=1):
-        return [can.Message(timestamp=t, arbitration_id=19, is_extended_id=False,
-                            data=pos.encode({"Latitude": lat, "Longitude": lon,
-                                             "PositionValid": valid, "PositionAccuracy": 1})),
-                can.Message(timestamp=t + 0.0003, arbitration_id=20, is_extended_id=False,
-                            data=alt.encode({"Altitude": h, "AltitudeValid": 1}))]
+        return [
+            can.Message(
+                timestamp=t,
+                arbitration_id=19,
+                is_extended_id=False,
+                data=pos.encode(
+                    {
+                        "Latitude": lat,
+                        "Longitude": lon,
+                        "PositionValid": valid,
+                        "PositionAccuracy": 1,
+                    }
+                ),
+            ),
+            can.Message(
+                timestamp=t + 0.0003,
+                arbitration_id=20,
+                is_extended_id=False,
+                data=alt.encode({"Altitude": h, "AltitudeValid": 1}),
+            ),
+        ]
 
-    frames = [*fix(1.0, 56.070409, 10.160099, 92.2), *fix(2.0, 56.070419, 10.160099, 93.2),
-              *fix(3.0, 1.0, 1.0, 0.0, valid=0), *fix(4.0, 56.070409, 10.160199, 92.2)]
+    frames = [
+        *fix(1.0, 56.070409, 10.160099, 92.2),
+        *fix(2.0, 56.070419, 10.160099, 93.2),
+        *fix(3.0, 1.0, 1.0, 0.0, valid=0),
+        *fix(4.0, 56.070409, 10.160199, 92.2),
+    ]
     asm = SampleAssembler(mapping)
     samples = asm.feed_all(frames)
     assert [s.t for s in samples] == [1.0, 2.0, 4.0]
@@ -369,11 +434,15 @@ BO_ 1281 GPS_ALT: 8 Vector__XXX
  SG_ Seq2 : 40|8@1+ (1,0) [0|255] "" Vector__XXX
 """)  # Motorola (big-endian) lat/lon in 1e-7 deg, altitude in cm
     origin = (41.5749659, -93.7505719, 246.719)
-    mapping = mapping_from_dict({
-        "lat": {"message": "GPS_LATLON", "signal": "Lat"},
-        "lon": {"message": "GPS_LATLON", "signal": "Lon"},
-        "alt": {"message": "GPS_ALT", "signal": "AltCm", "scale": 0.01},
-        "origin": list(origin)}, db)
+    mapping = mapping_from_dict(
+        {
+            "lat": {"message": "GPS_LATLON", "signal": "Lat"},
+            "lon": {"message": "GPS_LATLON", "signal": "Lon"},
+            "alt": {"message": "GPS_ALT", "signal": "AltCm", "scale": 0.01},
+            "origin": list(origin),
+        },
+        db,
+    )
     asm = SampleAssembler(mapping)
     enu = [(10.0 * i, -5.0 * i, 0.5 * i) for i in range(5)]
     frames = []
@@ -386,7 +455,12 @@ BO_ 1281 GPS_ALT: 8 Vector__XXX
     for s, p in zip(samples, enu, strict=True):
         # 1e-7 deg is 1.1 cm north, 0.8 cm east here; altitude to 1 cm
         assert s.position == pytest.approx(p, abs=0.012)
-    no_origin = mapping_from_dict({"lat": {"message": "GPS_LATLON", "signal": "Lat"},
-                                   "lon": {"message": "GPS_LATLON", "signal": "Lon"}}, db)
+    no_origin = mapping_from_dict(
+        {
+            "lat": {"message": "GPS_LATLON", "signal": "Lat"},
+            "lon": {"message": "GPS_LATLON", "signal": "Lon"},
+        },
+        db,
+    )
     with pytest.raises(ConfigError, match="needs origin"):
         encode_sample(no_origin, Sample(0.0, (0.0, 0.0, 0.0)))

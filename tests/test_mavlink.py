@@ -203,3 +203,35 @@ def test_pty_reconnection(tmp_path):
     assert [s.x for s in samples] == list(range(1, 21))
     assert src.stats.reconnects == 1
     assert src.stats.rejected == Counter(truncated=1)
+
+
+def test_tlog_round_trip_read_by_pymavlink_and_replayed(tmp_path):
+    """Our .tlog is what pymavlink's own log reader expects; its frames decode offline."""
+    from pymavlink import mavutil
+
+    from adapters.mavlink import tlog_chunks, write_tlog
+    from adapters.serialcapture import Capture, CaptureSource
+
+    enc = MavlinkEncoder()
+    t0 = 1_700_000_000.0
+    records = [
+        (t0 + 0.05 * k, enc.local_position_ned(10 * k + 1, (k, 0.5, -1.0))) for k in range(20)
+    ]
+    records.insert(5, (t0 + 0.26, enc.heartbeat()))
+    path = tmp_path / "flight.tlog"
+    write_tlog(path, records)
+    log = mavutil.mavlink_connection(str(path))
+    stamps = []
+    while (msg := log.recv_match(blocking=False)) is not None:
+        if msg.get_type() == "LOCAL_POSITION_NED":
+            stamps.append((msg._timestamp, msg.x))
+    log.close()
+    assert [x for _, x in stamps] == list(range(20))
+    assert [t for t, _ in stamps] == pytest.approx([t for t, f in records if f[7] == 32], abs=1e-5)
+    chunks = tlog_chunks(path)
+    assert [c.data for c in chunks] == [f for _, f in records]
+    assert [c.t for c in chunks] == pytest.approx([t - t0 for t, _ in records], abs=1e-6)
+    src = CaptureSource(Capture({"port": str(path)}, chunks), MavlinkDecoder(enu=True))
+    samples = list(src)
+    assert [s.position for s in samples] == [(0.5, k, 1.0) for k in range(20)]
+    assert src.stats.rejected == {"unused_message": 1}
