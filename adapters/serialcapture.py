@@ -17,24 +17,20 @@ A file cut short (recorder killed) is read up to its last complete record
 (``Capture.truncated`` is then True).  Files are written atomically: to a
 temporary file beside the target, moved into place on close.
 
-Extra: ``serial`` (pyserial) for :func:`record`; the rest is standard library.
+Extra: ``serial`` (pyserial) for :func:`record`; the rest is standard library
+(:class:`PtyPlayer` needs a POSIX system; the file format works everywhere).
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import math
 import os
-import pty
-import select
 import struct
 import tempfile
-import termios
 import threading
 import time
-import tty
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -425,6 +421,9 @@ class PtyPlayer:
         self.open_timeout = open_timeout
         self.clock = clock
         self.sleep = sleep
+        import pty
+        import tty
+
         self._master, slave = pty.openpty()
         tty.setraw(slave)
         self.device = os.ttyname(slave)
@@ -448,6 +447,8 @@ class PtyPlayer:
 
     def wait_reader(self, timeout: float) -> bool:
         """Wait until some process has the pty open; False on timeout or stop."""
+        import select
+
         poller = select.poll()
         poller.register(self._master, select.POLLHUP)
         deadline = time.monotonic() + timeout
@@ -460,6 +461,9 @@ class PtyPlayer:
         return False
 
     def _queued(self) -> int:
+        import fcntl
+        import termios
+
         fd = os.open(self.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         try:
             return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
@@ -482,6 +486,8 @@ class PtyPlayer:
         return True
 
     def _write(self, data: bytes) -> None:
+        import select
+
         view = memoryview(data)
         while view and not self.stop.is_set():
             _, writable, _ = select.select([], [self._master], [], 0.1)
