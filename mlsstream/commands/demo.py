@@ -28,8 +28,10 @@ def _along_cross_mm(times: np.ndarray, truth: np.ndarray, out: np.ndarray) -> tu
     err = (out - truth)[moving]
     along = np.sum(err * tangent, axis=1)
     cross = err - along[:, None] * tangent
-    return (1000.0 * float(np.sqrt(np.mean(along**2))),
-            1000.0 * float(np.sqrt(np.mean(np.sum(cross**2, axis=1)))))
+    return (
+        1000.0 * float(np.sqrt(np.mean(along**2))),
+        1000.0 * float(np.sqrt(np.mean(np.sum(cross**2, axis=1)))),
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -42,8 +44,10 @@ def run(args: argparse.Namespace) -> int:
     truth = read_path_csv(truth_path).points if truth_path.exists() else None
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    print(f"mlsstream demo: {noisy_path} ({len(table.points)} samples, "
-          f"{table.times[-1] - table.times[0]:.1f} s)")
+    print(
+        f"mlsstream demo: {noisy_path} ({len(table.points)} samples, "
+        f"{table.times[-1] - table.times[0]:.1f} s)"
+    )
     header = f"{'mode':<22}{'RMSE mm':>9}{'along mm':>10}{'across mm':>11}   output"
     print(header)
     print("-" * len(header))
@@ -54,8 +58,13 @@ def run(args: argparse.Namespace) -> int:
         res = smooth_timed(table.times, table.points, trackers=table.ids, mode=mode, lag=lag)
         name = f"{mode} (lag {1000 * lag:.0f} ms)" if mode == "fixed-lag" else mode
         target = out_dir / f"{noisy_path.stem}_{mode}.csv"
-        write_path_csv(target, res.points, times=table.times, ids=table.ids,
-                       extra={"flags": [int(f) for f in res.flags]})
+        write_path_csv(
+            target,
+            res.points,
+            times=table.times,
+            ids=table.ids,
+            extra={"flags": [int(f) for f in res.flags]},
+        )
         if truth is not None:
             a, c = _along_cross_mm(table.times, truth, res.points)
             print(f"{name:<22}{_rms_mm(res.points - truth):>9.2f}{a:>10.2f}{c:>11.2f}   {target}")
@@ -66,10 +75,12 @@ def run(args: argparse.Namespace) -> int:
             chosen = res.params["chosen"]
     for tid, sigma in noise.items():
         ch = chosen[tid]
-        print(f"automatic parameters (tracker {tid}): noise {1000 * sigma:.2f} mm per axis, "
-              f"time scale {1000 * ch['time_scale_min']:.0f}..{1000 * ch['time_scale_max']:.0f} ms "
-              f"(median {1000 * ch['time_scale_median']:.0f}), "
-              f"bandwidth median {1000 * ch['bandwidth_median']:.1f} mm")
+        print(
+            f"automatic parameters (tracker {tid}): noise {1000 * sigma:.2f} mm per axis, "
+            f"time scale {1000 * ch['time_scale_min']:.0f}..{1000 * ch['time_scale_max']:.0f} ms "
+            f"(median {1000 * ch['time_scale_median']:.0f}), "
+            f"bandwidth median {1000 * ch['bandwidth_median']:.1f} mm"
+        )
     if truth is None:
         print(f"(no {truth_path.name} beside the recording: errors not shown)", file=sys.stderr)
     return 0
@@ -77,11 +88,17 @@ def run(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``demo`` command."""
-    p = sub.add_parser("demo", help="smooth the bundled noisy recording and print before/after",
-                       description="Smooth recordings/demo_helix.csv in the three modes, write the "
-                       "results and compare them with the recording's ground truth.")
-    p.add_argument("--recording", default=str(RECORDINGS / "demo_helix.csv"),
-                   help="a t,x,y,z CSV (default: the bundled demo_helix.csv); a NAME_truth.csv "
-                   "beside it gives the error figures")
+    p = sub.add_parser(
+        "demo",
+        help="smooth the bundled noisy recording and print before/after",
+        description="Smooth recordings/demo_helix.csv in the three modes, write the "
+        "results and compare them with the recording's ground truth.",
+    )
+    p.add_argument(
+        "--recording",
+        default=str(RECORDINGS / "demo_helix.csv"),
+        help="a t,x,y,z CSV (default: the bundled demo_helix.csv); a NAME_truth.csv "
+        "beside it gives the error figures",
+    )
     p.add_argument("--out", default="out", help="output folder (default: ./out)")
     p.set_defaults(func=run)

@@ -1,4 +1,9 @@
-"""``mlsstream smooth IN.csv -o OUT.csv``: smooth a recorded path file."""
+"""``mlsstream smooth IN.csv -o OUT.csv``: smooth a recorded path file.
+
+With a ``t`` column the timed smoother runs in ``--mode offline`` (default),
+``fixed-lag`` or ``causal``; without one (or with ``--geometric``) the
+paper's purely geometric MLS projection runs, with optional marked corners.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +12,12 @@ import sys
 
 import numpy as np
 
-from mlsstream.csvio import read_path_csv, write_path_csv
+from mlsstream.commands.options import add_smoother_arguments, smoother_params
+from mlsstream.config import MODES, SmootherConfig
+from mlsstream.csvio import PathTable, read_path_csv, write_path_csv
 from mlsstream.errors import ConfigError, InputError
 from mlsstream.geometric import smooth
+from mlsstream.offline import smooth_timed
 
 
 def _corners(text: str | None, unordered: bool) -> list[int] | np.ndarray | None:
@@ -27,23 +35,22 @@ def _corners(text: str | None, unordered: bool) -> list[int] | np.ndarray | None
         raise ConfigError(f"--corners must be {rule}, got {text!r}") from None
 
 
-def run(args: argparse.Namespace) -> int:
-    """Execute ``mlsstream smooth``."""
-    table = read_path_csv(args.input)
-    finite = int(np.count_nonzero(np.isfinite(table.points).all(axis=1)))
-    if finite < 2:
-        raise InputError(
-            f"too few points: need at least 2 rows with a position, got {finite}",
-            source=table.source,
-        )
-    corners = _corners(args.corners, args.unordered)
+def _flags_column(flags: np.ndarray) -> dict[str, list[int]]:
+    return {"flags": [int(f) for f in flags]}
+
+
+def _run_geometric(args: argparse.Namespace, table: PathTable, params: dict) -> int:
+    degree = params.pop("degree", 2)
+    if params:
+        names = ", ".join("--" + k.replace("_", "-") for k in params)
+        raise ConfigError(f"{names} need a t column (timed smoothing); this file has none")
     result = smooth(
         table.points,
-        bandwidth=args.bandwidth,
-        degree=args.degree,
+        bandwidth=args.bandwidth if args.bandwidth is not None else "4.5x",
+        degree=degree,
         ordered=not args.unordered,
         closed=args.closed,
-        corners=corners,
+        corners=_corners(args.corners, args.unordered),
         solver=args.solver,
     )
     write_path_csv(
@@ -51,16 +58,81 @@ def run(args: argparse.Namespace) -> int:
         result.points,
         times=table.times,
         ids=table.ids,
-        extra={"flags": [int(f) for f in result.flags]},
+        extra=_flags_column(result.flags),
     )
     c = result.counts
     print(
-        f"smoothed {len(table.points)} rows of {table.source} ({c['missing']} missing, "
-        f"{c['fallback']} fallbacks, {c['corners']} corners) with bandwidth "
+        f"smoothed {len(table.points)} rows of {table.source} geometrically ({c['missing']} "
+        f"missing, {c['fallback']} fallbacks, {c['corners']} corners) with bandwidth "
         f"{result.bandwidth:.6g} m (median spacing {result.spacing:.6g} m) -> {args.output}",
         file=sys.stderr,
     )
     return 0
+
+
+def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
+    if args.corners:
+        raise ConfigError("--corners applies to geometric smoothing (add --geometric)")
+    if args.bandwidth is not None:
+        try:
+            params["bandwidth"] = float(args.bandwidth)
+        except ValueError:
+            raise ConfigError(
+                f"--bandwidth must be metres for timed smoothing (multiples of the spacing "
+                f"are for geometric smoothing), got {args.bandwidth!r}"
+            ) from None
+    params.setdefault("mode", "offline")
+    config = SmootherConfig(**params)
+    res = smooth_timed(table.times, table.points, trackers=table.ids, config=config)
+    write_path_csv(
+        args.output, res.points, times=table.times, ids=table.ids, extra=_flags_column(res.flags)
+    )
+    c = res.counts
+    noise = res.params["noise"]
+    chosen = res.params.get("chosen", {})
+    parts = []
+    if not isinstance(noise, dict):
+        parts.append(
+            "noise "
+            + (
+                f"{1000 * noise:.3g} mm (given)"
+                if noise
+                else "estimated per window, bandwidth and time scale per sample"
+            )
+        )
+        noise = {}
+    for tid, sigma in noise.items():
+        text = f"tracker {tid}: noise {1000 * sigma:.3g} mm"
+        if tid in chosen:
+            ch = chosen[tid]
+            text += (
+                f", time scale median {1000 * ch['time_scale_median']:.0f} ms, "
+                f"bandwidth median {1000 * ch['bandwidth_median']:.3g} mm"
+            )
+        parts.append(text)
+    print(
+        f"smoothed {len(table.points)} rows of {table.source} in {config.mode} mode "
+        f"(lag {config.effective_lag:g} s): {c['emitted']} emitted, {c['missing']} missing, "
+        f"{c['rejected']} rejected (non-increasing time), {c['segments']} segments, "
+        f"{c['fallbacks']} fallbacks; {'; '.join(parts)} -> {args.output}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute ``mlsstream smooth``."""
+    params = smoother_params(args, skip=("bandwidth",))
+    table = read_path_csv(args.input)
+    finite = int(np.count_nonzero(np.isfinite(table.points).all(axis=1)))
+    if finite < 2:
+        raise InputError(
+            f"too few points: need at least 2 rows with a position, got {finite}",
+            source=table.source,
+        )
+    if table.times is not None and not args.geometric:
+        return _run_timed(args, table, params)
+    return _run_geometric(args, table, params)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -68,37 +140,46 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "smooth",
         help="smooth a recorded path file (CSV with header t?,x,y,z,id?)",
-        description="Smooth a CSV path file. Output: the same rows in the same order, with the "
-        "same t and id columns, smoothed x,y,z and a flags column. Written atomically.",
+        description="Smooth a CSV path file. With a t column: timed smoothing in --mode offline "
+        "(default), fixed-lag or causal (each row gets the value a live stream would emit for "
+        "it). Without one: the paper's geometric MLS projection. Output: the same rows in the "
+        "same order, with the same t and id columns, smoothed x,y,z and a flags column. "
+        "Written atomically (temporary file, then rename).",
     )
     p.add_argument(
-        "input", metavar="IN.csv", help="input CSV: header with x,y,z (m), optional t (s), id"
+        "input",
+        metavar="IN.csv",
+        help="input CSV: header naming x,y,z (metres), optional t (seconds) and id",
     )
     p.add_argument("-o", "--output", metavar="OUT.csv", required=True, help="output CSV")
     p.add_argument(
         "--bandwidth",
-        default="4.5x",
-        help="Gaussian weight standard deviation s in metres, or Kx = K times the median "
-        "point spacing (default 4.5x). The paper's h is 2*s**2.",
+        default=None,
+        help="Gaussian weight standard deviation s in metres; for geometric smoothing also Kx "
+        "= K times the median point spacing (default 4.5x geometric, automatic timed). "
+        "The paper's h is 2*s**2.",
+    )
+    p.add_argument(
+        "--geometric",
+        action="store_true",
+        help="ignore the t column: the paper's purely geometric smoothing",
     )
     p.add_argument(
         "--corners",
-        help="sharp corners: row indices '12,40' (ordered) or coordinates "
-        "'x,y,z;x,y,z' (with --unordered)",
+        help="geometric: sharp corners, row indices '12,40' (ordered) or "
+        "coordinates 'x,y,z;x,y,z' (with --unordered)",
     )
     p.add_argument(
         "--unordered",
         action="store_true",
-        help="treat rows as an unordered point set (k-d tree neighbourhoods)",
+        help="geometric: rows are an unordered point set (k-d tree neighbourhoods)",
     )
-    p.add_argument("--closed", action="store_true", help="the path is a closed loop")
-    p.add_argument(
-        "--degree", type=int, default=2, help="cross-track polynomial degree (default 2)"
-    )
+    p.add_argument("--closed", action="store_true", help="geometric: the path is a closed loop")
     p.add_argument(
         "--solver",
         choices=("fast", "powell"),
         default="fast",
-        help="reference-line solver (powell: the paper's, slow, for reference)",
+        help="geometric: reference-line solver (powell: the paper's, slow, reference)",
     )
+    add_smoother_arguments(p, modes=MODES, skip=("bandwidth",))
     p.set_defaults(func=run)

@@ -1,0 +1,93 @@
+"""Command-line flags of the timed smoother, shared by ``smooth`` and ``run``.
+
+Every field of :class:`mlsstream.config.SmootherConfig` gets one flag of the
+same name (``time_scale`` -> ``--time-scale``); unset flags leave the
+config's default, and ``--config FILE`` reads a ``[smoother]`` TOML table
+first (precedence: defaults, file, flags).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tomllib
+from typing import Any
+
+from mlsstream.config import SmootherConfig
+from mlsstream.errors import ConfigError
+
+#: Help for each SmootherConfig field.
+SMOOTHER_HELP: dict[str, str] = {
+    "mode": "causal, fixed-lag or offline",
+    "lag": "fixed lag in seconds (the output delay in fixed-lag mode)",
+    "bandwidth": "spatial Gaussian standard deviation in metres (default: automatic)",
+    "time_scale": "temporal Gaussian standard deviation in seconds (default: automatic per sample)",
+    "smoothness": "unit-free knob of the automatic time scale: >1 smooths more, <1 less (default 1)",
+    "min_time_scale": "smallest automatic time scale, seconds",
+    "max_time_scale": "largest automatic time scale, seconds",
+    "degree": "polynomial degree of the cross-track fit (the paper: 2)",
+    "time_degree": "polynomial degree of the along-track fit against time",
+    "max_gap": "a gap longer than this (seconds) starts a new segment",
+    "capacity": "ring buffer size in samples per tracker",
+    "noise": "measurement noise per axis in metres (default: estimated)",
+}
+
+
+def _field_types() -> dict[str, type]:
+    out: dict[str, type] = {}
+    for f in dataclasses.fields(SmootherConfig):
+        kind = str(f.type)
+        out[f.name] = str if f.name == "mode" else int if kind.startswith("int") else float
+    return out
+
+
+SMOOTHER_FLAGS = _field_types()
+
+
+def add_smoother_arguments(
+    parser: argparse.ArgumentParser, *, modes: tuple[str, ...], skip: tuple[str, ...] = ()
+) -> None:
+    """Add one flag per SmootherConfig field (and ``--config``) to ``parser``."""
+    group = parser.add_argument_group("smoother (seconds, metres; unset = default or automatic)")
+    for name, kind in SMOOTHER_FLAGS.items():
+        if name in skip:
+            continue
+        flag = "--" + name.replace("_", "-")
+        if name == "mode":
+            group.add_argument(flag, choices=modes, default=None, help=SMOOTHER_HELP[name])
+        else:
+            group.add_argument(
+                flag,
+                type=kind,
+                default=None,
+                metavar=kind.__name__.upper(),
+                help=SMOOTHER_HELP.get(name, f"SmootherConfig.{name}"),
+            )
+    group.add_argument("--config", metavar="FILE", help="TOML file with a [smoother] table")
+
+
+def smoother_params(args: argparse.Namespace, *, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Smoother keywords: the ``[smoother]`` table of ``--config``, then the flags."""
+    params: dict[str, Any] = {}
+    if getattr(args, "config", None) is not None:
+        try:
+            with open(args.config, "rb") as handle:
+                table = tomllib.load(handle).get("smoother", {})
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ConfigError(f"--config {args.config}: {err}") from None
+        if not isinstance(table, dict):
+            raise ConfigError(f"--config {args.config}: [smoother] must be a table")
+        unknown = sorted(set(table) - set(SMOOTHER_FLAGS))
+        if unknown:
+            raise ConfigError(
+                f"--config {args.config}: unknown [smoother] key(s) "
+                f"{', '.join(unknown)}; known: {', '.join(SMOOTHER_FLAGS)}"
+            )
+        params.update(table)
+    for name in SMOOTHER_FLAGS:
+        if name in skip:
+            continue
+        value = getattr(args, name, None)
+        if value is not None:
+            params[name] = value
+    return params

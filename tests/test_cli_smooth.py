@@ -1,0 +1,165 @@
+"""``mlsstream smooth``: the CSV contract, modes, and every bad input's message and exit code."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from mlsstream.cli import main
+from mlsstream.csvio import read_path_csv
+from tests.motions import noisy, reaches
+
+
+def write(path, text):
+    path.write_text(text)
+    return str(path)
+
+
+def circle_csv(path, n=120, with_t=False, with_id=False, nan_rows=()):
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    pts = noisy(np.column_stack([np.cos(th), np.sin(th), 0 * th]), 0.01, 1)
+    cols = (["t"] if with_t else []) + ["x", "y", "z"] + (["id"] if with_id else [])
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for i, p in enumerate(pts):
+            xyz = ["nan"] * 3 if i in nan_rows else [repr(float(v)) for v in p]
+            w.writerow(([f"{i / 120:.6f}"] if with_t else []) + xyz + (["a"] if with_id else []))
+    return str(path)
+
+
+def run_cli(capsys, *argv):
+    code = main(list(argv))
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_geometric_smooth_keeps_rows_order_and_columns(tmp_path, capsys):
+    src = circle_csv(tmp_path / "in.csv", with_id=True, nan_rows={5, 6})
+    out = tmp_path / "out.csv"
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(out), "--closed")
+    assert code == 0
+    assert "2 missing" in err
+    table = read_path_csv(out)
+    original = read_path_csv(src)
+    assert table.ids == original.ids
+    assert len(table.points) == len(original.points)
+    assert np.isnan(table.points[[5, 6]]).all()
+    header = out.read_text().splitlines()[0].split(",")
+    assert header[:4] == ["x", "y", "z", "id"]
+    radial = np.abs(np.linalg.norm(table.points[:, :2], axis=1) - 1)
+    radial_in = np.abs(np.linalg.norm(original.points[:, :2], axis=1) - 1)
+    assert np.nanmean(radial) < 0.5 * np.nanmean(radial_in)
+
+
+@pytest.mark.parametrize("mode", ["offline", "fixed-lag", "causal"])
+def test_timed_modes_keep_each_rows_time(tmp_path, capsys, mode):
+    t, clean = reaches(count=2)
+    pts = noisy(clean, 0.002, 2)
+    src = tmp_path / "in.csv"
+    rows = (",".join(repr(float(v)) for v in (a, *p)) for a, p in zip(t, pts, strict=True))
+    src.write_text("t,x,y,z\n" + "\n".join(rows) + "\n")
+    out = tmp_path / "out.csv"
+    args = ["smooth", str(src), "-o", str(out), "--mode", mode]
+    if mode == "fixed-lag":
+        args += ["--lag", "0.05"]
+    code, _, err = run_cli(capsys, *args)
+    assert code == 0, err
+    table = read_path_csv(out)
+    np.testing.assert_array_equal(table.times, t)
+    err_in = np.sqrt(np.mean(np.sum((pts - clean) ** 2, axis=1)))
+    err_out = np.sqrt(np.mean(np.sum((table.points - clean) ** 2, axis=1)))
+    assert err_out < err_in
+    assert "noise" in err  # automatic parameters are reported
+    assert "emitted" in err
+
+
+BAD = [
+    ("x,y\n1,2\n3,4\n", "missing column(s) z", 1),
+    ("x,y,z\n1,2,3\n1,abc,3\n", "'abc' is not a number", 3),
+    ("x,y,z\n1,2,3\n1,inf,3\n", "infinite", 3),
+    ("x,y,z\n1,2,3\n1,nan,3\n", "some but not all", 3),
+    ("", "empty file", None),
+    ("x,y,z\n", "no data rows", None),
+    ("t,x,y,z\n0,1,2,3\nnan,1,2,3\n", "'t' must be a finite number", 3),
+    ("x,y,z\n1,2,3\n", "too few points", None),
+    ("x,y,z\n1,2\n", "expected 3 fields", 2),
+]
+
+
+@pytest.mark.parametrize(("text", "message", "line"), BAD)
+def test_bad_input_gets_one_line_naming_file_and_line_and_exit_2(
+    tmp_path, capsys, text, message, line
+):
+    src = write(tmp_path / "bad.csv", text)
+    out = tmp_path / "out.csv"
+    code, stdout, err = run_cli(capsys, "smooth", src, "-o", str(out))
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1
+    assert message in err
+    assert src + (f":{line}:" if line else ":") in err
+    assert not out.exists()
+    assert not list(tmp_path.glob(".out.csv.*"))  # no temporary left behind
+
+
+@pytest.mark.parametrize(
+    ("with_t", "flag", "value", "message"),
+    [
+        (True, "--bandwidth", "0", "bandwidth must be a positive"),
+        (False, "--bandwidth", "0", "bandwidth must be a positive"),
+        (False, "--bandwidth", "-3x", "bandwidth"),
+        (True, "--bandwidth", "3x", "--bandwidth must be metres for timed smoothing"),
+        (True, "--lag", "-1", "lag must be"),
+        (True, "--time-scale", "0", "time_scale must be a positive"),
+        (False, "--lag", "0.05", "--lag need a t column"),
+    ],
+)
+def test_bad_arguments_get_one_line_naming_the_parameter_and_exit_2(
+    tmp_path, capsys, with_t, flag, value, message
+):
+    src = circle_csv(tmp_path / "in.csv", with_t=with_t)
+    out = tmp_path / "out.csv"
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(out), f"{flag}={value}")
+    assert code == 2
+    assert message in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_usage_errors_exit_2(tmp_path, capsys):
+    src = circle_csv(tmp_path / "in.csv", with_t=True)
+    with pytest.raises(SystemExit) as exc:
+        main(["smooth", src, "-o", str(tmp_path / "o.csv"), "--mode", "sideways"])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_missing_input_file_is_exit_2(tmp_path, capsys):
+    code, _, err = run_cli(
+        capsys, "smooth", str(tmp_path / "nope.csv"), "-o", str(tmp_path / "o.csv")
+    )
+    assert code == 2
+    assert "nope.csv" in err
+
+
+def test_failed_run_leaves_an_existing_output_untouched(tmp_path, capsys):
+    out = tmp_path / "out.csv"
+    out.write_text("previous result\n")
+    src = write(tmp_path / "bad.csv", "x,y,z\n1,2,3\n1,abc,3\n")
+    code, _, _ = run_cli(capsys, "smooth", src, "-o", str(out))
+    assert code == 2
+    assert out.read_text() == "previous result\n"
+
+
+def test_output_file_values_round_trip_exactly(tmp_path, capsys):
+    src = circle_csv(tmp_path / "in.csv", with_t=True)
+    out = tmp_path / "out.csv"
+    assert main(["smooth", src, "-o", str(out), "--mode", "offline"]) == 0
+    capsys.readouterr()
+    with out.open() as f:
+        rows = list(csv.DictReader(f))
+    assert all(math.isfinite(float(r["x"])) for r in rows)
+    assert [r["t"] for r in rows] == [f"{float(f'{i / 120:.6f}')!r}" for i in range(len(rows))]
