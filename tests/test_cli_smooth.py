@@ -96,7 +96,7 @@ def test_bad_input_gets_one_line_naming_file_and_line_and_exit_2(
 ):
     src = write(tmp_path / "bad.csv", text)
     out = tmp_path / "out.csv"
-    code, stdout, err = run_cli(capsys, "smooth", src, "-o", str(out))
+    code, _stdout, err = run_cli(capsys, "smooth", src, "-o", str(out))
     assert code == 2
     assert len(err.strip().splitlines()) == 1
     assert message in err

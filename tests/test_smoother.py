@@ -40,7 +40,8 @@ def test_ring_window_is_a_read_only_view_without_copy():
     for k in range(6):
         rb.append(float(k), (k, 0, 0))
     t, p = rb.window()
-    assert np.shares_memory(t, rb._t) and np.shares_memory(p, rb._p)
+    assert np.shares_memory(t, rb._t)
+    assert np.shares_memory(p, rb._p)
     with pytest.raises(ValueError, match="read-only"):
         t[0] = 1.0
 
