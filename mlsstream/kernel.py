@@ -19,12 +19,22 @@ import numba as nb
 import numpy as np
 
 from mlsstream.config import WINDOW_SCALES, SmootherConfig
-from mlsstream.local import GAMMA, MIN_BANDWIDTH, NOISE_BANDWIDTHS, SCALE_RATIO, SPREAD_BANDWIDTHS
+from mlsstream.local import (
+    GAMMA,
+    HAMPEL_HALF,
+    HAMPEL_NOISES,
+    MIN_BANDWIDTH,
+    NOISE_BANDWIDTHS,
+    RAMP,
+    SCALE_RATIO,
+    SPREAD_BANDWIDTHS,
+)
 from mlsstream.mls import _IDENTICAL_VAR, _ON_LINE, _RCOND, DEFAULT_MAX_ITER, DEFAULT_TOL
 from mlsstream.sample import Flag, FloatArray
 
 _F_DEGREE = int(Flag.FALLBACK_DEGREE)
 _F_MEAN = int(Flag.FALLBACK_MEAN)
+_F_OUTLIER = int(Flag.OUTLIER)
 _MAXDEG = 4  # degree + 1 <= 4
 
 _jit = nb.njit(cache=True, fastmath=False, nogil=True)
@@ -248,7 +258,8 @@ def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scr
             dz = p[i, 2] - q[2]
             sq = dx * dx + dy * dy + dz * dz
             w[i] = sq
-            mn = min(mn, sq)
+            if base[i] > 0.0:
+                mn = min(mn, sq)
         for i in range(n):
             w[i] = math.exp(-(w[i] - mn) / two_s2) * base[i]
         if it == max_iter:
@@ -300,7 +311,8 @@ def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scr
                 dz = p[i, 2] - q[2]
                 sq = dx * dx + dy * dy + dz * dz
                 w[i] = sq
-                mn = min(mn, sq)
+                if base[i] > 0.0:
+                    mn = min(mn, sq)
             for i in range(n):
                 w[i] = math.exp(-(w[i] - mn) / two_s2) * base[i]
             break
@@ -334,7 +346,8 @@ def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scr
         cross[i, 1] = dx * e3[0] + dy * e3[1] + dz * e3[2]
     tscale = 1e-12
     for i in range(n):
-        tscale = max(tscale, abs(tau[i]))
+        if base[i] > 0.0:
+            tscale = max(tscale, abs(tau[i]))
     tused, gain_along = _poly_fit(tau, t_along, 1, w, n, time_degree, tscale, 0.0, tcoef, work)
     if tused < time_degree:
         flags |= _F_DEGREE
@@ -376,6 +389,64 @@ def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scr
 
 
 @_jit
+def _median_small(v: np.ndarray, m: int) -> float:
+    """Median of v[:m] (m <= 8), as numpy computes it; sorts v[:m] in place."""
+    for i in range(1, m):
+        x = v[i]
+        j = i - 1
+        while j >= 0 and v[j] > x:
+            v[j + 1] = v[j]
+            j -= 1
+        v[j + 1] = x
+    if m % 2 == 1:
+        return v[m // 2]
+    return 0.5 * (v[m // 2 - 1] + v[m // 2])
+
+
+@_jit
+def _outliers(points, n, noise, mask, medians):
+    """Kernel twin of mlsstream.local.outliers (writes ``mask`` and ``medians``)."""
+    for i in range(n):
+        mask[i] = False
+        medians[i, 0] = points[i, 0]
+        medians[i, 1] = points[i, 1]
+        medians[i, 2] = points[i, 2]
+    if noise <= 0.0 or n < 3:
+        return
+    base = HAMPEL_NOISES * math.sqrt(3.0) * noise
+    buf = np.empty(8)
+    steps = np.empty(8)
+    for i in range(n):
+        a = max(0, i - HAMPEL_HALF)
+        b = min(n, i + HAMPEL_HALF + 1)
+        if b - a < 3:
+            continue
+        for c in range(3):
+            m = 0
+            for j in range(a, b):
+                buf[m] = points[j, c]
+                m += 1
+            medians[i, c] = _median_small(buf, m)
+        m = 0
+        prev = -1
+        for j in range(a, b):
+            if j == i:
+                continue
+            if prev >= 0:
+                dx = points[j, 0] - points[prev, 0]
+                dy = points[j, 1] - points[prev, 1]
+                dz = points[j, 2] - points[prev, 2]
+                steps[m] = math.sqrt(dx * dx + dy * dy + dz * dz)
+                m += 1
+            prev = j
+        allowance = _median_small(steps, m)
+        dx = points[i, 0] - medians[i, 0]
+        dy = points[i, 1] - medians[i, 1]
+        dz = points[i, 2] - medians[i, 2]
+        mask[i] = math.sqrt(dx * dx + dy * dy + dz * dz) > base + allowance
+
+
+@_jit
 def _estimate(
     times,
     points,
@@ -394,7 +465,10 @@ def _estimate(
     """Kernel twin of mlsstream.local.estimate.  Returns (flags, time_scale, bandwidth, gain)."""
     n_all = times.shape[0]
     tk = times[k]
-    pk = points[k].copy()
+    mask = np.empty(n_all, dtype=np.bool_)
+    medians = np.empty((n_all, 3))
+    _outliers(points, n_all, noise, mask, medians)
+    pk = medians[k].copy() if mask[k] else points[k].copy()
     if bandwidth > 0.0:
         floor = bandwidth
     else:
@@ -418,10 +492,18 @@ def _estimate(
     for i in range(n_all):
         tau_all[i] = times[i] - tk
     wt = scratch[9][:, 0]
-    best_flags = -1
-    best_h = h
-    best_s = floor
-    best_gain = 0.0
+    out[:] = 0.0
+    flags_out = 0
+    mix_h = 0.0
+    mix_s = 0.0
+    mix_gain = 0.0
+    alive = 1.0
+    have_prev = False
+    prev = np.empty(3)
+    prev_flags = 0
+    prev_h = h
+    prev_s = floor
+    prev_gain = 0.0
     cand = np.empty(3)
     line = np.zeros((2, 3))
     first = True
@@ -434,7 +516,7 @@ def _estimate(
         sd = 0.0
         for i in range(n):
             x = tau_all[lo + i] / h
-            wi = math.exp(-0.5 * x * x)
+            wi = 0.0 if mask[lo + i] else math.exp(-0.5 * x * x)
             wt[i] = wi
             sw += wi
             sw2 += wi * wi
@@ -459,20 +541,43 @@ def _estimate(
             scratch,
             line,
         )
-        n_eff = sw * sw / sw2
-        expected = 3.0 * noise * noise
-        if best_flags >= 0 and residual > expected * (1.0 + gamma * math.sqrt(2.0 / (3.0 * n_eff))):
-            break
-        out[:] = cand
-        best_flags = flags
-        best_h = h
-        best_s = s
-        best_gain = gain
+        if have_prev:
+            expected = 3.0 * noise * noise
+            if expected <= 0.0:
+                accept = 1.0 if residual <= 0.0 else 0.0
+            else:
+                n_eff = sw * sw / sw2
+                z = (residual / expected - 1.0) / math.sqrt(2.0 / (3.0 * n_eff))
+                accept = min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+            share = alive * (1.0 - accept)
+            if share > 0.0:
+                out[:] += share * prev
+                mix_h += share * prev_h
+                mix_s += share * prev_s
+                mix_gain += share * prev_gain
+                flags_out |= prev_flags
+            alive *= accept
+            if alive == 0.0:
+                break
+        prev[:] = cand
+        prev_flags = flags
+        prev_h = h
+        prev_s = s
+        prev_gain = gain
+        have_prev = True
         first = False
         if fixed_scale > 0.0:
             break
         h = h * SCALE_RATIO
-    return best_flags, best_h, best_s, best_gain
+    if alive > 0.0 and have_prev:
+        out[:] += alive * prev
+        mix_h += alive * prev_h
+        mix_s += alive * prev_s
+        mix_gain += alive * prev_gain
+        flags_out |= prev_flags
+    if mask[k]:
+        flags_out |= _F_OUTLIER
+    return flags_out, mix_h, mix_s, mix_gain
 
 
 class Workspace:

@@ -35,6 +35,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 
 from mlsstream.config import WINDOW_SCALES, SmootherConfig
 from mlsstream.mls import Frame, project
@@ -48,6 +49,13 @@ SPREAD_BANDWIDTHS = 1.5
 MIN_BANDWIDTH = 1e-4
 #: Ratio of consecutive candidate time scales.
 SCALE_RATIO = 1.5
+#: Outlier threshold: this many 3-D noise standard deviations beyond the local step length.
+HAMPEL_NOISES = 4.0
+#: Half-width (samples) of the Hampel neighbourhood.
+HAMPEL_HALF = 2
+
+#: Half-width of the acceptance ramp of the residual test, in its standard deviations.
+RAMP = 1.0
 #: Margin of the residual test, in standard deviations of the residual's chi-square, at smoothness 1.
 GAMMA = 3.0
 
@@ -106,6 +114,54 @@ def estimate_noise(times: FloatArray, points: FloatArray) -> float:
     return float(1.4826 * np.median(np.abs(scaled)))
 
 
+def outliers(points: FloatArray, noise: float) -> tuple[npt.NDArray[np.bool_], FloatArray]:
+    """Flag spikes in a window with a Hampel test against the neighbours in time.
+
+    Sample ``i`` is an outlier when it lies farther from the componentwise
+    median of samples ``i-2 .. i+2`` (those in the window) than
+    ``4 sqrt(3) sigma`` plus the median step length between its neighbours
+    (so fast motion is not mistaken for a spike).  For white noise a false
+    alarm has a probability of about 1e-12; a spike of 10 sigma is caught
+    on a still or slow path.
+
+    Returns
+    -------
+    mask : (n,) bool ndarray
+        True for outliers.
+    medians : (n, 3) ndarray
+        The neighbourhood medians (a robust stand-in for an outlier's position).
+    """
+    n = points.shape[0]
+    mask = np.zeros(n, dtype=bool)
+    medians = points.copy()
+    if noise <= 0.0 or n < 3:
+        return mask, medians
+    base = HAMPEL_NOISES * math.sqrt(3.0) * noise
+    for i in range(n):
+        a, b = max(0, i - HAMPEL_HALF), min(n, i + HAMPEL_HALF + 1)
+        if b - a < 3:
+            continue
+        medians[i] = np.median(points[a:b], axis=0)
+        others = [j for j in range(a, b) if j != i]
+        steps = np.linalg.norm(np.diff(points[others], axis=0), axis=1)
+        mask[i] = np.linalg.norm(points[i] - medians[i]) > base + float(np.median(steps))
+    return mask, medians
+
+
+def robust_noise(times: FloatArray, points: FloatArray) -> float:
+    """:func:`estimate_noise` after replacing the window's spikes by their Hampel medians.
+
+    A spike shifts the plain estimate a little (it enters three residuals);
+    removing it first keeps the noise level, and with it every choice that
+    depends on it, the same as if the spike had never been there.
+    """
+    noise = estimate_noise(times, points)
+    mask, medians = outliers(points, noise)
+    if not mask.any():
+        return noise
+    return estimate_noise(times, np.where(mask[:, None], medians, points))
+
+
 def noise_bandwidth(noise: float) -> float:
     """The automatic bandwidth floor (metres) for a per-axis noise level (metres)."""
     return max(NOISE_BANDWIDTHS * math.sqrt(3.0) * noise, MIN_BANDWIDTH)
@@ -156,25 +212,35 @@ def estimate(
     LocalEstimate
     """
     tau_all = times - times[k]
+    spikes, medians = outliers(points, noise)
+    keep = ~spikes
+    query = medians[k] if spikes[k] else points[k]
     floor = noise_bandwidth(noise) if config.bandwidth is None else config.bandwidth
     gamma = GAMMA * config.smoothness
-    best: LocalEstimate | None = None
+    # Soft selection: each scale's test gives an acceptance a_j in [0, 1] (a linear
+    # ramp around the threshold); the output mixes the estimates with the probability
+    # that scale j is the last one accepted, so it moves continuously with the data.
+    point = np.zeros(3)
+    flags = Flag(0)
+    mix = {"h": 0.0, "s": 0.0, "gain": 0.0}
+    alive = 1.0  # probability that every scale so far was accepted
+    prev: tuple[FloatArray, Flag, float, float, float] | None = None
     init: Frame | None = None
     for h in time_scales(times, config):
         lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h, side="left"))
         hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h, side="right"))
         tau = tau_all[lo:hi]
         p = points[lo:hi]
-        w = np.exp(-0.5 * (tau / h) ** 2)
+        w = np.exp(-0.5 * (tau / h) ** 2) * keep[lo:hi]
         if config.bandwidth is None:
-            d = p - points[k]
+            d = p - query
             spread = math.sqrt(float(w @ np.einsum("ij,ij->i", d, d)) / float(w.sum()))
             s = max(floor, SPREAD_BANDWIDTHS * spread)
         else:
             s = floor
         res = project(
             p,
-            points[k],
+            query,
             bandwidth=s,
             degree=config.degree,
             weights=w,
@@ -185,12 +251,42 @@ def estimate(
         )
         if not res.flags & Flag.FALLBACK_MEAN:
             init = res.frame  # warm start of the next, larger scale
-        n_eff = float(w.sum()) ** 2 / float(w @ w)
-        expected = 3.0 * noise * noise
-        if best is not None and res.residual > expected * (
-            1.0 + gamma * math.sqrt(2.0 / (3.0 * n_eff))
-        ):
+        accept = 1.0 if prev is None else acceptance(res.residual, noise, w, gamma)
+        if prev is not None:
+            share = alive * (1.0 - accept)  # probability that the previous scale was the last
+            if share > 0.0:
+                _mix_in(prev, share, point, mix)
+                flags |= prev[1]
+        alive *= accept
+        if alive == 0.0:
             break
-        best = LocalEstimate(res.point, res.flags & ~Flag.FRAME_ARBITRARY, h, s, res.gain)
-    assert best is not None  # the first scale is always accepted
-    return best
+        prev = (res.point, res.flags & ~Flag.FRAME_ARBITRARY, h, s, res.gain)
+    if alive > 0.0 and prev is not None:
+        _mix_in(prev, alive, point, mix)
+        flags |= prev[1]
+    if spikes[k]:
+        flags |= Flag.OUTLIER
+    return LocalEstimate(point, flags, mix["h"], mix["s"], mix["gain"])
+
+
+def acceptance(residual: float, noise: float, weights: FloatArray, gamma: float) -> float:
+    """How far a scale's local model fits its window: 1 well inside the test, 0 beyond it.
+
+    The statistic is the excess of the weighted mean squared residual over
+    its expectation ``3 sigma**2``, in units of its standard deviation
+    ``3 sigma**2 sqrt(2 / (3 n_eff))``; the acceptance ramps linearly from 1
+    to 0 as it goes from ``gamma - 1`` to ``gamma + 1``.
+    """
+    expected = 3.0 * noise * noise
+    if expected <= 0.0:
+        return 1.0 if residual <= 0.0 else 0.0
+    n_eff = float(weights.sum()) ** 2 / float(weights @ weights)
+    z = (residual / expected - 1.0) / math.sqrt(2.0 / (3.0 * n_eff))
+    return min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+
+
+def _mix_in(est, share: float, point: FloatArray, mix: dict[str, float]) -> None:
+    point += share * est[0]
+    mix["h"] += share * est[2]
+    mix["s"] += share * est[3]
+    mix["gain"] += share * est[4]

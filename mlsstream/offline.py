@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
-from mlsstream.local import estimate, estimate_noise
+from mlsstream.local import estimate, robust_noise
 from mlsstream.sample import Flag, FloatArray, Sample
 from mlsstream.smoother import ENGINES, StreamingSmoother
 
@@ -141,7 +141,7 @@ def smooth_timed(
         if good.size == 0:
             continue
         tg, pg = t[good], p[good]
-        noise = cfg.noise if cfg.noise is not None else estimate_noise(tg, pg)
+        noise = cfg.noise if cfg.noise is not None else robust_noise(tg, pg)
         noises[tid] = noise
         used_scales, used_bw = [], []
         # Segments: split where the gap exceeds max_gap.

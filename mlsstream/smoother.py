@@ -33,7 +33,7 @@ import numpy as np
 
 from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
-from mlsstream.local import estimate, estimate_noise
+from mlsstream.local import estimate, robust_noise
 from mlsstream.ring import RingBuffer
 from mlsstream.sample import Flag, Sample
 
@@ -198,7 +198,7 @@ class StreamingSmoother:
         hi = int(np.searchsorted(times, s.t + cfg.effective_lag + TIME_EPS, side="right"))
         t_w, p_w = times[lo:hi], points[lo:hi]
         k = int(np.searchsorted(t_w, s.t))
-        noise = cfg.noise if cfg.noise is not None else estimate_noise(t_w, p_w)
+        noise = cfg.noise if cfg.noise is not None else robust_noise(t_w, p_w)
         if self._workspace is None:
             est = estimate(t_w, p_w, k, noise=noise, config=cfg)
             point, flags = est.point, est.flags
