@@ -447,6 +447,44 @@ def _outliers(points, n, noise, mask, medians):
 
 
 @_jit
+def _noise(times, points, n):
+    """Kernel twin of mlsstream.local.estimate_noise."""
+    if n < 3:
+        return 0.0
+    vals = np.empty(3 * (n - 2))
+    m = 0
+    for i in range(1, n - 1):
+        dtp = times[i] - times[i - 1]
+        dtn = times[i + 1] - times[i]
+        b = dtp / (dtp + dtn)
+        a = 1.0 - b
+        f = math.sqrt(1.0 + a * a + b * b)
+        for c in range(3):
+            r = points[i, c] - (a * points[i - 1, c] + b * points[i + 1, c])
+            vals[m] = abs(r / f)
+            m += 1
+    return 1.4826 * np.median(vals)
+
+
+@_jit
+def _robust_noise(times, points, n):
+    """Kernel twin of mlsstream.local.robust_noise."""
+    noise = _noise(times, points, n)
+    mask = np.empty(n, dtype=np.bool_)
+    medians = np.empty((n, 3))
+    _outliers(points, n, noise, mask, medians)
+    if not mask.any():
+        return noise
+    cleaned = points.copy()
+    for i in range(n):
+        if mask[i]:
+            cleaned[i, 0] = medians[i, 0]
+            cleaned[i, 1] = medians[i, 1]
+            cleaned[i, 2] = medians[i, 2]
+    return _noise(times, cleaned, n)
+
+
+@_jit
 def _estimate(
     times,
     points,
@@ -615,6 +653,11 @@ def _params(config: SmootherConfig) -> tuple[float, float, float, float, float, 
         int(config.degree),
         int(config.time_degree),
     )
+
+
+def robust_noise(times: FloatArray, points: FloatArray) -> float:
+    """Compiled twin of :func:`mlsstream.local.robust_noise`."""
+    return float(_robust_noise(times, points, times.shape[0]))
 
 
 def estimate(

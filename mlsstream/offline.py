@@ -141,7 +141,14 @@ def smooth_timed(
         if good.size == 0:
             continue
         tg, pg = t[good], p[good]
-        noise = cfg.noise if cfg.noise is not None else robust_noise(tg, pg)
+        if cfg.noise is not None:
+            noise = cfg.noise
+        elif engine == "compiled":
+            from mlsstream import kernel
+
+            noise = kernel.robust_noise(tg, pg)
+        else:
+            noise = robust_noise(tg, pg)
         noises[tid] = noise
         used_scales, used_bw = [], []
         # Segments: split where the gap exceeds max_gap.

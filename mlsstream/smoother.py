@@ -121,6 +121,7 @@ class StreamingSmoother:
 
             self._workspace = kernel.Workspace(self.config.capacity)
             self._kernel_estimate = kernel.estimate
+            self._kernel_noise = kernel.robust_noise
 
     def reset(self) -> None:
         """Forget all trackers (pending samples are dropped without output)."""
@@ -198,11 +199,12 @@ class StreamingSmoother:
         hi = int(np.searchsorted(times, s.t + cfg.effective_lag + TIME_EPS, side="right"))
         t_w, p_w = times[lo:hi], points[lo:hi]
         k = int(np.searchsorted(t_w, s.t))
-        noise = cfg.noise if cfg.noise is not None else robust_noise(t_w, p_w)
         if self._workspace is None:
+            noise = cfg.noise if cfg.noise is not None else robust_noise(t_w, p_w)
             est = estimate(t_w, p_w, k, noise=noise, config=cfg)
             point, flags = est.point, est.flags
         else:
+            noise = cfg.noise if cfg.noise is not None else self._kernel_noise(t_w, p_w)
             point, f, _h, _s, _g = self._kernel_estimate(
                 t_w, p_w, k, noise=noise, config=cfg, workspace=self._workspace
             )
