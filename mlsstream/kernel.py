@@ -35,6 +35,8 @@ from mlsstream.sample import Flag, FloatArray
 _F_DEGREE = int(Flag.FALLBACK_DEGREE)
 _F_MEAN = int(Flag.FALLBACK_MEAN)
 _F_OUTLIER = int(Flag.OUTLIER)
+_F_INTERPOLATED = int(Flag.INTERPOLATED)
+_F_RAW = int(Flag.FALLBACK_RAW)
 _MAXDEG = 4  # degree + 1 <= 4
 
 _jit = nb.njit(cache=True, fastmath=False, nogil=True)
@@ -489,6 +491,7 @@ def _estimate(
     times,
     points,
     k,
+    virtual,
     noise,
     bandwidth,
     smoothness,
@@ -506,7 +509,11 @@ def _estimate(
     mask = np.empty(n_all, dtype=np.bool_)
     medians = np.empty((n_all, 3))
     _outliers(points, n_all, noise, mask, medians)
-    pk = medians[k].copy() if mask[k] else points[k].copy()
+    if virtual:
+        mask[k] = True
+        pk = points[k].copy()
+    else:
+        pk = medians[k].copy() if mask[k] else points[k].copy()
     if bandwidth > 0.0:
         floor = bandwidth
     else:
@@ -563,6 +570,12 @@ def _estimate(
                 dy = points[lo + i, 1] - pk[1]
                 dz = points[lo + i, 2] - pk[2]
                 sd += wi * (dx * dx + dy * dy + dz * dz)
+        if sw == 0.0:  # no measured sample this close (the middle of a dropout)
+            first = False
+            if fixed_scale > 0.0:
+                break
+            h = h * SCALE_RATIO
+            continue
         s = max(floor, SPREAD_BANDWIDTHS * math.sqrt(sd / sw)) if bandwidth <= 0.0 else floor
         flags, gain, residual = _project(
             points[lo:hi],
@@ -607,13 +620,18 @@ def _estimate(
         if fixed_scale > 0.0:
             break
         h = h * SCALE_RATIO
-    if alive > 0.0 and have_prev:
+    if not have_prev:  # no measured sample within reach of any scale
+        out[:] = pk
+        return _F_RAW | (_F_INTERPOLATED if virtual else 0), 0.0, floor, 3.0
+    if alive > 0.0:
         out[:] += alive * prev
         mix_h += alive * prev_h
         mix_s += alive * prev_s
         mix_gain += alive * prev_gain
         flags_out |= prev_flags
-    if mask[k]:
+    if virtual:
+        flags_out |= _F_INTERPOLATED
+    elif mask[k]:
         flags_out |= _F_OUTLIER
     return flags_out, mix_h, mix_s, mix_gain
 
@@ -668,6 +686,7 @@ def estimate(
     noise: float,
     config: SmootherConfig,
     workspace: Workspace,
+    virtual: bool = False,
 ) -> tuple[FloatArray, int, float, float, float]:
     """Compiled twin of :func:`mlsstream.local.estimate`.
 
@@ -681,7 +700,7 @@ def estimate(
     ws = workspace.ensure(times.shape[0])
     bw, sm, fixed, mn, mx, deg, tdeg = _params(config)
     flags, h, s, gain = _estimate(
-        times, points, k, noise, bw, sm, fixed, mn, mx, deg, tdeg, ws.out, ws.arrays
+        times, points, k, virtual, noise, bw, sm, fixed, mn, mx, deg, tdeg, ws.out, ws.arrays
     )
     return ws.out, int(flags), float(h), float(s), float(gain)
 
@@ -714,6 +733,7 @@ def _offline_segment(
             times[lo:hi],
             points[lo:hi],
             j - lo,
+            False,
             noise,
             bandwidth,
             smoothness,

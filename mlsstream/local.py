@@ -191,6 +191,7 @@ def estimate(
     *,
     noise: float,
     config: SmootherConfig,
+    virtual: bool = False,
 ) -> LocalEstimate:
     """Smoothed position of sample ``k`` of a window.
 
@@ -206,6 +207,11 @@ def estimate(
     noise : float
         Per-axis noise standard deviation, metres (0 for noise-free data).
     config : SmootherConfig
+    virtual : bool
+        Sample ``k`` is not a measurement but a time to bridge (a dropout):
+        its position is only a first guess (the interpolation of its
+        neighbours), it takes no part in any fit, and the output is flagged
+        ``INTERPOLATED``.
 
     Returns
     -------
@@ -214,7 +220,9 @@ def estimate(
     tau_all = times - times[k]
     spikes, medians = outliers(points, noise)
     keep = ~spikes
-    query = medians[k] if spikes[k] else points[k]
+    if virtual:
+        keep[k] = False
+    query = medians[k] if spikes[k] and not virtual else points[k]
     floor = noise_bandwidth(noise) if config.bandwidth is None else config.bandwidth
     gamma = GAMMA * config.smoothness
     # Soft selection: each scale's test gives an acceptance a_j in [0, 1] (a linear
@@ -232,6 +240,8 @@ def estimate(
         tau = tau_all[lo:hi]
         p = points[lo:hi]
         w = np.exp(-0.5 * (tau / h) ** 2) * keep[lo:hi]
+        if not w.any():
+            continue  # no measured sample this close (the middle of a dropout)
         if config.bandwidth is None:
             d = p - query
             spread = math.sqrt(float(w @ np.einsum("ij,ij->i", d, d)) / float(w.sum()))
@@ -261,10 +271,16 @@ def estimate(
         if alive == 0.0:
             break
         prev = (res.point, res.flags & ~Flag.FRAME_ARBITRARY, h, s, res.gain)
-    if alive > 0.0 and prev is not None:
+    if prev is None:  # no measured sample within reach of any scale
+        return LocalEstimate(
+            query.copy(), Flag.FALLBACK_RAW | Flag.INTERPOLATED * virtual, 0.0, floor, 3.0
+        )
+    if alive > 0.0:
         _mix_in(prev, alive, point, mix)
         flags |= prev[1]
-    if spikes[k]:
+    if virtual:
+        flags |= Flag.INTERPOLATED
+    elif spikes[k]:
         flags |= Flag.OUTLIER
     return LocalEstimate(point, flags, mix["h"], mix["s"], mix["gain"])
 

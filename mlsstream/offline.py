@@ -21,7 +21,7 @@ from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
 from mlsstream.local import estimate, robust_noise
 from mlsstream.sample import Flag, FloatArray, Sample
-from mlsstream.smoother import ENGINES, StreamingSmoother
+from mlsstream.smoother import ENGINES, StreamingSmoother, with_guess
 
 
 @dataclass(frozen=True)
@@ -61,9 +61,10 @@ def _check_inputs(times, points, trackers):
     return t, p, ids
 
 
-def _valid_rows(t: FloatArray, p: FloatArray, rows: npt.NDArray, flags, counts) -> npt.NDArray:
-    """Of one tracker's rows, those with finite time increasing and a finite position."""
+def _valid_rows(t: FloatArray, p: FloatArray, rows: npt.NDArray, flags, counts):
+    """Of one tracker's rows: those with finite increasing time and a position, and the missing."""
     keep = []
+    missing = []
     last = -math.inf
     for i in rows:
         if not math.isfinite(t[i]) or t[i] <= last:
@@ -74,9 +75,10 @@ def _valid_rows(t: FloatArray, p: FloatArray, rows: npt.NDArray, flags, counts) 
         if not np.isfinite(p[i]).all():
             flags[i] |= int(Flag.MISSING)
             counts["missing"] += 1
+            missing.append(i)
             continue
         keep.append(i)
-    return np.asarray(keep, dtype=np.int64)
+    return np.asarray(keep, dtype=np.int64), missing
 
 
 def smooth_timed(
@@ -123,7 +125,14 @@ def smooth_timed(
     n = len(t)
     out = np.full((n, 3), np.nan)
     flags = np.zeros(n, dtype=np.int64)
-    counts = {"emitted": 0, "missing": 0, "rejected": 0, "segments": 0, "fallbacks": 0}
+    counts = {
+        "emitted": 0,
+        "missing": 0,
+        "interpolated": 0,
+        "rejected": 0,
+        "segments": 0,
+        "fallbacks": 0,
+    }
     effective: dict[str, object] = cfg.as_dict()
     if engine not in ENGINES:
         raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
@@ -137,7 +146,7 @@ def smooth_timed(
     noises: dict[str, float] = {}
     scale_stats: dict[str, dict[str, float]] = {}
     for tid, rows in by_tracker.items():
-        good = _valid_rows(t, p, np.asarray(rows), flags, counts)
+        good, missing = _valid_rows(t, p, np.asarray(rows), flags, counts)
         if good.size == 0:
             continue
         tg, pg = t[good], p[good]
@@ -165,6 +174,12 @@ def smooth_timed(
             used_bw.extend(seg_bw)
             counts["emitted"] += seg.size
             counts["fallbacks"] += int(np.count_nonzero(seg_flags & _FALLBACKS))
+        for row in missing:
+            bridged = _bridge(tg, pg, float(t[row]), noise, cfg, engine)
+            if bridged is not None:
+                out[row] = bridged[0]
+                flags[row] |= bridged[1]
+                counts["interpolated"] += 1
         if used_scales:
             scale_stats[tid] = {
                 "time_scale_median": float(np.median(used_scales)),
@@ -205,6 +220,43 @@ def _offline_segment(ts, ps, noise, cfg, engine):
     return out, flags, scales, bws
 
 
+def _bridge(tg, pg, t_missing, noise, cfg, engine):
+    """Estimate a missing sample from its tracker's valid samples, or None across a long gap.
+
+    Bridged only when the valid samples on both sides are at most ``max_gap``
+    apart (the same rule that splits segments).
+    """
+    j = int(np.searchsorted(tg, t_missing))
+    if j == 0 or j == tg.size or tg[j] - tg[j - 1] > cfg.max_gap:
+        return None
+    # The window: valid samples within the span, not crossing a segment break.
+    lo = int(np.searchsorted(tg, t_missing - cfg.past_span, side="left"))
+    hi = int(np.searchsorted(tg, t_missing + cfg.past_span, side="right"))
+    gaps = np.flatnonzero(np.diff(tg[lo:hi]) > cfg.max_gap)
+    for g in gaps:
+        if lo + g + 1 <= j - 1:
+            lo = lo + g + 1
+        elif lo + g >= j:
+            hi = lo + g + 1
+            break
+    t_w, p_w = with_guess(tg[lo:hi], pg[lo:hi], j - lo, t_missing)
+    if engine == "compiled":
+        from mlsstream import kernel
+
+        point, f, _h, _s, _g = kernel.estimate(
+            t_w,
+            p_w,
+            j - lo,
+            noise=noise,
+            config=cfg,
+            workspace=kernel.Workspace(t_w.size),
+            virtual=True,
+        )
+        return point.copy(), int(f)
+    est = estimate(t_w, p_w, j - lo, noise=noise, config=cfg, virtual=True)
+    return est.point, int(est.flags)
+
+
 def _stream(cfg, t, p, ids, out, flags, counts, engine) -> None:
     """Causal and fixed-lag: run the streaming smoother and put each output on its row."""
     sm = StreamingSmoother(cfg, engine=engine)
@@ -216,9 +268,8 @@ def _stream(cfg, t, p, ids, out, flags, counts, engine) -> None:
         ok_time = math.isfinite(t[i]) and t[i] > last.get(tid, -math.inf)
         if ok_time:
             last[tid] = t[i]
-            if np.isfinite(p[i]).all():
-                row_of[(tid, float(t[i]))] = i
-            else:
+            row_of[(tid, float(t[i]))] = i
+            if not np.isfinite(p[i]).all():
                 flags[i] |= int(Flag.MISSING)
                 counts["missing"] += 1
         else:
@@ -233,3 +284,4 @@ def _stream(cfg, t, p, ids, out, flags, counts, engine) -> None:
     counts["emitted"] = sm.stats.emitted
     counts["segments"] = sm.stats.segments
     counts["fallbacks"] = sm.stats.fallbacks
+    counts["interpolated"] = sm.stats.interpolated

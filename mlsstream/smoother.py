@@ -35,7 +35,7 @@ from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
 from mlsstream.local import estimate, robust_noise
 from mlsstream.ring import RingBuffer
-from mlsstream.sample import Flag, Sample
+from mlsstream.sample import Flag, FloatArray, Sample
 
 #: Tolerance (seconds) of the lag comparison, so that 0.01 + 0.05 counts as 0.06.
 TIME_EPS = 1e-9
@@ -55,17 +55,20 @@ class SmootherStats:
     fallbacks: int = 0
     #: Samples emitted before their full lag because the lag spanned more than ``capacity``.
     lag_truncated: int = 0
+    #: Missing samples (dropouts shorter than ``max_gap``) emitted as bridged estimates.
+    interpolated: int = 0
 
 
 class _Track:
     """Per-tracker state: ring buffer, samples awaiting output, segment bookkeeping."""
 
-    __slots__ = ("last_t", "pending", "ring", "segment_start")
+    __slots__ = ("last_real_t", "last_t", "pending", "ring", "segment_start")
 
     def __init__(self, capacity: int) -> None:
         self.ring = RingBuffer(capacity)
         self.pending: deque[Sample] = deque()
-        self.last_t = -math.inf
+        self.last_t = -math.inf  # newest time seen (positions or not)
+        self.last_real_t = -math.inf  # newest time with a position
         self.segment_start = True
 
 
@@ -146,14 +149,19 @@ class StreamingSmoother:
             st.rejected["non_increasing_time"] += 1
             return []
         if not all(math.isfinite(c) for c in sample.position):
+            if len(tr.ring) and sample.t - tr.last_real_t <= self.config.max_gap:
+                # A dropout shorter than max_gap: bridge it once the lag has elapsed.
+                tr.last_t = sample.t
+                tr.pending.append(replace(sample, flags=sample.flags | Flag.MISSING))
+                return self._drain(tr, sample.t)
             st.rejected["missing"] += 1
             return []
         out: list[Sample] = []
-        if sample.t - tr.last_t > self.config.max_gap and len(tr.ring):
+        if sample.t - tr.last_real_t > self.config.max_gap and len(tr.ring):
             out.extend(self._drain(tr, math.inf))
             tr.ring.clear()
             tr.segment_start = True
-        tr.last_t = sample.t
+        tr.last_t = tr.last_real_t = sample.t
         tr.ring.append(sample.t, sample.position)
         flags = sample.flags
         if tr.segment_start:
@@ -199,19 +207,43 @@ class StreamingSmoother:
         hi = int(np.searchsorted(times, s.t + cfg.effective_lag + TIME_EPS, side="right"))
         t_w, p_w = times[lo:hi], points[lo:hi]
         k = int(np.searchsorted(t_w, s.t))
-        if self._workspace is None:
-            noise = cfg.noise if cfg.noise is not None else robust_noise(t_w, p_w)
-            est = estimate(t_w, p_w, k, noise=noise, config=cfg)
-            point, flags = est.point, est.flags
+        compiled = self._workspace is not None
+        if cfg.noise is not None:
+            noise = cfg.noise
         else:
-            noise = cfg.noise if cfg.noise is not None else self._kernel_noise(t_w, p_w)
+            noise = self._kernel_noise(t_w, p_w) if compiled else robust_noise(t_w, p_w)
+        virtual = bool(s.flags & Flag.MISSING)
+        if virtual:
+            t_w, p_w = with_guess(t_w, p_w, k, s.t)
+            self.stats.interpolated += 1
+        if compiled:
             point, f, _h, _s, _g = self._kernel_estimate(
-                t_w, p_w, k, noise=noise, config=cfg, workspace=self._workspace
+                t_w, p_w, k, noise=noise, config=cfg, workspace=self._workspace, virtual=virtual
             )
             flags = Flag(f)
+        else:
+            est = estimate(t_w, p_w, k, noise=noise, config=cfg, virtual=virtual)
+            point, flags = est.point, est.flags
         self.stats.emitted += 1
         if flags & (Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW):
             self.stats.fallbacks += 1
         return Sample(
             s.t, (float(point[0]), float(point[1]), float(point[2])), s.tracker, s.flags | flags
         )
+
+
+def with_guess(
+    times: FloatArray, points: FloatArray, k: int, t: float
+) -> tuple[FloatArray, FloatArray]:
+    """Insert a first guess for a missing sample at time ``t`` as row ``k`` of a window.
+
+    The guess is the linear interpolation of the neighbours in time (the
+    nearest sample when ``t`` is outside the window); it only seeds the
+    local frame and takes no part in any fit.
+    """
+    if 0 < k < times.size:
+        f = (t - times[k - 1]) / (times[k] - times[k - 1])
+        guess = (1.0 - f) * points[k - 1] + f * points[k]
+    else:
+        guess = points[min(k, times.size - 1)]
+    return np.insert(times, k, t), np.insert(points, k, guess, axis=0)

@@ -173,23 +173,29 @@ def test_two_interleaved_trackers_are_smoothed_as_if_alone(mode, lag):
 # --- timestamps, gaps, accounting ----------------------------------------------------------
 
 
-def test_bad_timestamps_and_missing_positions_are_rejected_and_counted():
+def test_bad_timestamps_and_missing_positions_are_rejected_or_bridged_and_counted():
     sm = StreamingSmoother(mode="fixed-lag", lag=0.02)
+    nan3 = (float("nan"),) * 3
     feed = [
+        Sample(-0.01, nan3),  # missing before any data: nothing to bridge from
         Sample(0.00, (0, 0, 0)),
         Sample(0.01, (0.001, 0, 0)),
         Sample(0.01, (9, 9, 9)),  # duplicate time
         Sample(0.005, (9, 9, 9)),  # backwards
-        Sample(0.02, (float("nan"),) * 3),  # missing
+        Sample(0.02, nan3),  # a dropout: bridged
         Sample(float("nan"), (0, 0, 0)),  # no time
         Sample(0.03, (0.003, 0, 0)),
     ]
     out = sm.update_many(feed) + sm.flush()
     assert sm.stats.rejected == {"non_increasing_time": 2, "missing": 1, "non_finite_time": 1}
     assert sm.stats.received == len(feed)
-    assert sm.stats.emitted == len(out) == 3
+    assert sm.stats.emitted == len(out) == 4
+    assert sm.stats.interpolated == 1
     assert sm.stats.received == sm.stats.emitted + sum(sm.stats.rejected.values())
     assert all(np.isfinite(s.position).all() for s in out)
+    bridged = [s for s in out if s.flags & Flag.INTERPOLATED]
+    assert [s.t for s in bridged] == [0.02]
+    assert bridged[0].position[0] == pytest.approx(0.002, abs=5e-4)
 
 
 def test_gap_longer_than_the_limit_starts_a_new_segment():
@@ -201,15 +207,26 @@ def test_gap_longer_than_the_limit_starts_a_new_segment():
     assert res.counts["segments"] == 2
 
 
-def test_nan_rows_offline_are_carried_through_flagged():
+def test_isolated_nan_rows_offline_are_bridged_and_flagged():
     t, clean = reaches(count=1)
     pts = noisy(clean, SIGMA, 8)
     pts[[20, 21, 60]] = np.nan
     res = smooth_timed(t, pts)
-    assert np.isnan(res.points[[20, 21, 60]]).all()
+    assert np.isfinite(res.points).all()
     assert all(res.flags[[20, 21, 60]] & int(Flag.MISSING))
-    assert np.isfinite(np.delete(res.points, [20, 21, 60], axis=0)).all()
+    assert all(res.flags[[20, 21, 60]] & int(Flag.INTERPOLATED))
     assert res.counts["missing"] == 3
+    assert res.counts["interpolated"] == 3
+
+
+def test_nan_rows_at_the_ends_stay_nan_and_flagged():
+    t, clean = reaches(count=1)
+    pts = noisy(clean, SIGMA, 8)
+    pts[[0, 1, -1]] = np.nan
+    res = smooth_timed(t, pts)
+    assert np.isnan(res.points[[0, 1, -1]]).all()
+    assert all(res.flags[[0, 1, -1]] & int(Flag.MISSING))
+    assert np.isfinite(res.points[2:-1]).all()
 
 
 def test_automatic_parameters_are_reported():
@@ -242,3 +259,52 @@ def test_bad_parameters_name_themselves(params, word):
 def test_streaming_refuses_offline_mode():
     with pytest.raises(ConfigError, match="mode"):
         StreamingSmoother(mode="offline")
+
+
+# --- spikes and dropouts ---------------------------------------------------------------------
+
+
+def test_a_5cm_spike_is_flagged_and_barely_moves_its_neighbours():
+    t, clean = reaches(count=3)
+    pts = noisy(clean, SIGMA, 1)
+    spiked = pts.copy()
+    spiked[150] += [0.05, 0.0, 0.0]
+    base = smooth_timed(t, pts).points
+    res = smooth_timed(t, spiked)
+    assert np.flatnonzero(res.flags & int(Flag.OUTLIER)).tolist() == [150]
+    shift = np.linalg.norm(res.points - base, axis=1)
+    neighbours = [i for i in range(140, 161) if i != 150]
+    assert shift[neighbours].max() < 0.5e-3
+    # the spike's own output is the path, not the spike
+    assert np.linalg.norm(res.points[150] - clean[150]) < 3 * SIGMA
+
+
+def test_no_false_outliers_on_fast_clean_motion():
+    t, clean = helix(speed=2.0)
+    res = smooth_timed(t, noisy(clean, SIGMA, 2), mode="causal")
+    assert not np.any(res.flags & int(Flag.OUTLIER))
+
+
+@pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 0.05)])
+def test_a_100ms_dropout_is_bridged_and_flagged(mode, lag):
+    t, clean = reaches(count=3)
+    pts = noisy(clean, SIGMA, 1)
+    gap = list(range(100, 112))  # 12 samples at 120 Hz = 100 ms
+    pts[gap] = np.nan
+    res = smooth_timed(t, pts, mode=mode, lag=lag)
+    assert np.isfinite(res.points).all()
+    assert all(res.flags[gap] & int(Flag.INTERPOLATED))
+    assert all(res.flags[gap] & int(Flag.MISSING))
+    assert res.counts["interpolated"] == len(gap)
+    assert rms(res.points[gap] - clean[gap]) < 3 * SIGMA
+
+
+def test_a_dropout_longer_than_max_gap_is_not_bridged():
+    t, clean = reaches(count=2)
+    pts = noisy(clean, SIGMA, 1)
+    gap = list(range(100, 160))  # 0.5 s
+    pts[gap] = np.nan
+    res = smooth_timed(t, pts, max_gap=0.25)
+    assert np.isnan(res.points[gap]).all()
+    assert not np.any(res.flags[gap] & int(Flag.INTERPOLATED))
+    assert res.counts["segments"] == 2
