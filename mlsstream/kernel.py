@@ -27,6 +27,7 @@ from mlsstream.local import (
     NOISE_BANDWIDTHS,
     RAMP,
     SCALE_RATIO,
+    SIDE_PREFERENCE,
     SPREAD_BANDWIDTHS,
 )
 from mlsstream.mls import _IDENTICAL_VAR, _ON_LINE, _RCOND, DEFAULT_MAX_ITER, DEFAULT_TOL
@@ -487,55 +488,26 @@ def _robust_noise(times, points, n):
 
 
 @_jit
-def _estimate(
-    times,
+def _select(
+    tau_all,
+    n_all,
     points,
-    k,
-    virtual,
-    noise,
-    bandwidth,
-    smoothness,
+    mask,
+    pk,
+    h0,
+    last,
     fixed_scale,
-    min_scale,
-    max_scale,
+    side,
+    noise,
+    floor,
+    gamma,
+    bandwidth,
     degree,
     time_degree,
     out,
     scratch,
 ):
-    """Kernel twin of mlsstream.local.estimate.  Returns (flags, time_scale, bandwidth, gain)."""
-    n_all = times.shape[0]
-    tk = times[k]
-    mask = np.empty(n_all, dtype=np.bool_)
-    medians = np.empty((n_all, 3))
-    _outliers(points, n_all, noise, mask, medians)
-    if virtual:
-        mask[k] = True
-        pk = points[k].copy()
-    else:
-        pk = medians[k].copy() if mask[k] else points[k].copy()
-    if bandwidth > 0.0:
-        floor = bandwidth
-    else:
-        floor = max(NOISE_BANDWIDTHS * math.sqrt(3.0) * noise, MIN_BANDWIDTH)
-    gamma = GAMMA * smoothness
-    # candidate scales
-    if fixed_scale > 0.0:
-        h = fixed_scale
-        last = fixed_scale
-    else:
-        if n_all > 1:
-            dts = np.empty(n_all - 1)
-            for i in range(n_all - 1):
-                dts[i] = times[i + 1] - times[i]
-            dt = np.median(dts)
-        else:
-            dt = min_scale
-        h = max(min_scale, dt)
-        last = max_scale * (1 + 1e-12)
-    tau_all = scratch[8][:n_all, 0]
-    for i in range(n_all):
-        tau_all[i] = times[i] - tk
+    """Kernel twin of mlsstream.local._select.  Returns (found, flags, time_scale, bandwidth, gain)."""
     wt = scratch[9][:, 0]
     out[:] = 0.0
     flags_out = 0
@@ -546,15 +518,19 @@ def _estimate(
     have_prev = False
     prev = np.empty(3)
     prev_flags = 0
-    prev_h = h
+    prev_h = h0
     prev_s = floor
     prev_gain = 0.0
     cand = np.empty(3)
     line = np.zeros((2, 3))
+    h = h0
     first = True
     while first or h <= last:
-        lo = np.searchsorted(tau_all[:n_all], -WINDOW_SCALES * h, side="left")
-        hi = np.searchsorted(tau_all[:n_all], WINDOW_SCALES * h, side="right")
+        first = False
+        left = -WINDOW_SCALES * h if side <= 0 else 0.0
+        right = WINDOW_SCALES * h if side >= 0 else 0.0
+        lo = np.searchsorted(tau_all[:n_all], left, side="left")
+        hi = np.searchsorted(tau_all[:n_all], right, side="right")
         n = hi - lo
         sw = 0.0
         sw2 = 0.0
@@ -571,7 +547,6 @@ def _estimate(
                 dz = points[lo + i, 2] - pk[2]
                 sd += wi * (dx * dx + dy * dy + dz * dz)
         if sw == 0.0:  # no measured sample this close (the middle of a dropout)
-            first = False
             if fixed_scale > 0.0:
                 break
             h = h * SCALE_RATIO
@@ -616,19 +591,137 @@ def _estimate(
         prev_s = s
         prev_gain = gain
         have_prev = True
-        first = False
         if fixed_scale > 0.0:
             break
         h = h * SCALE_RATIO
-    if not have_prev:  # no measured sample within reach of any scale
-        out[:] = pk
-        return _F_RAW | (_F_INTERPOLATED if virtual else 0), 0.0, floor, 3.0
+    if not have_prev:
+        return False, 0, 0.0, floor, 0.0
     if alive > 0.0:
         out[:] += alive * prev
         mix_h += alive * prev_h
         mix_s += alive * prev_s
         mix_gain += alive * prev_gain
         flags_out |= prev_flags
+    return True, flags_out, mix_h, mix_s, mix_gain
+
+
+@_jit
+def _estimate(
+    times,
+    points,
+    k,
+    virtual,
+    noise,
+    bandwidth,
+    smoothness,
+    fixed_scale,
+    min_scale,
+    max_scale,
+    degree,
+    time_degree,
+    out,
+    scratch,
+):
+    """Kernel twin of mlsstream.local.estimate.  Returns (flags, time_scale, bandwidth, gain)."""
+    n_all = times.shape[0]
+    tk = times[k]
+    mask = np.empty(n_all, dtype=np.bool_)
+    medians = np.empty((n_all, 3))
+    _outliers(points, n_all, noise, mask, medians)
+    if virtual:
+        mask[k] = True
+        pk = points[k].copy()
+    else:
+        pk = medians[k].copy() if mask[k] else points[k].copy()
+    if bandwidth > 0.0:
+        floor = bandwidth
+    else:
+        floor = max(NOISE_BANDWIDTHS * math.sqrt(3.0) * noise, MIN_BANDWIDTH)
+    gamma = GAMMA * smoothness
+    # candidate scales
+    if fixed_scale > 0.0:
+        h0 = fixed_scale
+        last = fixed_scale
+    else:
+        if n_all > 1:
+            dts = np.empty(n_all - 1)
+            for i in range(n_all - 1):
+                dts[i] = times[i + 1] - times[i]
+            dt = np.median(dts)
+        else:
+            dt = min_scale
+        h0 = max(min_scale, dt)
+        last = max_scale * (1 + 1e-12)
+    tau_all = scratch[8][:n_all, 0]
+    for i in range(n_all):
+        tau_all[i] = times[i] - tk
+    nsides = 3 if 0 < k < n_all - 1 else 1
+    pts = np.zeros((3, 3))
+    fl = np.zeros(3, dtype=np.int64)
+    hs = np.zeros(3)
+    ss = np.zeros(3)
+    gs = np.zeros(3)
+    nfound = 0
+    cand = np.empty(3)
+    for si in range(nsides):
+        side = 0 if si == 0 else (-1 if si == 1 else 1)
+        found, f, h, s, g = _select(
+            tau_all,
+            n_all,
+            points,
+            mask,
+            pk,
+            h0,
+            last,
+            fixed_scale,
+            side,
+            noise,
+            floor,
+            gamma,
+            bandwidth,
+            degree,
+            time_degree,
+            cand,
+            scratch,
+        )
+        if found:
+            pts[nfound] = cand
+            fl[nfound] = f
+            hs[nfound] = h
+            ss[nfound] = s
+            gs[nfound] = g
+            nfound += 1
+    if nfound == 0:  # no measured sample within reach of any scale
+        out[:] = pk
+        return _F_RAW | (_F_INTERPOLATED if virtual else 0), 0.0, floor, 3.0
+    if nfound == 1 or noise <= 0.0:
+        out[:] = pts[0]
+        flags_out = fl[0]
+        mix_h = hs[0]
+        mix_s = ss[0]
+        mix_gain = gs[0]
+    else:
+        wts = np.zeros(3)
+        wts[0] = gs[0] ** -2
+        for i in range(1, nfound):
+            wts[i] = gs[i] ** -2 * min(1.0, max(0.0, SIDE_PREFERENCE * gs[0] / gs[i] - 1.0))
+        total = 0.0
+        for i in range(nfound):
+            total += wts[i]
+        out[:] = 0.0
+        flags_out = 0
+        mix_h = 0.0
+        mix_s = 0.0
+        mix_gain = 0.0
+        for i in range(nfound):
+            share = wts[i] / total
+            if share == 0.0:
+                continue
+            out[:] += share * pts[i]
+            flags_out |= fl[i]
+            mix_h += share * hs[i]
+            mix_s += share * ss[i]
+            mix_gain += share * gs[i]
     if virtual:
         flags_out |= _F_INTERPOLATED
     elif mask[k]:

@@ -54,6 +54,9 @@ HAMPEL_NOISES = 4.0
 #: Half-width (samples) of the Hampel neighbourhood.
 HAMPEL_HALF = 2
 
+#: One-sided estimates join the fusion when their variance is below this many times the
+#: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
+SIDE_PREFERENCE = 4.0
 #: Half-width of the acceptance ramp of the residual test, in its standard deviations.
 RAMP = 1.0
 #: Margin of the residual test, in standard deviations of the residual's chi-square, at smoothness 1.
@@ -225,18 +228,75 @@ def estimate(
     query = medians[k] if spikes[k] and not virtual else points[k]
     floor = noise_bandwidth(noise) if config.bandwidth is None else config.bandwidth
     gamma = GAMMA * config.smoothness
-    # Soft selection: each scale's test gives an acceptance a_j in [0, 1] (a linear
-    # ramp around the threshold); the output mixes the estimates with the probability
-    # that scale j is the last one accepted, so it moves continuously with the data.
+    scales = time_scales(times, config)
+    sides = (0, -1, 1) if 0 < k < times.size - 1 else (0,)
+    found = []
+    for side in sides:
+        est = _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, config)
+        if est is not None:
+            found.append(est)
+    if not found:  # no measured sample within reach of any scale
+        return LocalEstimate(
+            query.copy(), Flag.FALLBACK_RAW | Flag.INTERPOLATED * virtual, 0.0, floor, 3.0
+        )
+    if len(found) == 1 or noise <= 0.0:
+        best = found[0]
+        point, flags, h, s, gain = (
+            best.point,
+            best.flags,
+            best.time_scale,
+            best.bandwidth,
+            best.gain,
+        )
+    else:
+        # Fuse the two-sided and the one-sided (past-only, future-only) estimates with
+        # weights 1 / variance**2; a one-sided estimate joins only when its variance is
+        # below SIDE_PREFERENCE times the two-sided one's (ramping in), because on a
+        # smooth curve its extrapolation is biased.  At a corner the two-sided scale
+        # stays small while the side lying on one straight stretch grows, so the
+        # window effectively stops at the corner.
+        two = found[0].gain
+        inv = np.array(
+            [two**-2]
+            + [
+                e.gain**-2 * min(1.0, max(0.0, SIDE_PREFERENCE * two / e.gain - 1.0))
+                for e in found[1:]
+            ]
+        )
+        share = inv / inv.sum()
+        point = sum(f * e.point for f, e in zip(share, found, strict=True))
+        flags = Flag(0)
+        for f, e in zip(share, found, strict=True):
+            if f > 0.0:
+                flags |= e.flags
+        h = float(sum(f * e.time_scale for f, e in zip(share, found, strict=True)))
+        s = float(sum(f * e.bandwidth for f, e in zip(share, found, strict=True)))
+        gain = float(sum(f * e.gain for f, e in zip(share, found, strict=True)))
+    if virtual:
+        flags |= Flag.INTERPOLATED
+    elif spikes[k]:
+        flags |= Flag.OUTLIER
+    return LocalEstimate(point, flags, h, s, gain)
+
+
+def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, config):
+    """Soft selection of the time scale for one window family.
+
+    ``side`` 0: two-sided windows ``|tau| <= 3h``; -1: the past half ``-3h <= tau <= 0``;
+    +1: the future half.  Each scale's residual test gives an acceptance in [0, 1] (a
+    linear ramp around the threshold); the output mixes the estimates with the
+    probability that scale j is the last one accepted, so it moves continuously with
+    the data.  Returns a LocalEstimate, or None when no scale reaches a measured sample.
+    """
     point = np.zeros(3)
     flags = Flag(0)
     mix = {"h": 0.0, "s": 0.0, "gain": 0.0}
     alive = 1.0  # probability that every scale so far was accepted
     prev: tuple[FloatArray, Flag, float, float, float] | None = None
     init: Frame | None = None
-    for h in time_scales(times, config):
-        lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h, side="left"))
-        hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h, side="right"))
+    for h in scales:
+        lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h if side <= 0 else 0.0, side="left"))
+        hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h if side >= 0 else 0.0, side="right"))
         tau = tau_all[lo:hi]
         p = points[lo:hi]
         w = np.exp(-0.5 * (tau / h) ** 2) * keep[lo:hi]
@@ -271,17 +331,11 @@ def estimate(
         if alive == 0.0:
             break
         prev = (res.point, res.flags & ~Flag.FRAME_ARBITRARY, h, s, res.gain)
-    if prev is None:  # no measured sample within reach of any scale
-        return LocalEstimate(
-            query.copy(), Flag.FALLBACK_RAW | Flag.INTERPOLATED * virtual, 0.0, floor, 3.0
-        )
+    if prev is None:
+        return None
     if alive > 0.0:
         _mix_in(prev, alive, point, mix)
         flags |= prev[1]
-    if virtual:
-        flags |= Flag.INTERPOLATED
-    elif spikes[k]:
-        flags |= Flag.OUTLIER
     return LocalEstimate(point, flags, mix["h"], mix["s"], mix["gain"])
 
 

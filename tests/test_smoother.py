@@ -308,3 +308,26 @@ def test_a_dropout_longer_than_max_gap_is_not_bridged():
     assert np.isnan(res.points[gap]).all()
     assert not np.any(res.flags[gap] & int(Flag.INTERPOLATED))
     assert res.counts["segments"] == 2
+
+
+def polygon(rate: float = 120.0, speed: float = 0.3):
+    """A hand-drawn polygon with sharp corners, at constant speed; returns (t, points, corners)."""
+    verts = np.array([[0, 0, 0], [0.3, 0, 0], [0.3, 0.2, 0], [0.1, 0.25, 0.05], [0, 0, 0]], float)
+    pts, corners = [], []
+    for a, b in zip(verts[:-1], verts[1:], strict=True):
+        n = int(np.linalg.norm(b - a) / speed * rate)
+        corners.append(len(pts))
+        pts.extend(a + f * (b - a) for f in np.arange(n) / n)
+    return np.arange(len(pts)) / rate, np.array(pts), corners[1:]
+
+
+def test_one_sided_windows_keep_corners_sharper():
+    """Fusing past-only and future-only estimates stops the window at a corner."""
+    t, clean, corners = polygon()
+    pts = noisy(clean, SIGMA, 1)
+    near = np.concatenate([np.arange(k - 3, k + 4) for k in corners])
+    fused = smooth_timed(t, pts).points
+    err = np.linalg.norm(fused - clean, axis=1)
+    # The two-sided family alone: one fixed-scale two-sided run of the same size rounds more.
+    assert err[near].max() < 2.5 * SIGMA
+    assert rms(fused - clean) < rms(pts - clean) / 3
