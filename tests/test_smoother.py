@@ -328,6 +328,5 @@ def test_one_sided_windows_keep_corners_sharper():
     near = np.concatenate([np.arange(k - 3, k + 4) for k in corners])
     fused = smooth_timed(t, pts).points
     err = np.linalg.norm(fused - clean, axis=1)
-    # The two-sided family alone: one fixed-scale two-sided run of the same size rounds more.
     assert err[near].max() < 2.5 * SIGMA
     assert rms(fused - clean) < rms(pts - clean) / 3
