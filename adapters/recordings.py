@@ -1,0 +1,483 @@
+"""Recording files: readers and writers for the formats mlsstream replays and writes.
+
+Formats (picked by ``format=`` or by the file name's ending):
+
+``csv`` (``.csv``), the project's own
+    A header row naming the columns, then one sample per row:
+    ``t,x,y,z[,id][,flags]``.  ``t`` in seconds, ``x, y, z`` in metres,
+    ``id`` the tracker id (``"0"`` when the column is absent), ``flags`` the
+    integer value of :class:`mlsstream.sample.Flag`.  An empty or ``nan``
+    coordinate marks a gap (a sample with ``Flag.MISSING``).  The reader also
+    accepts ``time``/``timestamp`` for ``t``, ``tracker``/``marker`` for ``id``
+    and one to three coordinate columns (missing axes read as 0), so 1-D
+    files such as ``timestamp,signal`` load with ``position_columns=("signal",)``.
+    Lines starting with ``#`` are comments.
+``tum`` (``.tum``, ``.txt``)
+    The TUM RGB-D trajectory format: ``timestamp tx ty tz qx qy qz qw``
+    separated by spaces, ``#`` comments.  Orientation is ignored on reading
+    and written as the identity.  One tracker per file.
+``c3d`` (``.c3d``), extra ``c3d`` (ezc3d)
+    Optical marker files.  Each marker label becomes a tracker id; frames are
+    uniform at ``POINT:RATE``, so ``t = (first_frame + i) / rate``; ``POINT:UNITS``
+    (``mm``, ``cm``, ``m``) is converted to metres.  Invalid (occluded) points,
+    residual < 0, become gaps: NaN positions with ``Flag.MISSING``.
+
+Readers never raise on a bad row: each is counted under a reason in the
+:class:`mlsstream.sources.SourceStats` passed in and skipped (``field_count``,
+``not_a_number``, ``not_finite``, ``time_not_increasing``).  A file that
+cannot be used at all (missing columns, unreadable) raises
+:class:`mlsstream.errors.InputError`.  Writers are atomic: they write a
+temporary file beside the target and ``os.replace`` it at the end.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
+from mlsstream.sample import FloatArray, Flag, Sample
+from mlsstream.sources import SourceStats
+
+#: File endings -> format names.
+FORMATS: dict[str, str] = {".csv": "csv", ".tum": "tum", ".txt": "tum", ".c3d": "c3d"}
+
+TIME_NAMES = ("t", "time", "timestamp")
+ID_NAMES = ("id", "tracker", "marker")
+NAN = float("nan")
+GAP = (NAN, NAN, NAN)
+
+_UNIT_TO_M = {"m": 1.0, "meters": 1.0, "cm": 0.01, "mm": 0.001, "millimeters": 0.001}
+
+
+def detect_format(path: str | os.PathLike[str], format: str | None = None) -> str:
+    """Return the recording format of ``path``: ``format`` if given, else from its ending."""
+    if format is not None:
+        if format not in set(FORMATS.values()):
+            known = ", ".join(sorted(set(FORMATS.values())))
+            raise ConfigError(f"format must be one of {known}, got {format!r}")
+        return format
+    suffix = Path(path).suffix.lower()
+    if suffix not in FORMATS:
+        known = ", ".join(sorted(FORMATS))
+        raise ConfigError(f"recording file name must end in one of {known}, got {str(path)!r}")
+    return FORMATS[suffix]
+
+
+# --------------------------------------------------------------------------- reading
+
+
+class _Monotonic:
+    """Per-tracker check that timestamps strictly increase."""
+
+    def __init__(self) -> None:
+        self.last: dict[str, float] = {}
+
+    def ok(self, tracker: str, t: float) -> bool:
+        previous = self.last.get(tracker)
+        if previous is not None and not t > previous:
+            return False
+        self.last[tracker] = t
+        return True
+
+
+def _make_sample(t: float, xyz: tuple[float, float, float], tracker: str, flags: Flag) -> Sample:
+    if any(math.isnan(c) for c in xyz):
+        return Sample(t, GAP, tracker, flags | Flag.MISSING)
+    return Sample(t, xyz, tracker, flags)
+
+
+def _pick(names: Sequence[str], wanted: Sequence[str]) -> int | None:
+    for name in wanted:
+        if name in names:
+            return names.index(name)
+    return None
+
+
+def iter_csv(
+    path: str | os.PathLike[str],
+    *,
+    stats: SourceStats | None = None,
+    time_column: str | None = None,
+    position_columns: Sequence[str] | None = None,
+    id_column: str | None = None,
+) -> Iterator[Sample]:
+    """Yield the samples of a project CSV recording, file order.
+
+    Parameters
+    ----------
+    path : path-like
+        The CSV file (header row first).
+    stats : SourceStats, optional
+        Counts good rows and rejected rows by reason.
+    time_column, position_columns, id_column : optional
+        Column names to use instead of the defaults (``t``/``time``/``timestamp``;
+        ``x, y, z``; ``id``/``tracker``/``marker``).  One to three position
+        columns; missing axes read as 0 m.
+
+    Raises
+    ------
+    InputError
+        The file has no header, no time column or no position column.
+    """
+    stats = stats if stats is not None else SourceStats()
+    source = str(path)
+    with open(path, newline="", encoding="utf-8") as handle:
+        rows = csv.reader(line for line in handle if not line.lstrip().startswith("#"))
+        header = next(rows, None)
+        if header is None:
+            raise InputError("empty file, expected a header row such as t,x,y,z", source=source)
+        names = [name.strip().lower() for name in header]
+        it = _pick(names, [time_column.lower()] if time_column else TIME_NAMES)
+        if it is None:
+            raise InputError(f"no time column (t, time or timestamp) in header {header}", source=source)
+        wanted = [c.lower() for c in position_columns] if position_columns else ["x", "y", "z"]
+        if not 1 <= len(wanted) <= 3:
+            raise ConfigError(f"position_columns must name 1 to 3 columns, got {len(wanted)}")
+        ipos = [names.index(c) for c in wanted if c in names]
+        if not ipos or (position_columns and len(ipos) != len(wanted)):
+            raise InputError(f"no position columns {wanted} in header {header}", source=source)
+        iid = _pick(names, [id_column.lower()] if id_column else ID_NAMES)
+        iflags = _pick(names, ("flags",))
+        width = len(names)
+        monotonic = _Monotonic()
+        for row in rows:
+            if not row or (len(row) == 1 and not row[0].strip()):
+                continue
+            if len(row) != width:
+                stats.reject("field_count")
+                continue
+            try:
+                t = float(row[it])
+                coords = [float(row[i]) if row[i].strip() else NAN for i in ipos]
+                flags = Flag(int(row[iflags])) if iflags is not None else Flag(0)
+            except ValueError:
+                stats.reject("not_a_number")
+                continue
+            coords += [0.0] * (3 - len(coords))
+            if not math.isfinite(t) or any(math.isinf(c) for c in coords):
+                stats.reject("not_finite")
+                continue
+            tracker = row[iid].strip() if iid is not None else "0"
+            if not monotonic.ok(tracker, t):
+                stats.reject("time_not_increasing")
+                continue
+            stats.accept()
+            yield _make_sample(t, (coords[0], coords[1], coords[2]), tracker, flags)
+
+
+def iter_tum(
+    path: str | os.PathLike[str], *, stats: SourceStats | None = None, tracker: str = "0"
+) -> Iterator[Sample]:
+    """Yield the positions of a TUM trajectory file (``timestamp tx ty tz qx qy qz qw``)."""
+    stats = stats if stats is not None else SourceStats()
+    monotonic = _Monotonic()
+    with open(path, encoding="utf-8") as handle:
+        for line in handle:
+            fields = line.split()
+            if not fields or fields[0].startswith("#"):
+                continue
+            if len(fields) not in (4, 8):
+                stats.reject("field_count")
+                continue
+            try:
+                t, x, y, z = (float(f) for f in fields[:4])
+            except ValueError:
+                stats.reject("not_a_number")
+                continue
+            if not all(math.isfinite(v) for v in (t, x, y, z)):
+                stats.reject("not_finite")
+                continue
+            if not monotonic.ok(tracker, t):
+                stats.reject("time_not_increasing")
+                continue
+            stats.accept()
+            yield Sample(t, (x, y, z), tracker)
+
+
+def _ezc3d():
+    try:
+        import ezc3d
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise AdapterUnavailableError("C3D files", "c3d") from err
+    return ezc3d
+
+
+def iter_c3d(path: str | os.PathLike[str], *, stats: SourceStats | None = None) -> Iterator[Sample]:
+    """Yield the marker samples of a C3D file, frame by frame, markers in file order.
+
+    Occluded points (residual < 0, which ezc3d reads as NaN) are yielded as
+    gaps with ``Flag.MISSING`` so that replay keeps the timing of each marker.
+    """
+    stats = stats if stats is not None else SourceStats()
+    if not Path(path).is_file():
+        raise InputError("no such file", source=str(path))
+    c3d = _ezc3d().c3d(str(path))
+    point = c3d["parameters"]["POINT"]
+    rate = float(point["RATE"]["value"][0])
+    unit = str(point["UNITS"]["value"][0]).strip().lower() if point["UNITS"]["value"] else "mm"
+    if unit not in _UNIT_TO_M:
+        raise InputError(f"POINT:UNITS must be one of {sorted(_UNIT_TO_M)}, got {unit!r}",
+                         source=str(path))
+    scale = _UNIT_TO_M[unit]
+    labels = [str(label).strip() for label in point["LABELS"]["value"]]
+    points = np.asarray(c3d["data"]["points"][:3], dtype=np.float64) * scale  # (3, markers, frames)
+    residuals = np.asarray(c3d["data"]["meta_points"]["residuals"][0])
+    first = int(c3d["header"]["points"]["first_frame"])
+    invalid = (residuals < 0) | ~np.isfinite(points).all(axis=0)
+    for frame in range(points.shape[2]):
+        t = (first + frame) / rate
+        for marker, label in enumerate(labels):
+            stats.accept()
+            if invalid[marker, frame]:
+                yield Sample(t, GAP, label, Flag.MISSING)
+            else:
+                x, y, z = points[:, marker, frame].tolist()
+                yield Sample(t, (x, y, z), label)
+
+
+def iter_recording(
+    path: str | os.PathLike[str],
+    *,
+    format: str | None = None,
+    stats: SourceStats | None = None,
+    **options: object,
+) -> Iterator[Sample]:
+    """Yield the samples of any supported recording (format from ``format`` or the ending).
+
+    ``options`` go to the format's reader (for CSV: ``time_column``,
+    ``position_columns``, ``id_column``; for TUM: ``tracker``).
+    """
+    kind = detect_format(path, format)
+    if kind != "c3d" and not Path(path).is_file():
+        raise InputError("no such file", source=str(path))
+    readers = {"csv": iter_csv, "tum": iter_tum, "c3d": iter_c3d}
+    return readers[kind](path, stats=stats, **options)  # type: ignore[operator]
+
+
+def read_recording(
+    path: str | os.PathLike[str],
+    *,
+    format: str | None = None,
+    stats: SourceStats | None = None,
+    **options: object,
+) -> list[Sample]:
+    """Read a whole recording into a list of samples (see :func:`iter_recording`).
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> folder = tempfile.mkdtemp()
+    >>> path = os.path.join(folder, "two.csv")
+    >>> write_recording(path, [Sample(0.0, (1.0, 2.0, 3.0)), Sample(0.01, (1.5, 2.0, 3.0))])
+    >>> [s.position for s in read_recording(path)]
+    [(1.0, 2.0, 3.0), (1.5, 2.0, 3.0)]
+    """
+    return list(iter_recording(path, format=format, stats=stats, **options))
+
+
+@dataclass(frozen=True)
+class Track:
+    """One tracker's samples as arrays: ``times`` (n,) s, ``points`` (n, 3) m, ``flags`` (n,)."""
+
+    times: FloatArray
+    points: FloatArray
+    flags: np.ndarray
+
+
+def split_tracks(samples: Iterable[Sample]) -> dict[str, Track]:
+    """Group samples by tracker into arrays, in order of first appearance.
+
+    Gaps keep their NaN rows, so ``points`` may contain NaN.
+    """
+    grouped: dict[str, list[Sample]] = {}
+    for s in samples:
+        grouped.setdefault(s.tracker, []).append(s)
+    return {
+        tracker: Track(
+            np.array([s.t for s in rows], dtype=np.float64),
+            np.array([s.position for s in rows], dtype=np.float64).reshape(-1, 3),
+            np.array([int(s.flags) for s in rows], dtype=np.int64),
+        )
+        for tracker, rows in grouped.items()
+    }
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _new_file_mode(target: Path) -> int:
+    """The mode a plain ``open(target, "w")`` would give (mkstemp makes files 0600)."""
+    try:
+        return target.stat().st_mode & 0o777
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; ``os.replace`` it onto ``path`` on success.
+
+    The temporary file keeps the target's ending (some libraries insist on it)
+    and is removed if the body raises.
+    """
+    target = Path(path)
+    fd, temp = tempfile.mkstemp(dir=target.parent or ".", prefix=f".{target.name}.",
+                                suffix=f".tmp{target.suffix}")
+    os.close(fd)
+    try:
+        yield Path(temp)
+        os.chmod(temp, _new_file_mode(target))
+        os.replace(temp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(temp)
+        raise
+
+
+def format_float(value: float) -> str:
+    """Shortest text that reads back as the same float (``nan`` for NaN)."""
+    return "nan" if math.isnan(value) else repr(float(value))
+
+
+def csv_header(*, with_id: bool, with_flags: bool) -> str:
+    """The header line (no newline) of the project CSV with the chosen optional columns."""
+    return "t,x,y,z" + (",id" if with_id else "") + (",flags" if with_flags else "")
+
+
+def format_csv_row(sample: Sample, *, with_id: bool = True, with_flags: bool = False) -> str:
+    """One project-CSV row (no newline) for ``sample``; gaps are written as ``nan``."""
+    fields = [format_float(sample.t), *(format_float(c) for c in sample.position)]
+    if with_id:
+        if any(ch in sample.tracker for ch in ',"\n\r'):
+            raise ConfigError(f"tracker id must not contain commas, quotes or newlines, "
+                              f"got {sample.tracker!r}")
+        fields.append(sample.tracker)
+    if with_flags:
+        fields.append(str(int(sample.flags)))
+    return ",".join(fields)
+
+
+def write_csv(
+    path: str | os.PathLike[str],
+    samples: Iterable[Sample],
+    *,
+    with_id: bool | None = None,
+    with_flags: bool = False,
+) -> int:
+    """Write samples as a project CSV, atomically; returns the number of rows.
+
+    ``with_id=None`` writes the ``id`` column when any tracker is not ``"0"``.
+    """
+    rows = list(samples)
+    if with_id is None:
+        with_id = any(s.tracker != "0" for s in rows)
+    with atomic_path(path) as temp, open(temp, "w", encoding="utf-8", newline="") as out:
+        out.write(csv_header(with_id=with_id, with_flags=with_flags) + "\n")
+        for s in rows:
+            out.write(format_csv_row(s, with_id=with_id, with_flags=with_flags) + "\n")
+    return len(rows)
+
+
+def write_tum(path: str | os.PathLike[str], samples: Iterable[Sample]) -> int:
+    """Write one tracker's samples as a TUM trajectory (identity orientation), atomically.
+
+    Gaps are left out (the format has no way to mark them).
+
+    Raises
+    ------
+    ConfigError
+        The samples come from more than one tracker.
+    """
+    rows = list(samples)
+    trackers = {s.tracker for s in rows}
+    if len(trackers) > 1:
+        raise ConfigError(f"TUM files hold one tracker, got {len(trackers)}: {sorted(trackers)}")
+    written = 0
+    with atomic_path(path) as temp, open(temp, "w", encoding="utf-8") as out:
+        out.write("# timestamp tx ty tz qx qy qz qw\n")
+        for s in rows:
+            if s.flags & Flag.MISSING:
+                continue
+            out.write(" ".join(format_float(v) for v in (s.t, *s.position)) + " 0 0 0 1\n")
+            written += 1
+    return written
+
+
+def write_c3d(
+    path: str | os.PathLike[str], samples: Iterable[Sample], *, rate: float | None = None
+) -> int:
+    """Write samples as a C3D marker file (metres), atomically; returns the frame count.
+
+    Trackers become marker labels in order of first appearance; frame ``k``
+    is at ``t0 + k / rate``.  Frames or markers without a sample, and gaps,
+    are written as invalid points (residual -1).
+
+    Parameters
+    ----------
+    rate : float, optional
+        Frame rate in Hz; default from the median interval of the first tracker.
+
+    Raises
+    ------
+    ConfigError
+        A sample does not fall on the frame grid (C3D frames are uniform).
+    """
+    rows = list(samples)
+    if not rows:
+        raise ConfigError("write_c3d needs at least one sample")
+    tracks = split_tracks(rows)
+    if rate is None:
+        first = next(iter(tracks.values())).times
+        if len(first) < 2:
+            raise ConfigError("rate must be given when the first tracker has a single sample")
+        rate = 1.0 / float(np.median(np.diff(first)))
+    if not (math.isfinite(rate) and rate > 0):
+        raise ConfigError(f"rate must be a positive number of Hz, got {rate}")
+    t0 = min(s.t for s in rows)
+    frames = [round((s.t - t0) * rate) for s in rows]
+    for s, k in zip(rows, frames, strict=True):
+        if abs((s.t - t0) * rate - k) > 1e-3:
+            raise ConfigError(f"C3D frames are uniform: t={s.t} is not on the {rate} Hz grid")
+    labels = list(tracks)
+    column = {label: i for i, label in enumerate(labels)}
+    points = np.full((4, len(labels), max(frames) + 1), np.nan)
+    points[3] = 1.0
+    for s, k in zip(rows, frames, strict=True):
+        if not s.flags & Flag.MISSING:
+            points[:3, column[s.tracker], k] = s.position
+    ezc3d = _ezc3d()
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [float(rate)]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
+    c3d["parameters"]["POINT"]["UNITS"]["value"] = ["m"]
+    c3d["data"]["points"] = points
+    residuals = np.where(np.isnan(points[:1]), -1.0, 0.0)
+    c3d["data"]["meta_points"]["residuals"] = residuals
+    c3d["data"]["meta_points"]["camera_masks"] = np.zeros((7, len(labels), points.shape[2]), bool)
+    with atomic_path(path) as temp:
+        c3d.write(str(temp))
+    return points.shape[2]
+
+
+def write_recording(
+    path: str | os.PathLike[str],
+    samples: Iterable[Sample],
+    *,
+    format: str | None = None,
+    **options: object,
+) -> None:
+    """Write samples in the format named by ``format`` or by the file's ending (atomic)."""
+    kind = detect_format(path, format)
+    writers = {"csv": write_csv, "tum": write_tum, "c3d": write_c3d}
+    writers[kind](path, samples, **options)  # type: ignore[operator]
