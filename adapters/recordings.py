@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
-from mlsstream.sample import FloatArray, Flag, Sample
+from mlsstream.sample import Flag, FloatArray, Sample
 from mlsstream.sources import SourceStats
 
 #: File endings -> format names.
@@ -384,8 +384,7 @@ def write_csv(
         with_id = any(s.tracker != "0" for s in rows)
     with atomic_path(path) as temp, open(temp, "w", encoding="utf-8", newline="") as out:
         out.write(csv_header(with_id=with_id, with_flags=with_flags) + "\n")
-        for s in rows:
-            out.write(format_csv_row(s, with_id=with_id, with_flags=with_flags) + "\n")
+        out.writelines(format_csv_row(s, with_id=with_id, with_flags=with_flags) + "\n" for s in rows)
     return len(rows)
 
 

@@ -23,8 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from adapters.recordings import write_csv  # noqa: E402
-from mlsstream.sample import FloatArray, Flag, Sample  # noqa: E402
+from adapters.recordings import write_csv
+from mlsstream.sample import Flag, FloatArray, Sample
 
 SEED = 20260908
 #: Rounding of the written values: 1 microsecond and 1 micrometre.

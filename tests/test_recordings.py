@@ -1,0 +1,193 @@
+"""Recording readers and writers: round trips, gaps, bad rows counted, shipped files reproducible."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapters.recordings import (
+    GAP,
+    read_recording,
+    split_tracks,
+    write_c3d,
+    write_csv,
+    write_recording,
+    write_tum,
+)
+from mlsstream.errors import ConfigError, InputError
+from mlsstream.sample import Flag, Sample
+from mlsstream.sources import SourceStats
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _random_samples(rng, n=50, trackers=("a", "b")):
+    out = []
+    for i in range(n):
+        for tracker in trackers:
+            x, y, z = rng.normal(size=3).tolist()
+            out.append(Sample(i / 100.0 + rng.uniform(0, 1e-3), (x, y, z), tracker))
+    return out
+
+
+def test_csv_round_trip_is_exact_and_keeps_ids_flags_and_gaps(tmp_path, rng):
+    samples = _random_samples(rng)
+    samples[7] = Sample(samples[7].t, GAP, samples[7].tracker, Flag.MISSING)
+    samples[9] = Sample(samples[9].t, samples[9].position, samples[9].tracker, Flag.OUTLIER)
+    path = tmp_path / "r.csv"
+    write_csv(path, samples, with_flags=True)
+    back = read_recording(path)
+    assert len(back) == len(samples)
+    for a, b in zip(samples, back, strict=True):
+        assert (a.t, a.tracker, a.flags) == (b.t, b.tracker, b.flags)
+        if a.flags & Flag.MISSING:
+            assert all(math.isnan(c) for c in b.position)
+        else:
+            assert a.position == b.position
+
+
+def test_csv_without_id_column_means_tracker_0(tmp_path):
+    path = tmp_path / "one.csv"
+    write_csv(path, [Sample(0.0, (1.0, 2.0, 3.0)), Sample(0.5, (1.0, 2.0, 4.0))])
+    assert path.read_text().splitlines()[0] == "t,x,y,z"
+    assert [s.tracker for s in read_recording(path)] == ["0", "0"]
+
+
+def test_csv_bad_rows_are_counted_by_reason_and_skipped(tmp_path):
+    path = tmp_path / "bad.csv"
+    path.write_text(
+        "# comment\n"
+        "t,x,y,z,id\n"
+        "0.0,1,2,3,a\n"
+        "0.1,1,2,a\n"          # field count
+        "0.2,1,two,3,a\n"      # not a number
+        "0.3,1,inf,3,a\n"      # not finite
+        "0.0,1,2,3,a\n"        # time does not increase for a
+        "0.05,1,2,3,b\n"       # fine: b has its own clock
+        "0.4,,,,a\n"           # a gap
+    )
+    stats = SourceStats()
+    samples = read_recording(path, stats=stats)
+    assert [(s.t, s.tracker) for s in samples] == [(0.0, "a"), (0.05, "b"), (0.4, "a")]
+    assert samples[-1].flags == Flag.MISSING
+    assert stats.rejected == {"field_count": 1, "not_a_number": 1, "not_finite": 1,
+                              "time_not_increasing": 1}
+    assert stats.received == stats.good + sum(stats.rejected.values()) == 7
+
+
+def test_csv_one_dimensional_columns(shared_data):
+    path = shared_data("oneeuro") / "groundTruth.csv"
+    if not path.exists():
+        pytest.skip("oneeuro/groundTruth.csv absent")
+    samples = read_recording(path, position_columns=("noisy",))
+    assert len(samples) > 1000
+    assert all(s.position[1:] == (0.0, 0.0) for s in samples)
+
+
+def test_csv_missing_columns_is_one_input_error(tmp_path):
+    path = tmp_path / "nope.csv"
+    path.write_text("a,b\n1,2\n")
+    with pytest.raises(InputError, match="time column"):
+        read_recording(path)
+    with pytest.raises(InputError, match="no such file"):
+        read_recording(tmp_path / "absent.csv")
+    with pytest.raises(ConfigError, match="must end in"):
+        read_recording(tmp_path / "x.bin")
+
+
+def test_tum_round_trip_and_reads_shared_file(tmp_path, rng, shared_data):
+    samples = _random_samples(rng, trackers=("0",))
+    path = tmp_path / "traj.txt"
+    write_tum(path, samples)
+    back = read_recording(path)
+    assert [(s.t, s.position) for s in back] == [(s.t, s.position) for s in samples]
+    with pytest.raises(ConfigError, match="one tracker"):
+        write_tum(tmp_path / "two.tum", _random_samples(rng, n=2))
+
+    stats = SourceStats()
+    desk = read_recording(shared_data("tum_rgbd") / "fr2_desk_groundtruth.txt", stats=stats)
+    assert stats.rejected["time_not_increasing"] >= 1  # the file has a duplicate timestamp
+    assert len(desk) == stats.good
+    assert np.all(np.diff([s.t for s in desk]) > 0)
+
+
+def test_c3d_round_trip_with_occlusions(tmp_path, rng):
+    pytest.importorskip("ezc3d")
+    rate = 50.0
+    samples = []
+    for k in range(40):
+        for marker in ("m1", "m2", "m3"):
+            if marker == "m2" and 10 <= k < 17:
+                samples.append(Sample(k / rate, GAP, marker, Flag.MISSING))
+            else:
+                samples.append(Sample(k / rate, tuple(rng.normal(size=3).tolist()), marker))
+    path = tmp_path / "markers.c3d"
+    assert write_c3d(path, samples) == 40
+    back = read_recording(path)
+    assert [(s.t, s.tracker, s.flags) for s in back] == [(s.t, s.tracker, s.flags) for s in samples]
+    for a, b in zip(samples, back, strict=True):
+        if not a.flags:
+            np.testing.assert_allclose(b.position, a.position, rtol=1e-6, atol=1e-7)  # float32
+    # and on to CSV and back: the gaps survive
+    csv_path = tmp_path / "markers.csv"
+    write_recording(csv_path, back)
+    again = split_tracks(read_recording(csv_path))
+    gaps = np.isnan(again["m2"].points).all(axis=1)
+    assert np.flatnonzero(gaps).tolist() == list(range(10, 17))
+    assert (again["m2"].flags[gaps] == int(Flag.MISSING)).all()
+
+
+def test_c3d_off_grid_times_are_refused(tmp_path):
+    pytest.importorskip("ezc3d")
+    samples = [Sample(0.0, (0, 0, 0)), Sample(0.01, (0, 0, 0)), Sample(0.025, (0, 0, 0))]
+    with pytest.raises(ConfigError, match="uniform"):
+        write_c3d(tmp_path / "x.c3d", samples, rate=100.0)
+
+
+def test_real_c3d_occlusions_round_trip_to_csv(tmp_path, shared_data):
+    pytest.importorskip("ezc3d")
+    import ezc3d
+
+    path = shared_data("ktk_optitrack") / "kinematics_basket_sprint.c3d"
+    raw = ezc3d.c3d(str(path))
+    labels = [s.strip() for s in raw["parameters"]["POINT"]["LABELS"]["value"]]
+    invalid = raw["data"]["meta_points"]["residuals"][0] < 0  # (markers, frames)
+
+    samples = read_recording(path)
+    csv_path = tmp_path / "sprint.csv"
+    write_recording(csv_path, samples)
+    tracks = split_tracks(read_recording(csv_path))
+    assert list(tracks) == labels
+    for i, label in enumerate(labels):
+        gaps = np.isnan(tracks[label].points).all(axis=1)
+        np.testing.assert_array_equal(gaps, invalid[i])
+        assert ((tracks[label].flags & int(Flag.MISSING)) != 0).tolist() == invalid[i].tolist()
+        good = ~invalid[i]
+        np.testing.assert_array_equal(tracks[label].points[good], raw["data"]["points"][:3, i, good].T)
+    assert invalid.any()
+
+
+def test_shipped_recordings_are_reproduced_by_the_script(tmp_path):
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "make_recordings.py"), "--out",
+                    str(tmp_path)], check=True, timeout=120)
+    shipped = sorted(p.name for p in (ROOT / "recordings").glob("*.csv"))
+    assert "demo_helix.csv" in shipped
+    assert "demo_helix_truth.csv" in shipped
+    assert sorted(p.name for p in tmp_path.glob("*.csv")) == shipped
+    for name in shipped:
+        assert (tmp_path / name).read_bytes() == (ROOT / "recordings" / name).read_bytes(), name
+
+
+def test_demo_helix_matches_its_description():
+    noisy = split_tracks(read_recording(ROOT / "recordings" / "demo_helix.csv"))["0"]
+    truth = split_tracks(read_recording(ROOT / "recordings" / "demo_helix_truth.csv"))["0"]
+    np.testing.assert_array_equal(noisy.times, truth.times)
+    assert len(noisy.times) == 1200
+    assert np.median(np.diff(noisy.times)) == pytest.approx(1 / 120, abs=2e-6)
+    rms = np.sqrt(np.mean((noisy.points - truth.points) ** 2))
+    assert 0.0018 < rms < 0.0022  # 2 mm noise per axis
