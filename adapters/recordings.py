@@ -32,11 +32,9 @@ temporary file beside the target and ``os.replace`` it at the end.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +43,7 @@ import numpy as np
 
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Flag, FloatArray, Sample
+from mlsstream.sinks import atomic_path, csv_header, format_csv_row, format_float
 from mlsstream.sources import SourceStats
 
 #: File endings -> format names.
@@ -312,60 +311,6 @@ def split_tracks(samples: Iterable[Sample]) -> dict[str, Track]:
 
 
 # --------------------------------------------------------------------------- writing
-
-
-def _new_file_mode(target: Path) -> int:
-    """The mode a plain ``open(target, "w")`` would give (mkstemp makes files 0600)."""
-    try:
-        return target.stat().st_mode & 0o777
-    except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        return 0o666 & ~umask
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; ``os.replace`` it onto ``path`` on success.
-
-    The temporary file keeps the target's ending (some libraries insist on it)
-    and is removed if the body raises.
-    """
-    target = Path(path)
-    fd, temp = tempfile.mkstemp(dir=target.parent or ".", prefix=f".{target.name}.",
-                                suffix=f".tmp{target.suffix}")
-    os.close(fd)
-    try:
-        yield Path(temp)
-        os.chmod(temp, _new_file_mode(target))
-        os.replace(temp, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temp)
-        raise
-
-
-def format_float(value: float) -> str:
-    """Shortest text that reads back as the same float (``nan`` for NaN)."""
-    return "nan" if math.isnan(value) else repr(float(value))
-
-
-def csv_header(*, with_id: bool, with_flags: bool) -> str:
-    """The header line (no newline) of the project CSV with the chosen optional columns."""
-    return "t,x,y,z" + (",id" if with_id else "") + (",flags" if with_flags else "")
-
-
-def format_csv_row(sample: Sample, *, with_id: bool = True, with_flags: bool = False) -> str:
-    """One project-CSV row (no newline) for ``sample``; gaps are written as ``nan``."""
-    fields = [format_float(sample.t), *(format_float(c) for c in sample.position)]
-    if with_id:
-        if any(ch in sample.tracker for ch in ',"\n\r'):
-            raise ConfigError(f"tracker id must not contain commas, quotes or newlines, "
-                              f"got {sample.tracker!r}")
-        fields.append(sample.tracker)
-    if with_flags:
-        fields.append(str(int(sample.flags)))
-    return ",".join(fields)
 
 
 def write_csv(

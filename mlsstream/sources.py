@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import importlib
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
+from urllib.parse import parse_qsl
 
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
@@ -94,3 +95,54 @@ def open_source(url: str) -> Source:
     if not sep:
         raise ConfigError(f"source must look like SCHEME:SPEC (e.g. replay:walk.csv), got {url!r}")
     return resolve(scheme)(spec)
+
+
+def _parse_bool(text: str) -> bool:
+    lowered = text.strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(text)
+
+
+def parse_options(
+    spec: str, allowed: Mapping[str, Callable[[str], Any]], *, what: str = "URL"
+) -> tuple[str, dict[str, Any]]:
+    """Split ``PATH?key=value&...`` into the path and converted options.
+
+    Parameters
+    ----------
+    spec : str
+        The part of a source or sink URL after ``SCHEME:``.
+    allowed : mapping
+        Option name -> converter (``float``, ``int``, ``str``, or ``bool``,
+        which accepts 1/0, true/false, yes/no, on/off).
+    what : str
+        Named in error messages, e.g. ``"replay source"``.
+
+    Raises
+    ------
+    ConfigError
+        An option is unknown, repeated, or its value does not convert.
+
+    Examples
+    --------
+    >>> parse_options("walk.csv?speed=2", {"speed": float})
+    ('walk.csv', {'speed': 2.0})
+    """
+    path, _, query = spec.partition("?")
+    options: dict[str, Any] = {}
+    for key, value in parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)):
+        if key not in allowed:
+            known = ", ".join(sorted(allowed)) or "none"
+            raise ConfigError(f"{what} option {key!r} is unknown (known: {known})")
+        if key in options:
+            raise ConfigError(f"{what} option {key!r} is given twice")
+        convert = allowed[key]
+        try:
+            options[key] = _parse_bool(value) if convert is bool else convert(value)
+        except ValueError:
+            kind = getattr(convert, "__name__", "value")
+            raise ConfigError(f"{what} option {key} must be a {kind}, got {value!r}") from None
+    return path, options
