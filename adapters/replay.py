@@ -1,0 +1,205 @@
+"""Replay a recording as a live source, at its recorded pacing.
+
+URL format
+    ``replay:PATH?speed=1&format=csv&loop=0``
+
+    ``PATH``   a recording (``.csv``, ``.tum``/``.txt``, ``.c3d``; see
+               :mod:`adapters.recordings`).
+    ``speed``  playback speed factor (default 1: the recorded pacing);
+               ``0`` or ``max`` replays as fast as possible.
+    ``format`` force the recording format instead of guessing it from the ending.
+    ``loop``   replay this many times in total (default 1); later passes are
+               shifted in time by whole recording durations, so timestamps
+               keep increasing.
+
+Wire format
+    None: samples keep their recorded timestamps (the source clock).
+
+Required extra
+    None for CSV and TUM; ``c3d`` (ezc3d) for C3D files.
+
+Pacing uses absolute deadlines: sample ``i`` is released at
+``start + (t_i - t_0) / speed`` on the host's monotonic clock, so sleep
+overshoot never accumulates.  The clock and sleep are injectable for tests.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+
+from adapters.recordings import iter_recording
+from mlsstream.errors import ConfigError
+from mlsstream.sample import Sample
+from mlsstream.sources import SourceStats, parse_options
+
+
+def parse_speed(value: str | float) -> float:
+    """Turn a ``speed`` option into a factor; ``0``/``max`` become ``math.inf``.
+
+    Examples
+    --------
+    >>> parse_speed("2"), parse_speed("max"), parse_speed(0)
+    (2.0, inf, inf)
+    """
+    if isinstance(value, str) and value.strip().lower() in ("max", "inf"):
+        return math.inf
+    try:
+        speed = float(value)
+    except ValueError:
+        raise ConfigError(f"replay speed must be a positive number, 0 or max, got {value!r}") from None
+    if speed == 0:
+        return math.inf
+    if not speed > 0:
+        raise ConfigError(f"replay speed must be a positive number, 0 or max, got {value!r}")
+    return speed
+
+
+def paced(
+    samples: Iterable[Sample],
+    speed: float = 1.0,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], object] = time.sleep,
+) -> Iterator[Sample]:
+    """Yield ``samples`` no earlier than their recorded offsets divided by ``speed``.
+
+    Parameters
+    ----------
+    samples : iterable of Sample
+        In replay order; the first sample's ``t`` is time zero.
+    speed : float
+        Playback factor; ``math.inf`` releases everything at once.
+    clock, sleep
+        Monotonic clock in seconds and a sleep function (injectable for tests).
+
+    Examples
+    --------
+    >>> now = [0.0]
+    >>> waits = []
+    >>> def fake_sleep(d): waits.append(d); now[0] += d
+    >>> rows = [Sample(t, (0.0, 0.0, 0.0)) for t in (10.0, 10.5, 11.0)]
+    >>> [s.t for s in paced(rows, 2.0, clock=lambda: now[0], sleep=fake_sleep)]
+    [10.0, 10.5, 11.0]
+    >>> waits
+    [0.25, 0.25]
+    """
+    if speed == math.inf:
+        yield from samples
+        return
+    start: float | None = None
+    t0 = 0.0
+    for sample in samples:
+        if start is None:
+            start, t0 = clock(), sample.t
+        else:
+            delay = start + (sample.t - t0) / speed - clock()
+            if delay > 0:
+                sleep(delay)
+        yield sample
+
+
+class RecordingSource:
+    """A recording served as a live source (iterable of samples, ``stats``, ``close()``).
+
+    The whole recording is read when the source is built, so a missing or
+    unusable file fails at once; rejected rows are already counted in
+    ``stats``.
+
+    Parameters
+    ----------
+    recording : path-like or sequence of Sample
+        A recording file or samples already in memory.
+    speed : float
+        Playback factor, ``math.inf`` for as fast as possible.
+    loop : int
+        Number of passes (``>= 1``).
+    format : str, optional
+        Forced recording format (``csv``, ``tum``, ``c3d``).
+    clock, sleep : optional
+        Injectable monotonic clock and sleep.  The default sleep returns early
+        when :meth:`close` is called.
+    """
+
+    def __init__(
+        self,
+        recording: str | os.PathLike[str] | Sequence[Sample],
+        *,
+        speed: float = 1.0,
+        loop: int = 1,
+        format: str | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], object] | None = None,
+    ) -> None:
+        if not speed > 0:
+            raise ConfigError(f"replay speed must be positive (math.inf for max), got {speed}")
+        if loop < 1:
+            raise ConfigError(f"replay loop must be at least 1, got {loop}")
+        self.stats = SourceStats()
+        if isinstance(recording, (str, os.PathLike)):
+            self.name = os.fspath(recording)
+            self.samples = list(iter_recording(recording, format=format, stats=self.stats))
+        else:
+            self.name = "<samples>"
+            self.samples = list(recording)
+            for _ in self.samples:
+                self.stats.accept()
+        self.speed = speed
+        self.loop = loop
+        self.clock = clock
+        self._closed = threading.Event()
+        self.sleep = sleep if sleep is not None else self._closed.wait
+        #: Samples yielded so far (for progress displays).
+        self.position = 0
+
+    def __len__(self) -> int:
+        """Number of samples one full replay yields."""
+        return len(self.samples) * self.loop
+
+    @property
+    def progress(self) -> float:
+        """Fraction of the replay done, 0 to 1."""
+        return self.position / len(self) if len(self) else 1.0
+
+    def _passes(self) -> Iterator[Sample]:
+        if not self.samples:
+            return
+        times = [s.t for s in self.samples]
+        span = max(times) - min(times)
+        step = span + (span / max(len(self.samples) - 1, 1) if span > 0 else 1.0)
+        for k in range(self.loop):
+            shift = k * step
+            for s in self.samples:
+                yield s if k == 0 else Sample(s.t + shift, s.position, s.tracker, s.flags)
+
+    def __iter__(self) -> Iterator[Sample]:
+        first_pass = len(self.samples)
+        for sample in paced(self._passes(), self.speed, clock=self.clock, sleep=self.sleep):
+            if self._closed.is_set():
+                return
+            self.position += 1
+            if self.position > first_pass:
+                self.stats.accept()  # later passes count as freshly received records
+            yield sample
+
+    def close(self) -> None:
+        """Stop the replay (wakes the default sleep)."""
+        self._closed.set()
+
+
+def open_url(spec: str) -> RecordingSource:
+    """Open ``replay:PATH?speed=1&format=csv&loop=1`` (``spec`` is the part after ``replay:``)."""
+    path, options = parse_options(
+        spec, {"speed": str, "format": str, "loop": int}, what="replay source"
+    )
+    if not path:
+        raise ConfigError("replay source needs a path: replay:PATH?speed=1")
+    return RecordingSource(
+        path,
+        speed=parse_speed(options.get("speed", "1")),
+        loop=options.get("loop", 1),
+        format=options.get("format"),
+    )

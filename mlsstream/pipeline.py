@@ -1,0 +1,543 @@
+"""The live pipeline: sources -> smoother -> sinks, with threads, bounded queues and accounting.
+
+Layout::
+
+    source 1 --reader thread--\\                          /--> queue --writer thread--> sink 1
+    source 2 --reader thread--- > input queue -> smoother - --> queue --writer thread--> sink 2
+                               /  (calling thread)        \\--> ...
+
+* One reader thread per source, so a source is read as soon as it has data
+  whatever the sinks do.
+* One writer thread and one bounded queue per sink, so a slow or blocked
+  sink never stalls the sources or the other sinks.
+* Every queue is bounded and drops its **oldest** entry when full; each drop
+  is counted (input drops in :attr:`RunStats.dropped`, per-sink drops in
+  :attr:`SinkStats.dropped`).
+* Setting ``stop`` (for example from SIGINT/SIGTERM via
+  :func:`stop_on_signals`) ends reading; what was already read is smoothed,
+  the smoother's fixed-lag tail is flushed and written, and every sink is
+  closed.
+
+Accounting: ``received == emitted + sum(rejected) + sum(dropped) + pending``,
+where ``received`` counts every record the sources saw (including the ones
+they rejected), ``rejected`` is by reason (source reasons and the smoother's),
+and ``pending`` is what the smoother still held at the end (0 after a
+flush).  Latency is measured from the moment a reader got the input sample
+that triggered an output to the moment a sink's ``write`` returned, on the
+host's monotonic clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import signal
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from mlsstream.sample import FALLBACK_FLAGS, Sample
+
+
+class Smoother(Protocol):
+    """What the pipeline needs from a smoother: one sample in, at most one out."""
+
+    def update(self, sample: Sample) -> Sample | None: ...
+
+    def flush(self) -> list[Sample]: ...
+
+
+# --------------------------------------------------------------------------- queues
+
+
+class DropOldestQueue:
+    """A bounded FIFO that drops its oldest item when full, and counts the drops.
+
+    ``put`` never blocks; ``get_batch`` blocks up to ``timeout`` for at least
+    one item and returns everything queued.  After :meth:`close`, ``put``
+    refuses items (returns False and counts them in ``refused``).
+    """
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"queue capacity must be at least 1, got {capacity}")
+        self.capacity = capacity
+        self._items: deque[Any] = deque()
+        self._lock = threading.Lock()
+        self._ready = threading.Condition(self._lock)
+        self.dropped = 0
+        self.refused = 0
+        self.closed = False
+        self.high_water = 0
+
+    def put(self, item: Any, *, counted: bool = True) -> bool:
+        """Append ``item``; drop the oldest item first if full.  False if closed.
+
+        ``counted=False`` marks a control item (an end marker) whose refusal
+        is not counted.
+        """
+        with self._lock:
+            if self.closed:
+                self.refused += counted
+                return False
+            if len(self._items) >= self.capacity:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self.high_water = max(self.high_water, len(self._items))
+            self._ready.notify()
+        return True
+
+    def get_batch(self, timeout: float | None = None) -> list[Any]:
+        """Everything queued, waiting up to ``timeout`` s for the first item ([] on timeout)."""
+        with self._lock:
+            if not self._items and not self.closed:
+                self._ready.wait(timeout)
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+    def close(self) -> None:
+        """Refuse further items and wake waiting readers."""
+        with self._lock:
+            self.closed = True
+            self._ready.notify_all()
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+class LatencyHistogram:
+    """Latency counts in logarithmic bins (1 us to 1000 s, 1 % wide), for quantiles.
+
+    Examples
+    --------
+    >>> h = LatencyHistogram()
+    >>> for d in (0.001, 0.002, 0.003):
+    ...     h.add(d)
+    >>> round(h.quantile(0.5) * 1000, 1)
+    2.0
+    """
+
+    LOW = 1e-6
+    PER_DECADE = 230  # bins per factor of 10: about 1 % each
+    DECADES = 9
+
+    def __init__(self) -> None:
+        self.counts = [0] * (self.PER_DECADE * self.DECADES + 1)
+        self.count = 0
+        self.total = 0.0
+        self.maximum = 0.0
+
+    def add(self, seconds: float) -> None:
+        """Count one latency in seconds."""
+        self.count += 1
+        self.total += seconds
+        self.maximum = max(self.maximum, seconds)
+        if seconds <= self.LOW:
+            index = 0
+        else:
+            index = min(int(math.log10(seconds / self.LOW) * self.PER_DECADE), len(self.counts) - 1)
+        self.counts[index] += 1
+
+    def merge(self, other: LatencyHistogram) -> None:
+        """Add another histogram's counts to this one."""
+        self.counts = [a + b for a, b in zip(self.counts, other.counts, strict=True)]
+        self.count += other.count
+        self.total += other.total
+        self.maximum = max(self.maximum, other.maximum)
+
+    def quantile(self, q: float) -> float:
+        """The ``q`` quantile in seconds (bin centre); NaN when empty."""
+        if not self.count:
+            return math.nan
+        rank = q * (self.count - 1)
+        seen = 0
+        for index, n in enumerate(self.counts):
+            seen += n
+            if seen > rank:
+                return self.LOW * 10 ** ((index + 0.5) / self.PER_DECADE)
+        return self.maximum
+
+
+@dataclass
+class SinkStats:
+    """What happened to the samples handed to one sink."""
+
+    name: str
+    written: int = 0
+    dropped: int = 0
+    failed: Counter[str] = field(default_factory=Counter)
+    latency: LatencyHistogram = field(default_factory=LatencyHistogram)
+    closed: bool = False
+    close_error: str | None = None
+
+    @property
+    def handed(self) -> int:
+        """Samples given to this sink's queue."""
+        return self.written + self.dropped + sum(self.failed.values())
+
+
+@dataclass
+class RunStats:
+    """Final (or running) accounting of a pipeline run.
+
+    ``received == emitted + sum(rejected.values()) + sum(dropped.values()) + pending``.
+    """
+
+    received: int = 0
+    emitted: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    dropped: Counter[str] = field(default_factory=Counter)
+    pending: int = 0
+    fallbacks: int = 0
+    sinks: list[SinkStats] = field(default_factory=list)
+    seconds: float = 0.0
+    stopped: bool = False
+
+    @property
+    def balanced(self) -> bool:
+        """True when every received record is accounted for."""
+        accounted = self.emitted + sum(self.rejected.values()) + sum(self.dropped.values())
+        return self.received == accounted + self.pending
+
+    @property
+    def latency(self) -> LatencyHistogram:
+        """Latencies of all sinks together."""
+        merged = LatencyHistogram()
+        for s in self.sinks:
+            merged.merge(s.latency)
+        return merged
+
+    @property
+    def rate(self) -> float:
+        """Emitted samples per second of run time."""
+        return self.emitted / self.seconds if self.seconds > 0 else 0.0
+
+    def summary(self) -> str:
+        """A few lines of text for a person: counts by reason, rate, latency, sink drops."""
+        def reasons(counter: Counter[str]) -> str:
+            return ", ".join(f"{k} {v}" for k, v in sorted(counter.items())) or "none"
+
+        lat = self.latency
+        lines = [
+            f"received {self.received} = emitted {self.emitted} + rejected "
+            f"{sum(self.rejected.values())} + dropped {sum(self.dropped.values())}"
+            + (f" + pending {self.pending}" if self.pending else "")
+            + ("" if self.balanced else "  (UNBALANCED)"),
+            f"  rejected by reason: {reasons(self.rejected)}",
+            f"  dropped by reason: {reasons(self.dropped)}",
+            f"  {self.rate:.1f} samples/s over {self.seconds:.2f} s; fallbacks {self.fallbacks}",
+        ]
+        if lat.count:
+            lines.append(
+                f"  latency median {lat.quantile(0.5) * 1e3:.3f} ms, p99 "
+                f"{lat.quantile(0.99) * 1e3:.3f} ms, max {lat.maximum * 1e3:.3f} ms"
+            )
+        for s in self.sinks:
+            extra = f", failed {reasons(s.failed)}" if s.failed else ""
+            extra += f", {s.close_error}" if s.close_error else ""
+            extra += "" if s.closed else ", NOT CLOSED (still blocked)"
+            lines.append(f"  sink {s.name}: written {s.written}, dropped {s.dropped}{extra}")
+        return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- threads
+
+
+_DONE = object()
+
+
+def _read(source: Iterable[Sample], inbox: DropOldestQueue, stop: threading.Event,
+          clock: Callable[[], float], counts: list[int], errors: list[BaseException]) -> None:
+    """Reader thread: move samples from one source into the input queue."""
+    try:
+        for sample in source:
+            counts[0] += 1
+            inbox.put((sample, clock()))
+            if stop.is_set():
+                break
+    except BaseException as err:  # noqa: BLE001 - re-raised by run() after the shutdown
+        errors.append(err)
+    finally:
+        inbox.put(_DONE, counted=False)
+
+
+def _write(sink: Any, queue: DropOldestQueue, stats: SinkStats,
+           clock: Callable[[], float]) -> None:
+    """Writer thread: move samples from one sink's queue into the sink, then close it."""
+    write_many = getattr(sink, "write_many", None)
+    flush = getattr(sink, "flush", None)
+    try:
+        while True:
+            batch = queue.get_batch(0.2)
+            done = bool(batch) and batch[-1] is _DONE
+            if done:
+                batch.pop()
+            if write_many is not None and batch:
+                try:
+                    write_many([sample for sample, _ in batch])
+                except Exception as err:  # noqa: BLE001 - a failing sink must not end the run
+                    stats.failed[type(err).__name__] += len(batch)
+                else:
+                    now = clock()
+                    for _, arrived in batch:
+                        stats.latency.add(now - arrived)
+                    stats.written += len(batch)
+            else:
+                for sample, arrived in batch:
+                    try:
+                        sink.write(sample)
+                    except Exception as err:  # noqa: BLE001 - a failing sink must not end the run
+                        stats.failed[type(err).__name__] += 1
+                        continue
+                    stats.latency.add(clock() - arrived)
+                    stats.written += 1
+            if flush is not None and (done or not len(queue)):
+                try:
+                    flush()
+                except Exception as err:  # noqa: BLE001 - reported in SinkStats
+                    stats.close_error = f"flush: {err}"
+            if done or (queue.closed and not len(queue)):
+                return
+    finally:
+        try:
+            sink.close()
+            stats.closed = True
+        except Exception as err:  # noqa: BLE001 - reported in SinkStats
+            stats.close_error = f"close: {type(err).__name__}: {err}"
+
+
+def _sink_name(sink: Any) -> str:
+    return getattr(sink, "name", None) or type(sink).__name__
+
+
+# --------------------------------------------------------------------------- run
+
+
+def run(
+    sources: Any,
+    smoother: Smoother,
+    sinks: Sequence[Any],
+    *,
+    stop: threading.Event | None = None,
+    queue_size: int = 8192,
+    sink_queue_size: int | Sequence[int] = 8192,
+    status: Callable[[RunStats, float | None], object] | None = None,
+    status_interval: float = 0.5,
+    clock: Callable[[], float] = time.monotonic,
+    close_timeout: float = 5.0,
+) -> RunStats:
+    """Run sources through a smoother into sinks until the sources end or ``stop`` is set.
+
+    Parameters
+    ----------
+    sources : Source or sequence of Source
+        Iterables of :class:`~mlsstream.sample.Sample`; a ``stats``
+        (:class:`~mlsstream.sources.SourceStats`) and ``close()`` are used when present.
+    smoother : object with ``update(sample) -> Sample | None`` and ``flush() -> list``
+        Called from the calling thread only.  ``smoother.stats.rejected``
+        (a mapping reason -> count), when present, is folded into the accounting.
+    sinks : sequence of Sink
+        Each gets its own queue and writer thread; each is closed at the end.
+    stop : threading.Event, optional
+        Set it to end the run cleanly (what was read is still smoothed and written).
+    queue_size, sink_queue_size : int
+        Capacities of the input queue and of each sink's queue (one number for
+        all sinks, or one per sink), in samples; when full, the oldest entry
+        is dropped and counted.
+    status : callable(RunStats, progress) , optional
+        Called every ``status_interval`` s with the running statistics and the
+        replay progress (0..1, or None when no source knows its length).
+    clock : callable
+        Monotonic clock in seconds, used for latencies and the run time.
+    close_timeout : float
+        Seconds to wait for each reader and writer thread at shutdown.
+
+    Returns
+    -------
+    RunStats
+        The final accounting.  A source that failed (for example a device
+        that disappeared) has its error re-raised after the clean shutdown.
+    """
+    if hasattr(sources, "__iter__") and not isinstance(sources, (list, tuple)):
+        sources = [sources]
+    sources = list(sources)
+    stop = stop if stop is not None else threading.Event()
+    stats = RunStats()
+    started = clock()
+    inbox = DropOldestQueue(queue_size)
+    counts = [[0] for _ in sources]
+    errors: list[BaseException] = []
+    sizes = ([sink_queue_size] * len(sinks) if isinstance(sink_queue_size, int)
+             else list(sink_queue_size))
+    if len(sizes) != len(sinks):
+        raise ValueError(f"sink_queue_size needs one size per sink ({len(sinks)}), got {len(sizes)}")
+    sink_queues = [DropOldestQueue(size) for size in sizes]
+    stats.sinks = [SinkStats(_sink_name(s)) for s in sinks]
+    writers = [
+        threading.Thread(target=_write, args=(sink, q, st, clock), name=f"sink-{st.name}",
+                         daemon=True)
+        for sink, q, st in zip(sinks, sink_queues, stats.sinks, strict=True)
+    ]
+    readers = [
+        threading.Thread(target=_read, args=(src, inbox, stop, clock, n, errors),
+                         name=f"source-{i}", daemon=True)
+        for i, (src, n) in enumerate(zip(sources, counts, strict=True))
+    ]
+    smoothed_in = 0
+    smoothed_out = 0
+
+    def emit(sample: Sample, arrived: float) -> None:
+        nonlocal smoothed_out
+        smoothed_out += 1
+        if sample.flags & FALLBACK_FLAGS:
+            stats.fallbacks += 1
+        item = (sample, arrived)
+        for q in sink_queues:
+            q.put(item)
+
+    def process(batch: list[Any]) -> int:
+        nonlocal smoothed_in
+        finished = 0
+        for item in batch:
+            if item is _DONE:
+                finished += 1
+                continue
+            sample, arrived = item
+            smoothed_in += 1
+            out = smoother.update(sample)
+            if out is not None:
+                emit(out, arrived)
+        return finished
+
+    def refresh() -> None:
+        source_rejected: Counter[str] = Counter()
+        for src in sources:
+            src_stats = getattr(src, "stats", None)
+            if src_stats is not None:
+                source_rejected.update(getattr(src_stats, "rejected", {}))
+        smoother_rejected: Counter[str] = Counter(
+            getattr(getattr(smoother, "stats", None), "rejected", None) or {}
+        )
+        yielded = sum(n[0] for n in counts)
+        stats.received = yielded + sum(source_rejected.values())
+        stats.rejected = source_rejected + smoother_rejected
+        stats.dropped = Counter({k: v for k, v in (("input_queue_full", inbox.dropped),
+                                                   ("after_stop", inbox.refused)) if v})
+        stats.emitted = smoothed_out
+        # queued (not yet smoothed) samples count as pending too
+        stats.pending = (yielded - inbox.dropped - inbox.refused - smoothed_out
+                         - sum(smoother_rejected.values()))
+        stats.seconds = clock() - started
+        for q, st in zip(sink_queues, stats.sinks, strict=True):
+            st.dropped = q.dropped
+
+    def progress() -> float | None:
+        known = [(src.position, len(src)) for src in sources
+                 if hasattr(src, "position") and hasattr(src, "__len__")]
+        if not known or len(known) != len(sources):
+            return None
+        total = sum(n for _, n in known)
+        return sum(p for p, _ in known) / total if total else 1.0
+
+    for w in writers:
+        w.start()
+    for r in readers:
+        r.start()
+    try:
+        running = len(readers)
+        next_status = started + status_interval
+        while running and not stop.is_set():
+            running -= process(inbox.get_batch(0.1))
+            if status is not None and clock() >= next_status:
+                refresh()
+                status(stats, progress())
+                next_status = clock() + status_interval
+    finally:
+        stats.stopped = stop.is_set()
+        stop.set()
+        for src in sources:
+            close = getattr(src, "close", None)
+            if close is not None:
+                with contextlib.suppress(Exception):
+                    close()
+        for r in readers:
+            r.join(close_timeout)
+        inbox.close()
+        while len(inbox):
+            process(inbox.get_batch(0))
+        for out in smoother.flush():
+            emit(out, clock())
+        for q in sink_queues:
+            q.put(_DONE, counted=False)
+            q.close()
+        for w in writers:
+            w.join(close_timeout)
+        refresh()
+        for q, st in zip(sink_queues, stats.sinks, strict=True):
+            st.dropped = q.dropped
+    if errors:
+        raise errors[0]
+    return stats
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+@contextlib.contextmanager
+def stop_on_signals(
+    stop: threading.Event, signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM)
+) -> Iterator[list[int]]:
+    """Set ``stop`` on SIGINT/SIGTERM while the block runs; yields the signals received.
+
+    Only the main thread can install handlers; elsewhere this does nothing.
+    """
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+
+    def handler(signum: int, _frame: object) -> None:
+        received.append(signum)
+        stop.set()
+
+    previous = {s: signal.signal(s, handler) for s in signals}
+    try:
+        yield received
+    finally:
+        for s, old in previous.items():
+            signal.signal(s, old)
+
+
+def progress_bar(fraction: float, width: int = 24) -> str:
+    """A text progress bar such as ``[#########.......]  56%``.
+
+    Examples
+    --------
+    >>> progress_bar(0.5, 10)
+    '[#####.....]  50%'
+    """
+    fraction = min(max(fraction, 0.0), 1.0)
+    filled = round(fraction * width)
+    return f"[{'#' * filled}{'.' * (width - filled)}] {fraction * 100:3.0f}%"
+
+
+def status_line(stats: RunStats, progress: float | None) -> str:
+    """One status line: rate, latency median, input and sink drops, and a bar when known."""
+    lat = stats.latency
+    latency = f"{lat.quantile(0.5) * 1e3:.2f} ms" if lat.count else "-"
+    sink_drops = sum(s.dropped for s in stats.sinks)
+    text = (f"{stats.rate:8.1f} samples/s  latency {latency}  dropped "
+            f"{sum(stats.dropped.values())} in, {sink_drops} out  rejected "
+            f"{sum(stats.rejected.values())}")
+    if progress is not None:
+        text = f"{progress_bar(progress)}  {text}"
+    return text

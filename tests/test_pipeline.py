@@ -1,0 +1,286 @@
+"""pipeline.run: plumbing, bounded queues, accounting, stop and failures.
+
+These tests use small stand-in smoothers defined here (a pass-through and a
+fixed-lag delay line with the same ``update``/``flush``/``stats`` interface as
+``mlsstream.smoother.StreamingSmoother``): they test the plumbing, not the
+numerics.  The end-to-end tests with the real smoother are in test_run*.py
+and test_emulate*.py.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter, deque
+from pathlib import Path
+
+import pytest
+
+from adapters.replay import RecordingSource
+from mlsstream.errors import SourceError
+from mlsstream.pipeline import DropOldestQueue, LatencyHistogram, run, status_line
+from mlsstream.sample import Flag, Sample
+from mlsstream.sinks import CallbackSink
+from mlsstream.sources import SourceStats
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class PassThrough:
+    """Stand-in smoother: returns every finite sample, rejects the rest (counted)."""
+
+    def __init__(self) -> None:
+        self.stats = type("Stats", (), {})()
+        self.stats.rejected = Counter()
+
+    def update(self, sample: Sample) -> Sample | None:
+        if not sample.is_finite and not sample.flags & Flag.MISSING:
+            self.stats.rejected["not_finite"] += 1
+            return None
+        return sample
+
+    def flush(self) -> list[Sample]:
+        return []
+
+
+class DelayLine:
+    """Stand-in fixed-lag smoother: emits each tracker's samples ``lag`` samples late."""
+
+    def __init__(self, lag: int) -> None:
+        self.lag = lag
+        self.held: dict[str, deque[Sample]] = {}
+
+    def update(self, sample: Sample) -> Sample | None:
+        held = self.held.setdefault(sample.tracker, deque())
+        held.append(sample)
+        return held.popleft() if len(held) > self.lag else None
+
+    def flush(self) -> list[Sample]:
+        out = [s for held in self.held.values() for s in held]
+        self.held.clear()
+        return out
+
+
+def _samples(n: int, trackers=("0",)) -> list[Sample]:
+    return [Sample(i * 0.001, (i * 1e-3, 0.0, 1.0), tr) for i in range(n) for tr in trackers]
+
+
+def test_every_sample_reaches_every_sink_in_order():
+    source = RecordingSource(ROOT / "recordings" / "two_hands.csv", speed=float("inf"))
+    a, b = [], []
+    stats = run(source, DelayLine(5), [CallbackSink(a.append), CallbackSink(b.append)])
+    expected = source.samples
+    assert len(a) == len(expected) == 1440
+    # per tracker, the order is kept; across trackers the delay line interleaves
+    for tracker in ("left", "right"):
+        assert [s for s in a if s.tracker == tracker] == [s for s in expected if s.tracker == tracker]
+    assert a == b
+    assert stats.received == stats.emitted == 1440
+    assert stats.balanced
+    assert stats.pending == 0
+    assert [s.written for s in stats.sinks] == [1440, 1440]
+    assert stats.latency.count == 2 * 1440
+
+
+def test_rejections_of_source_and_smoother_are_accounted(tmp_path):
+    path = tmp_path / "bad.csv"
+    path.write_text("t,x,y,z\n0,1,2,3\n0.1,1,2\n0.2,1,x,3\n0.3,1,2,3\n0.3,1,2,3\n")
+    got = []
+    stats = run(RecordingSource(path, speed=float("inf")), PassThrough(), [CallbackSink(got.append)])
+    assert len(got) == stats.emitted == 2
+    assert stats.rejected == {"field_count": 1, "not_a_number": 1, "time_not_increasing": 1}
+    assert stats.received == 5
+    assert stats.balanced
+
+
+class Smoother:
+    """Rejects every third sample into stats.rejected, like the real smoother's reasons."""
+
+    def __init__(self):
+        self.n = 0
+        self.stats = type("S", (), {"rejected": Counter()})()
+
+    def update(self, s):
+        self.n += 1
+        if self.n % 3 == 0:
+            self.stats.rejected["outlier"] += 1
+            return None
+        return s
+
+    def flush(self):
+        return []
+
+
+def test_smoother_rejections_balance():
+    stats = run(iter(_samples(300)), Smoother(), [CallbackSink(lambda s: None)])
+    assert stats.rejected == {"outlier": 100}
+    assert stats.emitted == 200
+    assert stats.balanced
+
+
+def test_blocked_sink_does_not_stall_the_source_and_its_drops_are_counted():
+    release = threading.Event()
+    fast, slow = [], []
+
+    def blocked(sample):
+        release.wait(30)
+        slow.append(sample)
+
+    n = 5000
+    source = RecordingSource(_samples(n), speed=float("inf"))
+    stats = run(source, PassThrough(), [CallbackSink(fast.append), CallbackSink(blocked)],
+                sink_queue_size=[2 * n, 100], close_timeout=0.5)
+    assert source.position == n  # the source was read to the end
+    assert len(fast) == n        # and the healthy sink got everything
+    blocked_stats = stats.sinks[1]
+    assert blocked_stats.dropped >= n - 2 * 100  # queue + the batch the writer holds
+    assert not blocked_stats.closed
+    assert "dropped" in stats.summary()
+    assert "NOT CLOSED" in stats.summary()
+    release.set()
+    for thread in threading.enumerate():
+        if thread.name.startswith("sink-"):
+            thread.join(30)
+    assert blocked_stats.closed
+    assert blocked_stats.written + blocked_stats.dropped == n
+    assert len(slow) == blocked_stats.written
+
+
+def test_slow_smoother_overflows_the_input_queue_drop_oldest_counted():
+    gate = threading.Event()
+
+    class Slow(PassThrough):
+        def update(self, sample):
+            gate.wait(30)
+            return sample
+
+    n = 2000
+    source = RecordingSource(_samples(n), speed=float("inf"))
+    got = []
+    done = threading.Event()
+
+    def reader_finished_then_open_gate():
+        # wait until the source has been read to the end, then let the smoother go
+        while source.position < n and not done.is_set():
+            done.wait(0.01)
+        gate.set()
+
+    helper = threading.Thread(target=reader_finished_then_open_gate)
+    helper.start()
+    stats = run(source, Slow(), [CallbackSink(got.append)], queue_size=50)
+    done.set()
+    helper.join()
+    assert stats.dropped["input_queue_full"] >= n - 50 - 2
+    assert stats.emitted == len(got)
+    assert stats.balanced
+    # drop-oldest: the newest samples survive
+    assert got[-1] == source.samples[-1]
+
+
+def test_stop_event_ends_an_endless_source_cleanly_and_flushes_the_tail():
+    stop = threading.Event()
+    closed = []
+
+    def endless():
+        i = 0
+        while True:
+            yield Sample(i * 0.01, (0.0, 0.0, float(i)))
+            i += 1
+
+    got = []
+
+    def write(sample):
+        got.append(sample)
+        if len(got) == 200:
+            stop.set()
+
+    stats = run(endless(), DelayLine(10), [CallbackSink(write, on_close=lambda: closed.append(1))],
+                stop=stop)
+    assert stats.stopped
+    assert closed == [1]
+    assert stats.balanced
+    assert stats.pending == 0
+    assert len(got) == stats.emitted
+    # the tail held by the delay line was flushed: output is the input without gaps
+    assert [s.z for s in got] == [float(i) for i in range(len(got))]
+
+
+class Failing:
+    """A source that yields some samples, then loses its device."""
+
+    def __init__(self, n):
+        self.n = n
+        self.stats = SourceStats()
+        self.closed = False
+
+    def __iter__(self):
+        for s in _samples(self.n):
+            self.stats.accept()
+            yield s
+        raise SourceError("device went away")
+
+    def close(self):
+        self.closed = True
+
+
+def test_failing_source_shuts_down_cleanly_then_raises():
+    got, closed = [], []
+    source = Failing(100)
+    with pytest.raises(SourceError, match="went away"):
+        run(source, DelayLine(3), [CallbackSink(got.append, on_close=lambda: closed.append(1))])
+    assert len(got) == 100  # the tail was flushed and written before the error surfaced
+    assert closed == [1]
+    assert source.closed
+
+
+def test_failing_sink_is_counted_and_others_continue():
+    good = []
+
+    def bad(sample):
+        if sample.x > 0.05:
+            raise OSError("disk full")
+
+    stats = run(iter(_samples(100)), PassThrough(), [CallbackSink(bad), CallbackSink(good.append)])
+    assert len(good) == 100
+    assert stats.sinks[0].failed == {"OSError": 49}
+    assert stats.sinks[0].written == 51
+
+
+def test_several_sources_are_merged():
+    a = RecordingSource(_samples(300, trackers=("a",)), speed=float("inf"))
+    b = RecordingSource(_samples(200, trackers=("b",)), speed=float("inf"))
+    got = []
+    stats = run([a, b], PassThrough(), [CallbackSink(got.append)])
+    assert Counter(s.tracker for s in got) == {"a": 300, "b": 200}
+    assert stats.received == 500
+    assert stats.balanced
+
+
+def test_drop_oldest_queue():
+    q = DropOldestQueue(3)
+    for i in range(5):
+        q.put(i)
+    assert q.dropped == 2
+    assert q.get_batch(0) == [2, 3, 4]
+    q.close()
+    assert not q.put(9)
+    assert q.refused == 1
+    assert q.get_batch(1.0) == []
+
+
+def test_latency_histogram_quantiles_match_sorted_reference(rng):
+    values = rng.lognormal(mean=-7, sigma=1.0, size=5000)
+    h = LatencyHistogram()
+    for v in values:
+        h.add(float(v))
+    ordered = sorted(values)
+    for q in (0.5, 0.9, 0.99):
+        reference = ordered[round(q * (len(ordered) - 1))]
+        assert h.quantile(q) == pytest.approx(reference, rel=0.02)
+
+
+def test_status_line_shows_progress_rate_and_drops():
+    stats = run(iter(_samples(50)), PassThrough(), [CallbackSink(lambda s: None)])
+    line = status_line(stats, 0.5)
+    assert "50%" in line
+    assert "samples/s" in line
+    assert "dropped 0 in, 0 out" in line
