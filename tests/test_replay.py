@@ -1,0 +1,110 @@
+"""Replay source: pacing by absolute deadlines (fake clock), URL options, loops, close."""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+
+import pytest
+
+from adapters.replay import RecordingSource, open_url, paced, parse_speed
+from mlsstream.errors import ConfigError, InputError
+from mlsstream.sample import Sample
+from mlsstream.sources import open_source
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class FakeClock:
+    """A clock that only moves when slept on, plus an optional per-call jitter."""
+
+    def __init__(self, overshoot: float = 0.0):
+        self.now = 100.0
+        self.overshoot = overshoot
+        self.sleeps: list[float] = []
+
+    def clock(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        self.now += seconds + self.overshoot
+
+
+def _rows(times):
+    return [Sample(t, (0.0, 0.0, 0.0)) for t in times]
+
+
+def test_paced_requests_the_recorded_intervals_divided_by_speed():
+    fake = FakeClock()
+    out = list(paced(_rows([5.0, 5.1, 5.3, 5.3, 6.0]), 2.0, clock=fake.clock, sleep=fake.sleep))
+    assert [s.t for s in out] == [5.0, 5.1, 5.3, 5.3, 6.0]
+    assert fake.sleeps == pytest.approx([0.05, 0.1, 0.35])
+
+
+def test_paced_uses_absolute_deadlines_so_overshoot_does_not_accumulate():
+    fake = FakeClock(overshoot=0.004)
+    times = [i * 0.01 for i in range(101)]
+    list(paced(_rows(times), 1.0, clock=fake.clock, sleep=fake.sleep))
+    # each sleep is shortened by the previous overshoot: the end time is 1 s + one overshoot
+    assert fake.now - 100.0 == pytest.approx(1.0 + 0.004)
+    assert all(s == pytest.approx(0.006) for s in fake.sleeps[1:])
+
+
+def test_paced_at_max_speed_never_sleeps():
+    fake = FakeClock()
+    assert len(list(paced(_rows([0, 1, 2]), math.inf, clock=fake.clock, sleep=fake.sleep))) == 3
+    assert fake.sleeps == []
+
+
+def test_parse_speed():
+    assert parse_speed("0") == math.inf
+    assert parse_speed("max") == math.inf
+    assert parse_speed("0.5") == 0.5
+    with pytest.raises(ConfigError, match="speed"):
+        parse_speed("-1")
+    with pytest.raises(ConfigError, match="speed"):
+        parse_speed("fast")
+
+
+def test_replay_url_reads_the_recording_with_options():
+    fake = FakeClock()
+    source = open_url(f"{ROOT / 'recordings' / 'reach_hold.csv'}?speed=4")
+    source.clock, source.sleep = fake.clock, fake.sleep
+    samples = list(source)
+    assert len(samples) == 720
+    assert source.stats.good == 720
+    assert source.progress == 1.0
+    assert sum(fake.sleeps) == pytest.approx((samples[-1].t - samples[0].t) / 4, rel=1e-9)
+
+
+def test_replay_through_the_registry_and_errors():
+    source = open_source(f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max")
+    assert len(list(source)) == 1440
+    with pytest.raises(ConfigError, match="unknown"):
+        open_source("replay:x.csv?sped=2")
+    with pytest.raises(InputError, match="no such file"):
+        open_source("replay:/nonexistent/walk.csv")
+    with pytest.raises(ConfigError, match="path"):
+        open_source("replay:?speed=1")
+
+
+def test_loop_shifts_later_passes_so_time_keeps_increasing():
+    source = RecordingSource(_rows([0.0, 0.1, 0.2]), speed=math.inf, loop=3)
+    times = [s.t for s in source]
+    assert times == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8])
+    assert source.stats.good == 9
+
+
+def test_close_wakes_a_long_sleep():
+    source = RecordingSource(_rows([0.0, 1000.0]), speed=1.0)
+    got = []
+    reader = threading.Thread(target=lambda: got.extend(source))
+    reader.start()
+    while not got:
+        reader.join(0.01)
+    source.close()
+    reader.join(10)
+    assert not reader.is_alive()
+    assert len(got) == 1

@@ -1,0 +1,127 @@
+"""Core sinks: pure formatting, the atomic CSV file, stdout, UDP on loopback, URL parsing."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import socket
+
+import pytest
+
+from adapters.recordings import read_recording
+from mlsstream.errors import ConfigError
+from mlsstream.sample import Flag, Sample
+from mlsstream.sinks import (
+    CsvFileSink,
+    StdoutSink,
+    UdpJsonSink,
+    format_csv_row,
+    format_json,
+    open_sink,
+    open_sinks,
+)
+
+
+def _samples(rng, n=20):
+    out = [Sample(i * 0.01 + 1e-7 * i, tuple(rng.normal(size=3).tolist()), "t1", Flag(i % 4))
+           for i in range(n)]
+    if n > 5:
+        out[5] = Sample(out[5].t, (math.nan,) * 3, "t1", Flag.MISSING)
+    return out
+
+
+def test_format_json_round_trips_exactly_and_writes_gaps_as_null(rng):
+    for s in _samples(rng):
+        record = json.loads(format_json(s))
+        assert record["t"] == s.t
+        assert record["id"] == s.tracker
+        assert record["flags"] == int(s.flags)
+        if s.flags & Flag.MISSING:
+            assert (record["x"], record["y"], record["z"]) == (None, None, None)
+        else:
+            assert (record["x"], record["y"], record["z"]) == s.position
+
+
+def test_format_csv_row_refuses_ids_that_break_the_format():
+    with pytest.raises(ConfigError, match="tracker id"):
+        format_csv_row(Sample(0.0, (0.0, 0.0, 0.0), "a,b"))
+
+
+def test_csv_file_sink_is_atomic_and_complete(tmp_path, rng):
+    path = tmp_path / "out.csv"
+    sink = CsvFileSink(path)
+    samples = _samples(rng)
+    for s in samples:
+        sink.write(s)
+    sink.flush()
+    assert not path.exists()  # nothing at the target until close
+    temps = list(tmp_path.glob(".out.csv.*"))
+    assert len(temps) == 1
+    sink.close()
+    sink.close()  # idempotent
+    assert not temps[0].exists()
+    back = read_recording(path)
+    assert [(s.t, s.tracker, s.flags) for s in back] == [(s.t, s.tracker, s.flags) for s in samples]
+    assert [s.position for s in back if not s.flags & Flag.MISSING] == [
+        s.position for s in samples if not s.flags & Flag.MISSING]
+
+
+def test_stdout_sink_csv_and_jsonl(rng):
+    samples = _samples(rng, 3)
+    text = io.StringIO()
+    sink = StdoutSink("csv", text)
+    for s in samples:
+        sink.write(s)
+    sink.close()
+    lines = text.getvalue().splitlines()
+    assert lines[0] == "t,x,y,z,id,flags"
+    assert lines[1] == format_csv_row(samples[0], with_flags=True)
+    text = io.StringIO()
+    sink = StdoutSink("jsonl", text)
+    for s in samples:
+        sink.write(s)
+    assert [json.loads(line)["t"] for line in text.getvalue().splitlines()] == [s.t for s in samples]
+
+
+def test_udp_sink_sends_one_datagram_per_sample_on_loopback(rng):
+    server = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    server.bind(("127.0.0.1", 0))
+    server.settimeout(10)
+    port = server.getsockname()[1]
+    sink = open_sink(f"udp://127.0.0.1:{port}")
+    assert isinstance(sink, UdpJsonSink)
+    samples = _samples(rng, 100)
+    try:
+        for s in samples:
+            sink.write(s)
+        received = [server.recv(65536) for _ in samples]
+    finally:
+        sink.close()
+        server.close()
+    assert received == [format_json(s) for s in samples]
+
+
+def test_sink_urls():
+    for url, address in (("udp:", ("127.0.0.1", 9870)),
+                         ("udp://localhost:1234", ("localhost", 1234))):
+        sink = open_sink(url)
+        sink.close()
+        assert sink.address == address
+    assert open_sink("stdout:?format=jsonl").format == "jsonl"
+    assert open_sink("-").format == "csv"
+    with pytest.raises(ConfigError, match="SCHEME"):
+        open_sink("ftp://x")
+    with pytest.raises(ConfigError, match="port"):
+        open_sink("udp://127.0.0.1:99999")
+    with pytest.raises(ConfigError, match="format"):
+        open_sink("stdout:?format=xml")
+    with pytest.raises(ConfigError, match="does not exist"):
+        open_sink("csv:/nonexistent/folder/out.csv")
+
+
+def test_open_sinks_closes_the_opened_ones_when_a_later_one_fails(tmp_path):
+    with pytest.raises(ConfigError):
+        open_sinks([f"csv:{tmp_path / 'a.csv'}", "nope:"])
+    assert (tmp_path / "a.csv").exists()  # closed (hence renamed), not left as a temp file
+    assert not list(tmp_path.glob(".a.csv.*"))

@@ -1,0 +1,84 @@
+"""OSC sink against a real python-osc server on 127.0.0.1 (VRChat tracker addresses)."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+pytest.importorskip("pythonosc")
+
+from pythonosc.dispatcher import Dispatcher
+from pythonosc.osc_server import ThreadingOSCUDPServer
+
+from adapters.oscsink import format_osc, open_url, parse_axes, parse_tracker_slots
+from mlsstream.errors import ConfigError
+from mlsstream.sample import Flag, Sample
+
+
+@pytest.fixture
+def osc_server():
+    got: list[tuple] = []
+    arrived = threading.Condition()
+
+    def handler(address, *args):
+        with arrived:
+            got.append((address, args))
+            arrived.notify_all()
+
+    dispatcher = Dispatcher()
+    dispatcher.set_default_handler(handler)
+    server = ThreadingOSCUDPServer(("127.0.0.1", 0), dispatcher)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+
+    def wait_for(n):
+        with arrived:
+            arrived.wait_for(lambda: len(got) >= n, timeout=10)
+        return got
+
+    yield server.server_address[1], wait_for
+    server.shutdown()
+    server.server_close()
+
+
+def test_format_and_axes():
+    assert format_osc(Sample(0, (1.0, 2.0, 3.0)), "head", parse_axes("x,y,-z")) == (
+        "/tracking/trackers/head/position", (1.0, 2.0, -3.0))
+    for bad in ("x,y", "x,x,z", "a,b,c", "x,y,z,x"):
+        with pytest.raises(ConfigError, match="axes"):
+            parse_axes(bad)
+    assert parse_tracker_slots("left:1,hmd:head") == {"left": "1", "hmd": "head"}
+    with pytest.raises(ConfigError, match="trackers"):
+        parse_tracker_slots("left:9")
+
+
+def test_messages_and_bundles_reach_a_real_server(osc_server):
+    port, wait_for = osc_server
+    sink = open_url(f"//127.0.0.1:{port}?trackers=hmd:head&double=1")
+    samples = [Sample(0.01 * i, (0.1 * i, 0.2, 1.5), tr) for i in range(30) for tr in ("hmd", "3", "a")]
+    samples.append(Sample(1.0, (float("nan"),) * 3, "a", Flag.MISSING))
+    sink.write(samples[0])
+    sink.write_many(samples[1:])  # 89 samples: several bundles
+    got = wait_for(90)
+    sink.close()
+    assert len(got) == 90
+    assert sink.gaps == 1
+    assert sink.slots == {"hmd": "head", "3": "3", "a": "1"}
+    assert got[0] == ("/tracking/trackers/head/position", (0.0, 1.5, 0.2))  # default axes x,z,y
+    by_address = {}
+    for address, args in got:
+        by_address.setdefault(address, []).append(args)
+    assert sorted(by_address) == [f"/tracking/trackers/{s}/position" for s in ("1", "3", "head")]
+    assert [args[0] for args in by_address["/tracking/trackers/1/position"]] == [
+        0.1 * i for i in range(30)]  # doubles: exact
+
+
+def test_more_than_eight_trackers_are_counted_not_sent(osc_server):
+    port, wait_for = osc_server
+    sink = open_url(f"//127.0.0.1:{port}")
+    for i in range(10):
+        sink.write(Sample(0.0, (0.0, 0.0, 0.0), f"m{i}"))
+    assert len(wait_for(8)) == 8
+    sink.close()
+    assert dict(sink.unmapped) == {"m8": 1, "m9": 1}
