@@ -43,11 +43,32 @@ from mlsstream.sample import FALLBACK_FLAGS, Sample
 
 
 class Smoother(Protocol):
-    """What the pipeline needs from a smoother: one sample in, at most one out."""
+    """What the pipeline needs from a smoother.
 
-    def update(self, sample: Sample) -> Sample | None: ...
+    ``update`` takes one sample and returns what became ready: ``None``, one
+    :class:`Sample`, or a list of samples (a fixed-lag smoother may release
+    several at once).  ``flush`` returns everything still held back.
+    """
 
-    def flush(self) -> list[Sample]: ...
+    def update(self, sample: Sample) -> Sample | Sequence[Sample] | None: ...
+
+    def flush(self) -> Sequence[Sample]: ...
+
+
+class PassThroughSmoother:
+    """A smoother that smooths nothing: every sample comes straight out.
+
+    For recording or forwarding raw data through the same pipeline
+    (``mlsstream run --raw``).
+    """
+
+    def update(self, sample: Sample) -> Sample:
+        """Return the sample unchanged."""
+        return sample
+
+    def flush(self) -> list[Sample]:
+        """Nothing is held back."""
+        return []
 
 
 # --------------------------------------------------------------------------- queues
@@ -316,7 +337,7 @@ def _write(sink: Any, queue: DropOldestQueue, stats: SinkStats,
 
 
 def _sink_name(sink: Any) -> str:
-    return getattr(sink, "name", None) or type(sink).__name__
+    return getattr(sink, "url", None) or type(sink).__name__
 
 
 # --------------------------------------------------------------------------- run
@@ -342,8 +363,9 @@ def run(
     sources : Source or sequence of Source
         Iterables of :class:`~mlsstream.sample.Sample`; a ``stats``
         (:class:`~mlsstream.sources.SourceStats`) and ``close()`` are used when present.
-    smoother : object with ``update(sample) -> Sample | None`` and ``flush() -> list``
-        Called from the calling thread only.  ``smoother.stats.rejected``
+    smoother : Smoother
+        Anything with ``update(sample)`` (returning None, a Sample or a list)
+        and ``flush()``; called from the calling thread only.  ``smoother.stats.rejected``
         (a mapping reason -> count), when present, is folded into the accounting.
     sinks : sequence of Sink
         Each gets its own queue and writer thread; each is closed at the end.
@@ -414,8 +436,13 @@ def run(
             sample, arrived = item
             smoothed_in += 1
             out = smoother.update(sample)
-            if out is not None:
+            if out is None:
+                continue
+            if isinstance(out, Sample):
                 emit(out, arrived)
+            else:
+                for ready in out:
+                    emit(ready, arrived)
         return finished
 
     def refresh() -> None:

@@ -338,7 +338,10 @@ def split_host_port(spec: str, default_port: int, *, what: str) -> tuple[str, in
         raise ConfigError(f"{what} port must be an integer in 1..65535, got {spec!r}") from None
     if parts.path.strip("/"):
         raise ConfigError(f"{what} must look like HOST:PORT, got {spec!r}")
-    return parts.hostname or "127.0.0.1", port or default_port
+    port = default_port if port is None else port
+    if not 0 < port < 65536:
+        raise ConfigError(f"{what} port must be an integer in 1..65535, got {port}")
+    return parts.hostname or "127.0.0.1", port
 
 
 def open_stdout(spec: str) -> StdoutSink:
@@ -397,7 +400,10 @@ def open_sink(url: str) -> Sink:
         known = ", ".join(sorted(schemes))
         raise ConfigError(f"sink must look like SCHEME:SPEC with SCHEME one of {known}, got {url!r}")
     module_name, _, attr = schemes[scheme].partition(":")
-    return getattr(importlib.import_module(module_name), attr)(spec)
+    sink = getattr(importlib.import_module(module_name), attr)(spec)
+    with contextlib.suppress(AttributeError):
+        sink.url = url  # names the sink in the run's accounting
+    return sink
 
 
 def open_sinks(urls: Sequence[str]) -> list[Sink]:

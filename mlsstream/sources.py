@@ -64,16 +64,20 @@ SCHEMES: dict[str, str] = {
 }
 
 
-def _registry() -> dict[str, str]:
+def source_registry() -> dict[str, str]:
+    """Built-in source schemes plus those of the entry-point group ``mlsstream.sources``."""
     schemes = dict(SCHEMES)
     for ep in entry_points(group="mlsstream.sources"):
         schemes.setdefault(ep.name, ep.value)
     return schemes
 
 
+_registry = source_registry  # the name used before it was public
+
+
 def resolve(scheme: str) -> Callable[[str], Source]:
     """Return the ``open_url`` factory registered for ``scheme``."""
-    schemes = _registry()
+    schemes = source_registry()
     if scheme not in schemes:
         known = ", ".join(sorted(schemes))
         raise ConfigError(f"source scheme must be one of {known}, got {scheme!r}")

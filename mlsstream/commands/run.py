@@ -1,0 +1,195 @@
+"""``mlsstream run SOURCE ... [--sink SINK ...]``: smooth live (or replayed) streams into sinks."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import sys
+import threading
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from mlsstream.errors import ConfigError
+from mlsstream.pipeline import PassThroughSmoother, run, status_line, stop_on_signals
+from mlsstream.sinks import open_sinks
+from mlsstream.sources import open_source
+
+EPILOG = """\
+sources (SCHEME:SPEC; `mlsstream sources` shows which are usable here):
+  serial:PORT?protocol=P&baudrate=B   a serial device or pyserial URL (serial:loop://);
+                                      protocol csv (t,x,y,z[,id] lines), nmea, polhemus, ...
+                                      e.g. serial:/dev/ttyUSB0?protocol=polhemus&baudrate=115200
+  can:INTERFACE/CHANNEL?dbc=F&map=F   a python-can bus decoded with a DBC and a signal map
+                                      e.g. can:virtual/0?dbc=tracker.dbc&map=map.toml
+  replay:PATH?speed=1&loop=1          a recording (.csv, .tum/.txt, .c3d) at recorded pacing;
+                                      speed=2 twice as fast, speed=0 or max as fast as possible
+sinks (--sink, repeatable; default stdout:):
+  stdout:?format=csv|jsonl            CSV t,x,y,z,id,flags with a header, or JSON lines ("-")
+  csv:PATH?flags=1                    a CSV file, written to a temporary file and renamed at
+                                      the end (also after SIGTERM/Ctrl-C): complete or absent
+  udp://HOST:PORT                     one JSON datagram per sample (default 127.0.0.1:9870):
+                                      {"t":..,"x":..,"y":..,"z":..,"id":"0","flags":0}
+  osc://HOST:PORT?axes=x,z,y&trackers=ID:SLOT,...
+                                      VRChat /tracking/trackers/N/position (default :9000)
+  lsl:NAME?rate=HZ&format=float32&unit=meters
+                                      Lab Streaming Layer MoCap outlet per tracker
+units: seconds and metres. SIGINT/SIGTERM stop cleanly: what was read is smoothed, the
+fixed-lag tail is flushed, every sink is closed, and the accounting is printed on stderr
+(received = emitted + rejected + dropped). Exit 0, or 130 after Ctrl-C.
+"""
+
+#: Smoother flags -> keyword of mlsstream.smoother.StreamingSmoother (and its config).
+SMOOTHER_FLAGS: dict[str, tuple[type, str]] = {
+    "mode": (str, "causal or fixed-lag (default fixed-lag)"),
+    "lag": (float, "fixed lag in seconds (output delay)"),
+    "bandwidth": (float, "spatial weight scale in metres (default: from the noise)"),
+    "time_scale": (float, "temporal weight scale in seconds"),
+    "degree": (int, "polynomial degree of the space fit"),
+    "time_degree": (int, "polynomial degree of the along-track time fit"),
+    "max_gap": (float, "a gap longer than this (s) starts a new segment"),
+    "noise": (float, "measurement noise in metres (else estimated)"),
+}
+
+
+def smoother_params(args: argparse.Namespace) -> dict[str, Any]:
+    """Smoother keywords: the ``[smoother]`` table of ``--config``, then the flags."""
+    params: dict[str, Any] = {}
+    if args.config is not None:
+        try:
+            with open(args.config, "rb") as handle:
+                table = tomllib.load(handle).get("smoother", {})
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ConfigError(f"--config {args.config}: {err}") from None
+        if not isinstance(table, dict):
+            raise ConfigError(f"--config {args.config}: [smoother] must be a table")
+        params.update(table)
+    for name in SMOOTHER_FLAGS:
+        value = getattr(args, name)
+        if value is not None:
+            params[name] = value
+    return params
+
+
+def build_smoother(args: argparse.Namespace) -> Any:
+    """The smoother the flags ask for: pass-through with ``--raw``, else StreamingSmoother."""
+    if args.raw:
+        return PassThroughSmoother()
+    params = smoother_params(args)
+    if params.get("mode") == "offline":
+        raise ConfigError("--mode must be causal or fixed-lag for a live run (offline: use smooth)")
+    try:
+        from mlsstream.smoother import StreamingSmoother
+    except ModuleNotFoundError as err:
+        if err.name != "mlsstream.smoother":
+            raise
+        raise RuntimeError("the streaming smoother is not in this build; use --raw") from None
+    try:
+        return StreamingSmoother(**params)
+    except TypeError as err:
+        raise ConfigError(f"smoother option: {err}") from None
+
+
+class StatusPrinter:
+    """Rewrite one status line on a terminal; prints nothing when not enabled."""
+
+    def __init__(self, stream, enabled: bool) -> None:
+        self.stream = stream
+        self.enabled = enabled
+        self.width = 0
+
+    def __call__(self, stats, progress) -> None:
+        if not self.enabled:
+            return
+        line = status_line(stats, progress)
+        self.stream.write("\r" + line.ljust(self.width))
+        self.stream.flush()
+        self.width = len(line)
+
+    def clear(self) -> None:
+        if self.enabled and self.width:
+            self.stream.write("\r" + " " * self.width + "\r")
+            self.stream.flush()
+
+
+def main(args: argparse.Namespace) -> int:
+    """Open everything from its URL, run, print the accounting."""
+    smoother = build_smoother(args)
+    if args.verbose and not args.raw:
+        config = getattr(smoother, "config", None)
+        print(f"mlsstream run: smoother {config if config is not None else smoother_params(args)}",
+              file=sys.stderr)
+    sources = []
+    try:
+        for url in args.source:
+            sources.append(open_source(url))
+        sinks = open_sinks(args.sink or ["stdout:"])
+    except BaseException:
+        for src in sources:
+            with contextlib.suppress(Exception):
+                src.close()
+        raise
+    stop = threading.Event()
+    timer = None
+    if args.duration is not None:
+        timer = threading.Timer(args.duration, stop.set)
+        timer.daemon = True
+        timer.start()
+    show = {"auto": sys.stderr.isatty(), "always": True, "never": False}[args.status]
+    printer = StatusPrinter(sys.stderr, show and not args.quiet)
+    try:
+        with stop_on_signals(stop) as received:
+            stats = run(sources, smoother, sinks, stop=stop, queue_size=args.queue_size,
+                        sink_queue_size=args.sink_queue_size, status=printer)
+    finally:
+        if timer is not None:
+            timer.cancel()
+        printer.clear()
+    if not args.quiet:
+        print(stats.summary(), file=sys.stderr)
+    return 130 if signal.SIGINT in received else 0
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``run`` command."""
+    parser = subparsers.add_parser(
+        "run",
+        help="smooth live or replayed tracker streams into sinks",
+        description="Read one or more sources, smooth every tracker with the streaming MLS "
+        "smoother and write the result to the sinks.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("source", nargs="+", metavar="SOURCE", help="source URL(s), see below")
+    parser.add_argument("--sink", action="append", metavar="SINK",
+                        help="sink URL, repeatable (default stdout:)")
+    group = parser.add_argument_group("smoother")
+    group.add_argument("--raw", action="store_true", help="no smoothing: pass samples through")
+    for name, (kind, text) in SMOOTHER_FLAGS.items():
+        flag = "--" + name.replace("_", "-")
+        if name == "mode":
+            group.add_argument(flag, choices=("causal", "fixed-lag"), help=text)
+        else:
+            group.add_argument(flag, type=kind, metavar=name.upper(), help=text)
+    group.add_argument("--config", type=Path, metavar="FILE",
+                       help="TOML file with a [smoother] table (flags override it)")
+    run_group = parser.add_argument_group("running")
+    run_group.add_argument("--queue-size", type=_positive_int, default=8192, metavar="N",
+                           help="input queue capacity in samples; the oldest is dropped when full")
+    run_group.add_argument("--sink-queue-size", type=_positive_int, default=8192, metavar="N",
+                           help="per-sink queue capacity; the oldest is dropped when full")
+    run_group.add_argument("--duration", type=float, metavar="SECONDS",
+                           help="stop cleanly after this many seconds")
+    run_group.add_argument("--status", choices=("auto", "always", "never"), default="auto",
+                           help="live status line on stderr (auto: when it is a terminal)")
+    run_group.add_argument("-q", "--quiet", action="store_true",
+                           help="no status line and no final accounting")
+    parser.set_defaults(func=main)

@@ -1,0 +1,130 @@
+"""``mlsstream run`` and ``mlsstream sources``: in-process CLI and a SIGTERM subprocess test.
+
+Tests that need the streaming smoother use the real ``mlsstream.smoother``
+when it is in this build and otherwise run with ``--raw`` (pass-through),
+which exercises the same plumbing.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from adapters.recordings import read_recording
+from mlsstream.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+HELIX = ROOT / "recordings" / "demo_helix.csv"
+HAVE_SMOOTHER = importlib.util.find_spec("mlsstream.smoother") is not None
+SMOOTHING = ["--mode", "fixed-lag", "--lag", "0.05"] if HAVE_SMOOTHER else ["--raw"]
+
+
+def test_run_replay_to_csv_file_raw_is_the_recording(tmp_path, capsys):
+    out = tmp_path / "out.csv"
+    assert main(["run", f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max", "--raw",
+                 "--sink", f"csv:{out}"]) == 0
+    err = capsys.readouterr().err
+    assert "received 1440 = emitted 1440 + rejected 0 + dropped 0" in err
+    got = read_recording(out)
+    want = read_recording(ROOT / "recordings" / "two_hands.csv")
+    assert [(s.t, s.tracker, s.flags) for s in got] == [(s.t, s.tracker, s.flags) for s in want]
+
+
+def test_run_to_stdout_jsonl(capsys):
+    assert main(["run", f"replay:{HELIX}?speed=0", "--raw", "--sink", "stdout:?format=jsonl",
+                 "-q"]) == 0
+    captured = capsys.readouterr()
+    lines = captured.out.splitlines()
+    assert len(lines) == 1200
+    assert json.loads(lines[0])["id"] == "0"
+    assert captured.err == ""
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["run", "nowhere.csv", "--raw"], "SCHEME:SPEC"),
+        (["run", "replay:/nonexistent.csv", "--raw"], "no such file"),
+        (["run", f"replay:{HELIX}?speed=fast", "--raw"], "speed"),
+        (["run", f"replay:{HELIX}", "--raw", "--sink", "tcp://x"], "sink must look like"),
+        (["run", f"replay:{HELIX}", "--raw", "--sink", "udp://127.0.0.1:0"], "port"),
+    ],
+)
+def test_run_bad_arguments_are_one_line_and_exit_2(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert message in err
+
+
+def test_run_help_documents_every_scheme(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = capsys.readouterr().out
+    for scheme in ("serial:", "can:", "replay:", "stdout:", "csv:", "udp://", "osc://", "lsl:"):
+        assert scheme in text
+
+
+def test_sources_lists_kinds_and_availability(capsys):
+    assert main(["sources"]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split()[0]: line for line in out.splitlines()[1:]}
+    assert set(rows) >= {"serial", "can", "replay", "stdout", "csv", "udp", "osc", "lsl"}
+    assert " ok " in rows["replay"]
+    expected_osc = "ok" if importlib.util.find_spec("pythonosc") else "missing"
+    assert expected_osc in rows["osc"]
+
+
+def test_sigterm_loses_nothing_already_smoothed(tmp_path):
+    """SIGTERM mid-run: every sample emitted (seen on UDP) is in a complete, valid CSV file."""
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.settimeout(60)
+    port = listener.getsockname()[1]
+    out = tmp_path / "out.csv"
+    command = [sys.executable, "-m", "mlsstream", "run", f"replay:{HELIX}?speed=1", *SMOOTHING,
+               "--sink", f"csv:{out}", "--sink", f"udp://127.0.0.1:{port}"]
+    proc = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        seen = [json.loads(listener.recv(65536)) for _ in range(200)]  # ~1.7 s of 10 s
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        listener.settimeout(0.5)
+        try:
+            while True:
+                seen.append(json.loads(listener.recv(65536)))
+        except TimeoutError:
+            pass
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        listener.close()
+    assert proc.returncode == 0, err
+    emitted = int(re.search(r"emitted (\d+)", err).group(1))
+    assert "UNBALANCED" not in err
+    assert 200 <= emitted < 1200  # stopped early
+    assert not list(tmp_path.glob(".out.csv.*"))  # no temporary file left behind
+    lines = out.read_text().splitlines()
+    assert lines[0] == "t,x,y,z,id,flags"
+    assert all(len(line.split(",")) == 6 for line in lines[1:])  # no torn last row
+    rows = read_recording(out)
+    assert len(rows) == emitted
+    assert [r["t"] for r in seen] == [s.t for s in rows]  # everything sent is in the file
+
+
+def test_duration_stops_a_run(tmp_path, capsys):
+    start = time.monotonic()
+    out = tmp_path / "o.csv"
+    assert main(["run", f"replay:{HELIX}?speed=1", "--raw", "--duration", "0.3", "--sink",
+                 f"csv:{out}"]) == 0
+    assert time.monotonic() - start < 30
+    assert 0 < len(read_recording(out)) < 1200
