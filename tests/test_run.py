@@ -128,3 +128,30 @@ def test_duration_stops_a_run(tmp_path, capsys):
                  f"csv:{out}"]) == 0
     assert time.monotonic() - start < 30
     assert 0 < len(read_recording(out)) < 1200
+
+
+@pytest.mark.skipif(not HAVE_SMOOTHER, reason="mlsstream.smoother is not in this build")
+@pytest.mark.parametrize("mode", ["causal", "fixed-lag"])
+def test_run_replay_equals_offline_smoothing_in_the_same_mode(tmp_path, capsys, mode):
+    """The live pipeline emits exactly what smooth_timed computes for the recording."""
+    from adapters.recordings import split_tracks
+    from mlsstream.offline import smooth_timed
+
+    recording = ROOT / "recordings" / "two_hands.csv"
+    out = tmp_path / "out.csv"
+    assert main(["run", f"replay:{recording}?speed=max", "--mode", mode, "--lag", "0.05",
+                 "--sink", f"csv:{out}"]) == 0
+    err = capsys.readouterr().err
+    assert "rejected by reason: missing 23" in err  # the occlusion of the left hand
+    samples = read_recording(recording)
+    import numpy as np
+
+    times = np.array([s.t for s in samples])
+    points = np.array([s.position for s in samples])
+    ids = [s.tracker for s in samples]
+    expected = smooth_timed(times, points, trackers=ids, mode=mode, lag=0.05)
+    got = split_tracks(read_recording(out))
+    for tracker in ("left", "right"):
+        rows = [i for i, tid in enumerate(ids) if tid == tracker and np.isfinite(points[i]).all()]
+        np.testing.assert_array_equal(got[tracker].times, times[rows])
+        np.testing.assert_allclose(got[tracker].points, expected.points[rows], rtol=0, atol=1e-9)
