@@ -134,10 +134,13 @@ def test_duration_stops_a_run(tmp_path, capsys):
 @pytest.mark.parametrize("mode", ["causal", "fixed-lag"])
 def test_run_replay_equals_offline_smoothing_in_the_same_mode(tmp_path, capsys, mode):
     """The live pipeline emits exactly what smooth_timed computes for the recording."""
-    from adapters.recordings import split_tracks
+    from adapters.recordings import split_tracks, write_csv
     from mlsstream.offline import smooth_timed
 
-    recording = ROOT / "recordings" / "two_hands.csv"
+    # the first 3.5 s of two_hands: two trackers, and the left hand's occlusion at 3.0-3.25 s
+    recording = tmp_path / "two_hands_start.csv"
+    write_csv(recording, [s for s in read_recording(ROOT / "recordings" / "two_hands.csv")
+                          if s.t < 3.5])
     out = tmp_path / "out.csv"
     assert main(["run", f"replay:{recording}?speed=max", "--mode", mode, "--lag", "0.05",
                  "--sink", f"csv:{out}"]) == 0

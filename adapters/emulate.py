@@ -1,0 +1,378 @@
+"""Device emulation: serve a recording as a live serial device on a pty, or as CAN frames on a bus.
+
+Targets (``mlsstream emulate RECORDING --as TARGET``)
+    ``serial:csv?units=m&checksum=0&precision=6``
+        CSV lines ``t,x,y,z[,id]`` (:func:`adapters.csvlines.format_line`); the id
+        field is written for trackers other than ``"0"``.  Read back with
+        ``serial:PTY?protocol=csv`` (same ``units``).
+    ``serial:nmea?origin=LAT,LON,H``
+        GGA sentences (:func:`adapters.nmea.format_gga`): positions are east-north-up
+        metres about ``origin`` (degrees, degrees, metres; default 48,11,500), time
+        of day is ``t`` modulo 86400 s.  One tracker only.
+    ``serial:polhemus?units=in``
+        Liberty ``F1`` binary records (:func:`adapters.polhemus.encode_liberty`);
+        trackers become stations 1, 2, ... in order of first appearance.
+    ``can:INTERFACE/CHANNEL?map=MAP.toml&dbc=F.dbc`` or ``...?raw=int16mm|float32&id=0x310``
+        Frames made by :func:`adapters.canmap.encode_sample` with the same mapping
+        the CAN source reads (:mod:`adapters.canbus`), sent with ``bus.send``.
+        Frames carry the recorded time as their timestamp; the ``virtual``
+        interface is opened with ``preserve_timestamps=True`` so a reader with
+        ``time=frame`` sees the recorded times.  python-can's ``virtual`` bus
+        is in-process only; across processes use an interface both can open.
+        Other bus options: ``bitrate``, ``fd``, ``bus.NAME=VALUE``.
+
+Pacing is the recording's (absolute deadlines, :func:`adapters.replay.paced`),
+scaled by ``speed``.  Gaps (``Flag.MISSING``) are not sent: an occluded
+tracker is silent, as a real one is.
+
+The pty side follows protocols.md 3.1/3.4: the slave is put in raw mode at
+once; the emulator waits until a reader has opened the slave (the master
+stops reporting hang-up), then waits ``settle`` seconds, because pyserial's
+``open()`` flushes the input buffer, before the first byte.
+
+Required extras: ``serial`` for csv/polhemus lines (pure encoders), ``nmea``
+for GGA, ``can`` for CAN targets.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import math
+import os
+import pty
+import select
+import struct
+import termios
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from adapters.replay import paced
+from mlsstream.errors import ConfigError
+from mlsstream.sample import Flag, Sample
+
+SERIAL_PROTOCOLS = ("csv", "nmea", "polhemus")
+
+
+@dataclass
+class EmulationStats:
+    """What an emulator sent."""
+
+    samples: int = 0
+    skipped_gaps: int = 0
+    records: int = 0
+    bytes: int = 0
+    started: float | None = None
+    finished: float | None = None
+    errors: list[str] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- serial encoders
+
+
+def serial_encoder(protocol: str, options: dict[str, str] | None = None
+                   ) -> Callable[[Sample, int], bytes]:
+    """Return ``encode(sample, index) -> bytes`` for a serial protocol.
+
+    Parameters
+    ----------
+    protocol : {"csv", "nmea", "polhemus"}
+    options : dict of str
+        Protocol options as given on the ``--as`` URL (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        Unknown protocol or option.
+    """
+    options = dict(options or {})
+    if protocol == "csv":
+        from adapters.csvlines import format_line
+
+        units = options.pop("units", "m")
+        checksum = options.pop("checksum", "0") in ("1", "true", "yes")
+        precision = int(options.pop("precision", "6"))
+        _no_more(options, "csv")
+
+        def encode_csv(sample: Sample, index: int) -> bytes:
+            tracker = None if sample.tracker == "0" else sample.tracker
+            return format_line(sample.t, sample.position, tracker, units=units,
+                               checksum=checksum, precision=precision)
+
+        return encode_csv
+    if protocol == "nmea":
+        import pymap3d
+
+        from adapters.nmea import format_gga
+
+        origin = _origin(options.pop("origin", "48,11,500"))
+        _no_more(options, "nmea")
+        trackers: set[str] = set()
+
+        def encode_gga(sample: Sample, index: int) -> bytes:
+            trackers.add(sample.tracker)
+            if len(trackers) > 1:
+                raise ConfigError("nmea emulation carries one tracker; the recording has more")
+            lat, lon, h = pymap3d.enu2geodetic(*sample.position, *origin)
+            return format_gga(sample.t % 86400.0, float(lat), float(lon), float(h),
+                              geoid_sep_m=0.0, quality=4)
+
+        return encode_gga
+    if protocol == "polhemus":
+        from adapters.polhemus import encode_liberty
+
+        units = options.pop("units", "in")
+        _no_more(options, "polhemus")
+        stations: dict[str, int] = {}
+
+        def encode_polhemus(sample: Sample, index: int) -> bytes:
+            station = stations.setdefault(sample.tracker, len(stations) + 1)
+            return encode_liberty(station, sample.position, units=units, frame_count=index,
+                                  timestamp_ms=int(sample.t * 1000) & 0xFFFFFFFF)
+
+        return encode_polhemus
+    raise ConfigError(f"serial emulation protocol must be one of {', '.join(SERIAL_PROTOCOLS)}, "
+                      f"got {protocol!r}")
+
+
+def _no_more(options: dict[str, str], what: str) -> None:
+    if options:
+        raise ConfigError(f"{what} emulation option {min(options)!r} is unknown")
+
+
+def _origin(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, h = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"origin must be LAT,LON,HEIGHT (degrees, degrees, metres), got {text!r}"
+                          ) from None
+    return lat, lon, h
+
+
+# --------------------------------------------------------------------------- pty device
+
+
+class PtyDevice:
+    """A pseudo-terminal pair whose master side plays a serial device.
+
+    ``path`` is the slave device a reader opens (``serial:PATH?...``).
+    """
+
+    def __init__(self) -> None:
+        self.master, slave = pty.openpty()
+        tty.setraw(slave)  # raw before anything is written (protocols.md 3.4, pitfall 3)
+        self.path = os.ttyname(slave)
+        # Close our slave end: while no reader holds the slave open, the master
+        # reports hang-up, which is how we see a reader arrive.
+        os.close(slave)
+        self.closed = False
+
+    def reader_present(self) -> bool:
+        """True when some process has the slave side open."""
+        ready, _, _ = select.select([self.master], [], [], 0)
+        if not ready:
+            return True
+        try:
+            os.read(self.master, 4096)  # a reader's writes (set-up commands): ignored
+        except OSError as err:
+            if err.errno == errno.EIO:
+                return False
+            raise
+        return True
+
+    def wait_for_reader(self, stop: threading.Event, poll: float = 0.02,
+                        timeout: float | None = None) -> bool:
+        """Block until a reader opens the slave (True), ``stop`` is set or ``timeout`` passes."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not stop.is_set():
+            if self.reader_present():
+                return True
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            stop.wait(poll)
+        return False
+
+    def write(self, data: bytes) -> None:
+        """Write all of ``data`` to the master (blocks while the pty buffer is full)."""
+        view = memoryview(data)
+        while view:
+            written = os.write(self.master, view)
+            view = view[written:]
+
+    def wait_consumed(self, timeout: float = 10.0, poll: float = 0.01,
+                      quiet: float = 0.25) -> bool:
+        """Wait until the reader has read everything written (True), or ``timeout`` s.
+
+        Closing the master discards what the reader has not read yet, so call
+        this before :meth:`close`.  It watches the slave's input queue
+        (``FIONREAD``, through a second descriptor of the slave) until it has
+        stayed empty for ``quiet`` seconds: the kernel moves bytes from the
+        master to that queue asynchronously, so one empty reading right after
+        a write proves nothing.
+        """
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError:
+            return False
+        try:
+            now = time.monotonic()
+            deadline, empty_since = now + timeout, None
+            while now < deadline:
+                waiting = struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0" * 4))[0]
+                if waiting:
+                    empty_since = None
+                elif empty_since is None:
+                    empty_since = now
+                elif now - empty_since >= quiet:
+                    return True
+                time.sleep(poll)
+                now = time.monotonic()
+            return False
+        finally:
+            os.close(fd)
+
+    def drain_input(self) -> None:
+        """Discard what the reader wrote to the device (commands we do not answer)."""
+        while select.select([self.master], [], [], 0)[0]:
+            try:
+                if not os.read(self.master, 4096):
+                    return
+            except OSError:
+                return
+
+    def close(self) -> None:
+        """Close the master: the reader sees the device disappear."""
+        if not self.closed:
+            self.closed = True
+            os.close(self.master)
+
+
+def serve_serial(
+    samples: Iterable[Sample],
+    device: PtyDevice,
+    encode: Callable[[Sample, int], bytes],
+    *,
+    speed: float = 1.0,
+    stop: threading.Event | None = None,
+    settle: float = 0.3,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], object] | None = None,
+    reader_timeout: float | None = None,
+) -> EmulationStats:
+    """Wait for a reader on ``device``, then write every sample's record at recorded pacing.
+
+    Returns when the samples are exhausted (and the reader has read them all)
+    or ``stop`` is set.  The device is left open (close it to signal the end
+    to the reader).
+    """
+    stop = stop if stop is not None else threading.Event()
+    sleep = sleep if sleep is not None else stop.wait
+    stats = EmulationStats()
+    if not device.wait_for_reader(stop, timeout=reader_timeout):
+        stats.errors.append("no reader opened the device")
+        return stats
+    stop.wait(settle)
+    stats.started = clock()
+    for index, sample in enumerate(paced(_present(samples, stats), speed, clock=clock, sleep=sleep)):
+        if stop.is_set():
+            break
+        record = encode(sample, index)
+        try:
+            device.write(record)
+        except OSError as err:
+            stats.errors.append(f"write failed: {err}")
+            break
+        device.drain_input()
+        stats.samples += 1
+        stats.records += 1
+        stats.bytes += len(record)
+    if not device.wait_consumed():
+        stats.errors.append("the reader did not read everything before the end")
+    stats.finished = clock()
+    return stats
+
+
+def _present(samples: Iterable[Sample], stats: EmulationStats) -> Iterable[Sample]:
+    for s in samples:
+        if s.flags & Flag.MISSING or not all(math.isfinite(c) for c in s.position):
+            stats.skipped_gaps += 1
+            continue
+        yield s
+
+
+# --------------------------------------------------------------------------- CAN
+
+
+#: Options of a CAN target: the mapping's (as adapters.canbus reads them) and the bus's.
+CAN_MAPPING_OPTIONS = ("map", "dbc", "raw", "id", "tracker")
+CAN_BUS_OPTIONS = ("bitrate", "data_bitrate", "fd")
+
+
+def parse_can_target(spec: str) -> tuple[str, str, Any, dict[str, Any]]:
+    """Split ``INTERFACE/CHANNEL?map=..&dbc=..`` (or ``raw=..``) into its parts.
+
+    Returns
+    -------
+    interface, channel : str
+    mapping : adapters.canmap.CanMapping
+    bus_kwargs : dict
+        For ``can.Bus`` (``bus.NAME=VALUE`` options become ``NAME=value``).
+    """
+    from urllib.parse import parse_qsl
+
+    from adapters.canbus import _mapping, _parse_value
+
+    target, _, query = spec.partition("?")
+    interface, sep, channel = target.partition("/")
+    if not interface or not sep or not channel:
+        raise ConfigError(f"CAN target must look like INTERFACE/CHANNEL?map=..., got {target!r}")
+    options = dict(parse_qsl(query, keep_blank_values=True))
+    for key in options:
+        if key not in CAN_MAPPING_OPTIONS + CAN_BUS_OPTIONS and not key.startswith("bus."):
+            known = ", ".join(CAN_MAPPING_OPTIONS + CAN_BUS_OPTIONS)
+            raise ConfigError(f"CAN emulation option {key!r} is unknown (known: {known}, bus.NAME)")
+    mapping = _mapping({k: v for k, v in options.items() if k in CAN_MAPPING_OPTIONS})
+    kwargs: dict[str, Any] = {k: _parse_value(v) for k, v in options.items()
+                              if k in CAN_BUS_OPTIONS}
+    kwargs.update({k[4:]: _parse_value(v) for k, v in options.items() if k.startswith("bus.")})
+    if interface == "virtual":
+        kwargs.setdefault("preserve_timestamps", True)
+    return interface, channel, mapping, kwargs
+
+
+def serve_can(
+    samples: Iterable[Sample],
+    bus: Any,
+    mapping: Any,
+    *,
+    speed: float = 1.0,
+    stop: threading.Event | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], object] | None = None,
+) -> EmulationStats:
+    """Send every sample as the frames its mapping describes, at recorded pacing."""
+    from adapters.canmap import encode_sample
+
+    stop = stop if stop is not None else threading.Event()
+    sleep = sleep if sleep is not None else stop.wait
+    stats = EmulationStats(started=clock())
+    for index, sample in enumerate(paced(_present(samples, stats), speed, clock=clock, sleep=sleep)):
+        if stop.is_set():
+            break
+        frames = encode_sample(mapping, sample, counter=index)
+        for frame in frames:
+            bus.send(frame, timeout=5.0)
+            stats.records += 1
+            stats.bytes += len(frame.data)
+        stats.samples += 1
+    stats.finished = clock()
+    return stats
+
+
+def trackers_of(samples: Sequence[Sample]) -> list[str]:
+    """Tracker ids in order of first appearance."""
+    return list(dict.fromkeys(s.tracker for s in samples))

@@ -1,0 +1,121 @@
+"""``mlsstream emulate RECORDING --as TARGET``: serve a recording as a live serial or CAN device."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+
+from mlsstream.errors import ConfigError
+from mlsstream.pipeline import stop_on_signals
+
+EPILOG = """\
+targets:
+  serial:csv?units=m&checksum=0&precision=6   CSV lines t,x,y,z[,id] on a pseudo-terminal
+  serial:nmea?origin=LAT,LON,H                 NMEA GGA (ENU metres about origin), one tracker
+  serial:polhemus?units=in                     Polhemus Liberty binary, trackers -> stations 1..n
+  can:INTERFACE/CHANNEL?map=MAP.toml&dbc=F.dbc frames from a DBC mapping (as the can: source)
+  can:INTERFACE/CHANNEL?raw=int16mm|float32    frames in a raw layout
+For serial targets the first line on stdout is the device path to read, e.g.
+  mlsstream run "serial:/dev/pts/5?protocol=csv&reconnect=0" --sink udp://127.0.0.1:9870
+The emulator waits for a reader to open the device, then sends at the recorded pacing
+(scaled by --speed) and closes the device at the end, which a reader sees as the device
+going away. python-can's virtual bus is in-process only: from the command line use an
+interface that both sides can open (socketcan, slcan, udp_multicast, ...).
+"""
+
+
+def _speed(text: str) -> float:
+    from adapters.replay import parse_speed
+
+    return parse_speed(text)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Serve the recording until it ends, or until SIGINT/SIGTERM."""
+    from adapters.replay import RecordingSource
+
+    kind, sep, spec = args.target.partition(":")
+    if not sep or kind not in ("serial", "can"):
+        raise ConfigError(f"--as must be serial:PROTOCOL?... or can:INTERFACE/CHANNEL?..., "
+                          f"got {args.target!r}")
+    recording = RecordingSource(args.recording, speed=math.inf, loop=args.loop)
+    samples = list(recording)
+    if args.tracker is not None:
+        samples = [s for s in samples if s.tracker == args.tracker]
+        if not samples:
+            raise ConfigError(f"--tracker {args.tracker!r} has no samples in {args.recording}")
+    stop = threading.Event()
+    with stop_on_signals(stop) as received:
+        if kind == "serial":
+            stats = _serial(spec, samples, args, stop)
+        else:
+            stats = _can(spec, samples, args, stop)
+    if not args.quiet:
+        print(f"mlsstream emulate: sent {stats.samples} samples ({stats.records} records, "
+              f"{stats.bytes} bytes), skipped {stats.skipped_gaps} gaps"
+              + "".join(f"; {e}" for e in stats.errors), file=sys.stderr)
+    if signal.SIGINT in received:
+        return 130
+    return 1 if stats.errors else 0
+
+
+def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
+    from adapters.emulate import PtyDevice, serial_encoder, serve_serial
+    from mlsstream.sources import parse_options
+
+    protocol, options = parse_options(spec, dict.fromkeys(("units", "checksum", "precision", "origin"), str), what="serial emulation")
+    encode = serial_encoder(protocol, options)
+    device = PtyDevice()
+    try:
+        print(device.path, flush=True)
+        if not args.quiet:
+            print(f"mlsstream emulate: {args.recording} as serial:{protocol} on {device.path}; "
+                  "waiting for a reader", file=sys.stderr, flush=True)
+        return serve_serial(samples, device, encode, speed=args.speed, stop=stop,
+                            reader_timeout=args.wait)
+    finally:
+        device.close()
+
+
+def _can(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
+    from adapters.canbus import open_bus
+    from adapters.emulate import parse_can_target, serve_can, trackers_of
+
+    interface, channel, mapping, kwargs = parse_can_target(spec)
+    if len(trackers_of(samples)) > 1:
+        raise ConfigError("a CAN mapping carries one tracker; choose one with --tracker ID")
+    bus = open_bus(interface, channel, None, **kwargs)
+    try:
+        if not args.quiet:
+            print(f"mlsstream emulate: {args.recording} on can {interface}/{channel}",
+                  file=sys.stderr, flush=True)
+        return serve_can(samples, bus, mapping, speed=args.speed, stop=stop)
+    finally:
+        bus.shutdown()
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``emulate`` command."""
+    parser = subparsers.add_parser(
+        "emulate",
+        help="serve a recording as a live serial (pty) or CAN device",
+        description="Serve a recording as a live device at its recorded pacing, so an "
+        "application can be tested end to end without hardware.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("recording", metavar="RECORDING", help="a .csv, .tum/.txt or .c3d file")
+    parser.add_argument("--as", dest="target", required=True, metavar="TARGET",
+                        help="serial:PROTOCOL?... or can:INTERFACE/CHANNEL?... (see below)")
+    parser.add_argument("--speed", type=_speed, default=1.0,
+                        help="pacing factor (default 1: recorded pacing; 0 or max: no pauses)")
+    parser.add_argument("--loop", type=int, default=1, metavar="N",
+                        help="send the recording N times (times keep increasing)")
+    parser.add_argument("--tracker", metavar="ID", help="send only this tracker's samples")
+    parser.add_argument("--wait", type=float, metavar="SECONDS",
+                        help="give up when no reader opens the serial device in this time")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no messages on stderr")
+    parser.set_defaults(func=main)

@@ -1,0 +1,242 @@
+"""Device emulation end to end, no hardware: recordings served on a pty and on a python-can bus.
+
+The serial tests run ``mlsstream emulate`` and ``mlsstream run`` as two real
+processes talking over a pseudo-terminal, with a UDP sink on 127.0.0.1; the
+CAN test runs both commands in-process (python-can's ``virtual`` bus does not
+cross processes).  The smoothed output must equal ``smooth_timed`` of the
+recording in the same mode to 1e-9 m.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import subprocess
+import sys
+import threading
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("serial")
+
+from adapters.emulate import PtyDevice, serial_encoder, serve_serial
+from adapters.recordings import read_recording
+from mlsstream.cli import main
+from mlsstream.errors import ConfigError
+from mlsstream.offline import smooth_timed
+from mlsstream.sample import Flag
+from mlsstream.sources import open_source
+
+ROOT = Path(__file__).resolve().parents[1]
+TWO_HANDS = ROOT / "recordings" / "two_hands.csv"
+HELIX = ROOT / "recordings" / "demo_helix.csv"
+
+
+class UdpCollector:
+    """A UDP server on 127.0.0.1 collecting JSON datagrams in a thread."""
+
+    def __init__(self) -> None:
+        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.socket.bind(("127.0.0.1", 0))
+        self.socket.settimeout(0.2)
+        self.port = self.socket.getsockname()[1]
+        self.records: list[dict] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.records.append(json.loads(self.socket.recv(65536)))
+            except TimeoutError:
+                continue
+
+    def close(self) -> list[dict]:
+        self._stop.set()
+        self._thread.join(10)
+        self.socket.close()
+        return self.records
+
+
+def offline_expectation(path: Path, mode: str, lag: float) -> dict[str, dict[float, tuple]]:
+    """tracker -> {t: smoothed position} from smooth_timed on the recording's rows."""
+    samples = read_recording(path)
+    times = np.array([s.t for s in samples])
+    points = np.array([s.position for s in samples])
+    ids = [s.tracker for s in samples]
+    result = smooth_timed(times, points, trackers=ids, mode=mode, lag=lag)
+    out: dict[str, dict[float, tuple]] = {}
+    for i, s in enumerate(samples):
+        if not s.flags & Flag.MISSING:
+            out.setdefault(s.tracker, {})[s.t] = tuple(result.points[i])
+    return out
+
+
+def assert_matches(records: list[dict], expected: dict[str, dict[float, tuple]]) -> None:
+    got: dict[str, dict[float, tuple]] = {}
+    for r in records:
+        got.setdefault(r["id"], {})[r["t"]] = (r["x"], r["y"], r["z"])
+    assert sorted(got) == sorted(expected)
+    for tracker, rows in expected.items():
+        assert sorted(got[tracker]) == sorted(rows), tracker  # every sample, no extra
+        err = max(max(abs(a - b) for a, b in zip(got[tracker][t], p, strict=True))
+                  for t, p in rows.items())
+        assert err <= 1e-9, (tracker, err)
+
+
+def test_pty_emulation_round_trips_csv_lines_through_the_serial_source():
+    samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING]
+    device = PtyDevice()
+    stop = threading.Event()
+    result = {}
+    server = threading.Thread(target=lambda: result.update(
+        stats=serve_serial(samples, device, serial_encoder("csv"), speed=math.inf, stop=stop,
+                           settle=0.3)))
+    server.start()
+    source = open_source(f"serial:{device.path}?protocol=csv&reconnect=0")
+    got = []
+    try:
+        reader = threading.Thread(target=lambda: got.extend(source))
+        reader.start()
+        server.join(60)
+        device.close()
+        reader.join(60)
+    finally:
+        stop.set()
+        source.close()
+        device.close()
+    assert result["stats"].samples == len(samples) == 1440 - 23
+    assert [(s.t, s.position, s.tracker) for s in got] == [
+        (s.t, s.position, s.tracker) for s in samples]
+    assert source.stats.good == len(samples)
+
+
+def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing():
+    """`mlsstream emulate --as serial:csv` | pty | `mlsstream run ... --sink udp://` == smooth_timed."""
+    udp = UdpCollector()
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "mlsstream", "emulate", str(TWO_HANDS), "--as", "serial:csv",
+         "--speed", "8", "--wait", "60"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        path = emulator.stdout.readline().strip()
+        assert path.startswith("/dev/")
+        run = subprocess.run(
+            [sys.executable, "-m", "mlsstream", "run", f"serial:{path}?protocol=csv&reconnect=0",
+             "--mode", "fixed-lag", "--lag", "0.05", "--sink", f"udp://127.0.0.1:{udp.port}"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+        emulator_err = emulator.communicate(timeout=60)[1]
+    finally:
+        if emulator.poll() is None:
+            emulator.kill()
+        records = udp.close()
+    assert emulator.returncode == 0, emulator_err
+    assert run.returncode == 0, run.stderr
+    assert "received 1417 = emitted 1417 + rejected 0 + dropped 0" in run.stderr
+    assert_matches(records, offline_expectation(TWO_HANDS, "fixed-lag", 0.05))
+
+
+def test_polhemus_emulation_delivers_every_station():
+    """Liberty binary over a pty: float32 inches, so positions agree to 1e-6 m."""
+    samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING][:400]
+    device = PtyDevice()
+    stop = threading.Event()
+    server = threading.Thread(target=serve_serial, args=(samples, device,
+                                                         serial_encoder("polhemus")),
+                              kwargs={"speed": math.inf, "stop": stop})
+    server.start()
+    source = open_source(f"serial:{device.path}?protocol=polhemus&reconnect=0")
+    got = []
+    try:
+        reader = threading.Thread(target=lambda: got.extend(source))
+        reader.start()
+        server.join(60)
+        device.close()
+        reader.join(60)
+    finally:
+        stop.set()
+        source.close()
+        device.close()
+    stations = {"left": "1", "right": "2"}
+    assert len(got) == len(samples)
+    for want, have in zip(samples, got, strict=True):
+        assert have.tracker == stations[want.tracker]
+        np.testing.assert_allclose(have.position, want.position, atol=1e-6)
+
+
+def test_emulate_rejects_bad_targets(capsys):
+    assert main(["emulate", str(HELIX), "--as", "serial:xmodem"]) == 2
+    assert "protocol" in capsys.readouterr().err
+    assert main(["emulate", str(HELIX), "--as", "usb:thing"]) == 2
+    with pytest.raises(ConfigError, match="unknown"):
+        serial_encoder("csv", {"colour": "red"})
+
+
+# --------------------------------------------------------------------------- CAN
+
+CAN_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: TRK HOST
+BO_ 800 TRK_POS_UM: 12 TRK
+ SG_ X : 0|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
+ SG_ Y : 32|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
+ SG_ Z : 64|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
+BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";
+BA_DEF_DEF_ "VFrameFormat" "StandardCAN";
+BA_ "VFrameFormat" BO_ 800 14;
+"""
+
+CAN_MAP = """[can.map]
+x = { message = "TRK_POS_UM", signal = "X" }
+y = { message = "TRK_POS_UM", signal = "Y" }
+z = { message = "TRK_POS_UM", signal = "Z" }
+"""
+
+
+def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
+    """`mlsstream emulate --as can:virtual/..` and `mlsstream run can:virtual/..` in one process.
+
+    Positions travel as int32 micrometres in one CAN FD frame (the recording
+    is rounded to 1 um), the time as the frame timestamp.
+    """
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    from can.interfaces import virtual
+
+    dbc = tmp_path / "tracker.dbc"
+    dbc.write_text(CAN_DBC)
+    mapping = tmp_path / "map.toml"
+    mapping.write_text(CAN_MAP)
+    channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
+    target = f"can:virtual/{channel}?map={mapping}&dbc={dbc}"
+    udp = UdpCollector()
+    ready = threading.Event()
+    codes: list[int] = []
+
+    def emulate():
+        # start sending only once the reader's bus has joined the channel
+        while not ready.wait(0.01):
+            if len(virtual.channels.get(channel, ())) >= 1:
+                ready.set()
+        codes.append(main(["emulate", str(HELIX), "--as", target, "--speed", "10", "-q"]))
+
+    sender = threading.Thread(target=emulate)
+    sender.start()
+    try:
+        code = main(["run", f"can:virtual/{channel}?map={mapping}&dbc={dbc}&idle_timeout=2",
+                     "--mode", "fixed-lag", "--lag", "0.05", "--sink",
+                     f"udp://127.0.0.1:{udp.port}", "-q"])
+    finally:
+        ready.set()
+        sender.join(120)
+        records = udp.close()
+    assert codes == [0]
+    assert code == 0
+    assert len(records) == 1200
+    assert_matches(records, offline_expectation(HELIX, "fixed-lag", 0.05))
