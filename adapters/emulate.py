@@ -8,7 +8,8 @@ Targets (``mlsstream emulate RECORDING --as TARGET``)
     ``serial:nmea?origin=LAT,LON,H``
         GGA sentences (:func:`adapters.nmea.format_gga`): positions are east-north-up
         metres about ``origin`` (degrees, degrees, metres; default 48,11,500), time
-        of day is ``t`` modulo 86400 s.  One tracker only.
+        of day is ``t`` modulo 86400 s, in 10 ms steps (so recordings faster than
+        100 Hz repeat times, which a reader rejects).  One tracker only.
     ``serial:polhemus?units=in``
         Liberty ``F1`` binary records (:func:`adapters.polhemus.encode_liberty`);
         trackers become stations 1, 2, ... in order of first appearance.

@@ -240,3 +240,32 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
     assert code == 0
     assert len(records) == 1200
     assert_matches(records, offline_expectation(HELIX, "fixed-lag", 0.05))
+
+
+def test_nmea_emulation_round_trips_positions_about_the_first_fix():
+    pytest.importorskip("pynmea2")
+    pytest.importorskip("pymap3d")
+    # GNSS rates: every 12th sample of a 120 Hz recording is 10 Hz (GGA time has 10 ms steps)
+    samples = read_recording(ROOT / "recordings" / "reach_hold.csv")[::12]
+    device = PtyDevice()
+    stop = threading.Event()
+    server = threading.Thread(target=serve_serial, args=(samples, device, serial_encoder("nmea")),
+                              kwargs={"speed": math.inf, "stop": stop})
+    server.start()
+    source = open_source(f"serial:{device.path}?protocol=nmea&reconnect=0")
+    got = []
+    try:
+        reader = threading.Thread(target=lambda: got.extend(source))
+        reader.start()
+        server.join(60)
+        device.close()
+        reader.join(60)
+    finally:
+        stop.set()
+        source.close()
+        device.close()
+    assert len(got) == len(samples)
+    first = np.array(samples[0].position)
+    for want, have in zip(samples, got, strict=True):
+        assert have.t == pytest.approx(want.t, abs=0.006)  # GGA time has 2 decimals
+        np.testing.assert_allclose(have.position, np.array(want.position) - first, atol=1e-3)
