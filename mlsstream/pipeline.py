@@ -414,7 +414,6 @@ def run(
                          name=f"source-{i}", daemon=True)
         for i, (src, n) in enumerate(zip(sources, counts, strict=True))
     ]
-    smoothed_in = 0
     smoothed_out = 0
 
     def emit(sample: Sample, arrived: float) -> None:
@@ -427,14 +426,12 @@ def run(
             q.put(item)
 
     def process(batch: list[Any]) -> int:
-        nonlocal smoothed_in
         finished = 0
         for item in batch:
             if item is _DONE:
                 finished += 1
                 continue
             sample, arrived = item
-            smoothed_in += 1
             out = smoother.update(sample)
             if out is None:
                 continue

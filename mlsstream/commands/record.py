@@ -1,0 +1,61 @@
+"""``mlsstream record SOURCE OUT``: capture a source's samples, unsmoothed, into a recording file."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from mlsstream.errors import ConfigError
+from mlsstream.pipeline import PassThroughSmoother, run, stop_on_signals
+from mlsstream.sample import Sample
+from mlsstream.sinks import CallbackSink, CsvFileSink
+from mlsstream.sources import open_source
+
+
+def main(args: argparse.Namespace) -> int:
+    """Record until the source ends, ``--duration`` passes, or SIGINT/SIGTERM."""
+    from adapters.recordings import detect_format, write_recording
+
+    kind = detect_format(args.out)
+    if not Path(args.out).parent.is_dir():
+        raise ConfigError(f"OUT folder {str(Path(args.out).parent)!r} does not exist")
+    source = open_source(args.source)
+    kept: list[Sample] = []
+    sink = CsvFileSink(args.out) if kind == "csv" else CallbackSink(kept.append)
+    stop = threading.Event()
+    timer = None
+    if args.duration is not None:
+        timer = threading.Timer(args.duration, stop.set)
+        timer.daemon = True
+        timer.start()
+    try:
+        with stop_on_signals(stop) as received:
+            stats = run(source, PassThroughSmoother(), [sink], stop=stop)
+    finally:
+        if timer is not None:
+            timer.cancel()
+    if kind != "csv":
+        write_recording(args.out, kept)
+    if not args.quiet:
+        print(stats.summary(), file=sys.stderr)
+    return 130 if signal.SIGINT in received else 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``record`` command."""
+    parser = subparsers.add_parser(
+        "record",
+        help="capture a source, unsmoothed, into a recording (.csv, .tum, .c3d)",
+        description="Capture the samples of a source (any `mlsstream run` SOURCE URL) into a "
+        "recording file, unsmoothed. CSV is written as it arrives (temporary file, renamed "
+        "at the end); TUM and C3D files are written at the end.",
+    )
+    parser.add_argument("source", metavar="SOURCE", help="source URL, e.g. serial:/dev/ttyACM0")
+    parser.add_argument("out", metavar="OUT", help="recording file: .csv, .tum/.txt or .c3d")
+    parser.add_argument("--duration", type=float, metavar="SECONDS",
+                        help="stop cleanly after this many seconds")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no accounting on stderr")
+    parser.set_defaults(func=main)
