@@ -211,6 +211,7 @@ class SerialSource:
         self.on_open = on_open
         self.clock = clock
         self.stats = SourceStats()
+        self.bytes_read = 0
         self._closed = threading.Event()
         self._sleep = sleep if sleep is not None else self._closed.wait
         self._lock = threading.Lock()
@@ -230,14 +231,16 @@ class SerialSource:
     # -- port handling
 
     def _open(self) -> None:
-        kwargs = {"baudrate": self.baudrate, "timeout": self.read_timeout, "write_timeout": 2.0}
+        kwargs: dict[str, Any] = {"baudrate": self.baudrate, "timeout": self.read_timeout}
+        if not self.port.startswith("rfc2217://"):  # pyserial 3.5: not supported there
+            kwargs["write_timeout"] = 2.0
         kwargs.update(self.serial_options)
         if "://" not in self.port and os.name == "posix":
             kwargs.setdefault("exclusive", True)
         try:
             port = serial.serial_for_url(self.port, **kwargs)
-        except ValueError as err:
-            raise ConfigError(f"serial port {self.port!r}: {err}") from err
+        except (ValueError, KeyError) as err:  # KeyError: pyserial 3.5 loop:// on a bad option
+            raise ConfigError(f"serial port {self.port!r} refused by pyserial: {err!r}") from err
         try:
             for command in self.decoder.setup_commands():
                 port.write(command)
@@ -314,6 +317,7 @@ class SerialSource:
                 yield from self._account(self._lose_port())
                 continue
             if data:
+                self.bytes_read += len(data)
                 yield from self._account(self.decoder.feed(data, self.clock()))
         self._lose_port()
 
