@@ -42,7 +42,7 @@ log options        ``speed`` (1 = original timing, 0 = as fast as possible),
 =================  ====================================================================
 
 Wire format: as described by the DBC and mapping, or the raw layouts of :mod:`adapters.canmap`.
-Frame accounting: :attr:`CanSource.stats` counts every frame: accepted (it contributed to a
+Frame accounting: :attr:`CanSource.stats` counts every frame: accepted (it decoded into a part of a
 sample), or rejected by reason: those of :class:`adapters.canmap.SampleAssembler`
 (``unknown_id``, ``truncated``, ``wrong_dlc``, ``error_frame``, ``counter_repeat``, ...) plus
 ``malformed_frame`` (the interface could not parse what the device sent) and
@@ -59,6 +59,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Self
 from urllib.parse import parse_qsl
@@ -82,7 +83,7 @@ from adapters.canmap import (
     raw_mapping,
 )
 
-__all__ = ["CanSource", "encode_sample", "open_bus", "open_url"]
+__all__ = ["CanSource", "encode_sample", "open_bus", "open_sender", "open_url"]
 
 log = logging.getLogger(__name__)
 
@@ -113,21 +114,25 @@ class CanSource:
     time_source : {"frame", "host"}
         Sample time from the frame timestamp, or ``time.monotonic()`` at receipt.
     reconnect : bool
-        Reopen a lost bus (``CanError`` or ``OSError`` while receiving) after ``backoff``
-        seconds, doubling up to ``max_backoff``; each reopen counts in ``stats.reconnects``.
+        Reopen a lost bus (``CanError`` or ``OSError`` while receiving); otherwise the loss
+        raises :class:`SourceError`.
+    backoff, max_backoff : float
+        Seconds before the first reopen attempt, doubled after each failure up to
+        ``max_backoff``; each successful reopen counts in ``stats.reconnects``.
     idle_timeout : float, optional
         End iteration after this many seconds without any frame.
     recv_timeout : float
         Seconds per ``bus.recv`` call; bounds how quickly :meth:`close` takes effect.
     sleep, clock : callables
-        Injectable for tests.
+        Back-off sleep (default: an interruptible wait that :meth:`close` ends) and the
+        monotonic clock for ``time_source="host"`` and ``idle_timeout``; injectable for tests.
     """
 
     def __init__(self, mapping: CanMapping, *, open_bus: Callable[[], can.BusABC] | None = None,
                  frames: Iterable[can.Message] | None = None, channel: int | str | None = None,
                  time_source: str = "frame", reconnect: bool = True, backoff: float = 0.1,
                  max_backoff: float = 5.0, idle_timeout: float | None = None,
-                 recv_timeout: float = 0.1, sleep: Callable[[float], None] = time.sleep,
+                 recv_timeout: float = 0.1, sleep: Callable[[float], object] | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if (open_bus is None) == (frames is None):
             raise ConfigError("CanSource needs exactly one of open_bus or frames")
@@ -148,9 +153,9 @@ class CanSource:
         self.max_backoff = max_backoff
         self.idle_timeout = idle_timeout
         self.recv_timeout = recv_timeout
-        self._sleep = sleep
         self._clock = clock
         self._closed = threading.Event()
+        self._sleep = self._closed.wait if sleep is None else sleep  # close() cuts a back-off
         self._bus: can.BusABC | None = None
         self._lock = threading.Lock()
         if open_bus is not None:
@@ -322,8 +327,6 @@ def _mapping(options: dict[str, str]) -> CanMapping:
         raise ConfigError("CAN source needs map=MAP.toml (with a DBC) or raw=int16mm|float32")
     window = _float(options, "window")
     if tracker is not None or window is not None:
-        from dataclasses import replace
-
         if window is not None and not window > 0:
             raise ConfigError(f"window must be positive seconds, got {window}")
         mapping = replace(mapping, tracker=tracker or mapping.tracker,
@@ -354,6 +357,38 @@ def open_bus(interface: str, channel: str, mapping: CanMapping | None = None, *,
         raise SourceError(f"cannot open CAN {interface} channel {channel!r}: {err}") from err
 
 
+def _split(spec: str) -> tuple[str, dict[str, str]]:
+    """``TARGET?k=v&...`` -> (TARGET, options), checking the option names."""
+    target, _, query = spec.partition("?")
+    try:
+        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError:
+        raise ConfigError(f"CAN options must look like key=value&key=value, got {query!r}") from None
+    options = dict(pairs)
+    if len(options) != len(pairs):
+        raise ConfigError(f"CAN options must not repeat, got {query!r}")
+    is_log = target.startswith("log:")
+    allowed = set(OUR_OPTIONS) | set(LOG_OPTIONS if is_log else BUS_OPTIONS)
+    bus_extra = {k for k in options if k.startswith("bus.")} if not is_log else set()
+    unknown = sorted(set(options) - allowed - bus_extra)
+    if unknown:
+        raise ConfigError(f"unknown CAN option {unknown[0]!r}; allowed: {', '.join(sorted(allowed))}"
+                          + ("" if is_log else ", bus.NAME"))
+    return target, options
+
+
+def _bus_target(target: str, options: dict[str, str]) -> tuple[str, str, dict[str, Any]]:
+    """(interface, channel, can.Bus keyword arguments) of ``INTERFACE/CHANNEL``."""
+    interface, sep, channel = target.partition("/")
+    if not interface or not sep or not channel:
+        raise ConfigError(f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "
+                          f"slcan//dev/ttyACM0), got {target!r}")
+    kwargs = {k: _parse_value(v) for k, v in options.items() if k in BUS_OPTIONS}
+    kwargs.update({k[len("bus."):]: _parse_value(v) for k, v in options.items()
+                   if k.startswith("bus.")})
+    return interface, channel, kwargs
+
+
 def open_url(spec: str, **inject: Any) -> CanSource:
     """Open ``INTERFACE/CHANNEL?OPTIONS`` or ``log:PATH?OPTIONS`` (see the module docstring).
 
@@ -364,24 +399,14 @@ def open_url(spec: str, **inject: Any) -> CanSource:
     ------
     ConfigError
         A malformed spec or option (the message names it), or a bad mapping.
+    InputError
+        A mapping, DBC or log file is missing or unreadable.
+    SourceError
+        The bus cannot be opened.
     """
-    target, _, query = spec.partition("?")
-    try:
-        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
-    except ValueError:
-        raise ConfigError(f"CAN options must look like key=value&key=value, got {query!r}") from None
-    options = dict(pairs)
-    if len(options) != len(pairs):
-        raise ConfigError(f"CAN options must not repeat, got {query!r}")
+    target, options = _split(spec)
     pace_clock = inject.pop("pace_clock", time.monotonic)
     pace_sleep = inject.pop("pace_sleep", time.sleep)
-    is_log = target.startswith("log:")
-    allowed = set(OUR_OPTIONS) | set(LOG_OPTIONS if is_log else BUS_OPTIONS)
-    bus_extra = {k for k in options if k.startswith("bus.")} if not is_log else set()
-    unknown = sorted(set(options) - allowed - bus_extra)
-    if unknown:
-        raise ConfigError(f"unknown CAN option {unknown[0]!r}; allowed: {', '.join(sorted(allowed))}"
-                          + ("" if is_log else ", bus.NAME"))
     mapping = _mapping(options)
     time_source = options.get("time", "auto")
     if time_source not in ("auto", "frame", "host"):
@@ -389,30 +414,44 @@ def open_url(spec: str, **inject: Any) -> CanSource:
     idle_timeout = _float(options, "idle_timeout")
     common = {"time_source": "frame" if time_source == "auto" else time_source,
               "idle_timeout": idle_timeout, **inject}
-    if is_log:
+    if target.startswith("log:"):
         path = target[len("log:"):]
         if not path:
             raise ConfigError("log: needs a file path, e.g. can:log:drive.blf?map=map.toml")
         speed = _float(options, "speed")
         max_gap = _float(options, "max_gap")
-        channel = options.get("channel")
         if speed is not None and not speed >= 0:
             raise ConfigError(f"speed must be >= 0 (0 = as fast as possible), got {speed}")
         frames = paced(read_log(Path(path)), 1.0 if speed is None else speed,
                        clock=pace_clock, sleep=pace_sleep, max_gap=max_gap)
-        return CanSource(mapping, frames=frames,
-                         channel=channel, **common)
-    interface, sep, channel = target.partition("/")
-    if not interface or not sep or not channel:
-        raise ConfigError(f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "
-                          f"slcan//dev/ttyACM0), got {target!r}")
+        return CanSource(mapping, frames=frames, channel=options.get("channel"), **common)
+    interface, channel, kwargs = _bus_target(target, options)
     if time_source == "auto":
         common["time_source"] = "host" if interface in SOFTWARE_STAMPED else "frame"
-    kwargs = {k: _parse_value(v) for k, v in options.items() if k in BUS_OPTIONS}
-    kwargs.update({k[len("bus."):]: _parse_value(v) for k, v in options.items() if k in bus_extra})
     filters = _flag(options, "filters", True)
     reconnect = _flag(options, "reconnect", True)
     return CanSource(mapping, open_bus=lambda: open_bus(interface, channel, mapping,
                                                         filters=filters, **kwargs),
                      reconnect=reconnect, **common)
 
+
+def open_sender(spec: str) -> tuple[can.BusABC, CanMapping]:
+    """Open the bus of ``INTERFACE/CHANNEL?OPTIONS`` for sending, as a device emulator would.
+
+    Returns the bus (no receive filters; the caller shuts it down) and the mapping, so that
+    ``for f in encode_sample(mapping, sample, counter): bus.send(f)`` plays the device.
+    Receive-side options (``time``, ``filters``, ``reconnect``, ``idle_timeout``, ``window``)
+    are accepted and ignored.
+
+    Examples
+    --------
+    >>> bus, mapping = open_sender("virtual/doc-example?raw=int16mm")
+    >>> bus.send(encode_sample(mapping, Sample(0.0, (0.1, 0.2, 0.3)), counter=1)[0])
+    >>> bus.shutdown()
+    """
+    target, options = _split(spec)
+    if target.startswith("log:"):
+        raise ConfigError("a log: URL cannot be a sender; give INTERFACE/CHANNEL")
+    mapping = _mapping(options)
+    interface, channel, kwargs = _bus_target(target, options)
+    return open_bus(interface, channel, filters=False, **kwargs), mapping

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import struct
+import threading
 import time
 import uuid
 
@@ -17,7 +18,7 @@ pytest.importorskip("serial")
 import can
 from can.interfaces import virtual
 
-from adapters.canbus import CanSource, open_url
+from adapters.canbus import CanSource, open_sender, open_url
 from adapters.canmap import encode_sample, load_mapping, raw_mapping
 from mlsstream.errors import ConfigError, SourceError
 from mlsstream.sample import Sample
@@ -203,7 +204,8 @@ def test_slcan_round_trip(tmp_path, device, layout):
     options, mapping = layout_spec(tmp_path, layout)
     points = helix(40)
     device.send(encoded(mapping, points))
-    with open_url(slcan_url(device, options)) as source:
+    # host receive stamps jitter with the scheduler: pair split parts within 0.5 s, not 5 ms
+    with open_url(slcan_url(device, f"{options}&window=0.5")) as source:
         samples = list(itertools.islice(source, len(points)))
     # SLCAN has no hardware stamps: sample times come from the host's monotonic clock, except
     # with a mapped device timestamp signal (fd layout), which reproduces the original times
@@ -288,3 +290,83 @@ def test_reconnect_disabled_raises_source_error(device):
     with pytest.raises(SourceError, match="CAN bus lost"):
         next(it)
     source.close()
+
+
+def test_open_sender_emulates_the_device_for_open_url(tmp_path, vchannel):
+    options, _ = layout_spec(tmp_path, "mux")
+    points = helix(25)
+    with open_url(f"virtual/{vchannel}?{options}&idle_timeout=0.3") as source:
+        bus, mapping = open_sender(f"virtual/{vchannel}?{options}&bus.preserve_timestamps=1")
+        try:
+            for i, (t, p) in enumerate(points):
+                for f in encode_sample(mapping, Sample(t, p), counter=i):
+                    bus.send(f)
+        finally:
+            bus.shutdown()
+        samples = list(source)
+    check_round_trip(samples, points, "mux")
+
+
+def test_close_from_another_thread_ends_a_live_stream(vchannel):
+    source = open_url(f"virtual/{vchannel}?raw=int16mm")  # no idle timeout: runs until closed
+    done = threading.Event()
+    got = []
+
+    def consume():
+        got.extend(source)
+        done.set()
+
+    thread = threading.Thread(target=consume, daemon=True)
+    thread.start()
+    with sender(vchannel) as tx:
+        for f in encoded(raw_mapping("int16mm"), helix(3)):
+            tx.send(f)
+        deadline = time.monotonic() + 10
+        while len(source.stats.rejected) + source.stats.good < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    source.close()
+    assert done.wait(timeout=10)
+    assert len(got) == 3
+
+
+# ------------------------------------------------------------------ real interfaces (skip here)
+
+
+def _socketcan_available() -> bool:
+    import socket
+
+    try:
+        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except (OSError, AttributeError):
+        return False  # protocols.md 4.4: hasattr(socket, "AF_CAN") is no guard
+    sock.close()
+    return True
+
+
+@pytest.mark.skipif(not _socketcan_available(), reason="no SocketCAN in this kernel")
+def test_socketcan_vcan_round_trip():
+    try:
+        source = open_url("socketcan/vcan0?raw=int16mm&idle_timeout=0.5")
+    except SourceError as err:
+        pytest.skip(f"vcan0 is not set up: {err}")
+    mapping = raw_mapping("int16mm")
+    with source, can.Bus(interface="socketcan", channel="vcan0") as tx:
+        for f in encoded(mapping, helix(10)):
+            tx.send(f)
+        samples = list(source)
+    check_round_trip(samples, helix(10), "int16mm", times=False)
+
+
+@pytest.mark.hardware
+def test_real_device_from_environment():
+    """MLSSTREAM_CAN_CHANNEL=can:URL-SPEC of a device that is sending positions."""
+    import os
+
+    spec = os.environ.get("MLSSTREAM_CAN_CHANNEL")
+    if not spec:
+        pytest.skip("set MLSSTREAM_CAN_CHANNEL, e.g. 'slcan//dev/ttyACM0?bitrate=500000&raw=int16mm'")
+    spec = spec.removeprefix("can:")
+    with open_url(spec + ("&" if "?" in spec else "?") + "idle_timeout=5") as source:
+        samples = list(itertools.islice(source, 20))
+    assert samples
+    assert all(s.is_finite for s in samples)
