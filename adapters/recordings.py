@@ -21,6 +21,15 @@ Formats (picked by ``format=`` or by the file name's ending):
     uniform at ``POINT:RATE``, so ``t = (first_frame + i) / rate``; ``POINT:UNITS``
     (``mm``, ``cm``, ``m``) is converted to metres.  Invalid (occluded) points,
     residual < 0, become gaps: NaN positions with ``Flag.MISSING``.
+``serial-capture`` (``.mlscap``), extra ``serial``
+    Raw serial bytes with arrival times (:mod:`adapters.serialcapture`),
+    decoded by the protocol decoder the serial source uses
+    (``protocol=csv|nmea|polhemus|mavlink`` plus that protocol's options).
+    Written from samples with the emulation encoders (:mod:`adapters.emulate`).
+``can-log`` (``.log``, ``.blf``, ``.asc``, ``.trc``, ``.mf4``), extra ``can``
+    python-can logs decoded with a DBC mapping (``map=``, ``dbc=``) or a raw
+    layout (``raw=``), exactly as the ``can:log:`` source does.  Written from
+    samples with :func:`adapters.canmap.encode_sample`.
 
 Readers never raise on a bad row: each is counted under a reason in the
 :class:`mlsstream.sources.SourceStats` passed in and skipped (``field_count``,
@@ -47,7 +56,14 @@ from mlsstream.sinks import atomic_path, csv_header, format_csv_row, format_floa
 from mlsstream.sources import SourceStats
 
 #: File endings -> format names.
-FORMATS: dict[str, str] = {".csv": "csv", ".tum": "tum", ".txt": "tum", ".c3d": "c3d"}
+FORMATS: dict[str, str] = {
+    ".csv": "csv", ".tum": "tum", ".txt": "tum", ".c3d": "c3d",
+    ".mlscap": "serial-capture",
+    ".log": "can-log", ".blf": "can-log", ".asc": "can-log", ".trc": "can-log", ".mf4": "can-log",
+}  # fmt: skip
+
+#: Reader options of the CAN log format (as the ``can:log:`` source takes them).
+CAN_LOG_OPTIONS = ("map", "dbc", "raw", "id", "tracker", "window", "channel", "max_gap", "time")
 
 TIME_NAMES = ("t", "time", "timestamp")
 ID_NAMES = ("id", "tracker", "marker")
@@ -217,8 +233,6 @@ def iter_c3d(path: str | os.PathLike[str], *, stats: SourceStats | None = None) 
     gaps with ``Flag.MISSING`` so that replay keeps the timing of each marker.
     """
     stats = stats if stats is not None else SourceStats()
-    if not Path(path).is_file():
-        raise InputError("no such file", source=str(path))
     c3d = _ezc3d().c3d(str(path))
     point = c3d["parameters"]["POINT"]
     rate = float(point["RATE"]["value"][0])
@@ -243,6 +257,78 @@ def iter_c3d(path: str | os.PathLike[str], *, stats: SourceStats | None = None) 
                 yield Sample(t, (x, y, z), label)
 
 
+def iter_serial_capture(
+    path: str | os.PathLike[str],
+    *,
+    stats: SourceStats | None = None,
+    protocol: str = "csv",
+    **options: object,
+) -> Iterator[Sample]:
+    """Yield the samples of a raw serial capture (``.mlscap``, :mod:`adapters.serialcapture`).
+
+    The recorded bytes are fed, chunk by chunk with their arrival times, to the
+    decoder of ``protocol`` (the same one ``serial:...?protocol=`` uses), so
+    host-stamped protocols get the capture's times and device-stamped ones
+    their own.  ``options`` are the protocol's options (``units``, ...).
+    """
+    from adapters.serialcapture import read_capture
+    from adapters.serialport import decoder_class
+
+    stats = stats if stats is not None else SourceStats()
+    cls = decoder_class(protocol)
+    unknown = sorted(set(options) - set(cls.OPTIONS))
+    if unknown:
+        raise ConfigError(f"serial capture option {unknown[0]!r} is unknown for protocol "
+                          f"{protocol} (known: protocol, {', '.join(cls.OPTIONS)})")
+    decoder = cls.from_options({k: str(v) for k, v in options.items()})
+    capture = read_capture(path)
+    last = 0.0
+
+    def account(decoded) -> list[Sample]:
+        for reason in decoded.rejects:
+            stats.reject(reason)
+        for _ in decoded.samples:
+            stats.accept()
+        return decoded.samples
+
+    for chunk in capture.chunks:
+        last = chunk.t
+        yield from account(decoder.feed(chunk.data, chunk.t))
+    yield from account(decoder.flush(last))
+    if capture.truncated:
+        stats.reject("capture_truncated")
+
+
+def iter_can_log(
+    path: str | os.PathLike[str], *, stats: SourceStats | None = None, **options: object
+) -> Iterator[Sample]:
+    """Yield the samples decoded from a python-can log (``.log``, ``.blf``, ``.asc``, ...).
+
+    ``options`` are those of the ``can:log:`` source (:mod:`adapters.canbus`):
+    ``map`` and ``dbc`` (or ``raw``), ``tracker``, ``window``, ``channel``,
+    ``max_gap``, ``time``.  Frames are read as fast as possible; sample times
+    are the frames' (or the mapped device timestamp).
+    """
+    from urllib.parse import urlencode
+
+    from adapters.canbus import open_url
+
+    stats = stats if stats is not None else SourceStats()
+    unknown = sorted(set(options) - set(CAN_LOG_OPTIONS))
+    if unknown:
+        raise ConfigError(f"CAN log option {unknown[0]!r} is unknown "
+                          f"(known: {', '.join(CAN_LOG_OPTIONS)})")
+    query = urlencode({**{k: str(v) for k, v in options.items()}, "speed": "0"})
+    source = open_url(f"log:{os.fspath(path)}?{query}")
+    try:
+        yield from source
+    finally:
+        source.close()
+        stats.received += source.stats.received
+        stats.good += source.stats.good
+        stats.rejected.update(source.stats.rejected)
+
+
 def iter_recording(
     path: str | os.PathLike[str],
     *,
@@ -256,10 +342,17 @@ def iter_recording(
     ``position_columns``, ``id_column``; for TUM: ``tracker``).
     """
     kind = detect_format(path, format)
-    if kind != "c3d" and not Path(path).is_file():
+    if not Path(path).is_file():
         raise InputError("no such file", source=str(path))
-    readers = {"csv": iter_csv, "tum": iter_tum, "c3d": iter_c3d}
-    return readers[kind](path, stats=stats, **options)  # type: ignore[operator]
+    if kind == "csv" and isinstance(options.get("position_columns"), str):
+        options["position_columns"] = str(options["position_columns"]).split(",")
+    readers = {"csv": iter_csv, "tum": iter_tum, "c3d": iter_c3d,
+               "serial-capture": iter_serial_capture, "can-log": iter_can_log}
+    try:
+        return readers[kind](path, stats=stats, **options)  # type: ignore[operator]
+    except TypeError as err:
+        raise ConfigError(f"{kind} recordings do not take these options: {sorted(options)} "
+                          f"({err})") from None
 
 
 def read_recording(
@@ -414,6 +507,60 @@ def write_c3d(
     return points.shape[2]
 
 
+def write_serial_capture(
+    path: str | os.PathLike[str],
+    samples: Iterable[Sample],
+    *,
+    protocol: str = "csv",
+    **options: object,
+) -> int:
+    """Write samples as the raw serial capture a device speaking ``protocol`` would produce.
+
+    Each sample becomes one chunk (its record, from :func:`adapters.emulate.serial_encoder`)
+    at ``t - t0``; gaps are left out.  ``options`` are the encoder's (``units``, ...).
+    Returns the number of chunks.
+    """
+    from adapters.emulate import serial_encoder
+    from adapters.serialcapture import Chunk, write_capture
+
+    encode = serial_encoder(protocol, {k: str(v) for k, v in options.items()})
+    rows = [s for s in samples if not s.flags & Flag.MISSING]
+    t0 = rows[0].t if rows else 0.0
+    chunks = [Chunk(s.t - t0, encode(s, i)) for i, s in enumerate(rows)]
+    write_capture(path, chunks, meta={"protocol": protocol, "written_by": "mlsstream",
+                                      "options": {k: str(v) for k, v in options.items()}})
+    return len(chunks)
+
+
+def write_can_log(
+    path: str | os.PathLike[str], samples: Iterable[Sample], **options: object
+) -> int:
+    """Write samples as a python-can log of the frames a device with this mapping would send.
+
+    ``options``: ``map`` and ``dbc``, or ``raw`` (and ``id``), as for the CAN
+    source.  The log format follows the file ending (``.log`` candump is the
+    diffable choice).  Gaps are left out.  Returns the number of frames.
+    """
+    import can
+
+    from adapters.canbus import _mapping
+    from adapters.canmap import encode_sample
+
+    mapping = _mapping({k: str(v) for k, v in options.items()})
+    frames = 0
+    rows = [s for s in samples if not s.flags & Flag.MISSING]
+    with atomic_path(path) as temp:
+        logger = can.Logger(str(temp))
+        try:
+            for i, s in enumerate(rows):
+                for frame in encode_sample(mapping, s, counter=i):
+                    logger.on_message_received(frame)
+                    frames += 1
+        finally:
+            logger.stop()
+    return frames
+
+
 def write_recording(
     path: str | os.PathLike[str],
     samples: Iterable[Sample],
@@ -423,5 +570,6 @@ def write_recording(
 ) -> None:
     """Write samples in the format named by ``format`` or by the file's ending (atomic)."""
     kind = detect_format(path, format)
-    writers = {"csv": write_csv, "tum": write_tum, "c3d": write_c3d}
+    writers = {"csv": write_csv, "tum": write_tum, "c3d": write_c3d,
+               "serial-capture": write_serial_capture, "can-log": write_can_log}
     writers[kind](path, samples, **options)  # type: ignore[operator]

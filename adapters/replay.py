@@ -11,12 +11,18 @@ URL format
     ``loop``   replay this many times in total (default 1); later passes are
                shifted in time by whole recording durations, so timestamps
                keep increasing.
+    others     go to the format's reader: ``protocol`` and the protocol's
+               options for serial captures (``replay:walk.mlscap?protocol=nmea``),
+               ``map``/``dbc``/``raw``... for CAN logs
+               (``replay:drive.log?map=map.toml``), ``position_columns`` (comma
+               separated), ``time_column``, ``id_column`` for CSV.
 
 Wire format
     None: samples keep their recorded timestamps (the source clock).
 
 Required extra
-    None for CSV and TUM; ``c3d`` (ezc3d) for C3D files.
+    None for CSV and TUM; ``c3d`` (ezc3d) for C3D files; ``serial`` for serial
+    captures; ``can`` for CAN logs.
 
 Pacing uses absolute deadlines: sample ``i`` is released at
 ``start + (t_i - t_0) / speed`` on the host's monotonic clock, so sleep
@@ -30,6 +36,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from urllib.parse import parse_qsl
 
 from adapters.recordings import iter_recording
 from mlsstream.errors import ConfigError
@@ -122,6 +129,8 @@ class RecordingSource:
     clock, sleep : optional
         Injectable monotonic clock and sleep.  The default sleep returns early
         when :meth:`close` is called.
+    options : dict, optional
+        Options for the format's reader (see :func:`adapters.recordings.iter_recording`).
     """
 
     def __init__(
@@ -133,6 +142,7 @@ class RecordingSource:
         format: str | None = None,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], object] | None = None,
+        options: dict[str, object] | None = None,
     ) -> None:
         if not speed > 0:
             raise ConfigError(f"replay speed must be positive (math.inf for max), got {speed}")
@@ -141,7 +151,8 @@ class RecordingSource:
         self.stats = SourceStats()
         if isinstance(recording, (str, os.PathLike)):
             self.name = os.fspath(recording)
-            self.samples = list(iter_recording(recording, format=format, stats=self.stats))
+            self.samples = list(iter_recording(recording, format=format, stats=self.stats,
+                                               **(options or {})))
         else:
             self.name = "<samples>"
             self.samples = list(recording)
@@ -192,14 +203,16 @@ class RecordingSource:
 
 def open_url(spec: str) -> RecordingSource:
     """Open ``replay:PATH?speed=1&format=csv&loop=1`` (``spec`` is the part after ``replay:``)."""
-    path, options = parse_options(
-        spec, {"speed": str, "format": str, "loop": int}, what="replay source"
-    )
+    path, _, query = spec.partition("?")
+    ours = {"speed": str, "format": str, "loop": int}
+    extra = [key for key, _ in parse_qsl(query, keep_blank_values=True) if key not in ours]
+    _, options = parse_options(spec, ours | dict.fromkeys(extra, str), what="replay source")
     if not path:
         raise ConfigError("replay source needs a path: replay:PATH?speed=1")
     return RecordingSource(
         path,
-        speed=parse_speed(options.get("speed", "1")),
-        loop=options.get("loop", 1),
-        format=options.get("format"),
+        speed=parse_speed(options.pop("speed", "1")),
+        loop=options.pop("loop", 1),
+        format=options.pop("format", None),
+        options=options,
     )

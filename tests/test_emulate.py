@@ -57,8 +57,15 @@ class UdpCollector:
                 continue
 
     def close(self) -> list[dict]:
+        """Stop, read what is still queued in the socket, and return every record."""
         self._stop.set()
         self._thread.join(10)
+        self.socket.setblocking(False)
+        try:
+            while True:
+                self.records.append(json.loads(self.socket.recv(65536)))
+        except BlockingIOError:
+            pass
         self.socket.close()
         return self.records
 

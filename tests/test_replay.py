@@ -82,8 +82,8 @@ def test_replay_url_reads_the_recording_with_options():
 def test_replay_through_the_registry_and_errors():
     source = open_source(f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max")
     assert len(list(source)) == 1440
-    with pytest.raises(ConfigError, match="unknown"):
-        open_source("replay:x.csv?sped=2")
+    with pytest.raises(ConfigError, match="do not take these options"):
+        open_source(f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?sped=2")
     with pytest.raises(InputError, match="no such file"):
         open_source("replay:/nonexistent/walk.csv")
     with pytest.raises(ConfigError, match="path"):

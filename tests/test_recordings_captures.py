@@ -1,0 +1,111 @@
+"""Serial captures (.mlscap) and CAN logs as recordings: write from samples, read back, replay."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("serial")
+
+from adapters.recordings import read_recording, write_recording
+from mlsstream.errors import ConfigError
+from mlsstream.sample import Flag
+from mlsstream.sources import SourceStats, open_source
+
+ROOT = Path(__file__).resolve().parents[1]
+TWO_HANDS = ROOT / "recordings" / "two_hands.csv"
+HELIX = ROOT / "recordings" / "demo_helix.csv"
+
+
+def test_serial_capture_round_trip_through_the_csv_decoder(tmp_path):
+    samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING]
+    path = tmp_path / "hands.mlscap"
+    write_recording(path, samples, protocol="csv")
+    stats = SourceStats()
+    back = read_recording(path, protocol="csv", stats=stats)
+    assert [(s.t, s.position, s.tracker) for s in back] == [
+        (s.t, s.position, s.tracker) for s in samples]
+    assert stats.good == len(samples)
+    assert not stats.rejected
+
+
+def test_serial_capture_replays_through_the_registry(tmp_path):
+    samples = read_recording(HELIX)[:100]
+    path = tmp_path / "helix.mlscap"
+    write_recording(path, samples, protocol="csv", units="mm")
+    source = open_source(f"replay:{path}?protocol=csv&units=mm&speed=max")
+    got = list(source)
+    np.testing.assert_allclose([s.position for s in got], [s.position for s in samples],
+                               atol=1e-9)
+    with pytest.raises(ConfigError, match="unknown for protocol"):
+        read_recording(path, protocol="csv", colour="red")
+
+
+def test_serial_capture_counts_a_corrupted_record(tmp_path):
+    samples = read_recording(HELIX)[:20]
+    path = tmp_path / "bad.mlscap"
+    write_recording(path, samples, protocol="csv", checksum=1)
+    raw = bytearray(path.read_bytes())
+    at = raw.rfind(b"1.0")  # corrupt a digit in the last record: its checksum no longer matches
+    raw[at + 2] = ord("7") if raw[at + 2] != ord("7") else ord("3")
+    path.write_bytes(bytes(raw))
+    stats = SourceStats()
+    back = read_recording(path, protocol="csv", stats=stats)
+    assert len(back) == 19
+    assert stats.rejected == {"bad_checksum": 1}
+
+
+CAN_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: TRK HOST
+BO_ 800 TRK_POS_UM: 12 TRK
+ SG_ X : 0|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
+ SG_ Y : 32|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
+ SG_ Z : 64|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
+BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";
+BA_DEF_DEF_ "VFrameFormat" "StandardCAN";
+BA_ "VFrameFormat" BO_ 800 14;
+"""
+
+CAN_MAP = """[can.map]
+x = { message = "TRK_POS_UM", signal = "X" }
+y = { message = "TRK_POS_UM", signal = "Y" }
+z = { message = "TRK_POS_UM", signal = "Z" }
+"""
+
+
+@pytest.mark.parametrize("ending", [".log", ".blf"])
+def test_can_log_round_trip_with_a_dbc_mapping(tmp_path, ending):
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    dbc = tmp_path / "tracker.dbc"
+    dbc.write_text(CAN_DBC)
+    mapping = tmp_path / "map.toml"
+    mapping.write_text(CAN_MAP)
+    samples = read_recording(HELIX)[:300]
+    path = tmp_path / f"helix{ending}"
+    write_recording(path, samples, map=str(mapping), dbc=str(dbc))
+    stats = SourceStats()
+    back = read_recording(path, map=str(mapping), dbc=str(dbc), stats=stats)
+    assert len(back) == len(samples)
+    np.testing.assert_allclose([s.t for s in back], [s.t for s in samples], rtol=0, atol=1e-6)
+    np.testing.assert_allclose([s.position for s in back], [s.position for s in samples],
+                               rtol=0, atol=1e-9)  # int32 micrometres
+    assert stats.good == len(samples)
+    replayed = list(open_source(f"replay:{path}?map={mapping}&dbc={dbc}&speed=0"))
+    assert len(replayed) == len(samples)
+
+
+def test_can_log_raw_layout(tmp_path):
+    pytest.importorskip("can")
+    samples = read_recording(HELIX)[:50]
+    path = tmp_path / "raw.log"
+    write_recording(path, samples, raw="int16mm")
+    back = read_recording(path, raw="int16mm")
+    np.testing.assert_allclose([s.position for s in back], [s.position for s in samples],
+                               atol=0.0005 + 1e-12)  # 1 mm steps
+    with pytest.raises(ConfigError, match="unknown"):
+        read_recording(path, raw="int16mm", speed="1")
