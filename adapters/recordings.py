@@ -463,7 +463,8 @@ def write_c3d(
     Parameters
     ----------
     rate : float, optional
-        Frame rate in Hz; default from the median interval of the first tracker.
+        Frame rate in Hz; default from the first tracker's mean interval
+        (snapped to a whole number of Hz when within 0.01 %).
 
     Raises
     ------
@@ -478,7 +479,9 @@ def write_c3d(
         first = next(iter(tracks.values())).times
         if len(first) < 2:
             raise ConfigError("rate must be given when the first tracker has a single sample")
-        rate = 1.0 / float(np.median(np.diff(first)))
+        rate = (len(first) - 1) / float(first[-1] - first[0])  # robust to rounded times
+        if abs(rate - round(rate)) < 1e-4 * rate:
+            rate = float(round(rate))
     if not (math.isfinite(rate) and rate > 0):
         raise ConfigError(f"rate must be a positive number of Hz, got {rate}")
     t0 = min(s.t for s in rows)

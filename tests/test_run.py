@@ -158,3 +158,23 @@ def test_run_replay_equals_offline_smoothing_in_the_same_mode(tmp_path, capsys, 
         rows = [i for i, tid in enumerate(ids) if tid == tracker and np.isfinite(points[i]).all()]
         np.testing.assert_array_equal(got[tracker].times, times[rows])
         np.testing.assert_allclose(got[tracker].points, expected.points[rows], rtol=0, atol=1e-9)
+
+
+def test_record_captures_a_source_unsmoothed(tmp_path, capsys):
+    out = tmp_path / "copy.csv"
+    assert main(["record", f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max",
+                 str(out)]) == 0
+    assert "received 1440" in capsys.readouterr().err
+    want = read_recording(ROOT / "recordings" / "two_hands.csv")
+    got = read_recording(out)
+    assert [(s.t, s.tracker, s.flags) for s in got] == [(s.t, s.tracker, s.flags) for s in want]
+
+
+def test_record_to_c3d_keeps_the_gaps(tmp_path):
+    pytest.importorskip("ezc3d")
+    out = tmp_path / "copy.c3d"
+    assert main(["record", f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max",
+                 str(out), "-q"]) == 0
+    got = read_recording(out)
+    assert sum(1 for s in got if s.flags) == 23
+    assert len(got) == 1440
