@@ -29,7 +29,7 @@ KINDS: tuple[Kind, ...] = (
          ("serial",), "protocols csv, nmea (extra nmea), polhemus, ..."),
     Kind("can", "source", "can:virtual/0?dbc=tracker.dbc&map=map.toml", "can", ("can", "cantools")),
     Kind("replay", "source", "replay:recordings/demo_helix.csv?speed=1", "", (),
-         "C3D files need the extra c3d (ezc3d)"),
+         ".c3d needs the extra c3d; .mlscap serial, CAN logs can"),
     Kind("stdout", "sink", "stdout:?format=csv|jsonl", "", ()),
     Kind("csv", "sink", "csv:out.csv", "", ()),
     Kind("udp", "sink", "udp://127.0.0.1:9870", "", ()),
