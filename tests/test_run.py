@@ -84,8 +84,9 @@ def test_sources_lists_kinds_and_availability(capsys):
     assert expected_osc in rows["osc"]
 
 
-def test_sigterm_loses_nothing_already_smoothed(tmp_path):
-    """SIGTERM mid-run: every sample emitted (seen on UDP) is in a complete, valid CSV file."""
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGTERM, 0), (signal.SIGINT, 130)])
+def test_sigterm_loses_nothing_already_smoothed(tmp_path, signum, code):
+    """SIGTERM (or Ctrl-C) mid-run: every sample emitted (seen on UDP) is in a complete CSV."""
     listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     listener.bind(("127.0.0.1", 0))
     listener.settimeout(60)
@@ -96,7 +97,7 @@ def test_sigterm_loses_nothing_already_smoothed(tmp_path):
     proc = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         seen = [json.loads(listener.recv(65536)) for _ in range(200)]  # ~1.7 s of 10 s
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signum)
         _, err = proc.communicate(timeout=60)
         listener.settimeout(0.5)
         try:
@@ -108,7 +109,7 @@ def test_sigterm_loses_nothing_already_smoothed(tmp_path):
         if proc.poll() is None:
             proc.kill()
         listener.close()
-    assert proc.returncode == 0, err
+    assert proc.returncode == code, err
     emitted = int(re.search(r"emitted (\d+)", err).group(1))
     assert "UNBALANCED" not in err
     assert 200 <= emitted < 1200  # stopped early
@@ -178,3 +179,11 @@ def test_record_to_c3d_keeps_the_gaps(tmp_path):
     got = read_recording(out)
     assert sum(1 for s in got if s.flags) == 23
     assert len(got) == 1440
+
+
+def test_status_line_is_written_when_asked(capsys):
+    assert main(["run", f"replay:{HELIX}?speed=20", "--raw", "--sink", "stdout:",
+                 "--status", "always"]) == 0
+    err = capsys.readouterr().err
+    assert "\r[" in err  # the progress bar of a replay, rewritten in place
+    assert "samples/s" in err
