@@ -169,7 +169,8 @@ def test_slow_smoother_overflows_the_input_queue_drop_oldest_counted():
     stats = run(source, Slow(), [CallbackSink(got.append)], queue_size=50)
     done.set()
     helper.join()
-    assert stats.dropped["input_queue_full"] >= n - 50 - 2
+    # at most one queue-full batch is taken by the smoother before the gate opens, one stays queued
+    assert stats.dropped["input_queue_full"] >= n - 2 * 50
     assert stats.emitted == len(got)
     assert stats.balanced
     # drop-oldest: the newest samples survive
