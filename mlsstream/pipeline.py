@@ -375,9 +375,10 @@ def run(
         Capacities of the input queue and of each sink's queue (one number for
         all sinks, or one per sink), in samples; when full, the oldest entry
         is dropped and counted.
-    status : callable(RunStats, progress) , optional
-        Called every ``status_interval`` s with the running statistics and the
-        replay progress (0..1, or None when no source knows its length).
+    status : callable(RunStats, progress), optional
+        Called every ``status_interval`` s, and once at the end, with the
+        running statistics and the replay progress (0..1, or None when no
+        source knows its length).
     clock : callable
         Monotonic clock in seconds, used for latencies and the run time.
     close_timeout : float
@@ -506,8 +507,8 @@ def run(
         for w in writers:
             w.join(close_timeout)
         refresh()
-        for q, st in zip(sink_queues, stats.sinks, strict=True):
-            st.dropped = q.dropped
+        if status is not None:
+            status(stats, progress())  # the final state, at least once
     if errors:
         raise errors[0]
     return stats

@@ -70,13 +70,14 @@ class UdpCollector:
         return self.records
 
 
-def offline_expectation(path: Path, mode: str, lag: float) -> dict[str, dict[float, tuple]]:
+def offline_expectation(path: Path, mode: str, lag: float, **params: float
+                        ) -> dict[str, dict[float, tuple]]:
     """tracker -> {t: smoothed position} from smooth_timed on the recording's rows."""
     samples = read_recording(path)
     times = np.array([s.t for s in samples])
     points = np.array([s.position for s in samples])
     ids = [s.tracker for s in samples]
-    result = smooth_timed(times, points, trackers=ids, mode=mode, lag=lag)
+    result = smooth_timed(times, points, trackers=ids, mode=mode, lag=lag, **params)
     out: dict[str, dict[float, tuple]] = {}
     for i, s in enumerate(samples):
         if not s.flags & Flag.MISSING:
@@ -135,7 +136,8 @@ def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing():
         assert path.startswith("/dev/")
         run = subprocess.run(
             [sys.executable, "-m", "mlsstream", "run", f"serial:{path}?protocol=csv&reconnect=0",
-             "--mode", "fixed-lag", "--lag", "0.05", "--sink", f"udp://127.0.0.1:{udp.port}"],
+             "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
+             "--sink", f"udp://127.0.0.1:{udp.port}"],
             cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
         emulator_err = emulator.communicate(timeout=60)[1]
     finally:
@@ -145,7 +147,7 @@ def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing():
     assert emulator.returncode == 0, emulator_err
     assert run.returncode == 0, run.stderr
     assert "received 1417 = emitted 1417 + rejected 0 + dropped 0" in run.stderr
-    assert_matches(records, offline_expectation(TWO_HANDS, "fixed-lag", 0.05))
+    assert_matches(records, offline_expectation(TWO_HANDS, "fixed-lag", 0.05, time_scale=0.03))
 
 
 def test_polhemus_emulation_delivers_every_station():
@@ -237,8 +239,8 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
     sender.start()
     try:
         code = main(["run", f"can:virtual/{channel}?map={mapping}&dbc={dbc}&idle_timeout=2",
-                     "--mode", "fixed-lag", "--lag", "0.05", "--sink",
-                     f"udp://127.0.0.1:{udp.port}", "-q"])
+                     "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
+                     "--sink", f"udp://127.0.0.1:{udp.port}", "-q"])
     finally:
         ready.set()
         sender.join(120)
@@ -246,7 +248,7 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
     assert codes == [0]
     assert code == 0
     assert len(records) == 1200
-    assert_matches(records, offline_expectation(HELIX, "fixed-lag", 0.05))
+    assert_matches(records, offline_expectation(HELIX, "fixed-lag", 0.05, time_scale=0.03))
 
 
 def test_nmea_emulation_round_trips_positions_about_the_first_fix():

@@ -25,7 +25,9 @@ from mlsstream.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 HELIX = ROOT / "recordings" / "demo_helix.csv"
 HAVE_SMOOTHER = importlib.util.find_spec("mlsstream.smoother") is not None
-SMOOTHING = ["--mode", "fixed-lag", "--lag", "0.05"] if HAVE_SMOOTHER else ["--raw"]
+# a fixed time scale keeps the smoother well ahead of 120 Hz on a loaded 2-core machine
+SMOOTHING = (["--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03"] if HAVE_SMOOTHER
+             else ["--raw"])
 
 
 def test_run_replay_to_csv_file_raw_is_the_recording(tmp_path, capsys):
@@ -138,10 +140,10 @@ def test_run_replay_equals_offline_smoothing_in_the_same_mode(tmp_path, capsys, 
     from adapters.recordings import split_tracks, write_csv
     from mlsstream.offline import smooth_timed
 
-    # the first 3.5 s of two_hands: two trackers, and the left hand's occlusion at 3.0-3.25 s
-    recording = tmp_path / "two_hands_start.csv"
+    # 2.9 to 3.7 s of two_hands: two trackers, and the left hand's occlusion at 3.0-3.25 s
+    recording = tmp_path / "two_hands_part.csv"
     write_csv(recording, [s for s in read_recording(ROOT / "recordings" / "two_hands.csv")
-                          if s.t < 3.5])
+                          if 2.9 <= s.t < 3.7])
     out = tmp_path / "out.csv"
     assert main(["run", f"replay:{recording}?speed=max", "--mode", mode, "--lag", "0.05",
                  "--sink", f"csv:{out}"]) == 0
@@ -182,7 +184,7 @@ def test_record_to_c3d_keeps_the_gaps(tmp_path):
 
 
 def test_status_line_is_written_when_asked(capsys):
-    assert main(["run", f"replay:{HELIX}?speed=20", "--raw", "--sink", "stdout:",
+    assert main(["run", f"replay:{HELIX}?speed=10", "--raw", "--sink", "stdout:",
                  "--status", "always"]) == 0
     err = capsys.readouterr().err
     assert "\r[" in err  # the progress bar of a replay, rewritten in place

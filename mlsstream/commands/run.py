@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import signal
 import sys
 import threading
@@ -40,17 +41,37 @@ fixed-lag tail is flushed, every sink is closed, and the accounting is printed o
 (received = emitted + rejected + dropped). Exit 0, or 130 after Ctrl-C.
 """
 
-#: Smoother flags -> keyword of mlsstream.smoother.StreamingSmoother (and its config).
-SMOOTHER_FLAGS: dict[str, tuple[type, str]] = {
-    "mode": (str, "causal or fixed-lag (default fixed-lag)"),
-    "lag": (float, "fixed lag in seconds (output delay)"),
-    "bandwidth": (float, "spatial weight scale in metres (default: from the noise)"),
-    "time_scale": (float, "temporal weight scale in seconds"),
-    "degree": (int, "polynomial degree of the space fit"),
-    "time_degree": (int, "polynomial degree of the along-track time fit"),
-    "max_gap": (float, "a gap longer than this (s) starts a new segment"),
-    "noise": (float, "measurement noise in metres (else estimated)"),
+#: Help for the smoother flags; every field of ``mlsstream.config.SmootherConfig`` gets a flag.
+SMOOTHER_HELP: dict[str, str] = {
+    "mode": "causal or fixed-lag (default fixed-lag)",
+    "lag": "fixed lag in seconds (the output delay)",
+    "bandwidth": "spatial weight scale in metres (default: automatic)",
+    "time_scale": "temporal weight scale in seconds (default: automatic per sample)",
+    "smoothness": "knob of the automatic time scale: larger smooths more",
+    "min_time_scale": "smallest automatic time scale, seconds",
+    "max_time_scale": "largest automatic time scale, seconds",
+    "degree": "polynomial degree of the cross-track fit",
+    "time_degree": "polynomial degree of the along-track time fit",
+    "max_gap": "a gap longer than this (seconds) starts a new segment",
+    "capacity": "ring buffer size in samples per tracker",
+    "noise": "measurement noise per axis in metres (default: estimated)",
 }
+
+
+def smoother_fields() -> dict[str, type]:
+    """SmootherConfig field -> flag type (float, int or str), in declaration order."""
+    try:
+        from mlsstream.config import SmootherConfig
+    except ModuleNotFoundError:  # an older core: the fields documented above
+        return {name: (str if name == "mode" else float) for name in SMOOTHER_HELP}
+    out: dict[str, type] = {}
+    for f in dataclasses.fields(SmootherConfig):
+        kind = str(f.type)
+        out[f.name] = str if f.name == "mode" else int if kind.startswith("int") else float
+    return out
+
+
+SMOOTHER_FLAGS = smoother_fields()
 
 
 def smoother_params(args: argparse.Namespace) -> dict[str, Any]:
@@ -173,8 +194,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="sink URL, repeatable (default stdout:)")
     group = parser.add_argument_group("smoother")
     group.add_argument("--raw", action="store_true", help="no smoothing: pass samples through")
-    for name, (kind, text) in SMOOTHER_FLAGS.items():
+    for name, kind in SMOOTHER_FLAGS.items():
         flag = "--" + name.replace("_", "-")
+        text = SMOOTHER_HELP.get(name, f"SmootherConfig.{name}")
         if name == "mode":
             group.add_argument(flag, choices=("causal", "fixed-lag"), help=text)
         else:
