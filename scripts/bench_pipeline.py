@@ -85,7 +85,10 @@ def bench(kind: str, args: argparse.Namespace) -> str:
     else:
         from mlsstream.smoother import StreamingSmoother
 
-        smoother = StreamingSmoother(mode=kind, lag=args.lag, bandwidth=args.bandwidth)
+        params = {"mode": kind, "lag": args.lag, "bandwidth": args.bandwidth}
+        if args.time_scale is not None:
+            params["time_scale"] = args.time_scale
+        smoother = StreamingSmoother(**params)
     count = [0]
 
     def counted(_sample: Sample) -> None:
@@ -101,7 +104,8 @@ def bench(kind: str, args: argparse.Namespace) -> str:
     lat = stats.latency
     lines = [
         f"== smoother {kind}"
-        + (f" (lag {args.lag} s, bandwidth {args.bandwidth} m)" if kind != "raw" else ""),
+        + (f" (lag {args.lag} s, bandwidth {args.bandwidth} m, time scale "
+           f"{args.time_scale or 'automatic'})" if kind != "raw" else ""),
         (f"offered {offered:.0f} samples/s ({args.trackers} trackers x {args.rate:.0f} Hz) for "
         f"{args.duration:.0f} s; source late on {source.late_ticks} of "
         f"{int(args.duration * args.rate)} ticks"),
@@ -126,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--smoother", choices=("raw", "fixed-lag", "causal", "all"), default="all")
     parser.add_argument("--lag", type=float, default=0.05, help="fixed lag in seconds")
     parser.add_argument("--bandwidth", type=float, default=0.005, help="metres")
+    parser.add_argument("--time-scale", type=float, help="seconds (default: automatic)")
     parser.add_argument("--queue-size", type=int, default=8192)
     parser.add_argument("--sink", action="append", help="extra sink URL (e.g. udp://127.0.0.1:9870)")
     parser.add_argument("--cores", type=int, default=1, help="pin to this many CPUs (0: no pinning)")

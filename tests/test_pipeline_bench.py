@@ -23,7 +23,7 @@ def test_bench_pipeline_short(kind, capsys):
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     args = argparse.Namespace(trackers=32, rate=1000.0, duration=3.0, lag=0.05, bandwidth=0.005,
-                              queue_size=8192, sink=None)
+                              time_scale=None, queue_size=8192, sink=None)
     report = bench.bench(kind, args)
     with capsys.disabled():
         print("\n" + report)
