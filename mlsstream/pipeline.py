@@ -14,9 +14,9 @@ Layout::
   is counted (input drops in :attr:`RunStats.dropped`, per-sink drops in
   :attr:`SinkStats.dropped`).
 * Setting ``stop`` (for example from SIGINT/SIGTERM via
-  :func:`stop_on_signals`) ends reading; what was already read is smoothed,
-  the smoother's fixed-lag tail is flushed and written, and every sink is
-  closed.
+  :func:`stop_on_signals`) ends reading; what was already read is smoothed
+  (for at most ``drain_timeout`` seconds, the rest counted as dropped), the
+  smoother's fixed-lag tail is flushed and written, and every sink is closed.
 
 Accounting: ``received == emitted + sum(rejected) + sum(dropped) + pending``,
 where ``received`` counts every record the sources saw (including the ones
@@ -355,6 +355,7 @@ def run(
     status_interval: float = 0.5,
     clock: Callable[[], float] = time.monotonic,
     close_timeout: float = 5.0,
+    drain_timeout: float = 2.0,
 ) -> RunStats:
     """Run sources through a smoother into sinks until the sources end or ``stop`` is set.
 
@@ -383,6 +384,11 @@ def run(
         Monotonic clock in seconds, used for latencies and the run time.
     close_timeout : float
         Seconds to wait for each reader and writer thread at shutdown.
+    drain_timeout : float
+        After ``stop``, seconds to go on smoothing the samples already queued;
+        what is left then is dropped and counted (``unprocessed_at_stop``).
+        Samples already smoothed are always written.  When the sources end
+        by themselves, everything queued is smoothed.
 
     Returns
     -------
@@ -426,11 +432,17 @@ def run(
         for q in sink_queues:
             q.put(item)
 
-    def process(batch: list[Any]) -> int:
+    unprocessed = 0
+
+    def process(batch: list[Any], deadline: float = math.inf) -> int:
+        nonlocal unprocessed
         finished = 0
         for item in batch:
             if item is _DONE:
                 finished += 1
+                continue
+            if deadline < math.inf and clock() > deadline:
+                unprocessed += 1
                 continue
             sample, arrived = item
             out = smoother.update(sample)
@@ -456,10 +468,11 @@ def run(
         stats.received = yielded + sum(source_rejected.values())
         stats.rejected = source_rejected + smoother_rejected
         stats.dropped = Counter({k: v for k, v in (("input_queue_full", inbox.dropped),
-                                                   ("after_stop", inbox.refused)) if v})
+                                                   ("after_stop", inbox.refused),
+                                                   ("unprocessed_at_stop", unprocessed)) if v})
         stats.emitted = smoothed_out
         # queued (not yet smoothed) samples count as pending too
-        stats.pending = (yielded - inbox.dropped - inbox.refused - smoothed_out
+        stats.pending = (yielded - inbox.dropped - inbox.refused - unprocessed - smoothed_out
                          - sum(smoother_rejected.values()))
         stats.seconds = clock() - started
         for q, st in zip(sink_queues, stats.sinks, strict=True):
@@ -497,8 +510,11 @@ def run(
         for r in readers:
             r.join(close_timeout)
         inbox.close()
+        # After a stop, smooth what is queued for at most drain_timeout seconds (a
+        # backlog behind a slow smoother could take minutes); the rest is counted.
+        deadline = clock() + drain_timeout if stats.stopped else math.inf
         while len(inbox):
-            process(inbox.get_batch(0))
+            process(inbox.get_batch(0), deadline)
         for out in smoother.flush():
             emit(out, clock())
         for q in sink_queues:

@@ -285,3 +285,40 @@ def test_status_line_shows_progress_rate_and_drops():
     assert "50%" in line
     assert "samples/s" in line
     assert "dropped 0 in, 0 out" in line
+
+
+def test_after_stop_a_backlog_is_smoothed_for_drain_timeout_then_counted():
+    """Fake clock: 1 ms per reading, so a 0.1 s drain smooths about 100 queued samples."""
+    import itertools
+
+    n = 1000
+    first_seen = threading.Event()
+    gate = threading.Event()
+    stop = threading.Event()
+    ticks = itertools.count()
+
+    def clock():
+        return next(ticks) * 0.001
+
+    def source():
+        samples = _samples(n)
+        yield samples[0]
+        first_seen.wait(30)  # the smoother holds sample 0; the rest pile up in the queue
+        yield from samples[1:]
+        stop.set()
+        gate.set()
+
+    class Gated(PassThrough):
+        def update(self, sample):
+            first_seen.set()
+            gate.wait(30)
+            return sample
+
+    got = []
+    stats = run(source(), Gated(), [CallbackSink(got.append)], stop=stop, clock=clock,
+                drain_timeout=0.1)
+    unprocessed = stats.dropped["unprocessed_at_stop"]
+    assert 0 < unprocessed < n - 1
+    assert stats.emitted == len(got) == n - unprocessed
+    assert stats.balanced
+    assert got == _samples(n)[: len(got)]  # the oldest were smoothed, in order

@@ -36,9 +36,10 @@ sinks (--sink, repeatable; default stdout:):
                                       VRChat /tracking/trackers/N/position (default :9000)
   lsl:NAME?rate=HZ&format=float32&unit=meters
                                       Lab Streaming Layer MoCap outlet per tracker
-units: seconds and metres. SIGINT/SIGTERM stop cleanly: what was read is smoothed, the
-fixed-lag tail is flushed, every sink is closed, and the accounting is printed on stderr
-(received = emitted + rejected + dropped). Exit 0, or 130 after Ctrl-C.
+units: seconds and metres. SIGINT/SIGTERM stop cleanly: what was read is smoothed (for at
+most 2 s; a longer backlog is counted as unprocessed_at_stop), the fixed-lag tail is flushed,
+every sink is closed, and the accounting is printed on stderr (received = emitted +
+rejected + dropped). Exit 0, or 130 after Ctrl-C.
 """
 
 #: Help for the smoother flags; every field of ``mlsstream.config.SmootherConfig`` gets a flag.
