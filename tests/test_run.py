@@ -121,7 +121,12 @@ def test_sigterm_loses_nothing_already_smoothed(tmp_path, signum, code):
     assert all(len(line.split(",")) == 6 for line in lines[1:])  # no torn last row
     rows = read_recording(out)
     assert len(rows) == emitted
-    assert [r["t"] for r in seen] == [s.t for s in rows]  # everything sent is in the file
+    # everything sent is in the file, in order (UDP itself may drop a datagram under load,
+    # so the file may hold more than was seen, never less)
+    seen_t = [r["t"] for r in seen]
+    assert seen_t[:200] == [s.t for s in rows[:200]]
+    seen_set = set(seen_t)
+    assert seen_t == [s.t for s in rows if s.t in seen_set]
 
 
 def test_duration_stops_a_run(tmp_path, capsys):

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import signal
 import sys
 import threading
-import tomllib
-from pathlib import Path
 from typing import Any
 
+from mlsstream.commands.options import add_smoother_arguments, smoother_params
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import PassThroughSmoother, run, status_line, stop_on_signals
 from mlsstream.sinks import open_sinks
@@ -41,58 +39,6 @@ most 2 s; a longer backlog is counted as unprocessed_at_stop), the fixed-lag tai
 every sink is closed, and the accounting is printed on stderr (received = emitted +
 rejected + dropped). Exit 0, or 130 after Ctrl-C.
 """
-
-#: Help for the smoother flags; every field of ``mlsstream.config.SmootherConfig`` gets a flag.
-SMOOTHER_HELP: dict[str, str] = {
-    "mode": "causal or fixed-lag (default fixed-lag)",
-    "lag": "fixed lag in seconds (the output delay)",
-    "bandwidth": "spatial weight scale in metres (default: automatic)",
-    "time_scale": "temporal weight scale in seconds (default: automatic per sample)",
-    "smoothness": "knob of the automatic time scale: larger smooths more",
-    "min_time_scale": "smallest automatic time scale, seconds",
-    "max_time_scale": "largest automatic time scale, seconds",
-    "degree": "polynomial degree of the cross-track fit",
-    "time_degree": "polynomial degree of the along-track time fit",
-    "max_gap": "a gap longer than this (seconds) starts a new segment",
-    "capacity": "ring buffer size in samples per tracker",
-    "noise": "measurement noise per axis in metres (default: estimated)",
-}
-
-
-def smoother_fields() -> dict[str, type]:
-    """SmootherConfig field -> flag type (float, int or str), in declaration order."""
-    try:
-        from mlsstream.config import SmootherConfig
-    except ModuleNotFoundError:  # an older core: the fields documented above
-        return {name: (str if name == "mode" else float) for name in SMOOTHER_HELP}
-    out: dict[str, type] = {}
-    for f in dataclasses.fields(SmootherConfig):
-        kind = str(f.type)
-        out[f.name] = str if f.name == "mode" else int if kind.startswith("int") else float
-    return out
-
-
-SMOOTHER_FLAGS = smoother_fields()
-
-
-def smoother_params(args: argparse.Namespace) -> dict[str, Any]:
-    """Smoother keywords: the ``[smoother]`` table of ``--config``, then the flags."""
-    params: dict[str, Any] = {}
-    if args.config is not None:
-        try:
-            with open(args.config, "rb") as handle:
-                table = tomllib.load(handle).get("smoother", {})
-        except (OSError, tomllib.TOMLDecodeError) as err:
-            raise ConfigError(f"--config {args.config}: {err}") from None
-        if not isinstance(table, dict):
-            raise ConfigError(f"--config {args.config}: [smoother] must be a table")
-        params.update(table)
-    for name in SMOOTHER_FLAGS:
-        value = getattr(args, name)
-        if value is not None:
-            params[name] = value
-    return params
-
 
 def build_smoother(args: argparse.Namespace) -> Any:
     """The smoother the flags ask for: pass-through with ``--raw``, else StreamingSmoother."""
@@ -193,17 +139,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("source", nargs="+", metavar="SOURCE", help="source URL(s), see below")
     parser.add_argument("--sink", action="append", metavar="SINK",
                         help="sink URL, repeatable (default stdout:)")
-    group = parser.add_argument_group("smoother")
-    group.add_argument("--raw", action="store_true", help="no smoothing: pass samples through")
-    for name, kind in SMOOTHER_FLAGS.items():
-        flag = "--" + name.replace("_", "-")
-        text = SMOOTHER_HELP.get(name, f"SmootherConfig.{name}")
-        if name == "mode":
-            group.add_argument(flag, choices=("causal", "fixed-lag"), help=text)
-        else:
-            group.add_argument(flag, type=kind, metavar=name.upper(), help=text)
-    group.add_argument("--config", type=Path, metavar="FILE",
-                       help="TOML file with a [smoother] table (flags override it)")
+    parser.add_argument("--raw", action="store_true",
+                        help="no smoothing: pass samples through (smoother flags are ignored)")
+    add_smoother_arguments(parser, modes=("causal", "fixed-lag"))
     run_group = parser.add_argument_group("running")
     run_group.add_argument("--queue-size", type=_positive_int, default=8192, metavar="N",
                            help="input queue capacity in samples; the oldest is dropped when full")
