@@ -13,6 +13,12 @@ Targets (``mlsstream emulate RECORDING --as TARGET``)
     ``serial:polhemus?units=in``
         Liberty ``F1`` binary records (:func:`adapters.polhemus.encode_liberty`);
         trackers become stations 1, 2, ... in order of first appearance.
+    ``serial:mavlink?message=mocap|local&enu=1``
+        MAVLink 2 ``ATT_POS_MOCAP`` (time in microseconds, default) or
+        ``LOCAL_POSITION_NED`` (milliseconds) frames
+        (:class:`adapters.mavlink.MavlinkEncoder`); ``enu=1`` (default) takes
+        the recording as east-north-up and sends NED, so a reader with
+        ``enu=1`` gets the recording's frame back.  Trackers become systems 1, 2, ...
     ``can:INTERFACE/CHANNEL?map=MAP.toml&dbc=F.dbc`` or ``...?raw=int16mm|float32&id=0x310``
         Frames made by :func:`adapters.canmap.encode_sample` with the same mapping
         the CAN source reads (:mod:`adapters.canbus`), sent with ``bus.send``.
@@ -32,7 +38,7 @@ stops reporting hang-up), then waits ``settle`` seconds, because pyserial's
 ``open()`` flushes the input buffer, before the first byte.
 
 Required extras: ``serial`` for csv/polhemus lines (pure encoders), ``nmea``
-for GGA, ``can`` for CAN targets.
+for GGA, ``mavlink`` for MAVLink, ``can`` for CAN targets.
 """
 
 from __future__ import annotations
@@ -56,7 +62,7 @@ from adapters.replay import paced
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, Sample
 
-SERIAL_PROTOCOLS = ("csv", "nmea", "polhemus")
+SERIAL_PROTOCOLS = ("csv", "nmea", "polhemus", "mavlink")
 
 
 @dataclass
@@ -136,6 +142,28 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
                                   timestamp_ms=int(sample.t * 1000) & 0xFFFFFFFF)
 
         return encode_polhemus
+    if protocol == "mavlink":
+        from adapters.mavlink import MavlinkEncoder
+
+        message = options.pop("message", "mocap")
+        enu = options.pop("enu", "1") in ("1", "true", "yes")
+        _no_more(options, "mavlink")
+        if message not in ("mocap", "local"):
+            raise ConfigError(f"mavlink emulation message must be mocap or local, got {message!r}")
+        encoders: dict[str, MavlinkEncoder] = {}
+
+        def encode_mavlink(sample: Sample, index: int) -> bytes:
+            # one MAVLink system per tracker, numbered 1, 2, ... in order of appearance
+            encoder = encoders.get(sample.tracker)
+            if encoder is None:
+                encoder = encoders[sample.tracker] = MavlinkEncoder(system=len(encoders) + 1)
+            x, y, z = sample.position
+            ned = (y, x, -z) if enu else (x, y, z)
+            if message == "local":
+                return encoder.local_position_ned(round(sample.t * 1e3), ned)
+            return encoder.att_pos_mocap(round(sample.t * 1e6), ned)
+
+        return encode_mavlink
     raise ConfigError(f"serial emulation protocol must be one of {', '.join(SERIAL_PROTOCOLS)}, "
                       f"got {protocol!r}")
 

@@ -278,3 +278,32 @@ def test_nmea_emulation_round_trips_positions_about_the_first_fix():
     for want, have in zip(samples, got, strict=True):
         assert have.t == pytest.approx(want.t, abs=0.006)  # GGA time has 2 decimals
         np.testing.assert_allclose(have.position, np.array(want.position) - first, atol=1e-3)
+
+
+def test_mavlink_emulation_round_trips_through_the_mavlink_decoder():
+    pytest.importorskip("pymavlink")
+    samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING][:300]
+    device = PtyDevice()
+    stop = threading.Event()
+    server = threading.Thread(target=serve_serial,
+                              args=(samples, device, serial_encoder("mavlink")),
+                              kwargs={"speed": math.inf, "stop": stop})
+    server.start()
+    source = open_source(f"serial:{device.path}?protocol=mavlink&enu=1&reconnect=0")
+    got = []
+    try:
+        reader = threading.Thread(target=lambda: got.extend(source))
+        reader.start()
+        server.join(60)
+        device.close()
+        reader.join(60)
+    finally:
+        stop.set()
+        source.close()
+        device.close()
+    assert len(got) == len(samples)
+    systems = {"left": "1.1:mocap", "right": "2.1:mocap"}
+    for want, have in zip(samples, got, strict=True):
+        assert have.tracker == systems[want.tracker]
+        assert have.t == pytest.approx(want.t, abs=1e-6)  # microseconds
+        np.testing.assert_allclose(have.position, want.position, atol=1e-6)  # float32

@@ -16,6 +16,7 @@ targets:
   serial:csv?units=m&checksum=0&precision=6   CSV lines t,x,y,z[,id] on a pseudo-terminal
   serial:nmea?origin=LAT,LON,H                 NMEA GGA (ENU metres about origin), one tracker
   serial:polhemus?units=in                     Polhemus Liberty binary, trackers -> stations 1..n
+  serial:mavlink?message=mocap|local&enu=1     MAVLink 2 ATT_POS_MOCAP / LOCAL_POSITION_NED
   can:INTERFACE/CHANNEL?map=MAP.toml&dbc=F.dbc frames from a DBC mapping (as the can: source)
   can:INTERFACE/CHANNEL?raw=int16mm|float32    frames in a raw layout
 For serial targets the first line on stdout is the device path to read, e.g.
@@ -66,7 +67,8 @@ def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event)
     from adapters.emulate import PtyDevice, serial_encoder, serve_serial
     from mlsstream.sources import parse_options
 
-    protocol, options = parse_options(spec, dict.fromkeys(("units", "checksum", "precision", "origin"), str), what="serial emulation")
+    names = ("units", "checksum", "precision", "origin", "message", "enu")
+    protocol, options = parse_options(spec, dict.fromkeys(names, str), what="serial emulation")
     encode = serial_encoder(protocol, options)
     device = PtyDevice()
     try:
