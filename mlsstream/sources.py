@@ -101,6 +101,13 @@ def open_source(url: str) -> Source:
     return resolve(scheme)(spec)
 
 
+_KIND_WORDS: dict[object, str] = {
+    float: "a number",
+    int: "an integer",
+    bool: "a boolean (1/0, true/false, yes/no, on/off)",
+}
+
+
 def _parse_bool(text: str) -> bool:
     lowered = text.strip().lower()
     if lowered in ("1", "true", "yes", "on"):
@@ -147,6 +154,6 @@ def parse_options(
         try:
             options[key] = _parse_bool(value) if convert is bool else convert(value)
         except ValueError:
-            kind = getattr(convert, "__name__", "value")
-            raise ConfigError(f"{what} option {key} must be a {kind}, got {value!r}") from None
+            kind = _KIND_WORDS.get(convert, getattr(convert, "__name__", "a valid value"))
+            raise ConfigError(f"{what} option {key} must be {kind}, got {value!r}") from None
     return path, options

@@ -108,3 +108,19 @@ def test_close_wakes_a_long_sleep():
     reader.join(10)
     assert not reader.is_alive()
     assert len(got) == 1
+
+
+def test_parse_options_converts_and_names_the_bad_option():
+    from mlsstream.sources import parse_options
+
+    assert parse_options("p.csv?loop=2&raw=yes", {"loop": int, "raw": bool}) == (
+        "p.csv", {"loop": 2, "raw": True})
+    assert parse_options("p.csv", {"loop": int}) == ("p.csv", {})
+    with pytest.raises(ConfigError, match="loop must be an integer"):
+        parse_options("p.csv?loop=two", {"loop": int})
+    with pytest.raises(ConfigError, match="raw must be a boolean"):
+        parse_options("p.csv?raw=maybe", {"raw": bool})
+    with pytest.raises(ConfigError, match="given twice"):
+        parse_options("p.csv?loop=1&loop=2", {"loop": int})
+    with pytest.raises(ConfigError, match="'speed' is unknown"):
+        parse_options("p.csv?speed=1", {"loop": int}, what="thing")
