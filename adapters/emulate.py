@@ -19,6 +19,11 @@ Targets (``mlsstream emulate RECORDING --as TARGET``)
         (:class:`adapters.mavlink.MavlinkEncoder`); ``enu=1`` (default) takes
         the recording as east-north-up and sends NED, so a reader with
         ``enu=1`` gets the recording's frame back.  Trackers become systems 1, 2, ...
+    ``can:slcan?map=MAP.toml&dbc=F.dbc``
+        An SLCAN (Lawicel) USB-CAN adapter on a pseudo-terminal
+        (:class:`SlcanDevice`): read it with ``can:slcan/PTY?...`` from any
+        process.  SLCAN frames carry no timestamp, so readers stamp them on
+        arrival; map a device timestamp signal to keep the recorded times.
     ``can:INTERFACE/CHANNEL?map=MAP.toml&dbc=F.dbc`` or ``...?raw=int16mm|float32&id=0x310``
         Frames made by :func:`adapters.canmap.encode_sample` with the same mapping
         the CAN source reads (:mod:`adapters.canbus`), sent with ``bus.send``.
@@ -43,6 +48,7 @@ for GGA, ``mavlink`` for MAVLink, ``can`` for CAN targets.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import math
@@ -344,6 +350,9 @@ CAN_BUS_OPTIONS = ("bitrate", "data_bitrate", "fd")
 def parse_can_target(spec: str) -> tuple[str, str, Any, dict[str, Any]]:
     """Split ``INTERFACE/CHANNEL?map=..&dbc=..`` (or ``raw=..``) into its parts.
 
+    ``slcan?map=...`` (no channel) stands for an emulated SLCAN adapter on a
+    pseudo-terminal (:class:`SlcanDevice`); its channel is then ``""``.
+
     Returns
     -------
     interface, channel : str
@@ -357,8 +366,9 @@ def parse_can_target(spec: str) -> tuple[str, str, Any, dict[str, Any]]:
 
     target, _, query = spec.partition("?")
     interface, sep, channel = target.partition("/")
-    if not interface or not sep or not channel:
-        raise ConfigError(f"CAN target must look like INTERFACE/CHANNEL?map=..., got {target!r}")
+    if target != "slcan" and (not interface or not sep or not channel):
+        raise ConfigError(f"CAN target must look like INTERFACE/CHANNEL?map=... or "
+                          f"slcan?map=... (an SLCAN adapter on a pty), got {target!r}")
     options = dict(parse_qsl(query, keep_blank_values=True))
     for key in options:
         if key not in CAN_MAPPING_OPTIONS + CAN_BUS_OPTIONS and not key.startswith("bus."):
@@ -400,6 +410,119 @@ def serve_can(
         stats.samples += 1
     stats.finished = clock()
     return stats
+
+
+def slcan_line(message: Any) -> bytes:
+    """The SLCAN (Lawicel) text line, CR included, that an adapter sends for a received frame.
+
+    ``t``/``T`` classic (standard/extended id), ``d``/``D`` CAN FD, ``b``/``B``
+    CAN FD with bit-rate switch; DLC as one hex digit, data as hex.
+
+    Examples
+    --------
+    >>> import can
+    >>> slcan_line(can.Message(arbitration_id=0x310, data=b"\x01\x02", is_extended_id=False))
+    b't31020102\r'
+    """
+    from can.util import len2dlc
+
+    data = bytes(message.data)
+    if message.is_fd:
+        kind = "b" if message.bitrate_switch else "d"
+        dlc = f"{len2dlc(len(data)):X}"
+    else:
+        kind = "t"
+        dlc = str(len(data))
+    if message.is_extended_id:
+        kind, ident = kind.upper(), f"{message.arbitration_id:08X}"
+    else:
+        ident = f"{message.arbitration_id:03X}"
+    return f"{kind}{ident}{dlc}{data.hex().upper()}\r".encode("ascii")
+
+
+class SlcanDevice:
+    """A USB-CAN adapter speaking SLCAN (Lawicel) on a pseudo-terminal.
+
+    A host opens ``path`` with python-can's ``slcan`` interface (or any SLCAN
+    tool); the device acknowledges every command with CR, answers ``V`` and
+    ``N``, and once the host has opened the channel (``O`` or ``L``), frames
+    given to :meth:`send` go out as SLCAN lines.  It has the ``send`` method
+    of a python-can bus, so :func:`serve_can` drives it like one.
+    """
+
+    def __init__(self) -> None:
+        self.master, self.slave = pty.openpty()
+        tty.setraw(self.master)
+        tty.setraw(self.slave)  # raw before anything is written (protocols.md 3.4)
+        self.path = os.ttyname(self.slave)
+        self.opened = threading.Event()
+        self.commands: list[bytes] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._answer, daemon=True)
+        self._thread.start()
+
+    def _answer(self) -> None:
+        pending = b""
+        while not self._stop.is_set():
+            try:
+                if not select.select([self.master], [], [], 0.01)[0]:
+                    continue
+                pending += os.read(self.master, 1024)
+            except OSError:
+                return
+            while b"\r" in pending:
+                command, pending = pending.split(b"\r", 1)
+                self.commands.append(command)
+                if command in (b"O", b"L"):
+                    self.opened.set()
+                elif command == b"C":
+                    self.opened.clear()
+                reply = {b"V": b"V1013\r", b"N": b"NA123\r"}.get(command, b"\r")
+                with self._lock:
+                    os.write(self.master, reply)
+
+    def wait_open(self, stop: threading.Event, timeout: float | None = None) -> bool:
+        """Block until the host has opened the channel (True), ``stop`` or ``timeout``."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not stop.is_set():
+            if self.opened.wait(0.02):
+                return True
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+        return False
+
+    def send(self, message: Any, timeout: float | None = None) -> None:
+        """Write one frame as an SLCAN line (like ``can.BusABC.send``)."""
+        line = slcan_line(message)
+        with self._lock:
+            view = memoryview(line)
+            while view:
+                view = view[os.write(self.master, view):]
+
+    def wait_consumed(self, timeout: float = 10.0, quiet: float = 0.25) -> bool:
+        """Wait until the host has read every line (the slave's queue stays empty ``quiet`` s)."""
+        now = time.monotonic()
+        deadline, empty_since = now + timeout, None
+        while now < deadline:
+            waiting = struct.unpack("i", fcntl.ioctl(self.slave, termios.FIONREAD, b"\0" * 4))[0]
+            if waiting:
+                empty_since = None
+            elif empty_since is None:
+                empty_since = now
+            elif now - empty_since >= quiet:
+                return True
+            time.sleep(0.01)
+            now = time.monotonic()
+        return False
+
+    def shutdown(self) -> None:
+        """Stop answering and close the pty (the host sees the adapter unplugged)."""
+        self._stop.set()
+        self._thread.join(5)
+        for fd in (self.master, self.slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
 
 def trackers_of(samples: Sequence[Sample]) -> list[str]:

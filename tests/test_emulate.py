@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import socket
 import subprocess
 import sys
@@ -86,9 +87,11 @@ def offline_expectation(path: Path, mode: str, lag: float, **params: float
 
 
 def assert_matches(records: list[dict], expected: dict[str, dict[float, tuple]]) -> None:
+    """Same trackers, same times (to 1 ns), positions within 1e-9 m."""
+    expected = {tr: {round(t, 9): p for t, p in rows.items()} for tr, rows in expected.items()}
     got: dict[str, dict[float, tuple]] = {}
     for r in records:
-        got.setdefault(r["id"], {})[r["t"]] = (r["x"], r["y"], r["z"])
+        got.setdefault(r["id"], {})[round(r["t"], 9)] = (r["x"], r["y"], r["z"])
     assert sorted(got) == sorted(expected)
     for tracker, rows in expected.items():
         assert sorted(got[tracker]) == sorted(rows), tracker  # every sample, no extra
@@ -307,3 +310,68 @@ def test_mavlink_emulation_round_trips_through_the_mavlink_decoder():
         assert have.tracker == systems[want.tracker]
         assert have.t == pytest.approx(want.t, abs=1e-6)  # microseconds
         np.testing.assert_allclose(have.position, want.position, atol=1e-6)  # float32
+
+
+SLCAN_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: TRK HOST
+BO_ 801 TRK_XY: 8 TRK
+ SG_ X : 0|24@1- (1e-06,0) [-8.388608|8.388607] "m" HOST
+ SG_ Y : 24|24@1- (1e-06,0) [-8.388608|8.388607] "m" HOST
+ SG_ Counter : 48|8@1+ (1,0) [0|255] "" HOST
+BO_ 802 TRK_ZT: 8 TRK
+ SG_ Z : 0|24@1- (1e-06,0) [-8.388608|8.388607] "m" HOST
+ SG_ Counter : 24|8@1+ (1,0) [0|255] "" HOST
+ SG_ TimeUs : 32|32@1+ (1,0) [0|4294967295] "us" HOST
+"""
+
+SLCAN_MAP = """[can.map]
+x = { message = "TRK_XY", signal = "X" }
+y = { message = "TRK_XY", signal = "Y" }
+z = { message = "TRK_ZT", signal = "Z" }
+counter = [{ message = "TRK_XY", signal = "Counter" }, { message = "TRK_ZT", signal = "Counter" }]
+timestamp = { message = "TRK_ZT", signal = "TimeUs", scale = 1e-6 }
+"""
+
+
+def test_two_processes_emulated_slcan_adapter_to_udp_equals_offline_smoothing(tmp_path):
+    """`mlsstream emulate --as can:slcan` (a fake USB-CAN adapter on a pty) read by
+    `mlsstream run can:slcan/PTY` through python-can's real slcan interface.
+
+    Classic frames: X, Y in one, Z with a microsecond device timestamp in the other,
+    paired by counter; 24-bit micrometre signals carry the recording exactly.
+    """
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    dbc = tmp_path / "tracker.dbc"
+    dbc.write_text(SLCAN_DBC)
+    mapping = tmp_path / "map.toml"
+    mapping.write_text(SLCAN_MAP)
+    udp = UdpCollector()
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "mlsstream", "emulate", str(HELIX), "--as",
+         f"can:slcan?map={mapping}&dbc={dbc}", "--speed", "8", "--wait", "60",
+         "--linger", "10"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        path = emulator.stdout.readline().strip()
+        assert path.startswith("/dev/")
+        run = subprocess.run(
+            [sys.executable, "-m", "mlsstream", "run",
+             (f"can:slcan/{path}?map={mapping}&dbc={dbc}&bitrate=500000&idle_timeout=1"
+             "&sleep_after_open=0"),
+             "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
+             "--sink", f"udp://127.0.0.1:{udp.port}"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+        emulator.send_signal(signal.SIGTERM)  # the reader is done: stop lingering
+        emulator_err = emulator.communicate(timeout=60)[1]
+    finally:
+        if emulator.poll() is None:
+            emulator.kill()
+        records = udp.close()
+    assert emulator.returncode == 0, emulator_err
+    assert "sent 1200 samples (2400 records" in emulator_err
+    assert run.returncode == 0, run.stderr
+    assert "emitted 1200" in run.stderr
+    assert_matches(records, offline_expectation(HELIX, "fixed-lag", 0.05, time_scale=0.03))

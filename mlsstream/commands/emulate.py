@@ -17,6 +17,7 @@ targets:
   serial:nmea?origin=LAT,LON,H                 NMEA GGA (ENU metres about origin), one tracker
   serial:polhemus?units=in                     Polhemus Liberty binary, trackers -> stations 1..n
   serial:mavlink?message=mocap|local&enu=1     MAVLink 2 ATT_POS_MOCAP / LOCAL_POSITION_NED
+  can:slcan?map=MAP.toml&dbc=F.dbc            an SLCAN USB-CAN adapter on a pty (path on stdout)
   can:INTERFACE/CHANNEL?map=MAP.toml&dbc=F.dbc frames from a DBC mapping (as the can: source)
   can:INTERFACE/CHANNEL?raw=int16mm|float32    frames in a raw layout
 For serial targets the first line on stdout is the device path to read, e.g.
@@ -76,8 +77,10 @@ def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event)
         if not args.quiet:
             print(f"mlsstream emulate: {args.recording} as serial:{protocol} on {device.path}; "
                   "waiting for a reader", file=sys.stderr, flush=True)
-        return serve_serial(samples, device, encode, speed=args.speed, stop=stop,
-                            reader_timeout=args.wait)
+        stats = serve_serial(samples, device, encode, speed=args.speed, stop=stop,
+                             reader_timeout=args.wait)
+        stop.wait(args.linger)
+        return stats
     finally:
         device.close()
 
@@ -89,6 +92,8 @@ def _can(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
     interface, channel, mapping, kwargs = parse_can_target(spec)
     if len(trackers_of(samples)) > 1:
         raise ConfigError("a CAN mapping carries one tracker; choose one with --tracker ID")
+    if not channel:
+        return _slcan_pty(samples, mapping, args, stop)
     bus = open_bus(interface, channel, None, **kwargs)
     try:
         if not args.quiet:
@@ -97,6 +102,28 @@ def _can(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
         return serve_can(samples, bus, mapping, speed=args.speed, stop=stop)
     finally:
         bus.shutdown()
+
+
+def _slcan_pty(samples, mapping, args: argparse.Namespace, stop: threading.Event):
+    from adapters.emulate import EmulationStats, SlcanDevice, serve_can
+
+    device = SlcanDevice()
+    try:
+        print(device.path, flush=True)
+        if not args.quiet:
+            print(f"mlsstream emulate: {args.recording} as an SLCAN adapter on {device.path}; "
+                  "waiting for a host to open the channel", file=sys.stderr, flush=True)
+        if not device.wait_open(stop, timeout=args.wait):
+            stats = EmulationStats()
+            stats.errors.append("no host opened the SLCAN channel")
+            return stats
+        stats = serve_can(samples, device, mapping, speed=args.speed, stop=stop)
+        if not device.wait_consumed():
+            stats.errors.append("the host did not read everything before the end")
+        stop.wait(args.linger)
+        return stats
+    finally:
+        device.shutdown()
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -119,5 +146,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--tracker", metavar="ID", help="send only this tracker's samples")
     parser.add_argument("--wait", type=float, metavar="SECONDS",
                         help="give up when no reader opens the serial device in this time")
+    parser.add_argument("--linger", type=float, default=0.0, metavar="SECONDS",
+                        help="keep the device open this long after the last sample (a reader "
+                        "with an idle timeout then ends by itself instead of losing the device)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no messages on stderr")
     parser.set_defaults(func=main)
