@@ -1,5 +1,10 @@
 """Recording files: readers and writers for the formats mlsstream replays and writes.
 
+URL: recordings are replayed with ``replay:PATH?speed=1&...`` (:mod:`adapters.replay`),
+written with ``mlsstream record SOURCE PATH`` or the ``csv:PATH`` sink.  Required
+extras: none for CSV and TUM; ``c3d``, ``serial`` or ``can`` for the formats below
+that say so.
+
 Formats (picked by ``format=`` or by the file name's ending):
 
 ``csv`` (``.csv``), the project's own
