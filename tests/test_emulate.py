@@ -37,6 +37,15 @@ TWO_HANDS = ROOT / "recordings" / "two_hands.csv"
 HELIX = ROOT / "recordings" / "demo_helix.csv"
 
 
+def first_seconds(path: Path, seconds: float, folder: Path) -> Path:
+    """The first ``seconds`` of a recording, written as a CSV in ``folder`` (keeps tests short)."""
+    from adapters.recordings import write_csv
+
+    out = folder / f"{path.stem}_{seconds:g}s.csv"
+    write_csv(out, [s for s in read_recording(path) if s.t < seconds])
+    return out
+
+
 class UdpCollector:
     """A UDP server on 127.0.0.1 collecting JSON datagrams in a thread."""
 
@@ -127,11 +136,15 @@ def test_pty_emulation_round_trips_csv_lines_through_the_serial_source():
     assert source.stats.good == len(samples)
 
 
-def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing():
-    """`mlsstream emulate --as serial:csv` | pty | `mlsstream run ... --sink udp://` == smooth_timed."""
+def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing(tmp_path):
+    """`mlsstream emulate --as serial:csv` | pty | `mlsstream run ... --sink udp://` == smooth_timed.
+
+    The first 4 s of two_hands: two trackers and the left hand's occlusion at 3.0-3.25 s.
+    """
+    recording = first_seconds(TWO_HANDS, 4.0, tmp_path)
     udp = UdpCollector()
     emulator = subprocess.Popen(
-        [sys.executable, "-m", "mlsstream", "emulate", str(TWO_HANDS), "--as", "serial:csv",
+        [sys.executable, "-m", "mlsstream", "emulate", str(recording), "--as", "serial:csv",
          "--speed", "8", "--wait", "60"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -149,8 +162,8 @@ def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing():
         records = udp.close()
     assert emulator.returncode == 0, emulator_err
     assert run.returncode == 0, run.stderr
-    assert "received 1417 = emitted 1417 + rejected 0 + dropped 0" in run.stderr
-    assert_matches(records, offline_expectation(TWO_HANDS, "fixed-lag", 0.05, time_scale=0.03))
+    assert "received 697 = emitted 697 + rejected 0 + dropped 0" in run.stderr  # 720 - 23 gaps
+    assert_matches(records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03))
 
 
 def test_polhemus_emulation_delivers_every_station():
@@ -225,6 +238,7 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
     dbc.write_text(CAN_DBC)
     mapping = tmp_path / "map.toml"
     mapping.write_text(CAN_MAP)
+    recording = first_seconds(HELIX, 4.0, tmp_path)
     channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
     target = f"can:virtual/{channel}?map={mapping}&dbc={dbc}"
     udp = UdpCollector()
@@ -236,7 +250,7 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
         while not ready.wait(0.01):
             if len(virtual.channels.get(channel, ())) >= 1:
                 ready.set()
-        codes.append(main(["emulate", str(HELIX), "--as", target, "--speed", "10", "-q"]))
+        codes.append(main(["emulate", str(recording), "--as", target, "--speed", "10", "-q"]))
 
     sender = threading.Thread(target=emulate)
     sender.start()
@@ -250,8 +264,8 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
         records = udp.close()
     assert codes == [0]
     assert code == 0
-    assert len(records) == 1200
-    assert_matches(records, offline_expectation(HELIX, "fixed-lag", 0.05, time_scale=0.03))
+    assert len(records) == 480
+    assert_matches(records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03))
 
 
 def test_nmea_emulation_round_trips_positions_about_the_first_fix():
@@ -348,9 +362,10 @@ def test_two_processes_emulated_slcan_adapter_to_udp_equals_offline_smoothing(tm
     dbc.write_text(SLCAN_DBC)
     mapping = tmp_path / "map.toml"
     mapping.write_text(SLCAN_MAP)
+    recording = first_seconds(HELIX, 4.0, tmp_path)
     udp = UdpCollector()
     emulator = subprocess.Popen(
-        [sys.executable, "-m", "mlsstream", "emulate", str(HELIX), "--as",
+        [sys.executable, "-m", "mlsstream", "emulate", str(recording), "--as",
          f"can:slcan?map={mapping}&dbc={dbc}", "--speed", "8", "--wait", "60",
          "--linger", "10"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -371,7 +386,7 @@ def test_two_processes_emulated_slcan_adapter_to_udp_equals_offline_smoothing(tm
             emulator.kill()
         records = udp.close()
     assert emulator.returncode == 0, emulator_err
-    assert "sent 1200 samples (2400 records" in emulator_err
+    assert "sent 480 samples (960 records" in emulator_err
     assert run.returncode == 0, run.stderr
-    assert "emitted 1200" in run.stderr
-    assert_matches(records, offline_expectation(HELIX, "fixed-lag", 0.05, time_scale=0.03))
+    assert "emitted 480" in run.stderr
+    assert_matches(records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03))
