@@ -82,8 +82,11 @@ class UdpCollector:
 
 def offline_expectation(path: Path, mode: str, lag: float, **params: float
                         ) -> dict[str, dict[float, tuple]]:
-    """tracker -> {t: smoothed position} from smooth_timed on the recording's rows."""
-    samples = read_recording(path)
+    """tracker -> {t: smoothed position} from smooth_timed on the rows a device sends.
+
+    An emulated device is silent during a gap, so the gap rows are left out here too.
+    """
+    samples = [s for s in read_recording(path) if not s.flags & Flag.MISSING]
     times = np.array([s.t for s in samples])
     points = np.array([s.position for s in samples])
     ids = [s.tracker for s in samples]

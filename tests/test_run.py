@@ -153,19 +153,23 @@ def test_run_replay_equals_offline_smoothing_in_the_same_mode(tmp_path, capsys, 
     assert main(["run", f"replay:{recording}?speed=max", "--mode", mode, "--lag", "0.05",
                  "--sink", f"csv:{out}"]) == 0
     err = capsys.readouterr().err
-    assert "rejected by reason: missing 23" in err  # the occlusion of the left hand
+    assert "UNBALANCED" not in err
     samples = read_recording(recording)
     import numpy as np
 
     times = np.array([s.t for s in samples])
     points = np.array([s.position for s in samples])
     ids = [s.tracker for s in samples]
+    assert np.isnan(points).any()  # the occlusion is in the slice
     expected = smooth_timed(times, points, trackers=ids, mode=mode, lag=0.05)
     got = split_tracks(read_recording(out))
     for tracker in ("left", "right"):
-        rows = [i for i, tid in enumerate(ids) if tid == tracker and np.isfinite(points[i]).all()]
+        # every row the offline smoother gives a value (gap rows it bridges included)
+        rows = [i for i, tid in enumerate(ids)
+                if tid == tracker and np.isfinite(expected.points[i]).all()]
         np.testing.assert_array_equal(got[tracker].times, times[rows])
         np.testing.assert_allclose(got[tracker].points, expected.points[rows], rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(got[tracker].flags, expected.flags[rows])
 
 
 def test_record_captures_a_source_unsmoothed(tmp_path, capsys):
