@@ -22,8 +22,9 @@ sources (SCHEME:SPEC; `mlsstream sources` shows which are usable here):
                                       e.g. serial:/dev/ttyUSB0?protocol=polhemus&baudrate=115200
   can:INTERFACE/CHANNEL?dbc=F&map=F   a python-can bus decoded with a DBC and a signal map
                                       e.g. can:virtual/0?dbc=tracker.dbc&map=map.toml
-  replay:PATH?speed=1&loop=1          a recording (.csv, .tum/.txt, .c3d) at recorded pacing;
-                                      speed=2 twice as fast, speed=0 or max as fast as possible
+  replay:PATH?speed=1&loop=1          a recording (.csv, .tum/.txt, .c3d; .mlscap serial capture
+                                      with protocol=P; CAN log with map=F&dbc=F) at recorded
+                                      pacing; speed=2 twice as fast, speed=0 or max: no pauses
 sinks (--sink, repeatable; default stdout:):
   stdout:?format=csv|jsonl            CSV t,x,y,z,id,flags with a header, or JSON lines ("-")
   csv:PATH?flags=1                    a CSV file, written to a temporary file and renamed at
