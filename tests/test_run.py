@@ -1,0 +1,200 @@
+"""``mlsstream run`` and ``mlsstream sources``: in-process CLI and a SIGTERM subprocess test.
+
+Tests that need the streaming smoother use the real ``mlsstream.smoother``
+when it is in this build and otherwise run with ``--raw`` (pass-through),
+which exercises the same plumbing.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from adapters.recordings import read_recording
+from mlsstream.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+HELIX = ROOT / "recordings" / "demo_helix.csv"
+HAVE_SMOOTHER = importlib.util.find_spec("mlsstream.smoother") is not None
+# a fixed time scale keeps the smoother well ahead of 120 Hz on a loaded 2-core machine
+SMOOTHING = (["--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03"] if HAVE_SMOOTHER
+             else ["--raw"])
+
+
+def test_run_replay_to_csv_file_raw_is_the_recording(tmp_path, capsys):
+    out = tmp_path / "out.csv"
+    assert main(["run", f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max", "--raw",
+                 "--sink", f"csv:{out}"]) == 0
+    err = capsys.readouterr().err
+    assert "received 1440 = emitted 1440 + rejected 0 + dropped 0" in err
+    got = read_recording(out)
+    want = read_recording(ROOT / "recordings" / "two_hands.csv")
+    assert [(s.t, s.tracker, s.flags) for s in got] == [(s.t, s.tracker, s.flags) for s in want]
+
+
+def test_run_to_stdout_jsonl(capsys):
+    assert main(["run", f"replay:{HELIX}?speed=0", "--raw", "--sink", "stdout:?format=jsonl",
+                 "-q"]) == 0
+    captured = capsys.readouterr()
+    lines = captured.out.splitlines()
+    assert len(lines) == 1200
+    assert json.loads(lines[0])["id"] == "0"
+    assert captured.err == ""
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["run", "nowhere.csv", "--raw"], "SCHEME:SPEC"),
+        (["run", "replay:/nonexistent.csv", "--raw"], "no such file"),
+        (["run", f"replay:{HELIX}?speed=fast", "--raw"], "speed"),
+        (["run", f"replay:{HELIX}", "--raw", "--sink", "tcp://x"], "sink must look like"),
+        (["run", f"replay:{HELIX}", "--raw", "--sink", "udp://127.0.0.1:0"], "port"),
+    ],
+)
+def test_run_bad_arguments_are_one_line_and_exit_2(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert message in err
+
+
+def test_run_help_documents_every_scheme(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = capsys.readouterr().out
+    for scheme in ("serial:", "can:", "replay:", "stdout:", "csv:", "udp://", "osc://", "lsl:"):
+        assert scheme in text
+
+
+def test_sources_lists_kinds_and_availability(capsys):
+    assert main(["sources"]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split()[0]: line for line in out.splitlines()[1:]}
+    assert set(rows) >= {"serial", "can", "replay", "stdout", "csv", "udp", "osc", "lsl"}
+    assert " ok " in rows["replay"]
+    expected_osc = "ok" if importlib.util.find_spec("pythonosc") else "missing"
+    assert expected_osc in rows["osc"]
+
+
+@pytest.mark.parametrize(("signum", "code"), [(signal.SIGTERM, 0), (signal.SIGINT, 130)])
+def test_sigterm_loses_nothing_already_smoothed(tmp_path, signum, code):
+    """SIGTERM (or Ctrl-C) mid-run: every sample emitted (seen on UDP) is in a complete CSV."""
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.settimeout(60)
+    port = listener.getsockname()[1]
+    out = tmp_path / "out.csv"
+    command = [sys.executable, "-m", "mlsstream", "run", f"replay:{HELIX}?speed=1", *SMOOTHING,
+               "--sink", f"csv:{out}", "--sink", f"udp://127.0.0.1:{port}"]
+    proc = subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        seen = [json.loads(listener.recv(65536)) for _ in range(200)]  # ~1.7 s of 10 s
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=60)
+        listener.settimeout(0.5)
+        try:
+            while True:
+                seen.append(json.loads(listener.recv(65536)))
+        except TimeoutError:
+            pass
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        listener.close()
+    assert proc.returncode == code, err
+    emitted = int(re.search(r"emitted (\d+)", err).group(1))
+    assert "UNBALANCED" not in err
+    assert 200 <= emitted < 1200  # stopped early
+    assert not list(tmp_path.glob(".out.csv.*"))  # no temporary file left behind
+    lines = out.read_text().splitlines()
+    assert lines[0] == "t,x,y,z,id,flags"
+    assert all(len(line.split(",")) == 6 for line in lines[1:])  # no torn last row
+    rows = read_recording(out)
+    assert len(rows) == emitted
+    # everything sent is in the file, in order (UDP itself may drop a datagram under load,
+    # so the file may hold more than was seen, never less)
+    seen_t = [r["t"] for r in seen]
+    assert seen_t[:200] == [s.t for s in rows[:200]]
+    seen_set = set(seen_t)
+    assert seen_t == [s.t for s in rows if s.t in seen_set]
+
+
+def test_duration_stops_a_run(tmp_path, capsys):
+    start = time.monotonic()
+    out = tmp_path / "o.csv"
+    assert main(["run", f"replay:{HELIX}?speed=1", "--raw", "--duration", "0.3", "--sink",
+                 f"csv:{out}"]) == 0
+    assert time.monotonic() - start < 30
+    assert 0 < len(read_recording(out)) < 1200
+
+
+@pytest.mark.skipif(not HAVE_SMOOTHER, reason="mlsstream.smoother is not in this build")
+@pytest.mark.parametrize("mode", ["causal", "fixed-lag"])
+def test_run_replay_equals_offline_smoothing_in_the_same_mode(tmp_path, capsys, mode):
+    """The live pipeline emits exactly what smooth_timed computes for the recording."""
+    from adapters.recordings import split_tracks, write_csv
+    from mlsstream.offline import smooth_timed
+
+    # 2.9 to 3.7 s of two_hands: two trackers, and the left hand's occlusion at 3.0-3.25 s
+    recording = tmp_path / "two_hands_part.csv"
+    write_csv(recording, [s for s in read_recording(ROOT / "recordings" / "two_hands.csv")
+                          if 2.9 <= s.t < 3.7])
+    out = tmp_path / "out.csv"
+    assert main(["run", f"replay:{recording}?speed=max", "--mode", mode, "--lag", "0.05",
+                 "--sink", f"csv:{out}"]) == 0
+    err = capsys.readouterr().err
+    assert "UNBALANCED" not in err
+    samples = read_recording(recording)
+    import numpy as np
+
+    times = np.array([s.t for s in samples])
+    points = np.array([s.position for s in samples])
+    ids = [s.tracker for s in samples]
+    assert np.isnan(points).any()  # the occlusion is in the slice
+    expected = smooth_timed(times, points, trackers=ids, mode=mode, lag=0.05)
+    got = split_tracks(read_recording(out))
+    for tracker in ("left", "right"):
+        # every row the offline smoother gives a value (gap rows it bridges included)
+        rows = [i for i, tid in enumerate(ids)
+                if tid == tracker and np.isfinite(expected.points[i]).all()]
+        np.testing.assert_array_equal(got[tracker].times, times[rows])
+        np.testing.assert_allclose(got[tracker].points, expected.points[rows], rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(got[tracker].flags, expected.flags[rows])
+
+
+def test_record_captures_a_source_unsmoothed(tmp_path, capsys):
+    out = tmp_path / "copy.csv"
+    assert main(["record", f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max",
+                 str(out)]) == 0
+    assert "received 1440" in capsys.readouterr().err
+    want = read_recording(ROOT / "recordings" / "two_hands.csv")
+    got = read_recording(out)
+    assert [(s.t, s.tracker, s.flags) for s in got] == [(s.t, s.tracker, s.flags) for s in want]
+
+
+def test_record_to_c3d_keeps_the_gaps(tmp_path):
+    pytest.importorskip("ezc3d")
+    out = tmp_path / "copy.c3d"
+    assert main(["record", f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max",
+                 str(out), "-q"]) == 0
+    got = read_recording(out)
+    assert sum(1 for s in got if s.flags) == 23
+    assert len(got) == 1440
+
+
+def test_status_line_is_written_when_asked(capsys):
+    assert main(["run", f"replay:{HELIX}?speed=10", "--raw", "--sink", "stdout:",
+                 "--status", "always"]) == 0
+    err = capsys.readouterr().err
+    assert "\r[" in err  # the progress bar of a replay, rewritten in place
+    assert "samples/s" in err
