@@ -392,7 +392,7 @@ def kalman_cv(
 
 def _rts_fixed_lag(fp, fv, fcov, pcov, dts, lag, *, first):
     """Fixed-lag RTS: for each j, smooth back from min(j+lag, n-1) to j."""
-    n, g, d = fp.shape
+    n = fp.shape[0]
     # Smoother gain C_k = P_k F^T P_{k+1|k}^-1 for k = 0..n-2 (2x2 per parameter set).
     f00, f01, f11 = fcov[:-1, 0], fcov[:-1, 1], fcov[:-1, 2]
     b00, b01, b11 = pcov[1:, 0], pcov[1:, 1], pcov[1:, 2]
@@ -611,7 +611,7 @@ def residual_cutoff(
          for f in freqs]
     )
     region = (freqs >= fit_range[0] * f_max) & (freqs <= fit_range[1] * f_max)
-    slope, intercept = np.polyfit(freqs[region], res[region], 1)
+    _slope, intercept = np.polyfit(freqs[region], res[region], 1)
     noise = float(max(intercept, 0.0))
     below = np.nonzero(res <= noise)[0]
     if len(below) == 0:
