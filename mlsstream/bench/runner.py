@@ -1,0 +1,290 @@
+"""Run the benchmark: every method on every case under protocols (a), (b) and (c).
+
+(a) default or automatic parameters; (b) oracle grid search for the lowest
+moving RMSE against the truth; (c) for causal and fixed-lag methods, the 1
+euro paper's protocol: each method's knob is tuned, for every setting of its
+other parameters, to the same still-segment jitter (``jitter_ratio`` times
+the input's), and the setting with the least lag is kept.
+
+Besides the per-case metrics, two probes run per method: one 5 cm spike on
+the spike-probe case (leakage, at (a) and (b) parameters) and the cost per
+sample of a single run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mlsstream import metrics
+from mlsstream.bench.cases import Case, build_cases, spike_probe
+from mlsstream.bench.methods import Method, Params, Signal, registry
+
+#: Target jitter of protocol (c), as a fraction of the input's jitter (peers.md 3.1).
+JITTER_RATIO = 0.3
+#: Tolerance on the matched jitter (peers.md 3.1: +-5 %).
+JITTER_TOLERANCE = 0.05
+#: Name prefix of the case used for the single-spike leakage probe.
+SPIKE_PROBE_CASE = "reach-120hz-2mm"
+
+
+@dataclass
+class Row:
+    """Metrics of one method on one case under one protocol (SI units; nan = not applicable)."""
+
+    case: str
+    method: str
+    mode: str
+    protocol: str
+    params: Params
+    rmse: float = math.nan
+    rmse_all: float = math.nan
+    jitter: float = math.nan
+    jitter_ratio: float = math.nan
+    jitter_first_ratio: float = math.nan
+    lag: float = math.nan
+    accel: float = math.nan
+    tangential: float = math.nan
+    normal: float = math.nan
+    order: float = math.nan
+    gap_rmse: float = math.nan
+    recovery: float = math.nan
+    corner: float = math.nan
+    corner_angle: float = math.nan
+    spike_rmse: float = math.nan
+    seconds_per_sample: float = math.nan
+    matched: bool | None = None
+    leak: float = math.nan
+    leak_neighbours: float = math.nan
+    finite: bool = True
+
+
+@dataclass
+class BenchResult:
+    """Everything a report needs."""
+
+    cases: list[Case]
+    methods: list[Method]
+    rows: list[Row]
+    settings: dict[str, Any]
+    residuals: dict[str, Any] = field(default_factory=dict)
+    elapsed: float = 0.0
+    errors: list[str] = field(default_factory=list)
+
+    def select(self, *, protocol: str | None = None, case: str | None = None,
+               method: str | None = None) -> list[Row]:
+        """Rows filtered by protocol, case and method name."""
+        return [r for r in self.rows
+                if (protocol is None or r.protocol == protocol)
+                and (case is None or r.case == case)
+                and (method is None or r.method == method)]
+
+
+def evaluate(case: Case, output: np.ndarray, row: Row) -> Row:
+    """Fill ``row`` with every metric of ``output`` on ``case``."""
+    t, p, y = case.times, case.truth, output
+    row.finite = bool(np.all(np.isfinite(y)))
+    valid = case.valid & ~case.spike_mask
+    moving = case.moving & valid
+    row.rmse = metrics.rmse(y, p, moving)
+    row.rmse_all = metrics.rmse(y, p, np.ones(case.n, bool))
+    if case.still.sum() >= 10:
+        row.jitter = metrics.jitter(y, case.still)
+        j_in = metrics.jitter(case.noisy, case.still)
+        row.jitter_ratio = row.jitter / j_in if j_in > 0 else math.nan
+        first = case.still_first
+        j_first = metrics.jitter(case.noisy, first)
+        row.jitter_first_ratio = metrics.jitter(y, first) / j_first if j_first > 0 else math.nan
+    row.lag = metrics.lag(y, p, t, moving, max_shift=max(5, round(0.3 * case.rate)))
+    row.accel = metrics.accel_error(y, p, valid)
+    row.tangential, row.normal = metrics.track_split(y, p, t, moving)
+    row.order = metrics.order_violations(y, p, case.moving, eps=0.1 * case.sigma,
+                                         search=max(3, round(0.1 * case.rate)))
+    if case.gap.any():
+        row.gap_rmse = metrics.gap_rmse(y, p, case.gap)
+        row.recovery = metrics.recovery_time(y, p, t, case.gap, threshold=2 * case.sigma)
+    if len(case.corners):
+        k = max(2, round(0.05 * case.rate))
+        row.corner, row.corner_angle = metrics.corner_error(y, p, case.corners, half_width=k)
+    if len(case.spikes):
+        near = np.zeros(case.n, bool)
+        k = max(1, round(0.05 * case.rate))
+        for s in case.spikes:
+            near[max(0, s - k) : s + k + 1] = True
+        row.spike_rmse = metrics.rmse(y, p, near)
+    return row
+
+
+def _timed_run(method: Method, signal: Signal, params: Params, clock) -> tuple[Any, float]:
+    start = clock()
+    run = method.run(signal, params)
+    return run, (clock() - start) / len(signal.times)
+
+
+def _best(case: Case, runs, key: Callable[[Row], float]) -> tuple[int, Row]:
+    best_i, best_row = -1, None
+    for i, run in enumerate(runs):
+        row = Row(case.name, "", "", "", run.params)
+        row.rmse = metrics.rmse(run.points, case.truth, case.moving & case.valid & ~case.spike_mask)
+        if not np.isfinite(row.rmse):
+            continue
+        if best_row is None or key(row) < key(best_row):
+            best_i, best_row = i, row
+    return best_i, best_row  # type: ignore[return-value]
+
+
+def oracle(method: Method, case: Case, signal: Signal) -> Params | None:
+    """Protocol (b): the grid point with the lowest moving RMSE against the truth."""
+    if method.grid is None:
+        return None
+    grid = method.grid(signal)
+    chunk = 64
+    best_i, best_rmse, best_p = -1, math.inf, None
+    for lo in range(0, len(grid), chunk):
+        part = grid[lo : lo + chunk]
+        i, row = _best(case, method.runs(signal, part), key=lambda r: r.rmse)
+        if row is not None and row.rmse < best_rmse:
+            best_i, best_rmse, best_p = lo + i, row.rmse, part[i]
+    return None if best_i < 0 else dict(best_p)
+
+
+def match_jitter(method: Method, case: Case, signal: Signal, target: float,
+                 *, iterations: int = 16) -> tuple[Params, bool] | None:
+    """Protocol (c): knob tuned to ``target`` jitter per other-setting; least |lag| kept.
+
+    Returns ``(params, matched)``; ``matched`` is False when no setting came
+    within :data:`JITTER_TOLERANCE` of the target (the closest is returned).
+    """
+    knob = method.knob
+    still = case.still_first
+    if knob is None or still.sum() < 10:
+        return None
+    others = knob.others(signal)
+    lo_b, hi_b = knob.bounds(signal)
+
+    def value(v: float) -> float:
+        return float(round(v)) if knob.integer else float(v)
+
+    def jitters(values: Sequence[float]) -> list[float]:
+        ps = [{**o, knob.name: _cast(v, knob.integer)} for o, v in zip(others, values, strict=True)]
+        runs = method.runs(signal, ps)
+        return [metrics.jitter(r.points, still) for r in runs]
+
+    lo = np.full(len(others), math.log(lo_b))
+    hi = np.full(len(others), math.log(hi_b))
+    j_lo = np.array(jitters([value(math.exp(v)) for v in lo]))
+    j_hi = np.array(jitters([value(math.exp(v)) for v in hi]))
+    increasing = j_hi >= j_lo
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        vals = [value(math.exp(v)) for v in mid]
+        j = np.array(jitters(vals))
+        above = j > target
+        go_down = above == increasing  # knob must decrease
+        hi = np.where(go_down, mid, hi)
+        lo = np.where(go_down, lo, mid)
+        if knob.integer and np.all(np.exp(hi) - np.exp(lo) < 1.0):
+            break
+    finals = []
+    for i, other in enumerate(others):
+        opts = sorted({value(math.exp(lo[i])), value(math.exp(hi[i]))})
+        finals += [{**other, knob.name: _cast(v, knob.integer)} for v in opts]
+    runs = method.runs(signal, finals)
+    scored = []
+    moving = case.moving & case.valid & ~case.spike_mask
+    for p, run in zip(finals, runs, strict=True):
+        j = metrics.jitter(run.points, still)
+        if not np.isfinite(j):
+            continue
+        lag = metrics.lag(run.points, case.truth, case.times, moving,
+                          max_shift=max(5, round(0.3 * case.rate)))
+        err = abs(j / target - 1.0)
+        scored.append((err <= JITTER_TOLERANCE, err, abs(lag), p))
+    if not scored:
+        return None
+    matched = [s for s in scored if s[0]]
+    if matched:
+        best = min(matched, key=lambda s: (s[2], s[1]))
+        return dict(best[3]), True
+    best = min(scored, key=lambda s: s[1])
+    return dict(best[3]), False
+
+
+def _cast(v: float, integer: bool) -> float | int:
+    return round(v) if integer else float(v)
+
+
+def run_benchmark(
+    *,
+    quick: bool = False,
+    cases: list[Case] | None = None,
+    methods: list[Method] | None = None,
+    jitter_ratio: float = JITTER_RATIO,
+    clock: Callable[[], float] = time.perf_counter,
+    progress: Callable[[str], None] | None = None,
+    real: bool = True,
+) -> BenchResult:
+    """Run all protocols; returns the rows (see :class:`Row`) and settings used."""
+    start = clock()
+    cases = build_cases(quick, real=real) if cases is None else cases
+    methods = registry() if methods is None else methods
+    rows: list[Row] = []
+    errors: list[str] = []
+    residuals: dict[str, Any] = {}
+    say = progress or (lambda msg: None)
+    probe_case = next((c for c in cases if c.name == SPIKE_PROBE_CASE), cases[0])
+    for case in cases:
+        signal = Signal.from_input(case.times, case.noisy)
+        residuals[case.name] = {"sigma_estimated": signal.sigma, "rate": signal.rate}
+        first = case.still_first
+        j_in = metrics.jitter(case.noisy, first) if first.sum() >= 10 else math.nan
+        target = jitter_ratio * j_in
+        raw = evaluate(case, peers_fill(case), Row(case.name, "raw input", "-", "a", {}))
+        rows.append(raw)
+        for method in methods:
+            say(f"{case.name}: {method.name}")
+            try:
+                rows += _run_method(method, case, signal, target, clock,
+                                    probe=case is probe_case)
+            except Exception as err:  # noqa: BLE001 - one failing method must not stop the run
+                errors.append(f"{method.name} on {case.name}: {type(err).__name__}: {err}")
+    settings = {"quick": quick, "jitter_ratio": jitter_ratio,
+                "jitter_tolerance": JITTER_TOLERANCE, "spike_probe_case": probe_case.name}
+    return BenchResult(cases, methods, rows, settings, residuals, clock() - start, errors)
+
+
+def peers_fill(case: Case) -> np.ndarray:
+    """Raw input with dropouts held (the 'do nothing' baseline's output)."""
+    from mlsstream.peers import fill_missing
+
+    return fill_missing(case.times, case.noisy, causal=True)
+
+
+def _run_method(method: Method, case: Case, signal: Signal, target: float, clock,
+                *, probe: bool) -> list[Row]:
+    out: list[Row] = []
+    plans: list[tuple[str, Params, bool | None]] = [("a", method.default(signal), None)]
+    best = oracle(method, case, signal)
+    if best is not None:
+        plans.append(("b", best, None))
+    if method.mode != "offline" and np.isfinite(target):
+        matched = match_jitter(method, case, signal, target)
+        if matched is not None:
+            plans.append(("c", matched[0], matched[1]))
+    for protocol, params, ok in plans:
+        run, cost = _timed_run(method, signal, params, clock)
+        row = evaluate(case, run.points, Row(case.name, method.name, method.mode, protocol,
+                                             run.params, matched=ok))
+        row.seconds_per_sample = cost
+        if probe and protocol in ("a", "b"):
+            spiked, idx = spike_probe(case)
+            srun = method.run(Signal(case.times, spiked, signal.rate, signal.sigma), params)
+            row.leak = metrics.leakage(srun.points, run.points)
+            row.leak_neighbours = metrics.leakage(srun.points, run.points, exclude=idx)
+        out.append(row)
+    return out
