@@ -4,7 +4,12 @@
 moving RMSE against the truth; (c) for causal and fixed-lag methods, the 1
 euro paper's protocol: each method's knob is tuned, for every setting of its
 other parameters, to the same still-segment jitter (``jitter_ratio`` times
-the input's), and the setting with the least lag is kept.
+the input's, on the first still segment), and among the settings that meet
+it the one with the lowest moving RMSE is kept; the least |lag| any matched
+setting reaches is recorded too (``Row.lag_min``).  peers.md 3.1 keeps the
+least-lag setting, but the best-shift lag of a high-order causal
+Savitzky-Golay fit can be near zero while its RMSE is five times worse
+(overshoot), so lag alone picks degenerate settings.
 
 Besides the per-case metrics, two probes run per method: one 5 cm spike on
 the spike-probe case (leakage, at (a) and (b) parameters) and the cost per
@@ -48,6 +53,7 @@ class Row:
     jitter_ratio: float = math.nan
     jitter_first_ratio: float = math.nan
     lag: float = math.nan
+    lag_min: float = math.nan
     accel: float = math.nan
     tangential: float = math.nan
     normal: float = math.nan
@@ -75,6 +81,8 @@ class BenchResult:
     residuals: dict[str, Any] = field(default_factory=dict)
     elapsed: float = 0.0
     errors: list[str] = field(default_factory=list)
+    #: Protocol (a) outputs by (case, method), for plots.
+    outputs: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
 
     def select(self, *, protocol: str | None = None, case: str | None = None,
                method: str | None = None) -> list[Row]:
@@ -154,11 +162,13 @@ def oracle(method: Method, case: Case, signal: Signal) -> Params | None:
 
 
 def match_jitter(method: Method, case: Case, signal: Signal, target: float,
-                 *, iterations: int = 16) -> tuple[Params, bool] | None:
-    """Protocol (c): knob tuned to ``target`` jitter per other-setting; least |lag| kept.
+                 *, iterations: int = 16) -> tuple[Params, bool, float] | None:
+    """Protocol (c): knob tuned to ``target`` jitter per other-setting.
 
-    Returns ``(params, matched)``; ``matched`` is False when no setting came
-    within :data:`JITTER_TOLERANCE` of the target (the closest is returned).
+    Returns ``(params, matched, lag_min)``: among the settings within
+    :data:`JITTER_TOLERANCE` of the target, the one with the lowest moving
+    RMSE, and the least |lag| (s) among them; ``matched`` is False when no
+    setting came within the tolerance (the closest is returned).
     """
     knob = method.knob
     still = case.still_first
@@ -204,15 +214,16 @@ def match_jitter(method: Method, case: Case, signal: Signal, target: float,
         lag = metrics.lag(run.points, case.truth, case.times, moving,
                           max_shift=max(5, round(0.3 * case.rate)))
         err = abs(j / target - 1.0)
-        scored.append((err <= JITTER_TOLERANCE, err, abs(lag), p))
+        rmse = metrics.rmse(run.points, case.truth, moving)
+        scored.append((err <= JITTER_TOLERANCE, err, abs(lag), rmse, p))
     if not scored:
         return None
-    matched = [s for s in scored if s[0]]
+    matched = [s for s in scored if s[0] and np.isfinite(s[3])]
     if matched:
-        best = min(matched, key=lambda s: (s[2], s[1]))
-        return dict(best[3]), True
+        best = min(matched, key=lambda s: s[3])
+        return dict(best[4]), True, min(s[2] for s in matched)
     best = min(scored, key=lambda s: s[1])
-    return dict(best[3]), False
+    return dict(best[4]), False, best[2]
 
 
 def _cast(v: float, integer: bool) -> float | int:
@@ -236,6 +247,7 @@ def run_benchmark(
     rows: list[Row] = []
     errors: list[str] = []
     residuals: dict[str, Any] = {}
+    outputs: dict[tuple[str, str], np.ndarray] = {}
     say = progress or (lambda msg: None)
     probe_case = next((c for c in cases if c.name == SPIKE_PROBE_CASE), cases[0])
     for case in cases:
@@ -250,12 +262,13 @@ def run_benchmark(
             say(f"{case.name}: {method.name}")
             try:
                 rows += _run_method(method, case, signal, target, clock,
-                                    probe=case is probe_case)
+                                    probe=case is probe_case, outputs=outputs)
             except Exception as err:  # noqa: BLE001 - one failing method must not stop the run
                 errors.append(f"{method.name} on {case.name}: {type(err).__name__}: {err}")
     settings = {"quick": quick, "jitter_ratio": jitter_ratio,
                 "jitter_tolerance": JITTER_TOLERANCE, "spike_probe_case": probe_case.name}
-    return BenchResult(cases, methods, rows, settings, residuals, clock() - start, errors)
+    return BenchResult(cases, methods, rows, settings, residuals, clock() - start, errors,
+                       outputs)
 
 
 def peers_fill(case: Case) -> np.ndarray:
@@ -266,9 +279,10 @@ def peers_fill(case: Case) -> np.ndarray:
 
 
 def _run_method(method: Method, case: Case, signal: Signal, target: float, clock,
-                *, probe: bool) -> list[Row]:
+                *, probe: bool, outputs: dict) -> list[Row]:
     out: list[Row] = []
     plans: list[tuple[str, Params, bool | None]] = [("a", method.default(signal), None)]
+    lag_min = math.nan
     best = oracle(method, case, signal)
     if best is not None:
         plans.append(("b", best, None))
@@ -276,11 +290,16 @@ def _run_method(method: Method, case: Case, signal: Signal, target: float, clock
         matched = match_jitter(method, case, signal, target)
         if matched is not None:
             plans.append(("c", matched[0], matched[1]))
+            lag_min = matched[2]
     for protocol, params, ok in plans:
         run, cost = _timed_run(method, signal, params, clock)
         row = evaluate(case, run.points, Row(case.name, method.name, method.mode, protocol,
                                              run.params, matched=ok))
         row.seconds_per_sample = cost
+        if protocol == "c":
+            row.lag_min = lag_min
+        if protocol == "a":
+            outputs[(case.name, method.name)] = run.points
         if probe and protocol in ("a", "b"):
             spiked, idx = spike_probe(case)
             srun = method.run(Signal(case.times, spiked, signal.rate, signal.sigma), params)

@@ -1,0 +1,517 @@
+"""Tables and the Markdown report of a benchmark run (every figure from the run).
+
+Display units: millimetres, milliseconds, microseconds.  A value that does
+not apply (no still segment, no gap, ...) is shown as an em dash, never as
+``nan``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import subprocess
+import tempfile
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy
+
+from mlsstream.bench.runner import BenchResult, Row
+
+DASH = "—"
+#: Issue 5 thresholds, applied to the figures of the run.
+FIXED_LAG_MARGIN = 1.15
+LEAK_LIMIT = 0.0005
+GAP_SIGMA_LIMIT = 2.0
+
+MM = 1e3
+MS = 1e3
+US = 1e6
+
+
+def fmt(value: Any, digits: int = 2, scale: float = 1.0) -> str:
+    """A number scaled and rounded, or an em dash when missing or not finite."""
+    if value is None:
+        return DASH
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int | float | np.floating | np.integer):
+        v = float(value) * scale
+        if not math.isfinite(v):
+            return DASH
+        return f"{v:.{digits}f}"
+    return str(value)
+
+
+def fmt_params(params: dict[str, Any]) -> str:
+    """Parameters as ``k=v`` pairs with 3 significant digits."""
+    parts = []
+    for k, v in params.items():
+        if k == "sigma":
+            parts.append(f"R=({v * MM:.3g} mm)^2")
+        elif isinstance(v, float):
+            parts.append(f"{k}={v:.3g}")
+        elif isinstance(v, list):
+            parts.append(f"{k}=[" + ", ".join(f"{x:.3g}" if isinstance(x, float) else str(x)
+                                              for x in v) + "]")
+        else:
+            parts.append(f"{k}={v}")
+    return " ".join(parts) if parts else "(defaults)"
+
+
+def table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+    """A Markdown table."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def plain_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A fixed-width text table for the console."""
+    cols = list(zip(header, *rows, strict=True)) if rows else [(h,) for h in header]
+    widths = [max(len(c) for c in col) for col in cols]
+    out = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))]
+    out.append("  ".join("-" * w for w in widths))
+    out += ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in
+                      enumerate(zip(r, widths, strict=True))) for r in rows]
+    return "\n".join(out)
+
+
+# ----------------------------------------------------------------- machine
+
+
+def machine_info() -> dict[str, str]:
+    """CPU model, cores, platform and library versions of this machine."""
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    commit = "unknown"
+    try:
+        here = Path(__file__).resolve().parent
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here,
+                                capture_output=True, text=True, timeout=10,
+                                check=False).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {
+        "cpu": cpu,
+        "cores": str(os.cpu_count()),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "commit": commit,
+    }
+
+
+# ----------------------------------------------------------------- selections
+
+
+def _rows(result: BenchResult, protocol: str, case: str) -> dict[str, Row]:
+    return {r.method: r for r in result.select(protocol=protocol, case=case)}
+
+
+def _peer(name: str) -> bool:
+    return not name.startswith("mls-") and name != "raw input"
+
+
+def _mode(result: BenchResult, name: str) -> str:
+    return next((m.mode for m in result.methods if m.name == name), "-")
+
+
+def best_peer(result: BenchResult, case: str, *, modes: Sequence[str],
+              protocols: Sequence[str] = ("a", "b")) -> Row | None:
+    """The peer row with the lowest moving RMSE on a case among modes and protocols."""
+    cands = [r for r in result.rows if r.case == case and _peer(r.method)
+             and r.mode in modes and r.protocol in protocols and math.isfinite(r.rmse)]
+    return min(cands, key=lambda r: r.rmse) if cands else None
+
+
+def has_mls(result: BenchResult) -> bool:
+    """True when the run included mlsstream entries."""
+    return any(m.family == "mlsstream" for m in result.methods)
+
+
+# ----------------------------------------------------------------- console
+
+
+def rmse_matrix(result: BenchResult, protocol: str) -> tuple[list[str], list[list[str]]]:
+    """Rows = methods, columns = cases (C1..), moving RMSE in mm."""
+    names = ["raw input"] + [m.name for m in result.methods]
+    header = ["method", *[f"C{i + 1}" for i in range(len(result.cases))]]
+    rows = []
+    for name in names:
+        cells = []
+        for case in result.cases:
+            r = _rows(result, protocol if name != "raw input" else "a", case.name).get(name)
+            cells.append(fmt(r.rmse if r else None, 2, MM))
+        if any(c != DASH for c in cells):
+            rows.append([name, *cells])
+    return header, rows
+
+
+def protocol_c_rows(result: BenchResult) -> list[list[str]]:
+    out = []
+    for case in result.cases:
+        for r in result.select(protocol="c", case=case.name):
+            out.append([case.name, r.method, fmt(r.jitter_first_ratio, 3),
+                        "yes" if r.matched else "NO", fmt(r.lag, 1, MS), fmt(r.lag_min, 1, MS),
+                        fmt(r.rmse, 2, MM), fmt(r.accel, 3, MM), fmt_params(r.params)])
+    return out
+
+
+C_HEADER = ["case", "method", "J/Jin (still)", "matched", "lag ms", "least lag ms", "RMSE mm",
+            "accel mm/fr^2", "parameters"]
+
+
+def format_console(result: BenchResult) -> str:
+    """The table printed by ``mlsstream bench``."""
+    parts = ["Cases:"]
+    parts += [f"  C{i + 1} {c.name}" for i, c in enumerate(result.cases)]
+    for protocol, title in (("a", "moving RMSE (mm), protocol (a) default/automatic parameters"),
+                            ("b", "moving RMSE (mm), protocol (b) oracle-tuned")):
+        header, rows = rmse_matrix(result, protocol)
+        parts += ["", title, plain_table(header, rows)]
+    parts += ["", (f"protocol (c) matched jitter J/Jin = {result.settings['jitter_ratio']:g} "
+              "on the first still segment, least RMSE among matched"),
+              plain_table(C_HEADER[:-1], [r[:-1] for r in protocol_c_rows(result)])]
+    tgt = targets(result)
+    if tgt["lines"]:
+        parts += ["", "issue 5 targets:"] + [f"  {line}" for line in tgt["lines"]]
+    parts += ["", f"elapsed {result.elapsed:.1f} s"]
+    if result.errors:
+        parts += ["errors:"] + [f"  {e}" for e in result.errors]
+    return "\n".join(parts)
+
+
+# ----------------------------------------------------------------- targets
+
+
+def targets(result: BenchResult) -> dict[str, Any]:
+    """Issue 5 comparisons computed from the rows: tables, one-line verdicts, shortfalls."""
+    out: dict[str, Any] = {"tables": [], "lines": [], "behind": []}
+    synthetic = [c for c in result.cases if c.kind == "synthetic"]
+    mls = has_mls(result)
+    if not mls:
+        out["lines"].append("mlsstream.offline.smooth_timed is not available in this build: "
+                            "no mlsstream entries, targets not evaluated")
+
+    # 1. offline (a) vs best oracle-tuned peer of any mode
+    rows = []
+    for c in result.cases:
+        peer = best_peer(result, c.name, modes=("causal", "fixed-lag", "offline"),
+                         protocols=("b",))
+        mine = _rows(result, "a", c.name).get("mls-offline")
+        ratio = mine.rmse / peer.rmse if mine and peer else math.nan
+        met = (ratio <= 1.0 and ((ratio < 1.0) if c.tags & {"corner", "spike"} else True))
+        rows.append([c.name, c.kind, fmt(mine.rmse if mine else None, 3, MM),
+                     peer.method if peer else DASH, fmt(peer.rmse if peer else None, 3, MM),
+                     fmt(ratio, 3), ("yes" if met else "NO") if mine else DASH])
+        if mine and peer and not met and c.kind == "synthetic":
+            out["behind"].append(f"offline (a) on {c.name}: mls-offline {mine.rmse * MM:.3f} mm "
+                                 f"vs {peer.method} (b) {peer.rmse * MM:.3f} mm "
+                                 f"(x{ratio:.2f})")
+    out["tables"].append((
+        ("Offline at automatic parameters vs the best oracle-tuned peer (any mode); target: "
+        "ratio <= 1 on every synthetic case, < 1 on corner and spike cases"),
+        ["case", "kind", "mls-offline (a) RMSE mm", "best peer (b)", "peer RMSE mm", "ratio",
+         "met"], rows))
+    if mls:
+        done = [r for r in rows if r[0] in {c.name for c in synthetic} and r[-1] != DASH]
+        n_met = sum(r[-1] == "yes" for r in done)
+        out["lines"].append(f"offline (a) vs best oracle peer: met on {n_met}/{len(done)} "
+                            "synthetic cases")
+
+    # 2. fixed lag 50 ms (a) vs best offline peer (a or b)
+    rows = []
+    for c in result.cases:
+        peer = best_peer(result, c.name, modes=("offline",))
+        mine = _rows(result, "a", c.name).get("mls-fixed-lag-50ms")
+        ratio = mine.rmse / peer.rmse if mine and peer else math.nan
+        met = ratio <= FIXED_LAG_MARGIN
+        rows.append([c.name, fmt(mine.rmse if mine else None, 3, MM),
+                     peer.method + f" ({peer.protocol})" if peer else DASH,
+                     fmt(peer.rmse if peer else None, 3, MM), fmt(ratio, 3),
+                     ("yes" if met else "NO") if mine else DASH])
+        if mine and peer and not met:
+            out["behind"].append(f"fixed-lag 50 ms (a) on {c.name}: {mine.rmse * MM:.3f} mm vs "
+                                 f"best offline {peer.method} {peer.rmse * MM:.3f} mm "
+                                 f"(x{ratio:.2f}, target x{FIXED_LAG_MARGIN})")
+    out["tables"].append((
+        (f"Fixed lag 50 ms at automatic parameters vs the best offline peer (a or b); target: "
+        f"ratio <= {FIXED_LAG_MARGIN}"),
+        ["case", "mls-fixed-lag-50ms (a) RMSE mm", "best offline peer", "peer RMSE mm", "ratio",
+         "met"], rows))
+    if mls:
+        n_met = sum(r[-1] == "yes" for r in rows)
+        out["lines"].append(f"fixed-lag 50 ms vs best offline peer: within "
+                            f"{FIXED_LAG_MARGIN:g}x on {n_met}/{len(rows)} cases")
+
+    # 3. causal at matched jitter
+    rows = []
+    for c in result.cases:
+        cr = _rows(result, "c", c.name)
+        if not cr:
+            continue
+        mine = cr.get("mls-causal")
+        for peer_name in ("one-euro", "kalman-cv", "sg-causal"):
+            p = cr.get(peer_name)
+            if p is None:
+                continue
+            ok_lag = mine is not None and abs(mine.lag) < min(abs(p.lag), p.lag_min)
+            ok_rmse = mine is not None and mine.rmse < p.rmse
+            rows.append([c.name, peer_name, fmt(p.lag, 2, MS), fmt(p.lag_min, 2, MS),
+                         fmt(p.rmse, 3, MM),
+                         fmt(mine.lag if mine else None, 2, MS),
+                         fmt(mine.rmse if mine else None, 3, MM),
+                         ("yes" if ok_lag and ok_rmse else "NO") if mine else DASH])
+            if mine and not (ok_lag and ok_rmse):
+                out["behind"].append(
+                    f"causal (c) on {c.name} vs {peer_name}: lag {mine.lag * MS:.2f} vs "
+                    f"{p.lag * MS:.2f} ms, RMSE {mine.rmse * MM:.3f} vs {p.rmse * MM:.3f} mm")
+    out["tables"].append((
+        ("Causal at matched still jitter (protocol c): lower |lag| and lower moving RMSE than "
+        "each tuned peer"),
+        ["case", "peer", "peer lag ms", "peer RMSE mm", "mls-causal lag ms",
+         "mls-causal RMSE mm", "both lower"], rows))
+    if mls and rows:
+        n_met = sum(r[-1] == "yes" for r in rows)
+        out["lines"].append(f"causal at matched jitter: better in lag and RMSE in "
+                            f"{n_met}/{len(rows)} comparisons")
+
+    # 4. single spike leakage
+    rows = []
+    probe = result.settings.get("spike_probe_case")
+    for r in result.rows:
+        if r.case == probe and r.protocol in ("a", "b") and math.isfinite(r.leak):
+            rows.append([r.method, r.protocol, fmt(r.leak, 2, MM), fmt(r.leak_neighbours, 3, MM),
+                         fmt(r.leak_neighbours / 0.05, 4)])
+            if r.method.startswith("mls-") and r.protocol == "a" and r.leak_neighbours >= LEAK_LIMIT:
+                out["behind"].append(f"spike leakage of {r.method} (a): "
+                                     f"{r.leak_neighbours * MM:.3f} mm at the neighbours "
+                                     f"(target < {LEAK_LIMIT * MM:g} mm)")
+    out["tables"].append((
+        (f"One 5 cm spike on {probe} (2 mm noise): output shift; target for mlsstream: "
+        f"< {LEAK_LIMIT * MM:g} mm at the neighbours"),
+        ["method", "protocol", "max shift mm (incl. spiked sample)", "max shift at neighbours mm",
+         "neighbours / amplitude"], rows))
+
+    # 5. corner error
+    rows = []
+    for c in result.cases:
+        if "corner" not in c.tags:
+            continue
+        crs = [r for r in result.rows if r.case == c.name and math.isfinite(r.corner)
+               and r.method != "raw input" and r.protocol in ("a", "b")]
+        peers_best = min((r.corner for r in crs if _peer(r.method)), default=math.nan)
+        for r in sorted(crs, key=lambda r: r.corner):
+            rows.append([c.name, r.method, r.protocol, fmt(r.corner, 2, MM),
+                         fmt(math.degrees(r.corner_angle) if math.isfinite(r.corner_angle)
+                             else math.nan, 2)])
+            if r.method.startswith("mls-") and r.protocol == "a" and not r.corner < peers_best:
+                out["behind"].append(f"corner error on {c.name}: {r.method} (a) "
+                                     f"{r.corner * MM:.2f} mm vs best peer "
+                                     f"{peers_best * MM:.2f} mm")
+    out["tables"].append((
+        ("Corner position error (max within +-50 ms of each corner) and turn-angle error; "
+        "target: mlsstream below every peer"),
+        ["case", "method", "protocol", "corner error mm", "angle error deg"], rows))
+
+    # 6. gaps
+    rows = []
+    for c in result.cases:
+        if "gap" not in c.tags:
+            continue
+        for r in result.rows:
+            if r.case == c.name and r.protocol in ("a", "b") and math.isfinite(r.gap_rmse):
+                ratio = r.gap_rmse / c.sigma
+                rows.append([c.name, r.method, r.protocol, fmt(r.gap_rmse, 2, MM),
+                             fmt(ratio, 2), fmt(r.recovery, 1, MS)])
+                if r.method.startswith("mls-") and r.protocol == "a" and not (
+                        ratio <= GAP_SIGMA_LIMIT) and c.kind == "synthetic":
+                    out["behind"].append(f"gap bridging on {c.name}: {r.method} (a) gap RMSE "
+                                         f"{r.gap_rmse * MM:.2f} mm = {ratio:.2f} sigma "
+                                         f"(target <= {GAP_SIGMA_LIMIT:g})")
+    out["tables"].append((
+        (f"Error over dropouts: gap RMSE, as a multiple of the noise sigma (target <= "
+        f"{GAP_SIGMA_LIMIT:g} for mlsstream on the 100 ms dropouts), recovery to < 2 sigma"),
+        ["case", "method", "protocol", "gap RMSE mm", "gap RMSE / sigma", "recovery ms"], rows))
+
+    # 7. order violations
+    rows = []
+    for m in result.methods:
+        vals = [r.order for r in result.rows if r.method == m.name and r.protocol == "a"
+                and math.isfinite(r.order)]
+        if vals:
+            rows.append([m.name, fmt(100 * float(np.mean(vals)), 3), fmt(100 * max(vals), 3)])
+    raw = [r.order for r in result.rows if r.method == "raw input" and math.isfinite(r.order)]
+    if raw:
+        rows.insert(0, ["raw input", fmt(100 * float(np.mean(raw)), 3), fmt(100 * max(raw), 3)])
+    out["tables"].append((
+        ("Order violations (protocol a): % of forward pairs whose output steps back along the "
+        "true curve by more than 0.1 sigma"),
+        ["method", "mean over cases %", "worst case %"], rows))
+
+    # 8. cost per sample
+    rows = []
+    ref = result.cases[0].name if result.cases else ""
+    for r in result.select(protocol="a", case=ref):
+        if math.isfinite(r.seconds_per_sample):
+            rows.append([r.method, r.mode, fmt(r.seconds_per_sample, 2, US)])
+    out["tables"].append((
+        (f"Cost per 3-D sample at default parameters on {ref} (whole-record wall time / samples; "
+        "not the streaming speed benchmark of issue 9)"),
+        ["method", "mode", "us per sample"], rows))
+    return out
+
+
+# ----------------------------------------------------------------- report
+
+
+FULL_HEADER = ["method", "mode", "prot", "parameters", "RMSE mm", "J mm", "J/Jin",
+               "lag ms", "accel mm/fr^2", "tan mm", "norm mm", "order %", "gap RMSE mm",
+               "recov ms", "corner mm", "spike-zone RMSE mm", "us/sample"]
+
+
+def _full_row(r: Row) -> list[str]:
+    return [r.method, r.mode, r.protocol, fmt_params(r.params), fmt(r.rmse, 3, MM),
+            fmt(r.jitter, 3, MM), fmt(r.jitter_ratio, 3), fmt(r.lag, 2, MS),
+            fmt(r.accel, 4, MM), fmt(r.tangential, 3, MM), fmt(r.normal, 3, MM),
+            fmt(r.order, 3, 100), fmt(r.gap_rmse, 3, MM), fmt(r.recovery, 1, MS),
+            fmt(r.corner, 2, MM), fmt(r.spike_rmse, 3, MM), fmt(r.seconds_per_sample, 2, US)]
+
+
+def render(result: BenchResult, *, command: str, plots: Sequence[str] = (),
+           date: str | None = None, machine: dict[str, str] | None = None) -> str:
+    """The Markdown report."""
+    machine = machine_info() if machine is None else machine
+    date = date or _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    s = result.settings
+    lines = [
+        "# mlsstream benchmark report",
+        "",
+        "## Run",
+        "",
+        f"- Command: `{command}`",
+        f"- Date: {date}",
+        f"- Machine: {machine['cpu']}, {machine['cores']} cores, {machine['platform']}",
+        (f"- Software: Python {machine['python']}, NumPy {machine['numpy']}, SciPy "
+        f"{machine['scipy']}, mlsstream commit {machine['commit']}"),
+        f"- Elapsed: {result.elapsed:.1f} s; quick: {'yes' if s['quick'] else 'no'}",
+        (f"- Protocol (c) target: J/Jin = {s['jitter_ratio']:g} on the first still segment, "
+        f"tolerance +-{s['jitter_tolerance'] * 100:g} %; fixed lag 50 ms; spike probe on "
+        f"{s['spike_probe_case']}"),
+        f"- mlsstream entries: {'yes' if has_mls(result) else 'no (mlsstream.offline not available)'}",
+        "",
+        ("Units: mm, ms, us. RMSE is over moving samples with input present (spiked samples "
+        "excluded), without lag compensation. J is the jitter on still segments, J/Jin its "
+        "ratio to the raw input's. Lag is the best shift of the output against the truth on "
+        "moving samples (parabola-refined; negative = ahead). Accel error in mm per frame^2 at "
+        "the case's rate. tan/norm: RMS error along and across the true track. Order: % of "
+        "forward pairs stepping back along the true curve. A dash means not applicable."),
+        "",
+        "## Methods",
+        "",
+        table(["method", "mode", "defaults, automatic choices and gap handling"],
+              [[m.name, m.mode, m.note] for m in result.methods]),
+        "",
+        "## Cases",
+        "",
+        table(["id", "case", "kind", "description", "samples", "s", "rate Hz", "noise mm",
+               "noise est. mm", "still s", "missing %", "corners", "spikes"],
+              [[f"C{i + 1}", c.name, c.kind, c.description, str(c.n), fmt(c.duration, 1),
+                fmt(c.rate, 0), fmt(c.sigma, 2, MM),
+                fmt(result.residuals.get(c.name, {}).get("sigma_estimated"), 3, MM),
+                fmt(float(np.sum(np.diff(c.times, prepend=c.times[0])[c.still])), 2),
+                fmt(100 * float(np.mean(c.gap)), 1), str(len(c.corners)), str(len(c.spikes))]
+               for i, c in enumerate(result.cases)]),
+        "",
+        "## Summary: moving RMSE (mm)",
+        "",
+    ]
+    for protocol, title in (("a", "Protocol (a), default or automatic parameters"),
+                            ("b", "Protocol (b), oracle-tuned by grid search against the truth")):
+        header, rows = rmse_matrix(result, protocol)
+        lines += [f"### {title}", "", table(header, rows), ""]
+    lines += ["### Protocol (c), matched still jitter", "",
+              ("Each method's knob (1 euro: mincutoff per beta; Kalman: q; SG: window per order; "
+              "mlsstream: its smoothing parameter) is bisected to the target jitter on the first "
+              "still segment; among the settings within tolerance the lowest moving RMSE is kept "
+              "(its lag in 'lag ms'); 'least lag ms' is the smallest |lag| any matched setting "
+              "reaches."), "",
+              table(C_HEADER, protocol_c_rows(result)), ""]
+    tgt = targets(result)
+    lines += ["## Targets (issue 5) and other figures", ""]
+    lines += [f"- {line}" for line in tgt["lines"]] + [""]
+    for title, header, rows in tgt["tables"]:
+        lines += [f"### {title}", "", table(header, rows) if rows else "(no rows in this run)", ""]
+    lines += ["## Where mlsstream is behind a peer", ""]
+    if not has_mls(result):
+        lines += ["Not evaluated: no mlsstream entries in this run.", ""]
+    elif tgt["behind"]:
+        lines += [f"- {b}" for b in tgt["behind"]] + [""]
+    else:
+        lines += ["Nowhere in this run.", ""]
+    lines += ["## Full results per case (protocols a and b)", ""]
+    for i, c in enumerate(result.cases):
+        rows = [r for r in result.rows if r.case == c.name and r.protocol in ("a", "b")]
+        lines += [f"### C{i + 1} {c.name}", "", c.description, "",
+                  table(FULL_HEADER, [_full_row(r) for r in rows]), ""]
+    if plots:
+        lines += ["## Plots", ""] + [f"![{Path(p).stem}]({Path(p).name})" for p in plots] + [""]
+    if result.errors:
+        lines += ["## Errors", ""] + [f"- {e}" for e in result.errors] + [""]
+    return "\n".join(lines)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _json_rows(result: BenchResult) -> list[dict[str, Any]]:
+    def clean(v: Any) -> Any:
+        if isinstance(v, float | np.floating):
+            return float(v) if math.isfinite(v) else None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        return v
+
+    return [clean(dict(r.__dict__)) for r in result.rows]
+
+
+def write_report(result: BenchResult, out_dir: str | os.PathLike[str], *, command: str,
+                 plots: bool = True) -> Path:
+    """Write ``report.md``, ``results.json`` and (with matplotlib) PNG plots; returns the report."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    made: list[str] = []
+    if plots:
+        from mlsstream.bench import plots as plotting
+
+        made = plotting.make_plots(result, out)
+    text = render(result, command=command, plots=made)
+    path = out / "report.md"
+    _atomic_write(path, text.encode())
+    _atomic_write(out / "results.json", json.dumps(
+        {"settings": result.settings, "machine": machine_info(), "rows": _json_rows(result),
+         "errors": result.errors}, indent=1, default=str).encode())
+    return path

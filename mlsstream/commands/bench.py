@@ -1,0 +1,55 @@
+"""``mlsstream bench``: the benchmark against peer filters (1 euro, Kalman, SG, Butterworth,
+GCV spline), writing a Markdown report, results.json and PNG plots into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``bench`` command."""
+    p = subparsers.add_parser(
+        "bench", help="benchmark mlsstream against peer filters",
+        description="Run every method on synthetic and recorded cases under protocols "
+                    "(a) defaults, (b) oracle-tuned, (c) matched jitter; print a table and "
+                    "write report.md, results.json and plots into --out.")
+    p.add_argument("--out", default="bench-out", metavar="DIR",
+                   help="output folder (default: bench-out)")
+    p.add_argument("--quick", action="store_true", help="small case set, under a minute")
+    p.add_argument("--no-real", action="store_true",
+                   help="skip the ../shared/data recordings (synthetic cases only)")
+    p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    p.add_argument("--cases", metavar="TEXT", help="only cases whose name contains TEXT")
+    p.add_argument("--jitter-ratio", type=float, default=0.3, metavar="R",
+                   help="protocol (c) target jitter J_out/J_in, in (0, 1) (default 0.3)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark; prints the table, then the report's path."""
+    from mlsstream.bench import format_console
+    from mlsstream.bench import run as run_bench
+
+    argv = ["mlsstream", "bench", "--out", args.out]
+    for flag, on in (("--quick", args.quick), ("--no-real", args.no_real),
+                     ("--no-plots", args.no_plots)):
+        if on:
+            argv.append(flag)
+    if args.cases:
+        argv += ["--cases", args.cases]
+    if args.jitter_ratio != 0.3:
+        argv += ["--jitter-ratio", str(args.jitter_ratio)]
+
+    def progress(msg: str) -> None:
+        if args.verbose:
+            print(msg, file=sys.stderr)
+
+    result, path = run_bench(args.out, quick=args.quick, real=not args.no_real,
+                             jitter_ratio=args.jitter_ratio, plots=not args.no_plots,
+                             select=args.cases, command=shlex.join(argv), progress=progress)
+    print(format_console(result))
+    print(f"report: {path}")
+    return 0
