@@ -372,9 +372,9 @@ def synthetic_specs(quick: bool = False) -> list[SyntheticSpec]:
     """The synthetic cases of the default (or ``--quick``) run."""
     if quick:
         return [
-            SyntheticSpec("reach", 120, 0.002, duration=6.0),
-            SyntheticSpec("polygon", 120, 0.002, duration=5.0, speed=0.4),
-            SyntheticSpec("lissajous", 120, 0.002, duration=5.0, dropouts=3),
+            SyntheticSpec("reach", 120, 0.002, duration=5.5),
+            SyntheticSpec("polygon", 120, 0.002, duration=4.5, speed=0.4),
+            SyntheticSpec("lissajous", 120, 0.002, duration=4.5, dropouts=2),
         ]
     return [
         SyntheticSpec("reach", 120, 0.002),

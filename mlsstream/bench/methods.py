@@ -14,6 +14,7 @@ discovered from its signature.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import inspect
 from collections.abc import Callable, Mapping, Sequence
@@ -131,6 +132,10 @@ class Method:
         Protocol (c) (causal and fixed-lag methods).
     run_many : callable or None
         ``run_many(signal, list of params) -> list of Run``, a vectorised run.
+    axes : callable or None
+        ``axes(signal) -> {name: values}``: instead of a full grid, protocol (b)
+        runs a coordinate search from the defaults, one parameter at a time in
+        this order (for expensive methods).
     note : str
         How defaults are chosen and how gaps are treated (for the report).
     """
@@ -143,6 +148,7 @@ class Method:
     grid: Callable[[Signal], list[Params]] | None = None
     knob: Knob | None = None
     run_many: Callable[[Signal, Sequence[Mapping[str, Any]]], list[Run]] | None = None
+    axes: Callable[[Signal], dict[str, list[Any]]] | None = None
     note: str = ""
     tags: frozenset[str] = field(default_factory=frozenset)
 
@@ -352,27 +358,23 @@ def offline_methods() -> list[Method]:
 
 # ----------------------------------------------------------------- mlsstream
 
-#: Oracle grids and protocol-c knob ranges for smooth_timed keyword parameters, by name.
-#: Unknown keywords are left at their defaults.  Values are functions of the signal.
-MLS_GRIDS: dict[str, Callable[[Signal], list[Any]]] = {
-    "bandwidth": lambda s: [float(s.sigma * k) for k in (2.0, 4.0, 8.0, 16.0, 32.0)],
-    "smoothness": lambda s: [0.25, 0.5, 1.0, 2.0, 4.0],
-    "time_scale": lambda s: [0.01, 0.02, 0.05, 0.1, 0.2],
-    "window_time": lambda s: [0.05, 0.1, 0.2, 0.4],
-    "window_size": lambda s: [9, 17, 31, 61],
-    "window": lambda s: [9, 17, 31, 61],
+#: Oracle values for smooth_timed keyword parameters, by name, searched one parameter at a
+#: time (coordinate search from the automatic defaults).  Unknown keywords keep their
+#: defaults.  Values are functions of the signal (and of the quick flag).
+MLS_AXES: dict[str, Callable[[Signal, bool], list[Any]]] = {
+    "smoothness": lambda s, q: [0.5, 2.0] if q else [0.25, 0.5, 2.0, 4.0],
+    "time_scale": lambda s, q: [0.025, 0.1] if q else [0.02, 0.035, 0.07, 0.1],
+    # multiples of the automatic bandwidth 3 sqrt(3) sigma
+    "bandwidth": lambda s, q: ([] if q else
+                               [float(k * 3 * np.sqrt(3) * s.sigma) for k in (0.5, 2.0)]),
 }
+#: Protocol (c) knob per keyword (first present wins): bounds and whether integer.
 MLS_KNOBS: dict[str, tuple[Callable[[Signal], tuple[float, float]], bool]] = {
     "smoothness": (lambda s: (0.02, 50.0), False),
+    "time_scale": (lambda s: (0.003, 1.0), False),
     "bandwidth": (lambda s: (0.5 * s.sigma, 200.0 * s.sigma), False),
-    "time_scale": (lambda s: (0.002, 1.0), False),
-    "window_time": (lambda s: (0.02, 1.5), False),
-    "window_size": (lambda s: (5.0, 2.0 * s.rate), True),
-    "window": (lambda s: (5.0, 2.0 * s.rate), True),
 }
-#: How many grid parameters to combine at most (the MLS runs are the expensive ones).
-MLS_MAX_GRID = 2
-_RESERVED = {"times", "points", "mode", "lag", "trackers"}
+_RESERVED = {"times", "points", "mode", "lag", "trackers", "config"}
 
 
 def _json_safe(value: Any) -> Any:
@@ -387,7 +389,23 @@ def _json_safe(value: Any) -> Any:
     return value if isinstance(value, int | float | str | bool | type(None)) else repr(value)
 
 
-def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None) -> list[Method]:
+def _keyword_names(fn: Callable[..., Any]) -> list[str]:
+    """Keyword parameters of ``fn``; with ``**params`` also the fields of its module's
+    ``SmootherConfig`` dataclass (how smooth_timed takes its parameters)."""
+    sig = inspect.signature(fn)
+    names = [n for n, p in sig.parameters.items()
+             if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
+             and p.default is not inspect.Parameter.empty]
+    if any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+        module = importlib.import_module(fn.__module__)
+        config = getattr(module, "SmootherConfig", None)
+        if config is not None and dataclasses.is_dataclass(config):
+            names += [f.name for f in dataclasses.fields(config)]
+    return [n for n in dict.fromkeys(names) if n not in _RESERVED]
+
+
+def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None, *,
+                      quick: bool = False) -> list[Method]:
     """``mls-offline``, ``mls-fixed-lag-50ms`` and ``mls-causal`` when smooth_timed exists.
 
     Parameters
@@ -395,19 +413,18 @@ def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None) -> list[Me
     smooth_timed : callable, optional
         Defaults to ``mlsstream.offline.smooth_timed``; when that does not
         import, no entries are returned.
+    quick : bool
+        Fewer oracle values (the ``--quick`` run).
     """
     if smooth_timed is None:
         try:
             smooth_timed = importlib.import_module("mlsstream.offline").smooth_timed
         except (ImportError, AttributeError):
             return []
-    sig = inspect.signature(smooth_timed)
-    names = [n for n, p in sig.parameters.items()
-             if n not in _RESERVED and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
-             and p.default is not inspect.Parameter.empty]
-    tunable = [n for n in names if n in MLS_GRIDS][:MLS_MAX_GRID]
+    names = _keyword_names(smooth_timed)
+    tunable = [n for n in MLS_AXES if n in names]
     knob_name = next((n for n in MLS_KNOBS if n in names), None)
-    has_lag = "lag" in sig.parameters
+    has_lag = "lag" in names or "lag" in inspect.signature(smooth_timed).parameters
 
     def make(mode: str, lag_s: float | None) -> Method:
         def run(signal: Signal, p: Mapping[str, Any]) -> Run:
@@ -418,11 +435,8 @@ def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None) -> list[Me
             used = _json_safe(dict(getattr(res, "params", {}) or {}))
             return Run(np.asarray(res.points, dtype=np.float64)[:, :3], used or dict(p))
 
-        def grid(signal: Signal) -> list[Params]:
-            combos: list[Params] = [{}]
-            for n in tunable:
-                combos = [{**c, n: v} for c in combos for v in MLS_GRIDS[n](signal)]
-            return combos
+        def axes(signal: Signal) -> dict[str, list[Any]]:
+            return {n: MLS_AXES[n](signal, quick) for n in tunable}
 
         knob = None
         if knob_name is not None and mode != "offline":
@@ -431,17 +445,18 @@ def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None) -> list[Me
         suffix = {"offline": "offline", "fixed-lag": "fixed-lag-50ms", "causal": "causal"}[mode]
         return Method(
             name=f"mls-{suffix}", family="mlsstream", mode=mode, run=run,
-            default=lambda s: {}, grid=grid if tunable else None, knob=knob,
+            default=lambda s: {}, axes=axes if tunable else None, knob=knob,
             note=f"mlsstream.offline.smooth_timed(mode={mode!r}"
-                 + (f", lag={lag_s:g} s" if lag_s is not None else "")
-                 + "), automatic parameters in (a); grid over "
-                 + (", ".join(tunable) or "nothing") + " in (b)",
+                 + (f", lag={lag_s:g}" if lag_s is not None else "")
+                 + "), automatic parameters in (a); (b) searches "
+                 + (", ".join(tunable) or "nothing") + " one at a time"
+                 + (f"; (c) tunes {knob_name}" if knob else ""),
         )
 
     return [make("offline", None), make("fixed-lag", FIXED_LAG), make("causal", 0.0)]
 
 
-def registry(*, include_mlsstream: bool = True) -> list[Method]:
+def registry(*, include_mlsstream: bool = True, quick: bool = False) -> list[Method]:
     """Every method of the benchmark, mlsstream first when available."""
-    methods = mlsstream_methods() if include_mlsstream else []
+    methods = mlsstream_methods(quick=quick) if include_mlsstream else []
     return [*methods, one_euro_method(), *kalman_methods(), *savgol_methods(), *offline_methods()]

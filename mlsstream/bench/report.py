@@ -335,17 +335,24 @@ def targets(result: BenchResult) -> dict[str, Any]:
         for r in result.rows:
             if r.case == c.name and r.protocol in ("a", "b") and math.isfinite(r.gap_rmse):
                 ratio = r.gap_rmse / c.sigma
-                rows.append([c.name, r.method, r.protocol, fmt(r.gap_rmse, 2, MM),
-                             fmt(ratio, 2), fmt(r.recovery, 1, MS)])
+                rows.append([c.name, r.method, r.protocol, fmt(r.gap_bridged, 1, 100),
+                             fmt(r.gap_rmse, 2, MM), fmt(ratio, 2), fmt(r.recovery, 1, MS)])
                 if r.method.startswith("mls-") and r.protocol == "a" and not (
                         ratio <= GAP_SIGMA_LIMIT) and c.kind == "synthetic":
                     out["behind"].append(f"gap bridging on {c.name}: {r.method} (a) gap RMSE "
                                          f"{r.gap_rmse * MM:.2f} mm = {ratio:.2f} sigma "
                                          f"(target <= {GAP_SIGMA_LIMIT:g})")
+            elif (r.case == c.name and r.protocol == "a" and r.method.startswith("mls-")
+                  and r.gap_bridged == 0.0):
+                rows.append([c.name, r.method, r.protocol, fmt(0.0, 1), DASH, DASH,
+                             fmt(r.recovery, 1, MS)])
+                out["behind"].append(f"gap bridging on {c.name}: {r.method} (a) leaves the "
+                                     "dropouts missing (NaN output), so nothing is bridged")
     out["tables"].append((
         (f"Error over dropouts: gap RMSE, as a multiple of the noise sigma (target <= "
         f"{GAP_SIGMA_LIMIT:g} for mlsstream on the 100 ms dropouts), recovery to < 2 sigma"),
-        ["case", "method", "protocol", "gap RMSE mm", "gap RMSE / sigma", "recovery ms"], rows))
+        ["case", "method", "protocol", "gap rows with output %", "gap RMSE mm",
+         "gap RMSE / sigma", "recovery ms"], rows))
 
     # 7. order violations
     rows = []
@@ -380,7 +387,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
 
 FULL_HEADER = ["method", "mode", "prot", "parameters", "RMSE mm", "J mm", "J/Jin",
                "lag ms", "accel mm/fr^2", "tan mm", "norm mm", "order %", "gap RMSE mm",
-               "recov ms", "corner mm", "spike-zone RMSE mm", "us/sample"]
+               "recov ms", "corner mm", "spike-zone RMSE mm", "NaN out %", "us/sample"]
 
 
 def _full_row(r: Row) -> list[str]:
@@ -388,7 +395,8 @@ def _full_row(r: Row) -> list[str]:
             fmt(r.jitter, 3, MM), fmt(r.jitter_ratio, 3), fmt(r.lag, 2, MS),
             fmt(r.accel, 4, MM), fmt(r.tangential, 3, MM), fmt(r.normal, 3, MM),
             fmt(r.order, 3, 100), fmt(r.gap_rmse, 3, MM), fmt(r.recovery, 1, MS),
-            fmt(r.corner, 2, MM), fmt(r.spike_rmse, 3, MM), fmt(r.seconds_per_sample, 2, US)]
+            fmt(r.corner, 2, MM), fmt(r.spike_rmse, 3, MM), fmt(r.nan_fraction, 2, 100),
+            fmt(r.seconds_per_sample, 2, US)]
 
 
 def render(result: BenchResult, *, command: str, plots: Sequence[str] = (),

@@ -28,7 +28,7 @@ import numpy as np
 
 from mlsstream import metrics
 from mlsstream.bench.cases import Case, build_cases, spike_probe
-from mlsstream.bench.methods import Method, Params, Signal, registry
+from mlsstream.bench.methods import Method, Params, Signal, lag_samples, registry
 
 #: Target jitter of protocol (c), as a fraction of the input's jitter (peers.md 3.1).
 JITTER_RATIO = 0.3
@@ -68,6 +68,9 @@ class Row:
     leak: float = math.nan
     leak_neighbours: float = math.nan
     finite: bool = True
+    nan_fraction: float = 0.0
+    nan_in_input_rows: float = 0.0
+    gap_bridged: float = math.nan
 
 
 @dataclass
@@ -93,11 +96,23 @@ class BenchResult:
                 and (method is None or r.method == method)]
 
 
+def _moving(case: Case, output: np.ndarray) -> np.ndarray:
+    """Moving samples with input present, no spike, and a finite output."""
+    return case.moving & case.valid & ~case.spike_mask & np.all(np.isfinite(output), axis=1)
+
+
 def evaluate(case: Case, output: np.ndarray, row: Row) -> Row:
-    """Fill ``row`` with every metric of ``output`` on ``case``."""
+    """Fill ``row`` with every metric of ``output`` on ``case``.
+
+    Output rows that are not finite (e.g. left missing in a gap) are counted
+    in ``nan_fraction`` and left out of the other metrics.
+    """
     t, p, y = case.times, case.truth, output
-    row.finite = bool(np.all(np.isfinite(y)))
-    valid = case.valid & ~case.spike_mask
+    fin = np.all(np.isfinite(y), axis=1)
+    row.finite = bool(fin.all())
+    row.nan_fraction = float(np.mean(~fin))
+    row.nan_in_input_rows = float(np.mean(~fin[case.valid])) if case.valid.any() else 0.0
+    valid = case.valid & ~case.spike_mask & fin
     moving = case.moving & valid
     row.rmse = metrics.rmse(y, p, moving)
     row.rmse_all = metrics.rmse(y, p, np.ones(case.n, bool))
@@ -114,7 +129,8 @@ def evaluate(case: Case, output: np.ndarray, row: Row) -> Row:
     row.order = metrics.order_violations(y, p, case.moving, eps=0.1 * case.sigma,
                                          search=max(3, round(0.1 * case.rate)))
     if case.gap.any():
-        row.gap_rmse = metrics.gap_rmse(y, p, case.gap)
+        row.gap_bridged = float(np.mean(fin[case.gap]))
+        row.gap_rmse = metrics.gap_rmse(y, p, case.gap & fin)
         row.recovery = metrics.recovery_time(y, p, t, case.gap, threshold=2 * case.sigma)
     if len(case.corners):
         k = max(2, round(0.05 * case.rate))
@@ -128,17 +144,34 @@ def evaluate(case: Case, output: np.ndarray, row: Row) -> Row:
     return row
 
 
-def _timed_run(method: Method, signal: Signal, params: Params, clock) -> tuple[Any, float]:
-    start = clock()
-    run = method.run(signal, params)
-    return run, (clock() - start) / len(signal.times)
+class RunCache:
+    """Single runs of one method on one signal, timed, each parameter set run once."""
+
+    def __init__(self, method: Method, signal: Signal, clock: Callable[[], float]):
+        self.method, self.signal, self.clock = method, signal, clock
+        self._runs: dict[str, tuple[Any, float]] = {}
+
+    def get(self, params: Params) -> tuple[Any, float]:
+        """``(Run, seconds per sample)`` for ``params``."""
+        key = repr(sorted(params.items()))
+        if key not in self._runs:
+            start = self.clock()
+            run = self.method.run(self.signal, params)
+            self._runs[key] = (run, (self.clock() - start) / len(self.signal.times))
+        return self._runs[key]
+
+    def many(self, params: Sequence[Params]) -> list[Any]:
+        """Runs for several parameter sets: vectorised when the method can, else cached."""
+        if self.method.run_many is not None and len(params) > 1:
+            return self.method.run_many(self.signal, params)
+        return [self.get(p)[0] for p in params]
 
 
 def _best(case: Case, runs, key: Callable[[Row], float]) -> tuple[int, Row]:
     best_i, best_row = -1, None
     for i, run in enumerate(runs):
         row = Row(case.name, "", "", "", run.params)
-        row.rmse = metrics.rmse(run.points, case.truth, case.moving & case.valid & ~case.spike_mask)
+        row.rmse = metrics.rmse(run.points, case.truth, _moving(case, run.points))
         if not np.isfinite(row.rmse):
             continue
         if best_row is None or key(row) < key(best_row):
@@ -146,8 +179,28 @@ def _best(case: Case, runs, key: Callable[[Row], float]) -> tuple[int, Row]:
     return best_i, best_row  # type: ignore[return-value]
 
 
-def oracle(method: Method, case: Case, signal: Signal) -> Params | None:
+def _coordinate_search(method: Method, case: Case, signal: Signal,
+                       cache: RunCache) -> Params | None:
+    """Protocol (b) for expensive methods: one parameter at a time from the defaults."""
+    assert method.axes is not None
+    best = dict(method.default(signal))
+    _, row = _best(case, [cache.get(best)[0]], key=lambda r: r.rmse)
+    best_rmse = row.rmse if row is not None else math.inf
+    for name, values in method.axes(signal).items():
+        for v in values:
+            trial = {**best, name: v}
+            _, row = _best(case, [cache.get(trial)[0]], key=lambda r: r.rmse)
+            if row is not None and row.rmse < best_rmse:
+                best, best_rmse = trial, row.rmse
+    return best if math.isfinite(best_rmse) else None
+
+
+def oracle(method: Method, case: Case, signal: Signal,
+           cache: RunCache | None = None) -> Params | None:
     """Protocol (b): the grid point with the lowest moving RMSE against the truth."""
+    cache = RunCache(method, signal, time.perf_counter) if cache is None else cache
+    if method.axes is not None:
+        return _coordinate_search(method, case, signal, cache)
     if method.grid is None:
         return None
     grid = method.grid(signal)
@@ -155,14 +208,15 @@ def oracle(method: Method, case: Case, signal: Signal) -> Params | None:
     best_i, best_rmse, best_p = -1, math.inf, None
     for lo in range(0, len(grid), chunk):
         part = grid[lo : lo + chunk]
-        i, row = _best(case, method.runs(signal, part), key=lambda r: r.rmse)
+        i, row = _best(case, cache.many(part), key=lambda r: r.rmse)
         if row is not None and row.rmse < best_rmse:
             best_i, best_rmse, best_p = lo + i, row.rmse, part[i]
     return None if best_i < 0 else dict(best_p)
 
 
 def match_jitter(method: Method, case: Case, signal: Signal, target: float,
-                 *, iterations: int = 16) -> tuple[Params, bool, float] | None:
+                 *, iterations: int = 16,
+                 cache: RunCache | None = None) -> tuple[Params, bool, float] | None:
     """Protocol (c): knob tuned to ``target`` jitter per other-setting.
 
     Returns ``(params, matched, lag_min)``: among the settings within
@@ -176,14 +230,19 @@ def match_jitter(method: Method, case: Case, signal: Signal, target: float,
         return None
     others = knob.others(signal)
     lo_b, hi_b = knob.bounds(signal)
+    # Causal and fixed-lag outputs on the first still segment depend only on the samples
+    # up to its end plus the lag, so the bisection runs on that prefix.
+    end = int(np.nonzero(still)[0][-1]) + 1 + lag_samples(signal) + 2
+    prefix = Signal(signal.times[:end], signal.points[:end], signal.rate, signal.sigma)
+    still_prefix = still[:end]
 
     def value(v: float) -> float:
         return float(round(v)) if knob.integer else float(v)
 
     def jitters(values: Sequence[float]) -> list[float]:
         ps = [{**o, knob.name: _cast(v, knob.integer)} for o, v in zip(others, values, strict=True)]
-        runs = method.runs(signal, ps)
-        return [metrics.jitter(r.points, still) for r in runs]
+        runs = method.runs(prefix, ps)
+        return [metrics.jitter(r.points, still_prefix) for r in runs]
 
     lo = np.full(len(others), math.log(lo_b))
     hi = np.full(len(others), math.log(hi_b))
@@ -200,14 +259,18 @@ def match_jitter(method: Method, case: Case, signal: Signal, target: float,
         lo = np.where(go_down, lo, mid)
         if knob.integer and np.all(np.exp(hi) - np.exp(lo) < 1.0):
             break
+        if np.all(np.abs(j / target - 1.0) < 0.01):
+            lo = hi = mid
+            break
     finals = []
     for i, other in enumerate(others):
         opts = sorted({value(math.exp(lo[i])), value(math.exp(hi[i]))})
         finals += [{**other, knob.name: _cast(v, knob.integer)} for v in opts]
-    runs = method.runs(signal, finals)
+    cache = RunCache(method, signal, time.perf_counter) if cache is None else cache
+    runs = cache.many(finals)
     scored = []
-    moving = case.moving & case.valid & ~case.spike_mask
     for p, run in zip(finals, runs, strict=True):
+        moving = _moving(case, run.points)
         j = metrics.jitter(run.points, still)
         if not np.isfinite(j):
             continue
@@ -243,7 +306,7 @@ def run_benchmark(
     """Run all protocols; returns the rows (see :class:`Row`) and settings used."""
     start = clock()
     cases = build_cases(quick, real=real) if cases is None else cases
-    methods = registry() if methods is None else methods
+    methods = registry(quick=quick) if methods is None else methods
     rows: list[Row] = []
     errors: list[str] = []
     residuals: dict[str, Any] = {}
@@ -283,16 +346,17 @@ def _run_method(method: Method, case: Case, signal: Signal, target: float, clock
     out: list[Row] = []
     plans: list[tuple[str, Params, bool | None]] = [("a", method.default(signal), None)]
     lag_min = math.nan
-    best = oracle(method, case, signal)
+    cache = RunCache(method, signal, clock)
+    best = oracle(method, case, signal, cache)
     if best is not None:
         plans.append(("b", best, None))
     if method.mode != "offline" and np.isfinite(target):
-        matched = match_jitter(method, case, signal, target)
+        matched = match_jitter(method, case, signal, target, cache=cache)
         if matched is not None:
             plans.append(("c", matched[0], matched[1]))
             lag_min = matched[2]
     for protocol, params, ok in plans:
-        run, cost = _timed_run(method, signal, params, clock)
+        run, cost = cache.get(params)
         row = evaluate(case, run.points, Row(case.name, method.name, method.mode, protocol,
                                              run.params, matched=ok))
         row.seconds_per_sample = cost
