@@ -48,19 +48,30 @@ def fmt(value: Any, digits: int = 2, scale: float = 1.0) -> str:
     return str(value)
 
 
+def _value(v: Any) -> str:
+    if v is None:
+        return "auto"
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, float | np.floating):
+        return f"{float(v):.3g}" if math.isfinite(float(v)) else DASH
+    if isinstance(v, dict):
+        if len(v) == 1:
+            return _value(next(iter(v.values())))
+        return "{" + ", ".join(f"{k}: {_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    return str(v)
+
+
 def fmt_params(params: dict[str, Any]) -> str:
-    """Parameters as ``k=v`` pairs with 3 significant digits."""
+    """Parameters as ``k=v`` pairs with 3 significant digits (``None`` shown as ``auto``)."""
     parts = []
     for k, v in params.items():
-        if k == "sigma":
+        if k == "sigma" and isinstance(v, float):
             parts.append(f"R=({v * MM:.3g} mm)^2")
-        elif isinstance(v, float):
-            parts.append(f"{k}={v:.3g}")
-        elif isinstance(v, list):
-            parts.append(f"{k}=[" + ", ".join(f"{x:.3g}" if isinstance(x, float) else str(x)
-                                              for x in v) + "]")
         else:
-            parts.append(f"{k}={v}")
+            parts.append(f"{k}={_value(v)}")
     return " ".join(parts) if parts else "(defaults)"
 
 
@@ -347,7 +358,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 rows.append([c.name, r.method, r.protocol, fmt(0.0, 1), DASH, DASH,
                              fmt(r.recovery, 1, MS)])
                 out["behind"].append(f"gap bridging on {c.name}: {r.method} (a) leaves the "
-                                     "dropouts missing (NaN output), so nothing is bridged")
+                                     "dropouts without output, so nothing is bridged")
     out["tables"].append((
         (f"Error over dropouts: gap RMSE, as a multiple of the noise sigma (target <= "
         f"{GAP_SIGMA_LIMIT:g} for mlsstream on the 100 ms dropouts), recovery to < 2 sigma"),
@@ -387,7 +398,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
 
 FULL_HEADER = ["method", "mode", "prot", "parameters", "RMSE mm", "J mm", "J/Jin",
                "lag ms", "accel mm/fr^2", "tan mm", "norm mm", "order %", "gap RMSE mm",
-               "recov ms", "corner mm", "spike-zone RMSE mm", "NaN out %", "us/sample"]
+               "recov ms", "corner mm", "spike-zone RMSE mm", "no output %", "us/sample"]
 
 
 def _full_row(r: Row) -> list[str]:

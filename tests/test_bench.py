@@ -1,0 +1,201 @@
+"""The benchmark: cases, registry, protocols and the report (complete, every number finite)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+
+from mlsstream import metrics
+from mlsstream.bench import cases, methods, report, runner
+
+NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?(?![\w.])")
+
+
+def check_report_complete(text: str, case_names, method_names) -> None:
+    for section in ("## Run", "## Methods", "## Cases", "## Summary: moving RMSE",
+                    "### Protocol (a)", "### Protocol (b)", "### Protocol (c)",
+                    "## Targets (issue 5)", "## Where mlsstream is behind a peer",
+                    "## Full results per case", "Machine:", "Command:", "Date:"):
+        assert section in text, section
+    for name in case_names:
+        assert name in text, name
+    for name in method_names:
+        assert f"| {name} |" in text, name
+    assert not re.search(r"\b(nan|inf|infinity|None)\b", text, re.IGNORECASE)
+    numbers = NUMBER.findall(text)
+    assert len(numbers) > 200
+    assert all(math.isfinite(float(x)) for x in numbers)
+
+
+# ----------------------------------------------------------------- cases
+
+
+def test_synthetic_cases_have_consistent_masks_and_impairments():
+    for spec in cases.synthetic_specs(quick=False):
+        c = cases.make_synthetic(spec)
+        assert np.all(np.diff(c.times) > 0)
+        assert c.truth.shape == c.noisy.shape == (c.n, 3)
+        assert np.all(np.isfinite(c.truth))
+        assert not np.any(c.still & c.moving)
+        assert c.still_first.sum() >= 0.5 * c.rate  # at least half a second of stillness
+        v = np.linalg.norm(np.gradient(c.truth, c.times, axis=0), axis=1)
+        assert np.all(v[c.still] < 1e-9)
+        assert np.all(np.isnan(c.noisy[c.gap]))
+        assert np.all(np.isfinite(c.noisy[~c.gap]))
+        assert c.sigma in (spec.sigma,)
+        if spec.time_jitter:
+            steps = np.diff(c.times) * spec.rate
+            assert steps.min() > 0.55 and steps.max() < 1.45 and steps.std() > 0.1
+
+
+def test_polygon_corners_are_where_the_true_path_turns():
+    c = cases.make_synthetic(cases.SyntheticSpec("polygon", 120, 0.002, speed=0.4))
+    assert len(c.corners) >= 5
+    d = np.diff(c.truth, axis=0)
+    for k in c.corners:
+        u, w = d[k - 3], d[k + 3]
+        angle = np.degrees(np.arccos(np.dot(u, w) / np.linalg.norm(u) / np.linalg.norm(w)))
+        assert angle > 30.0
+    straight = [k + 12 for k in c.corners if k + 15 < c.n and all(abs(k + 12 - j) > 6
+                                                                    for j in c.corners)]
+    u, w = d[straight[0] - 3], d[straight[0] + 3]
+    assert np.dot(u, w) / np.linalg.norm(u) / np.linalg.norm(w) > 0.9999
+
+
+def test_dropouts_last_100ms_and_spike_probe_adds_one_5cm_spike():
+    c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, dropouts=5))
+    runs = metrics._runs(c.gap)
+    assert len(runs) == 5
+    assert all(b - a == 12 for a, b in runs)
+    spiked, idx = cases.spike_probe(c)
+    diff = np.linalg.norm(np.nan_to_num(spiked - c.noisy), axis=1)
+    assert diff[idx] == pytest.approx(0.05)
+    assert np.count_nonzero(diff) == 1
+    assert c.moving[idx] and not c.gap[idx]
+
+
+def test_real_cases_from_shared_data(shared_data):
+    root = shared_data("tum_rgbd").parent
+    got = {c.name: c for c in cases.real_cases(quick=False, data_dir=root)}
+    tum = got["tum-fr1xyz-100hz-1mm"]
+    assert tum.rate == 100.0 and tum.n > 1000
+    assert np.all(np.diff(tum.times) > 0)
+    if (root / "ktk_optitrack").is_dir():
+        pytest.importorskip("ezc3d")
+        sprint = got["optitrack-sprint-120hz-0.5mm-realgaps"]
+        assert 0.05 < sprint.gap.mean() < 0.3
+        assert np.all(np.isfinite(sprint.truth))  # the truth is known inside the gaps
+    if (root / "questset").is_dir():
+        quest = got["quest-head-60hz-1mm"]
+        steps = np.diff(quest.times)
+        assert steps.max() / steps.min() > 1.5  # real irregular timing
+
+
+# ----------------------------------------------------------------- registry and protocols
+
+
+def test_noise_estimate_recovers_sigma(rng):
+    t = np.arange(2000) / 120.0
+    clean = np.column_stack([0.2 * np.sin(t), 0.1 * np.cos(2 * t), 0 * t])
+    est = methods.estimate_noise(clean + rng.normal(0, 0.002, clean.shape))
+    assert est == pytest.approx(0.002, rel=0.08)
+
+
+def test_oracle_finds_the_grid_minimum():
+    c = cases.make_synthetic(cases.SyntheticSpec("reach", 120, 0.002, duration=5.0))
+    signal = methods.Signal.from_input(c.times, c.noisy)
+    kalman = next(m for m in methods.kalman_methods() if m.name == "kalman-cv")
+    best = runner.oracle(kalman, c, signal)
+    errs = {p["q"]: metrics.rmse(kalman.run(signal, p).points, c.truth, c.moving)
+            for p in kalman.grid(signal)}
+    assert best["q"] == min(errs, key=errs.get)
+
+
+@pytest.mark.parametrize("name", ["one-euro", "kalman-cv", "sg-causal"])
+def test_matched_jitter_meets_the_target(name):
+    c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, duration=5.0))
+    signal = methods.Signal.from_input(c.times, c.noisy)
+    method = next(m for m in methods.registry(include_mlsstream=False) if m.name == name)
+    target = 0.3 * metrics.jitter(c.noisy, c.still_first)
+    params, matched, lag_min = runner.match_jitter(method, c, signal, target)
+    assert matched
+    j = metrics.jitter(method.run(signal, params).points, c.still_first)
+    assert abs(j / target - 1) <= runner.JITTER_TOLERANCE
+    assert lag_min >= 0
+
+
+def test_mlsstream_entries_follow_smooth_timed():
+    offline = pytest.importorskip("mlsstream.offline")
+    entries = methods.mlsstream_methods(offline.smooth_timed, quick=True)
+    assert [m.name for m in entries] == ["mls-offline", "mls-fixed-lag-50ms", "mls-causal"]
+    c = cases.make_synthetic(cases.SyntheticSpec("helix", 120, 0.002, duration=3.5, speed=0.5))
+    signal = methods.Signal.from_input(c.times, c.noisy)
+    for m in entries:
+        run = m.run(signal, m.default(signal))
+        assert run.points.shape == (c.n, 3)
+        assert metrics.rmse(run.points, c.truth, c.moving) < metrics.rmse(c.noisy, c.truth,
+                                                                            c.moving)
+
+
+def test_registry_is_extended_by_any_smooth_timed_like_function():
+    def smooth_timed(times, points, *, mode="offline", lag=0.0, bandwidth=None, time_scale=0.05):
+        class Result:
+            pass
+
+        res = Result()
+        res.points = np.asarray(points)
+        res.params = {"mode": mode, "lag": lag, "time_scale": time_scale}
+        return res
+
+    entries = methods.mlsstream_methods(smooth_timed)
+    names = {m.name: m for m in entries}
+    assert set(names) == {"mls-offline", "mls-fixed-lag-50ms", "mls-causal"}
+    assert names["mls-causal"].knob.name == "time_scale"
+    assert names["mls-offline"].knob is None
+    sig = methods.Signal(np.arange(5.0), np.zeros((5, 3)), 1.0, 0.001)
+    assert set(names["mls-offline"].axes(sig)) == {"time_scale", "bandwidth"}
+    assert names["mls-fixed-lag-50ms"].run(sig, {}).params["lag"] == methods.FIXED_LAG
+
+
+# ----------------------------------------------------------------- report
+
+
+def test_fmt_never_prints_nan():
+    assert report.fmt(float("nan")) == report.DASH
+    assert report.fmt(None) == report.DASH
+    assert report.fmt(0.0012345, 3, 1e3) == "1.234"
+
+
+def test_small_run_report_is_complete_and_finite(tmp_path):
+    specs = [cases.SyntheticSpec("reach", 120, 0.002, duration=4.5),
+             cases.SyntheticSpec("polygon", 120, 0.002, duration=3.5, speed=0.4),
+             cases.SyntheticSpec("lissajous", 120, 0.002, duration=3.5, dropouts=1)]
+    cs = [cases.make_synthetic(s) for s in specs]
+    # peers only (fast); the mlsstream entries are in the --quick run below
+    ms = [m for m in methods.registry(include_mlsstream=False) if m.name != "gcv-spline"]
+    result = runner.run_benchmark(cases=cs, methods=ms)
+    assert result.errors == []
+    path = report.write_report(result, tmp_path, command="test", plots=False)
+    text = path.read_text()
+    check_report_complete(text, [c.name for c in cs], [m.name for m in ms])
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert {r["protocol"] for r in data["rows"]} == {"a", "b", "c"}
+
+
+@pytest.mark.slow
+def test_quick_cli_run_writes_a_complete_finite_report(tmp_path, capsys):
+    from mlsstream.cli import main
+
+    out = tmp_path / "bench"
+    assert main(["bench", "--quick", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "protocol (c)" in printed and "report:" in printed
+    text = (out / "report.md").read_text()
+    quick_cases = [cases.make_synthetic(s).name for s in cases.synthetic_specs(quick=True)]
+    check_report_complete(text, quick_cases, [m.name for m in methods.registry(quick=True)])
+    pytest.importorskip("matplotlib")
+    assert (out / "rmse_relative.png").stat().st_size > 1000
