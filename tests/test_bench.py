@@ -49,7 +49,9 @@ def test_synthetic_cases_have_consistent_masks_and_impairments():
         assert c.sigma in (spec.sigma,)
         if spec.time_jitter:
             steps = np.diff(c.times) * spec.rate
-            assert steps.min() > 0.55 and steps.max() < 1.45 and steps.std() > 0.1
+            assert steps.min() > 0.55
+            assert steps.max() < 1.45
+            assert steps.std() > 0.1
 
 
 def test_polygon_corners_are_where_the_true_path_turns():
@@ -75,14 +77,16 @@ def test_dropouts_last_100ms_and_spike_probe_adds_one_5cm_spike():
     diff = np.linalg.norm(np.nan_to_num(spiked - c.noisy), axis=1)
     assert diff[idx] == pytest.approx(0.05)
     assert np.count_nonzero(diff) == 1
-    assert c.moving[idx] and not c.gap[idx]
+    assert c.moving[idx]
+    assert not c.gap[idx]
 
 
 def test_real_cases_from_shared_data(shared_data):
     root = shared_data("tum_rgbd").parent
     got = {c.name: c for c in cases.real_cases(quick=False, data_dir=root)}
     tum = got["tum-fr1xyz-100hz-1mm"]
-    assert tum.rate == 100.0 and tum.n > 1000
+    assert tum.rate == 100.0
+    assert tum.n > 1000
     assert np.all(np.diff(tum.times) > 0)
     if (root / "ktk_optitrack").is_dir():
         pytest.importorskip("ezc3d")
@@ -193,7 +197,8 @@ def test_quick_cli_run_writes_a_complete_finite_report(tmp_path, capsys):
     out = tmp_path / "bench"
     assert main(["bench", "--quick", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "protocol (c)" in printed and "report:" in printed
+    assert "protocol (c)" in printed
+    assert "report:" in printed
     text = (out / "report.md").read_text()
     quick_cases = [cases.make_synthetic(s).name for s in cases.synthetic_specs(quick=True)]
     check_report_complete(text, quick_cases, [m.name for m in methods.registry(quick=True)])
