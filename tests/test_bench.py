@@ -204,3 +204,18 @@ def test_quick_cli_run_writes_a_complete_finite_report(tmp_path, capsys):
     check_report_complete(text, quick_cases, [m.name for m in methods.registry(quick=True)])
     pytest.importorskip("matplotlib")
     assert (out / "rmse_relative.png").stat().st_size > 1000
+
+
+def test_speed_benchmark_wiring_with_an_injected_clock():
+    from mlsstream.bench import speed
+
+    ticks = iter(range(10**6))
+    res = speed.run_speed(samples=60, trackers=4, frames=5, clock=lambda: float(next(ticks)))
+    # each timed section is one clock step of 1 "second" under this clock
+    assert res.one_euro == pytest.approx(1 / 60)
+    if res.streaming:
+        assert set(res.streaming) == {"causal", "fixed-lag"}
+        assert res.offline_rate == pytest.approx(60.0)
+        assert res.frame_p99 == pytest.approx(1.0)
+    text = speed.render_speed(res, machine=report.machine_info(), command="t", date="d")
+    assert "1 euro, pure Python" in text

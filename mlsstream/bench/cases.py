@@ -272,7 +272,7 @@ class SyntheticSpec:
     path: str
     rate: float
     sigma: float
-    duration: float = 8.0
+    duration: float = 7.0
     speed: float = 0.8
     spikes: int = 0
     spike_amplitude: float = 0.05
@@ -295,10 +295,13 @@ class SyntheticSpec:
 
 
 def make_synthetic(spec: SyntheticSpec) -> Case:
-    """Build a synthetic case: 1.5 s hold, motion, 1.5 s hold (reaches hold in between too)."""
+    """Build a synthetic case: hold, motion, hold (reaches hold in between too).
+
+    The holds last 1.5 s, or a quarter of the duration when that is shorter.
+    """
     rng = np.random.default_rng([spec.seed, int(spec.rate), int(spec.sigma * 1e6)])
     t = _sample_times(spec.rate, spec.duration, spec.time_jitter, rng)
-    hold = 1.5
+    hold = min(1.5, spec.duration / 4.0)
     start, stop = hold, float(t[-1]) - hold
     tau = _motion_time(t, start, stop)
     corners = np.zeros(0, dtype=np.intp)
@@ -378,10 +381,9 @@ def synthetic_specs(quick: bool = False) -> list[SyntheticSpec]:
         ]
     return [
         SyntheticSpec("reach", 120, 0.002),
-        SyntheticSpec("reach", 60, 0.003),
         SyntheticSpec("helix", 120, 0.001, speed=0.3),
         SyntheticSpec("helix", 120, 0.002, speed=1.5),
-        SyntheticSpec("helix", 1000, 0.0005, duration=5.0, speed=1.0),
+        SyntheticSpec("helix", 1000, 0.0005, duration=3.5, speed=1.0),
         SyntheticSpec("lissajous", 120, 0.002),
         SyntheticSpec("lissajous", 60, 0.003),
         SyntheticSpec("polygon", 120, 0.002, speed=0.4),
@@ -471,7 +473,7 @@ def real_cases(quick: bool = False, data_dir: Path | None = None) -> list[Case]:
     root = shared_data_dir() if data_dir is None else data_dir
     rng = np.random.default_rng(2026)
     out: list[Case] = []
-    seconds = 8.0 if quick else 20.0
+    seconds = 8.0 if quick else 12.0
     tum = root / "tum_rgbd" / "freiburg1_xyz-groundtruth.txt"
     if tum.is_file():
         t, p = _read_tum(tum)

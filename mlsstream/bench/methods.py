@@ -363,7 +363,7 @@ def offline_methods() -> list[Method]:
 #: defaults.  Values are functions of the signal (and of the quick flag).
 MLS_AXES: dict[str, Callable[[Signal, bool], list[Any]]] = {
     "smoothness": lambda s, q: [0.5, 2.0] if q else [0.25, 0.5, 2.0, 4.0],
-    "time_scale": lambda s, q: [0.025, 0.1] if q else [0.02, 0.035, 0.07, 0.1],
+    "time_scale": lambda s, q: [0.025, 0.1],
     # multiples of the automatic bandwidth 3 sqrt(3) sigma
     "bandwidth": lambda s, q: ([] if q else
                                [float(k * 3 * np.sqrt(3) * s.sigma) for k in (0.5, 2.0)]),

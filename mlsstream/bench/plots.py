@@ -50,7 +50,7 @@ def make_plots(result: BenchResult, out: Path) -> list[str]:
         col = grid[:, j]
         if np.isfinite(col).any():
             grid[:, j] = col / np.nanmin(col)
-    fig, ax = plt.subplots(figsize=(1.0 + 0.55 * len(cases), 0.9 + 0.35 * len(names)))
+    fig, ax = plt.subplots(figsize=(4.0 + 0.6 * len(cases), 1.2 + 0.35 * len(names)))
     im = ax.imshow(np.log2(grid), cmap="viridis_r", aspect="auto", vmin=0, vmax=3)
     ax.set_xticks(range(len(cases)), [f"C{j + 1}" for j in range(len(cases))])
     ax.set_yticks(range(len(names)), names)
@@ -60,7 +60,7 @@ def make_plots(result: BenchResult, out: Path) -> list[str]:
                 ax.text(j, i, f"{grid[i, j]:.2f}", ha="center", va="center", fontsize=6,
                         color="w" if grid[i, j] > 2 else "k")
     fig.colorbar(im, ax=ax, label="log2(RMSE / best)")
-    ax.set_title("best moving RMSE (a or b) relative to the best method per case")
+    ax.set_title("best moving RMSE (a or b) / best method, per case", fontsize=9)
     fig.tight_layout()
     path = out / "rmse_relative.png"
     _save(fig, path)

@@ -215,7 +215,7 @@ def oracle(method: Method, case: Case, signal: Signal,
 
 
 def match_jitter(method: Method, case: Case, signal: Signal, target: float,
-                 *, iterations: int = 16,
+                 *, iterations: int = 12,
                  cache: RunCache | None = None) -> tuple[Params, bool, float] | None:
     """Protocol (c): knob tuned to ``target`` jitter per other-setting.
 
@@ -259,7 +259,7 @@ def match_jitter(method: Method, case: Case, signal: Signal, target: float,
         lo = np.where(go_down, lo, mid)
         if knob.integer and np.all(np.exp(hi) - np.exp(lo) < 1.0):
             break
-        if np.all(np.abs(j / target - 1.0) < 0.01):
+        if np.all(np.abs(j / target - 1.0) < 0.02):
             lo = hi = mid
             break
     finals = []

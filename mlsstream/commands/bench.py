@@ -23,6 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="skip the ../shared/data recordings (synthetic cases only)")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     p.add_argument("--cases", metavar="TEXT", help="only cases whose name contains TEXT")
+    p.add_argument("--speed", action="store_true",
+                   help="run only the speed benchmark of issue 9 (writes speed.md)")
     p.add_argument("--jitter-ratio", type=float, default=0.3, metavar="R",
                    help="protocol (c) target jitter J_out/J_in, in (0, 1) (default 0.3)")
     p.set_defaults(func=run)
@@ -38,10 +40,15 @@ def run(args: argparse.Namespace) -> int:
                      ("--no-plots", args.no_plots)):
         if on:
             argv.append(flag)
+    if args.speed:
+        argv.append("--speed")
     if args.cases:
         argv += ["--cases", args.cases]
     if args.jitter_ratio != 0.3:
         argv += ["--jitter-ratio", str(args.jitter_ratio)]
+
+    if args.speed:
+        return _speed(args, shlex.join(argv))
 
     def progress(msg: str) -> None:
         if args.verbose:
@@ -52,4 +59,23 @@ def run(args: argparse.Namespace) -> int:
                              select=args.cases, command=shlex.join(argv), progress=progress)
     print(format_console(result))
     print(f"report: {path}")
+    return 0
+
+
+def _speed(args: argparse.Namespace, command: str) -> int:
+    import datetime as dt
+    from pathlib import Path
+
+    from mlsstream.bench.report import _atomic_write, machine_info
+    from mlsstream.bench.speed import render_speed, run_speed
+
+    sizes = {"samples": 600, "frames": 50} if args.quick else {}
+    res = run_speed(**sizes)
+    text = render_speed(res, machine=machine_info(), command=command,
+                        date=dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write(out / "speed.md", text.encode())
+    print(text)
+    print(f"report: {out / 'speed.md'}")
     return 0

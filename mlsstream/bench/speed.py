@@ -1,0 +1,126 @@
+"""``mlsstream bench --speed``: the speed figures of issue 9, measured side by side in one run.
+
+* the 1 euro filter's pure-Python cost per 3-D sample (three scalar
+  :class:`~mlsstream.peers.OneEuroFilter` per sample, the reference cost);
+* mlsstream's streaming cost per sample, causal and fixed-lag, one tracker,
+  windows of at most 32 samples (``capacity=32``), and the ratios to the
+  1 euro cost (target <= 1);
+* offline throughput of ``smooth_timed`` in samples per second (target >= 200,000);
+* 32 trackers at 1 kHz through one causal streaming smoother: per-frame
+  latency (32 updates), median and p99 (target p99 < 1 ms).
+
+Wall-clock figures for a report, never assertions.  The clock is injectable.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mlsstream.peers import OneEuroFilter
+from mlsstream.sample import Sample
+
+
+@dataclass
+class SpeedResult:
+    """Figures in seconds (per sample or per frame) and samples per second."""
+
+    rate: float
+    samples: int
+    one_euro: float
+    streaming: dict[str, float] = field(default_factory=dict)
+    offline_rate: float = float("nan")
+    frame_median: float = float("nan")
+    frame_p99: float = float("nan")
+    trackers: int = 0
+    frames: int = 0
+    notes: list[str] = field(default_factory=list)
+
+
+def _path(n: int, rate: float, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(n) / rate
+    p = np.column_stack([0.15 * np.cos(5 * t), 0.15 * np.sin(5 * t), 0.04 * t + 1.0])
+    return t, p + np.random.default_rng(seed).normal(0, 0.001, p.shape)
+
+
+def run_speed(*, samples: int = 3000, rate: float = 1000.0, trackers: int = 32,
+              frames: int = 200, window: int = 32,
+              clock: Callable[[], float] = time.perf_counter) -> SpeedResult:
+    """Measure the figures above; smaller arguments give a quick (noisier) run."""
+    t, p = _path(samples, rate)
+    rows = [tuple(map(float, r)) for r in p]
+    filters = [OneEuroFilter(rate, 1.0, 0.0, 1.0) for _ in range(3)]
+    start = clock()
+    for ti, (x, y, z) in zip(t.tolist(), rows, strict=True):
+        filters[0](x, ti)
+        filters[1](y, ti)
+        filters[2](z, ti)
+    res = SpeedResult(rate=rate, samples=samples, one_euro=(clock() - start) / samples)
+    try:
+        from mlsstream.offline import smooth_timed
+        from mlsstream.smoother import StreamingSmoother
+    except ImportError as err:
+        res.notes.append(f"mlsstream streaming/offline not available: {err}")
+        return res
+    time_scale = window / (3.0 * rate)  # the causal window's past span fills the ring
+    settings = {"causal": {"mode": "causal"},
+                "fixed-lag": {"mode": "fixed-lag", "lag": (window // 4) / rate}}
+    stream = [Sample(ti, r) for ti, r in zip(t.tolist(), rows, strict=True)]
+    for name, kw in settings.items():
+        sm = StreamingSmoother(capacity=window, time_scale=time_scale, **kw)
+        start = clock()
+        for s in stream:
+            sm.update(s)
+        sm.flush()
+        res.streaming[name] = (clock() - start) / samples
+    start = clock()
+    smooth_timed(t, p, mode="offline", capacity=window, time_scale=time_scale)
+    res.offline_rate = samples / (clock() - start)
+    sm = StreamingSmoother(mode="causal", capacity=window, time_scale=time_scale)
+    ids = [str(k) for k in range(trackers)]
+    offsets = np.random.default_rng(5).normal(0, 0.2, (trackers, 3))
+    lat = []
+    for f in range(frames):
+        base = rows[f % samples]
+        frame = [Sample(f / rate, (base[0] + o[0], base[1] + o[1], base[2] + o[2]), tracker=i)
+                 for i, o in zip(ids, offsets, strict=True)]
+        start = clock()
+        for s in frame:
+            sm.update(s)
+        lat.append(clock() - start)
+    res.trackers, res.frames = trackers, frames
+    res.frame_median = float(np.median(lat))
+    res.frame_p99 = float(np.percentile(lat, 99))
+    res.notes.append("flop count per sample: not stated by this benchmark (depends on the "
+                     "smoother's kernel); see issue 9")
+    return res
+
+
+def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, date: str) -> str:
+    """The speed report (Markdown)."""
+    us = 1e6
+    lines = ["# mlsstream speed benchmark", "",
+             f"- Command: `{command}`", f"- Date: {date}",
+             f"- Machine: {machine['cpu']}, {machine['cores']} cores, {machine['platform']}",
+             (f"- Software: Python {machine['python']}, NumPy {machine['numpy']}, "
+             f"mlsstream commit {machine['commit']}"),
+             (f"- Input: helix at {res.rate:g} Hz, {res.samples} samples, windows of at most 32 "
+             "samples (capacity 32)"), "",
+             "| figure | value | target |", "|---|---|---|",
+             f"| 1 euro, pure Python, per 3-D sample | {res.one_euro * us:.2f} us | reference |"]
+    for name, v in res.streaming.items():
+        lines.append(f"| mlsstream streaming {name}, per sample | {v * us:.2f} us | "
+                     f"ratio to 1 euro {v / res.one_euro:.2f} (target <= 1) |")
+    if np.isfinite(res.offline_rate):
+        lines.append(f"| mlsstream offline throughput | {res.offline_rate:,.0f} samples/s | "
+                     ">= 200,000 samples/s |")
+    if res.frames:
+        lines.append(f"| {res.trackers} trackers at {res.rate:g} Hz, per frame, median | "
+                     f"{res.frame_median * 1e3:.3f} ms | |")
+        lines.append(f"| {res.trackers} trackers at {res.rate:g} Hz, per frame, p99 | "
+                     f"{res.frame_p99 * 1e3:.3f} ms | < 1 ms |")
+    lines += [""] + [f"- {n}" for n in res.notes] + [""]
+    return "\n".join(lines)
