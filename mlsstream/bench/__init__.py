@@ -34,6 +34,7 @@ def run(
     select: str | None = None,
     command: str | None = None,
     progress: Callable[[str], None] | None = None,
+    jobs: int = 1,
 ) -> tuple[BenchResult, Path]:
     """Run the benchmark and write its report; returns ``(result, report_path)``.
 
@@ -53,10 +54,14 @@ def run(
         Keep only cases whose name contains this text.
     command : str, optional
         The command line shown in the report.
+    jobs : int
+        Worker processes running cases side by side (1: in this process).
     """
     from mlsstream.bench.cases import build_cases
     from mlsstream.errors import ConfigError
 
+    if jobs < 1:
+        raise ConfigError(f"jobs must be a whole number >= 1, got {jobs}")
     if not 0.0 < jitter_ratio < 1.0:
         raise ConfigError(f"jitter_ratio must be in (0, 1), got {jitter_ratio}")
     cases = build_cases(quick, real=real,
@@ -64,6 +69,6 @@ def run(
     if not cases:
         raise ConfigError(f"select matches no case, got {select!r}")
     result = run_benchmark(quick=quick, cases=cases, jitter_ratio=jitter_ratio,
-                           progress=progress)
+                           progress=progress, jobs=jobs)
     cmd = command or f"mlsstream.bench.run({str(out_dir)!r}, quick={quick})"
     return result, write_report(result, out_dir, command=cmd, plots=plots)

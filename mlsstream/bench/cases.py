@@ -119,13 +119,14 @@ class Case:
 # ----------------------------------------------------------------- generators
 
 
-def _hold_masks(t: FloatArray, holds: list[tuple[float, float]]) -> tuple[BoolArray, BoolArray]:
+def _hold_masks(t: FloatArray, holds: list[tuple[float, float]],
+                margin: float = STILL_MARGIN) -> tuple[BoolArray, BoolArray]:
     still = np.zeros(len(t), dtype=bool)
     moving = np.ones(len(t), dtype=bool)
     for a, b in holds:
         inside = (t >= a) & (t <= b)
         moving &= ~inside
-        still |= (t >= a + STILL_MARGIN) & (t <= b - STILL_MARGIN)
+        still |= (t >= a + margin) & (t <= b - margin)
     return still, moving
 
 
@@ -326,7 +327,7 @@ def make_synthetic(spec: SyntheticSpec) -> Case:
         else:
             raise ValueError(f"unknown synthetic path {spec.path!r}")
     truth = truth + np.array([0.0, 0.0, 1.0]) * (spec.path != "reach")
-    still, moving = _hold_masks(t, holds)
+    still, moving = _hold_masks(t, holds, margin=min(STILL_MARGIN, hold / 4.0))
     noisy = truth + rng.normal(0.0, spec.sigma, truth.shape)
     spikes = np.zeros(0, dtype=np.intp)
     if spec.spikes:
@@ -383,7 +384,7 @@ def synthetic_specs(quick: bool = False) -> list[SyntheticSpec]:
         SyntheticSpec("reach", 120, 0.002),
         SyntheticSpec("helix", 120, 0.001, speed=0.3),
         SyntheticSpec("helix", 120, 0.002, speed=1.5),
-        SyntheticSpec("helix", 1000, 0.0005, duration=3.5, speed=1.0),
+        SyntheticSpec("helix", 1000, 0.0005, duration=2.5, speed=1.0),
         SyntheticSpec("lissajous", 120, 0.002),
         SyntheticSpec("lissajous", 60, 0.003),
         SyntheticSpec("polygon", 120, 0.002, speed=0.4),
@@ -473,7 +474,7 @@ def real_cases(quick: bool = False, data_dir: Path | None = None) -> list[Case]:
     root = shared_data_dir() if data_dir is None else data_dir
     rng = np.random.default_rng(2026)
     out: list[Case] = []
-    seconds = 8.0 if quick else 12.0
+    seconds = 8.0 if quick else 10.0
     tum = root / "tum_rgbd" / "freiburg1_xyz-groundtruth.txt"
     if tum.is_file():
         t, p = _read_tum(tum)

@@ -426,7 +426,8 @@ def render(result: BenchResult, *, command: str, plots: Sequence[str] = (),
         f"- Machine: {machine['cpu']}, {machine['cores']} cores, {machine['platform']}",
         (f"- Software: Python {machine['python']}, NumPy {machine['numpy']}, SciPy "
         f"{machine['scipy']}, mlsstream commit {machine['commit']}"),
-        f"- Elapsed: {result.elapsed:.1f} s; quick: {'yes' if s['quick'] else 'no'}",
+        (f"- Elapsed: {result.elapsed:.1f} s; quick: {'yes' if s['quick'] else 'no'}; worker "
+        f"processes: {s.get('jobs', 1)} (costs per sample are measured with them side by side)"),
         (f"- Protocol (c) target: J/Jin = {s['jitter_ratio']:g} on the first still segment, "
         f"tolerance +-{s['jitter_tolerance'] * 100:g} %; fixed lag 50 ms; spike probe on "
         f"{s['spike_probe_case']}"),

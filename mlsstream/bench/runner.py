@@ -293,6 +293,34 @@ def _cast(v: float, integer: bool) -> float | int:
     return round(v) if integer else float(v)
 
 
+def _run_case(case: Case, methods: list[Method], jitter_ratio: float, clock,
+              probe: bool, say: Callable[[str], None]):
+    """Every method on one case: (rows, outputs, residual info, errors)."""
+    rows: list[Row] = []
+    errors: list[str] = []
+    outputs: dict[tuple[str, str], np.ndarray] = {}
+    signal = Signal.from_input(case.times, case.noisy)
+    info = {"sigma_estimated": signal.sigma, "rate": signal.rate}
+    first = case.still_first
+    j_in = metrics.jitter(case.noisy, first) if first.sum() >= 10 else math.nan
+    target = jitter_ratio * j_in
+    rows.append(evaluate(case, peers_fill(case), Row(case.name, "raw input", "-", "a", {})))
+    for method in methods:
+        say(f"{case.name}: {method.name}")
+        try:
+            rows += _run_method(method, case, signal, target, clock, probe=probe,
+                                outputs=outputs)
+        except Exception as err:  # noqa: BLE001 - one failing method must not stop the run
+            errors.append(f"{method.name} on {case.name}: {type(err).__name__}: {err}")
+    return rows, outputs, info, errors
+
+
+def _worker(case: Case, quick: bool, jitter_ratio: float, probe: bool):
+    """Process-pool entry: rebuild the registry here (methods hold closures)."""
+    return _run_case(case, registry(quick=quick), jitter_ratio, time.perf_counter, probe,
+                     lambda msg: None)
+
+
 def run_benchmark(
     *,
     quick: bool = False,
@@ -302,10 +330,17 @@ def run_benchmark(
     clock: Callable[[], float] = time.perf_counter,
     progress: Callable[[str], None] | None = None,
     real: bool = True,
+    jobs: int = 1,
 ) -> BenchResult:
-    """Run all protocols; returns the rows (see :class:`Row`) and settings used."""
+    """Run all protocols; returns the rows (see :class:`Row`) and settings used.
+
+    ``jobs > 1`` runs cases in that many worker processes; it applies only
+    with the default registry (``methods=None``) and the default clock.
+    Costs per sample are then measured with the workers running side by side.
+    """
     start = clock()
     cases = build_cases(quick, real=real) if cases is None else cases
+    parallel = jobs > 1 and methods is None and clock is time.perf_counter and len(cases) > 1
     methods = registry(quick=quick) if methods is None else methods
     rows: list[Row] = []
     errors: list[str] = []
@@ -313,22 +348,27 @@ def run_benchmark(
     outputs: dict[tuple[str, str], np.ndarray] = {}
     say = progress or (lambda msg: None)
     probe_case = next((c for c in cases if c.name == SPIKE_PROBE_CASE), cases[0])
-    for case in cases:
-        signal = Signal.from_input(case.times, case.noisy)
-        residuals[case.name] = {"sigma_estimated": signal.sigma, "rate": signal.rate}
-        first = case.still_first
-        j_in = metrics.jitter(case.noisy, first) if first.sum() >= 10 else math.nan
-        target = jitter_ratio * j_in
-        raw = evaluate(case, peers_fill(case), Row(case.name, "raw input", "-", "a", {}))
-        rows.append(raw)
-        for method in methods:
-            say(f"{case.name}: {method.name}")
-            try:
-                rows += _run_method(method, case, signal, target, clock,
-                                    probe=case is probe_case, outputs=outputs)
-            except Exception as err:  # noqa: BLE001 - one failing method must not stop the run
-                errors.append(f"{method.name} on {case.name}: {type(err).__name__}: {err}")
-    settings = {"quick": quick, "jitter_ratio": jitter_ratio,
+    if parallel:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            futures = [pool.submit(_worker, c, quick, jitter_ratio, c is probe_case)
+                       for c in cases]
+            results = []
+            for case, fut in zip(cases, futures, strict=True):
+                results.append(fut.result())
+                say(f"{case.name}: done")
+    else:
+        results = [_run_case(c, methods, jitter_ratio, clock, c is probe_case, say)
+                   for c in cases]
+    for case, (r, o, info, e) in zip(cases, results, strict=True):
+        rows += r
+        outputs.update(o)
+        residuals[case.name] = info
+        errors += e
+    settings = {"quick": quick, "jitter_ratio": jitter_ratio, "jobs": jobs if parallel else 1,
                 "jitter_tolerance": JITTER_TOLERANCE, "spike_probe_case": probe_case.name}
     return BenchResult(cases, methods, rows, settings, residuals, clock() - start, errors,
                        outputs)

@@ -5,6 +5,7 @@ GCV spline), writing a Markdown report, results.json and PNG plots into ``--out`
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
 
@@ -23,6 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="skip the ../shared/data recordings (synthetic cases only)")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     p.add_argument("--cases", metavar="TEXT", help="only cases whose name contains TEXT")
+    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), metavar="N",
+                   help="worker processes running cases side by side (default: 2, or 1 on "
+                        "a single core)")
     p.add_argument("--speed", action="store_true",
                    help="run only the speed benchmark of issue 9 (writes speed.md)")
     p.add_argument("--jitter-ratio", type=float, default=0.3, metavar="R",
@@ -42,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
             argv.append(flag)
     if args.speed:
         argv.append("--speed")
+    argv += ["--jobs", str(args.jobs)]
     if args.cases:
         argv += ["--cases", args.cases]
     if args.jitter_ratio != 0.3:
@@ -56,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
 
     result, path = run_bench(args.out, quick=args.quick, real=not args.no_real,
                              jitter_ratio=args.jitter_ratio, plots=not args.no_plots,
-                             select=args.cases, command=shlex.join(argv), progress=progress)
+                             select=args.cases, command=shlex.join(argv), progress=progress,
+                             jobs=args.jobs)
     print(format_console(result))
     print(f"report: {path}")
     return 0
