@@ -61,15 +61,15 @@ from mlsstream.sample import Flag, FloatArray
 Solver = Literal["fast", "powell"]
 
 #: Relative tolerance of the fixed-point iteration on ``q``, in bandwidths.
-DEFAULT_TOL = 1e-10
+DEFAULT_TOL = 1e-8
 #: Iteration cap of the fixed-point solver.
 DEFAULT_MAX_ITER = 100
 #: Largest weighted variance (in bandwidths squared) below which points count as identical.
 _IDENTICAL_VAR = 1e-24
 #: Distance of ``r`` from its line (in bandwidths) below which the frame's second axis is undefined.
 _ON_LINE = 1e-12
-#: Singular values below this fraction of the largest make a polynomial fit rank deficient.
-_RCOND = 1e-9
+#: Normal-matrix eigenvalues below this fraction of the largest make a polynomial fit rank deficient.
+_RCOND = 1e-12
 
 
 class Frame(NamedTuple):
@@ -98,6 +98,15 @@ class Projection(NamedTuple):
     along : float
         The along-line coordinate ``t*`` at which the local curve was evaluated
         (0 without ``times``), metres from ``q``.
+    gain : float
+        Noise gain: for independent isotropic input noise of per-axis variance
+        ``sigma**2`` (and weights that do not depend on it), the output's 3-D
+        error variance is about ``sigma**2 * gain``.  Without ``times`` the
+        along-line noise passes unchanged and contributes 1.
+    residual : float
+        Weighted mean squared distance (m**2) of the points from the fitted
+        local curve (cross-track, plus along-track against time when timed):
+        about ``3 sigma**2`` (``2 sigma**2`` untimed) when the local model fits.
     """
 
     point: FloatArray
@@ -106,6 +115,8 @@ class Projection(NamedTuple):
     flags: Flag
     objective: float
     along: float
+    gain: float
+    residual: float
 
 
 def gaussian_weights(sq_dist: npt.ArrayLike, bandwidth: float) -> FloatArray:
@@ -241,22 +252,35 @@ def _powell_line(
 
 
 def _poly_fit(
-    x: FloatArray, y: FloatArray, w: FloatArray, degree: int, scale: float
-) -> tuple[FloatArray, int]:
-    """Weighted least-squares polynomial fit of ``y`` (n, k) on ``x`` (n,).
+    x: FloatArray, y: FloatArray, w: FloatArray, degree: int, scale: float, x0: float = 0.0
+) -> tuple[FloatArray, int, float]:
+    """Weighted least-squares polynomial fit of ``y`` (n, k) on ``x`` (n,), by normal equations.
 
     Returns the coefficients (increasing powers of ``x / scale``), shape
-    (degree_used + 1, k), and the degree actually used: lowered until the
-    weighted design matrix has full rank.
+    (degree_used + 1, k); the degree actually used, lowered while the
+    weighted normal matrix is rank deficient (its smallest eigenvalue at most
+    ``1e-12`` of its largest); and the noise gain of the fit evaluated at
+    ``x0``: the sum of squared equivalent-kernel weights, so that for
+    independent noise of variance ``sigma**2`` in ``y`` the fitted value at
+    ``x0`` has variance ``sigma**2 * gain``.
     """
-    sw = np.sqrt(w)
     xs = x / scale
     for deg in range(degree, -1, -1):
-        a = np.vander(xs, deg + 1, increasing=True) * sw[:, None]
-        coef, _, rank, sv = np.linalg.lstsq(a, y * sw[:, None], rcond=None)
-        if rank == deg + 1 and (deg == 0 or sv[-1] > _RCOND * sv[0]):
-            return coef, deg
-    raise AssertionError("a degree-0 weighted fit always has rank 1")  # pragma: no cover
+        v = np.vander(xs, deg + 1, increasing=True)
+        vw = v * w[:, None]
+        m = vw.T @ v
+        ev = np.linalg.eigvalsh(m)
+        if deg == 0 or ev[0] > _RCOND * ev[-1]:
+            coef = np.linalg.solve(m, vw.T @ y)
+            z = np.linalg.solve(m, (x0 / scale) ** np.arange(deg + 1))
+            ell = vw @ z
+            return coef, deg, float(ell @ ell)
+    raise AssertionError("a degree-0 weighted fit is never rank deficient")  # pragma: no cover
+
+
+def _poly_values(coef: FloatArray, x: FloatArray, scale: float) -> FloatArray:
+    """Evaluate coefficients from :func:`_poly_fit` at many ``x``; shape (n, k)."""
+    return np.vander(x / scale, coef.shape[0], increasing=True) @ coef
 
 
 def _poly_eval(coef: FloatArray, x: float, scale: float) -> FloatArray:
@@ -348,7 +372,14 @@ def project(
             tau = None if tau is None else tau[keep]
     if p.shape[0] == 0:
         return Projection(
-            r.copy(), Frame(r.copy(), np.array([1.0, 0.0, 0.0])), 0, Flag.FALLBACK_RAW, 0.0, 0.0
+            r.copy(),
+            Frame(r.copy(), np.array([1.0, 0.0, 0.0])),
+            0,
+            Flag.FALLBACK_RAW,
+            0.0,
+            0.0,
+            3.0,
+            0.0,
         )
 
     frame, w, iterations = _fast_line(p, r, s, base, init, tol, max_iter)
@@ -361,7 +392,9 @@ def project(
             iterations,
             Flag.FALLBACK_MEAN,
             0.0,
-            float(np.dot(r - c, [1.0, 0.0, 0.0])),
+            0.0,
+            3.0 * float(w @ w) / float(w.sum()) ** 2,
+            0.0,
         )
     if solver == "powell":
         frame, iterations = _powell_line(p, r, s, base, frame)
@@ -384,17 +417,26 @@ def project(
     d = p - q
     t_along = d @ u
     cross = np.column_stack([d @ e2, d @ e3])
-    coef, used = _poly_fit(t_along, cross, w, degree, s)
-    if used < degree:
-        flags |= Flag.FALLBACK_DEGREE
 
     t_star = 0.0
+    gain_along = 1.0
     if tau is not None:
         tscale = max(float(np.max(np.abs(tau))), 1e-12)
-        tcoef, tused = _poly_fit(tau, t_along[:, None], w, time_degree, tscale)
+        tcoef, tused, gain_along = _poly_fit(tau, t_along[:, None], w, time_degree, tscale)
         if tused < time_degree:
             flags |= Flag.FALLBACK_DEGREE
         t_star = float(tcoef[0, 0])
+    coef, used, gain_cross = _poly_fit(t_along, cross, w, degree, s, t_star)
+    if used < degree:
+        flags |= Flag.FALLBACK_DEGREE
     vw = _poly_eval(coef, t_star, s)
     point = q + t_star * u + vw[0] * e2 + vw[1] * e3
-    return Projection(point, frame, iterations, flags, line_objective(p, frame, s, base), t_star)
+    gain = gain_along + 2.0 * gain_cross
+    # Weighted mean squared residual of the points about the fitted local curve.
+    res_sq = np.sum((cross - _poly_values(coef, t_along, s)) ** 2, axis=1)
+    if tau is not None:
+        res_sq += (t_along - _poly_values(tcoef, tau, tscale)[:, 0]) ** 2
+    residual = float(w @ res_sq) / float(w.sum())
+    return Projection(
+        point, frame, iterations, flags, line_objective(p, frame, s, base), t_star, gain, residual
+    )

@@ -17,15 +17,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 
+from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
+from mlsstream.local import estimate, estimate_noise
 from mlsstream.sample import Flag, FloatArray, Sample
-from mlsstream.smoother import (
-    SmootherConfig,
-    StreamingSmoother,
-    auto_bandwidth,
-    estimate_at,
-    estimate_noise,
-)
+from mlsstream.smoother import ENGINES, StreamingSmoother
 
 
 @dataclass(frozen=True)
@@ -89,6 +85,7 @@ def smooth_timed(
     *,
     trackers: Sequence[object] | None = None,
     config: SmootherConfig | None = None,
+    engine: str = "compiled",
     **params: object,
 ) -> TimedResult:
     """Smooth a timed recording; one output row per input row.
@@ -104,6 +101,8 @@ def smooth_timed(
     config : SmootherConfig, optional
         Parameters; keyword arguments override its fields (``mode="offline"``
         by default here, ``lag``, ``bandwidth``, ``time_scale``, ...).
+    engine : {"compiled", "reference"}
+        The numba kernel (default) or the slow numpy reference it is tested against.
 
     Returns
     -------
@@ -126,47 +125,82 @@ def smooth_timed(
     flags = np.zeros(n, dtype=np.int64)
     counts = {"emitted": 0, "missing": 0, "rejected": 0, "segments": 0, "fallbacks": 0}
     effective: dict[str, object] = cfg.as_dict()
+    if engine not in ENGINES:
+        raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if cfg.mode != "offline":
-        _stream(cfg, t, p, ids, out, flags, counts)
+        _stream(cfg, t, p, ids, out, flags, counts, engine)
         return TimedResult(out, flags, effective, counts)
 
     by_tracker: dict[str, list[int]] = {}
     for i, tid in enumerate(ids):
         by_tracker.setdefault(tid, []).append(i)
-    bandwidths, noises = {}, {}
+    noises: dict[str, float] = {}
+    scale_stats: dict[str, dict[str, float]] = {}
     for tid, rows in by_tracker.items():
         good = _valid_rows(t, p, np.asarray(rows), flags, counts)
         if good.size == 0:
             continue
-        noise = cfg.noise if cfg.noise is not None else estimate_noise(p[good])
-        bw = cfg.bandwidth if cfg.bandwidth is not None else auto_bandwidth(noise)
-        bandwidths[tid], noises[tid] = bw, noise
         tg, pg = t[good], p[good]
+        noise = cfg.noise if cfg.noise is not None else estimate_noise(tg, pg)
+        noises[tid] = noise
+        used_scales, used_bw = [], []
         # Segments: split where the gap exceeds max_gap.
         breaks = np.flatnonzero(np.diff(tg) > cfg.max_gap) + 1
         for seg in np.split(np.arange(good.size), breaks):
             counts["segments"] += 1
             flags[good[seg[0]]] |= int(Flag.SEGMENT_START)
             ts, ps = tg[seg], pg[seg]
-            lo = np.searchsorted(ts, ts - cfg.past_span, side="left")
-            hi = np.searchsorted(ts, ts + cfg.past_span, side="right")
-            for j in range(seg.size):
-                a, b = lo[j], hi[j]
-                point, f = estimate_at(ts[a:b], ps[a:b], j - a, bandwidth=bw, config=cfg)
-                row = good[seg[j]]
-                out[row] = point
-                flags[row] |= int(f)
-                counts["emitted"] += 1
-                if f & (Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW):
-                    counts["fallbacks"] += 1
-    effective["bandwidth"] = bandwidths if cfg.bandwidth is None else cfg.bandwidth
-    effective["noise"] = noises if cfg.noise is None else cfg.noise
+            seg_out, seg_flags, seg_scales, seg_bw = _offline_segment(ts, ps, noise, cfg, engine)
+            rows_out = good[seg]
+            out[rows_out] = seg_out
+            flags[rows_out] |= seg_flags
+            used_scales.extend(seg_scales)
+            used_bw.extend(seg_bw)
+            counts["emitted"] += seg.size
+            counts["fallbacks"] += int(np.count_nonzero(seg_flags & _FALLBACKS))
+        if used_scales:
+            scale_stats[tid] = {
+                "time_scale_median": float(np.median(used_scales)),
+                "time_scale_min": float(np.min(used_scales)),
+                "time_scale_max": float(np.max(used_scales)),
+                "bandwidth_median": float(np.median(used_bw)),
+            }
+    effective["noise"] = noises
+    effective["chosen"] = scale_stats
     return TimedResult(out, flags, effective, counts)
 
 
-def _stream(cfg, t, p, ids, out, flags, counts) -> None:
+_FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
+
+
+def _offline_segment(ts, ps, noise, cfg, engine):
+    """Two-sided smoothing of one gap-free segment: (points, flags, time scales, bandwidths)."""
+    if engine == "compiled":
+        from mlsstream import kernel
+
+        return kernel.smooth_segment(ts, ps, noise=noise, config=cfg)
+    n = ts.size
+    out = np.empty((n, 3))
+    flags = np.zeros(n, dtype=np.int64)
+    scales = np.empty(n)
+    bws = np.empty(n)
+    lo = np.searchsorted(ts, ts - cfg.past_span, side="left")
+    hi = np.searchsorted(ts, ts + cfg.past_span, side="right")
+    for j in range(n):
+        a, b = lo[j], hi[j]
+        est = estimate(ts[a:b], ps[a:b], j - a, noise=noise, config=cfg)
+        out[j], flags[j], scales[j], bws[j] = (
+            est.point,
+            int(est.flags),
+            est.time_scale,
+            est.bandwidth,
+        )
+    return out, flags, scales, bws
+
+
+def _stream(cfg, t, p, ids, out, flags, counts, engine) -> None:
     """Causal and fixed-lag: run the streaming smoother and put each output on its row."""
-    sm = StreamingSmoother(cfg)
+    sm = StreamingSmoother(cfg, engine=engine)
     row_of: dict[tuple[str, float], int] = {}
     last: dict[str, float] = {}
     outputs: list[Sample] = []
