@@ -18,6 +18,7 @@ sample of a single run.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -293,9 +294,28 @@ def _cast(v: float, integer: bool) -> float | int:
     return round(v) if integer else float(v)
 
 
+_WARMED: set[str] = set()
+
+
+def warm_up(methods: Sequence[Method]) -> None:
+    """Run each method once on a short signal, so that one-off costs (a compiled
+    kernel's load or compilation) are not timed as per-sample cost."""
+    t = np.arange(60) / 120.0
+    pts = np.column_stack([0.1 * np.sin(3 * t), 0.1 * np.cos(3 * t), t])
+    pts = pts + np.random.default_rng(0).normal(0, 0.001, pts.shape)
+    signal = Signal.from_input(t, pts)
+    for m in methods:
+        if m.name in _WARMED:
+            continue
+        with contextlib.suppress(Exception):  # the real run reports any error
+            m.run(signal, m.default(signal))
+        _WARMED.add(m.name)
+
+
 def _run_case(case: Case, methods: list[Method], jitter_ratio: float, clock,
               probe: bool, say: Callable[[str], None]):
     """Every method on one case: (rows, outputs, residual info, errors)."""
+    warm_up(methods)
     rows: list[Row] = []
     errors: list[str] = []
     outputs: dict[tuple[str, str], np.ndarray] = {}
