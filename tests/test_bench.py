@@ -26,6 +26,14 @@ def check_report_complete(text: str, case_names, method_names) -> None:
     for name in method_names:
         assert f"| {name} |" in text, name
     assert not re.search(r"\b(nan|inf|infinity|None)\b", text, re.IGNORECASE)
+    width = None
+    for line in text.splitlines():  # every Markdown table row has its header's width
+        if line.startswith("|"):
+            cells = line.count("|") - 1
+            width = cells if width is None else width
+            assert cells == width, line
+        else:
+            width = None
     numbers = NUMBER.findall(text)
     assert len(numbers) > 200
     assert all(math.isfinite(float(x)) for x in numbers)

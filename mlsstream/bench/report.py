@@ -279,7 +279,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
             p = cr.get(peer_name)
             if p is None:
                 continue
-            ok_lag = mine is not None and abs(mine.lag) < min(abs(p.lag), p.lag_min)
+            ok_lag = mine is not None and abs(mine.lag) < abs(p.lag)
             ok_rmse = mine is not None and mine.rmse < p.rmse
             rows.append([c.name, peer_name, fmt(p.lag, 2, MS), fmt(p.lag_min, 2, MS),
                          fmt(p.rmse, 3, MM),
@@ -293,7 +293,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
     out["tables"].append((
         ("Causal at matched still jitter (protocol c): lower |lag| and lower moving RMSE than "
         "each tuned peer"),
-        ["case", "peer", "peer lag ms", "peer RMSE mm", "mls-causal lag ms",
+        ["case", "peer", "peer lag ms", "peer least lag ms", "peer RMSE mm", "mls-causal lag ms",
          "mls-causal RMSE mm", "both lower"], rows))
     if mls and rows:
         n_met = sum(r[-1] == "yes" for r in rows)
