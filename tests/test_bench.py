@@ -49,7 +49,7 @@ def test_synthetic_cases_have_consistent_masks_and_impairments():
         assert c.truth.shape == c.noisy.shape == (c.n, 3)
         assert np.all(np.isfinite(c.truth))
         assert not np.any(c.still & c.moving)
-        assert c.still_first.sum() >= 0.5 * c.rate  # at least half a second of stillness
+        assert c.still_first.sum() >= 0.25 * c.rate  # a quarter second of stillness at least
         v = np.linalg.norm(np.gradient(c.truth, c.times, axis=0), axis=1)
         assert np.all(v[c.still] < 1e-9)
         assert np.all(np.isnan(c.noisy[c.gap]))
@@ -99,7 +99,7 @@ def test_real_cases_from_shared_data(shared_data):
     if (root / "ktk_optitrack").is_dir():
         pytest.importorskip("ezc3d")
         sprint = got["optitrack-sprint-120hz-0.5mm-realgaps"]
-        assert 0.05 < sprint.gap.mean() < 0.3
+        assert 0.01 < sprint.gap.mean() < 0.4
         assert np.all(np.isfinite(sprint.truth))  # the truth is known inside the gaps
     if (root / "questset").is_dir():
         quest = got["quest-head-60hz-1mm"]

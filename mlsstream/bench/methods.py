@@ -351,7 +351,8 @@ def offline_methods() -> list[Method]:
             default=lambda s: {"lam": None},
             # equivalent-kernel bandwidth h (s): lam = density * h^4 (Silverman 1984)
             grid=lambda s: [{"lam": float(s.rate * h**4)} for h in np.geomspace(0.004, 0.4, 16)],
-            note="make_smoothing_spline per axis, lam=None (GCV); dropouts left out of the fit",
+            note="make_smoothing_spline per axis, lambda by GCV (lam not given); dropouts left out "
+                 "of the fit",
         ),
     ]
 
