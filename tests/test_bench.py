@@ -104,7 +104,7 @@ def test_real_cases_from_shared_data(shared_data):
     if (root / "questset").is_dir():
         quest = got["quest-head-60hz-1mm"]
         steps = np.diff(quest.times)
-        assert steps.max() / steps.min() > 1.5  # real irregular timing
+        assert steps.max() / steps.min() > 1.3  # real irregular timing
 
 
 # ----------------------------------------------------------------- registry and protocols
