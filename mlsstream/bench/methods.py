@@ -101,12 +101,15 @@ class Knob:
         each searched for the knob value that meets the target jitter.
     integer : bool
         The knob takes integer values (a window length).
+    fallback : Knob or None
+        Tried when this knob cannot reach the target jitter.
     """
 
     name: str
     bounds: Callable[[Signal], tuple[float, float]]
     others: Callable[[Signal], list[Params]] = lambda s: [{}]
     integer: bool = False
+    fallback: Knob | None = None
 
 
 @dataclass(frozen=True)
@@ -371,7 +374,7 @@ MLS_AXES: dict[str, Callable[[Signal, bool], list[Any]]] = {
 }
 #: Protocol (c) knob per keyword (first present wins): bounds and whether integer.
 MLS_KNOBS: dict[str, tuple[Callable[[Signal], tuple[float, float]], bool]] = {
-    "smoothness": (lambda s: (0.02, 50.0), False),
+    "smoothness": (lambda s: (1e-3, 100.0), False),
     "time_scale": (lambda s: (0.003, 1.0), False),
     "bandwidth": (lambda s: (0.5 * s.sigma, 200.0 * s.sigma), False),
 }
@@ -390,7 +393,7 @@ def _json_safe(value: Any) -> Any:
     return value if isinstance(value, int | float | str | bool | type(None)) else repr(value)
 
 
-def _keyword_names(fn: Callable[..., Any]) -> list[str]:
+def _keyword_names(fn: Callable[..., Any], reserved=_RESERVED) -> list[str]:
     """Keyword parameters of ``fn``; with ``**params`` also the fields of its module's
     ``SmootherConfig`` dataclass (how smooth_timed takes its parameters)."""
     sig = inspect.signature(fn)
@@ -402,7 +405,7 @@ def _keyword_names(fn: Callable[..., Any]) -> list[str]:
         config = getattr(module, "SmootherConfig", None)
         if config is not None and dataclasses.is_dataclass(config):
             names += [f.name for f in dataclasses.fields(config)]
-    return [n for n in dict.fromkeys(names) if n not in _RESERVED]
+    return [n for n in dict.fromkeys(names) if n not in reserved]
 
 
 def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None, *,
@@ -424,8 +427,8 @@ def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None, *,
             return []
     names = _keyword_names(smooth_timed)
     tunable = [n for n in MLS_AXES if n in names]
-    knob_name = next((n for n in MLS_KNOBS if n in names), None)
-    has_lag = "lag" in names or "lag" in inspect.signature(smooth_timed).parameters
+    knob_names = [n for n in MLS_KNOBS if n in names]
+    has_lag = "lag" in _keyword_names(smooth_timed, reserved=())
 
     def make(mode: str, lag_s: float | None) -> Method:
         def run(signal: Signal, p: Mapping[str, Any]) -> Run:
@@ -440,9 +443,10 @@ def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None, *,
             return {n: MLS_AXES[n](signal, quick) for n in tunable}
 
         knob = None
-        if knob_name is not None and mode != "offline":
-            bounds, integer = MLS_KNOBS[knob_name]
-            knob = Knob(knob_name, bounds=bounds, integer=integer)
+        if mode != "offline":
+            for name in reversed(knob_names):  # first name tried first, the others as fallbacks
+                bounds, integer = MLS_KNOBS[name]
+                knob = Knob(name, bounds=bounds, integer=integer, fallback=knob)
         suffix = {"offline": "offline", "fixed-lag": "fixed-lag-50ms", "causal": "causal"}[mode]
         return Method(
             name=f"mls-{suffix}", family="mlsstream", mode=mode, run=run,
@@ -451,7 +455,7 @@ def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None, *,
                  + (f", lag={lag_s:g}" if lag_s is not None else "")
                  + "), automatic parameters in (a); (b) searches "
                  + (", ".join(tunable) or "nothing") + " one at a time"
-                 + (f"; (c) tunes {knob_name}" if knob else ""),
+                 + (f"; (c) tunes {' then '.join(knob_names)}" if knob else ""),
         )
 
     return [make("offline", None), make("fixed-lag", FIXED_LAG), make("causal", 0.0)]

@@ -218,6 +218,25 @@ def oracle(method: Method, case: Case, signal: Signal,
 def match_jitter(method: Method, case: Case, signal: Signal, target: float,
                  *, iterations: int = 12,
                  cache: RunCache | None = None) -> tuple[Params, bool, float] | None:
+    """Protocol (c) with the method's knob, then its fallbacks until one meets the target.
+
+    See :func:`_match_knob`; returns the first matched result, else the first result.
+    """
+    knob = method.knob
+    first = None
+    while knob is not None:
+        got = _match_knob(method, knob, case, signal, target, iterations=iterations,
+                          cache=cache)
+        if got is not None and got[1]:
+            return got
+        first = got if first is None else first
+        knob = knob.fallback
+    return first
+
+
+def _match_knob(method: Method, knob, case: Case, signal: Signal, target: float,
+                *, iterations: int,
+                cache: RunCache | None) -> tuple[Params, bool, float] | None:
     """Protocol (c): knob tuned to ``target`` jitter per other-setting.
 
     Returns ``(params, matched, lag_min)``: among the settings within
@@ -225,9 +244,8 @@ def match_jitter(method: Method, case: Case, signal: Signal, target: float,
     RMSE, and the least |lag| (s) among them; ``matched`` is False when no
     setting came within the tolerance (the closest is returned).
     """
-    knob = method.knob
     still = case.still_first
-    if knob is None or still.sum() < 10:
+    if still.sum() < 10:
         return None
     others = knob.others(signal)
     lo_b, hi_b = knob.bounds(signal)
