@@ -151,6 +151,8 @@ class RunCache:
     def __init__(self, method: Method, signal: Signal, clock: Callable[[], float]):
         self.method, self.signal, self.clock = method, signal, clock
         self._runs: dict[str, tuple[Any, float]] = {}
+        #: Oracle trials that raised (reported in the run's errors).
+        self.failures: list[str] = []
 
     def get(self, params: Params) -> tuple[Any, float]:
         """``(Run, seconds per sample)`` for ``params``."""
@@ -190,7 +192,13 @@ def _coordinate_search(method: Method, case: Case, signal: Signal,
     for name, values in method.axes(signal).items():
         for v in values:
             trial = {**best, name: v}
-            _, row = _best(case, [cache.get(trial)[0]], key=lambda r: r.rmse)
+            try:
+                run = cache.get(trial)[0]
+            except Exception as err:  # noqa: BLE001 - a failing trial is reported, not fatal
+                cache.failures.append(f"{method.name} on {case.name} with {trial}: "
+                                      f"{type(err).__name__}: {err}")
+                continue
+            _, row = _best(case, [run], key=lambda r: r.rmse)
             if row is not None and row.rmse < best_rmse:
                 best, best_rmse = trial, row.rmse
     return best if math.isfinite(best_rmse) else None
@@ -347,7 +355,7 @@ def _run_case(case: Case, methods: list[Method], jitter_ratio: float, clock,
         say(f"{case.name}: {method.name}")
         try:
             rows += _run_method(method, case, signal, target, clock, probe=probe,
-                                outputs=outputs)
+                                outputs=outputs, errors=errors)
         except Exception as err:  # noqa: BLE001 - one failing method must not stop the run
             errors.append(f"{method.name} on {case.name}: {type(err).__name__}: {err}")
     return rows, outputs, info, errors
@@ -420,16 +428,26 @@ def peers_fill(case: Case) -> np.ndarray:
 
 
 def _run_method(method: Method, case: Case, signal: Signal, target: float, clock,
-                *, probe: bool, outputs: dict) -> list[Row]:
+                *, probe: bool, outputs: dict, errors: list[str] | None = None) -> list[Row]:
     out: list[Row] = []
     plans: list[tuple[str, Params, bool | None]] = [("a", method.default(signal), None)]
     lag_min = math.nan
     cache = RunCache(method, signal, clock)
-    best = oracle(method, case, signal, cache)
+    try:
+        best = oracle(method, case, signal, cache)
+    finally:
+        if errors is not None:
+            errors += cache.failures
     if best is not None:
         plans.append(("b", best, None))
     if method.mode != "offline" and np.isfinite(target):
-        matched = match_jitter(method, case, signal, target, cache=cache)
+        try:
+            matched = match_jitter(method, case, signal, target, cache=cache)
+        except Exception as err:  # noqa: BLE001 - keep the (a) and (b) rows
+            matched = None
+            if errors is not None:
+                errors.append(f"{method.name} on {case.name}, protocol (c): "
+                              f"{type(err).__name__}: {err}")
         if matched is not None:
             plans.append(("c", matched[0], matched[1]))
             lag_min = matched[2]
