@@ -69,6 +69,11 @@ def run_speed(*, samples: int = 3000, rate: float = 1000.0, trackers: int = 32,
     settings = {"causal": {"mode": "causal"},
                 "fixed-lag": {"mode": "fixed-lag", "lag": (window // 4) / rate}}
     stream = [Sample(ti, r) for ti, r in zip(t.tolist(), rows, strict=True)]
+    for kw in settings.values():  # warm-up: load the compiled kernel before timing
+        warm = StreamingSmoother(capacity=window, time_scale=time_scale, **kw)
+        for s in stream[:50]:
+            warm.update(s)
+    smooth_timed(t[:50], p[:50], mode="offline", capacity=window, time_scale=time_scale)
     for name, kw in settings.items():
         sm = StreamingSmoother(capacity=window, time_scale=time_scale, **kw)
         start = clock()

@@ -46,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
             argv.append(flag)
     if args.speed:
         argv.append("--speed")
-    argv += ["--jobs", str(args.jobs)]
+    if not args.speed:
+        argv += ["--jobs", str(args.jobs)]
     if args.cases:
         argv += ["--cases", args.cases]
     if args.jitter_ratio != 0.3:
