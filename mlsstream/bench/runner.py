@@ -348,7 +348,10 @@ def _run_case(case: Case, methods: list[Method], jitter_ratio: float, clock,
     signal = Signal.from_input(case.times, case.noisy)
     info = {"sigma_estimated": signal.sigma, "rate": signal.rate}
     first = case.still_first
-    j_in = metrics.jitter(case.noisy, first) if first.sum() >= 10 else math.nan
+    # Protocol (c) needs a truly stationary input: only the synthetic holds are; the
+    # "still" runs found in recordings are slow drift (under 1 cm/s), not stillness.
+    stationary = case.kind == "synthetic" and first.sum() >= 10
+    j_in = metrics.jitter(case.noisy, first) if stationary else math.nan
     target = jitter_ratio * j_in
     rows.append(evaluate(case, peers_fill(case), Row(case.name, "raw input", "-", "a", {})))
     for method in methods:
