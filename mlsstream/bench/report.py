@@ -465,10 +465,12 @@ def render(result: BenchResult, *, command: str, plots: Sequence[str] = (),
         lines += [f"### {title}", "", table(header, rows), ""]
     lines += ["### Protocol (c), matched still jitter", "",
               ("Each method's knob (1 euro: mincutoff per beta; Kalman: q; SG: window per order; "
-              "mlsstream: its smoothing parameter) is bisected to the target jitter on the first "
+              "mlsstream: smoothness, then time_scale when smoothness cannot reach the target) "
+              "is bisected to the target jitter on the first "
               "still segment; among the settings within tolerance the lowest moving RMSE is kept "
               "(its lag in 'lag ms'); 'least lag ms' is the smallest |lag| any matched setting "
-              "reaches."), "",
+              "reaches. Synthetic cases only: the recordings have no truly stationary "
+              "segment."), "",
               table(C_HEADER, protocol_c_rows(result)), ""]
     tgt = targets(result)
     lines += ["## Targets (issue 5) and other figures", ""]
