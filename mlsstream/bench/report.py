@@ -220,17 +220,17 @@ def targets(result: BenchResult) -> dict[str, Any]:
     # 1. offline (a) vs best oracle-tuned peer of any mode
     rows = []
     for c in result.cases:
-        peer = best_peer(result, c.name, modes=("causal", "fixed-lag", "offline"),
-                         protocols=("b",))
+        peer = best_peer(result, c.name, modes=("causal", "fixed-lag", "offline"))
         mine = _rows(result, "a", c.name).get("mls-offline")
         ratio = mine.rmse / peer.rmse if mine and peer else math.nan
         met = (ratio <= 1.0 and ((ratio < 1.0) if c.tags & {"corner", "spike"} else True))
         rows.append([c.name, c.kind, fmt(mine.rmse if mine else None, 3, MM),
-                     peer.method if peer else DASH, fmt(peer.rmse if peer else None, 3, MM),
+                     f"{peer.method} ({peer.protocol})" if peer else DASH,
+                     fmt(peer.rmse if peer else None, 3, MM),
                      fmt(ratio, 3), ("yes" if met else "NO") if mine else DASH])
         if mine and peer and not met and c.kind == "synthetic":
             out["behind"].append(f"offline (a) on {c.name}: mls-offline {mine.rmse * MM:.3f} mm "
-                                 f"vs {peer.method} (b) {peer.rmse * MM:.3f} mm "
+                                 f"vs {peer.method} ({peer.protocol}) {peer.rmse * MM:.3f} mm "
                                  f"(x{ratio:.2f})")
     out["tables"].append((
         ("Offline at automatic parameters vs the best oracle-tuned peer (any mode); target: "
