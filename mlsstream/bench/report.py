@@ -233,9 +233,10 @@ def targets(result: BenchResult) -> dict[str, Any]:
                                  f"vs {peer.method} ({peer.protocol}) {peer.rmse * MM:.3f} mm "
                                  f"(x{ratio:.2f})")
     out["tables"].append((
-        ("Offline at automatic parameters vs the best oracle-tuned peer (any mode); target: "
-        "ratio <= 1 on every synthetic case, < 1 on corner and spike cases"),
-        ["case", "kind", "mls-offline (a) RMSE mm", "best peer (b)", "peer RMSE mm", "ratio",
+        ("Offline at automatic parameters vs the best peer of any mode, oracle-tuned or at "
+         "its defaults, whichever is better; target: ratio <= 1 on every synthetic case, < 1 "
+         "on corner and spike cases"),
+        ["case", "kind", "mls-offline (a) RMSE mm", "best peer (protocol)", "peer RMSE mm", "ratio",
          "met"], rows))
     if mls:
         done = [r for r in rows if r[0] in {c.name for c in synthetic} and r[-1] != DASH]
