@@ -504,6 +504,7 @@ def _select(
     bandwidth,
     degree,
     time_degree,
+    virtual,
     out,
     scratch,
 ):
@@ -546,7 +547,18 @@ def _select(
                 dy = points[lo + i, 1] - pk[1]
                 dz = points[lo + i, 2] - pk[2]
                 sd += wi * (dx * dx + dy * dy + dz * dz)
-        if sw == 0.0:  # no measured sample this close (the middle of a dropout)
+        usable = sw > 0.0  # some measured sample this close (not the middle of a dropout)
+        if usable and virtual:
+            # bridgeable: measured samples on both sides, or (nothing measured ahead)
+            # the nearest within one time scale; see local._bridgeable
+            tmin = np.inf
+            tmax = -np.inf
+            for i in range(n):
+                if wt[i] > 0.0:
+                    tmin = min(tmin, tau_all[lo + i])
+                    tmax = max(tmax, tau_all[lo + i])
+            usable = (tmin < 0.0 < tmax) or (tmax <= 0.0 and -tmax <= h)
+        if not usable:
             if fixed_scale > 0.0:
                 break
             h = h * SCALE_RATIO
@@ -655,7 +667,15 @@ def _estimate(
     tau_all = scratch[8][:n_all, 0]
     for i in range(n_all):
         tau_all[i] = times[i] - tk
-    nsides = 3 if 0 < k < n_all - 1 else 1
+    tdeg = time_degree
+    if virtual:
+        ahead = False
+        for i in range(n_all):
+            if not mask[i] and tau_all[i] > 0.0:
+                ahead = True
+        if not ahead:  # extrapolation: constant velocity at most (see local.estimate)
+            tdeg = min(time_degree, 1)
+    nsides = 3 if 0 < k < n_all - 1 and not virtual else 1
     pts = np.zeros((3, 3))
     fl = np.zeros(3, dtype=np.int64)
     hs = np.zeros(3)
@@ -680,7 +700,8 @@ def _estimate(
             gamma,
             bandwidth,
             degree,
-            time_degree,
+            tdeg,
+            virtual,
             cand,
             scratch,
         )
@@ -692,8 +713,11 @@ def _estimate(
             gs[nfound] = g
             nfound += 1
     if nfound == 0:  # no measured sample within reach of any scale
+        if virtual:  # not bridged: the dropout stays missing
+            out[:] = np.nan
+            return 0, 0.0, floor, np.inf
         out[:] = pk
-        return _F_RAW | (_F_INTERPOLATED if virtual else 0), 0.0, floor, 3.0
+        return _F_RAW, 0.0, floor, 3.0
     if nfound == 1 or noise <= 0.0:
         out[:] = pts[0]
         flags_out = fl[0]

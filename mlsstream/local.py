@@ -229,16 +229,23 @@ def estimate(
     floor = noise_bandwidth(noise) if config.bandwidth is None else config.bandwidth
     gamma = GAMMA * config.smoothness
     scales = time_scales(times, config)
-    sides = (0, -1, 1) if 0 < k < times.size - 1 else (0,)
+    # One-sided windows serve corners; around a dropout they would only extrapolate.
+    sides = (0, -1, 1) if 0 < k < times.size - 1 and not virtual else (0,)
     found = []
+    # Bridging a dropout with no measured sample after it is extrapolation: a quadratic
+    # in time runs away within a few of its window lengths, constant velocity does not.
+    extrapolating = virtual and not np.any(keep & (tau_all > 0.0))
+    tdeg = min(config.time_degree, 1) if extrapolating else config.time_degree
     for side in sides:
-        est = _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, config)
+        est = _select(
+            tau_all, points, keep, query, scales, side, noise, floor, gamma, config, tdeg, virtual
+        )
         if est is not None:
             found.append(est)
     if not found:  # no measured sample within reach of any scale
-        return LocalEstimate(
-            query.copy(), Flag.FALLBACK_RAW | Flag.INTERPOLATED * virtual, 0.0, floor, 3.0
-        )
+        if virtual:  # not bridged: the dropout stays missing
+            return LocalEstimate(np.full(3, np.nan), Flag(0), 0.0, floor, np.inf)
+        return LocalEstimate(query.copy(), Flag.FALLBACK_RAW, 0.0, floor, 3.0)
     if len(found) == 1 or noise <= 0.0:
         best = found[0]
         point, flags, h, s, gain = (
@@ -279,7 +286,7 @@ def estimate(
     return LocalEstimate(point, flags, h, s, gain)
 
 
-def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, config):
+def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, config, tdeg, virtual):
     """Soft selection of the time scale for one window family.
 
     ``side`` 0: two-sided windows ``|tau| <= 3h``; -1: the past half ``-3h <= tau <= 0``;
@@ -302,6 +309,8 @@ def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, con
         w = np.exp(-0.5 * (tau / h) ** 2) * keep[lo:hi]
         if not w.any():
             continue  # no measured sample this close (the middle of a dropout)
+        if virtual and not _bridgeable(tau, w, h):
+            continue
         if config.bandwidth is None:
             d = p - query
             spread = math.sqrt(float(w @ np.einsum("ij,ij->i", d, d)) / float(w.sum()))
@@ -316,7 +325,7 @@ def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, con
             weights=w,
             times=tau,
             query_time=0.0,
-            time_degree=config.time_degree,
+            time_degree=tdeg,
             init=init,
         )
         if not res.flags & Flag.FALLBACK_MEAN:
@@ -337,6 +346,15 @@ def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, con
         _mix_in(prev, alive, point, mix)
         flags |= prev[1]
     return LocalEstimate(point, flags, mix["h"], mix["s"], mix["gain"])
+
+
+def _bridgeable(tau: FloatArray, w: FloatArray, h: float) -> bool:
+    """Can a window bridge a dropout at tau = 0?  Measured samples on both sides, or
+    (extrapolating, nothing measured ahead) the nearest one within one time scale."""
+    measured = tau[w > 0.0]
+    if measured.min() < 0.0 < measured.max():
+        return True
+    return bool(measured.max() <= 0.0 and -measured.max() <= h)
 
 
 def acceptance(residual: float, noise: float, weights: FloatArray, gamma: float) -> float:

@@ -165,8 +165,7 @@ def track_split(
     e = y[m] - p[m]
     e_tan = np.sum(e * tangent, axis=1)
     e_norm = e - e_tan[:, None] * tangent
-    return (float(np.sqrt(np.mean(e_tan**2))),
-            float(np.sqrt(np.mean(np.sum(e_norm**2, axis=1)))))
+    return (float(np.sqrt(np.mean(e_tan**2))), float(np.sqrt(np.mean(np.sum(e_norm**2, axis=1)))))
 
 
 def _direction(points: FloatArray) -> FloatArray:
@@ -262,9 +261,7 @@ def recovery_time(
     return worst
 
 
-def leakage(
-    spiked: npt.ArrayLike, clean: npt.ArrayLike, *, exclude: int | None = None
-) -> float:
+def leakage(spiked: npt.ArrayLike, clean: npt.ArrayLike, *, exclude: int | None = None) -> float:
     """Output shift caused by one spike: ``max_t ||y_spiked - y_clean||`` in metres.
 
     ``exclude`` leaves out one index (the spiked sample itself, to measure how

@@ -252,9 +252,11 @@ def _bridge(tg, pg, t_missing, noise, cfg, engine):
             workspace=kernel.Workspace(t_w.size),
             virtual=True,
         )
-        return point.copy(), int(f)
-    est = estimate(t_w, p_w, j - lo, noise=noise, config=cfg, virtual=True)
-    return est.point, int(est.flags)
+        point, flags = point.copy(), int(f)
+    else:
+        est = estimate(t_w, p_w, j - lo, noise=noise, config=cfg, virtual=True)
+        point, flags = est.point, int(est.flags)
+    return (point, flags) if np.isfinite(point).all() else None
 
 
 def _stream(cfg, t, p, ids, out, flags, counts, engine) -> None:

@@ -228,8 +228,9 @@ def one_euro(
     if freq is None:
         freq = 1.0 / float(np.median(np.diff(t))) if n > 1 else 1.0
     ok = _valid_rows(x)
-    mc, be, dc = np.broadcast_arrays(*(np.asarray(p, dtype=np.float64) for p in
-                                       (mincutoff, beta, dcutoff)))
+    mc, be, dc = np.broadcast_arrays(
+        *(np.asarray(p, dtype=np.float64) for p in (mincutoff, beta, dcutoff))
+    )
     if mc.ndim == 0:
         filters = [OneEuroFilter(freq, float(mc), float(be), float(dc)) for _ in range(d)]
         out = np.empty_like(x)
@@ -607,8 +608,10 @@ def residual_cutoff(
     f_max = 0.4 * rate
     freqs = np.linspace(0.5, f_max, n_freqs)
     res = np.array(
-        [np.sqrt(np.mean((x - butterworth_zero_lag(x, cutoff=f, rate=rate)[:, 0]) ** 2))
-         for f in freqs]
+        [
+            np.sqrt(np.mean((x - butterworth_zero_lag(x, cutoff=f, rate=rate)[:, 0]) ** 2))
+            for f in freqs
+        ]
     )
     region = (freqs >= fit_range[0] * f_max) & (freqs <= fit_range[1] * f_max)
     _slope, intercept = np.polyfit(freqs[region], res[region], 1)

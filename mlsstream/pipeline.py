@@ -244,6 +244,7 @@ class RunStats:
 
     def summary(self) -> str:
         """A few lines of text for a person: counts by reason, rate, latency, sink drops."""
+
         def reasons(counter: Counter[str]) -> str:
             return ", ".join(f"{k} {v}" for k, v in sorted(counter.items())) or "none"
 
@@ -276,8 +277,14 @@ class RunStats:
 _DONE = object()
 
 
-def _read(source: Iterable[Sample], inbox: DropOldestQueue, stop: threading.Event,
-          clock: Callable[[], float], counts: list[int], errors: list[BaseException]) -> None:
+def _read(
+    source: Iterable[Sample],
+    inbox: DropOldestQueue,
+    stop: threading.Event,
+    clock: Callable[[], float],
+    counts: list[int],
+    errors: list[BaseException],
+) -> None:
     """Reader thread: move samples from one source into the input queue."""
     try:
         for sample in source:
@@ -291,8 +298,7 @@ def _read(source: Iterable[Sample], inbox: DropOldestQueue, stop: threading.Even
         inbox.put(_DONE, counted=False)
 
 
-def _write(sink: Any, queue: DropOldestQueue, stats: SinkStats,
-           clock: Callable[[], float]) -> None:
+def _write(sink: Any, queue: DropOldestQueue, stats: SinkStats, clock: Callable[[], float]) -> None:
     """Writer thread: move samples from one sink's queue into the sink, then close it."""
     write_many = getattr(sink, "write_many", None)
     flush = getattr(sink, "flush", None)
@@ -405,20 +411,27 @@ def run(
     inbox = DropOldestQueue(queue_size)
     counts = [[0] for _ in sources]
     errors: list[BaseException] = []
-    sizes = ([sink_queue_size] * len(sinks) if isinstance(sink_queue_size, int)
-             else list(sink_queue_size))
+    sizes = (
+        [sink_queue_size] * len(sinks)
+        if isinstance(sink_queue_size, int)
+        else list(sink_queue_size)
+    )
     if len(sizes) != len(sinks):
-        raise ValueError(f"sink_queue_size needs one size per sink ({len(sinks)}), got {len(sizes)}")
+        raise ValueError(
+            f"sink_queue_size needs one size per sink ({len(sinks)}), got {len(sizes)}"
+        )
     sink_queues = [DropOldestQueue(size) for size in sizes]
     stats.sinks = [SinkStats(_sink_name(s)) for s in sinks]
     writers = [
-        threading.Thread(target=_write, args=(sink, q, st, clock), name=f"sink-{st.name}",
-                         daemon=True)
+        threading.Thread(
+            target=_write, args=(sink, q, st, clock), name=f"sink-{st.name}", daemon=True
+        )
         for sink, q, st in zip(sinks, sink_queues, stats.sinks, strict=True)
     ]
     readers = [
-        threading.Thread(target=_read, args=(src, inbox, stop, clock, n, errors),
-                         name=f"source-{i}", daemon=True)
+        threading.Thread(
+            target=_read, args=(src, inbox, stop, clock, n, errors), name=f"source-{i}", daemon=True
+        )
         for i, (src, n) in enumerate(zip(sources, counts, strict=True))
     ]
     smoothed_out = 0
@@ -467,20 +480,37 @@ def run(
         yielded = sum(n[0] for n in counts)
         stats.received = yielded + sum(source_rejected.values())
         stats.rejected = source_rejected + smoother_rejected
-        stats.dropped = Counter({k: v for k, v in (("input_queue_full", inbox.dropped),
-                                                   ("after_stop", inbox.refused),
-                                                   ("unprocessed_at_stop", unprocessed)) if v})
+        stats.dropped = Counter(
+            {
+                k: v
+                for k, v in (
+                    ("input_queue_full", inbox.dropped),
+                    ("after_stop", inbox.refused),
+                    ("unprocessed_at_stop", unprocessed),
+                )
+                if v
+            }
+        )
         stats.emitted = smoothed_out
         # queued (not yet smoothed) samples count as pending too
-        stats.pending = (yielded - inbox.dropped - inbox.refused - unprocessed - smoothed_out
-                         - sum(smoother_rejected.values()))
+        stats.pending = (
+            yielded
+            - inbox.dropped
+            - inbox.refused
+            - unprocessed
+            - smoothed_out
+            - sum(smoother_rejected.values())
+        )
         stats.seconds = clock() - started
         for q, st in zip(sink_queues, stats.sinks, strict=True):
             st.dropped = q.dropped
 
     def progress() -> float | None:
-        known = [(src.position, len(src)) for src in sources
-                 if hasattr(src, "position") and hasattr(src, "__len__")]
+        known = [
+            (src.position, len(src))
+            for src in sources
+            if hasattr(src, "position") and hasattr(src, "__len__")
+        ]
         if not known or len(known) != len(sources):
             return None
         total = sum(n for _, n in known)
@@ -576,9 +606,11 @@ def status_line(stats: RunStats, progress: float | None) -> str:
     lat = stats.latency
     latency = f"{lat.quantile(0.5) * 1e3:.2f} ms" if lat.count else "-"
     sink_drops = sum(s.dropped for s in stats.sinks)
-    text = (f"{stats.rate:8.1f} samples/s  latency {latency}  dropped "
-            f"{sum(stats.dropped.values())} in, {sink_drops} out  rejected "
-            f"{sum(stats.rejected.values())}")
+    text = (
+        f"{stats.rate:8.1f} samples/s  latency {latency}  dropped "
+        f"{sum(stats.dropped.values())} in, {sink_drops} out  rejected "
+        f"{sum(stats.rejected.values())}"
+    )
     if progress is not None:
         text = f"{progress_bar(progress)}  {text}"
     return text

@@ -303,8 +303,9 @@ class CallbackSink:
     (1.0, 2.0, 3.0)
     """
 
-    def __init__(self, function: Callable[[Sample], object], *,
-                 on_close: Callable[[], object] | None = None) -> None:
+    def __init__(
+        self, function: Callable[[Sample], object], *, on_close: Callable[[], object] | None = None
+    ) -> None:
         self.function = function
         self.on_close = on_close
 
@@ -398,7 +399,9 @@ def open_sink(url: str) -> Sink:
     schemes = sink_registry()
     if not sep or scheme not in schemes:
         known = ", ".join(sorted(schemes))
-        raise ConfigError(f"sink must look like SCHEME:SPEC with SCHEME one of {known}, got {url!r}")
+        raise ConfigError(
+            f"sink must look like SCHEME:SPEC with SCHEME one of {known}, got {url!r}"
+        )
     module_name, _, attr = schemes[scheme].partition(":")
     sink = getattr(importlib.import_module(module_name), attr)(spec)
     with contextlib.suppress(AttributeError):

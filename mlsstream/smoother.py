@@ -173,7 +173,9 @@ class StreamingSmoother:
             # The lag spans more samples than the ring holds: emit the oldest early,
             # while it is still in the buffer, and count it.
             st.lag_truncated += 1
-            out.append(self._smooth(tr, tr.pending.popleft()))
+            done = self._smooth(tr, tr.pending.popleft())
+            if done is not None:
+                out.append(done)
         out.extend(self._drain(tr, sample.t))
         return out
 
@@ -196,23 +198,29 @@ class StreamingSmoother:
         lag = self.config.effective_lag
         out = []
         while tr.pending and tr.pending[0].t + lag <= now + TIME_EPS:
-            s = tr.pending.popleft()
-            out.append(self._smooth(tr, s))
+            done = self._smooth(tr, tr.pending.popleft())
+            if done is not None:
+                out.append(done)
         return out
 
-    def _smooth(self, tr: _Track, s: Sample) -> Sample:
+    def _smooth(self, tr: _Track, s: Sample) -> Sample | None:
+        """The smoothed sample for ``s``; None (counted as rejected) for a dropout out of reach."""
         cfg = self.config
         times, points = tr.ring.window()
         lo = int(np.searchsorted(times, s.t - cfg.past_span, side="left"))
         hi = int(np.searchsorted(times, s.t + cfg.effective_lag + TIME_EPS, side="right"))
         t_w, p_w = times[lo:hi], points[lo:hi]
+        virtual = bool(s.flags & Flag.MISSING)
+        if virtual and t_w.size == 0:
+            # A dropout sample farther than the window reaches from every measured one.
+            self.stats.rejected["missing"] += 1
+            return None
         k = int(np.searchsorted(t_w, s.t))
         compiled = self._workspace is not None
         if cfg.noise is not None:
             noise = cfg.noise
         else:
             noise = self._kernel_noise(t_w, p_w) if compiled else robust_noise(t_w, p_w)
-        virtual = bool(s.flags & Flag.MISSING)
         if virtual:
             t_w, p_w = with_guess(t_w, p_w, k, s.t)
             self.stats.interpolated += 1
@@ -224,6 +232,10 @@ class StreamingSmoother:
         else:
             est = estimate(t_w, p_w, k, noise=noise, config=cfg, virtual=virtual)
             point, flags = est.point, est.flags
+        if virtual and not np.isfinite(point).all():
+            self.stats.interpolated -= 1
+            self.stats.rejected["missing"] += 1  # out of reach of every usable window
+            return None
         self.stats.emitted += 1
         if flags & (Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW):
             self.stats.fallbacks += 1

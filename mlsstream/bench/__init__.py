@@ -20,8 +20,17 @@ from mlsstream.bench.methods import Method, registry
 from mlsstream.bench.report import format_console, render, write_report
 from mlsstream.bench.runner import JITTER_RATIO, BenchResult, Row, run_benchmark
 
-__all__ = ["BenchResult", "Method", "Row", "format_console", "registry", "render", "run",
-           "run_benchmark", "write_report"]
+__all__ = [
+    "BenchResult",
+    "Method",
+    "Row",
+    "format_console",
+    "registry",
+    "render",
+    "run",
+    "run_benchmark",
+    "write_report",
+]
 
 
 def run(
@@ -64,11 +73,13 @@ def run(
         raise ConfigError(f"jobs must be a whole number >= 1, got {jobs}")
     if not 0.0 < jitter_ratio < 1.0:
         raise ConfigError(f"jitter_ratio must be in (0, 1), got {jitter_ratio}")
-    cases = build_cases(quick, real=real,
-                        select=None if select is None else (lambda n: select in n))
+    cases = build_cases(
+        quick, real=real, select=None if select is None else (lambda n: select in n)
+    )
     if not cases:
         raise ConfigError(f"select matches no case, got {select!r}")
-    result = run_benchmark(quick=quick, cases=cases, jitter_ratio=jitter_ratio,
-                           progress=progress, jobs=jobs)
+    result = run_benchmark(
+        quick=quick, cases=cases, jitter_ratio=jitter_ratio, progress=progress, jobs=jobs
+    )
     cmd = command or f"mlsstream.bench.run({str(out_dir)!r}, quick={quick})"
     return result, write_report(result, out_dir, command=cmd, plots=plots)

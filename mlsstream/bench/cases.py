@@ -119,8 +119,9 @@ class Case:
 # ----------------------------------------------------------------- generators
 
 
-def _hold_masks(t: FloatArray, holds: list[tuple[float, float]],
-                margin: float = STILL_MARGIN) -> tuple[BoolArray, BoolArray]:
+def _hold_masks(
+    t: FloatArray, holds: list[tuple[float, float]], margin: float = STILL_MARGIN
+) -> tuple[BoolArray, BoolArray]:
     still = np.zeros(len(t), dtype=bool)
     moving = np.ones(len(t), dtype=bool)
     for a, b in holds:
@@ -192,15 +193,23 @@ def helix(tau: FloatArray, *, speed: float, radius: float = 0.15, climb: float =
 
 def lissajous(tau: FloatArray, *, scale: float = 1.0):
     """Lissajous hand motion (0.5, 0.8 and 0.3 Hz), peak speed about 0.9 m/s at scale 1."""
-    return scale * np.column_stack([
-        0.22 * np.sin(2 * np.pi * 0.5 * tau),
-        0.14 * np.sin(2 * np.pi * 0.8 * tau + 0.7),
-        0.10 * np.sin(2 * np.pi * 0.3 * tau),
-    ])
+    return scale * np.column_stack(
+        [
+            0.22 * np.sin(2 * np.pi * 0.5 * tau),
+            0.14 * np.sin(2 * np.pi * 0.8 * tau + 0.7),
+            0.10 * np.sin(2 * np.pi * 0.3 * tau),
+        ]
+    )
 
 
-def polygon(tau: FloatArray, rng: np.random.Generator, *, speed: float = 0.4, sides: int = 5,
-            radius: float = 0.15):
+def polygon(
+    tau: FloatArray,
+    rng: np.random.Generator,
+    *,
+    speed: float = 0.4,
+    sides: int = 5,
+    radius: float = 0.15,
+):
     """Hand-drawn closed polygon at constant speed; returns ``(truth, corner_times)``.
 
     Vertices sit on a circle with angles and radii perturbed (the hand), in a
@@ -354,9 +363,20 @@ def make_synthetic(spec: SyntheticSpec) -> Case:
     if spec.time_jitter:
         parts.append(f"timestamp jitter +-{spec.time_jitter * 100:g} %")
     return Case(
-        name=spec.name, description=", ".join(parts), kind="synthetic", times=t, truth=truth,
-        noisy=noisy, sigma=spec.sigma, rate=spec.rate, still=still & ~gap, moving=moving,
-        gap=gap, corners=corners, spikes=spikes, tags=frozenset(tags),
+        name=spec.name,
+        description=", ".join(parts),
+        kind="synthetic",
+        times=t,
+        truth=truth,
+        noisy=noisy,
+        sigma=spec.sigma,
+        rate=spec.rate,
+        still=still & ~gap,
+        moving=moving,
+        gap=gap,
+        corners=corners,
+        spikes=spikes,
+        tags=frozenset(tags),
         source=f"mlsstream.bench.cases.{spec.path} (seed {spec.seed})",
     )
 
@@ -420,8 +440,7 @@ def _read_quest_head(path: Path) -> tuple[FloatArray, FloatArray]:
     with path.open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     t = np.array([float(r["time"]) for r in rows])
-    p = np.array([[float(r["HeadPosX"]), float(r["HeadPosY"]), float(r["HeadPosZ"])]
-                  for r in rows])
+    p = np.array([[float(r["HeadPosX"]), float(r["HeadPosY"]), float(r["HeadPosZ"])] for r in rows])
     return t, p
 
 
@@ -440,8 +459,9 @@ def _read_c3d(path: Path) -> tuple[float, list[str], FloatArray]:
     return rate, labels, np.transpose(pts, (2, 1, 0)) * scale
 
 
-def _still_from_truth(t: FloatArray, truth: FloatArray, *, speed: float = 0.01,
-                      min_length: float = 1.0) -> tuple[BoolArray, BoolArray]:
+def _still_from_truth(
+    t: FloatArray, truth: FloatArray, *, speed: float = 0.01, min_length: float = 1.0
+) -> tuple[BoolArray, BoolArray]:
     """Still (speed below ``speed`` m/s for ``min_length`` s, margins cut) and moving masks."""
     from mlsstream.metrics import _runs
 
@@ -464,9 +484,21 @@ def _real_case(name, description, t, truth, sigma, rate, rng, gap=None, tags=(),
     noisy = truth + rng.normal(0.0, sigma, truth.shape)
     noisy[gap] = np.nan
     still, moving = _still_from_truth(t, truth)
-    return Case(name=name, description=description, kind="real", times=t, truth=truth,
-                noisy=noisy, sigma=sigma, rate=rate, still=still & ~gap, moving=moving,
-                gap=gap, tags=frozenset(tags), source=source)
+    return Case(
+        name=name,
+        description=description,
+        kind="real",
+        times=t,
+        truth=truth,
+        noisy=noisy,
+        sigma=sigma,
+        rate=rate,
+        still=still & ~gap,
+        moving=moving,
+        gap=gap,
+        tags=frozenset(tags),
+        source=source,
+    )
 
 
 def real_cases(quick: bool = False, data_dir: Path | None = None) -> list[Case]:
@@ -479,18 +511,37 @@ def real_cases(quick: bool = False, data_dir: Path | None = None) -> list[Case]:
     if tum.is_file():
         t, p = _read_tum(tum)
         sel = t - t[0] <= seconds
-        out.append(_real_case(
-            "tum-fr1xyz-100hz-1mm", f"TUM RGB-D fr1_xyz handheld Kinect (mocap truth), first "
-            f"{seconds:g} s, 100 Hz, +1 mm noise", t[sel], p[sel], 0.001, 100.0, rng,
-            source=str(tum.relative_to(root.parent))))
+        out.append(
+            _real_case(
+                "tum-fr1xyz-100hz-1mm",
+                f"TUM RGB-D fr1_xyz handheld Kinect (mocap truth), first "
+                f"{seconds:g} s, 100 Hz, +1 mm noise",
+                t[sel],
+                p[sel],
+                0.001,
+                100.0,
+                rng,
+                source=str(tum.relative_to(root.parent)),
+            )
+        )
     quest = root / "questset" / "sample_movement_data.csv"
     if quest.is_file() and not quick:
         t, p = _read_quest_head(quest)
         sel = (t >= 10.0) & (t <= 10.0 + seconds)
-        out.append(_real_case(
-            "quest-head-60hz-1mm", f"Quest headset pose, real irregular timing (8.9-24.6 ms "
-            f"steps), {seconds:g} s, +1 mm noise", t[sel], p[sel], 0.001, 60.0, rng,
-            tags=("time-jitter",), source=str(quest.relative_to(root.parent))))
+        out.append(
+            _real_case(
+                "quest-head-60hz-1mm",
+                f"Quest headset pose, real irregular timing (8.9-24.6 ms "
+                f"steps), {seconds:g} s, +1 mm noise",
+                t[sel],
+                p[sel],
+                0.001,
+                60.0,
+                rng,
+                tags=("time-jitter",),
+                source=str(quest.relative_to(root.parent)),
+            )
+        )
     c3d = root / "ktk_optitrack" / "kinematics_basket_sprint.c3d"
     if c3d.is_file() and not quick:
         case = _marker_with_real_gaps(c3d, seconds, rng, root)
@@ -544,8 +595,15 @@ def _marker_with_real_gaps(path: Path, seconds: float, rng, root: Path) -> Case 
         f"OptiTrack wheelchair sprint, marker {labels[marker]} ({frames / rate:.1f} s, 120 Hz, "
         f"+0.5 mm noise) with the real occlusion pattern of {labels[choice]} "
         f"({gap.mean() * 100:.0f} % missing)",
-        t, pts[sl, marker], 0.0005, rate, rng, gap=gap, tags=("gap", "real-gaps"),
-        source=str(path.relative_to(root.parent)))
+        t,
+        pts[sl, marker],
+        0.0005,
+        rate,
+        rng,
+        gap=gap,
+        tags=("gap", "real-gaps"),
+        source=str(path.relative_to(root.parent)),
+    )
 
 
 def spike_probe(case: Case, *, amplitude: float = 0.05, seed: int = 7) -> tuple[FloatArray, int]:
@@ -561,8 +619,9 @@ def spike_probe(case: Case, *, amplitude: float = 0.05, seed: int = 7) -> tuple[
     return add_spikes(case.noisy, np.array([idx]), amplitude, rng), idx
 
 
-def build_cases(quick: bool = False, *, real: bool = True,
-                select: Callable[[str], bool] | None = None) -> list[Case]:
+def build_cases(
+    quick: bool = False, *, real: bool = True, select: Callable[[str], bool] | None = None
+) -> list[Case]:
     """All cases of a run: synthetic, then real when ../shared/data is present."""
     cases = [make_synthetic(s) for s in synthetic_specs(quick)]
     if real:

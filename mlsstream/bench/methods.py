@@ -182,8 +182,13 @@ _BETAS = [0.0, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0]
 
 
 def _one_euro_run(signal: Signal, p: Mapping[str, Any]) -> Run:
-    out = peers.one_euro(signal.times, signal.points, mincutoff=p["mincutoff"], beta=p["beta"],
-                         dcutoff=p.get("dcutoff", 1.0))
+    out = peers.one_euro(
+        signal.times,
+        signal.points,
+        mincutoff=p["mincutoff"],
+        beta=p["beta"],
+        dcutoff=p.get("dcutoff", 1.0),
+    )
     return Run(out, dict(p))
 
 
@@ -198,15 +203,24 @@ def _one_euro_many(signal: Signal, ps: Sequence[Mapping[str, Any]]) -> list[Run]
 def one_euro_method() -> Method:
     """The 1 euro filter, per axis, reference behaviour; beta in 1/m."""
     return Method(
-        name="one-euro", family="1euro", mode="causal", run=_one_euro_run,
+        name="one-euro",
+        family="1euro",
+        mode="causal",
+        run=_one_euro_run,
         run_many=_one_euro_many,
         default=lambda s: {"mincutoff": 1.0, "beta": 0.0, "dcutoff": 1.0},
-        grid=lambda s: [{"mincutoff": float(m), "beta": b, "dcutoff": 1.0}
-                        for m in np.geomspace(0.05, 30.0, 14) for b in _BETAS],
-        knob=Knob("mincutoff", bounds=lambda s: (0.005, 50.0),
-                  others=lambda s: [{"beta": b, "dcutoff": 1.0} for b in _BETAS]),
+        grid=lambda s: [
+            {"mincutoff": float(m), "beta": b, "dcutoff": 1.0}
+            for m in np.geomspace(0.05, 30.0, 14)
+            for b in _BETAS
+        ],
+        knob=Knob(
+            "mincutoff",
+            bounds=lambda s: (0.005, 50.0),
+            others=lambda s: [{"beta": b, "dcutoff": 1.0} for b in _BETAS],
+        ),
         note="reference defaults mincutoff 1 Hz, beta 0, dcutoff 1 Hz; positions in metres; "
-             "dropouts: sample not fed, output held",
+        "dropouts: sample not fed, output held",
     )
 
 
@@ -238,17 +252,27 @@ def _kalman_runner(lag_s: float):
 def kalman_methods() -> list[Method]:
     """Constant-velocity Kalman, causal and fixed-lag 50 ms (RTS over a trailing window)."""
     out = []
-    for name, mode, lag_s in (("kalman-cv", "causal", 0.0),
-                              ("kalman-rts-50ms", "fixed-lag", FIXED_LAG)):
+    for name, mode, lag_s in (
+        ("kalman-cv", "causal", 0.0),
+        ("kalman-rts-50ms", "fixed-lag", FIXED_LAG),
+    ):
         run, many = _kalman_runner(lag_s)
-        out.append(Method(
-            name=name, family="kalman", mode=mode, run=run, run_many=many,
-            default=lambda s: {"q": 1.0, "sigma": s.sigma},
-            grid=lambda s: [{"q": float(q), "sigma": s.sigma} for q in np.geomspace(1e-2, 1e5, 22)],
-            knob=Knob("q", bounds=lambda s: (1e-5, 1e8), others=lambda s: [{"sigma": s.sigma}]),
-            note="no library default: q = 1 m^2/s^3, R = (noise estimated from the input)^2; "
-                 "dropouts: prediction only" + ("; RTS over the trailing 50 ms" if lag_s else ""),
-        ))
+        out.append(
+            Method(
+                name=name,
+                family="kalman",
+                mode=mode,
+                run=run,
+                run_many=many,
+                default=lambda s: {"q": 1.0, "sigma": s.sigma},
+                grid=lambda s: [
+                    {"q": float(q), "sigma": s.sigma} for q in np.geomspace(1e-2, 1e5, 22)
+                ],
+                knob=Knob("q", bounds=lambda s: (1e-5, 1e8), others=lambda s: [{"sigma": s.sigma}]),
+                note="no library default: q = 1 m^2/s^3, R = (noise estimated from the input)^2; "
+                "dropouts: prediction only" + ("; RTS over the trailing 50 ms" if lag_s else ""),
+            )
+        )
     return out
 
 
@@ -269,31 +293,47 @@ def _savgol_lagged_runner(lag_s: float):
 def savgol_methods() -> list[Method]:
     """Savitzky-Golay: causal (pos = W-1), fixed lag 50 ms (pos = W-1-L), centred."""
     causal = Method(
-        name="sg-causal", family="savgol", mode="causal", run=_savgol_lagged_runner(0.0),
+        name="sg-causal",
+        family="savgol",
+        mode="causal",
+        run=_savgol_lagged_runner(0.0),
         default=lambda s: {"window": 11, "order": 2},
-        grid=lambda s: [{"window": w, "order": o} for o in (1, 2, 3)
-                        for w in _windows(s, 0.03, 0.8, 14, o + 2)],
-        knob=Knob("window", integer=True, bounds=lambda s: (4.0, max(8.0, 1.5 * s.rate)),
-                  others=lambda s: [{"order": o} for o in (1, 2, 3)]),
+        grid=lambda s: [
+            {"window": w, "order": o} for o in (1, 2, 3) for w in _windows(s, 0.03, 0.8, 14, o + 2)
+        ],
+        knob=Knob(
+            "window",
+            integer=True,
+            bounds=lambda s: (4.0, max(8.0, 1.5 * s.rate)),
+            others=lambda s: [{"order": o} for o in (1, 2, 3)],
+        ),
         note="default W = 11, order 2 (mmhuman3d's savgol config); evaluated at the newest "
-             "sample; assumes even sampling; dropouts: last value held before filtering",
+        "sample; assumes even sampling; dropouts: last value held before filtering",
     )
 
     def fl_grid(s: Signal) -> list[Params]:
         lag = lag_samples(s)
-        return [{"window": w, "order": o} for o in (1, 2, 3)
-                for w in _windows(s, 0.03, 0.8, 14, max(lag + 1, o + 2))]
+        return [
+            {"window": w, "order": o}
+            for o in (1, 2, 3)
+            for w in _windows(s, 0.03, 0.8, 14, max(lag + 1, o + 2))
+        ]
 
     fixed = Method(
-        name="sg-fixed-lag-50ms", family="savgol", mode="fixed-lag",
+        name="sg-fixed-lag-50ms",
+        family="savgol",
+        mode="fixed-lag",
         run=_savgol_lagged_runner(FIXED_LAG),
         default=lambda s: {"window": 2 * lag_samples(s) + 1, "order": 2},
         grid=fl_grid,
-        knob=Knob("window", integer=True,
-                  bounds=lambda s: (float(lag_samples(s) + 4), max(8.0, 1.5 * s.rate)),
-                  others=lambda s: [{"order": o} for o in (1, 2, 3)]),
+        knob=Knob(
+            "window",
+            integer=True,
+            bounds=lambda s: (float(lag_samples(s) + 4), max(8.0, 1.5 * s.rate)),
+            others=lambda s: [{"order": o} for o in (1, 2, 3)],
+        ),
         note="default W = 2L+1 (centred on the lagged sample), order 2, L = 50 ms in samples; "
-             "dropouts: last value held",
+        "dropouts: last value held",
     )
 
     def centred_run(signal: Signal, p: Mapping[str, Any]) -> Run:
@@ -302,12 +342,18 @@ def savgol_methods() -> list[Method]:
         return Run(out, dict(p))
 
     centred = Method(
-        name="sg-centred", family="savgol", mode="offline", run=centred_run,
+        name="sg-centred",
+        family="savgol",
+        mode="offline",
+        run=centred_run,
         default=lambda s: {"window": 11, "order": 2},
-        grid=lambda s: [{"window": w, "order": o} for o in (2, 3, 4)
-                        for w in _odd(_windows(s, 0.04, 1.2, 14, o + 2))],
+        grid=lambda s: [
+            {"window": w, "order": o}
+            for o in (2, 3, 4)
+            for w in _odd(_windows(s, 0.04, 1.2, 14, o + 2))
+        ],
         note="scipy savgol_filter mode='interp'; default W = 11, order 2; dropouts: linear "
-             "interpolation first",
+        "interpolation first",
     )
     return [causal, fixed, centred]
 
@@ -321,8 +367,13 @@ def _butter_run(signal: Signal, p: Mapping[str, Any]) -> Run:
         res = [peers.residual_cutoff(filled[:, a], rate=signal.rate) for a in range(3)]
         fc = [r.cutoff for r in res]
         out = peers.butterworth_zero_lag(filled, cutoff=fc, rate=signal.rate)
-        return Run(out, {"cutoff_hz": [round(f, 2) for f in fc],
-                         "noise_mm": [round(r.noise_rms * 1e3, 3) for r in res]})
+        return Run(
+            out,
+            {
+                "cutoff_hz": [round(f, 2) for f in fc],
+                "noise_mm": [round(r.noise_rms * 1e3, 3) for r in res],
+            },
+        )
     out = peers.butterworth_zero_lag(filled, cutoff=float(p["cutoff"]), rate=signal.rate)
     return Run(out, {"cutoff_hz": float(p["cutoff"])})
 
@@ -335,27 +386,37 @@ def _spline_run(signal: Signal, p: Mapping[str, Any]) -> Run:
 
 def offline_methods() -> list[Method]:
     """Zero-lag Butterworth (residual analysis and 6 Hz) and the GCV smoothing spline."""
-    butter_grid = (lambda s: [{"cutoff": float(f)} for f in np.geomspace(1.0, 0.35 * s.rate, 18)])
+    butter_grid = lambda s: [{"cutoff": float(f)} for f in np.geomspace(1.0, 0.35 * s.rate, 18)]
     return [
         Method(
-            name="butter-residual", family="butterworth", mode="offline", run=_butter_run,
-            default=lambda s: {"cutoff": "residual"}, grid=butter_grid,
+            name="butter-residual",
+            family="butterworth",
+            mode="offline",
+            run=_butter_run,
+            default=lambda s: {"cutoff": "residual"},
+            grid=butter_grid,
             note="2nd order, two passes (sosfiltfilt), designed at fc/0.802; fc per axis by "
-                 "Winter's residual analysis (line fitted at 12-24 % of the rate); dropouts: "
-                 "linear interpolation first",
+            "Winter's residual analysis (line fitted at 12-24 % of the rate); dropouts: "
+            "linear interpolation first",
         ),
         Method(
-            name="butter-6hz", family="butterworth", mode="offline", run=_butter_run,
+            name="butter-6hz",
+            family="butterworth",
+            mode="offline",
+            run=_butter_run,
             default=lambda s: {"cutoff": 6.0},
             note="as butter-residual with the customary 6 Hz (its oracle is butter-residual's)",
         ),
         Method(
-            name="gcv-spline", family="spline", mode="offline", run=_spline_run,
+            name="gcv-spline",
+            family="spline",
+            mode="offline",
+            run=_spline_run,
             default=lambda s: {"lam": None},
             # equivalent-kernel bandwidth h (s): lam = density * h^4 (Silverman 1984)
             grid=lambda s: [{"lam": float(s.rate * h**4)} for h in np.geomspace(0.004, 0.4, 16)],
             note="make_smoothing_spline per axis, lambda by GCV (lam not given); dropouts left out "
-                 "of the fit",
+            "of the fit",
         ),
     ]
 
@@ -369,8 +430,9 @@ MLS_AXES: dict[str, Callable[[Signal, bool], list[Any]]] = {
     "smoothness": lambda s, q: [0.5, 2.0] if q else [0.25, 0.5, 2.0, 4.0],
     "time_scale": lambda s, q: [0.025, 0.1],
     # multiples of the automatic bandwidth 3 sqrt(3) sigma
-    "bandwidth": lambda s, q: ([] if q else
-                               [float(k * 3 * np.sqrt(3) * s.sigma) for k in (0.5, 2.0)]),
+    "bandwidth": lambda s, q: (
+        [] if q else [float(k * 3 * np.sqrt(3) * s.sigma) for k in (0.5, 2.0)]
+    ),
 }
 #: Protocol (c) knob per keyword (first present wins): bounds and whether integer.
 MLS_KNOBS: dict[str, tuple[Callable[[Signal], tuple[float, float]], bool]] = {
@@ -397,9 +459,12 @@ def _keyword_names(fn: Callable[..., Any], reserved=_RESERVED) -> list[str]:
     """Keyword parameters of ``fn``; with ``**params`` also the fields of its module's
     ``SmootherConfig`` dataclass (how smooth_timed takes its parameters)."""
     sig = inspect.signature(fn)
-    names = [n for n, p in sig.parameters.items()
-             if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
-             and p.default is not inspect.Parameter.empty]
+    names = [
+        n
+        for n, p in sig.parameters.items()
+        if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)
+        and p.default is not inspect.Parameter.empty
+    ]
     if any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
         module = importlib.import_module(fn.__module__)
         config = getattr(module, "SmootherConfig", None)
@@ -408,8 +473,9 @@ def _keyword_names(fn: Callable[..., Any], reserved=_RESERVED) -> list[str]:
     return [n for n in dict.fromkeys(names) if n not in reserved]
 
 
-def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None, *,
-                      quick: bool = False) -> list[Method]:
+def mlsstream_methods(
+    smooth_timed: Callable[..., Any] | None = None, *, quick: bool = False
+) -> list[Method]:
     """``mls-offline``, ``mls-fixed-lag-50ms`` and ``mls-causal`` when smooth_timed exists.
 
     Parameters
@@ -449,13 +515,19 @@ def mlsstream_methods(smooth_timed: Callable[..., Any] | None = None, *,
                 knob = Knob(name, bounds=bounds, integer=integer, fallback=knob)
         suffix = {"offline": "offline", "fixed-lag": "fixed-lag-50ms", "causal": "causal"}[mode]
         return Method(
-            name=f"mls-{suffix}", family="mlsstream", mode=mode, run=run,
-            default=lambda s: {}, axes=axes if tunable else None, knob=knob,
+            name=f"mls-{suffix}",
+            family="mlsstream",
+            mode=mode,
+            run=run,
+            default=lambda s: {},
+            axes=axes if tunable else None,
+            knob=knob,
             note=f"mlsstream.offline.smooth_timed(mode={mode!r}"
-                 + (f", lag={lag_s:g}" if lag_s is not None else "")
-                 + "), automatic parameters in (a); (b) searches "
-                 + (", ".join(tunable) or "nothing") + " one at a time"
-                 + (f"; (c) tunes {' then '.join(knob_names)}" if knob else ""),
+            + (f", lag={lag_s:g}" if lag_s is not None else "")
+            + "), automatic parameters in (a); (b) searches "
+            + (", ".join(tunable) or "nothing")
+            + " one at a time"
+            + (f"; (c) tunes {' then '.join(knob_names)}" if knob else ""),
         )
 
     return [make("offline", None), make("fixed-lag", FIXED_LAG), make("causal", 0.0)]

@@ -57,8 +57,15 @@ def make_plots(result: BenchResult, out: Path) -> list[str]:
     for i in range(len(names)):
         for j in range(len(cases)):
             if np.isfinite(grid[i, j]):
-                ax.text(j, i, f"{grid[i, j]:.2f}", ha="center", va="center", fontsize=6,
-                        color="w" if grid[i, j] > 2 else "k")
+                ax.text(
+                    j,
+                    i,
+                    f"{grid[i, j]:.2f}",
+                    ha="center",
+                    va="center",
+                    fontsize=6,
+                    color="w" if grid[i, j] > 2 else "k",
+                )
     fig.colorbar(im, ax=ax, label="log2(RMSE / best)")
     ax.set_title("best moving RMSE (a or b) / best method, per case", fontsize=9)
     fig.tight_layout()
@@ -77,8 +84,10 @@ def make_plots(result: BenchResult, out: Path) -> list[str]:
         ax.set_xlabel("lag (ms)")
         ax.set_ylabel("moving RMSE (mm)")
         ax.set_yscale("log")
-        ax.set_title(f"protocol (c): matched still jitter J/Jin = "
-                     f"{result.settings['jitter_ratio']:g}; one point per case")
+        ax.set_title(
+            f"protocol (c): matched still jitter J/Jin = "
+            f"{result.settings['jitter_ratio']:g}; one point per case"
+        )
         ax.legend(fontsize=7)
         fig.tight_layout()
         path = out / "matched_jitter_lag_rmse.png"
@@ -90,25 +99,35 @@ def make_plots(result: BenchResult, out: Path) -> list[str]:
     for idx, case in enumerate(result.cases):
         fig, ax = plt.subplots(figsize=(8, 3.2))
         t = case.times
-        ax.plot(t, np.linalg.norm(np.nan_to_num(case.noisy - case.truth), axis=1) * 1e3,
-                color="0.8", lw=0.6, label="raw input")
+        ax.plot(
+            t,
+            np.linalg.norm(np.nan_to_num(case.noisy - case.truth), axis=1) * 1e3,
+            color="0.8",
+            lw=0.6,
+            label="raw input",
+        )
         families: dict[str, tuple[float, str]] = {}
         for m in result.methods:
             rows = result.select(case=case.name, method=m.name, protocol="a")
-            if rows and math.isfinite(rows[0].rmse) and (
-                    m.family not in families or rows[0].rmse < families[m.family][0]):
+            if (
+                rows
+                and math.isfinite(rows[0].rmse)
+                and (m.family not in families or rows[0].rmse < families[m.family][0])
+            ):
                 families[m.family] = (rows[0].rmse, m.name)
         for _, name in families.values():
             y = result.outputs.get((case.name, name))
             if y is not None:
-                ax.plot(t, np.linalg.norm(y - case.truth, axis=1) * 1e3, lw=0.8,
-                        label=f"{name} (a)")
+                ax.plot(
+                    t, np.linalg.norm(y - case.truth, axis=1) * 1e3, lw=0.8, label=f"{name} (a)"
+                )
         ax.set_yscale("log")
         ax.set_ylim(0.01, None)
         ax.set_xlabel("time (s)")
         ax.set_ylabel("|error| (mm)")
-        ax.set_title(f"C{idx + 1} {case.name}: error over time, best default per family",
-                     fontsize=9)
+        ax.set_title(
+            f"C{idx + 1} {case.name}: error over time, best default per family", fontsize=9
+        )
         ax.legend(fontsize=6, ncol=3)
         fig.tight_layout()
         path = out / f"error_C{idx + 1}.png"

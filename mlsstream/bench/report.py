@@ -88,8 +88,12 @@ def plain_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     widths = [max(len(c) for c in col) for col in cols]
     out = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))]
     out.append("  ".join("-" * w for w in widths))
-    out += ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in
-                      enumerate(zip(r, widths, strict=True))) for r in rows]
+    out += [
+        "  ".join(
+            c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))
+        )
+        for r in rows
+    ]
     return "\n".join(out)
 
 
@@ -109,9 +113,17 @@ def machine_info() -> dict[str, str]:
     commit = "unknown"
     try:
         here = Path(__file__).resolve().parent
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here,
-                                capture_output=True, text=True, timeout=10,
-                                check=False).stdout.strip() or "unknown"
+        commit = (
+            subprocess.run(
+                ["git", "rev-parse", "--short", "HEAD"],
+                cwd=here,
+                capture_output=True,
+                text=True,
+                timeout=10,
+                check=False,
+            ).stdout.strip()
+            or "unknown"
+        )
     except (OSError, subprocess.SubprocessError):
         pass
     return {
@@ -140,11 +152,19 @@ def _mode(result: BenchResult, name: str) -> str:
     return next((m.mode for m in result.methods if m.name == name), "-")
 
 
-def best_peer(result: BenchResult, case: str, *, modes: Sequence[str],
-              protocols: Sequence[str] = ("a", "b")) -> Row | None:
+def best_peer(
+    result: BenchResult, case: str, *, modes: Sequence[str], protocols: Sequence[str] = ("a", "b")
+) -> Row | None:
     """The peer row with the lowest moving RMSE on a case among modes and protocols."""
-    cands = [r for r in result.rows if r.case == case and _peer(r.method)
-             and r.mode in modes and r.protocol in protocols and math.isfinite(r.rmse)]
+    cands = [
+        r
+        for r in result.rows
+        if r.case == case
+        and _peer(r.method)
+        and r.mode in modes
+        and r.protocol in protocols
+        and math.isfinite(r.rmse)
+    ]
     return min(cands, key=lambda r: r.rmse) if cands else None
 
 
@@ -175,27 +195,53 @@ def protocol_c_rows(result: BenchResult) -> list[list[str]]:
     out = []
     for case in result.cases:
         for r in result.select(protocol="c", case=case.name):
-            out.append([case.name, r.method, fmt(r.jitter_first_ratio, 3),
-                        "yes" if r.matched else "NO", fmt(r.lag, 1, MS), fmt(r.lag_min, 1, MS),
-                        fmt(r.rmse, 2, MM), fmt(r.accel, 3, MM), fmt_params(r.params)])
+            out.append(
+                [
+                    case.name,
+                    r.method,
+                    fmt(r.jitter_first_ratio, 3),
+                    "yes" if r.matched else "NO",
+                    fmt(r.lag, 1, MS),
+                    fmt(r.lag_min, 1, MS),
+                    fmt(r.rmse, 2, MM),
+                    fmt(r.accel, 3, MM),
+                    fmt_params(r.params),
+                ]
+            )
     return out
 
 
-C_HEADER = ["case", "method", "J/Jin (still)", "matched", "lag ms", "least lag ms", "RMSE mm",
-            "accel mm/fr^2", "parameters"]
+C_HEADER = [
+    "case",
+    "method",
+    "J/Jin (still)",
+    "matched",
+    "lag ms",
+    "least lag ms",
+    "RMSE mm",
+    "accel mm/fr^2",
+    "parameters",
+]
 
 
 def format_console(result: BenchResult) -> str:
     """The table printed by ``mlsstream bench``."""
     parts = ["Cases:"]
     parts += [f"  C{i + 1} {c.name}" for i, c in enumerate(result.cases)]
-    for protocol, title in (("a", "moving RMSE (mm), protocol (a) default/automatic parameters"),
-                            ("b", "moving RMSE (mm), protocol (b) oracle-tuned")):
+    for protocol, title in (
+        ("a", "moving RMSE (mm), protocol (a) default/automatic parameters"),
+        ("b", "moving RMSE (mm), protocol (b) oracle-tuned"),
+    ):
         header, rows = rmse_matrix(result, protocol)
         parts += ["", title, plain_table(header, rows)]
-    parts += ["", (f"protocol (c) matched jitter J/Jin = {result.settings['jitter_ratio']:g} "
-              "on the first still segment, least RMSE among matched"),
-              plain_table(C_HEADER[:-1], [r[:-1] for r in protocol_c_rows(result)])]
+    parts += [
+        "",
+        (
+            f"protocol (c) matched jitter J/Jin = {result.settings['jitter_ratio']:g} "
+            "on the first still segment, least RMSE among matched"
+        ),
+        plain_table(C_HEADER[:-1], [r[:-1] for r in protocol_c_rows(result)]),
+    ]
     tgt = targets(result)
     if tgt["lines"]:
         parts += ["", "issue 5 targets:"] + [f"  {line}" for line in tgt["lines"]]
@@ -214,8 +260,10 @@ def targets(result: BenchResult) -> dict[str, Any]:
     synthetic = [c for c in result.cases if c.kind == "synthetic"]
     mls = has_mls(result)
     if not mls:
-        out["lines"].append("mlsstream.offline.smooth_timed is not available in this build: "
-                            "no mlsstream entries, targets not evaluated")
+        out["lines"].append(
+            "mlsstream.offline.smooth_timed is not available in this build: "
+            "no mlsstream entries, targets not evaluated"
+        )
 
     # 1. offline (a) vs best oracle-tuned peer of any mode
     rows = []
@@ -223,26 +271,49 @@ def targets(result: BenchResult) -> dict[str, Any]:
         peer = best_peer(result, c.name, modes=("causal", "fixed-lag", "offline"))
         mine = _rows(result, "a", c.name).get("mls-offline")
         ratio = mine.rmse / peer.rmse if mine and peer else math.nan
-        met = (ratio <= 1.0 and ((ratio < 1.0) if c.tags & {"corner", "spike"} else True))
-        rows.append([c.name, c.kind, fmt(mine.rmse if mine else None, 3, MM),
-                     f"{peer.method} ({peer.protocol})" if peer else DASH,
-                     fmt(peer.rmse if peer else None, 3, MM),
-                     fmt(ratio, 3), ("yes" if met else "NO") if mine else DASH])
+        met = ratio <= 1.0 and ((ratio < 1.0) if c.tags & {"corner", "spike"} else True)
+        rows.append(
+            [
+                c.name,
+                c.kind,
+                fmt(mine.rmse if mine else None, 3, MM),
+                f"{peer.method} ({peer.protocol})" if peer else DASH,
+                fmt(peer.rmse if peer else None, 3, MM),
+                fmt(ratio, 3),
+                ("yes" if met else "NO") if mine else DASH,
+            ]
+        )
         if mine and peer and not met and c.kind == "synthetic":
-            out["behind"].append(f"offline (a) on {c.name}: mls-offline {mine.rmse * MM:.3f} mm "
-                                 f"vs {peer.method} ({peer.protocol}) {peer.rmse * MM:.3f} mm "
-                                 f"(x{ratio:.2f})")
-    out["tables"].append((
-        ("Offline at automatic parameters vs the best peer of any mode, oracle-tuned or at "
-         "its defaults, whichever is better; target: ratio <= 1 on every synthetic case, < 1 "
-         "on corner and spike cases"),
-        ["case", "kind", "mls-offline (a) RMSE mm", "best peer (protocol)", "peer RMSE mm", "ratio",
-         "met"], rows))
+            out["behind"].append(
+                f"offline (a) on {c.name}: mls-offline {mine.rmse * MM:.3f} mm "
+                f"vs {peer.method} ({peer.protocol}) {peer.rmse * MM:.3f} mm "
+                f"(x{ratio:.2f})"
+            )
+    out["tables"].append(
+        (
+            (
+                "Offline at automatic parameters vs the best peer of any mode, oracle-tuned or at "
+                "its defaults, whichever is better; target: ratio <= 1 on every synthetic case, < 1 "
+                "on corner and spike cases"
+            ),
+            [
+                "case",
+                "kind",
+                "mls-offline (a) RMSE mm",
+                "best peer (protocol)",
+                "peer RMSE mm",
+                "ratio",
+                "met",
+            ],
+            rows,
+        )
+    )
     if mls:
         done = [r for r in rows if r[0] in {c.name for c in synthetic} and r[-1] != DASH]
         n_met = sum(r[-1] == "yes" for r in done)
-        out["lines"].append(f"offline (a) vs best oracle peer: met on {n_met}/{len(done)} "
-                            "synthetic cases")
+        out["lines"].append(
+            f"offline (a) vs best oracle peer: met on {n_met}/{len(done)} synthetic cases"
+        )
 
     # 2. fixed lag 50 ms (a) vs best offline peer (a or b)
     rows = []
@@ -251,23 +322,45 @@ def targets(result: BenchResult) -> dict[str, Any]:
         mine = _rows(result, "a", c.name).get("mls-fixed-lag-50ms")
         ratio = mine.rmse / peer.rmse if mine and peer else math.nan
         met = ratio <= FIXED_LAG_MARGIN
-        rows.append([c.name, fmt(mine.rmse if mine else None, 3, MM),
-                     peer.method + f" ({peer.protocol})" if peer else DASH,
-                     fmt(peer.rmse if peer else None, 3, MM), fmt(ratio, 3),
-                     ("yes" if met else "NO") if mine else DASH])
+        rows.append(
+            [
+                c.name,
+                fmt(mine.rmse if mine else None, 3, MM),
+                peer.method + f" ({peer.protocol})" if peer else DASH,
+                fmt(peer.rmse if peer else None, 3, MM),
+                fmt(ratio, 3),
+                ("yes" if met else "NO") if mine else DASH,
+            ]
+        )
         if mine and peer and not met:
-            out["behind"].append(f"fixed-lag 50 ms (a) on {c.name}: {mine.rmse * MM:.3f} mm vs "
-                                 f"best offline {peer.method} {peer.rmse * MM:.3f} mm "
-                                 f"(x{ratio:.2f}, target x{FIXED_LAG_MARGIN})")
-    out["tables"].append((
-        (f"Fixed lag 50 ms at automatic parameters vs the best offline peer (a or b); target: "
-        f"ratio <= {FIXED_LAG_MARGIN}"),
-        ["case", "mls-fixed-lag-50ms (a) RMSE mm", "best offline peer", "peer RMSE mm", "ratio",
-         "met"], rows))
+            out["behind"].append(
+                f"fixed-lag 50 ms (a) on {c.name}: {mine.rmse * MM:.3f} mm vs "
+                f"best offline {peer.method} {peer.rmse * MM:.3f} mm "
+                f"(x{ratio:.2f}, target x{FIXED_LAG_MARGIN})"
+            )
+    out["tables"].append(
+        (
+            (
+                f"Fixed lag 50 ms at automatic parameters vs the best offline peer (a or b); target: "
+                f"ratio <= {FIXED_LAG_MARGIN}"
+            ),
+            [
+                "case",
+                "mls-fixed-lag-50ms (a) RMSE mm",
+                "best offline peer",
+                "peer RMSE mm",
+                "ratio",
+                "met",
+            ],
+            rows,
+        )
+    )
     if mls:
         n_met = sum(r[-1] == "yes" for r in rows)
-        out["lines"].append(f"fixed-lag 50 ms vs best offline peer: within "
-                            f"{FIXED_LAG_MARGIN:g}x on {n_met}/{len(rows)} cases")
+        out["lines"].append(
+            f"fixed-lag 50 ms vs best offline peer: within "
+            f"{FIXED_LAG_MARGIN:g}x on {n_met}/{len(rows)} cases"
+        )
 
     # 3. causal at matched jitter
     rows = []
@@ -282,62 +375,132 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 continue
             ok_lag = mine is not None and abs(mine.lag) < abs(p.lag)
             ok_rmse = mine is not None and mine.rmse < p.rmse
-            rows.append([c.name, peer_name, fmt(p.lag, 2, MS), fmt(p.lag_min, 2, MS),
-                         fmt(p.rmse, 3, MM),
-                         fmt(mine.lag if mine else None, 2, MS),
-                         fmt(mine.rmse if mine else None, 3, MM),
-                         ("yes" if ok_lag and ok_rmse else "NO") if mine else DASH])
+            rows.append(
+                [
+                    c.name,
+                    peer_name,
+                    fmt(p.lag, 2, MS),
+                    fmt(p.lag_min, 2, MS),
+                    fmt(p.rmse, 3, MM),
+                    fmt(mine.lag if mine else None, 2, MS),
+                    fmt(mine.rmse if mine else None, 3, MM),
+                    ("yes" if ok_lag and ok_rmse else "NO") if mine else DASH,
+                ]
+            )
             if mine and not (ok_lag and ok_rmse):
                 out["behind"].append(
                     f"causal (c) on {c.name} vs {peer_name}: lag {mine.lag * MS:.2f} vs "
-                    f"{p.lag * MS:.2f} ms, RMSE {mine.rmse * MM:.3f} vs {p.rmse * MM:.3f} mm")
-    out["tables"].append((
-        ("Causal at matched still jitter (protocol c): lower |lag| and lower moving RMSE than "
-        "each tuned peer"),
-        ["case", "peer", "peer lag ms", "peer least lag ms", "peer RMSE mm", "mls-causal lag ms",
-         "mls-causal RMSE mm", "both lower"], rows))
+                    f"{p.lag * MS:.2f} ms, RMSE {mine.rmse * MM:.3f} vs {p.rmse * MM:.3f} mm"
+                )
+    out["tables"].append(
+        (
+            (
+                "Causal at matched still jitter (protocol c): lower |lag| and lower moving RMSE than "
+                "each tuned peer"
+            ),
+            [
+                "case",
+                "peer",
+                "peer lag ms",
+                "peer least lag ms",
+                "peer RMSE mm",
+                "mls-causal lag ms",
+                "mls-causal RMSE mm",
+                "both lower",
+            ],
+            rows,
+        )
+    )
     if mls and rows:
         n_met = sum(r[-1] == "yes" for r in rows)
-        out["lines"].append(f"causal at matched jitter: better in lag and RMSE in "
-                            f"{n_met}/{len(rows)} comparisons")
+        out["lines"].append(
+            f"causal at matched jitter: better in lag and RMSE in {n_met}/{len(rows)} comparisons"
+        )
 
     # 4. single spike leakage
     rows = []
     probe = result.settings.get("spike_probe_case")
     for r in result.rows:
         if r.case == probe and r.protocol in ("a", "b") and math.isfinite(r.leak):
-            rows.append([r.method, r.protocol, fmt(r.leak, 2, MM), fmt(r.leak_neighbours, 3, MM),
-                         fmt(r.leak_neighbours / 0.05, 4)])
-            if r.method.startswith("mls-") and r.protocol == "a" and r.leak_neighbours >= LEAK_LIMIT:
-                out["behind"].append(f"spike leakage of {r.method} (a): "
-                                     f"{r.leak_neighbours * MM:.3f} mm at the neighbours "
-                                     f"(target < {LEAK_LIMIT * MM:g} mm)")
-    out["tables"].append((
-        (f"One 5 cm spike on {probe} (2 mm noise): output shift; target for mlsstream: "
-        f"< {LEAK_LIMIT * MM:g} mm at the neighbours"),
-        ["method", "protocol", "max shift mm (incl. spiked sample)", "max shift at neighbours mm",
-         "neighbours / amplitude"], rows))
+            rows.append(
+                [
+                    r.method,
+                    r.protocol,
+                    fmt(r.leak, 2, MM),
+                    fmt(r.leak_neighbours, 3, MM),
+                    fmt(r.leak_neighbours / 0.05, 4),
+                ]
+            )
+            if (
+                r.method.startswith("mls-")
+                and r.protocol == "a"
+                and r.leak_neighbours >= LEAK_LIMIT
+            ):
+                out["behind"].append(
+                    f"spike leakage of {r.method} (a): "
+                    f"{r.leak_neighbours * MM:.3f} mm at the neighbours "
+                    f"(target < {LEAK_LIMIT * MM:g} mm)"
+                )
+    out["tables"].append(
+        (
+            (
+                f"One 5 cm spike on {probe} (2 mm noise): output shift; target for mlsstream: "
+                f"< {LEAK_LIMIT * MM:g} mm at the neighbours"
+            ),
+            [
+                "method",
+                "protocol",
+                "max shift mm (incl. spiked sample)",
+                "max shift at neighbours mm",
+                "neighbours / amplitude",
+            ],
+            rows,
+        )
+    )
 
     # 5. corner error
     rows = []
     for c in result.cases:
         if "corner" not in c.tags:
             continue
-        crs = [r for r in result.rows if r.case == c.name and math.isfinite(r.corner)
-               and r.method != "raw input" and r.protocol in ("a", "b")]
+        crs = [
+            r
+            for r in result.rows
+            if r.case == c.name
+            and math.isfinite(r.corner)
+            and r.method != "raw input"
+            and r.protocol in ("a", "b")
+        ]
         peers_best = min((r.corner for r in crs if _peer(r.method)), default=math.nan)
         for r in sorted(crs, key=lambda r: r.corner):
-            rows.append([c.name, r.method, r.protocol, fmt(r.corner, 2, MM),
-                         fmt(math.degrees(r.corner_angle) if math.isfinite(r.corner_angle)
-                             else math.nan, 2)])
+            rows.append(
+                [
+                    c.name,
+                    r.method,
+                    r.protocol,
+                    fmt(r.corner, 2, MM),
+                    fmt(
+                        math.degrees(r.corner_angle) if math.isfinite(r.corner_angle) else math.nan,
+                        2,
+                    ),
+                ]
+            )
             if r.method.startswith("mls-") and r.protocol == "a" and not r.corner < peers_best:
-                out["behind"].append(f"corner error on {c.name}: {r.method} (a) "
-                                     f"{r.corner * MM:.2f} mm vs best peer "
-                                     f"{peers_best * MM:.2f} mm")
-    out["tables"].append((
-        ("Corner position error (max within +-50 ms of each corner) and turn-angle error; "
-        "target: mlsstream below every peer"),
-        ["case", "method", "protocol", "corner error mm", "angle error deg"], rows))
+                out["behind"].append(
+                    f"corner error on {c.name}: {r.method} (a) "
+                    f"{r.corner * MM:.2f} mm vs best peer "
+                    f"{peers_best * MM:.2f} mm"
+                )
+    out["tables"].append(
+        (
+            (
+                "Corner position error (max within +-50 ms of each corner) and turn-angle error; "
+                "target: mlsstream below every peer"
+            ),
+            ["case", "method", "protocol", "corner error mm", "angle error deg"],
+            rows,
+        )
+    )
 
     # 6. gaps
     rows = []
@@ -347,39 +510,83 @@ def targets(result: BenchResult) -> dict[str, Any]:
         for r in result.rows:
             if r.case == c.name and r.protocol in ("a", "b") and math.isfinite(r.gap_rmse):
                 ratio = r.gap_rmse / c.sigma
-                rows.append([c.name, r.method, r.protocol, fmt(r.gap_bridged, 1, 100),
-                             fmt(r.gap_rmse, 2, MM), fmt(ratio, 2), fmt(r.recovery, 1, MS)])
-                if r.method.startswith("mls-") and r.protocol == "a" and not (
-                        ratio <= GAP_SIGMA_LIMIT) and c.kind == "synthetic":
-                    out["behind"].append(f"gap bridging on {c.name}: {r.method} (a) gap RMSE "
-                                         f"{r.gap_rmse * MM:.2f} mm = {ratio:.2f} sigma "
-                                         f"(target <= {GAP_SIGMA_LIMIT:g})")
-            elif (r.case == c.name and r.protocol == "a" and r.method.startswith("mls-")
-                  and r.gap_bridged == 0.0):
-                rows.append([c.name, r.method, r.protocol, fmt(0.0, 1), DASH, DASH,
-                             fmt(r.recovery, 1, MS)])
-                out["behind"].append(f"gap bridging on {c.name}: {r.method} (a) leaves the "
-                                     "dropouts without output, so nothing is bridged")
-    out["tables"].append((
-        (f"Error over dropouts: gap RMSE, as a multiple of the noise sigma (target <= "
-        f"{GAP_SIGMA_LIMIT:g} for mlsstream on the 100 ms dropouts), recovery to < 2 sigma"),
-        ["case", "method", "protocol", "gap rows with output %", "gap RMSE mm",
-         "gap RMSE / sigma", "recovery ms"], rows))
+                rows.append(
+                    [
+                        c.name,
+                        r.method,
+                        r.protocol,
+                        fmt(r.gap_bridged, 1, 100),
+                        fmt(r.gap_rmse, 2, MM),
+                        fmt(ratio, 2),
+                        fmt(r.recovery, 1, MS),
+                    ]
+                )
+                if (
+                    r.method.startswith("mls-")
+                    and r.protocol == "a"
+                    and not (ratio <= GAP_SIGMA_LIMIT)
+                    and c.kind == "synthetic"
+                ):
+                    out["behind"].append(
+                        f"gap bridging on {c.name}: {r.method} (a) gap RMSE "
+                        f"{r.gap_rmse * MM:.2f} mm = {ratio:.2f} sigma "
+                        f"(target <= {GAP_SIGMA_LIMIT:g})"
+                    )
+            elif (
+                r.case == c.name
+                and r.protocol == "a"
+                and r.method.startswith("mls-")
+                and r.gap_bridged == 0.0
+            ):
+                rows.append(
+                    [c.name, r.method, r.protocol, fmt(0.0, 1), DASH, DASH, fmt(r.recovery, 1, MS)]
+                )
+                out["behind"].append(
+                    f"gap bridging on {c.name}: {r.method} (a) leaves the "
+                    "dropouts without output, so nothing is bridged"
+                )
+    out["tables"].append(
+        (
+            (
+                f"Error over dropouts: gap RMSE, as a multiple of the noise sigma (target <= "
+                f"{GAP_SIGMA_LIMIT:g} for mlsstream on the 100 ms dropouts), recovery to < 2 sigma"
+            ),
+            [
+                "case",
+                "method",
+                "protocol",
+                "gap rows with output %",
+                "gap RMSE mm",
+                "gap RMSE / sigma",
+                "recovery ms",
+            ],
+            rows,
+        )
+    )
 
     # 7. order violations
     rows = []
     for m in result.methods:
-        vals = [r.order for r in result.rows if r.method == m.name and r.protocol == "a"
-                and math.isfinite(r.order)]
+        vals = [
+            r.order
+            for r in result.rows
+            if r.method == m.name and r.protocol == "a" and math.isfinite(r.order)
+        ]
         if vals:
             rows.append([m.name, fmt(100 * float(np.mean(vals)), 3), fmt(100 * max(vals), 3)])
     raw = [r.order for r in result.rows if r.method == "raw input" and math.isfinite(r.order)]
     if raw:
         rows.insert(0, ["raw input", fmt(100 * float(np.mean(raw)), 3), fmt(100 * max(raw), 3)])
-    out["tables"].append((
-        ("Order violations (protocol a): % of forward pairs whose output steps back along the "
-        "true curve by more than 0.1 sigma"),
-        ["method", "mean over cases %", "worst case %"], rows))
+    out["tables"].append(
+        (
+            (
+                "Order violations (protocol a): % of forward pairs whose output steps back along the "
+                "true curve by more than 0.1 sigma"
+            ),
+            ["method", "mean over cases %", "worst case %"],
+            rows,
+        )
+    )
 
     # 8. cost per sample
     rows = []
@@ -387,32 +594,75 @@ def targets(result: BenchResult) -> dict[str, Any]:
     for r in result.select(protocol="a", case=ref):
         if math.isfinite(r.seconds_per_sample):
             rows.append([r.method, r.mode, fmt(r.seconds_per_sample, 2, US)])
-    out["tables"].append((
-        (f"Cost per 3-D sample at default parameters on {ref} (whole-record wall time / samples; "
-        "not the streaming speed benchmark of issue 9)"),
-        ["method", "mode", "us per sample"], rows))
+    out["tables"].append(
+        (
+            (
+                f"Cost per 3-D sample at default parameters on {ref} (whole-record wall time / samples; "
+                "not the streaming speed benchmark of issue 9)"
+            ),
+            ["method", "mode", "us per sample"],
+            rows,
+        )
+    )
     return out
 
 
 # ----------------------------------------------------------------- report
 
 
-FULL_HEADER = ["method", "mode", "prot", "parameters", "RMSE mm", "J mm", "J/Jin",
-               "lag ms", "accel mm/fr^2", "tan mm", "norm mm", "order %", "gap RMSE mm",
-               "recov ms", "corner mm", "spike-zone RMSE mm", "no output %", "us/sample"]
+FULL_HEADER = [
+    "method",
+    "mode",
+    "prot",
+    "parameters",
+    "RMSE mm",
+    "J mm",
+    "J/Jin",
+    "lag ms",
+    "accel mm/fr^2",
+    "tan mm",
+    "norm mm",
+    "order %",
+    "gap RMSE mm",
+    "recov ms",
+    "corner mm",
+    "spike-zone RMSE mm",
+    "no output %",
+    "us/sample",
+]
 
 
 def _full_row(r: Row) -> list[str]:
-    return [r.method, r.mode, r.protocol, fmt_params(r.params), fmt(r.rmse, 3, MM),
-            fmt(r.jitter, 3, MM), fmt(r.jitter_ratio, 3), fmt(r.lag, 2, MS),
-            fmt(r.accel, 4, MM), fmt(r.tangential, 3, MM), fmt(r.normal, 3, MM),
-            fmt(r.order, 3, 100), fmt(r.gap_rmse, 3, MM), fmt(r.recovery, 1, MS),
-            fmt(r.corner, 2, MM), fmt(r.spike_rmse, 3, MM), fmt(r.nan_fraction, 2, 100),
-            fmt(r.seconds_per_sample, 2, US)]
+    return [
+        r.method,
+        r.mode,
+        r.protocol,
+        fmt_params(r.params),
+        fmt(r.rmse, 3, MM),
+        fmt(r.jitter, 3, MM),
+        fmt(r.jitter_ratio, 3),
+        fmt(r.lag, 2, MS),
+        fmt(r.accel, 4, MM),
+        fmt(r.tangential, 3, MM),
+        fmt(r.normal, 3, MM),
+        fmt(r.order, 3, 100),
+        fmt(r.gap_rmse, 3, MM),
+        fmt(r.recovery, 1, MS),
+        fmt(r.corner, 2, MM),
+        fmt(r.spike_rmse, 3, MM),
+        fmt(r.nan_fraction, 2, 100),
+        fmt(r.seconds_per_sample, 2, US),
+    ]
 
 
-def render(result: BenchResult, *, command: str, plots: Sequence[str] = (),
-           date: str | None = None, machine: dict[str, str] | None = None) -> str:
+def render(
+    result: BenchResult,
+    *,
+    command: str,
+    plots: Sequence[str] = (),
+    date: str | None = None,
+    machine: dict[str, str] | None = None,
+) -> str:
     """The Markdown report."""
     machine = machine_info() if machine is None else machine
     date = date or _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
@@ -425,54 +675,100 @@ def render(result: BenchResult, *, command: str, plots: Sequence[str] = (),
         f"- Command: `{command}`",
         f"- Date: {date}",
         f"- Machine: {machine['cpu']}, {machine['cores']} cores, {machine['platform']}",
-        (f"- Software: Python {machine['python']}, NumPy {machine['numpy']}, SciPy "
-        f"{machine['scipy']}, mlsstream commit {machine['commit']}"),
-        (f"- Elapsed: {result.elapsed:.1f} s; quick: {'yes' if s['quick'] else 'no'}; worker "
-        f"processes: {s.get('jobs', 1)} (costs per sample are measured with them side by side)"),
-        (f"- Protocol (c) target: J/Jin = {s['jitter_ratio']:g} on the first still segment, "
-        f"tolerance +-{s['jitter_tolerance'] * 100:g} %; fixed lag 50 ms; spike probe on "
-        f"{s['spike_probe_case']}"),
+        (
+            f"- Software: Python {machine['python']}, NumPy {machine['numpy']}, SciPy "
+            f"{machine['scipy']}, mlsstream commit {machine['commit']}"
+        ),
+        (
+            f"- Elapsed: {result.elapsed:.1f} s; quick: {'yes' if s['quick'] else 'no'}; worker "
+            f"processes: {s.get('jobs', 1)} (costs per sample are measured with them side by side)"
+        ),
+        (
+            f"- Protocol (c) target: J/Jin = {s['jitter_ratio']:g} on the first still segment, "
+            f"tolerance +-{s['jitter_tolerance'] * 100:g} %; fixed lag 50 ms; spike probe on "
+            f"{s['spike_probe_case']}"
+        ),
         f"- mlsstream entries: {'yes' if has_mls(result) else 'no (mlsstream.offline not available)'}",
         "",
-        ("Units: mm, ms, us. RMSE is over moving samples with input present (spiked samples "
-        "excluded), without lag compensation. J is the jitter on still segments, J/Jin its "
-        "ratio to the raw input's. Lag is the best shift of the output against the truth on "
-        "moving samples (parabola-refined; negative = ahead). Accel error in mm per frame^2 at "
-        "the case's rate. tan/norm: RMS error along and across the true track. Order: % of "
-        "forward pairs stepping back along the true curve. A dash means not applicable."),
+        (
+            "Units: mm, ms, us. RMSE is over moving samples with input present (spiked samples "
+            "excluded), without lag compensation. J is the jitter on still segments, J/Jin its "
+            "ratio to the raw input's. Lag is the best shift of the output against the truth on "
+            "moving samples (parabola-refined; negative = ahead). Accel error in mm per frame^2 at "
+            "the case's rate. tan/norm: RMS error along and across the true track. Order: % of "
+            "forward pairs stepping back along the true curve. A dash means not applicable."
+        ),
         "",
         "## Methods",
         "",
-        table(["method", "mode", "defaults, automatic choices and gap handling"],
-              [[m.name, m.mode, m.note] for m in result.methods]),
+        table(
+            ["method", "mode", "defaults, automatic choices and gap handling"],
+            [[m.name, m.mode, m.note] for m in result.methods],
+        ),
         "",
         "## Cases",
         "",
-        table(["id", "case", "kind", "description", "samples", "s", "rate Hz", "noise mm",
-               "noise est. mm", "still s", "missing %", "corners", "spikes"],
-              [[f"C{i + 1}", c.name, c.kind, c.description, str(c.n), fmt(c.duration, 1),
-                fmt(c.rate, 0), fmt(c.sigma, 2, MM),
-                fmt(result.residuals.get(c.name, {}).get("sigma_estimated"), 3, MM),
-                fmt(float(np.sum(np.diff(c.times, prepend=c.times[0])[c.still])), 2),
-                fmt(100 * float(np.mean(c.gap)), 1), str(len(c.corners)), str(len(c.spikes))]
-               for i, c in enumerate(result.cases)]),
+        table(
+            [
+                "id",
+                "case",
+                "kind",
+                "description",
+                "samples",
+                "s",
+                "rate Hz",
+                "noise mm",
+                "noise est. mm",
+                "still s",
+                "missing %",
+                "corners",
+                "spikes",
+            ],
+            [
+                [
+                    f"C{i + 1}",
+                    c.name,
+                    c.kind,
+                    c.description,
+                    str(c.n),
+                    fmt(c.duration, 1),
+                    fmt(c.rate, 0),
+                    fmt(c.sigma, 2, MM),
+                    fmt(result.residuals.get(c.name, {}).get("sigma_estimated"), 3, MM),
+                    fmt(float(np.sum(np.diff(c.times, prepend=c.times[0])[c.still])), 2),
+                    fmt(100 * float(np.mean(c.gap)), 1),
+                    str(len(c.corners)),
+                    str(len(c.spikes)),
+                ]
+                for i, c in enumerate(result.cases)
+            ],
+        ),
         "",
         "## Summary: moving RMSE (mm)",
         "",
     ]
-    for protocol, title in (("a", "Protocol (a), default or automatic parameters"),
-                            ("b", "Protocol (b), oracle-tuned by grid search against the truth")):
+    for protocol, title in (
+        ("a", "Protocol (a), default or automatic parameters"),
+        ("b", "Protocol (b), oracle-tuned by grid search against the truth"),
+    ):
         header, rows = rmse_matrix(result, protocol)
         lines += [f"### {title}", "", table(header, rows), ""]
-    lines += ["### Protocol (c), matched still jitter", "",
-              ("Each method's knob (1 euro: mincutoff per beta; Kalman: q; SG: window per order; "
-              "mlsstream: smoothness, then time_scale when smoothness cannot reach the target) "
-              "is bisected to the target jitter on the first "
-              "still segment; among the settings within tolerance the lowest moving RMSE is kept "
-              "(its lag in 'lag ms'); 'least lag ms' is the smallest |lag| any matched setting "
-              "reaches. Synthetic cases only: the recordings have no truly stationary "
-              "segment."), "",
-              table(C_HEADER, protocol_c_rows(result)), ""]
+    lines += [
+        "### Protocol (c), matched still jitter",
+        "",
+        (
+            "Each method's knob (1 euro: mincutoff per beta; Kalman: q; SG: window per order; "
+            "mlsstream: smoothness, then time_scale when smoothness cannot reach the target) "
+            "is bisected to the target jitter on the first "
+            "still segment; among the settings within tolerance the lowest moving RMSE is kept "
+            "(its lag in 'lag ms'); 'least lag ms' is the smallest |lag| any matched setting "
+            "reaches. Synthetic cases only: the recordings have no truly stationary "
+            "segment."
+        ),
+        "",
+        table(C_HEADER, protocol_c_rows(result)),
+        "",
+    ]
     tgt = targets(result)
     lines += ["## Targets (issue 5) and other figures", ""]
     lines += [f"- {line}" for line in tgt["lines"]] + [""]
@@ -488,8 +784,14 @@ def render(result: BenchResult, *, command: str, plots: Sequence[str] = (),
     lines += ["## Full results per case (protocols a and b)", ""]
     for i, c in enumerate(result.cases):
         rows = [r for r in result.rows if r.case == c.name and r.protocol in ("a", "b")]
-        lines += [f"### C{i + 1} {c.name}", "", c.description, "",
-                  table(FULL_HEADER, [_full_row(r) for r in rows]), ""]
+        lines += [
+            f"### C{i + 1} {c.name}",
+            "",
+            c.description,
+            "",
+            table(FULL_HEADER, [_full_row(r) for r in rows]),
+            "",
+        ]
     if plots:
         lines += ["## Plots", ""] + [f"![{Path(p).stem}]({Path(p).name})" for p in plots] + [""]
     if result.errors:
@@ -521,8 +823,9 @@ def _json_rows(result: BenchResult) -> list[dict[str, Any]]:
     return [clean(dict(r.__dict__)) for r in result.rows]
 
 
-def write_report(result: BenchResult, out_dir: str | os.PathLike[str], *, command: str,
-                 plots: bool = True) -> Path:
+def write_report(
+    result: BenchResult, out_dir: str | os.PathLike[str], *, command: str, plots: bool = True
+) -> Path:
     """Write ``report.md``, ``results.json`` and (with matplotlib) PNG plots; returns the report."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -534,7 +837,17 @@ def write_report(result: BenchResult, out_dir: str | os.PathLike[str], *, comman
     text = render(result, command=command, plots=made)
     path = out / "report.md"
     _atomic_write(path, text.encode())
-    _atomic_write(out / "results.json", json.dumps(
-        {"settings": result.settings, "machine": machine_info(), "rows": _json_rows(result),
-         "errors": result.errors}, indent=1, default=str).encode())
+    _atomic_write(
+        out / "results.json",
+        json.dumps(
+            {
+                "settings": result.settings,
+                "machine": machine_info(),
+                "rows": _json_rows(result),
+                "errors": result.errors,
+            },
+            indent=1,
+            default=str,
+        ).encode(),
+    )
     return path

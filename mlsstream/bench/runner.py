@@ -88,13 +88,17 @@ class BenchResult:
     #: Protocol (a) outputs by (case, method), for plots.
     outputs: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
 
-    def select(self, *, protocol: str | None = None, case: str | None = None,
-               method: str | None = None) -> list[Row]:
+    def select(
+        self, *, protocol: str | None = None, case: str | None = None, method: str | None = None
+    ) -> list[Row]:
         """Rows filtered by protocol, case and method name."""
-        return [r for r in self.rows
-                if (protocol is None or r.protocol == protocol)
-                and (case is None or r.case == case)
-                and (method is None or r.method == method)]
+        return [
+            r
+            for r in self.rows
+            if (protocol is None or r.protocol == protocol)
+            and (case is None or r.case == case)
+            and (method is None or r.method == method)
+        ]
 
 
 def _moving(case: Case, output: np.ndarray) -> np.ndarray:
@@ -127,8 +131,9 @@ def evaluate(case: Case, output: np.ndarray, row: Row) -> Row:
     row.lag = metrics.lag(y, p, t, moving, max_shift=max(5, round(0.3 * case.rate)))
     row.accel = metrics.accel_error(y, p, valid)
     row.tangential, row.normal = metrics.track_split(y, p, t, moving)
-    row.order = metrics.order_violations(y, p, case.moving, eps=0.1 * case.sigma,
-                                         search=max(3, round(0.1 * case.rate)))
+    row.order = metrics.order_violations(
+        y, p, case.moving, eps=0.1 * case.sigma, search=max(3, round(0.1 * case.rate))
+    )
     if case.gap.any():
         row.gap_bridged = float(np.mean(fin[case.gap]))
         row.gap_rmse = metrics.gap_rmse(y, p, case.gap & fin)
@@ -182,8 +187,9 @@ def _best(case: Case, runs, key: Callable[[Row], float]) -> tuple[int, Row]:
     return best_i, best_row  # type: ignore[return-value]
 
 
-def _coordinate_search(method: Method, case: Case, signal: Signal,
-                       cache: RunCache) -> Params | None:
+def _coordinate_search(
+    method: Method, case: Case, signal: Signal, cache: RunCache
+) -> Params | None:
     """Protocol (b) for expensive methods: one parameter at a time from the defaults."""
     assert method.axes is not None
     best = dict(method.default(signal))
@@ -195,8 +201,9 @@ def _coordinate_search(method: Method, case: Case, signal: Signal,
             try:
                 run = cache.get(trial)[0]
             except Exception as err:  # noqa: BLE001 - a failing trial is reported, not fatal
-                cache.failures.append(f"{method.name} on {case.name} with {trial}: "
-                                      f"{type(err).__name__}: {err}")
+                cache.failures.append(
+                    f"{method.name} on {case.name} with {trial}: {type(err).__name__}: {err}"
+                )
                 continue
             _, row = _best(case, [run], key=lambda r: r.rmse)
             if row is not None and row.rmse < best_rmse:
@@ -204,8 +211,9 @@ def _coordinate_search(method: Method, case: Case, signal: Signal,
     return best if math.isfinite(best_rmse) else None
 
 
-def oracle(method: Method, case: Case, signal: Signal,
-           cache: RunCache | None = None) -> Params | None:
+def oracle(
+    method: Method, case: Case, signal: Signal, cache: RunCache | None = None
+) -> Params | None:
     """Protocol (b): the grid point with the lowest moving RMSE against the truth."""
     cache = RunCache(method, signal, time.perf_counter) if cache is None else cache
     if method.axes is not None:
@@ -223,9 +231,15 @@ def oracle(method: Method, case: Case, signal: Signal,
     return None if best_i < 0 else dict(best_p)
 
 
-def match_jitter(method: Method, case: Case, signal: Signal, target: float,
-                 *, iterations: int = 12,
-                 cache: RunCache | None = None) -> tuple[Params, bool, float] | None:
+def match_jitter(
+    method: Method,
+    case: Case,
+    signal: Signal,
+    target: float,
+    *,
+    iterations: int = 12,
+    cache: RunCache | None = None,
+) -> tuple[Params, bool, float] | None:
     """Protocol (c) with the method's knob, then its fallbacks until one meets the target.
 
     See :func:`_match_knob`; returns the first matched result, else the first result.
@@ -233,8 +247,7 @@ def match_jitter(method: Method, case: Case, signal: Signal, target: float,
     knob = method.knob
     first = None
     while knob is not None:
-        got = _match_knob(method, knob, case, signal, target, iterations=iterations,
-                          cache=cache)
+        got = _match_knob(method, knob, case, signal, target, iterations=iterations, cache=cache)
         if got is not None and got[1]:
             return got
         first = got if first is None else first
@@ -242,9 +255,16 @@ def match_jitter(method: Method, case: Case, signal: Signal, target: float,
     return first
 
 
-def _match_knob(method: Method, knob, case: Case, signal: Signal, target: float,
-                *, iterations: int,
-                cache: RunCache | None) -> tuple[Params, bool, float] | None:
+def _match_knob(
+    method: Method,
+    knob,
+    case: Case,
+    signal: Signal,
+    target: float,
+    *,
+    iterations: int,
+    cache: RunCache | None,
+) -> tuple[Params, bool, float] | None:
     """Protocol (c): knob tuned to ``target`` jitter per other-setting.
 
     Returns ``(params, matched, lag_min)``: among the settings within
@@ -301,8 +321,9 @@ def _match_knob(method: Method, knob, case: Case, signal: Signal, target: float,
         j = metrics.jitter(run.points, still)
         if not np.isfinite(j):
             continue
-        lag = metrics.lag(run.points, case.truth, case.times, moving,
-                          max_shift=max(5, round(0.3 * case.rate)))
+        lag = metrics.lag(
+            run.points, case.truth, case.times, moving, max_shift=max(5, round(0.3 * case.rate))
+        )
         err = abs(j / target - 1.0)
         rmse = metrics.rmse(run.points, case.truth, moving)
         scored.append((err <= JITTER_TOLERANCE, err, abs(lag), rmse, p))
@@ -338,8 +359,14 @@ def warm_up(methods: Sequence[Method]) -> None:
         _WARMED.add(m.name)
 
 
-def _run_case(case: Case, methods: list[Method], jitter_ratio: float, clock,
-              probe: bool, say: Callable[[str], None]):
+def _run_case(
+    case: Case,
+    methods: list[Method],
+    jitter_ratio: float,
+    clock,
+    probe: bool,
+    say: Callable[[str], None],
+):
     """Every method on one case: (rows, outputs, residual info, errors)."""
     warm_up(methods)
     rows: list[Row] = []
@@ -357,8 +384,9 @@ def _run_case(case: Case, methods: list[Method], jitter_ratio: float, clock,
     for method in methods:
         say(f"{case.name}: {method.name}")
         try:
-            rows += _run_method(method, case, signal, target, clock, probe=probe,
-                                outputs=outputs, errors=errors)
+            rows += _run_method(
+                method, case, signal, target, clock, probe=probe, outputs=outputs, errors=errors
+            )
         except Exception as err:  # noqa: BLE001 - one failing method must not stop the run
             errors.append(f"{method.name} on {case.name}: {type(err).__name__}: {err}")
     return rows, outputs, info, errors
@@ -366,8 +394,9 @@ def _run_case(case: Case, methods: list[Method], jitter_ratio: float, clock,
 
 def _worker(case: Case, quick: bool, jitter_ratio: float, probe: bool):
     """Process-pool entry: rebuild the registry here (methods hold closures)."""
-    return _run_case(case, registry(quick=quick), jitter_ratio, time.perf_counter, probe,
-                     lambda msg: None)
+    return _run_case(
+        case, registry(quick=quick), jitter_ratio, time.perf_counter, probe, lambda msg: None
+    )
 
 
 def run_benchmark(
@@ -403,24 +432,26 @@ def run_benchmark(
 
         ctx = mp.get_context("spawn")
         with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futures = [pool.submit(_worker, c, quick, jitter_ratio, c is probe_case)
-                       for c in cases]
+            futures = [pool.submit(_worker, c, quick, jitter_ratio, c is probe_case) for c in cases]
             results = []
             for case, fut in zip(cases, futures, strict=True):
                 results.append(fut.result())
                 say(f"{case.name}: done")
     else:
-        results = [_run_case(c, methods, jitter_ratio, clock, c is probe_case, say)
-                   for c in cases]
+        results = [_run_case(c, methods, jitter_ratio, clock, c is probe_case, say) for c in cases]
     for case, (r, o, info, e) in zip(cases, results, strict=True):
         rows += r
         outputs.update(o)
         residuals[case.name] = info
         errors += e
-    settings = {"quick": quick, "jitter_ratio": jitter_ratio, "jobs": jobs if parallel else 1,
-                "jitter_tolerance": JITTER_TOLERANCE, "spike_probe_case": probe_case.name}
-    return BenchResult(cases, methods, rows, settings, residuals, clock() - start, errors,
-                       outputs)
+    settings = {
+        "quick": quick,
+        "jitter_ratio": jitter_ratio,
+        "jobs": jobs if parallel else 1,
+        "jitter_tolerance": JITTER_TOLERANCE,
+        "spike_probe_case": probe_case.name,
+    }
+    return BenchResult(cases, methods, rows, settings, residuals, clock() - start, errors, outputs)
 
 
 def peers_fill(case: Case) -> np.ndarray:
@@ -430,8 +461,17 @@ def peers_fill(case: Case) -> np.ndarray:
     return fill_missing(case.times, case.noisy, causal=True)
 
 
-def _run_method(method: Method, case: Case, signal: Signal, target: float, clock,
-                *, probe: bool, outputs: dict, errors: list[str] | None = None) -> list[Row]:
+def _run_method(
+    method: Method,
+    case: Case,
+    signal: Signal,
+    target: float,
+    clock,
+    *,
+    probe: bool,
+    outputs: dict,
+    errors: list[str] | None = None,
+) -> list[Row]:
     out: list[Row] = []
     plans: list[tuple[str, Params, bool | None]] = [("a", method.default(signal), None)]
     lag_min = math.nan
@@ -449,15 +489,19 @@ def _run_method(method: Method, case: Case, signal: Signal, target: float, clock
         except Exception as err:  # noqa: BLE001 - keep the (a) and (b) rows
             matched = None
             if errors is not None:
-                errors.append(f"{method.name} on {case.name}, protocol (c): "
-                              f"{type(err).__name__}: {err}")
+                errors.append(
+                    f"{method.name} on {case.name}, protocol (c): {type(err).__name__}: {err}"
+                )
         if matched is not None:
             plans.append(("c", matched[0], matched[1]))
             lag_min = matched[2]
     for protocol, params, ok in plans:
         run, cost = cache.get(params)
-        row = evaluate(case, run.points, Row(case.name, method.name, method.mode, protocol,
-                                             run.params, matched=ok))
+        row = evaluate(
+            case,
+            run.points,
+            Row(case.name, method.name, method.mode, protocol, run.params, matched=ok),
+        )
         row.seconds_per_sample = cost
         if protocol == "c":
             row.lag_min = lag_min

@@ -46,9 +46,15 @@ def _path(n: int, rate: float, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
     return t, p + np.random.default_rng(seed).normal(0, 0.001, p.shape)
 
 
-def run_speed(*, samples: int = 3000, rate: float = 1000.0, trackers: int = 32,
-              frames: int = 200, window: int = 32,
-              clock: Callable[[], float] = time.perf_counter) -> SpeedResult:
+def run_speed(
+    *,
+    samples: int = 3000,
+    rate: float = 1000.0,
+    trackers: int = 32,
+    frames: int = 200,
+    window: int = 32,
+    clock: Callable[[], float] = time.perf_counter,
+) -> SpeedResult:
     """Measure the figures above; smaller arguments give a quick (noisier) run."""
     t, p = _path(samples, rate)
     rows = [tuple(map(float, r)) for r in p]
@@ -66,8 +72,10 @@ def run_speed(*, samples: int = 3000, rate: float = 1000.0, trackers: int = 32,
         res.notes.append(f"mlsstream streaming/offline not available: {err}")
         return res
     time_scale = window / (3.0 * rate)  # the causal window's past span fills the ring
-    settings = {"causal": {"mode": "causal"},
-                "fixed-lag": {"mode": "fixed-lag", "lag": (window // 4) / rate}}
+    settings = {
+        "causal": {"mode": "causal"},
+        "fixed-lag": {"mode": "fixed-lag", "lag": (window // 4) / rate},
+    }
     stream = [Sample(ti, r) for ti, r in zip(t.tolist(), rows, strict=True)]
     for kw in settings.values():  # warm-up: load the compiled kernel before timing
         warm = StreamingSmoother(capacity=window, time_scale=time_scale, **kw)
@@ -90,8 +98,10 @@ def run_speed(*, samples: int = 3000, rate: float = 1000.0, trackers: int = 32,
     lat = []
     for f in range(frames):
         base = rows[f % samples]
-        frame = [Sample(f / rate, (base[0] + o[0], base[1] + o[1], base[2] + o[2]), tracker=i)
-                 for i, o in zip(ids, offsets, strict=True)]
+        frame = [
+            Sample(f / rate, (base[0] + o[0], base[1] + o[1], base[2] + o[2]), tracker=i)
+            for i, o in zip(ids, offsets, strict=True)
+        ]
         start = clock()
         for s in frame:
             sm.update(s)
@@ -99,33 +109,53 @@ def run_speed(*, samples: int = 3000, rate: float = 1000.0, trackers: int = 32,
     res.trackers, res.frames = trackers, frames
     res.frame_median = float(np.median(lat))
     res.frame_p99 = float(np.percentile(lat, 99))
-    res.notes.append("flop count per sample: not stated by this benchmark (depends on the "
-                     "smoother's kernel); see issue 9")
+    res.notes.append(
+        "flop count per sample: not stated by this benchmark (depends on the "
+        "smoother's kernel); see issue 9"
+    )
     return res
 
 
 def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, date: str) -> str:
     """The speed report (Markdown)."""
     us = 1e6
-    lines = ["# mlsstream speed benchmark", "",
-             f"- Command: `{command}`", f"- Date: {date}",
-             f"- Machine: {machine['cpu']}, {machine['cores']} cores, {machine['platform']}",
-             (f"- Software: Python {machine['python']}, NumPy {machine['numpy']}, "
-             f"mlsstream commit {machine['commit']}"),
-             (f"- Input: helix at {res.rate:g} Hz, {res.samples} samples, windows of at most 32 "
-             "samples (capacity 32)"), "",
-             "| figure | value | target |", "|---|---|---|",
-             f"| 1 euro, pure Python, per 3-D sample | {res.one_euro * us:.2f} us | reference |"]
+    lines = [
+        "# mlsstream speed benchmark",
+        "",
+        f"- Command: `{command}`",
+        f"- Date: {date}",
+        f"- Machine: {machine['cpu']}, {machine['cores']} cores, {machine['platform']}",
+        (
+            f"- Software: Python {machine['python']}, NumPy {machine['numpy']}, "
+            f"mlsstream commit {machine['commit']}"
+        ),
+        (
+            f"- Input: helix at {res.rate:g} Hz, {res.samples} samples, windows of at most 32 "
+            "samples (capacity 32)"
+        ),
+        "",
+        "| figure | value | target |",
+        "|---|---|---|",
+        f"| 1 euro, pure Python, per 3-D sample | {res.one_euro * us:.2f} us | reference |",
+    ]
     for name, v in res.streaming.items():
-        lines.append(f"| mlsstream streaming {name}, per sample | {v * us:.2f} us | "
-                     f"ratio to 1 euro {v / res.one_euro:.2f} (target <= 1) |")
+        lines.append(
+            f"| mlsstream streaming {name}, per sample | {v * us:.2f} us | "
+            f"ratio to 1 euro {v / res.one_euro:.2f} (target <= 1) |"
+        )
     if np.isfinite(res.offline_rate):
-        lines.append(f"| mlsstream offline throughput | {res.offline_rate:,.0f} samples/s | "
-                     ">= 200,000 samples/s |")
+        lines.append(
+            f"| mlsstream offline throughput | {res.offline_rate:,.0f} samples/s | "
+            ">= 200,000 samples/s |"
+        )
     if res.frames:
-        lines.append(f"| {res.trackers} trackers at {res.rate:g} Hz, per frame, median | "
-                     f"{res.frame_median * 1e3:.3f} ms | |")
-        lines.append(f"| {res.trackers} trackers at {res.rate:g} Hz, per frame, p99 | "
-                     f"{res.frame_p99 * 1e3:.3f} ms | < 1 ms |")
+        lines.append(
+            f"| {res.trackers} trackers at {res.rate:g} Hz, per frame, median | "
+            f"{res.frame_median * 1e3:.3f} ms | |"
+        )
+        lines.append(
+            f"| {res.trackers} trackers at {res.rate:g} Hz, per frame, p99 | "
+            f"{res.frame_p99 * 1e3:.3f} ms | < 1 ms |"
+        )
     lines += [""] + [f"- {n}" for n in res.notes] + [""]
     return "\n".join(lines)

@@ -13,24 +13,42 @@ import sys
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``bench`` command."""
     p = subparsers.add_parser(
-        "bench", help="benchmark mlsstream against peer filters",
+        "bench",
+        help="benchmark mlsstream against peer filters",
         description="Run every method on synthetic and recorded cases under protocols "
-                    "(a) defaults, (b) oracle-tuned, (c) matched jitter; print a table and "
-                    "write report.md, results.json and plots into --out.")
-    p.add_argument("--out", default="bench-out", metavar="DIR",
-                   help="output folder (default: bench-out)")
+        "(a) defaults, (b) oracle-tuned, (c) matched jitter; print a table and "
+        "write report.md, results.json and plots into --out.",
+    )
+    p.add_argument(
+        "--out", default="bench-out", metavar="DIR", help="output folder (default: bench-out)"
+    )
     p.add_argument("--quick", action="store_true", help="small case set, under a minute")
-    p.add_argument("--no-real", action="store_true",
-                   help="skip the ../shared/data recordings (synthetic cases only)")
+    p.add_argument(
+        "--no-real",
+        action="store_true",
+        help="skip the ../shared/data recordings (synthetic cases only)",
+    )
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     p.add_argument("--cases", metavar="TEXT", help="only cases whose name contains TEXT")
-    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), metavar="N",
-                   help="worker processes running cases side by side (default: 2, or 1 on "
-                        "a single core)")
-    p.add_argument("--speed", action="store_true",
-                   help="run only the speed benchmark of issue 9 (writes speed.md)")
-    p.add_argument("--jitter-ratio", type=float, default=0.3, metavar="R",
-                   help="protocol (c) target jitter J_out/J_in, in (0, 1) (default 0.3)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        metavar="N",
+        help="worker processes running cases side by side (default: 2, or 1 on a single core)",
+    )
+    p.add_argument(
+        "--speed",
+        action="store_true",
+        help="run only the speed benchmark of issue 9 (writes speed.md)",
+    )
+    p.add_argument(
+        "--jitter-ratio",
+        type=float,
+        default=0.3,
+        metavar="R",
+        help="protocol (c) target jitter J_out/J_in, in (0, 1) (default 0.3)",
+    )
     p.set_defaults(func=run)
 
 
@@ -40,8 +58,11 @@ def run(args: argparse.Namespace) -> int:
     from mlsstream.bench import run as run_bench
 
     argv = ["mlsstream", "bench", "--out", args.out]
-    for flag, on in (("--quick", args.quick), ("--no-real", args.no_real),
-                     ("--no-plots", args.no_plots)):
+    for flag, on in (
+        ("--quick", args.quick),
+        ("--no-real", args.no_real),
+        ("--no-plots", args.no_plots),
+    ):
         if on:
             argv.append(flag)
     if args.speed:
@@ -60,10 +81,17 @@ def run(args: argparse.Namespace) -> int:
         if args.verbose:
             print(msg, file=sys.stderr)
 
-    result, path = run_bench(args.out, quick=args.quick, real=not args.no_real,
-                             jitter_ratio=args.jitter_ratio, plots=not args.no_plots,
-                             select=args.cases, command=shlex.join(argv), progress=progress,
-                             jobs=args.jobs)
+    result, path = run_bench(
+        args.out,
+        quick=args.quick,
+        real=not args.no_real,
+        jitter_ratio=args.jitter_ratio,
+        plots=not args.no_plots,
+        select=args.cases,
+        command=shlex.join(argv),
+        progress=progress,
+        jobs=args.jobs,
+    )
     print(format_console(result))
     print(f"report: {path}")
     return 0
@@ -78,8 +106,12 @@ def _speed(args: argparse.Namespace, command: str) -> int:
 
     sizes = {"samples": 600, "frames": 50} if args.quick else {}
     res = run_speed(**sizes)
-    text = render_speed(res, machine=machine_info(), command=command,
-                        date=dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"))
+    text = render_speed(
+        res,
+        machine=machine_info(),
+        command=command,
+        date=dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _atomic_write(out / "speed.md", text.encode())

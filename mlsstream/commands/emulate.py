@@ -41,8 +41,9 @@ def main(args: argparse.Namespace) -> int:
 
     kind, sep, spec = args.target.partition(":")
     if not sep or kind not in ("serial", "can"):
-        raise ConfigError(f"--as must be serial:PROTOCOL?... or can:INTERFACE/CHANNEL?..., "
-                          f"got {args.target!r}")
+        raise ConfigError(
+            f"--as must be serial:PROTOCOL?... or can:INTERFACE/CHANNEL?..., got {args.target!r}"
+        )
     recording = RecordingSource(args.recording, speed=math.inf, loop=args.loop)
     samples = list(recording)
     if args.tracker is not None:
@@ -56,9 +57,12 @@ def main(args: argparse.Namespace) -> int:
         else:
             stats = _can(spec, samples, args, stop)
     if not args.quiet:
-        print(f"mlsstream emulate: sent {stats.samples} samples ({stats.records} records, "
-              f"{stats.bytes} bytes), skipped {stats.skipped_gaps} gaps"
-              + "".join(f"; {e}" for e in stats.errors), file=sys.stderr)
+        print(
+            f"mlsstream emulate: sent {stats.samples} samples ({stats.records} records, "
+            f"{stats.bytes} bytes), skipped {stats.skipped_gaps} gaps"
+            + "".join(f"; {e}" for e in stats.errors),
+            file=sys.stderr,
+        )
     if signal.SIGINT in received:
         return 130
     return 1 if stats.errors else 0
@@ -75,10 +79,15 @@ def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event)
     try:
         print(device.path, flush=True)
         if not args.quiet:
-            print(f"mlsstream emulate: {args.recording} as serial:{protocol} on {device.path}; "
-                  "waiting for a reader", file=sys.stderr, flush=True)
-        stats = serve_serial(samples, device, encode, speed=args.speed, stop=stop,
-                             reader_timeout=args.wait)
+            print(
+                f"mlsstream emulate: {args.recording} as serial:{protocol} on {device.path}; "
+                "waiting for a reader",
+                file=sys.stderr,
+                flush=True,
+            )
+        stats = serve_serial(
+            samples, device, encode, speed=args.speed, stop=stop, reader_timeout=args.wait
+        )
         stop.wait(args.linger)
         return stats
     finally:
@@ -97,8 +106,11 @@ def _can(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
     bus = open_bus(interface, channel, None, **kwargs)
     try:
         if not args.quiet:
-            print(f"mlsstream emulate: {args.recording} on can {interface}/{channel}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"mlsstream emulate: {args.recording} on can {interface}/{channel}",
+                file=sys.stderr,
+                flush=True,
+            )
         return serve_can(samples, bus, mapping, speed=args.speed, stop=stop)
     finally:
         bus.shutdown()
@@ -111,8 +123,12 @@ def _slcan_pty(samples, mapping, args: argparse.Namespace, stop: threading.Event
     try:
         print(device.path, flush=True)
         if not args.quiet:
-            print(f"mlsstream emulate: {args.recording} as an SLCAN adapter on {device.path}; "
-                  "waiting for a host to open the channel", file=sys.stderr, flush=True)
+            print(
+                f"mlsstream emulate: {args.recording} as an SLCAN adapter on {device.path}; "
+                "waiting for a host to open the channel",
+                file=sys.stderr,
+                flush=True,
+            )
         if not device.wait_open(stop, timeout=args.wait):
             stats = EmulationStats()
             stats.errors.append("no host opened the SLCAN channel")
@@ -137,17 +153,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("recording", metavar="RECORDING", help="a .csv, .tum/.txt or .c3d file")
-    parser.add_argument("--as", dest="target", required=True, metavar="TARGET",
-                        help="serial:PROTOCOL?... or can:INTERFACE/CHANNEL?... (see below)")
-    parser.add_argument("--speed", type=_speed, default=1.0,
-                        help="pacing factor (default 1: recorded pacing; 0 or max: no pauses)")
-    parser.add_argument("--loop", type=int, default=1, metavar="N",
-                        help="send the recording N times (times keep increasing)")
+    parser.add_argument(
+        "--as",
+        dest="target",
+        required=True,
+        metavar="TARGET",
+        help="serial:PROTOCOL?... or can:INTERFACE/CHANNEL?... (see below)",
+    )
+    parser.add_argument(
+        "--speed",
+        type=_speed,
+        default=1.0,
+        help="pacing factor (default 1: recorded pacing; 0 or max: no pauses)",
+    )
+    parser.add_argument(
+        "--loop",
+        type=int,
+        default=1,
+        metavar="N",
+        help="send the recording N times (times keep increasing)",
+    )
     parser.add_argument("--tracker", metavar="ID", help="send only this tracker's samples")
-    parser.add_argument("--wait", type=float, metavar="SECONDS",
-                        help="give up when no reader opens the serial device in this time")
-    parser.add_argument("--linger", type=float, default=0.0, metavar="SECONDS",
-                        help="keep the device open this long after the last sample (a reader "
-                        "with an idle timeout then ends by itself instead of losing the device)")
+    parser.add_argument(
+        "--wait",
+        type=float,
+        metavar="SECONDS",
+        help="give up when no reader opens the serial device in this time",
+    )
+    parser.add_argument(
+        "--linger",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="keep the device open this long after the last sample (a reader "
+        "with an idle timeout then ends by itself instead of losing the device)",
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="no messages on stderr")
     parser.set_defaults(func=main)

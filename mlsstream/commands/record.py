@@ -55,7 +55,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("source", metavar="SOURCE", help="source URL, e.g. serial:/dev/ttyACM0")
     parser.add_argument("out", metavar="OUT", help="recording file: .csv, .tum/.txt or .c3d")
-    parser.add_argument("--duration", type=float, metavar="SECONDS",
-                        help="stop cleanly after this many seconds")
+    parser.add_argument(
+        "--duration", type=float, metavar="SECONDS", help="stop cleanly after this many seconds"
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="no accounting on stderr")
     parser.set_defaults(func=main)

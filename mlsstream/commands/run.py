@@ -41,6 +41,7 @@ every sink is closed, and the accounting is printed on stderr (received = emitte
 rejected + dropped). Exit 0, or 130 after Ctrl-C.
 """
 
+
 def build_smoother(args: argparse.Namespace) -> Any:
     """The smoother the flags ask for: pass-through with ``--raw``, else StreamingSmoother."""
     if args.raw:
@@ -87,8 +88,10 @@ def main(args: argparse.Namespace) -> int:
     smoother = build_smoother(args)
     if args.verbose and not args.raw:
         config = getattr(smoother, "config", None)
-        print(f"mlsstream run: smoother {config if config is not None else smoother_params(args)}",
-              file=sys.stderr)
+        print(
+            f"mlsstream run: smoother {config if config is not None else smoother_params(args)}",
+            file=sys.stderr,
+        )
     sources = []
     try:
         for url in args.source:
@@ -109,8 +112,15 @@ def main(args: argparse.Namespace) -> int:
     printer = StatusPrinter(sys.stderr, show and not args.quiet)
     try:
         with stop_on_signals(stop) as received:
-            stats = run(sources, smoother, sinks, stop=stop, queue_size=args.queue_size,
-                        sink_queue_size=args.sink_queue_size, status=printer)
+            stats = run(
+                sources,
+                smoother,
+                sinks,
+                stop=stop,
+                queue_size=args.queue_size,
+                sink_queue_size=args.sink_queue_size,
+                status=printer,
+            )
     finally:
         if timer is not None:
             timer.cancel()
@@ -138,20 +148,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("source", nargs="+", metavar="SOURCE", help="source URL(s), see below")
-    parser.add_argument("--sink", action="append", metavar="SINK",
-                        help="sink URL, repeatable (default stdout:)")
-    parser.add_argument("--raw", action="store_true",
-                        help="no smoothing: pass samples through (smoother flags are ignored)")
+    parser.add_argument(
+        "--sink", action="append", metavar="SINK", help="sink URL, repeatable (default stdout:)"
+    )
+    parser.add_argument(
+        "--raw",
+        action="store_true",
+        help="no smoothing: pass samples through (smoother flags are ignored)",
+    )
     add_smoother_arguments(parser, modes=("causal", "fixed-lag"))
     run_group = parser.add_argument_group("running")
-    run_group.add_argument("--queue-size", type=_positive_int, default=8192, metavar="N",
-                           help="input queue capacity in samples; the oldest is dropped when full")
-    run_group.add_argument("--sink-queue-size", type=_positive_int, default=8192, metavar="N",
-                           help="per-sink queue capacity; the oldest is dropped when full")
-    run_group.add_argument("--duration", type=float, metavar="SECONDS",
-                           help="stop cleanly after this many seconds")
-    run_group.add_argument("--status", choices=("auto", "always", "never"), default="auto",
-                           help="live status line on stderr (auto: when it is a terminal)")
-    run_group.add_argument("-q", "--quiet", action="store_true",
-                           help="no status line and no final accounting")
+    run_group.add_argument(
+        "--queue-size",
+        type=_positive_int,
+        default=8192,
+        metavar="N",
+        help="input queue capacity in samples; the oldest is dropped when full",
+    )
+    run_group.add_argument(
+        "--sink-queue-size",
+        type=_positive_int,
+        default=8192,
+        metavar="N",
+        help="per-sink queue capacity; the oldest is dropped when full",
+    )
+    run_group.add_argument(
+        "--duration", type=float, metavar="SECONDS", help="stop cleanly after this many seconds"
+    )
+    run_group.add_argument(
+        "--status",
+        choices=("auto", "always", "never"),
+        default="auto",
+        help="live status line on stderr (auto: when it is a terminal)",
+    )
+    run_group.add_argument(
+        "-q", "--quiet", action="store_true", help="no status line and no final accounting"
+    )
     parser.set_defaults(func=main)

@@ -25,11 +25,23 @@ class Kind:
 
 #: What each built-in scheme needs.  ``imports`` are the import names the extra provides.
 KINDS: tuple[Kind, ...] = (
-    Kind("serial", "source", "serial:/dev/ttyUSB0?protocol=polhemus&baudrate=115200", "serial",
-         ("serial",), "protocols csv, nmea (extra nmea), polhemus, ..."),
+    Kind(
+        "serial",
+        "source",
+        "serial:/dev/ttyUSB0?protocol=polhemus&baudrate=115200",
+        "serial",
+        ("serial",),
+        "protocols csv, nmea (extra nmea), polhemus, ...",
+    ),
     Kind("can", "source", "can:virtual/0?dbc=tracker.dbc&map=map.toml", "can", ("can", "cantools")),
-    Kind("replay", "source", "replay:recordings/demo_helix.csv?speed=1", "", (),
-         ".c3d needs the extra c3d; .mlscap serial, CAN logs can"),
+    Kind(
+        "replay",
+        "source",
+        "replay:recordings/demo_helix.csv?speed=1",
+        "",
+        (),
+        ".c3d needs the extra c3d; .mlscap serial, CAN logs can",
+    ),
     Kind("stdout", "sink", "stdout:?format=csv|jsonl", "", ()),
     Kind("csv", "sink", "csv:out.csv", "", ()),
     Kind("udp", "sink", "udp://127.0.0.1:9870", "", ()),
