@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -314,7 +316,7 @@ def polygon(rate: float = 120.0, speed: float = 0.3):
     """A hand-drawn polygon with sharp corners, at constant speed; returns (t, points, corners)."""
     verts = np.array([[0, 0, 0], [0.3, 0, 0], [0.3, 0.2, 0], [0.1, 0.25, 0.05], [0, 0, 0]], float)
     pts, corners = [], []
-    for a, b in zip(verts[:-1], verts[1:], strict=True):
+    for a, b in itertools.pairwise(verts):
         n = int(np.linalg.norm(b - a) / speed * rate)
         corners.append(len(pts))
         pts.extend(a + f * (b - a) for f in np.arange(n) / n)
