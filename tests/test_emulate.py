@@ -176,7 +176,7 @@ def test_polhemus_emulation_delivers_every_station():
     stop = threading.Event()
     server = threading.Thread(target=serve_serial, args=(samples, device,
                                                          serial_encoder("polhemus")),
-                              kwargs={"speed": math.inf, "stop": stop})
+                              kwargs={"speed": math.inf, "stop": stop, "settle": 1.0})
     server.start()
     source = open_source(f"serial:{device.path}?protocol=polhemus&reconnect=0")
     got = []
@@ -279,7 +279,7 @@ def test_nmea_emulation_round_trips_positions_about_the_first_fix():
     device = PtyDevice()
     stop = threading.Event()
     server = threading.Thread(target=serve_serial, args=(samples, device, serial_encoder("nmea")),
-                              kwargs={"speed": math.inf, "stop": stop})
+                              kwargs={"speed": math.inf, "stop": stop, "settle": 1.0})
     server.start()
     source = open_source(f"serial:{device.path}?protocol=nmea&reconnect=0")
     got = []
@@ -307,7 +307,7 @@ def test_mavlink_emulation_round_trips_through_the_mavlink_decoder():
     stop = threading.Event()
     server = threading.Thread(target=serve_serial,
                               args=(samples, device, serial_encoder("mavlink")),
-                              kwargs={"speed": math.inf, "stop": stop})
+                              kwargs={"speed": math.inf, "stop": stop, "settle": 1.0})
     server.start()
     source = open_source(f"serial:{device.path}?protocol=mavlink&enu=1&reconnect=0")
     got = []
