@@ -1,4 +1,4 @@
-"""Space-time MLS smoothing of timed tracker samples: configuration, the local estimate, streaming.
+"""Streaming space-time MLS smoothing of timed tracker samples, many trackers at once.
 
 Each sample is smoothed by :func:`mlsstream.local.estimate` against the
 samples of its tracker that the mode allows: the paper's cross-track MLS
@@ -17,9 +17,11 @@ Modes
 ``offline``
     the whole recording, two-sided windows (see :mod:`mlsstream.offline`).
 
-Every sample received is accounted for in :class:`SmootherStats`: emitted,
-or rejected by reason (``non_increasing_time``, ``missing``,
-``non_finite_time``).
+Every sample received is accounted for in :class:`SmootherStats`: emitted
+(a missing position within ``max_gap`` of the last measured one is emitted
+as a bridged estimate, flagged ``MISSING | INTERPOLATED``), still held back
+by the lag, or rejected by reason (``non_increasing_time``, ``missing`` when
+a dropout cannot be bridged, ``non_finite_time``).
 """
 
 from __future__ import annotations

@@ -16,8 +16,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mlsstream.offline import smooth_timed  # noqa: E402
-from tests.motions import along_cross, helix, jitter, noisy, reaches, rms, still  # noqa: E402
+from mlsstream.offline import smooth_timed
+from tests.motions import along_cross, helix, jitter, noisy, reaches, rms, still
 
 MODES = (("offline", 0.0), ("fixed-lag", 0.05), ("causal", 0.0))
 
