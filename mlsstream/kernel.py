@@ -235,13 +235,11 @@ def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scr
     direction means none) on entry and the fitted line on exit.
     """
     w = scratch[0]
-    scratch[1]  # (n, 3) stored in rows of a (cap, 3) buffer
-    t_along = scratch[2]
-    cross = scratch[3]
-    scratch[4]
-    work = scratch[5]
-    coef = scratch[6]
-    tcoef = scratch[7]
+    t_along = scratch[1]
+    cross = scratch[2]
+    work = scratch[3]
+    coef = scratch[4]
+    tcoef = scratch[5]
     two_s2 = 2.0 * s * s
     u = np.zeros(3)
     if line[1, 0] == 0.0 and line[1, 1] == 0.0 and line[1, 2] == 0.0:
@@ -509,7 +507,7 @@ def _select(
     scratch,
 ):
     """Kernel twin of mlsstream.local._select.  Returns (found, flags, time_scale, bandwidth, gain)."""
-    wt = scratch[9][:, 0]
+    wt = scratch[7][:, 0]
     out[:] = 0.0
     flags_out = 0
     mix_h = 0.0
@@ -664,7 +662,7 @@ def _estimate(
             dt = min_scale
         h0 = max(min_scale, dt)
         last = max_scale * (1 + 1e-12)
-    tau_all = scratch[8][:n_all, 0]
+    tau_all = scratch[6][:n_all, 0]
     for i in range(n_all):
         tau_all[i] = times[i] - tk
     tdeg = time_degree
@@ -761,15 +759,13 @@ class Workspace:
         self.capacity = cap
         self.arrays = (
             np.zeros(cap),  # 0 weights
-            np.zeros((cap, 3)),  # 1 unused
-            np.zeros((cap, 1)),  # 2 along-line coordinate
-            np.zeros((cap, 2)),  # 3 cross-track coordinates
-            np.zeros(cap),  # 4 unused
-            np.zeros((3, _MAXDEG, _MAXDEG)),  # 5 normal matrix, rhs, solution
-            np.zeros((_MAXDEG, 2)),  # 6 cross coefficients
-            np.zeros((_MAXDEG, 1)),  # 7 time coefficients
-            np.zeros((cap, 1)),  # 8 tau
-            np.zeros((cap, 1)),  # 9 time weights
+            np.zeros((cap, 1)),  # 1 along-line coordinate
+            np.zeros((cap, 2)),  # 2 cross-track coordinates
+            np.zeros((3, _MAXDEG, _MAXDEG)),  # 3 normal matrix, rhs, solution
+            np.zeros((_MAXDEG, 2)),  # 4 cross coefficients
+            np.zeros((_MAXDEG, 1)),  # 5 time coefficients
+            np.zeros((cap, 1)),  # 6 tau
+            np.zeros((cap, 1)),  # 7 time weights
         )
         self.out = np.zeros(3)
 
