@@ -41,3 +41,25 @@ def shared_data() -> Callable[[str], Path]:
 def rng() -> np.random.Generator:
     """A seeded generator, so that every test is repeatable."""
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_kernel() -> None:
+    """Compile the numba kernel's signatures once, before any test runs.
+
+    On a fresh checkout numba compiles (tens of seconds) at the first call of
+    each signature; without this, that cost lands inside whichever test first
+    streams through a ring buffer or bridges a dropout, and a test with a
+    device or socket timeout can then fail for no reason of its own.  The
+    compiled code is cached on disk, so later sessions pay nothing.
+    """
+    try:
+        from mlsstream.offline import smooth_timed
+    except ImportError:  # pragma: no cover - core not importable: the tests will say why
+        return
+    t = np.arange(240) / 120.0
+    p = np.column_stack([np.cos(t), np.sin(t), t]) * 0.1
+    p = p + np.random.default_rng(0).normal(0.0, 0.002, p.shape)
+    p[100:104] = np.nan
+    for mode, lag in (("offline", 0.0), ("fixed-lag", 0.05), ("causal", 0.0)):
+        smooth_timed(t, p, mode=mode, lag=lag)
