@@ -211,12 +211,20 @@ class PtyDevice:
         ready, _, _ = select.select([self.master], [], [], 0)
         if not ready:
             return True
+        # Non-blocking: a reader may open the slave between select() and read(),
+        # which clears the hang-up, and a blocking read would then wait for data
+        # that never comes (seen as a 60 s hang under load).
+        os.set_blocking(self.master, False)
         try:
             os.read(self.master, 4096)  # a reader's writes (set-up commands): ignored
+        except BlockingIOError:
+            return True  # the hang-up cleared: a reader has just opened the slave
         except OSError as err:
             if err.errno == errno.EIO:
                 return False
             raise
+        finally:
+            os.set_blocking(self.master, True)
         return True
 
     def wait_for_reader(self, stop: threading.Event, poll: float = 0.02,
@@ -272,12 +280,16 @@ class PtyDevice:
 
     def drain_input(self) -> None:
         """Discard what the reader wrote to the device (commands we do not answer)."""
-        while select.select([self.master], [], [], 0)[0]:
-            try:
-                if not os.read(self.master, 4096):
+        os.set_blocking(self.master, False)  # same select/read race as reader_present
+        try:
+            while select.select([self.master], [], [], 0)[0]:
+                try:
+                    if not os.read(self.master, 4096):
+                        return
+                except OSError:  # includes BlockingIOError: nothing left
                     return
-            except OSError:
-                return
+        finally:
+            os.set_blocking(self.master, True)
 
     def close(self) -> None:
         """Close the master: the reader sees the device disappear."""
