@@ -112,6 +112,30 @@ def assert_matches(records: list[dict], expected: dict[str, dict[float, tuple]])
         assert err <= 1e-9, (tracker, err)
 
 
+def emulate_and_read(samples: list, protocol: str, options: str = "") -> list:
+    """Serve ``samples`` as a ``protocol`` device on a pty and read them back through
+    ``serial:PATH?protocol=...`` (no reconnection); returns what the source yielded."""
+    device = PtyDevice()
+    stop = threading.Event()
+    server = threading.Thread(target=serve_serial,
+                              args=(samples, device, serial_encoder(protocol)),
+                              kwargs={"speed": math.inf, "stop": stop, "settle": 1.0})
+    server.start()
+    source = open_source(f"serial:{device.path}?protocol={protocol}{options}&reconnect=0")
+    got: list = []
+    try:
+        reader = threading.Thread(target=lambda: got.extend(source))
+        reader.start()
+        server.join(60)
+        device.close()
+        reader.join(60)
+    finally:
+        stop.set()
+        source.close()
+        device.close()
+    return got
+
+
 def test_pty_emulation_round_trips_csv_lines_through_the_serial_source():
     samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING]
     device = PtyDevice()
@@ -172,24 +196,7 @@ def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing(tm
 def test_polhemus_emulation_delivers_every_station():
     """Liberty binary over a pty: float32 inches, so positions agree to 1e-6 m."""
     samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING][:400]
-    device = PtyDevice()
-    stop = threading.Event()
-    server = threading.Thread(target=serve_serial, args=(samples, device,
-                                                         serial_encoder("polhemus")),
-                              kwargs={"speed": math.inf, "stop": stop, "settle": 1.0})
-    server.start()
-    source = open_source(f"serial:{device.path}?protocol=polhemus&reconnect=0")
-    got = []
-    try:
-        reader = threading.Thread(target=lambda: got.extend(source))
-        reader.start()
-        server.join(60)
-        device.close()
-        reader.join(60)
-    finally:
-        stop.set()
-        source.close()
-        device.close()
+    got = emulate_and_read(samples, "polhemus")
     stations = {"left": "1", "right": "2"}
     assert len(got) == len(samples)
     for want, have in zip(samples, got, strict=True):
@@ -276,23 +283,7 @@ def test_nmea_emulation_round_trips_positions_about_the_first_fix():
     pytest.importorskip("pymap3d")
     # GNSS rates: every 12th sample of a 120 Hz recording is 10 Hz (GGA time has 10 ms steps)
     samples = read_recording(ROOT / "recordings" / "reach_hold.csv")[::12]
-    device = PtyDevice()
-    stop = threading.Event()
-    server = threading.Thread(target=serve_serial, args=(samples, device, serial_encoder("nmea")),
-                              kwargs={"speed": math.inf, "stop": stop, "settle": 1.0})
-    server.start()
-    source = open_source(f"serial:{device.path}?protocol=nmea&reconnect=0")
-    got = []
-    try:
-        reader = threading.Thread(target=lambda: got.extend(source))
-        reader.start()
-        server.join(60)
-        device.close()
-        reader.join(60)
-    finally:
-        stop.set()
-        source.close()
-        device.close()
+    got = emulate_and_read(samples, "nmea")
     assert len(got) == len(samples)
     first = np.array(samples[0].position)
     for want, have in zip(samples, got, strict=True):
@@ -303,24 +294,7 @@ def test_nmea_emulation_round_trips_positions_about_the_first_fix():
 def test_mavlink_emulation_round_trips_through_the_mavlink_decoder():
     pytest.importorskip("pymavlink")
     samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING][:300]
-    device = PtyDevice()
-    stop = threading.Event()
-    server = threading.Thread(target=serve_serial,
-                              args=(samples, device, serial_encoder("mavlink")),
-                              kwargs={"speed": math.inf, "stop": stop, "settle": 1.0})
-    server.start()
-    source = open_source(f"serial:{device.path}?protocol=mavlink&enu=1&reconnect=0")
-    got = []
-    try:
-        reader = threading.Thread(target=lambda: got.extend(source))
-        reader.start()
-        server.join(60)
-        device.close()
-        reader.join(60)
-    finally:
-        stop.set()
-        source.close()
-        device.close()
+    got = emulate_and_read(samples, "mavlink", "&enu=1")
     assert len(got) == len(samples)
     systems = {"left": "1.1:mocap", "right": "2.1:mocap"}
     for want, have in zip(samples, got, strict=True):
