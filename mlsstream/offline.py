@@ -239,6 +239,8 @@ def _bridge(tg, pg, t_missing, noise, cfg, engine):
         elif lo + g >= j:
             hi = lo + g + 1
             break
+    if hi <= lo:  # no valid sample within the span (a fixed time scale shorter than the gap)
+        return None
     t_w, p_w = with_guess(tg[lo:hi], pg[lo:hi], j - lo, t_missing)
     if engine == "compiled":
         from mlsstream import kernel

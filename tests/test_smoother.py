@@ -301,6 +301,23 @@ def test_a_100ms_dropout_is_bridged_and_flagged(mode, lag):
     assert rms(res.points[gap] - clean[gap]) < 3 * SIGMA
 
 
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_a_dropout_wider_than_a_fixed_window_stays_missing(engine):
+    """A fixed time scale of 5 ms reaches 15 ms: no window can hold samples on both sides of
+    a 100 ms dropout, so it stays NaN and flagged missing (offline, the samples with no
+    valid neighbour in reach once raised IndexError)."""
+    t, clean = reaches(count=2)
+    pts = noisy(clean, SIGMA, 1)
+    gap = np.arange(100, 112)
+    pts[gap] = np.nan
+    res = smooth_timed(t, pts, time_scale=0.005, engine=engine)
+    assert np.isnan(res.points[gap]).all()
+    assert all(res.flags[gap] & int(Flag.MISSING))
+    assert not np.any(res.flags[gap] & int(Flag.INTERPOLATED))
+    assert res.counts["interpolated"] == 0
+    assert np.isfinite(np.delete(res.points, gap, axis=0)).all()
+
+
 def test_a_dropout_longer_than_max_gap_is_not_bridged():
     t, clean = reaches(count=2)
     pts = noisy(clean, SIGMA, 1)
