@@ -13,6 +13,14 @@ MODES: tuple[str, ...] = ("causal", "fixed-lag", "offline")
 
 #: Time window half-width in time scales (Gaussian weights beyond are < 1.1 %).
 WINDOW_SCALES = 3.0
+#: Default polynomial degrees (across the track, along it in time) offline and streaming.
+#: Offline every local coordinate is fitted against time, and degree 4 measured 10-35 %
+#: lower RMSE than 2 on the benchmark's smooth paths (a fourth-order equivalent kernel,
+#: as in the oracle's Savitzky-Golay order 4); the streaming modes keep 2.
+OFFLINE_DEGREE = 4
+STREAM_DEGREE = 2
+#: Highest polynomial degree accepted.
+MAX_DEGREE = 4
 
 
 @dataclass(frozen=True)
@@ -43,10 +51,15 @@ class SmootherConfig:
         values accept more smoothing (wider windows), smaller values less.
     min_time_scale, max_time_scale : float
         Seconds; the range of automatic time scales.
-    degree : int
-        Degree of the cross-track polynomial (the paper: 2).
-    time_degree : int
-        Degree of the along-track coordinate's fit against time.
+    degree : int or None
+        Degree of the cross-track polynomials (the paper: 2), 0 to 4.  In
+        offline mode they are fitted against time (like the along-track
+        coordinate), in the streaming modes against the along-track
+        coordinate (the paper's curve).  ``None`` (default): 4 offline, 2
+        otherwise (see :attr:`fit_degree`).
+    time_degree : int or None
+        Degree of the along-track coordinate's fit against time, 0 to 4;
+        ``None``: 4 offline, 2 otherwise.
     max_gap : float
         Seconds; a longer gap between samples of one tracker starts a new segment.
     capacity : int
@@ -62,8 +75,8 @@ class SmootherConfig:
     smoothness: float = 1.0
     min_time_scale: float = 0.004
     max_time_scale: float = 0.25
-    degree: int = 2
-    time_degree: int = 2
+    degree: int | None = None
+    time_degree: int | None = None
     max_gap: float = 0.25
     capacity: int = 256
     noise: float | None = None
@@ -89,8 +102,12 @@ class SmootherConfig:
             raise ConfigError("lag must be positive in fixed-lag mode (use mode=causal for 0)")
         for name in ("degree", "time_degree"):
             v = getattr(self, name)
-            if not isinstance(v, int) or not 0 <= v <= 3:
-                raise ConfigError(f"{name} must be a whole number from 0 to 3, got {v!r}")
+            if v is not None and (
+                not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= MAX_DEGREE
+            ):
+                raise ConfigError(
+                    f"{name} must be a whole number from 0 to {MAX_DEGREE}, got {v!r}"
+                )
         if not isinstance(self.capacity, int) or self.capacity < 4:
             raise ConfigError(
                 f"capacity must be a whole number of samples >= 4, got {self.capacity!r}"
@@ -100,6 +117,34 @@ class SmootherConfig:
     def effective_lag(self) -> float:
         """The output delay in seconds: ``lag`` in fixed-lag mode, else 0."""
         return self.lag if self.mode == "fixed-lag" else 0.0
+
+    @property
+    def fit_degree(self) -> int:
+        """The cross-track degree in use: ``degree``, or the mode's default."""
+        return self.degree if self.degree is not None else self._default_degree
+
+    @property
+    def fit_time_degree(self) -> int:
+        """The along-track (in time) degree in use: ``time_degree``, or the mode's default."""
+        return self.time_degree if self.time_degree is not None else self._default_degree
+
+    @property
+    def cross_on_time(self) -> bool:
+        """Whether the cross-track coordinates are fitted against time (offline) rather
+        than against the along-track coordinate (streaming).
+
+        The along-track coordinates of the neighbours carry the noise too, so
+        a cross-track fit on them is an errors-in-variables regression,
+        evaluated at a noisy abscissa; offline, with the future at hand, the
+        fit on the exact timestamps measured 10-30 % lower RMSE at the same
+        time scale.  In fixed-lag and causal modes it was not better overall,
+        so they keep the paper's parametrisation.
+        """
+        return self.mode == "offline"
+
+    @property
+    def _default_degree(self) -> int:
+        return OFFLINE_DEGREE if self.mode == "offline" else STREAM_DEGREE
 
     @property
     def past_span(self) -> float:

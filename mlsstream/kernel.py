@@ -18,7 +18,7 @@ import math
 import numba as nb
 import numpy as np
 
-from mlsstream.config import WINDOW_SCALES, SmootherConfig
+from mlsstream.config import MAX_DEGREE, WINDOW_SCALES, SmootherConfig
 from mlsstream.local import (
     GAMMA,
     HAMPEL_HALF,
@@ -27,6 +27,7 @@ from mlsstream.local import (
     NOISE_BANDWIDTHS,
     RAMP,
     SCALE_RATIO,
+    SIDE_DEGREE,
     SIDE_PREFERENCE,
     SPREAD_BANDWIDTHS,
 )
@@ -38,7 +39,7 @@ _F_MEAN = int(Flag.FALLBACK_MEAN)
 _F_OUTLIER = int(Flag.OUTLIER)
 _F_INTERPOLATED = int(Flag.INTERPOLATED)
 _F_RAW = int(Flag.FALLBACK_RAW)
-_MAXDEG = 4  # degree + 1 <= 4
+_MAXDEG = MAX_DEGREE + 1  # coefficients of the highest degree
 
 _jit = nb.njit(cache=True, fastmath=False, nogil=True)
 
@@ -228,8 +229,12 @@ def _poly_fit(x, y, ncols, w, n, degree, scale, x0, coef, work):
 
 
 @_jit
-def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scratch, line):
+def _project(
+    p, n, r, s, base, tau, degree, time_degree, cross_time, tol, max_iter, out, scratch, line
+):
     """Kernel twin of mls.project with weights, times and ``init``.  Returns (flags, gain, residual).
+
+    ``cross_time``: mls.project's ``cross_on_time``.
 
     ``line`` (2, 3) holds the warm-start line (origin, direction; a zero
     direction means none) on entry and the fitted line on exit.
@@ -353,10 +358,19 @@ def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scr
     if tused < time_degree:
         flags |= _F_DEGREE
     t_star = tcoef[0, 0]
-    used, gain_cross = _poly_fit(t_along[:, 0], cross, 2, w, n, degree, s, t_star, coef, work)
+    # cross-track regressor: time (at 0) or the along-line coordinate (at t*)
+    if cross_time:
+        xreg = tau
+        xscale = tscale
+        x0 = 0.0
+    else:
+        xreg = t_along[:, 0]
+        xscale = s
+        x0 = t_star
+    used, gain_cross = _poly_fit(xreg, cross, 2, w, n, degree, xscale, x0, coef, work)
     if used < degree:
         flags |= _F_DEGREE
-    xs = t_star / s
+    xs = x0 / xscale
     v = 0.0
     ww = 0.0
     pv = 1.0
@@ -369,7 +383,7 @@ def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scr
     sw = 0.0
     acc = 0.0
     for i in range(n):
-        xi = t_along[i, 0] / s
+        xi = xreg[i] / xscale
         cv = 0.0
         cw = 0.0
         pv = 1.0
@@ -502,6 +516,7 @@ def _select(
     bandwidth,
     degree,
     time_degree,
+    cross_time,
     virtual,
     out,
     scratch,
@@ -571,6 +586,7 @@ def _select(
             tau_all[lo:hi],
             degree,
             time_degree,
+            cross_time,
             DEFAULT_TOL,
             DEFAULT_MAX_ITER,
             cand,
@@ -629,6 +645,7 @@ def _estimate(
     max_scale,
     degree,
     time_degree,
+    cross_time,
     out,
     scratch,
 ):
@@ -666,6 +683,7 @@ def _estimate(
     for i in range(n_all):
         tau_all[i] = times[i] - tk
     tdeg = time_degree
+    deg = degree
     if virtual:
         ahead = False
         for i in range(n_all):
@@ -673,6 +691,8 @@ def _estimate(
                 ahead = True
         if not ahead:  # extrapolation: constant velocity at most (see local.estimate)
             tdeg = min(time_degree, 1)
+            if cross_time:
+                deg = min(degree, 1)
     nsides = 3 if 0 < k < n_all - 1 and not virtual else 1
     pts = np.zeros((3, 3))
     fl = np.zeros(3, dtype=np.int64)
@@ -697,8 +717,9 @@ def _estimate(
             floor,
             gamma,
             bandwidth,
-            degree,
-            tdeg,
+            deg if side == 0 else min(deg, SIDE_DEGREE),
+            tdeg if side == 0 else min(tdeg, SIDE_DEGREE),
+            cross_time,
             virtual,
             cand,
             scratch,
@@ -774,15 +795,16 @@ class Workspace:
         return self if n <= self.capacity else Workspace(2 * n)
 
 
-def _params(config: SmootherConfig) -> tuple[float, float, float, float, float, int, int]:
+def _params(config: SmootherConfig) -> tuple[float, float, float, float, float, int, int, bool]:
     return (
         -1.0 if config.bandwidth is None else float(config.bandwidth),
         float(config.smoothness),
         -1.0 if config.time_scale is None else float(config.time_scale),
         float(config.min_time_scale),
         float(config.max_time_scale),
-        int(config.degree),
-        int(config.time_degree),
+        int(config.fit_degree),
+        int(config.fit_time_degree),
+        bool(config.cross_on_time),
     )
 
 
@@ -811,9 +833,23 @@ def estimate(
     time_scale, bandwidth, gain : float
     """
     ws = workspace.ensure(times.shape[0])
-    bw, sm, fixed, mn, mx, deg, tdeg = _params(config)
+    bw, sm, fixed, mn, mx, deg, tdeg, ctime = _params(config)
     flags, h, s, gain = _estimate(
-        times, points, k, virtual, noise, bw, sm, fixed, mn, mx, deg, tdeg, ws.out, ws.arrays
+        times,
+        points,
+        k,
+        virtual,
+        noise,
+        bw,
+        sm,
+        fixed,
+        mn,
+        mx,
+        deg,
+        tdeg,
+        ctime,
+        ws.out,
+        ws.arrays,
     )
     return ws.out, int(flags), float(h), float(s), float(gain)
 
@@ -831,6 +867,7 @@ def _offline_segment(
     max_scale,
     degree,
     time_degree,
+    cross_time,
     out,
     flags_out,
     scale_out,
@@ -855,6 +892,7 @@ def _offline_segment(
             max_scale,
             degree,
             time_degree,
+            cross_time,
             cand,
             scratch,
         )
@@ -891,8 +929,24 @@ def smooth_segment(
     flags = np.zeros(n, dtype=np.int64)
     scales = np.empty(n)
     bws = np.empty(n)
-    bw, sm, fixed, mn, mx, deg, tdeg = _params(config)
+    bw, sm, fixed, mn, mx, deg, tdeg, ctime = _params(config)
     _offline_segment(
-        t, p, noise, span, bw, sm, fixed, mn, mx, deg, tdeg, out, flags, scales, bws, ws.arrays
+        t,
+        p,
+        noise,
+        span,
+        bw,
+        sm,
+        fixed,
+        mn,
+        mx,
+        deg,
+        tdeg,
+        ctime,
+        out,
+        flags,
+        scales,
+        bws,
+        ws.arrays,
     )
     return out, flags, scales, bws

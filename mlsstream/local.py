@@ -11,7 +11,10 @@ For a query sample ``k`` of one tracker's window (times ``t``, positions
   window's points from the query, so that the MLS weights never cut the
   time window short on a smooth path but still separate the branches of a
   hairpin;
-* :func:`mlsstream.mls.project` with the temporal fit of the along-line coordinate.
+* :func:`mlsstream.mls.project` with the temporal fit of the along-line coordinate
+  (degrees ``config.fit_time_degree`` and ``config.fit_degree``: 4 offline, 2 when
+  streaming); offline the cross-track coordinates are fitted against time too
+  (``config.cross_on_time``).  One-sided windows fit at most degree ``SIDE_DEGREE``.
 
 The time scale is either fixed or chosen per sample by a goodness-of-fit
 rule in the spirit of Lepski's method: time scales grow geometrically
@@ -57,6 +60,10 @@ HAMPEL_HALF = 2
 #: One-sided estimates join the fusion when their variance is below this many times the
 #: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
 SIDE_PREFERENCE = 4.0
+#: One-sided windows fit polynomials of at most this degree: the variance of a fit at the
+#: end of its window grows about as (degree + 1)**2, so quartic one-sided estimates would
+#: hardly ever be precise enough to join the fusion, and corners would be rounded.
+SIDE_DEGREE = 2
 #: Half-width of the acceptance ramp of the residual test, in its standard deviations.
 RAMP = 1.0
 #: Margin of the residual test, in standard deviations of the residual's chi-square, at smoothness 1.
@@ -234,11 +241,27 @@ def estimate(
     found = []
     # Bridging a dropout with no measured sample after it is extrapolation: a quadratic
     # in time runs away within a few of its window lengths, constant velocity does not.
+    # (The same holds for cross-track coordinates fitted against time, offline.)
     extrapolating = virtual and not np.any(keep & (tau_all > 0.0))
-    tdeg = min(config.time_degree, 1) if extrapolating else config.time_degree
+    tdeg, deg = config.fit_time_degree, config.fit_degree
+    if extrapolating:
+        tdeg = min(tdeg, 1)
+        deg = min(deg, 1) if config.cross_on_time else deg
     for side in sides:
         est = _select(
-            tau_all, points, keep, query, scales, side, noise, floor, gamma, config, tdeg, virtual
+            tau_all,
+            points,
+            keep,
+            query,
+            scales,
+            side,
+            noise,
+            floor,
+            gamma,
+            config,
+            deg if side == 0 else min(deg, SIDE_DEGREE),
+            tdeg if side == 0 else min(tdeg, SIDE_DEGREE),
+            virtual,
         )
         if est is not None:
             found.append(est)
@@ -286,7 +309,9 @@ def estimate(
     return LocalEstimate(point, flags, h, s, gain)
 
 
-def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, config, tdeg, virtual):
+def _select(
+    tau_all, points, keep, query, scales, side, noise, floor, gamma, config, deg, tdeg, virtual
+):
     """Soft selection of the time scale for one window family.
 
     ``side`` 0: two-sided windows ``|tau| <= 3h``; -1: the past half ``-3h <= tau <= 0``;
@@ -321,11 +346,12 @@ def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, con
             p,
             query,
             bandwidth=s,
-            degree=config.degree,
+            degree=deg,
             weights=w,
             times=tau,
             query_time=0.0,
             time_degree=tdeg,
+            cross_on_time=config.cross_on_time,
             init=init,
         )
         if not res.flags & Flag.FALLBACK_MEAN:

@@ -299,6 +299,7 @@ def project(
     times: npt.ArrayLike | None = None,
     query_time: float | None = None,
     time_degree: int = 1,
+    cross_on_time: bool = False,
     solver: Solver = "fast",
     init: Frame | None = None,
     tol: float = DEFAULT_TOL,
@@ -327,6 +328,11 @@ def project(
         Time in seconds at which to evaluate the temporal fit.
     time_degree : int
         Degree of the along-line coordinate's fit against time.
+    cross_on_time : bool
+        With ``times``: fit the cross-track coordinates against time too
+        (degree ``degree``) and evaluate every coordinate at ``query_time``,
+        instead of fitting them against the (noisy) along-line coordinate
+        and evaluating at ``t*``.
     solver : {"fast", "powell"}
         Reference-line solver (see the module notes).
     init : Frame, optional
@@ -426,14 +432,18 @@ def project(
         if tused < time_degree:
             flags |= Flag.FALLBACK_DEGREE
         t_star = float(tcoef[0, 0])
-    coef, used, gain_cross = _poly_fit(t_along, cross, w, degree, s, t_star)
+    on_time = cross_on_time and tau is not None
+    # The cross-track regressor: time (evaluated at the query time, 0) or the along-line
+    # coordinate (evaluated at t*), with its scale.
+    x, xscale, x0 = (tau, tscale, 0.0) if on_time else (t_along, s, t_star)
+    coef, used, gain_cross = _poly_fit(x, cross, w, degree, xscale, x0)
     if used < degree:
         flags |= Flag.FALLBACK_DEGREE
-    vw = _poly_eval(coef, t_star, s)
+    vw = _poly_eval(coef, x0, xscale)
     point = q + t_star * u + vw[0] * e2 + vw[1] * e3
     gain = gain_along + 2.0 * gain_cross
     # Weighted mean squared residual of the points about the fitted local curve.
-    res_sq = np.sum((cross - _poly_values(coef, t_along, s)) ** 2, axis=1)
+    res_sq = np.sum((cross - _poly_values(coef, x, xscale)) ** 2, axis=1)
     if tau is not None:
         res_sq += (t_along - _poly_values(tcoef, tau, tscale)[:, 0]) ** 2
     residual = float(w @ res_sq) / float(w.sum())

@@ -225,3 +225,61 @@ def test_temporal_fit_removes_along_track_noise_the_paper_keeps(rng):
     rms_timed = np.sqrt(np.mean(np.square(timed)))
     assert rms_geo == pytest.approx(np.sqrt(np.mean((noisy[50:350] - truth[50:350]) ** 2)))
     assert rms_timed < 0.35 * rms_geo
+
+
+def test_cross_track_fit_on_time_is_a_weighted_polynomial_regression_per_axis(rng):
+    """With every local coordinate fitted against time at one degree, the projection is
+    rotation-equivariant in the frame, so it equals a per-axis weighted polynomial fit in
+    time (numpy least squares) with the same weights: extra times spatial Gaussian."""
+    n = 41
+    tau = np.sort(rng.uniform(-0.15, 0.15, n))
+    tau[n // 2] = 0.0
+    path = np.column_stack([0.4 * tau, 0.3 * np.sin(6 * tau), 0.1 * np.cos(4 * tau)])
+    pts = path + rng.normal(0.0, 0.002, path.shape)
+    base = np.exp(-0.5 * (tau / 0.06) ** 2)
+    query = pts[n // 2]
+    s = 0.05
+    for deg in (2, 4):
+        res = project(
+            pts,
+            query,
+            bandwidth=s,
+            degree=deg,
+            weights=base,
+            times=tau,
+            query_time=0.0,
+            time_degree=deg,
+            cross_on_time=True,
+        )
+        # the weights at the returned frame's origin, as the fit used them
+        d = pts - res.frame.origin
+        w = base * np.exp(-np.einsum("ij,ij->i", d, d) / (2 * s * s))
+        v = np.vander(tau / 0.15, deg + 1, increasing=True)
+        sw = np.sqrt(w)[:, None]
+        coef = np.linalg.lstsq(v * sw, pts * sw, rcond=None)[0]
+        np.testing.assert_allclose(res.point, coef[0], rtol=0, atol=1e-10)
+
+
+def test_cross_track_fit_on_time_reproduces_a_quartic_path_exactly():
+    """Noise-free positions that are quartic in time come back unchanged at degree 4
+    (the along-line parametrisation cannot: the cross-track offset is then no polynomial
+    in the along-line coordinate)."""
+    tau = np.linspace(-0.2, 0.2, 61)
+    path = np.column_stack([tau + tau**3, 2 * tau**2 - tau**4, 0.5 * tau**3 + 3 * tau**4])
+    k = 37
+    on_time = project(
+        path,
+        path[k],
+        bandwidth=0.2,
+        degree=4,
+        times=tau,
+        query_time=tau[k],
+        time_degree=4,
+        cross_on_time=True,
+    )
+    np.testing.assert_allclose(on_time.point, path[k], rtol=0, atol=1e-10)
+    assert on_time.residual < 1e-20
+    on_along = project(
+        path, path[k], bandwidth=0.2, degree=4, times=tau, query_time=tau[k], time_degree=4
+    )
+    assert np.linalg.norm(on_along.point - path[k]) > 1e-6

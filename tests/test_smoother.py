@@ -318,6 +318,24 @@ def test_a_dropout_wider_than_a_fixed_window_stays_missing(engine):
     assert np.isfinite(np.delete(res.points, gap, axis=0)).all()
 
 
+def test_degrees_default_by_mode_and_explicit_ones_win():
+    offline, lagged = SmootherConfig(mode="offline"), SmootherConfig(mode="fixed-lag")
+    assert (offline.fit_degree, offline.fit_time_degree, offline.cross_on_time) == (4, 4, True)
+    assert (lagged.fit_degree, lagged.fit_time_degree, lagged.cross_on_time) == (2, 2, False)
+    mine = SmootherConfig(mode="offline", degree=1, time_degree=3)
+    assert (mine.fit_degree, mine.fit_time_degree) == (1, 3)
+
+
+def test_offline_quartic_default_beats_quadratic_on_a_curved_path():
+    """The offline default (every coordinate quartic in time) has lower error on a
+    helix than the same smoother held at degree 2 (the streaming default)."""
+    t, clean = helix(duration=4.0)
+    pts = noisy(clean, SIGMA, 3)
+    quartic = smooth_timed(t, pts).points
+    quadratic = smooth_timed(t, pts, degree=2, time_degree=2).points
+    assert rms(quartic - clean) < 0.95 * rms(quadratic - clean)
+
+
 def test_a_dropout_longer_than_max_gap_is_not_bridged():
     t, clean = reaches(count=2)
     pts = noisy(clean, SIGMA, 1)
