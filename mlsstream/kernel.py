@@ -29,7 +29,7 @@ from mlsstream.local import (
     SCALE_RATIO,
     SIDE_DEGREE,
     SIDE_PREFERENCE,
-    SPREAD_BANDWIDTHS,
+    spread_bandwidths,
 )
 from mlsstream.mls import _IDENTICAL_VAR, _ON_LINE, _RCOND, DEFAULT_MAX_ITER, DEFAULT_TOL
 from mlsstream.sample import Flag, FloatArray
@@ -514,6 +514,7 @@ def _select(
     floor,
     gamma,
     bandwidth,
+    spread,
     degree,
     time_degree,
     cross_time,
@@ -576,7 +577,7 @@ def _select(
                 break
             h = h * SCALE_RATIO
             continue
-        s = max(floor, SPREAD_BANDWIDTHS * math.sqrt(sd / sw)) if bandwidth <= 0.0 else floor
+        s = max(floor, spread * math.sqrt(sd / sw)) if bandwidth <= 0.0 else floor
         flags, gain, residual = _project(
             points[lo:hi],
             n,
@@ -639,6 +640,7 @@ def _estimate(
     virtual,
     noise,
     bandwidth,
+    spread,
     smoothness,
     fixed_scale,
     min_scale,
@@ -717,6 +719,7 @@ def _estimate(
             floor,
             gamma,
             bandwidth,
+            spread,
             deg if side == 0 else min(deg, SIDE_DEGREE),
             tdeg if side == 0 else min(tdeg, SIDE_DEGREE),
             cross_time,
@@ -795,9 +798,12 @@ class Workspace:
         return self if n <= self.capacity else Workspace(2 * n)
 
 
-def _params(config: SmootherConfig) -> tuple[float, float, float, float, float, int, int, bool]:
+def _params(
+    config: SmootherConfig,
+) -> tuple[float, float, float, float, float, float, int, int, bool]:
     return (
         -1.0 if config.bandwidth is None else float(config.bandwidth),
+        float(spread_bandwidths(config)),
         float(config.smoothness),
         -1.0 if config.time_scale is None else float(config.time_scale),
         float(config.min_time_scale),
@@ -833,7 +839,7 @@ def estimate(
     time_scale, bandwidth, gain : float
     """
     ws = workspace.ensure(times.shape[0])
-    bw, sm, fixed, mn, mx, deg, tdeg, ctime = _params(config)
+    bw, spread, sm, fixed, mn, mx, deg, tdeg, ctime = _params(config)
     flags, h, s, gain = _estimate(
         times,
         points,
@@ -841,6 +847,7 @@ def estimate(
         virtual,
         noise,
         bw,
+        spread,
         sm,
         fixed,
         mn,
@@ -861,6 +868,7 @@ def _offline_segment(
     noise,
     past_span,
     bandwidth,
+    spread,
     smoothness,
     fixed_scale,
     min_scale,
@@ -886,6 +894,7 @@ def _offline_segment(
             False,
             noise,
             bandwidth,
+            spread,
             smoothness,
             fixed_scale,
             min_scale,
@@ -929,13 +938,14 @@ def smooth_segment(
     flags = np.zeros(n, dtype=np.int64)
     scales = np.empty(n)
     bws = np.empty(n)
-    bw, sm, fixed, mn, mx, deg, tdeg, ctime = _params(config)
+    bw, spread, sm, fixed, mn, mx, deg, tdeg, ctime = _params(config)
     _offline_segment(
         t,
         p,
         noise,
         span,
         bw,
+        spread,
         sm,
         fixed,
         mn,

@@ -48,6 +48,10 @@ from mlsstream.sample import Flag, FloatArray
 NOISE_BANDWIDTHS = 3.0
 #: Automatic bandwidth: this many time-weighted RMS distances of the window from the query.
 SPREAD_BANDWIDTHS = 1.5
+#: The same offline, where every local coordinate is fitted against time and the spatial
+#: weights no longer shape the fit along a curve: nearly flat over the window (weight 0.95
+#: at the RMS distance) measured 3-8 % lower RMSE than 1.5 on the benchmark's smooth paths.
+OFFLINE_SPREAD_BANDWIDTHS = 3.0
 #: Smallest automatic bandwidth, metres (no tracker is better than 0.1 mm).
 MIN_BANDWIDTH = 1e-4
 #: Ratio of consecutive candidate time scales.
@@ -170,6 +174,11 @@ def robust_noise(times: FloatArray, points: FloatArray) -> float:
     if not mask.any():
         return noise
     return estimate_noise(times, np.where(mask[:, None], medians, points))
+
+
+def spread_bandwidths(config: SmootherConfig) -> float:
+    """The automatic bandwidth's multiple of the window's RMS distance from the query."""
+    return OFFLINE_SPREAD_BANDWIDTHS if config.cross_on_time else SPREAD_BANDWIDTHS
 
 
 def noise_bandwidth(noise: float) -> float:
@@ -339,7 +348,7 @@ def _select(
         if config.bandwidth is None:
             d = p - query
             spread = math.sqrt(float(w @ np.einsum("ij,ij->i", d, d)) / float(w.sum()))
-            s = max(floor, SPREAD_BANDWIDTHS * spread)
+            s = max(floor, spread_bandwidths(config) * spread)
         else:
             s = floor
         res = project(

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
+from mlsstream.local import OFFLINE_SPREAD_BANDWIDTHS, SPREAD_BANDWIDTHS, spread_bandwidths
 from mlsstream.offline import smooth_timed
 from mlsstream.ring import RingBuffer
 from mlsstream.sample import Flag, Sample
@@ -324,6 +325,8 @@ def test_degrees_default_by_mode_and_explicit_ones_win():
     assert (lagged.fit_degree, lagged.fit_time_degree, lagged.cross_on_time) == (2, 2, False)
     mine = SmootherConfig(mode="offline", degree=1, time_degree=3)
     assert (mine.fit_degree, mine.fit_time_degree) == (1, 3)
+    assert spread_bandwidths(offline) == OFFLINE_SPREAD_BANDWIDTHS
+    assert spread_bandwidths(lagged) == SPREAD_BANDWIDTHS
 
 
 def test_offline_quartic_default_beats_quadratic_on_a_curved_path():
