@@ -2,13 +2,17 @@
 
 :func:`mlsstream.local.estimate` (on top of :func:`mlsstream.mls.project`) is
 the slow, obvious reference: readable numpy, one call per time scale.  This
-module computes the same thing with numba: no Python objects per sample, the
-workspace preallocated once (:class:`Workspace`), and an offline driver that
-runs every window of a segment in one compiled loop.  The tests compare the
-two on random windows.
+module computes the same thing with numba and allocates nothing per sample:
+every intermediate lives in a :class:`Workspace` made once (two arrays, so a
+call from Python unboxes little), and small matrices are solved by hand
+(Cholesky, cyclic Jacobi) instead of LAPACK calls.  Two drivers run whole
+loops in compiled code: :func:`smooth_segment` (offline, every window of a
+segment) and :func:`stream_estimate` (one streaming sample straight from a
+tracker's ring buffer).  The tests compare both with the reference on random
+windows.
 
-Compilation is cached on disk (``cache=True``), so the cost (a few seconds) is
-paid once per installation, not per run.
+Compilation is cached on disk (``cache=True``), so its cost (tens of seconds)
+is paid once per installation, not per run.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from mlsstream.local import (
     SIDE_PREFERENCE,
     SPREAD_BANDWIDTHS,
 )
-from mlsstream.mls import _IDENTICAL_VAR, _ON_LINE, _RCOND, DEFAULT_MAX_ITER, DEFAULT_TOL
+from mlsstream.mls import _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING, DEFAULT_MAX_ITER, DEFAULT_TOL
 from mlsstream.sample import Flag, FloatArray
 
 _F_DEGREE = int(Flag.FALLBACK_DEGREE)
@@ -38,84 +42,43 @@ _F_MEAN = int(Flag.FALLBACK_MEAN)
 _F_OUTLIER = int(Flag.OUTLIER)
 _F_INTERPOLATED = int(Flag.INTERPOLATED)
 _F_RAW = int(Flag.FALLBACK_RAW)
-_MAXDEG = 4  # degree + 1 <= 4
+
+# Rows of the per-sample scratch ``rows`` (shape (_ROWS, capacity)): one value per window sample.
+_W = 0  # MLS weights
+_ALONG = 1  # along-line coordinate
+_CROSS = 2  # two cross-track coordinates (rows 2, 3)
+_TAU = 4  # time relative to the query, seconds
+_WT = 5  # time weights
+_MED = 6  # Hampel medians, x y z (rows 6, 7, 8)
+_MASK = 9  # 1.0 for an outlier (or the query of a virtual sample)
+_DEV = 10  # distance from the Hampel median, metres (-1: too few neighbours to test)
+_ALLOW = 11  # median step length between the neighbours, metres
+_ROWS = 12
+
+# Slots of the small scratch ``small`` (shape (_SLOTS, 8, 8)).
+_M, _RHS, _SOL, _L, _JA, _JV, _E, _VEC, _COEF, _TCOEF, _COV, _LINE, _PTS, _JT = range(14)
+_SLOTS = 14
+# Rows of small[_VEC]: short vectors.
+_PW, _Y, _U, _PREV, _CAND, _PK, _BUF, _STEPS = range(8)
 
 _jit = nb.njit(cache=True, fastmath=False, nogil=True)
 
 
 @_jit
-def _principal_axis(cov: np.ndarray, u: np.ndarray) -> float:
-    """Largest eigenvalue of a symmetric 3 x 3 matrix and its unit eigenvector (into ``u``).
+def _jacobi(a, v, n, vectors, reset):
+    """Diagonalise the symmetric leading n x n block of ``a`` in place (cyclic Jacobi).
 
-    Cyclic Jacobi rotations: accurate to rounding even for close eigenvalues,
-    and far cheaper than a LAPACK call from compiled code.
+    With ``vectors`` the rotations are accumulated into the columns of ``v``
+    (``reset``: starting from the identity).  Accurate to rounding even for
+    close eigenvalues, and far cheaper than a LAPACK call from compiled code.
     """
-    a = cov.copy()
-    v = np.eye(3)
-    scale = abs(a[0, 0]) + abs(a[1, 1]) + abs(a[2, 2]) + 1e-300
-    prev_off = np.inf
-    for _sweep in range(60):
-        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
-        if off <= 1e-30 * scale * scale or off >= prev_off:
-            break
-        prev_off = off
-        for pq in range(3):
-            if pq == 0:
-                p, q = 0, 1
-            elif pq == 1:
-                p, q = 0, 2
-            else:
-                p, q = 1, 2
-            apq = a[p, q]
-            if apq == 0.0:
-                continue
-            theta = (a[q, q] - a[p, p]) / (2.0 * apq)
-            t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
-            if theta < 0.0:
-                t = -t
-            c = 1.0 / math.sqrt(t * t + 1.0)
-            sn = t * c
-            for k in range(3):
-                akp = a[k, p]
-                akq = a[k, q]
-                a[k, p] = c * akp - sn * akq
-                a[k, q] = sn * akp + c * akq
-            for k in range(3):
-                apk = a[p, k]
-                aqk = a[q, k]
-                a[p, k] = c * apk - sn * aqk
-                a[q, k] = sn * apk + c * aqk
-            for k in range(3):
-                vkp = v[k, p]
-                vkq = v[k, q]
-                v[k, p] = c * vkp - sn * vkq
-                v[k, q] = sn * vkp + c * vkq
-    best = 0
-    if a[1, 1] > a[best, best]:
-        best = 1
-    if a[2, 2] > a[best, best]:
-        best = 2
-    for k in range(3):
-        u[k] = v[k, best]
-    return a[best, best]
-
-
-@_jit
-def _eigvals_ok(m: np.ndarray, n: int) -> bool:
-    """Is the n x n leading block of the symmetric matrix ``m`` well conditioned (see mls._RCOND)?
-
-    Eigenvalues by cyclic Jacobi rotations (n <= 4).
-    """
-    if n == 1:
-        return True
-    a = np.empty((_MAXDEG, _MAXDEG))
-    for i in range(n):
-        for j in range(n):
-            a[i, j] = m[i, j]
-    scale = 0.0
+    if vectors and reset:
+        for i in range(n):
+            for j in range(n):
+                v[i, j] = 1.0 if i == j else 0.0
+    scale = 1e-300
     for i in range(n):
         scale += abs(a[i, i])
-    scale += 1e-300
     prev_off = np.inf
     for _sweep in range(60):
         off = 0.0
@@ -146,6 +109,62 @@ def _eigvals_ok(m: np.ndarray, n: int) -> bool:
                     aqk = a[q, k]
                     a[p, k] = c * apk - sn * aqk
                     a[q, k] = sn * apk + c * aqk
+                if vectors:
+                    for k in range(n):
+                        vkp = v[k, p]
+                        vkq = v[k, q]
+                        v[k, p] = c * vkp - sn * vkq
+                        v[k, q] = sn * vkp + c * vkq
+
+
+@_jit
+def _principal_axis(small, warm):
+    """Largest eigenvalue of the 3 x 3 covariance in small[_COV]; its unit eigenvector into
+    small[_VEC][_U].
+
+    ``warm``: start from the eigenvectors of the previous call (small[_JV]),
+    which the fixed-point iteration changes little: the covariance is first
+    rotated into that basis, where it is nearly diagonal, and one or two
+    Jacobi sweeps finish it.
+    """
+    a = small[_JA]
+    cov = small[_COV]
+    v = small[_JV]
+    if warm:
+        tmp = small[_JT]
+        for i in range(3):
+            for j in range(3):
+                tmp[i, j] = cov[i, 0] * v[0, j] + cov[i, 1] * v[1, j] + cov[i, 2] * v[2, j]
+        for i in range(3):
+            for j in range(3):
+                a[i, j] = v[0, i] * tmp[0, j] + v[1, i] * tmp[1, j] + v[2, i] * tmp[2, j]
+    else:
+        for i in range(3):
+            for j in range(3):
+                a[i, j] = cov[i, j]
+    _jacobi(a, v, 3, True, not warm)
+    best = 0
+    if a[1, 1] > a[best, best]:
+        best = 1
+    if a[2, 2] > a[best, best]:
+        best = 2
+    u = small[_VEC][_U]
+    norm = math.sqrt(v[0, best] ** 2 + v[1, best] ** 2 + v[2, best] ** 2)
+    for k in range(3):
+        u[k] = v[k, best] / norm
+    return a[best, best]
+
+
+@_jit
+def _eigvals_ok(m, n, small):
+    """Is the n x n leading block of the symmetric matrix ``m`` well conditioned (see mls._RCOND)?"""
+    if n == 1:
+        return True
+    a = small[_JA]
+    for i in range(n):
+        for j in range(n):
+            a[i, j] = m[i, j]
+    _jacobi(a, small[_JV], n, False, False)
     lo = a[0, 0]
     hi = a[0, 0]
     for i in range(1, n):
@@ -155,20 +174,57 @@ def _eigvals_ok(m: np.ndarray, n: int) -> bool:
 
 
 @_jit
-def _solve_small(m: np.ndarray, rhs: np.ndarray, n: int, ncol: int, out: np.ndarray) -> None:
-    """Solve the n x n SPD system m x = rhs[:, :ncol] by Cholesky, into out[:n, :ncol]."""
-    lmat = np.zeros((_MAXDEG, _MAXDEG))
+def _cholesky(m, n, lmat):
+    """Lower Cholesky factor of the n x n SPD matrix ``m`` into ``lmat``.
+
+    Returns False when a pivot is not positive (it is then set to 1e-300, so
+    a solve still runs, as it did before rank checks caught such systems).
+    """
+    ok = True
     for i in range(n):
         for j in range(i + 1):
             acc = m[i, j]
             for kk in range(j):
                 acc -= lmat[i, kk] * lmat[j, kk]
             if i == j:
-                lmat[i, i] = math.sqrt(acc) if acc > 0.0 else 1e-300
+                if acc > 0.0:
+                    lmat[i, i] = math.sqrt(acc)
+                else:
+                    lmat[i, i] = 1e-300
+                    ok = False
             else:
                 lmat[i, j] = acc / lmat[j, j]
+    return ok
+
+
+@_jit
+def _surely_conditioned(m, n, lmat, small):
+    """A cheap sufficient test of the rank rule: ``lambda_min > _RCOND * lambda_max``.
+
+    ``lambda_max <= trace(m)`` and ``lambda_min >= 1 / trace(m^-1)``, with
+    ``trace(m^-1)`` the squared Frobenius norm of ``lmat^-1``.  False means
+    "not sure": the exact eigenvalue test (:func:`_eigvals_ok`) decides.
+    """
+    inv = small[_JT]
+    tr = 0.0
+    for i in range(n):
+        tr += m[i, i]
+    frob = 0.0
+    for c in range(n):  # column c of lmat^-1 by forward substitution
+        for i in range(n):
+            acc = 1.0 if i == c else 0.0
+            for kk in range(c, i):
+                acc -= lmat[i, kk] * inv[kk, c]
+            inv[i, c] = acc / lmat[i, i] if i >= c else 0.0
+            frob += inv[i, c] * inv[i, c]
+    return _RCOND * 2.0 * tr * frob < 1.0  # a factor 2 of margin for rounding
+
+
+@_jit
+def _chol_solve(lmat, rhs, n, ncol, out, small):
+    """Solve (lmat lmat^T) x = rhs[:, :ncol] into out[:n, :ncol]."""
+    y = small[_VEC][_Y]
     for c in range(ncol):
-        y = np.zeros(_MAXDEG)
         for i in range(n):
             acc = rhs[i, c]
             for kk in range(i):
@@ -182,16 +238,23 @@ def _solve_small(m: np.ndarray, rhs: np.ndarray, n: int, ncol: int, out: np.ndar
 
 
 @_jit
-def _poly_fit(x, y, ncols, w, n, degree, scale, x0, coef, work):
-    """Kernel twin of mls._poly_fit.  Returns (degree used, gain); coefficients into ``coef``."""
-    m = work[0]
-    rhs = work[1]
-    sol = work[2]
-    pw = np.empty(_MAXDEG)
+def _poly_fit(x, y, ncols, w, n, degree, scale, x0, coef, small):
+    """Kernel twin of mls._poly_fit: ``y[c, :n]`` against powers of ``x / scale``.
+
+    Returns (degree used, gain); coefficients into ``coef[:, c]``.
+    """
+    m = small[_M]
+    rhs = small[_RHS]
+    sol = small[_SOL]
+    lmat = small[_L]
+    pw = small[_VEC][_PW]
     for deg in range(degree, -1, -1):
         nc = deg + 1
-        m[:, :] = 0.0
-        rhs[:, :] = 0.0
+        for a in range(nc):
+            for b in range(nc):
+                m[a, b] = 0.0
+            for c in range(ncols):
+                rhs[a, c] = 0.0
         for i in range(n):
             xs = x[i] / scale
             pw[0] = 1.0
@@ -199,20 +262,28 @@ def _poly_fit(x, y, ncols, w, n, degree, scale, x0, coef, work):
                 pw[a] = pw[a - 1] * xs
             for a in range(nc):
                 wa = w[i] * pw[a]
-                for b in range(nc):
+                for b in range(a + 1):
                     m[a, b] += wa * pw[b]
                 for c in range(ncols):
-                    rhs[a, c] += wa * y[i, c]
-        if deg == 0 or _eigvals_ok(m, nc):
-            _solve_small(m, rhs, nc, ncols, coef)
+                    rhs[a, c] += wa * y[c, i]
+        for a in range(nc):
+            for b in range(a + 1, nc):
+                m[a, b] = m[b, a]
+        pd = _cholesky(m, nc, lmat)
+        if (
+            deg == 0
+            or (pd and _surely_conditioned(m, nc, lmat, small))
+            or _eigvals_ok(m, nc, small)
+        ):
+            _chol_solve(lmat, rhs, nc, ncols, coef, small)
             # gain: z = m^-1 powers(x0); ell_i = w_i * (v_i . z)
-            e = np.zeros((_MAXDEG, 1))
+            e = small[_E]
             xs0 = x0 / scale
             pv = 1.0
             for a in range(nc):
                 e[a, 0] = pv
                 pv *= xs0
-            _solve_small(m, e, nc, 1, sol)
+            _chol_solve(lmat, e, nc, 1, sol, small)
             gain = 0.0
             for i in range(n):
                 xs = x[i] / scale
@@ -228,132 +299,159 @@ def _poly_fit(x, y, ncols, w, n, degree, scale, x0, coef, work):
 
 
 @_jit
-def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scratch, line):
+def _mls_weights(p, n, qx, qy, qz, two_s2, base, w):
+    """w_i = base_i exp(-(|p_i - q|^2 - min) / (2 s^2)), the minimum over measured samples."""
+    mn = np.inf
+    for i in range(n):
+        dx = p[i, 0] - qx
+        dy = p[i, 1] - qy
+        dz = p[i, 2] - qz
+        sq = dx * dx + dy * dy + dz * dz
+        w[i] = sq
+        if base[i] > 0.0:
+            mn = min(mn, sq)
+    for i in range(n):
+        w[i] = math.exp(-(w[i] - mn) / two_s2) * base[i]
+
+
+@_jit
+def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, rows, small):
     """Kernel twin of mls.project with weights, times and ``init``.  Returns (flags, gain, residual).
 
-    ``line`` (2, 3) holds the warm-start line (origin, direction; a zero
-    direction means none) on entry and the fitted line on exit.
+    small[_LINE] rows 0 and 1 hold the warm-start line (origin, direction; a
+    zero direction means none) on entry and the fitted line on exit.
     """
-    w = scratch[0]
-    t_along = scratch[1]
-    cross = scratch[2]
-    work = scratch[3]
-    coef = scratch[4]
-    tcoef = scratch[5]
+    w = rows[_W]
+    t_along = rows[_ALONG : _ALONG + 1]
+    cross = rows[_CROSS : _CROSS + 2]
+    line = small[_LINE]
+    cov = small[_COV]
+    u = small[_VEC][_U]
     two_s2 = 2.0 * s * s
-    u = np.zeros(3)
     if line[1, 0] == 0.0 and line[1, 1] == 0.0 and line[1, 2] == 0.0:
-        q = r.copy()
+        qx, qy, qz = r[0], r[1], r[2]
     else:
-        q0 = line[0]
-        u0 = line[1]
-        along0 = (r[0] - q0[0]) * u0[0] + (r[1] - q0[1]) * u0[1] + (r[2] - q0[2]) * u0[2]
-        q = q0 + along0 * u0
+        along0 = (
+            (r[0] - line[0, 0]) * line[1, 0]
+            + (r[1] - line[0, 1]) * line[1, 1]
+            + (r[2] - line[0, 2]) * line[1, 2]
+        )
+        qx = line[0, 0] + along0 * line[1, 0]
+        qy = line[0, 1] + along0 * line[1, 1]
+        qz = line[0, 2] + along0 * line[1, 2]
     have_line = False
-    # weights from q (rescaled so the nearest point has weight 1)
     for it in range(max_iter + 1):
-        mn = np.inf
-        for i in range(n):
-            dx = p[i, 0] - q[0]
-            dy = p[i, 1] - q[1]
-            dz = p[i, 2] - q[2]
-            sq = dx * dx + dy * dy + dz * dz
-            w[i] = sq
-            if base[i] > 0.0:
-                mn = min(mn, sq)
-        for i in range(n):
-            w[i] = math.exp(-(w[i] - mn) / two_s2) * base[i]
+        _mls_weights(p, n, qx, qy, qz, two_s2, base, w)
         if it == max_iter:
             break
         total = 0.0
-        c = np.zeros(3)
+        cx = 0.0
+        cy = 0.0
+        cz = 0.0
         for i in range(n):
             total += w[i]
-            c[0] += w[i] * p[i, 0]
-            c[1] += w[i] * p[i, 1]
-            c[2] += w[i] * p[i, 2]
-        c /= total
-        cov = np.zeros((3, 3))
+            cx += w[i] * p[i, 0]
+            cy += w[i] * p[i, 1]
+            cz += w[i] * p[i, 2]
+        cx /= total
+        cy /= total
+        cz /= total
+        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
         for i in range(n):
-            dx = p[i, 0] - c[0]
-            dy = p[i, 1] - c[1]
-            dz = p[i, 2] - c[2]
+            dx = p[i, 0] - cx
+            dy = p[i, 1] - cy
+            dz = p[i, 2] - cz
             wi = w[i]
-            cov[0, 0] += wi * dx * dx
-            cov[0, 1] += wi * dx * dy
-            cov[0, 2] += wi * dx * dz
-            cov[1, 1] += wi * dy * dy
-            cov[1, 2] += wi * dy * dz
-            cov[2, 2] += wi * dz * dz
-        cov[1, 0] = cov[0, 1]
-        cov[2, 0] = cov[0, 2]
-        cov[2, 1] = cov[1, 2]
-        cov /= total
-        lam = _principal_axis(cov, u)
-        if lam <= _IDENTICAL_VAR * s * s:
-            out[:] = c
+            c00 += wi * dx * dx
+            c01 += wi * dx * dy
+            c02 += wi * dx * dz
+            c11 += wi * dy * dy
+            c12 += wi * dy * dz
+            c22 += wi * dz * dz
+        cov[0, 0] = c00 / total
+        cov[0, 1] = cov[1, 0] = c01 / total
+        cov[0, 2] = cov[2, 0] = c02 / total
+        cov[1, 1] = c11 / total
+        cov[1, 2] = cov[2, 1] = c12 / total
+        cov[2, 2] = c22 / total
+        lam = _principal_axis(small, it > 0)
+        big = max(abs(cx), abs(cy), abs(cz))
+        if lam <= _IDENTICAL_VAR * s * s + (_ROUNDING * big) ** 2:
+            out[0] = cx
+            out[1] = cy
+            out[2] = cz
             sw = 0.0
             sw2 = 0.0
             for i in range(n):
                 sw += w[i]
                 sw2 += w[i] * w[i]
             return _F_MEAN, 3.0 * sw2 / (sw * sw), 0.0
-        proj = (r[0] - c[0]) * u[0] + (r[1] - c[1]) * u[1] + (r[2] - c[2]) * u[2]
-        qn = c + proj * u
-        step = math.sqrt(((qn - q) ** 2).sum())
-        q = qn
+        proj = (r[0] - cx) * u[0] + (r[1] - cy) * u[1] + (r[2] - cz) * u[2]
+        nx = cx + proj * u[0]
+        ny = cy + proj * u[1]
+        nz = cz + proj * u[2]
+        step = math.sqrt((nx - qx) ** 2 + (ny - qy) ** 2 + (nz - qz) ** 2)
+        qx, qy, qz = nx, ny, nz
         have_line = True
         if step <= tol * s:
-            # recompute weights at the final q, as the reference does
-            mn = np.inf
-            for i in range(n):
-                dx = p[i, 0] - q[0]
-                dy = p[i, 1] - q[1]
-                dz = p[i, 2] - q[2]
-                sq = dx * dx + dy * dy + dz * dz
-                w[i] = sq
-                if base[i] > 0.0:
-                    mn = min(mn, sq)
-            for i in range(n):
-                w[i] = math.exp(-(w[i] - mn) / two_s2) * base[i]
+            _mls_weights(p, n, qx, qy, qz, two_s2, base, w)  # at the final q, as the reference
             break
     if not have_line:  # pragma: no cover - max_iter >= 1
-        out[:] = r
+        out[0] = r[0]
+        out[1] = r[1]
+        out[2] = r[2]
         return 0, 3.0, 0.0
     flags = 0
-    off = r - q
-    dist = math.sqrt((off * off).sum())
+    ox = r[0] - qx
+    oy = r[1] - qy
+    oz = r[2] - qz
+    dist = math.sqrt(ox * ox + oy * oy + oz * oz)
+    u0, u1, u2 = u[0], u[1], u[2]
     if dist > _ON_LINE * s:
-        e2 = off / dist
-    else:
+        e20, e21, e22 = ox / dist, oy / dist, oz / dist
+    else:  # any axis across the line: the coordinate axis least aligned with it
         k = 0
-        if abs(u[1]) < abs(u[k]):
+        if abs(u1) < abs(u[k]):
             k = 1
-        if abs(u[2]) < abs(u[k]):
+        if abs(u2) < abs(u[k]):
             k = 2
-        e = np.zeros(3)
-        e[k] = 1.0
-        a = np.cross(u, e)
-        e2 = a / math.sqrt((a * a).sum())
-    e3 = np.cross(u, e2)
-    line[0, :] = q
-    line[1, :] = u
+        # a = u x e_k
+        if k == 0:
+            a0, a1, a2 = 0.0, u2, -u1
+        elif k == 1:
+            a0, a1, a2 = -u2, 0.0, u0
+        else:
+            a0, a1, a2 = u1, -u0, 0.0
+        na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        e20, e21, e22 = a0 / na, a1 / na, a2 / na
+    # e3 = u x e2
+    e30 = u1 * e22 - u2 * e21
+    e31 = u2 * e20 - u0 * e22
+    e32 = u0 * e21 - u1 * e20
+    line[0, 0] = qx
+    line[0, 1] = qy
+    line[0, 2] = qz
+    line[1, 0] = u0
+    line[1, 1] = u1
+    line[1, 2] = u2
     for i in range(n):
-        dx = p[i, 0] - q[0]
-        dy = p[i, 1] - q[1]
-        dz = p[i, 2] - q[2]
-        t_along[i, 0] = dx * u[0] + dy * u[1] + dz * u[2]
-        cross[i, 0] = dx * e2[0] + dy * e2[1] + dz * e2[2]
-        cross[i, 1] = dx * e3[0] + dy * e3[1] + dz * e3[2]
+        dx = p[i, 0] - qx
+        dy = p[i, 1] - qy
+        dz = p[i, 2] - qz
+        t_along[0, i] = dx * u0 + dy * u1 + dz * u2
+        cross[0, i] = dx * e20 + dy * e21 + dz * e22
+        cross[1, i] = dx * e30 + dy * e31 + dz * e32
     tscale = 1e-12
     for i in range(n):
         if base[i] > 0.0:
             tscale = max(tscale, abs(tau[i]))
-    tused, gain_along = _poly_fit(tau, t_along, 1, w, n, time_degree, tscale, 0.0, tcoef, work)
+    tcoef = small[_TCOEF]
+    coef = small[_COEF]
+    tused, gain_along = _poly_fit(tau, t_along, 1, w, n, time_degree, tscale, 0.0, tcoef, small)
     if tused < time_degree:
         flags |= _F_DEGREE
     t_star = tcoef[0, 0]
-    used, gain_cross = _poly_fit(t_along[:, 0], cross, 2, w, n, degree, s, t_star, coef, work)
+    used, gain_cross = _poly_fit(t_along[0], cross, 2, w, n, degree, s, t_star, coef, small)
     if used < degree:
         flags |= _F_DEGREE
     xs = t_star / s
@@ -364,12 +462,14 @@ def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scr
         v += pv * coef[a, 0]
         ww += pv * coef[a, 1]
         pv *= xs
-    out[:] = q + t_star * u + v * e2 + ww * e3
-    # residual
+    out[0] = qx + t_star * u0 + v * e20 + ww * e30
+    out[1] = qy + t_star * u1 + v * e21 + ww * e31
+    out[2] = qz + t_star * u2 + v * e22 + ww * e32
+    # weighted mean squared residual about the fitted local curve
     sw = 0.0
     acc = 0.0
     for i in range(n):
-        xi = t_along[i, 0] / s
+        xi = t_along[0, i] / s
         cv = 0.0
         cw = 0.0
         pv = 1.0
@@ -383,14 +483,14 @@ def _project(p, n, r, s, base, tau, degree, time_degree, tol, max_iter, out, scr
         for a in range(tused + 1):
             ca += pv * tcoef[a, 0]
             pv *= ti
-        r2 = (cross[i, 0] - cv) ** 2 + (cross[i, 1] - cw) ** 2 + (t_along[i, 0] - ca) ** 2
+        r2 = (cross[0, i] - cv) ** 2 + (cross[1, i] - cw) ** 2 + (t_along[0, i] - ca) ** 2
         acc += w[i] * r2
         sw += w[i]
     return flags, gain_along + 2.0 * gain_cross, acc / sw
 
 
 @_jit
-def _median_small(v: np.ndarray, m: int) -> float:
+def _median_small(v, m):
     """Median of v[:m] (m <= 8), as numpy computes it; sorts v[:m] in place."""
     for i in range(1, m):
         x = v[i]
@@ -405,19 +505,21 @@ def _median_small(v: np.ndarray, m: int) -> float:
 
 
 @_jit
-def _outliers(points, n, noise, mask, medians):
-    """Kernel twin of mlsstream.local.outliers (writes ``mask`` and ``medians``)."""
-    for i in range(n):
-        mask[i] = False
-        medians[i, 0] = points[i, 0]
-        medians[i, 1] = points[i, 1]
-        medians[i, 2] = points[i, 2]
-    if noise <= 0.0 or n < 3:
-        return
-    base = HAMPEL_NOISES * math.sqrt(3.0) * noise
-    buf = np.empty(8)
-    steps = np.empty(8)
-    for i in range(n):
+def _hampel_stats(points, n, rows, small, first, stop):
+    """The noise-free half of the Hampel test (see mlsstream.local.outliers) for samples
+    ``first <= i < stop`` of a window of ``n``: the medians rows[_MED], the distance from
+    them rows[_DEV] (-1 with fewer than 3 samples in reach) and the median step rows[_ALLOW]."""
+    med = rows[_MED : _MED + 3]
+    dev = rows[_DEV]
+    allow = rows[_ALLOW]
+    buf = small[_VEC][_BUF]
+    steps = small[_VEC][_STEPS]
+    for i in range(first, stop):
+        med[0, i] = points[i, 0]
+        med[1, i] = points[i, 1]
+        med[2, i] = points[i, 2]
+        dev[i] = -1.0
+        allow[i] = 0.0
         a = max(0, i - HAMPEL_HALF)
         b = min(n, i + HAMPEL_HALF + 1)
         if b - a < 3:
@@ -427,7 +529,7 @@ def _outliers(points, n, noise, mask, medians):
             for j in range(a, b):
                 buf[m] = points[j, c]
                 m += 1
-            medians[i, c] = _median_small(buf, m)
+            med[c, i] = _median_small(buf, m)
         m = 0
         prev = -1
         for j in range(a, b):
@@ -440,19 +542,40 @@ def _outliers(points, n, noise, mask, medians):
                 steps[m] = math.sqrt(dx * dx + dy * dy + dz * dz)
                 m += 1
             prev = j
-        allowance = _median_small(steps, m)
-        dx = points[i, 0] - medians[i, 0]
-        dy = points[i, 1] - medians[i, 1]
-        dz = points[i, 2] - medians[i, 2]
-        mask[i] = math.sqrt(dx * dx + dy * dy + dz * dz) > base + allowance
+        allow[i] = _median_small(steps, m)
+        dx = points[i, 0] - med[0, i]
+        dy = points[i, 1] - med[1, i]
+        dz = points[i, 2] - med[2, i]
+        dev[i] = math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
 @_jit
-def _noise(times, points, n):
-    """Kernel twin of mlsstream.local.estimate_noise."""
+def _hampel_mask(n, noise, rows):
+    """Kernel twin of the outcome of mlsstream.local.outliers from :func:`_hampel_stats`:
+    rows[_MASK] (1.0 = outlier).  Returns whether any sample is an outlier."""
+    mask = rows[_MASK]
+    dev = rows[_DEV]
+    allow = rows[_ALLOW]
+    found = False
+    test = noise > 0.0 and n >= 3
+    base = HAMPEL_NOISES * math.sqrt(3.0) * noise
+    for i in range(n):
+        mask[i] = 0.0
+        if test and dev[i] >= 0.0 and dev[i] > base + allow[i]:
+            mask[i] = 1.0
+            found = True
+    return found
+
+
+@_jit
+def _noise(times, points, n, cleaned, rows):
+    """Kernel twin of mlsstream.local.estimate_noise; with ``cleaned`` the outliers of
+    rows[_MASK] count at their medians rows[_MED]."""
     if n < 3:
         return 0.0
     vals = np.empty(3 * (n - 2))
+    mask = rows[_MASK]
+    med = rows[_MED : _MED + 3]
     m = 0
     for i in range(1, n - 1):
         dtp = times[i] - times[i - 1]
@@ -461,28 +584,30 @@ def _noise(times, points, n):
         a = 1.0 - b
         f = math.sqrt(1.0 + a * a + b * b)
         for c in range(3):
-            r = points[i, c] - (a * points[i - 1, c] + b * points[i + 1, c])
-            vals[m] = abs(r / f)
+            prev = points[i - 1, c]
+            here = points[i, c]
+            nxt = points[i + 1, c]
+            if cleaned:
+                if mask[i - 1] > 0.0:
+                    prev = med[c, i - 1]
+                if mask[i] > 0.0:
+                    here = med[c, i]
+                if mask[i + 1] > 0.0:
+                    nxt = med[c, i + 1]
+            vals[m] = abs((here - (a * prev + b * nxt)) / f)
             m += 1
     return 1.4826 * np.median(vals)
 
 
 @_jit
-def _robust_noise(times, points, n):
-    """Kernel twin of mlsstream.local.robust_noise."""
-    noise = _noise(times, points, n)
-    mask = np.empty(n, dtype=np.bool_)
-    medians = np.empty((n, 3))
-    _outliers(points, n, noise, mask, medians)
-    if not mask.any():
+def _robust_noise(times, points, n, rows, small):
+    """Kernel twin of mlsstream.local.robust_noise; leaves the window's Hampel statistics
+    in ``rows`` (see :func:`_hampel_stats`)."""
+    _hampel_stats(points, n, rows, small, 0, n)
+    noise = _noise(times, points, n, False, rows)
+    if not _hampel_mask(n, noise, rows):
         return noise
-    cleaned = points.copy()
-    for i in range(n):
-        if mask[i]:
-            cleaned[i, 0] = medians[i, 0]
-            cleaned[i, 1] = medians[i, 1]
-            cleaned[i, 2] = medians[i, 2]
-    return _noise(times, cleaned, n)
+    return _noise(times, points, n, True, rows)
 
 
 @_jit
@@ -490,8 +615,6 @@ def _select(
     tau_all,
     n_all,
     points,
-    mask,
-    pk,
     h0,
     last,
     fixed_scale,
@@ -504,24 +627,30 @@ def _select(
     time_degree,
     virtual,
     out,
-    scratch,
+    rows,
+    small,
 ):
     """Kernel twin of mlsstream.local._select.  Returns (found, flags, time_scale, bandwidth, gain)."""
-    wt = scratch[7][:, 0]
-    out[:] = 0.0
+    wt = rows[_WT]
+    mask = rows[_MASK]
+    vec = small[_VEC]
+    pk = vec[_PK]
+    prev = vec[_PREV]
+    cand = vec[_CAND]
+    line = small[_LINE]
+    for j in range(3):
+        out[j] = 0.0
+        line[1, j] = 0.0  # no warm-start line yet
     flags_out = 0
     mix_h = 0.0
     mix_s = 0.0
     mix_gain = 0.0
     alive = 1.0
     have_prev = False
-    prev = np.empty(3)
     prev_flags = 0
     prev_h = h0
     prev_s = floor
     prev_gain = 0.0
-    cand = np.empty(3)
-    line = np.zeros((2, 3))
     h = h0
     first = True
     while first or h <= last:
@@ -536,7 +665,7 @@ def _select(
         sd = 0.0
         for i in range(n):
             x = tau_all[lo + i] / h
-            wi = 0.0 if mask[lo + i] else math.exp(-0.5 * x * x)
+            wi = 0.0 if mask[lo + i] > 0.0 else math.exp(-0.5 * x * x)
             wt[i] = wi
             sw += wi
             sw2 += wi * wi
@@ -574,8 +703,8 @@ def _select(
             DEFAULT_TOL,
             DEFAULT_MAX_ITER,
             cand,
-            scratch,
-            line,
+            rows,
+            small,
         )
         if have_prev:
             expected = 3.0 * noise * noise
@@ -587,7 +716,8 @@ def _select(
                 accept = min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
             share = alive * (1.0 - accept)
             if share > 0.0:
-                out[:] += share * prev
+                for j in range(3):
+                    out[j] += share * prev[j]
                 mix_h += share * prev_h
                 mix_s += share * prev_s
                 mix_gain += share * prev_gain
@@ -595,7 +725,8 @@ def _select(
             alive *= accept
             if alive == 0.0:
                 break
-        prev[:] = cand
+        for j in range(3):
+            prev[j] = cand[j]
         prev_flags = flags
         prev_h = h
         prev_s = s
@@ -607,7 +738,8 @@ def _select(
     if not have_prev:
         return False, 0, 0.0, floor, 0.0
     if alive > 0.0:
-        out[:] += alive * prev
+        for j in range(3):
+            out[j] += alive * prev[j]
         mix_h += alive * prev_h
         mix_s += alive * prev_s
         mix_gain += alive * prev_gain
@@ -630,19 +762,25 @@ def _estimate(
     degree,
     time_degree,
     out,
-    scratch,
+    rows,
+    small,
+    stats_ready,
 ):
-    """Kernel twin of mlsstream.local.estimate.  Returns (flags, time_scale, bandwidth, gain)."""
+    """Kernel twin of mlsstream.local.estimate.  Returns (flags, time_scale, bandwidth, gain).
+
+    ``stats_ready``: rows already hold the window's Hampel statistics.
+    """
     n_all = times.shape[0]
     tk = times[k]
-    mask = np.empty(n_all, dtype=np.bool_)
-    medians = np.empty((n_all, 3))
-    _outliers(points, n_all, noise, mask, medians)
+    if not stats_ready:
+        _hampel_stats(points, n_all, rows, small, 0, n_all)
+    _hampel_mask(n_all, noise, rows)
+    mask = rows[_MASK]
+    pk = small[_VEC][_PK]
     if virtual:
-        mask[k] = True
-        pk = points[k].copy()
-    else:
-        pk = medians[k].copy() if mask[k] else points[k].copy()
+        mask[k] = 1.0
+    for j in range(3):
+        pk[j] = rows[_MED + j, k] if mask[k] > 0.0 and not virtual else points[k, j]
     if bandwidth > 0.0:
         floor = bandwidth
     else:
@@ -653,42 +791,27 @@ def _estimate(
         h0 = fixed_scale
         last = fixed_scale
     else:
-        if n_all > 1:
-            dts = np.empty(n_all - 1)
-            for i in range(n_all - 1):
-                dts[i] = times[i + 1] - times[i]
-            dt = np.median(dts)
-        else:
-            dt = min_scale
+        dt = np.median(times[1:n_all] - times[: n_all - 1]) if n_all > 1 else min_scale
         h0 = max(min_scale, dt)
         last = max_scale * (1 + 1e-12)
-    tau_all = scratch[6][:n_all, 0]
+    tau_all = rows[_TAU]
+    ahead = False
     for i in range(n_all):
         tau_all[i] = times[i] - tk
+        if mask[i] == 0.0 and tau_all[i] > 0.0:
+            ahead = True
     tdeg = time_degree
-    if virtual:
-        ahead = False
-        for i in range(n_all):
-            if not mask[i] and tau_all[i] > 0.0:
-                ahead = True
-        if not ahead:  # extrapolation: constant velocity at most (see local.estimate)
-            tdeg = min(time_degree, 1)
+    if virtual and not ahead:  # extrapolation: constant velocity at most (see local.estimate)
+        tdeg = min(time_degree, 1)
     nsides = 3 if 0 < k < n_all - 1 and not virtual else 1
-    pts = np.zeros((3, 3))
-    fl = np.zeros(3, dtype=np.int64)
-    hs = np.zeros(3)
-    ss = np.zeros(3)
-    gs = np.zeros(3)
+    pts = small[_PTS]  # rows: point, then (flags, time scale, bandwidth, gain) per family
     nfound = 0
-    cand = np.empty(3)
     for si in range(nsides):
         side = 0 if si == 0 else (-1 if si == 1 else 1)
         found, f, h, s, g = _select(
             tau_all,
             n_all,
             points,
-            mask,
-            pk,
             h0,
             last,
             fixed_scale,
@@ -700,37 +823,42 @@ def _estimate(
             degree,
             tdeg,
             virtual,
-            cand,
-            scratch,
+            pts[nfound],
+            rows,
+            small,
         )
         if found:
-            pts[nfound] = cand
-            fl[nfound] = f
-            hs[nfound] = h
-            ss[nfound] = s
-            gs[nfound] = g
+            pts[nfound, 3] = f
+            pts[nfound, 4] = h
+            pts[nfound, 5] = s
+            pts[nfound, 6] = g
             nfound += 1
     if nfound == 0:  # no measured sample within reach of any scale
         if virtual:  # not bridged: the dropout stays missing
             out[:] = np.nan
             return 0, 0.0, floor, np.inf
-        out[:] = pk
+        for j in range(3):
+            out[j] = pk[j]
         return _F_RAW, 0.0, floor, 3.0
     if nfound == 1 or noise <= 0.0:
-        out[:] = pts[0]
-        flags_out = fl[0]
-        mix_h = hs[0]
-        mix_s = ss[0]
-        mix_gain = gs[0]
+        for j in range(3):
+            out[j] = pts[0, j]
+        flags_out = int(pts[0, 3])
+        mix_h = pts[0, 4]
+        mix_s = pts[0, 5]
+        mix_gain = pts[0, 6]
     else:
-        wts = np.zeros(3)
-        wts[0] = gs[0] ** -2
+        # fusion weights gain**-2, one-sided families ramped in (see local.estimate)
+        wts = small[_VEC][_BUF]
+        g0 = pts[0, 6]
+        wts[0] = g0**-2
+        total = wts[0]
         for i in range(1, nfound):
-            wts[i] = gs[i] ** -2 * min(1.0, max(0.0, SIDE_PREFERENCE * gs[0] / gs[i] - 1.0))
-        total = 0.0
-        for i in range(nfound):
+            gi = pts[i, 6]
+            wts[i] = gi**-2 * min(1.0, max(0.0, SIDE_PREFERENCE * g0 / gi - 1.0))
             total += wts[i]
-        out[:] = 0.0
+        for j in range(3):
+            out[j] = 0.0
         flags_out = 0
         mix_h = 0.0
         mix_s = 0.0
@@ -739,34 +867,30 @@ def _estimate(
             share = wts[i] / total
             if share == 0.0:
                 continue
-            out[:] += share * pts[i]
-            flags_out |= fl[i]
-            mix_h += share * hs[i]
-            mix_s += share * ss[i]
-            mix_gain += share * gs[i]
+            for j in range(3):
+                out[j] += share * pts[i, j]
+            flags_out |= int(pts[i, 3])
+            mix_h += share * pts[i, 4]
+            mix_s += share * pts[i, 5]
+            mix_gain += share * pts[i, 6]
     if virtual:
         flags_out |= _F_INTERPOLATED
-    elif mask[k]:
+    elif mask[k] > 0.0:
         flags_out |= _F_OUTLIER
     return flags_out, mix_h, mix_s, mix_gain
 
 
 class Workspace:
-    """Preallocated scratch arrays for windows of up to ``capacity`` samples."""
+    """Preallocated scratch for windows of up to ``capacity`` samples (one spare row for
+    a bridged dropout's first guess)."""
 
     def __init__(self, capacity: int) -> None:
-        cap = max(int(capacity), 8)
-        self.capacity = cap
-        self.arrays = (
-            np.zeros(cap),  # 0 weights
-            np.zeros((cap, 1)),  # 1 along-line coordinate
-            np.zeros((cap, 2)),  # 2 cross-track coordinates
-            np.zeros((3, _MAXDEG, _MAXDEG)),  # 3 normal matrix, rhs, solution
-            np.zeros((_MAXDEG, 2)),  # 4 cross coefficients
-            np.zeros((_MAXDEG, 1)),  # 5 time coefficients
-            np.zeros((cap, 1)),  # 6 tau
-            np.zeros((cap, 1)),  # 7 time weights
-        )
+        cap = max(int(capacity), 8) + 1
+        self.capacity = cap - 1
+        self.rows = np.zeros((_ROWS, cap))
+        self.small = np.zeros((_SLOTS, 8, 8))
+        self.times = np.zeros(cap)  # a window with an inserted guess (stream_estimate)
+        self.points = np.zeros((cap, 3))
         self.out = np.zeros(3)
 
     def ensure(self, n: int) -> Workspace:
@@ -788,7 +912,9 @@ def _params(config: SmootherConfig) -> tuple[float, float, float, float, float, 
 
 def robust_noise(times: FloatArray, points: FloatArray) -> float:
     """Compiled twin of :func:`mlsstream.local.robust_noise`."""
-    return float(_robust_noise(times, points, times.shape[0]))
+    n = times.shape[0]
+    ws = Workspace(n)
+    return float(_robust_noise(times, points, n, ws.rows, ws.small))
 
 
 def estimate(
@@ -813,9 +939,144 @@ def estimate(
     ws = workspace.ensure(times.shape[0])
     bw, sm, fixed, mn, mx, deg, tdeg = _params(config)
     flags, h, s, gain = _estimate(
-        times, points, k, virtual, noise, bw, sm, fixed, mn, mx, deg, tdeg, ws.out, ws.arrays
+        times,
+        points,
+        k,
+        virtual,
+        noise,
+        bw,
+        sm,
+        fixed,
+        mn,
+        mx,
+        deg,
+        tdeg,
+        ws.out,
+        ws.rows,
+        ws.small,
+        False,
     )
     return ws.out, int(flags), float(h), float(s), float(gain)
+
+
+@_jit
+def _stream_estimate(
+    tbuf,
+    pbuf,
+    start,
+    end,
+    t_query,
+    past_span,
+    ahead,
+    virtual,
+    noise,
+    bandwidth,
+    smoothness,
+    fixed_scale,
+    min_scale,
+    max_scale,
+    degree,
+    time_degree,
+    out,
+    rows,
+    small,
+    vtimes,
+    vpoints,
+):
+    """One streaming sample, straight from a ring buffer's rows ``[start, end)``.
+
+    The window is the rows within ``past_span`` before and ``ahead`` after
+    ``t_query``; ``noise < 0`` asks for the window's robust noise level.  A
+    ``virtual`` query (a dropout) is inserted at its place with the linear
+    interpolation of its neighbours as first guess (see smoother.with_guess).
+    Returns the flags, or -1 when no measured sample is in reach (the output is
+    then NaN).
+    """
+    times = tbuf[start:end]
+    lo = np.searchsorted(times, t_query - past_span, side="left")
+    hi = np.searchsorted(times, t_query + ahead, side="right")
+    n = hi - lo
+    if n == 0:
+        out[:] = np.nan
+        return -1
+    tw = times[lo:hi]
+    pw = pbuf[start + lo : start + hi]
+    k = np.searchsorted(tw, t_query)
+    stats_ready = False
+    if noise < 0.0:
+        noise = _robust_noise(tw, pw, n, rows, small)
+        stats_ready = not virtual  # a bridged window gains a row: its statistics differ
+    if virtual:
+        for i in range(k):
+            vtimes[i] = tw[i]
+            for j in range(3):
+                vpoints[i, j] = pw[i, j]
+        for i in range(k, n):
+            vtimes[i + 1] = tw[i]
+            for j in range(3):
+                vpoints[i + 1, j] = pw[i, j]
+        vtimes[k] = t_query
+        if 0 < k < n:
+            f = (t_query - tw[k - 1]) / (tw[k] - tw[k - 1])
+            for j in range(3):
+                vpoints[k, j] = (1.0 - f) * pw[k - 1, j] + f * pw[k, j]
+        else:
+            nearest = k if k < n else n - 1
+            for j in range(3):
+                vpoints[k, j] = pw[nearest, j]
+        tw = vtimes[: n + 1]
+        pw = vpoints[: n + 1]
+    flags, _h, _s, _g = _estimate(
+        tw,
+        pw,
+        k,
+        virtual,
+        noise,
+        bandwidth,
+        smoothness,
+        fixed_scale,
+        min_scale,
+        max_scale,
+        degree,
+        time_degree,
+        out,
+        rows,
+        small,
+        stats_ready,
+    )
+    if virtual and not (np.isfinite(out[0]) and np.isfinite(out[1]) and np.isfinite(out[2])):
+        return -1
+    return flags
+
+
+class StreamKernel:
+    """The compiled per-sample path of :class:`mlsstream.smoother.StreamingSmoother`.
+
+    Holds the configuration as plain numbers and one :class:`Workspace`, so a
+    call costs one compiled dispatch and no allocation.
+    """
+
+    def __init__(self, config: SmootherConfig, *, ahead: float) -> None:
+        self.ws = Workspace(config.capacity)
+        self.past_span = float(config.past_span)
+        self.ahead = float(ahead)
+        self.noise = -1.0 if config.noise is None else float(config.noise)
+        self.params = _params(config)
+
+    def __call__(
+        self, tbuf: FloatArray, pbuf: FloatArray, start: int, end: int, t: float, virtual: bool
+    ) -> int:
+        """Smooth the sample at time ``t`` (seconds) of ring rows ``[start, end)``.
+
+        Returns its flags (the point is in ``self.ws.out``), or -1 when a
+        dropout is out of reach of every measured sample.
+        """
+        ws = self.ws
+        bw, sm, fixed, mn, mx, deg, tdeg = self.params
+        return _stream_estimate(
+            tbuf, pbuf, start, end, t, self.past_span, self.ahead, virtual, self.noise,
+            bw, sm, fixed, mn, mx, deg, tdeg, ws.out, ws.rows, ws.small, ws.times, ws.points,
+        )  # fmt: skip
 
 
 @_jit
@@ -835,16 +1096,28 @@ def _offline_segment(
     flags_out,
     scale_out,
     bw_out,
-    scratch,
+    rows,
+    small,
 ):
     n = times.shape[0]
     cand = np.empty(3)
+    # Hampel statistics once for the segment: a window's sample with its whole
+    # neighbourhood inside the window has the segment's; only the two at each end differ.
+    seg = np.empty((_ROWS, n))
+    _hampel_stats(points, n, seg, small, 0, n)
     for j in range(n):
         lo = np.searchsorted(times, times[j] - past_span, side="left")
         hi = np.searchsorted(times, times[j] + past_span, side="right")
+        m = hi - lo
+        for r in (_MED, _MED + 1, _MED + 2, _DEV, _ALLOW):
+            for i in range(HAMPEL_HALF, m - HAMPEL_HALF):
+                rows[r, i] = seg[r, lo + i]
+        window = points[lo:hi]
+        _hampel_stats(window, m, rows, small, 0, min(HAMPEL_HALF, m))
+        _hampel_stats(window, m, rows, small, max(HAMPEL_HALF, m - HAMPEL_HALF), m)
         f, h, s, _g = _estimate(
             times[lo:hi],
-            points[lo:hi],
+            window,
             j - lo,
             False,
             noise,
@@ -856,7 +1129,9 @@ def _offline_segment(
             degree,
             time_degree,
             cand,
-            scratch,
+            rows,
+            small,
+            True,
         )
         out[j] = cand
         flags_out[j] = f
@@ -893,6 +1168,7 @@ def smooth_segment(
     bws = np.empty(n)
     bw, sm, fixed, mn, mx, deg, tdeg = _params(config)
     _offline_segment(
-        t, p, noise, span, bw, sm, fixed, mn, mx, deg, tdeg, out, flags, scales, bws, ws.arrays
-    )
+        t, p, noise, span, bw, sm, fixed, mn, mx, deg, tdeg, out, flags, scales, bws, ws.rows,
+        ws.small,
+    )  # fmt: skip
     return out, flags, scales, bws

@@ -66,6 +66,8 @@ DEFAULT_TOL = 1e-8
 DEFAULT_MAX_ITER = 100
 #: Largest weighted variance (in bandwidths squared) below which points count as identical.
 _IDENTICAL_VAR = 1e-24
+#: Relative rounding of a weighted centroid: variances below (this * |coordinates|)**2 are zero.
+_ROUNDING = 64 * float(np.finfo(np.float64).eps)
 #: Distance of ``r`` from its line (in bandwidths) below which the frame's second axis is undefined.
 _ON_LINE = 1e-12
 #: Normal-matrix eigenvalues below this fraction of the largest make a polynomial fit rank deficient.
@@ -188,7 +190,8 @@ def _fast_line(
         d = p - c
         cov = (d * w[:, None]).T @ d / total
         evals, evecs = np.linalg.eigh(cov)
-        if evals[2] <= _IDENTICAL_VAR * bandwidth * bandwidth:
+        floor = _IDENTICAL_VAR * bandwidth * bandwidth + (_ROUNDING * np.abs(c).max()) ** 2
+        if evals[2] <= floor:
             return None, w, it
         u = evecs[:, 2]
         q_new = c + np.dot(r - c, u) * u

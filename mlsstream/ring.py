@@ -63,6 +63,16 @@ class RingBuffer:
         if self._size < c:
             self._size += 1
 
+    def rows(self) -> tuple[FloatArray, FloatArray, int, int]:
+        """The raw buffers and the row range ``[start, end)`` of the kept samples, oldest first.
+
+        For compiled consumers that slice the window themselves
+        (:class:`mlsstream.kernel.StreamKernel`); the buffers are the ring's own
+        storage and must not be written.  ``span`` is not applied.
+        """
+        end = self._head + self.capacity
+        return self._t, self._p, end - self._size, end
+
     def window(self, count: int | None = None) -> tuple[FloatArray, FloatArray]:
         """The newest ``count`` samples (default: all kept), oldest first, as read-only views.
 

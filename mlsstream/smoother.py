@@ -42,6 +42,9 @@ from mlsstream.sample import Flag, FloatArray, Sample
 #: Tolerance (seconds) of the lag comparison, so that 0.01 + 0.05 counts as 0.06.
 TIME_EPS = 1e-9
 
+_MISSING = int(Flag.MISSING)
+_FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
+
 #: Implementations of the local estimate.
 ENGINES = ("compiled", "reference")
 
@@ -120,13 +123,11 @@ class StreamingSmoother:
             )
         self.stats = SmootherStats()
         self._tracks: dict[str, _Track] = {}
-        self._workspace = None
+        self._kernel = None
         if engine == "compiled":
-            from mlsstream import kernel
+            from mlsstream.kernel import StreamKernel
 
-            self._workspace = kernel.Workspace(self.config.capacity)
-            self._kernel_estimate = kernel.estimate
-            self._kernel_noise = kernel.robust_noise
+            self._kernel = StreamKernel(self.config, ahead=self.config.effective_lag + TIME_EPS)
 
     def reset(self) -> None:
         """Forget all trackers (pending samples are dropped without output)."""
@@ -150,7 +151,8 @@ class StreamingSmoother:
         if sample.t <= tr.last_t:
             st.rejected["non_increasing_time"] += 1
             return []
-        if not all(math.isfinite(c) for c in sample.position):
+        x, y, z = sample.position
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             if len(tr.ring) and sample.t - tr.last_real_t <= self.config.max_gap:
                 # A dropout shorter than max_gap: bridge it once the lag has elapsed.
                 tr.last_t = sample.t
@@ -207,43 +209,42 @@ class StreamingSmoother:
 
     def _smooth(self, tr: _Track, s: Sample) -> Sample | None:
         """The smoothed sample for ``s``; None (counted as rejected) for a dropout out of reach."""
+        virtual = bool(s.flags & _MISSING)
+        if self._kernel is not None:
+            tbuf, pbuf, start, end = tr.ring.rows()
+            f = self._kernel(tbuf, pbuf, start, end, s.t, virtual)
+            point = self._kernel.ws.out
+        else:
+            f, point = self._reference(tr, s, virtual)
+        if f < 0:
+            self.stats.rejected["missing"] += 1  # out of reach of every usable window
+            return None
+        st = self.stats
+        st.emitted += 1
+        if virtual:
+            st.interpolated += 1
+        if f & _FALLBACKS:
+            st.fallbacks += 1
+        x, y, z = point.tolist()
+        return Sample(s.t, (x, y, z), s.tracker, s.flags | Flag(f) if f else s.flags)
+
+    def _reference(self, tr: _Track, s: Sample, virtual: bool) -> tuple[int, FloatArray]:
+        """The numpy reference path of :meth:`_smooth`: (flags or -1 when out of reach, point)."""
         cfg = self.config
         times, points = tr.ring.window()
         lo = int(np.searchsorted(times, s.t - cfg.past_span, side="left"))
         hi = int(np.searchsorted(times, s.t + cfg.effective_lag + TIME_EPS, side="right"))
         t_w, p_w = times[lo:hi], points[lo:hi]
-        virtual = bool(s.flags & Flag.MISSING)
-        if virtual and t_w.size == 0:
-            # A dropout sample farther than the window reaches from every measured one.
-            self.stats.rejected["missing"] += 1
-            return None
+        if t_w.size == 0:  # a dropout farther than the window reaches from every measured sample
+            return -1, np.full(3, np.nan)
         k = int(np.searchsorted(t_w, s.t))
-        compiled = self._workspace is not None
-        if cfg.noise is not None:
-            noise = cfg.noise
-        else:
-            noise = self._kernel_noise(t_w, p_w) if compiled else robust_noise(t_w, p_w)
+        noise = cfg.noise if cfg.noise is not None else robust_noise(t_w, p_w)
         if virtual:
             t_w, p_w = with_guess(t_w, p_w, k, s.t)
-            self.stats.interpolated += 1
-        if compiled:
-            point, f, _h, _s, _g = self._kernel_estimate(
-                t_w, p_w, k, noise=noise, config=cfg, workspace=self._workspace, virtual=virtual
-            )
-            flags = Flag(f)
-        else:
-            est = estimate(t_w, p_w, k, noise=noise, config=cfg, virtual=virtual)
-            point, flags = est.point, est.flags
-        if virtual and not np.isfinite(point).all():
-            self.stats.interpolated -= 1
-            self.stats.rejected["missing"] += 1  # out of reach of every usable window
-            return None
-        self.stats.emitted += 1
-        if flags & (Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW):
-            self.stats.fallbacks += 1
-        return Sample(
-            s.t, (float(point[0]), float(point[1]), float(point[2])), s.tracker, s.flags | flags
-        )
+        est = estimate(t_w, p_w, k, noise=noise, config=cfg, virtual=virtual)
+        if virtual and not np.isfinite(est.point).all():
+            return -1, est.point
+        return int(est.flags), est.point
 
 
 def with_guess(

@@ -1,0 +1,124 @@
+"""The compiled kernel against the slow, obvious numpy reference (issue 9: equal to 1e-9).
+
+Random windows cover what the fast path does differently from the
+reference: hand-written Cholesky with a cheap conditioning test, Jacobi
+eigenvectors warm-started between fixed-point iterations, Hampel statistics
+computed once per segment (offline) or once per sample (streaming), and the
+bridged dropout built inside the compiled call.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mlsstream import kernel, local
+from mlsstream.config import SmootherConfig
+from mlsstream.offline import smooth_timed
+from mlsstream.smoother import with_guess
+from tests.motions import helix, noisy, reaches, still
+
+SIGMA = 0.002
+
+
+def _window(kind: str, rng: np.random.Generator, n: int):
+    """A noisy window of ``n`` samples of one of several motions, irregularly sampled."""
+    t = np.cumsum(rng.uniform(0.004, 0.012, n))
+    if kind == "helix":
+        p = np.column_stack([0.15 * np.cos(5 * t), 0.15 * np.sin(5 * t), 0.05 * t])
+    elif kind == "line":
+        p = np.outer(t, rng.normal(0.0, 1.0, 3))
+    elif kind in ("still", "identical"):
+        p = np.tile(rng.normal(0.0, 1.0, 3), (n, 1))
+    else:  # a turn: two straight legs
+        leg = np.minimum(t, t[n // 2])
+        p = np.column_stack([leg, t - leg, 0.0 * t])
+    if kind == "identical":
+        return t, p
+    p = p + rng.normal(0.0, SIGMA, p.shape)
+    if rng.random() < 0.5:  # a few spikes of 10 to 25 noise levels
+        idx = rng.choice(n, size=max(1, n // 15), replace=False)
+        p[idx] += rng.normal(0.0, 1.0, (idx.size, 3)) * rng.uniform(10, 25) * SIGMA
+    return t, p
+
+
+def _config(rng: np.random.Generator) -> SmootherConfig:
+    return SmootherConfig(
+        mode="offline",
+        bandwidth=None if rng.random() < 0.7 else float(rng.uniform(0.005, 0.05)),
+        time_scale=None if rng.random() < 0.6 else float(rng.uniform(0.01, 0.08)),
+        smoothness=float(rng.choice([0.5, 1.0, 2.0])),
+        degree=int(rng.integers(0, 4)),
+        time_degree=int(rng.integers(0, 4)),
+    )
+
+
+def _compare(t, p, k, noise, cfg, virtual=False):
+    ref = local.estimate(t, p, k, noise=noise, config=cfg, virtual=virtual)
+    point, flags, h, s, gain = kernel.estimate(
+        t, p, k, noise=noise, config=cfg, workspace=kernel.Workspace(8), virtual=virtual
+    )
+    np.testing.assert_allclose(point, ref.point, rtol=0, atol=1e-9)
+    assert flags == int(ref.flags)
+    np.testing.assert_allclose([h, s], [ref.time_scale, ref.bandwidth], rtol=1e-9, atol=1e-15)
+    if np.isfinite(ref.gain):
+        assert gain == pytest.approx(ref.gain, rel=1e-7, abs=1e-12)
+
+
+KINDS = ["helix", "line", "still", "turn", "identical"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_estimate_equals_the_reference_on_random_windows(kind):
+    rng = np.random.default_rng(KINDS.index(kind))
+    for _ in range(12):
+        n = int(rng.integers(3, 60))
+        t, p = _window(kind, rng, n)
+        cfg = _config(rng)
+        noise = local.robust_noise(t, p)
+        assert kernel.robust_noise(t, p) == pytest.approx(noise, rel=1e-12, abs=1e-18)
+        _compare(t, p, int(rng.integers(0, n)), noise, cfg)
+
+
+def test_a_bridged_dropout_equals_the_reference():
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        n = int(rng.integers(4, 50))
+        t, p = _window("helix", rng, n)
+        k = int(rng.integers(0, n + 1))
+        lo = t[k - 1] if k > 0 else t[0] - 0.02
+        hi = t[k] if k < n else t[-1] + 0.02
+        t_missing = float(rng.uniform(lo, hi))
+        tw, pw = with_guess(t, p, k, t_missing)
+        _compare(tw, pw, k, local.robust_noise(t, p), _config(rng), virtual=True)
+
+
+@pytest.mark.parametrize("mode", ["offline", "fixed-lag", "causal"])
+def test_recordings_with_spikes_dropouts_and_jitter_equal_the_reference(mode):
+    """Whole recordings through the offline segment loop and the streaming kernel."""
+    rng = np.random.default_rng(5)
+    t, clean = reaches(count=1)
+    t = t + rng.uniform(-0.002, 0.002, t.size)  # irregular sampling
+    pts = noisy(clean, SIGMA, 8)
+    pts[rng.choice(t.size, 6, replace=False)] += 0.05  # 5 cm spikes
+    pts[40:52] = np.nan  # a 100 ms dropout
+    pts[90:93] = np.nan
+    lag = 0.05 if mode == "fixed-lag" else 0.0
+    fast = smooth_timed(t, pts, mode=mode, lag=lag)
+    ref = smooth_timed(t, pts, mode=mode, lag=lag, engine="reference")
+    np.testing.assert_allclose(fast.points, ref.points, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast.flags, ref.flags)
+    assert fast.counts == ref.counts
+
+
+@pytest.mark.parametrize("motion", [helix, still])
+def test_fixed_time_scale_and_bandwidth_streaming_equals_the_reference(motion):
+    t, clean = motion()
+    t, clean = t[:150], clean[:150]
+    pts = noisy(clean, SIGMA, 9)
+    for mode, lag in (("causal", 0.0), ("fixed-lag", 0.02)):
+        kw = {"mode": mode, "lag": lag, "time_scale": 0.02, "bandwidth": 0.01, "capacity": 32}
+        fast = smooth_timed(t, pts, **kw)
+        ref = smooth_timed(t, pts, engine="reference", **kw)
+        np.testing.assert_allclose(fast.points, ref.points, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(fast.flags, ref.flags)
