@@ -53,7 +53,8 @@ _MED = 6  # Hampel medians, x y z (rows 6, 7, 8)
 _MASK = 9  # 1.0 for an outlier (or the query of a virtual sample)
 _DEV = 10  # distance from the Hampel median, metres (-1: too few neighbours to test)
 _ALLOW = 11  # median step length between the neighbours, metres
-_ROWS = 12
+_VALS = 12  # noise residuals (rows 12, 13, 14: three per sample)
+_ROWS = 15
 
 # Slots of the small scratch ``small`` (shape (_SLOTS, 8, 8)).
 _M, _RHS, _SOL, _L, _JA, _JV, _E, _VEC, _COEF, _TCOEF, _COV, _LINE, _PTS, _JT = range(14)
@@ -505,6 +506,53 @@ def _median_small(v, m):
 
 
 @_jit
+def _median(v, m):
+    """Median of v[:m], exactly as numpy computes it (quickselect; reorders v[:m])."""
+    half = m // 2
+    hi = _select_kth(v, m, half)
+    if m % 2 == 1:
+        return hi
+    lo = v[0]  # after the selection v[:half] holds the smaller half
+    for i in range(1, half):
+        lo = max(lo, v[i])
+    return 0.5 * (lo + hi)
+
+
+@_jit
+def _select_kth(v, m, k):
+    """The k-th smallest of v[:m] (Hoare's quickselect, median-of-three pivots)."""
+    left = 0
+    right = m - 1
+    while right > left:
+        mid = (left + right) // 2
+        if v[mid] < v[left]:
+            v[mid], v[left] = v[left], v[mid]
+        if v[right] < v[left]:
+            v[right], v[left] = v[left], v[right]
+        if v[right] < v[mid]:
+            v[right], v[mid] = v[mid], v[right]
+        pivot = v[mid]
+        i = left
+        j = right
+        while i <= j:
+            while v[i] < pivot:
+                i += 1
+            while v[j] > pivot:
+                j -= 1
+            if i <= j:
+                v[i], v[j] = v[j], v[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            right = j
+        elif k >= i:
+            left = i
+        else:
+            break
+    return v[k]
+
+
+@_jit
 def _hampel_stats(points, n, rows, small, first, stop):
     """The noise-free half of the Hampel test (see mlsstream.local.outliers) for samples
     ``first <= i < stop`` of a window of ``n``: the medians rows[_MED], the distance from
@@ -573,7 +621,7 @@ def _noise(times, points, n, cleaned, rows):
     rows[_MASK] count at their medians rows[_MED]."""
     if n < 3:
         return 0.0
-    vals = np.empty(3 * (n - 2))
+    vals = rows[_VALS : _VALS + 3].reshape(3 * rows.shape[1])
     mask = rows[_MASK]
     med = rows[_MED : _MED + 3]
     m = 0
@@ -596,7 +644,7 @@ def _noise(times, points, n, cleaned, rows):
                     nxt = med[c, i + 1]
             vals[m] = abs((here - (a * prev + b * nxt)) / f)
             m += 1
-    return 1.4826 * np.median(vals)
+    return 1.4826 * _median(vals, m)
 
 
 @_jit

@@ -209,7 +209,7 @@ class StreamingSmoother:
 
     def _smooth(self, tr: _Track, s: Sample) -> Sample | None:
         """The smoothed sample for ``s``; None (counted as rejected) for a dropout out of reach."""
-        virtual = bool(s.flags & _MISSING)
+        virtual = bool(int(s.flags) & _MISSING)  # int ops: an IntFlag operator costs a microsecond
         if self._kernel is not None:
             tbuf, pbuf, start, end = tr.ring.rows()
             f = self._kernel(tbuf, pbuf, start, end, s.t, virtual)
