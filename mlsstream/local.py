@@ -78,6 +78,10 @@ class LocalEstimate(NamedTuple):
         Metres; the spatial bandwidth used.
     gain : float
         Noise gain of the estimate (see :class:`mlsstream.mls.Projection`).
+    work : tuple of 4 int
+        Work counters for the flop model of ``mlsstream bench --speed``,
+        summed over every projection made: projections, fixed-point
+        iterations, window samples, window samples times iterations.
     """
 
     point: FloatArray
@@ -85,6 +89,7 @@ class LocalEstimate(NamedTuple):
     time_scale: float
     bandwidth: float
     gain: float
+    work: tuple[int, int, int, int] = (0, 0, 0, 0)
 
 
 def estimate_noise(times: FloatArray, points: FloatArray) -> float:
@@ -246,6 +251,7 @@ def estimate(
         if virtual:  # not bridged: the dropout stays missing
             return LocalEstimate(np.full(3, np.nan), Flag(0), 0.0, floor, np.inf)
         return LocalEstimate(query.copy(), Flag.FALLBACK_RAW, 0.0, floor, 3.0)
+    work = tuple(int(sum(c)) for c in zip(*(e.work for e in found), strict=True))
     if len(found) == 1 or noise <= 0.0:
         best = found[0]
         point, flags, h, s, gain = (
@@ -283,7 +289,7 @@ def estimate(
         flags |= Flag.INTERPOLATED
     elif spikes[k]:
         flags |= Flag.OUTLIER
-    return LocalEstimate(point, flags, h, s, gain)
+    return LocalEstimate(point, flags, h, s, gain, work)
 
 
 def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, config, tdeg, virtual):
@@ -301,6 +307,7 @@ def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, con
     alive = 1.0  # probability that every scale so far was accepted
     prev: tuple[FloatArray, Flag, float, float, float] | None = None
     init: Frame | None = None
+    projections = iterations = fitted = iterated = 0
     for h in scales:
         lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h if side <= 0 else 0.0, side="left"))
         hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h if side >= 0 else 0.0, side="right"))
@@ -328,6 +335,10 @@ def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, con
             time_degree=tdeg,
             init=init,
         )
+        projections += 1
+        iterations += res.iterations
+        fitted += tau.size
+        iterated += tau.size * res.iterations
         if not res.flags & Flag.FALLBACK_MEAN:
             init = res.frame  # warm start of the next, larger scale
         accept = 1.0 if prev is None else acceptance(res.residual, noise, w, gamma)
@@ -345,7 +356,14 @@ def _select(tau_all, points, keep, query, scales, side, noise, floor, gamma, con
     if alive > 0.0:
         _mix_in(prev, alive, point, mix)
         flags |= prev[1]
-    return LocalEstimate(point, flags, mix["h"], mix["s"], mix["gain"])
+    return LocalEstimate(
+        point,
+        flags,
+        mix["h"],
+        mix["s"],
+        mix["gain"],
+        (projections, iterations, fitted, iterated),
+    )
 
 
 def _bridgeable(tau: FloatArray, w: FloatArray, h: float) -> bool:

@@ -16,10 +16,21 @@ NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?(?![\w.])")
 
 
 def check_report_complete(text: str, case_names, method_names) -> None:
-    for section in ("## Run", "## Methods", "## Cases", "## Summary: moving RMSE",
-                    "### Protocol (a)", "### Protocol (b)", "### Protocol (c)",
-                    "## Targets (issue 5)", "## Where mlsstream is behind a peer",
-                    "## Full results per case", "Machine:", "Command:", "Date:"):
+    for section in (
+        "## Run",
+        "## Methods",
+        "## Cases",
+        "## Summary: moving RMSE",
+        "### Protocol (a)",
+        "### Protocol (b)",
+        "### Protocol (c)",
+        "## Targets (issue 5)",
+        "## Where mlsstream is behind a peer",
+        "## Full results per case",
+        "Machine:",
+        "Command:",
+        "Date:",
+    ):
         assert section in text, section
     for name in case_names:
         assert name in text, name
@@ -70,8 +81,9 @@ def test_polygon_corners_are_where_the_true_path_turns():
         u, w = d[k - 3], d[k + 3]
         angle = np.degrees(np.arccos(np.dot(u, w) / np.linalg.norm(u) / np.linalg.norm(w)))
         assert angle > 30.0
-    straight = [k + 12 for k in c.corners if k + 15 < c.n and all(abs(k + 12 - j) > 6
-                                                                    for j in c.corners)]
+    straight = [
+        k + 12 for k in c.corners if k + 15 < c.n and all(abs(k + 12 - j) > 6 for j in c.corners)
+    ]
     u, w = d[straight[0] - 3], d[straight[0] + 3]
     assert np.dot(u, w) / np.linalg.norm(u) / np.linalg.norm(w) > 0.9999
 
@@ -122,8 +134,10 @@ def test_oracle_finds_the_grid_minimum():
     signal = methods.Signal.from_input(c.times, c.noisy)
     kalman = next(m for m in methods.kalman_methods() if m.name == "kalman-cv")
     best = runner.oracle(kalman, c, signal)
-    errs = {p["q"]: metrics.rmse(kalman.run(signal, p).points, c.truth, c.moving)
-            for p in kalman.grid(signal)}
+    errs = {
+        p["q"]: metrics.rmse(kalman.run(signal, p).points, c.truth, c.moving)
+        for p in kalman.grid(signal)
+    }
     assert best["q"] == min(errs, key=errs.get)
 
 
@@ -149,8 +163,9 @@ def test_mlsstream_entries_follow_smooth_timed():
     for m in entries:
         run = m.run(signal, m.default(signal))
         assert run.points.shape == (c.n, 3)
-        assert metrics.rmse(run.points, c.truth, c.moving) < metrics.rmse(c.noisy, c.truth,
-                                                                            c.moving)
+        assert metrics.rmse(run.points, c.truth, c.moving) < metrics.rmse(
+            c.noisy, c.truth, c.moving
+        )
 
 
 def test_registry_is_extended_by_any_smooth_timed_like_function():
@@ -183,9 +198,11 @@ def test_fmt_never_prints_nan():
 
 
 def test_small_run_report_is_complete_and_finite(tmp_path):
-    specs = [cases.SyntheticSpec("reach", 120, 0.002, duration=4.5),
-             cases.SyntheticSpec("polygon", 120, 0.002, duration=3.5, speed=0.4),
-             cases.SyntheticSpec("lissajous", 120, 0.002, duration=3.5, dropouts=1)]
+    specs = [
+        cases.SyntheticSpec("reach", 120, 0.002, duration=4.5),
+        cases.SyntheticSpec("polygon", 120, 0.002, duration=3.5, speed=0.4),
+        cases.SyntheticSpec("lissajous", 120, 0.002, duration=3.5, dropouts=1),
+    ]
     cs = [cases.make_synthetic(s) for s in specs]
     # peers only (fast); the mlsstream entries are in the --quick run below
     ms = [m for m in methods.registry(include_mlsstream=False) if m.name != "gcv-spline"]
@@ -227,3 +244,24 @@ def test_speed_benchmark_wiring_with_an_injected_clock():
         assert res.frame_p99 == pytest.approx(1.0)
     text = speed.render_speed(res, machine=report.machine_info(), command="t", date="d")
     assert "1 euro, pure Python" in text
+
+
+def test_flop_model_counts_the_reference_work_of_each_mode():
+    from mlsstream.bench.flops import PER_ITERATION_SAMPLE, count_flops
+    from mlsstream.config import SmootherConfig
+
+    rate, h = 1000.0, 32 / 3000
+    t = np.arange(400) / rate
+    p = np.column_stack([np.cos(t), np.sin(t), t]) + np.random.default_rng(0).normal(
+        0, 1e-3, (400, 3)
+    )
+    causal = count_flops(t, p, SmootherConfig(mode="causal", time_scale=h), queries=10)
+    assert causal.projections == 1.0  # one family (nothing ahead), one scale
+    assert 32.0 <= causal.window <= 33.0  # 3 time scales back, at 1 kHz
+    assert causal.iterations >= 1.0
+    assert causal.flops > PER_ITERATION_SAMPLE * causal.window * causal.iterations
+    lagged = count_flops(
+        t, p, SmootherConfig(mode="fixed-lag", lag=0.008, time_scale=h), queries=10
+    )
+    assert lagged.projections == 3.0  # two-sided, past and future families
+    assert lagged.flops > 2 * causal.flops

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mlsstream.bench.flops import FlopCount, count_flops, covariance_rate, exp_time
+from mlsstream.config import SmootherConfig
 from mlsstream.peers import OneEuroFilter
 from mlsstream.sample import Sample
 
@@ -37,6 +39,12 @@ class SpeedResult:
     frame_p99: float = float("nan")
     trackers: int = 0
     frames: int = 0
+    #: Per mode: mean flops and exps per sample (see mlsstream.bench.flops).
+    flops: dict[str, FlopCount] = field(default_factory=dict)
+    #: Flops per second of the kernel's covariance loop alone, measured in the same run.
+    arithmetic_rate: float = float("nan")
+    #: Seconds per compiled exp call, measured in the same run.
+    exp_cost: float = float("nan")
     notes: list[str] = field(default_factory=list)
 
 
@@ -109,10 +117,11 @@ def run_speed(
     res.trackers, res.frames = trackers, frames
     res.frame_median = float(np.median(lat))
     res.frame_p99 = float(np.percentile(lat, 99))
-    res.notes.append(
-        "flop count per sample: not stated by this benchmark (depends on the "
-        "smoother's kernel); see issue 9"
-    )
+    for name, kw in {**settings, "offline": {"mode": "offline"}}.items():
+        cfg = SmootherConfig(capacity=window, time_scale=time_scale, **kw)  # type: ignore[arg-type]
+        res.flops[name] = count_flops(t, p, cfg, queries=40)
+    res.arithmetic_rate = covariance_rate(window, clock=clock)
+    res.exp_cost = exp_time(clock=clock)
     return res
 
 
@@ -157,5 +166,34 @@ def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, dat
             f"| {res.trackers} trackers at {res.rate:g} Hz, per frame, p99 | "
             f"{res.frame_p99 * 1e3:.3f} ms | < 1 ms |"
         )
+    if res.flops and np.isfinite(res.arithmetic_rate):
+        costs = dict(res.streaming)
+        if np.isfinite(res.offline_rate):
+            costs["offline"] = 1.0 / res.offline_rate
+        lines += [
+            "",
+            "## Arithmetic limit",
+            "",
+            (
+                f"Flop model of `mlsstream.bench.flops`; achievable rate for this code shape "
+                f"(the kernel's covariance loop alone, same run): "
+                f"{res.arithmetic_rate / 1e9:.2f} Gflop/s; one exp: {res.exp_cost * 1e9:.1f} ns. "
+                "limit = flops / rate + exps x exp cost."
+            ),
+            "",
+            (
+                "| mode | window samples | projections | fixed-point iterations | flops | exp | "
+                "limit | measured | measured / limit |"
+            ),
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for name, fc in res.flops.items():
+            limit = fc.flops / res.arithmetic_rate + fc.exps * res.exp_cost
+            cost = costs.get(name, float("nan"))
+            lines.append(
+                f"| {name} | {fc.window:.1f} | {fc.projections:.2f} | {fc.iterations:.1f} | "
+                f"{fc.flops:,.0f} | {fc.exps:.0f} | {limit * us:.2f} us | {cost * us:.2f} us | "
+                f"{cost / limit:.2f} (target <= 3) |"
+            )
     lines += [""] + [f"- {n}" for n in res.notes] + [""]
     return "\n".join(lines)

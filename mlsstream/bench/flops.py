@@ -1,0 +1,171 @@
+"""The arithmetic limit of the smoother (issue 9): a flop count per sample and the rate it allows.
+
+Flop model
+----------
+Every ``+ - * /``, ``sqrt`` and comparison-free ``abs`` of the compiled
+kernel (:mod:`mlsstream.kernel`) counts as one flop; ``exp`` is counted
+separately.  Per window sample, the loops of the kernel cost:
+
+* once per estimate: Hampel statistics (36), the noise residuals (25) and
+  the outlier mask (2), :data:`PER_WINDOW_SAMPLE` = 63 (offline the
+  statistics are computed once per segment and the noise once per tracker:
+  38 per sample plus the mask);
+* per fixed-point iteration of a projection: the MLS weights (12, one exp),
+  the weighted centroid (7) and covariance (21), :data:`PER_ITERATION_SAMPLE` = 40;
+* once per projection: the time weights and spread (15, one exp), the final
+  weights (12, one exp), the frame coordinates (18), the time fit and its
+  gain (37), the cross-track fit and its gain (43) and the residual (41),
+  :data:`PER_PROJECTION_SAMPLE` = 166.
+
+Independent of the window size: a 3 x 3 Jacobi eigen-solve per iteration
+(:data:`PER_ITERATION` = 500, about two sweeps) and the small Cholesky
+solves and conditioning bounds per projection (:data:`PER_PROJECTION` = 200).
+The counts of projections, iterations and window samples come from the
+reference implementation (:attr:`mlsstream.local.LocalEstimate.work`) run on
+the benchmark's own windows.
+
+Rate
+----
+The achievable rate for code of this shape (scalar double precision, short
+loops of multiply-adds over the window, no SIMD because the results must be
+reproducible) is measured in the same run with :func:`covariance_rate`, the
+kernel's own dominant loop (weighted centroid and covariance of a window)
+compiled alone, and the cost of one ``exp`` with :func:`exp_time`.
+``flops / rate + exps * exp_time`` is then the arithmetic limit of one sample.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from mlsstream.config import SmootherConfig
+from mlsstream.local import estimate, robust_noise
+from mlsstream.sample import FloatArray
+
+PER_WINDOW_SAMPLE = 63
+PER_ITERATION_SAMPLE = 40
+PER_PROJECTION_SAMPLE = 166
+PER_ITERATION = 500
+PER_PROJECTION = 200
+
+
+@dataclass(frozen=True)
+class FlopCount:
+    """Mean work per smoothed sample."""
+
+    flops: float
+    exps: float
+    projections: float
+    iterations: float
+    window: float
+
+
+def count_flops(
+    times: FloatArray, points: FloatArray, config: SmootherConfig, *, queries: int = 60
+) -> FlopCount:
+    """Mean flops per sample of ``config``'s mode on ``queries`` samples of a recording.
+
+    Windows are cut as the streaming smoother cuts them (``past_span`` back,
+    ``effective_lag`` ahead; offline ``past_span`` both ways) and the work of
+    each is counted with the reference estimate.
+    """
+    ahead = config.past_span if config.mode == "offline" else config.effective_lag
+    first = int(np.searchsorted(times, times[0] + config.past_span))
+    last = int(np.searchsorted(times, times[-1] - ahead, side="right")) - 1
+    picks = np.linspace(first, max(first, last), queries).astype(int)
+    totals = np.zeros(6)
+    for k in picks:
+        lo = int(np.searchsorted(times, times[k] - config.past_span, side="left"))
+        hi = int(np.searchsorted(times, times[k] + ahead + 1e-9, side="right"))
+        t_w, p_w = times[lo:hi], points[lo:hi]
+        noise = config.noise if config.noise is not None else robust_noise(t_w, p_w)
+        est = estimate(t_w, p_w, int(k - lo), noise=noise, config=config)
+        projections, iterations, fitted, iterated = est.work
+        # offline: Hampel statistics once per segment sample, the noise once per tracker
+        per_window = 38 + 2 * t_w.size if config.mode == "offline" else PER_WINDOW_SAMPLE * t_w.size
+        flops = (
+            per_window
+            + PER_ITERATION_SAMPLE * iterated
+            + PER_PROJECTION_SAMPLE * fitted
+            + PER_ITERATION * iterations
+            + PER_PROJECTION * projections
+        )
+        exps = iterated + 2 * fitted
+        totals += (flops, exps, projections, iterations, fitted, t_w.size)
+    mean = totals / picks.size
+    return FlopCount(
+        flops=float(mean[0]),
+        exps=float(mean[1]),
+        projections=float(mean[2]),
+        iterations=float(mean[3]),
+        window=float(mean[5]),
+    )
+
+
+@nb.njit(cache=True, nogil=True)
+def _covariance_passes(p: FloatArray, w: FloatArray, reps: int) -> float:  # pragma: no cover
+    acc = 0.0
+    n = p.shape[0]
+    for r in range(reps):
+        total = cx = cy = cz = 0.0
+        for i in range(n):
+            wi = w[i]
+            total += wi
+            cx += wi * p[i, 0]
+            cy += wi * p[i, 1]
+            cz += wi * p[i, 2]
+        cx /= total
+        cy /= total
+        cz /= total
+        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+        for i in range(n):
+            dx = p[i, 0] - cx
+            dy = p[i, 1] - cy
+            dz = p[i, 2] - cz
+            wi = w[i]
+            c00 += wi * dx * dx
+            c01 += wi * dx * dy
+            c02 += wi * dx * dz
+            c11 += wi * dy * dy
+            c12 += wi * dy * dz
+            c22 += wi * dz * dz
+        acc += c00 + c01 + c02 + c11 + c12 + c22 + r * 1e-300
+    return acc
+
+
+@nb.njit(cache=True, nogil=True)
+def _exps(x: FloatArray, reps: int) -> float:  # pragma: no cover
+    acc = 0.0
+    for r in range(reps):
+        for i in range(x.shape[0]):
+            acc += math.exp(x[i] - r * 1e-12)
+    return acc
+
+
+def exp_time(reps: int = 20_000, clock: Callable[[], float] = time.perf_counter) -> float:
+    """Seconds per ``exp`` call in compiled code (the MLS weights' arguments)."""
+    x = -np.random.default_rng(2).uniform(0.0, 5.0, 64)
+    _exps(x, 10)
+    start = clock()
+    _exps(x, reps)
+    return max(clock() - start, 1e-12) / (64 * reps)
+
+
+def covariance_rate(
+    window: int = 32, reps: int = 200_000, clock: Callable[[], float] = time.perf_counter
+) -> float:
+    """Flops per second of the kernel's centroid-and-covariance loop alone (28 flops a sample)."""
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(window, 3))
+    w = rng.uniform(0.1, 1.0, window)
+    _covariance_passes(p, w, 10)  # compile (cached) before timing
+    start = clock()
+    _covariance_passes(p, w, reps)
+    elapsed = max(clock() - start, 1e-12)
+    return 28.0 * window * reps / elapsed
