@@ -12,7 +12,11 @@ tracker's ring buffer).  The tests compare both with the reference on random
 windows.
 
 Compilation is cached on disk (``cache=True``), so its cost (tens of seconds)
-is paid once per installation, not per run.
+is paid once per installation, not per run.  numba freezes the tuning
+constants imported from :mod:`mlsstream.local` into the cached code and
+re-validates the cache only against this file: after editing a constant
+there, touch this file (a test, via :func:`compiled_constants`, catches a
+stale cache).
 """
 
 from __future__ import annotations
@@ -926,6 +930,22 @@ def _estimate(
     elif mask[k] > 0.0:
         flags_out |= _F_OUTLIER
     return flags_out, mix_h, mix_s, mix_gain
+
+
+def _tuning() -> tuple[float, ...]:
+    return (
+        GAMMA, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH, NOISE_BANDWIDTHS, RAMP, SCALE_RATIO,
+        SIDE_PREFERENCE, SPREAD_BANDWIDTHS, WINDOW_SCALES, DEFAULT_TOL, DEFAULT_MAX_ITER,
+        _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING,
+    )  # fmt: skip
+
+
+_compiled_tuning = _jit(_tuning)
+
+
+def compiled_constants() -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The tuning constants as the compiled (possibly cached) code sees them, and as Python does."""
+    return tuple(float(v) for v in _compiled_tuning()), tuple(float(v) for v in _tuning())
 
 
 class Workspace:

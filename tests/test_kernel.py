@@ -122,3 +122,8 @@ def test_fixed_time_scale_and_bandwidth_streaming_equals_the_reference(motion):
         ref = smooth_timed(t, pts, engine="reference", **kw)
         np.testing.assert_allclose(fast.points, ref.points, rtol=0, atol=1e-9)
         np.testing.assert_array_equal(fast.flags, ref.flags)
+
+
+def test_the_compiled_code_uses_the_current_tuning_constants():
+    compiled, current = kernel.compiled_constants()
+    assert compiled == current, "stale numba cache: touch mlsstream/kernel.py"
