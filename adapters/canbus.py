@@ -82,6 +82,7 @@ from adapters.canmap import (
     load_mapping,
     raw_mapping,
 )
+from adapters.reconnect import Backoff, reopen
 
 __all__ = ["CanSource", "encode_sample", "open_bus", "open_sender", "open_url"]
 
@@ -170,8 +171,7 @@ class CanSource:
             raise ConfigError(f"time must be 'frame' or 'host', got {time_source!r}")
         if idle_timeout is not None and not idle_timeout > 0:
             raise ConfigError(f"idle_timeout must be positive seconds, got {idle_timeout}")
-        if not 0 < backoff <= max_backoff:
-            raise ConfigError(f"backoff must be in (0, max_backoff={max_backoff}], got {backoff}")
+        self._backoff = Backoff(backoff, max_backoff, names=("backoff", "max_backoff"))
         self.mapping = mapping
         self.assembler = SampleAssembler(mapping)
         self._open_bus = open_bus
@@ -221,27 +221,29 @@ class CanSource:
             except (can.CanError, OSError) as err:
                 log.debug("error while shutting a lost bus down: %s", err)
 
+    def _install_bus(self) -> None:
+        bus = self._open_bus()
+        with self._lock:
+            self._bus = bus
+
     def _reopen(self) -> bool:
         """Reopen the bus with back-off; False when closed meanwhile."""
-        delay = self.backoff
-        while not self._closed.is_set():
-            self._sleep(delay)
-            if self._closed.is_set():
-                break
-            try:
-                bus = self._open_bus()
-            except (can.CanError, OSError, ValueError) as err:
-                log.info("CAN bus still unavailable (%s); retrying in %.1f s", err, delay)
-                delay = min(2 * delay, self.max_backoff)
-                continue
-            with self._lock:
-                self._bus = bus
-            self.stats.reconnects += 1
-            if self._closed.is_set():
-                self._drop_bus()
-                return False
-            return True
-        return False
+        reopened = reopen(
+            self._install_bus,
+            self._backoff,
+            closed=self._closed,
+            sleep=self._sleep,
+            errors=(can.CanError, OSError, ValueError),
+            stats=self.stats,
+            wait_first=True,
+            on_failure=lambda err, delay: log.info(
+                "CAN bus still unavailable (%s); retrying in %.1f s", err, delay
+            ),
+        )
+        if reopened and self._closed.is_set():
+            self._drop_bus()
+            return False
+        return reopened
 
     def _bus_frames(self) -> Iterator[can.Message]:
         last = self._clock()

@@ -69,6 +69,7 @@ from typing import Any, Self
 from urllib.parse import parse_qsl, urlencode
 
 from adapters.framing import Decoded, Decoder, parse_bool, parse_float, parse_int
+from adapters.reconnect import Backoff, reopen
 from mlsstream.errors import AdapterUnavailableError, ConfigError, FrameError, SourceError
 from mlsstream.sample import Sample
 from mlsstream.sources import SourceStats
@@ -199,10 +200,7 @@ class SerialSource:
         strict: bool = False,
     ) -> None:
         _require_serial()
-        if backoff <= 0 or backoff_max < backoff:
-            raise ConfigError(
-                f"backoff must be positive and at most backoff_max ({backoff_max}), got {backoff}"
-            )
+        self._backoff = Backoff(backoff, backoff_max, names=("backoff", "backoff_max"))
         if command_gap < 0:
             raise ConfigError(f"command_gap must be non-negative, got {command_gap}")
         self.port = port
@@ -224,7 +222,6 @@ class SerialSource:
         self._sleep = sleep if sleep is not None else self._closed.wait
         self._lock = threading.Lock()
         self._iterating = False
-        self._delay = backoff
         self._serial: Any = None
         try:
             self._open()
@@ -259,7 +256,6 @@ class SerialSource:
             port.close()
             raise
         self._serial = port
-        self._delay = self.backoff
         if self.on_open is not None:
             self.on_open()
 
@@ -316,13 +312,16 @@ class SerialSource:
             if self._serial is None:
                 if not self.reconnect:
                     return
-                try:
-                    self._open()
-                except (serial.SerialException, OSError):
-                    self._sleep(self._delay)
-                    self._delay = min(2.0 * self._delay, self.backoff_max)
-                    continue
-                self.stats.reconnects += 1
+                reopened = reopen(
+                    self._open,
+                    self._backoff,
+                    closed=self._closed,
+                    sleep=self._sleep,
+                    errors=(serial.SerialException, OSError),
+                    stats=self.stats,
+                )
+                if not reopened:
+                    continue  # closed meanwhile
             try:
                 port = self._serial
                 data = port.read(min(max(1, port.in_waiting), self.read_size))

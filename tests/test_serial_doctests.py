@@ -19,6 +19,7 @@ MODULES = [
     "adapters.mavlink",
     "adapters.serialport",
     "adapters.serialcapture",
+    "adapters.reconnect",
 ]
 
 
