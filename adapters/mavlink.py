@@ -37,10 +37,8 @@ Extra: ``mavlink`` (pymavlink).
 
 from __future__ import annotations
 
-import os
 import re
 import struct
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
@@ -54,6 +52,7 @@ from adapters.framing import (
     parse_float,
 )
 from adapters.serialcapture import Chunk
+from mlsstream.atomic import atomic_path
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Sample
 
@@ -298,16 +297,8 @@ def write_tlog(path: str | Path, records: Iterable[tuple[float, bytes]]) -> None
     >>> [(round(c.t, 6), len(c.data)) for c in tlog_chunks(p)]
     [(0.0, 20), (0.1, 20)]
     """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            for t, frame in records:
-                f.write(_TLOG_STAMP.pack(round(t * 1e6)) + frame)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as temp, open(temp, "wb") as f:
+        f.writelines(_TLOG_STAMP.pack(round(t * 1e6)) + frame for t, frame in records)
 
 
 def tlog_chunks(path: str | Path) -> list[Chunk]:

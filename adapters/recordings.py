@@ -55,9 +55,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mlsstream.atomic import atomic_path
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Flag, FloatArray, Sample
-from mlsstream.sinks import atomic_path, csv_header, format_csv_row, format_float
+from mlsstream.sinks import csv_header, format_csv_row, format_float
 from mlsstream.sources import SourceStats
 
 #: File endings -> format names.

@@ -28,7 +28,6 @@ import json
 import math
 import os
 import struct
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -36,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
+from mlsstream.atomic import commit_temp, replace_symlink, temp_beside
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError, SourceError
 
 MAGIC = b"MLSCAP1\n"
@@ -112,9 +112,8 @@ class CaptureWriter:
 
     def __init__(self, path: str | Path, meta: dict[str, Any] | None = None) -> None:
         self.path = Path(path)
-        fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", suffix=".tmp", dir=self.path.parent)
-        self._tmp = Path(tmp)
-        self._file = os.fdopen(fd, "wb")
+        self._tmp = temp_beside(self.path)
+        self._file = open(self._tmp, "wb")  # noqa: SIM115 - closed by close() or discard()
         meta_bytes = json.dumps(meta or {}, sort_keys=True).encode("utf-8")
         self._file.write(MAGIC + _U32.pack(len(meta_bytes)) + meta_bytes)
         self._last_t = 0.0
@@ -137,7 +136,7 @@ class CaptureWriter:
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
-        os.replace(self._tmp, self.path)
+        commit_temp(self._tmp, self.path)
 
     def discard(self) -> None:
         """Abandon the file (the target is left untouched)."""
@@ -430,10 +429,7 @@ class PtyPlayer:
         os.close(slave)  # so that the master reports POLLHUP until a reader opens it
         self.link = Path(link) if link is not None else None
         if self.link is not None:
-            tmp = self.link.with_name(self.link.name + ".tmp")
-            tmp.unlink(missing_ok=True)
-            os.symlink(self.device, tmp)
-            os.replace(tmp, self.link)
+            replace_symlink(self.link, self.device)
         self.stop = threading.Event()
         self.written = 0
         self.error: BaseException | None = None

@@ -1,7 +1,14 @@
 """Atomic file output: write to a temporary file beside the target, then rename.
 
 A failed or interrupted run leaves either the old file or no file, never a
-half-written one.
+half-written one.  The one place of the project that does this:
+:func:`atomic_path` for code that writes a path itself (or hands it to a
+library), :func:`atomic_text_writer` for a text stream, :func:`temp_beside`
+and :func:`commit_temp` for writers that stay open (sinks, capture writers),
+and :func:`replace_symlink` for a link that must never be missing.
+
+Files get the mode a plain ``open(path, "w")`` would give them (or keep the
+mode of the file they replace), not the private 0600 of a temporary file.
 """
 
 from __future__ import annotations
@@ -14,9 +21,77 @@ from pathlib import Path
 from typing import TextIO
 
 
+def _new_file_mode(target: Path) -> int:
+    """The mode a plain ``open(target, "w")`` would give (mkstemp makes files 0600)."""
+    try:
+        return target.stat().st_mode & 0o777
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
+def temp_beside(path: str | os.PathLike[str]) -> Path:
+    """Create an empty temporary file next to ``path`` (same ending) and return its path.
+
+    Parameters
+    ----------
+    path : path-like
+        The file that :func:`commit_temp` will later replace.
+    """
+    target = Path(path)
+    fd, temp = tempfile.mkstemp(
+        dir=target.parent, prefix=f".{target.name}.", suffix=f".tmp{target.suffix}"
+    )
+    os.close(fd)
+    return Path(temp)
+
+
+def commit_temp(temp: Path, path: str | os.PathLike[str]) -> None:
+    """Give ``temp`` the usual file mode and rename it onto ``path``.
+
+    Parameters
+    ----------
+    temp : Path
+        A finished temporary file from :func:`temp_beside`.
+    path : path-like
+        The target; replaced in one step.
+    """
+    os.chmod(temp, _new_file_mode(Path(path)))
+    os.replace(temp, path)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
+
+    The temporary file keeps the target's ending (some libraries insist on
+    it) and is removed if the body raises.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> target = pathlib.Path(tempfile.mkdtemp()) / "out.bin"
+    >>> with atomic_path(target) as temp:
+    ...     _ = temp.write_bytes(b"abc")
+    >>> target.read_bytes()
+    b'abc'
+    """
+    temp = temp_beside(path)
+    try:
+        yield temp
+        commit_temp(temp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(temp)
+        raise
+
+
 @contextlib.contextmanager
 def atomic_text_writer(path: str | os.PathLike[str], *, newline: str = "") -> Iterator[TextIO]:
-    """Open a text file for writing that appears at ``path`` only if the block succeeds.
+    """Open a UTF-8 text file for writing that appears at ``path`` only if the block succeeds.
+
+    The file is flushed and synced to disk before the rename.
 
     Examples
     --------
@@ -27,15 +102,24 @@ def atomic_text_writer(path: str | os.PathLike[str], *, newline: str = "") -> It
     >>> target.read_text()
     't,x,y,z\\n'
     """
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent or ".")
-    try:
-        with os.fdopen(fd, "w", newline=newline, encoding="utf-8") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as temp, open(temp, "w", newline=newline, encoding="utf-8") as f:
+        yield f
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def replace_symlink(link: str | os.PathLike[str], target: str | os.PathLike[str]) -> None:
+    """Point the symlink ``link`` at ``target`` in one step (it is never missing meanwhile).
+
+    Parameters
+    ----------
+    link : path-like
+        The link to create or repoint (e.g. a stable name for a pseudo-terminal).
+    target : path-like
+        What it should name.
+    """
+    link = Path(link)
+    tmp = link.with_name(link.name + ".new")
+    tmp.unlink(missing_ok=True)
+    os.symlink(target, tmp)
+    os.replace(tmp, link)

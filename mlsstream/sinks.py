@@ -35,13 +35,13 @@ import math
 import os
 import socket
 import sys
-import tempfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import IO, Protocol, runtime_checkable
 from urllib.parse import urlsplit
 
+from mlsstream.atomic import commit_temp, temp_beside
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
 from mlsstream.sources import parse_options
@@ -121,52 +121,6 @@ def format_json(sample: Sample) -> bytes:
         "flags": int(sample.flags),
     }
     return json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
-
-
-# --------------------------------------------------------------------------- atomic files
-
-
-def _new_file_mode(target: Path) -> int:
-    """The mode a plain ``open(target, "w")`` would give (mkstemp makes files 0600)."""
-    try:
-        return target.stat().st_mode & 0o777
-    except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        return 0o666 & ~umask
-
-
-def temp_beside(path: str | os.PathLike[str]) -> Path:
-    """Create an empty temporary file next to ``path`` (same ending) and return its path."""
-    target = Path(path)
-    fd, temp = tempfile.mkstemp(
-        dir=target.parent, prefix=f".{target.name}.", suffix=f".tmp{target.suffix}"
-    )
-    os.close(fd)
-    return Path(temp)
-
-
-def commit_temp(temp: Path, path: str | os.PathLike[str]) -> None:
-    """Give ``temp`` the usual file mode and rename it onto ``path``."""
-    os.chmod(temp, _new_file_mode(Path(path)))
-    os.replace(temp, path)
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
-
-    The temporary file keeps the target's ending (some libraries insist on
-    it) and is removed if the body raises.
-    """
-    temp = temp_beside(path)
-    try:
-        yield temp
-        commit_temp(temp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temp)
-        raise
 
 
 # --------------------------------------------------------------------------- sinks

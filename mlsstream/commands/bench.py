@@ -101,7 +101,8 @@ def _speed(args: argparse.Namespace, command: str) -> int:
     import datetime as dt
     from pathlib import Path
 
-    from mlsstream.bench.report import _atomic_write, machine_info
+    from mlsstream.atomic import atomic_text_writer
+    from mlsstream.bench.report import machine_info
     from mlsstream.bench.speed import render_speed, run_speed
 
     sizes = {"samples": 600, "frames": 50} if args.quick else {}
@@ -114,7 +115,8 @@ def _speed(args: argparse.Namespace, command: str) -> int:
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out / "speed.md", text.encode())
+    with atomic_text_writer(out / "speed.md") as f:
+        f.write(text)
     print(text)
     print(f"report: {out / 'speed.md'}")
     return 0

@@ -1,0 +1,64 @@
+"""Atomic file output (mlsstream.atomic): all or nothing, usual file mode, no stray temp files."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from mlsstream.atomic import atomic_path, atomic_text_writer, replace_symlink
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_text_writer_gives_a_new_file_the_mode_of_a_plain_open(tmp_path):
+    target = tmp_path / "out.csv"
+    with atomic_text_writer(target) as f:
+        f.write("t,x,y,z\n")
+    plain = tmp_path / "plain.csv"
+    plain.write_text("")
+    assert target.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777 == 0o666 & ~_umask()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.csv", "plain.csv"]
+
+
+def test_a_replaced_file_keeps_its_mode(tmp_path):
+    target = tmp_path / "out.bin"
+    target.write_bytes(b"old")
+    target.chmod(0o640)
+    with atomic_path(target) as temp:
+        assert temp.parent == tmp_path
+        assert temp.suffix == ".bin"  # some libraries pick the format by the ending
+        temp.write_bytes(b"new")
+    assert target.read_bytes() == b"new"
+    assert target.stat().st_mode & 0o777 == 0o640
+
+
+def test_a_failing_block_leaves_the_old_file_and_no_temporary(tmp_path):
+    target = tmp_path / "out.csv"
+    target.write_text("old\n")
+
+    def interrupted_write() -> None:
+        with atomic_text_writer(target) as f:
+            f.write("half")
+            raise RuntimeError("interrupted")
+
+    with pytest.raises(RuntimeError):
+        interrupted_write()
+    assert target.read_text() == "old\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.csv"]
+
+
+def test_replace_symlink_repoints_a_link(tmp_path):
+    first, second = tmp_path / "a", tmp_path / "b"
+    first.write_text("a")
+    second.write_text("b")
+    link = tmp_path / "dev"
+    replace_symlink(link, first)
+    assert link.read_text() == "a"
+    replace_symlink(link, second)
+    assert link.read_text() == "b"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "dev"]
