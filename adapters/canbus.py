@@ -58,7 +58,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Self
@@ -84,7 +84,16 @@ from adapters.canmap import (
 )
 from adapters.reconnect import Backoff, reopen
 
-__all__ = ["CanSource", "encode_sample", "open_bus", "open_sender", "open_url"]
+__all__ = [
+    "CanSource",
+    "bus_kwargs",
+    "encode_sample",
+    "mapping_from_options",
+    "open_bus",
+    "open_sender",
+    "open_url",
+    "parse_bus_value",
+]
 
 log = logging.getLogger(__name__)
 
@@ -305,7 +314,16 @@ class CanSource:
 # --------------------------------------------------------------------------- URLs
 
 
-def _parse_value(text: str) -> Any:
+def parse_bus_value(text: str) -> bool | int | float | str:
+    """Convert a URL option value for ``can.Bus``: a boolean word, an integer, a float or text.
+
+    Integers may be written in any base Python accepts (``0x1F``, ``500000``).
+
+    Examples
+    --------
+    >>> [parse_bus_value(v) for v in ("on", "0x10", "2.5", "PCAN_USBBUS1")]
+    [True, 16, 2.5, 'PCAN_USBBUS1']
+    """
     low = text.lower()
     if low in ("true", "yes", "on"):
         return True
@@ -340,7 +358,18 @@ def _float(options: dict[str, str], name: str) -> float | None:
         raise ConfigError(f"{name} must be a number, got {text!r}") from None
 
 
-def _mapping(options: dict[str, str]) -> CanMapping:
+def mapping_from_options(options: Mapping[str, str]) -> CanMapping:
+    """The mapping that URL options name: ``map`` (and ``dbc``), or ``raw`` (and ``id``).
+
+    ``tracker`` and ``window`` (seconds) override the mapping's own values.
+
+    Raises
+    ------
+    ConfigError
+        Neither or both of ``map`` and ``raw``, or a bad ``id`` or ``window``.
+    InputError
+        The mapping or DBC file is missing or unreadable.
+    """
     tracker = options.get("tracker")
     if "raw" in options:
         if "map" in options or "dbc" in options:
@@ -428,11 +457,25 @@ def _bus_target(target: str, options: dict[str, str]) -> tuple[str, str, dict[st
             f"CAN bus must look like INTERFACE/CHANNEL (e.g. virtual/0, "
             f"slcan//dev/ttyACM0), got {target!r}"
         )
-    kwargs = {k: _parse_value(v) for k, v in options.items() if k in BUS_OPTIONS}
+    return interface, channel, bus_kwargs(options)
+
+
+def bus_kwargs(options: Mapping[str, str], names: Iterable[str] = BUS_OPTIONS) -> dict[str, Any]:
+    """``can.Bus`` keyword arguments from URL options: those in ``names``, and ``bus.NAME=VALUE``.
+
+    Values are converted by :func:`parse_bus_value`.
+
+    Examples
+    --------
+    >>> bus_kwargs({"bitrate": "500000", "bus.poll_interval": "0.01", "map": "m.toml"})
+    {'bitrate': 500000, 'poll_interval': 0.01}
+    """
+    wanted = set(names)
+    kwargs = {k: parse_bus_value(v) for k, v in options.items() if k in wanted}
     kwargs.update(
-        {k[len("bus.") :]: _parse_value(v) for k, v in options.items() if k.startswith("bus.")}
+        {k[len("bus.") :]: parse_bus_value(v) for k, v in options.items() if k.startswith("bus.")}
     )
-    return interface, channel, kwargs
+    return kwargs
 
 
 def open_url(spec: str, **inject: Any) -> CanSource:
@@ -453,7 +496,7 @@ def open_url(spec: str, **inject: Any) -> CanSource:
     target, options = _split(spec)
     pace_clock = inject.pop("pace_clock", time.monotonic)
     pace_sleep = inject.pop("pace_sleep", time.sleep)
-    mapping = _mapping(options)
+    mapping = mapping_from_options(options)
     time_source = options.get("time", "auto")
     if time_source not in ("auto", "frame", "host"):
         raise ConfigError(f"time must be 'auto', 'frame' or 'host', got {time_source!r}")
@@ -509,6 +552,6 @@ def open_sender(spec: str) -> tuple[can.BusABC, CanMapping]:
     target, options = _split(spec)
     if target.startswith("log:"):
         raise ConfigError("a log: URL cannot be a sender; give INTERFACE/CHANNEL")
-    mapping = _mapping(options)
+    mapping = mapping_from_options(options)
     interface, channel, kwargs = _bus_target(target, options)
     return open_bus(interface, channel, filters=False, **kwargs), mapping

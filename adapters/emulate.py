@@ -374,7 +374,7 @@ def parse_can_target(spec: str) -> tuple[str, str, Any, dict[str, Any]]:
     """
     from urllib.parse import parse_qsl
 
-    from adapters.canbus import _mapping, _parse_value
+    from adapters.canbus import bus_kwargs, mapping_from_options
 
     target, _, query = spec.partition("?")
     interface, sep, channel = target.partition("/")
@@ -386,10 +386,8 @@ def parse_can_target(spec: str) -> tuple[str, str, Any, dict[str, Any]]:
         if key not in CAN_MAPPING_OPTIONS + CAN_BUS_OPTIONS and not key.startswith("bus."):
             known = ", ".join(CAN_MAPPING_OPTIONS + CAN_BUS_OPTIONS)
             raise ConfigError(f"CAN emulation option {key!r} is unknown (known: {known}, bus.NAME)")
-    mapping = _mapping({k: v for k, v in options.items() if k in CAN_MAPPING_OPTIONS})
-    kwargs: dict[str, Any] = {k: _parse_value(v) for k, v in options.items()
-                              if k in CAN_BUS_OPTIONS}
-    kwargs.update({k[4:]: _parse_value(v) for k, v in options.items() if k.startswith("bus.")})
+    mapping = mapping_from_options({k: v for k, v in options.items() if k in CAN_MAPPING_OPTIONS})
+    kwargs = bus_kwargs(options, CAN_BUS_OPTIONS)
     if interface == "virtual":
         kwargs.setdefault("preserve_timestamps", True)
     return interface, channel, mapping, kwargs

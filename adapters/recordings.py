@@ -552,10 +552,10 @@ def write_can_log(
     """
     import can
 
-    from adapters.canbus import _mapping
+    from adapters.canbus import mapping_from_options
     from adapters.canmap import encode_sample
 
-    mapping = _mapping({k: str(v) for k, v in options.items()})
+    mapping = mapping_from_options({k: str(v) for k, v in options.items()})
     frames = 0
     rows = [s for s in samples if not s.flags & Flag.MISSING]
     with atomic_path(path) as temp:

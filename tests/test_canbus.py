@@ -414,3 +414,13 @@ def test_real_device_from_environment():
         samples = list(itertools.islice(source, 20))
     assert samples
     assert all(s.is_finite for s in samples)
+
+
+def test_docstring_examples():
+    import doctest
+
+    import adapters.canbus
+
+    result = doctest.testmod(adapters.canbus, optionflags=doctest.ELLIPSIS)
+    assert result.attempted >= 5
+    assert result.failed == 0
