@@ -25,12 +25,15 @@ Only this module's standard-library imports are needed: no extra.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+import re
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 from mlsstream.errors import ConfigError, FrameError
 from mlsstream.sample import Sample
+
+R = TypeVar("R")
 
 
 class RecordError(FrameError):
@@ -262,6 +265,97 @@ class RegionCounter:
         self._garbage = False
         self._reason = None
         return out
+
+
+def scan_frames(
+    buf: bytearray,
+    region: RegionCounter,
+    start: re.Pattern[bytes],
+    frame_length: Callable[[int, int], int | str | None],
+    decode: Callable[[bytearray], R],
+    emit: Callable[[R], object],
+    rejects: list[str],
+    *,
+    marker_len: int = 1,
+    final: bool = False,
+) -> None:
+    """Cut the binary frames out of ``buf``, resynchronising byte by byte (the accounting rule).
+
+    The scan every binary decoder shares: find a start marker, ask ``frame_length`` about
+    the candidate there, ``decode`` it once complete, and after any failed check resume one
+    byte later; :class:`RegionCounter` turns the failures into rejections.  Consumed bytes
+    are removed from ``buf``; an incomplete candidate (and a start marker that may be cut
+    off at the end) stays for the next call.
+
+    Parameters
+    ----------
+    buf : bytearray
+        The decoder's buffer, with the new bytes already appended; modified in place.
+    region : RegionCounter
+        The decoder's bad-region bookkeeping.
+    start : re.Pattern of bytes
+        Matches a start marker.
+    frame_length : callable
+        ``frame_length(pos, n)``: the length in bytes of the candidate at ``buf[pos]``
+        (``n == len(buf)``), a rejection reason when its header is impossible, or None
+        when more bytes are needed to tell.
+    decode : callable
+        Turns a complete frame (``buf[pos:pos + length]``) into a record; raises
+        :class:`RecordError` when the frame fails a check.
+    emit : callable
+        Called with each decoded record, in stream order.
+    rejects : list of str
+        Where the rejection reasons go (usually ``Decoded.rejects``; ``emit`` may add its
+        own in between).
+    marker_len : int
+        Length of the start marker in bytes: up to ``marker_len - 1`` trailing bytes are
+        kept when no marker is found.
+    final : bool
+        End of stream: a candidate still lacking bytes is given up (``"truncated"``) and
+        the bytes behind it are searched too.
+
+    Examples
+    --------
+    >>> import re
+    >>> buf, rejects, records = bytearray(b"xx<ab><c"), [], []
+    >>> scan_frames(buf, RegionCounter(), re.compile(b"<"), lambda pos, n: 4, bytes,
+    ...             records.append, rejects)
+    >>> records, rejects, bytes(buf)
+    ([b'<ab>'], ['garbage'], b'<c')
+    """
+    pos, n = 0, len(buf)
+    while True:
+        m = start.search(buf, pos)
+        if m is None:
+            keep = max(pos, n - (marker_len - 1))  # the tail may be part of a start marker
+            if keep > pos:
+                region.skipped()
+            pos = keep
+            break
+        if m.start() > pos:
+            region.skipped()
+        pos = m.start()
+        length = frame_length(pos, n)
+        if isinstance(length, str):
+            rejects += region.failed(length)
+            pos += 1
+            continue
+        if length is None or n - pos < length:
+            if not final:
+                break  # wait for the rest
+            rejects += region.failed("truncated")
+            pos += 1
+            continue
+        try:
+            record = decode(buf[pos : pos + length])
+        except RecordError as rej:
+            rejects += region.failed(rej.reason)
+            pos += 1
+            continue
+        rejects += region.good()
+        pos += length
+        emit(record)
+    del buf[:pos]
 
 
 UNITS_TO_M: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}

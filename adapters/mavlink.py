@@ -50,6 +50,7 @@ from adapters.framing import (
     check_position,
     parse_bool,
     parse_float,
+    scan_frames,
 )
 from adapters.serialcapture import Chunk
 from mlsstream.atomic import atomic_path
@@ -218,41 +219,25 @@ class MavlinkDecoder:
         ``truncated``) and the bytes behind it are searched for frames.
         """
         out = Decoded()
-        buf = self._buf
-        buf += data
-        pos, n = 0, len(buf)
-        while True:
-            m = _START.search(buf, pos)
-            if m is None:
-                if n > pos:
-                    self._region.skipped()
-                pos = n
-                break
-            if m.start() > pos:
-                self._region.skipped()
-            pos = m.start()
-            flen = self._frame_length(pos, n)
-            if flen is not None and not isinstance(flen, int):
-                out.rejects += self._region.failed(flen)
-                pos += 1
-                continue
-            if flen is None or n - pos < flen:
-                if not final:
-                    break
-                out.rejects += self._region.failed("truncated")
-                pos += 1
-                continue
-            try:
-                msg = self._mav.decode(bytearray(buf[pos : pos + flen]))
-            except self._v2.MAVError as err:
-                out.rejects += self._region.failed(_reason(err.message))
-                pos += 1
-                continue
-            out.rejects += self._region.good()
-            pos += flen
-            self._emit(msg, out)
-        del buf[:pos]
+        self._buf += data
+        scan_frames(
+            self._buf,
+            self._region,
+            _START,
+            self._frame_length,
+            self._decode,
+            lambda msg: self._emit(msg, out),
+            out.rejects,
+            final=final,
+        )
         return out
+
+    def _decode(self, frame: bytearray):
+        """pymavlink's decoding and CRC check of one complete frame."""
+        try:
+            return self._mav.decode(bytearray(frame))
+        except self._v2.MAVError as err:
+            raise RecordError(_reason(err.message)) from None
 
     def _emit(self, msg, out: Decoded) -> None:
         kind = self._ids.get(msg.get_msgId())

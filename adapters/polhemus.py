@@ -56,6 +56,7 @@ from adapters.framing import (
     parse_bool,
     parse_float,
     parse_int,
+    scan_frames,
     unit_scale,
 )
 from mlsstream.errors import ConfigError
@@ -561,47 +562,29 @@ class PolhemusDecoder:
         if self.variant == "fastrak-ascii":
             return self._feed_lines(data, t_read)
         out = Decoded()
-        buf = self._buf
-        buf += data
-        pos = 0
-        n = len(buf)
-        flen = self._frame_len
-        liberty = self.variant == "liberty"
-        while True:
-            m = self._start.search(buf, pos)
-            if m is None:
-                keep = max(pos, n - 1)  # the last byte may be half a start marker
-                if keep > pos:
-                    self._region.skipped()
-                pos = keep
-                break
-            if m.start() > pos:
-                self._region.skipped()
-            pos = m.start()
-            if liberty and n - pos >= 8:
-                station, count = buf[pos + 2], buf[pos + 6] | (buf[pos + 7] << 8)
-                if not 1 <= station <= self.stations:
-                    out.rejects += self._region.failed("bad_station")
-                    pos += 1
-                    continue
-                if count != self._payload:
-                    out.rejects += self._region.failed("bad_length")
-                    pos += 1
-                    continue
-            if n - pos < flen:
-                break  # wait for the rest
-            frame = buf[pos : pos + flen]
-            try:
-                rec = self._parse(frame)
-            except RecordError as rej:
-                out.rejects += self._region.failed(rej.reason)
-                pos += 1
-                continue
-            out.rejects += self._region.good()
-            pos += flen
-            self._emit(rec, t_read, out)
-        del buf[:pos]
+        self._buf += data
+        scan_frames(
+            self._buf,
+            self._region,
+            self._start,
+            self._frame_length,
+            self._parse,
+            lambda rec: self._emit(rec, t_read, out),
+            out.rejects,
+            marker_len=2,
+        )
         return out
+
+    def _frame_length(self, pos: int, n: int) -> int | str:
+        """The fixed record length, or why a Liberty/Patriot header at ``pos`` is impossible."""
+        buf = self._buf
+        if self.variant == "liberty" and n - pos >= 8:
+            station, count = buf[pos + 2], buf[pos + 6] | (buf[pos + 7] << 8)
+            if not 1 <= station <= self.stations:
+                return "bad_station"
+            if count != self._payload:
+                return "bad_length"
+        return self._frame_len
 
     def _feed_lines(self, data: bytes, t_read: float) -> Decoded:
         lines, rejects = self._lines.push(data)
