@@ -97,13 +97,46 @@ timestamp = { message = "TRK_POS_FD", signal = "TimeUs", scale = 1e-6 }
 }
 
 
+#: One CAN FD frame carrying x, y, z as int32 micrometres (the emulation and log round trips).
+MICROMETRE_FD_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: TRK HOST
+BO_ 800 TRK_POS_UM: 12 TRK
+ SG_ X : 0|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
+ SG_ Y : 32|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
+ SG_ Z : 64|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
+BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";
+BA_DEF_DEF_ "VFrameFormat" "StandardCAN";
+BA_ "VFrameFormat" BO_ 800 14;
+"""
+
+MICROMETRE_FD_MAP = """[can.map]
+x = { message = "TRK_POS_UM", signal = "X" }
+y = { message = "TRK_POS_UM", signal = "Y" }
+z = { message = "TRK_POS_UM", signal = "Z" }
+"""
+
+
+def write_mapping_files(
+    folder: Path, dbc_text: str, map_text: str, *, map_name: str = "map.toml"
+) -> tuple[Path, Path]:
+    """Write ``tracker.dbc`` and the mapping file ``map_name`` into ``folder``; return both paths."""
+    dbc = folder / "tracker.dbc"
+    dbc.write_text(dbc_text, encoding="ascii")
+    toml = folder / map_name
+    toml.write_text(map_text, encoding="utf-8")
+    return dbc, toml
+
+
 def write_tracker_files(folder: Path, layout: str, *, orphans: bool = False) -> tuple[Path, Path]:
     """Write ``tracker.dbc`` and ``<layout>.toml`` into ``folder``; return both paths."""
-    dbc = folder / "tracker.dbc"
-    dbc.write_text(TRACKER_DBC + (ORPHAN_LINES if orphans else ""), encoding="ascii")
-    toml = folder / f"{layout}.toml"
-    toml.write_text(MAPS[layout], encoding="utf-8")
-    return dbc, toml
+    return write_mapping_files(
+        folder,
+        TRACKER_DBC + (ORPHAN_LINES if orphans else ""),
+        MAPS[layout],
+        map_name=f"{layout}.toml",
+    )
 
 
 def helix(n: int, rate: float = 100.0, t0: float = 1000.0) -> list[tuple[float, tuple]]:

@@ -24,13 +24,14 @@ import pytest
 
 pytest.importorskip("serial")
 
-from adapters.emulate import PtyDevice, serial_encoder, serve_serial
+from adapters.emulate import EmulationStats, PtyDevice, serial_encoder, serve_serial
 from adapters.recordings import read_recording
 from mlsstream.cli import main
 from mlsstream.errors import ConfigError
 from mlsstream.offline import smooth_timed
 from mlsstream.sample import Flag
-from mlsstream.sources import open_source
+from mlsstream.sources import Source, open_source
+from tests.canfixtures import MICROMETRE_FD_DBC, MICROMETRE_FD_MAP, write_mapping_files
 
 ROOT = Path(__file__).resolve().parents[1]
 TWO_HANDS = ROOT / "recordings" / "two_hands.csv"
@@ -112,14 +113,24 @@ def assert_matches(records: list[dict], expected: dict[str, dict[float, tuple]])
         assert err <= 1e-9, (tracker, err)
 
 
-def emulate_and_read(samples: list, protocol: str, options: str = "") -> list:
+def emulate_and_read(
+    samples: list, protocol: str, options: str = "", *, settle: float = 1.0
+) -> tuple[list, EmulationStats, Source]:
     """Serve ``samples`` as a ``protocol`` device on a pty and read them back through
-    ``serial:PATH?protocol=...`` (no reconnection); returns what the source yielded."""
+    ``serial:PATH?protocol=...`` (no reconnection).
+
+    Returns what the source yielded, the emulator's statistics and the (closed) source.
+    """
     device = PtyDevice()
     stop = threading.Event()
-    server = threading.Thread(target=serve_serial,
-                              args=(samples, device, serial_encoder(protocol)),
-                              kwargs={"speed": math.inf, "stop": stop, "settle": 1.0})
+    served: list[EmulationStats] = []
+    server = threading.Thread(
+        target=lambda: served.append(
+            serve_serial(
+                samples, device, serial_encoder(protocol), speed=math.inf, stop=stop, settle=settle
+            )
+        )
+    )
     server.start()
     source = open_source(f"serial:{device.path}?protocol={protocol}{options}&reconnect=0")
     got: list = []
@@ -133,31 +144,13 @@ def emulate_and_read(samples: list, protocol: str, options: str = "") -> list:
         stop.set()
         source.close()
         device.close()
-    return got
+    return got, served[0], source
 
 
 def test_pty_emulation_round_trips_csv_lines_through_the_serial_source():
     samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING]
-    device = PtyDevice()
-    stop = threading.Event()
-    result = {}
-    server = threading.Thread(target=lambda: result.update(
-        stats=serve_serial(samples, device, serial_encoder("csv"), speed=math.inf, stop=stop,
-                           settle=0.3)))
-    server.start()
-    source = open_source(f"serial:{device.path}?protocol=csv&reconnect=0")
-    got = []
-    try:
-        reader = threading.Thread(target=lambda: got.extend(source))
-        reader.start()
-        server.join(60)
-        device.close()
-        reader.join(60)
-    finally:
-        stop.set()
-        source.close()
-        device.close()
-    assert result["stats"].samples == len(samples) == 1440 - 23
+    got, served, source = emulate_and_read(samples, "csv", settle=0.3)
+    assert served.samples == len(samples) == 1440 - 23
     assert [(s.t, s.position, s.tracker) for s in got] == [
         (s.t, s.position, s.tracker) for s in samples]
     assert source.stats.good == len(samples)
@@ -196,7 +189,7 @@ def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing(tm
 def test_polhemus_emulation_delivers_every_station():
     """Liberty binary over a pty: float32 inches, so positions agree to 1e-6 m."""
     samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING][:400]
-    got = emulate_and_read(samples, "polhemus")
+    got, _, _ = emulate_and_read(samples, "polhemus")
     stations = {"left": "1", "right": "2"}
     assert len(got) == len(samples)
     for want, have in zip(samples, got, strict=True):
@@ -214,26 +207,6 @@ def test_emulate_rejects_bad_targets(capsys):
 
 # --------------------------------------------------------------------------- CAN
 
-CAN_DBC = """VERSION ""
-NS_ :
-BS_:
-BU_: TRK HOST
-BO_ 800 TRK_POS_UM: 12 TRK
- SG_ X : 0|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
- SG_ Y : 32|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
- SG_ Z : 64|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
-BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";
-BA_DEF_DEF_ "VFrameFormat" "StandardCAN";
-BA_ "VFrameFormat" BO_ 800 14;
-"""
-
-CAN_MAP = """[can.map]
-x = { message = "TRK_POS_UM", signal = "X" }
-y = { message = "TRK_POS_UM", signal = "Y" }
-z = { message = "TRK_POS_UM", signal = "Z" }
-"""
-
-
 def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
     """`mlsstream emulate --as can:virtual/..` and `mlsstream run can:virtual/..` in one process.
 
@@ -244,10 +217,7 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
     pytest.importorskip("cantools")
     from can.interfaces import virtual
 
-    dbc = tmp_path / "tracker.dbc"
-    dbc.write_text(CAN_DBC)
-    mapping = tmp_path / "map.toml"
-    mapping.write_text(CAN_MAP)
+    dbc, mapping = write_mapping_files(tmp_path, MICROMETRE_FD_DBC, MICROMETRE_FD_MAP)
     recording = first_seconds(HELIX, 4.0, tmp_path)
     channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
     target = f"can:virtual/{channel}?map={mapping}&dbc={dbc}"
@@ -283,7 +253,7 @@ def test_nmea_emulation_round_trips_positions_about_the_first_fix():
     pytest.importorskip("pymap3d")
     # GNSS rates: every 12th sample of a 120 Hz recording is 10 Hz (GGA time has 10 ms steps)
     samples = read_recording(ROOT / "recordings" / "reach_hold.csv")[::12]
-    got = emulate_and_read(samples, "nmea")
+    got, _, _ = emulate_and_read(samples, "nmea")
     assert len(got) == len(samples)
     first = np.array(samples[0].position)
     for want, have in zip(samples, got, strict=True):
@@ -294,7 +264,7 @@ def test_nmea_emulation_round_trips_positions_about_the_first_fix():
 def test_mavlink_emulation_round_trips_through_the_mavlink_decoder():
     pytest.importorskip("pymavlink")
     samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING][:300]
-    got = emulate_and_read(samples, "mavlink", "&enu=1")
+    got, _, _ = emulate_and_read(samples, "mavlink", "&enu=1")
     assert len(got) == len(samples)
     systems = {"left": "1.1:mocap", "right": "2.1:mocap"}
     for want, have in zip(samples, got, strict=True):
@@ -335,10 +305,7 @@ def test_two_processes_emulated_slcan_adapter_to_udp_equals_offline_smoothing(tm
     """
     pytest.importorskip("can")
     pytest.importorskip("cantools")
-    dbc = tmp_path / "tracker.dbc"
-    dbc.write_text(SLCAN_DBC)
-    mapping = tmp_path / "map.toml"
-    mapping.write_text(SLCAN_MAP)
+    dbc, mapping = write_mapping_files(tmp_path, SLCAN_DBC, SLCAN_MAP)
     recording = first_seconds(HELIX, 4.0, tmp_path)
     udp = UdpCollector()
     emulator = subprocess.Popen(

@@ -13,6 +13,7 @@ from adapters.recordings import read_recording, write_recording
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag
 from mlsstream.sources import SourceStats, open_source
+from tests.canfixtures import MICROMETRE_FD_DBC, MICROMETRE_FD_MAP, write_mapping_files
 
 ROOT = Path(__file__).resolve().parents[1]
 TWO_HANDS = ROOT / "recordings" / "two_hands.csv"
@@ -57,34 +58,11 @@ def test_serial_capture_counts_a_corrupted_record(tmp_path):
     assert stats.rejected == {"bad_checksum": 1}
 
 
-CAN_DBC = """VERSION ""
-NS_ :
-BS_:
-BU_: TRK HOST
-BO_ 800 TRK_POS_UM: 12 TRK
- SG_ X : 0|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
- SG_ Y : 32|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
- SG_ Z : 64|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
-BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";
-BA_DEF_DEF_ "VFrameFormat" "StandardCAN";
-BA_ "VFrameFormat" BO_ 800 14;
-"""
-
-CAN_MAP = """[can.map]
-x = { message = "TRK_POS_UM", signal = "X" }
-y = { message = "TRK_POS_UM", signal = "Y" }
-z = { message = "TRK_POS_UM", signal = "Z" }
-"""
-
-
 @pytest.mark.parametrize("ending", [".log", ".blf"])
 def test_can_log_round_trip_with_a_dbc_mapping(tmp_path, ending):
     pytest.importorskip("can")
     pytest.importorskip("cantools")
-    dbc = tmp_path / "tracker.dbc"
-    dbc.write_text(CAN_DBC)
-    mapping = tmp_path / "map.toml"
-    mapping.write_text(CAN_MAP)
+    dbc, mapping = write_mapping_files(tmp_path, MICROMETRE_FD_DBC, MICROMETRE_FD_MAP)
     samples = read_recording(HELIX)[:300]
     path = tmp_path / f"helix{ending}"
     write_recording(path, samples, map=str(mapping), dbc=str(dbc))
