@@ -9,6 +9,9 @@ again (a new pty behind the same path).  Tests write real protocol bytes with
 ``Collector`` drains any iterable source in a background thread, so a test
 can drive the fake device from its own thread and wait for counts, with
 generous timeouts, never asserting on wall-clock time.
+
+``random_cuts``, ``pieces`` and ``feed_checking_finite`` split byte streams the
+way a serial port may deliver them, for the protocol decoder tests.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ import tty
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
+
+from mlsstream.atomic import replace_symlink
 
 #: Generous default timeout for waits in tests (a loaded 2-core CI machine).
 TIMEOUT = 20.0
@@ -59,12 +64,9 @@ class PtyDevice:
         device = os.ttyname(slave)
         self.device = device
         os.close(slave)  # the master reports POLLHUP until the host opens the slave
-        tmp = self.link.with_name(self.link.name + ".new")
-        tmp.unlink(missing_ok=True)
-        os.symlink(device, tmp)
         with self._lock:
             self._master = master
-        os.replace(tmp, self.link)
+        replace_symlink(self.link, device)
 
     def queued(self) -> int:
         """Bytes written to the host that it has not read yet."""
@@ -356,3 +358,24 @@ def reconnect_over_pty(
     finally:
         dev.unplug(drain=False)
         src.close()
+
+
+# --------------------------------------------------------------------------- byte streams
+
+
+def random_cuts(data: bytes, rng: Any, n: int) -> list[bytes]:
+    """``data`` cut at ``n`` distinct random places (``rng``: a numpy Generator)."""
+    cuts = sorted(rng.choice(len(data), size=n, replace=False))
+    return [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+
+
+def pieces(data: bytes, size: int) -> list[bytes]:
+    """``data`` in consecutive pieces of ``size`` bytes (the last may be shorter)."""
+    return [data[i : i + size] for i in range(0, len(data), size)]
+
+
+def feed_checking_finite(decoder: Any, chunks: Iterable[bytes]) -> None:
+    """Feed ``chunks`` to a protocol decoder, asserting every sample is finite; then flush."""
+    for chunk in chunks:
+        assert all(s.is_finite for s in decoder.feed(chunk, 0.0).samples)
+    decoder.flush(0.0)

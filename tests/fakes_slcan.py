@@ -25,6 +25,8 @@ from typing import Self
 import can
 from can.util import len2dlc
 
+from mlsstream.atomic import replace_symlink
+
 
 def slcan_line(msg: can.Message) -> bytes:
     """The SLCAN text a device sends for ``msg`` (without the trailing CR)."""
@@ -78,10 +80,7 @@ class FakeSlcan:
         tty.setraw(self.slave)  # raw before anything is written (protocols.md 3.4, pitfall 3)
         self._tty = os.ttyname(self.slave)
         if self.link is not None:
-            tmp = self.link.with_name(self.link.name + ".new")
-            tmp.unlink(missing_ok=True)
-            tmp.symlink_to(self._tty)
-            os.replace(tmp, self.link)
+            replace_symlink(self.link, self._tty)
         self.opened.clear()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, args=(self.master,), daemon=True)

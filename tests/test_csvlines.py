@@ -15,7 +15,13 @@ from hypothesis import strategies as st
 
 from adapters.csvlines import CsvDecoder, format_line, parse_csv_line, xor_checksum
 from adapters.framing import RecordError, decode_all
-from tests.fakes import reconnect_over_pty, stream_over_pty
+from tests.fakes import (
+    feed_checking_finite,
+    pieces,
+    random_cuts,
+    reconnect_over_pty,
+    stream_over_pty,
+)
 
 
 def test_checksum_matches_the_documented_example():
@@ -124,8 +130,7 @@ def check_samples(samples, good, abs_tol=1e-9):
 def test_decoder_counts_every_fault_by_reason_in_any_split(rng):
     data, good, expected = fault_stream()
     for _ in range(5):
-        cuts = sorted(rng.choice(len(data), size=30, replace=False))
-        chunks = [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+        chunks = random_cuts(data, rng, 30)
         out = decode_all(CsvDecoder(units="mm"), chunks)
         check_samples(out.samples, good)
         assert Counter(out.rejects) == expected
@@ -154,11 +159,7 @@ _lines = st.lists(
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.binary(max_size=2000), split=st.integers(1, 64))
 def test_fuzz_arbitrary_bytes_never_raise(data, split):
-    dec = CsvDecoder(max_line=64)
-    for chunk in (data[i : i + split] for i in range(0, len(data), split)):
-        out = dec.feed(chunk, 0.0)
-        assert all(s.is_finite for s in out.samples)
-    dec.flush(0.0)
+    feed_checking_finite(CsvDecoder(max_line=64), pieces(data, split))
 
 
 @settings(max_examples=200, deadline=None)

@@ -15,7 +15,13 @@ from hypothesis import strategies as st
 
 from adapters.framing import decode_all
 from adapters.mavlink import MavlinkDecoder, MavlinkEncoder
-from tests.fakes import reconnect_over_pty, stream_over_pty
+from tests.fakes import (
+    feed_checking_finite,
+    pieces,
+    random_cuts,
+    reconnect_over_pty,
+    stream_over_pty,
+)
 
 
 def crc_x25(data: bytes) -> int:
@@ -124,8 +130,7 @@ def check(samples, good):
 def test_faults_counted_in_any_split(rng):
     data, good, expected = fault_stream(90)
     for _ in range(5):
-        cuts = sorted(rng.choice(len(data), size=60, replace=False))
-        chunks = [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+        chunks = random_cuts(data, rng, 60)
         out = decode_all(MavlinkDecoder(), chunks)
         check(out.samples, good)
         assert_rejects(Counter(out.rejects), expected)
@@ -160,10 +165,7 @@ def test_a_false_start_at_the_end_does_not_hide_complete_frames():
 @settings(max_examples=300, deadline=None)
 @given(data=st.binary(max_size=2000), split=st.integers(1, 64))
 def test_fuzz_arbitrary_bytes_never_raise(data, split):
-    dec = MavlinkDecoder()
-    for i in range(0, len(data), split):
-        assert all(s.is_finite for s in dec.feed(data[i : i + split], 0.0).samples)
-    dec.flush(0.0)
+    feed_checking_finite(MavlinkDecoder(), pieces(data, split))
 
 
 @settings(max_examples=200, deadline=None)
@@ -180,7 +182,7 @@ def test_fuzz_every_frame_in_garbage_is_found(xs, garbage, split, version):
         parts += [garbage[i % len(garbage)], enc.local_position_ned(i + 1, (x, 1.0, 2.0))]
     parts.append(garbage[-1])
     data = b"".join(parts)
-    out = decode_all(MavlinkDecoder(), [data[i : i + split] for i in range(0, len(data), split)])
+    out = decode_all(MavlinkDecoder(), pieces(data, split))
     assert [s.t for s in out.samples] == [(i + 1) / 1000 for i in range(len(xs))]
     assert [s.x for s in out.samples] == xs
 

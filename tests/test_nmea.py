@@ -23,7 +23,14 @@ from adapters.framing import RecordError, decode_all
 from adapters.nmea import NmeaDecoder, format_gga, parse_gga
 from adapters.serialcapture import PtyPlayer, chunks_from_bytes
 from adapters.serialport import SerialSource
-from tests.fakes import Collector, reconnect_over_pty, stream_over_pty
+from tests.fakes import (
+    Collector,
+    feed_checking_finite,
+    pieces,
+    random_cuts,
+    reconnect_over_pty,
+    stream_over_pty,
+)
 
 EXAMPLE = (
     "$GNGGA,132819.60,4134.49795459,N,09345.03431408,W,2,10,0.9,278.161,M,-31.442,M,6.6,0133*6A"
@@ -188,8 +195,7 @@ def fault_stream(n_good: int = 60) -> tuple[bytes, list[float], Counter]:
 def test_decoder_counts_every_fault_in_any_split(rng):
     data, times, expected = fault_stream()
     for _ in range(5):
-        cuts = sorted(rng.choice(len(data), size=40, replace=False))
-        chunks = [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+        chunks = random_cuts(data, rng, 40)
         out = decode_all(NmeaDecoder(), chunks)
         assert [round(s.t, 2) for s in out.samples] == times
         assert Counter(out.rejects) == expected
@@ -201,10 +207,7 @@ def test_decoder_counts_every_fault_in_any_split(rng):
 @settings(max_examples=300, deadline=None)
 @given(data=st.binary(max_size=2000), split=st.integers(1, 64))
 def test_fuzz_arbitrary_bytes_never_raise(data, split):
-    dec = NmeaDecoder()
-    for i in range(0, len(data), split):
-        assert all(s.is_finite for s in dec.feed(data[i : i + split], 0.0).samples)
-    dec.flush(0.0)
+    feed_checking_finite(NmeaDecoder(), pieces(data, split))
 
 
 @settings(max_examples=200, deadline=None)
@@ -221,7 +224,7 @@ def test_fuzz_every_valid_sentence_in_garbage_is_found(fixes, garbage, split):
         expect.append(10.0 + i)
     parts.append(garbage[-1])
     data = b"".join(parts)
-    out = decode_all(NmeaDecoder(), [data[i : i + split] for i in range(0, len(data), split)])
+    out = decode_all(NmeaDecoder(), pieces(data, split))
     assert [s.t for s in out.samples] == expect
 
 

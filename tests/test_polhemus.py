@@ -24,7 +24,15 @@ from adapters.polhemus import (
     setup_commands,
 )
 from adapters.serialport import SerialSource
-from tests.fakes import Collector, PtyDevice, reconnect_over_pty, stream_over_pty
+from tests.fakes import (
+    Collector,
+    PtyDevice,
+    feed_checking_finite,
+    pieces,
+    random_cuts,
+    reconnect_over_pty,
+    stream_over_pty,
+)
 
 F32 = 1e-6  # float32 keeps about 7 digits: metres through inches
 
@@ -122,8 +130,7 @@ def check(samples, good):
 def test_liberty_faults_counted_in_any_split(rng):
     data, good, expected = liberty_faults()
     for _ in range(5):
-        cuts = sorted(rng.choice(len(data), size=50, replace=False))
-        chunks = [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+        chunks = random_cuts(data, rng, 50)
         out = decode_all(PolhemusDecoder(), chunks)
         check(out.samples, good)
         assert Counter(out.rejects) == expected
@@ -178,8 +185,7 @@ def fastrak_binary_faults(n_good: int = 50):
 
 def test_fastrak_binary_faults_counted(rng):
     data, good, expected = fastrak_binary_faults()
-    cuts = sorted(rng.choice(len(data), size=40, replace=False))
-    chunks = [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+    chunks = random_cuts(data, rng, 40)
     out = decode_all(PolhemusDecoder(variant="fastrak"), chunks, t_read=7.0)
     assert [s.tracker for s in out.samples] == [str(st_) for st_, _ in good]
     for s, (_, pos) in zip(out.samples, good, strict=True):
@@ -220,10 +226,7 @@ def test_fastrak_ascii_faults_counted():
     variant=st.sampled_from(["liberty", "fastrak", "fastrak-ascii"]),
 )
 def test_fuzz_arbitrary_bytes_never_raise(data, split, variant):
-    dec = PolhemusDecoder(variant=variant)
-    for i in range(0, len(data), split):
-        assert all(s.is_finite for s in dec.feed(data[i : i + split], 0.0).samples)
-    dec.flush(0.0)
+    feed_checking_finite(PolhemusDecoder(variant=variant), pieces(data, split))
 
 
 _pos = st.tuples(*[st.floats(-2.0, 2.0, width=32)] * 3)
@@ -241,7 +244,7 @@ def test_fuzz_every_liberty_record_in_garbage_is_found(positions, garbage, split
         parts += [garbage[i % len(garbage)], encode_liberty(1, pos, timestamp_ms=i + 1)]
     parts.append(garbage[-1])
     data = b"".join(parts)
-    out = decode_all(PolhemusDecoder(), [data[i : i + split] for i in range(0, len(data), split)])
+    out = decode_all(PolhemusDecoder(), pieces(data, split))
     assert [s.t for s in out.samples] == [(i + 1) / 1000 for i in range(len(positions))]
 
 
@@ -278,7 +281,7 @@ def test_fuzz_every_fastrak_ascii_record_in_garbage_is_found(positions, garbage,
     parts.append(garbage[-1])
     data = b"".join(parts)
     dec = PolhemusDecoder(variant="fastrak-ascii")
-    out = decode_all(dec, [data[i : i + split] for i in range(0, len(data), split)])
+    out = decode_all(dec, pieces(data, split))
     got = [(s.tracker, s.position) for s in out.samples]
     want = [str(1 + i % 4) for i in range(len(positions))]
     assert [t for t, _ in got] == want
