@@ -17,6 +17,8 @@ import subprocess
 import sys
 import threading
 import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +115,55 @@ def assert_matches(records: list[dict], expected: dict[str, dict[float, tuple]])
         assert err <= 1e-9, (tracker, err)
 
 
+@dataclass
+class TwoProcessRun:
+    """What :func:`emulate_then_run` saw: both exit codes, both stderr texts, the UDP records."""
+
+    emulator_code: int
+    emulator_err: str
+    run_code: int
+    run_err: str
+    records: list[dict]
+
+
+def emulate_then_run(
+    recording: Path,
+    target: str,
+    source_for: Callable[[str], str],
+    *,
+    emulator_args: Sequence[str] = (),
+    stop_emulator: bool = False,
+) -> TwoProcessRun:
+    """``mlsstream emulate RECORDING --as TARGET`` and ``mlsstream run SOURCE`` as two processes.
+
+    The emulator prints its pty path; ``source_for(path)`` gives the source URL of the
+    reader, which smooths in fixed-lag mode (lag 0.05 s, time scale 0.03) into a UDP
+    sink on 127.0.0.1.  ``stop_emulator`` sends SIGTERM once the reader is done (for an
+    emulator that lingers).
+    """
+    udp = UdpCollector()
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "mlsstream", "emulate", str(recording), "--as", target,
+         "--speed", "8", "--wait", "60", *emulator_args],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        path = emulator.stdout.readline().strip()
+        assert path.startswith("/dev/")
+        run = subprocess.run(
+            [sys.executable, "-m", "mlsstream", "run", source_for(path),
+             "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
+             "--sink", f"udp://127.0.0.1:{udp.port}"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+        if stop_emulator:
+            emulator.send_signal(signal.SIGTERM)
+        emulator_err = emulator.communicate(timeout=60)[1]
+    finally:
+        if emulator.poll() is None:
+            emulator.kill()
+        records = udp.close()
+    return TwoProcessRun(emulator.returncode, emulator_err, run.returncode, run.stderr, records)
+
+
 def emulate_and_read(
     samples: list, protocol: str, options: str = "", *, settle: float = 1.0
 ) -> tuple[list, EmulationStats, Source]:
@@ -162,28 +213,15 @@ def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing(tm
     The first 4 s of two_hands: two trackers and the left hand's occlusion at 3.0-3.25 s.
     """
     recording = first_seconds(TWO_HANDS, 4.0, tmp_path)
-    udp = UdpCollector()
-    emulator = subprocess.Popen(
-        [sys.executable, "-m", "mlsstream", "emulate", str(recording), "--as", "serial:csv",
-         "--speed", "8", "--wait", "60"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        path = emulator.stdout.readline().strip()
-        assert path.startswith("/dev/")
-        run = subprocess.run(
-            [sys.executable, "-m", "mlsstream", "run", f"serial:{path}?protocol=csv&reconnect=0",
-             "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
-             "--sink", f"udp://127.0.0.1:{udp.port}"],
-            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
-        emulator_err = emulator.communicate(timeout=60)[1]
-    finally:
-        if emulator.poll() is None:
-            emulator.kill()
-        records = udp.close()
-    assert emulator.returncode == 0, emulator_err
-    assert run.returncode == 0, run.stderr
-    assert "received 697 = emitted 697 + rejected 0 + dropped 0" in run.stderr  # 720 - 23 gaps
-    assert_matches(records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03))
+    done = emulate_then_run(
+        recording, "serial:csv", lambda path: f"serial:{path}?protocol=csv&reconnect=0"
+    )
+    assert done.emulator_code == 0, done.emulator_err
+    assert done.run_code == 0, done.run_err
+    assert "received 697 = emitted 697 + rejected 0 + dropped 0" in done.run_err  # 720 - 23 gaps
+    assert_matches(
+        done.records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03)
+    )
 
 
 def test_polhemus_emulation_delivers_every_station():
@@ -307,30 +345,20 @@ def test_two_processes_emulated_slcan_adapter_to_udp_equals_offline_smoothing(tm
     pytest.importorskip("cantools")
     dbc, mapping = write_mapping_files(tmp_path, SLCAN_DBC, SLCAN_MAP)
     recording = first_seconds(HELIX, 4.0, tmp_path)
-    udp = UdpCollector()
-    emulator = subprocess.Popen(
-        [sys.executable, "-m", "mlsstream", "emulate", str(recording), "--as",
-         f"can:slcan?map={mapping}&dbc={dbc}", "--speed", "8", "--wait", "60",
-         "--linger", "10"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        path = emulator.stdout.readline().strip()
-        assert path.startswith("/dev/")
-        run = subprocess.run(
-            [sys.executable, "-m", "mlsstream", "run",
-             (f"can:slcan/{path}?map={mapping}&dbc={dbc}&bitrate=500000&idle_timeout=1"
-             "&sleep_after_open=0"),
-             "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
-             "--sink", f"udp://127.0.0.1:{udp.port}"],
-            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
-        emulator.send_signal(signal.SIGTERM)  # the reader is done: stop lingering
-        emulator_err = emulator.communicate(timeout=60)[1]
-    finally:
-        if emulator.poll() is None:
-            emulator.kill()
-        records = udp.close()
-    assert emulator.returncode == 0, emulator_err
-    assert "sent 480 samples (960 records" in emulator_err
-    assert run.returncode == 0, run.stderr
-    assert "emitted 480" in run.stderr
-    assert_matches(records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03))
+    done = emulate_then_run(
+        recording,
+        f"can:slcan?map={mapping}&dbc={dbc}",
+        lambda path: (
+            f"can:slcan/{path}?map={mapping}&dbc={dbc}&bitrate=500000&idle_timeout=1"
+            "&sleep_after_open=0"
+        ),
+        emulator_args=["--linger", "10"],
+        stop_emulator=True,  # the reader is done: stop lingering
+    )
+    assert done.emulator_code == 0, done.emulator_err
+    assert "sent 480 samples (960 records" in done.emulator_err
+    assert done.run_code == 0, done.run_err
+    assert "emitted 480" in done.run_err
+    assert_matches(
+        done.records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03)
+    )
