@@ -588,6 +588,30 @@ def stop_on_signals(
             signal.signal(s, old)
 
 
+@contextlib.contextmanager
+def stop_after(stop: threading.Event, seconds: float | None) -> Iterator[None]:
+    """Set ``stop`` once ``seconds`` have passed while the block runs (None: never).
+
+    Parameters
+    ----------
+    stop : threading.Event
+        The event :func:`run` watches.
+    seconds : float or None
+        Wall-clock seconds (a ``--duration`` option); the timer is cancelled when the
+        block ends first.
+    """
+    if seconds is None:
+        yield
+        return
+    timer = threading.Timer(seconds, stop.set)
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
 def progress_bar(fraction: float, width: int = 24) -> str:
     """A text progress bar such as ``[#########.......]  56%``.
 

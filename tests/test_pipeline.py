@@ -17,7 +17,7 @@ import pytest
 
 from adapters.replay import RecordingSource
 from mlsstream.errors import SourceError
-from mlsstream.pipeline import DropOldestQueue, LatencyHistogram, run, status_line
+from mlsstream.pipeline import DropOldestQueue, LatencyHistogram, run, status_line, stop_after
 from mlsstream.sample import Flag, Sample
 from mlsstream.sinks import CallbackSink
 from mlsstream.sources import SourceStats
@@ -322,3 +322,15 @@ def test_after_stop_a_backlog_is_smoothed_for_drain_timeout_then_counted():
     assert stats.emitted == len(got) == n - unprocessed
     assert stats.balanced
     assert got == _samples(n)[: len(got)]  # the oldest were smoothed, in order
+
+
+def test_stop_after_sets_the_event_unless_the_block_ends_first():
+    stop = threading.Event()
+    with stop_after(stop, None):
+        pass
+    with stop_after(stop, 0.01):
+        assert stop.wait(30)  # set by the timer
+    early = threading.Event()
+    with stop_after(early, 0.05):
+        pass  # ends first: the timer is cancelled
+    assert not early.wait(0.5)

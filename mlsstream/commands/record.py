@@ -9,7 +9,7 @@ import threading
 from pathlib import Path
 
 from mlsstream.errors import ConfigError
-from mlsstream.pipeline import PassThroughSmoother, run, stop_on_signals
+from mlsstream.pipeline import PassThroughSmoother, run, stop_after, stop_on_signals
 from mlsstream.sample import Sample
 from mlsstream.sinks import CallbackSink, CsvFileSink
 from mlsstream.sources import open_source
@@ -26,17 +26,8 @@ def main(args: argparse.Namespace) -> int:
     kept: list[Sample] = []
     sink = CsvFileSink(args.out) if kind == "csv" else CallbackSink(kept.append)
     stop = threading.Event()
-    timer = None
-    if args.duration is not None:
-        timer = threading.Timer(args.duration, stop.set)
-        timer.daemon = True
-        timer.start()
-    try:
-        with stop_on_signals(stop) as received:
-            stats = run(source, PassThroughSmoother(), [sink], stop=stop)
-    finally:
-        if timer is not None:
-            timer.cancel()
+    with stop_after(stop, args.duration), stop_on_signals(stop) as received:
+        stats = run(source, PassThroughSmoother(), [sink], stop=stop)
     if kind != "csv":
         write_recording(args.out, kept)
     if not args.quiet:

@@ -11,7 +11,13 @@ from typing import Any
 
 from mlsstream.commands.options import add_smoother_arguments, smoother_params
 from mlsstream.errors import ConfigError
-from mlsstream.pipeline import PassThroughSmoother, run, status_line, stop_on_signals
+from mlsstream.pipeline import (
+    PassThroughSmoother,
+    run,
+    status_line,
+    stop_after,
+    stop_on_signals,
+)
 from mlsstream.sinks import open_sinks
 from mlsstream.sources import open_source
 
@@ -103,15 +109,10 @@ def main(args: argparse.Namespace) -> int:
                 src.close()
         raise
     stop = threading.Event()
-    timer = None
-    if args.duration is not None:
-        timer = threading.Timer(args.duration, stop.set)
-        timer.daemon = True
-        timer.start()
     show = {"auto": sys.stderr.isatty(), "always": True, "never": False}[args.status]
     printer = StatusPrinter(sys.stderr, show and not args.quiet)
     try:
-        with stop_on_signals(stop) as received:
+        with stop_after(stop, args.duration), stop_on_signals(stop) as received:
             stats = run(
                 sources,
                 smoother,
@@ -122,8 +123,6 @@ def main(args: argparse.Namespace) -> int:
                 status=printer,
             )
     finally:
-        if timer is not None:
-            timer.cancel()
         printer.clear()
     if not args.quiet:
         print(stats.summary(), file=sys.stderr)
