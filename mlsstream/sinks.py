@@ -29,14 +29,12 @@ Network sinks default to 127.0.0.1.  Formatting is pure
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 import math
 import os
 import socket
 import sys
 from collections.abc import Callable, Sequence
-from importlib.metadata import entry_points
 from pathlib import Path
 from typing import IO, Protocol, runtime_checkable
 from urllib.parse import urlsplit
@@ -44,7 +42,7 @@ from urllib.parse import urlsplit
 from mlsstream.atomic import commit_temp, temp_beside
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
-from mlsstream.sources import parse_options
+from mlsstream.sources import load_factory, parse_options, scheme_registry
 
 
 @runtime_checkable
@@ -331,10 +329,7 @@ SINKS: dict[str, str] = {
 
 def sink_registry() -> dict[str, str]:
     """Built-in sink schemes plus those of the entry-point group ``mlsstream.sinks``."""
-    schemes = dict(SINKS)
-    for ep in entry_points(group="mlsstream.sinks"):
-        schemes.setdefault(ep.name, ep.value)
-    return schemes
+    return scheme_registry(SINKS, "mlsstream.sinks")
 
 
 def open_sink(url: str) -> Sink:
@@ -356,8 +351,7 @@ def open_sink(url: str) -> Sink:
         raise ConfigError(
             f"sink must look like SCHEME:SPEC with SCHEME one of {known}, got {url!r}"
         )
-    module_name, _, attr = schemes[scheme].partition(":")
-    sink = getattr(importlib.import_module(module_name), attr)(spec)
+    sink = load_factory(schemes[scheme])(spec)
     with contextlib.suppress(AttributeError):
         sink.url = url  # names the sink in the run's accounting
     return sink

@@ -64,12 +64,42 @@ SCHEMES: dict[str, str] = {
 }
 
 
-def source_registry() -> dict[str, str]:
-    """Built-in source schemes plus those of the entry-point group ``mlsstream.sources``."""
-    schemes = dict(SCHEMES)
-    for ep in entry_points(group="mlsstream.sources"):
+def scheme_registry(builtin: Mapping[str, str], group: str) -> dict[str, str]:
+    """``builtin`` schemes plus those of the entry-point ``group`` (built-ins win a clash).
+
+    Parameters
+    ----------
+    builtin : mapping
+        Scheme name -> ``"module:factory"``.
+    group : str
+        Entry-point group, e.g. ``"mlsstream.sources"``.
+    """
+    schemes = dict(builtin)
+    for ep in entry_points(group=group):
         schemes.setdefault(ep.name, ep.value)
     return schemes
+
+
+def load_factory(target: str) -> Callable[[str], Any]:
+    """Import and return the factory named by ``"module:attr"`` (a registry value).
+
+    Raises
+    ------
+    AdapterUnavailableError
+        Importing the module needs an optional dependency that is not installed.
+
+    Examples
+    --------
+    >>> load_factory("mlsstream.sources:open_source").__name__
+    'open_source'
+    """
+    module_name, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module_name), attr)
+
+
+def source_registry() -> dict[str, str]:
+    """Built-in source schemes plus those of the entry-point group ``mlsstream.sources``."""
+    return scheme_registry(SCHEMES, "mlsstream.sources")
 
 
 _registry = source_registry  # the name used before it was public
@@ -81,8 +111,7 @@ def resolve(scheme: str) -> Callable[[str], Source]:
     if scheme not in schemes:
         known = ", ".join(sorted(schemes))
         raise ConfigError(f"source scheme must be one of {known}, got {scheme!r}")
-    module_name, _, attr = schemes[scheme].partition(":")
-    return getattr(importlib.import_module(module_name), attr)
+    return load_factory(schemes[scheme])
 
 
 def open_source(url: str) -> Source:
