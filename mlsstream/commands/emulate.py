@@ -56,16 +56,20 @@ def main(args: argparse.Namespace) -> int:
             stats = _serial(spec, samples, args, stop)
         else:
             stats = _can(spec, samples, args, stop)
-    if not args.quiet:
-        print(
-            f"mlsstream emulate: sent {stats.samples} samples ({stats.records} records, "
-            f"{stats.bytes} bytes), skipped {stats.skipped_gaps} gaps"
-            + "".join(f"; {e}" for e in stats.errors),
-            file=sys.stderr,
-        )
+    _say(
+        args,
+        f"sent {stats.samples} samples ({stats.records} records, {stats.bytes} bytes), "
+        f"skipped {stats.skipped_gaps} gaps" + "".join(f"; {e}" for e in stats.errors),
+    )
     if signal.SIGINT in received:
         return 130
     return 1 if stats.errors else 0
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    """A progress message on stderr, unless ``--quiet``."""
+    if not args.quiet:
+        print(f"mlsstream emulate: {text}", file=sys.stderr, flush=True)
 
 
 def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
@@ -78,13 +82,7 @@ def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event)
     device = PtyDevice()
     try:
         print(device.path, flush=True)
-        if not args.quiet:
-            print(
-                f"mlsstream emulate: {args.recording} as serial:{protocol} on {device.path}; "
-                "waiting for a reader",
-                file=sys.stderr,
-                flush=True,
-            )
+        _say(args, f"{args.recording} as serial:{protocol} on {device.path}; waiting for a reader")
         stats = serve_serial(
             samples, device, encode, speed=args.speed, stop=stop, reader_timeout=args.wait
         )
@@ -105,12 +103,7 @@ def _can(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
         return _slcan_pty(samples, mapping, args, stop)
     bus = open_bus(interface, channel, None, **kwargs)
     try:
-        if not args.quiet:
-            print(
-                f"mlsstream emulate: {args.recording} on can {interface}/{channel}",
-                file=sys.stderr,
-                flush=True,
-            )
+        _say(args, f"{args.recording} on can {interface}/{channel}")
         return serve_can(samples, bus, mapping, speed=args.speed, stop=stop)
     finally:
         bus.shutdown()
@@ -122,13 +115,11 @@ def _slcan_pty(samples, mapping, args: argparse.Namespace, stop: threading.Event
     device = SlcanDevice()
     try:
         print(device.path, flush=True)
-        if not args.quiet:
-            print(
-                f"mlsstream emulate: {args.recording} as an SLCAN adapter on {device.path}; "
-                "waiting for a host to open the channel",
-                file=sys.stderr,
-                flush=True,
-            )
+        _say(
+            args,
+            f"{args.recording} as an SLCAN adapter on {device.path}; "
+            "waiting for a host to open the channel",
+        )
         if not device.wait_open(stop, timeout=args.wait):
             stats = EmulationStats()
             stats.errors.append("no host opened the SLCAN channel")
