@@ -46,7 +46,6 @@ temporary file beside the target and ``os.replace`` it at the end.
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 from collections.abc import Iterable, Iterator, Sequence
@@ -56,6 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from mlsstream.atomic import atomic_path
+from mlsstream.csvio import csv_rows, header_names
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Flag, FloatArray, Sample
 from mlsstream.sinks import csv_header, format_csv_row, format_float
@@ -152,11 +152,11 @@ def iter_csv(
     stats = stats if stats is not None else SourceStats()
     source = str(path)
     with open(path, newline="", encoding="utf-8") as handle:
-        rows = csv.reader(line for line in handle if not line.lstrip().startswith("#"))
+        rows = (fields for _, fields in csv_rows(handle))
         header = next(rows, None)
         if header is None:
             raise InputError("empty file, expected a header row such as t,x,y,z", source=source)
-        names = [name.strip().lower() for name in header]
+        names = header_names(header)
         it = _pick(names, [time_column.lower()] if time_column else TIME_NAMES)
         if it is None:
             raise InputError(f"no time column (t, time or timestamp) in header {header}", source=source)
@@ -171,8 +171,6 @@ def iter_csv(
         width = len(names)
         monotonic = _Monotonic()
         for row in rows:
-            if not row or (len(row) == 1 and not row[0].strip()):
-                continue
             if len(row) != width:
                 stats.reject("field_count")
                 continue

@@ -19,7 +19,7 @@ import csv
 import io
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,6 +63,48 @@ class PathTable:
         return int(np.count_nonzero(~np.isfinite(self.points).all(axis=1)))
 
 
+def csv_rows(lines: Iterable[str]) -> Iterator[tuple[int, list[str]]]:
+    """The rows of CSV text that hold something, with their line numbers.
+
+    Lines starting with ``#`` (after white space) are comments and never reach the CSV
+    parser, so a quote in a comment cannot swallow the lines after it; blank rows are
+    skipped.  Shared by the strict reader here and the tolerant recording reader
+    (:func:`adapters.recordings.iter_csv`).
+
+    Parameters
+    ----------
+    lines : iterable of str
+        The text, line by line (a file opened with ``newline=""``).
+
+    Yields
+    ------
+    (line, fields)
+        The file line number (1-based) on which the row ends, and its fields.
+
+    Examples
+    --------
+    >>> list(csv_rows(["# made by hand\\n", "t,x,y,z\\n", "\\n", "0,1,2,3\\n"]))
+    [(2, ['t', 'x', 'y', 'z']), (4, ['0', '1', '2', '3'])]
+    """
+    number = 0
+
+    def content() -> Iterator[str]:
+        nonlocal number
+        for number, text in enumerate(lines, 1):  # noqa: B007 - read by the loop below
+            if not text.lstrip().startswith("#"):
+                yield text
+
+    for fields in csv.reader(content()):
+        if not fields or (len(fields) == 1 and not fields[0].strip()):
+            continue
+        yield number, fields
+
+
+def header_names(fields: Sequence[str]) -> list[str]:
+    """Column names of a header row as matched: white space stripped, lower case."""
+    return [f.strip().lower() for f in fields]
+
+
 def _number(text: str, column: str, source: str, line: int) -> float:
     try:
         return float(text)
@@ -87,21 +129,14 @@ def read_path_csv(path: str | os.PathLike[str]) -> PathTable:
         raise InputError(f"cannot read: {err.strerror}", source=source) from None
     except UnicodeDecodeError:
         raise InputError("not a UTF-8 text file", source=source) from None
-    rows = csv.reader(io.StringIO(text, newline=""))
     header: list[str] | None = None
-    line = 0
     pts: list[tuple[float, float, float]] = []
     times: list[float] = []
     ids: list[str] = []
     lines: list[int] = []
-    for fields in rows:
-        line = rows.line_num
-        if not fields or (len(fields) == 1 and not fields[0].strip()):
-            continue
-        if fields[0].lstrip().startswith("#"):
-            continue
+    for line, fields in csv_rows(io.StringIO(text, newline="")):
         if header is None:
-            header = [f.strip().lower() for f in fields]
+            header = header_names(fields)
             missing = [c for c in _COORDS if c not in header]
             if missing:
                 raise InputError(
