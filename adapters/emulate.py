@@ -426,7 +426,8 @@ def slcan_line(message: Any) -> bytes:
     """The SLCAN (Lawicel) text line, CR included, that an adapter sends for a received frame.
 
     ``t``/``T`` classic (standard/extended id), ``d``/``D`` CAN FD, ``b``/``B``
-    CAN FD with bit-rate switch; DLC as one hex digit, data as hex.
+    CAN FD with bit-rate switch, ``r``/``R`` remote frame (its DLC, no data);
+    DLC as one hex digit, data as hex.
 
     Examples
     --------
@@ -437,7 +438,9 @@ def slcan_line(message: Any) -> bytes:
     from can.util import len2dlc
 
     data = bytes(message.data)
-    if message.is_fd:
+    if message.is_remote_frame:
+        kind, dlc, data = "r", str(message.dlc), b""
+    elif message.is_fd:
         kind = "b" if message.bitrate_switch else "d"
         dlc = f"{len2dlc(len(data)):X}"
     else:

@@ -23,31 +23,9 @@ from pathlib import Path
 from typing import Self
 
 import can
-from can.util import len2dlc
 
+from adapters.emulate import slcan_line
 from mlsstream.atomic import replace_symlink
-
-
-def slcan_line(msg: can.Message) -> bytes:
-    """The SLCAN text a device sends for ``msg`` (without the trailing CR)."""
-    if msg.is_remote_frame:
-        kind = "R" if msg.is_extended_id else "r"
-        data = ""
-        dlc = str(msg.dlc)
-    else:
-        if msg.is_fd:
-            kind = (
-                ("B" if msg.bitrate_switch else "D")
-                if msg.is_extended_id
-                else ("b" if msg.bitrate_switch else "d")
-            )
-            dlc = f"{len2dlc(len(msg.data)):X}"
-        else:
-            kind = "T" if msg.is_extended_id else "t"
-            dlc = str(len(msg.data))
-        data = bytes(msg.data).hex().upper()
-    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
-    return f"{kind}{ident}{dlc}{data}".encode("ascii")
 
 
 class FakeSlcan:
@@ -115,7 +93,7 @@ class FakeSlcan:
     def send(self, frames: Iterable[can.Message]) -> None:
         """Queue frames; they are written once the host has opened the channel."""
         for msg in frames:
-            self._out.put(slcan_line(msg) + b"\r")
+            self._out.put(slcan_line(msg))
 
     def send_raw(self, line: bytes) -> None:
         """Queue raw bytes (e.g. a malformed line), written in order with the frames."""
