@@ -50,20 +50,16 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
 import math
 import os
-import pty
 import select
-import struct
-import termios
 import threading
 import time
-import tty
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from adapters.ptys import open_raw_pty, open_raw_pty_pair, wait_drained
 from adapters.replay import paced
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, Sample
@@ -198,12 +194,9 @@ class PtyDevice:
     """
 
     def __init__(self) -> None:
-        self.master, slave = pty.openpty()
-        tty.setraw(slave)  # raw before anything is written (protocols.md 3.4, pitfall 3)
-        self.path = os.ttyname(slave)
-        # Close our slave end: while no reader holds the slave open, the master
-        # reports hang-up, which is how we see a reader arrive.
-        os.close(slave)
+        # Our slave end is closed: while no reader holds the slave open, the
+        # master reports hang-up, which is how we see a reader arrive.
+        self.master, self.path = open_raw_pty()
         self.closed = False
 
     def reader_present(self) -> bool:
@@ -262,19 +255,7 @@ class PtyDevice:
         except OSError:
             return False
         try:
-            now = time.monotonic()
-            deadline, empty_since = now + timeout, None
-            while now < deadline:
-                waiting = struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0" * 4))[0]
-                if waiting:
-                    empty_since = None
-                elif empty_since is None:
-                    empty_since = now
-                elif now - empty_since >= quiet:
-                    return True
-                time.sleep(poll)
-                now = time.monotonic()
-            return False
+            return wait_drained(fd, timeout=timeout, quiet=quiet, poll=poll)
         finally:
             os.close(fd)
 
@@ -464,10 +445,7 @@ class SlcanDevice:
     """
 
     def __init__(self) -> None:
-        self.master, self.slave = pty.openpty()
-        tty.setraw(self.master)
-        tty.setraw(self.slave)  # raw before anything is written (protocols.md 3.4)
-        self.path = os.ttyname(self.slave)
+        self.master, self.slave, self.path = open_raw_pty_pair()
         self.opened = threading.Event()
         self.commands: list[bytes] = []
         self._lock = threading.Lock()
@@ -515,19 +493,7 @@ class SlcanDevice:
 
     def wait_consumed(self, timeout: float = 10.0, quiet: float = 0.25) -> bool:
         """Wait until the host has read every line (the slave's queue stays empty ``quiet`` s)."""
-        now = time.monotonic()
-        deadline, empty_since = now + timeout, None
-        while now < deadline:
-            waiting = struct.unpack("i", fcntl.ioctl(self.slave, termios.FIONREAD, b"\0" * 4))[0]
-            if waiting:
-                empty_since = None
-            elif empty_since is None:
-                empty_since = now
-            elif now - empty_since >= quiet:
-                return True
-            time.sleep(0.01)
-            now = time.monotonic()
-        return False
+        return wait_drained(self.slave, timeout=timeout, quiet=quiet, poll=0.01)
 
     def shutdown(self) -> None:
         """Stop answering and close the pty (the host sees the adapter unplugged)."""

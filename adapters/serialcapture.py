@@ -420,13 +420,10 @@ class PtyPlayer:
         self.open_timeout = open_timeout
         self.clock = clock
         self.sleep = sleep
-        import pty
-        import tty
+        from adapters.ptys import open_raw_pty
 
-        self._master, slave = pty.openpty()
-        tty.setraw(slave)
-        self.device = os.ttyname(slave)
-        os.close(slave)  # so that the master reports POLLHUP until a reader opens it
+        # no slave descriptor of ours: the master reports POLLHUP until a reader opens it
+        self._master, self.device = open_raw_pty()
         self.link = Path(link) if link is not None else None
         if self.link is not None:
             replace_symlink(self.link, self.device)
@@ -457,14 +454,9 @@ class PtyPlayer:
         return False
 
     def _queued(self) -> int:
-        import fcntl
-        import termios
+        from adapters.ptys import queued_at
 
-        fd = os.open(self.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        try:
-            return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
-        finally:
-            os.close(fd)
+        return queued_at(self.device)
 
     def drain(self, timeout: float) -> bool:
         """Wait until the reader has read everything written; False on timeout or stop.

@@ -17,19 +17,15 @@ way a serial port may deliver them, for the protocol decoder tests.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import os
-import pty
 import select
-import struct
-import termios
 import threading
 import time
-import tty
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from adapters.ptys import open_raw_pty, queued_at
 from mlsstream.atomic import replace_symlink
 
 #: Generous default timeout for waits in tests (a loaded 2-core CI machine).
@@ -59,22 +55,15 @@ class PtyDevice:
 
     def plug(self) -> None:
         """Create a fresh pty (raw at once) and point the symlink at it."""
-        master, slave = pty.openpty()
-        tty.setraw(slave)  # raw before anything is written (no echo, no CRLF mapping)
-        device = os.ttyname(slave)
+        master, device = open_raw_pty()  # POLLHUP on the master until the host opens it
         self.device = device
-        os.close(slave)  # the master reports POLLHUP until the host opens the slave
         with self._lock:
             self._master = master
         replace_symlink(self.link, device)
 
     def queued(self) -> int:
         """Bytes written to the host that it has not read yet."""
-        fd = os.open(self.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        try:
-            return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
-        finally:
-            os.close(fd)
+        return queued_at(self.device)
 
     def drain(self, until: Callable[[], bool] | None = None, timeout: float = TIMEOUT) -> None:
         """Wait until the host has read everything written (closing a pty drops unread bytes).

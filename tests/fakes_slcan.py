@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import contextlib
 import os
-import pty
 import queue
 import select
 import threading
-import tty
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Self
@@ -25,6 +23,7 @@ from typing import Self
 import can
 
 from adapters.emulate import slcan_line
+from adapters.ptys import open_raw_pty_pair
 from mlsstream.atomic import replace_symlink
 
 
@@ -53,10 +52,7 @@ class FakeSlcan:
         return str(self.link) if self.link is not None else self._tty
 
     def _plug(self) -> None:
-        self.master, self.slave = pty.openpty()
-        tty.setraw(self.master)
-        tty.setraw(self.slave)  # raw before anything is written (protocols.md 3.4, pitfall 3)
-        self._tty = os.ttyname(self.slave)
+        self.master, self.slave, self._tty = open_raw_pty_pair()
         if self.link is not None:
             replace_symlink(self.link, self._tty)
         self.opened.clear()
