@@ -197,6 +197,13 @@ def encode_liberty(
     return header + payload
 
 
+def _fastrak_prefix(station: int, status: bytes) -> bytes:
+    """``'0'``, the station digit and the status byte that open every Fastrak record."""
+    if not 1 <= station <= 9:
+        raise ConfigError(f"station must be 1 to 9, got {station}")
+    return b"0" + str(station).encode() + status[:1]
+
+
 def encode_fastrak_binary(
     station: int,
     position_m: tuple[float, float, float],
@@ -216,12 +223,10 @@ def encode_fastrak_binary(
     (32, b'02 ', b' ')
     """
     items = _layout(items, FASTRAK_BINARY_ITEMS, "fastrak")
-    if not 1 <= station <= 9:
-        raise ConfigError(f"station must be 1 to 9, got {station}")
+    prefix = _fastrak_prefix(station, status)
     scale = _check_units(units)
     position = tuple(c / scale for c in position_m)
-    payload = _binary_items(items, position, quaternion, euler_deg, 0, 0)
-    return b"0" + str(station).encode() + status[:1] + payload
+    return prefix + _binary_items(items, position, quaternion, euler_deg, 0, 0)
 
 
 def format_fastrak_ascii(
@@ -246,10 +251,8 @@ def format_fastrak_ascii(
     b'01   12.34  -5.60   7.00  90.00  -1.50   0.25\\r\\n'
     """
     items = _layout(items, FASTRAK_ASCII_ITEMS, "fastrak-ascii")
-    if not 1 <= station <= 9:
-        raise ConfigError(f"station must be 1 to 9, got {station}")
+    parts = [_fastrak_prefix(station, status)]
     scale = _check_units(units)
-    parts = [b"0", str(station).encode(), status[:1]]
     for item in items:
         if item == 0:
             parts.append(b" ")
@@ -351,6 +354,20 @@ def parse_liberty(
     return PolhemusRecord(station, position, orientation, stamp, 0 if error == 0x20 else error)
 
 
+def _fastrak_header(record: bytes | bytearray, stations: int) -> tuple[int, int]:
+    """Check the ``'0'``, station digit and status byte of a Fastrak record.
+
+    Returns the station and the error code (0 for the status ``' '``); raises
+    :class:`RecordError` (``bad_station``, ``bad_status``).
+    """
+    if record[0] != 0x30 or not 1 <= record[1] - 0x30 <= stations:
+        raise RecordError("bad_station", repr(bytes(record[:2])))
+    status = record[2]
+    if status != 0x20 and not (0x41 <= status <= 0x5A or 0x61 <= status <= 0x7A):
+        raise RecordError("bad_status", repr(status))
+    return record[1] - 0x30, 0 if status == 0x20 else status
+
+
 def parse_fastrak_binary(
     frame: bytes | bytearray,
     *,
@@ -363,20 +380,14 @@ def parse_fastrak_binary(
     size = 3 + _payload_size(items, FASTRAK_BINARY_ITEMS)
     if len(frame) != size:
         raise RecordError("bad_length", f"{len(frame)} bytes, expected {size}")
-    if frame[0] != 0x30 or not 1 <= frame[1] - 0x30 <= stations:
-        raise RecordError("bad_station", repr(bytes(frame[:2])))
-    status = frame[2]
-    if status != 0x20 and not (0x41 <= status <= 0x5A or 0x61 <= status <= 0x7A):
-        raise RecordError("bad_status", repr(status))
+    station, status = _fastrak_header(frame, stations)
     if not _terminators_ok(frame, 3, items, FASTRAK_BINARY_ITEMS):
         raise RecordError("bad_terminator")
     position, orientation, _ = _binary_values(
         frame, 3, items, FASTRAK_BINARY_ITEMS, _check_units(units)
     )
     check_position(position, max_abs_m)
-    return PolhemusRecord(
-        frame[1] - 0x30, position, orientation, None, 0 if status == 0x20 else status
-    )
+    return PolhemusRecord(station, position, orientation, None, status)
 
 
 def parse_fastrak_ascii(
@@ -398,11 +409,7 @@ def parse_fastrak_ascii(
     size = 3 + _payload_size(items, FASTRAK_ASCII_ITEMS) - 2  # CRLF stripped
     if len(line) != size:
         raise RecordError("bad_length", f"{len(line)} characters, expected {size}")
-    if line[0] != 0x30 or not 1 <= line[1] - 0x30 <= stations:
-        raise RecordError("bad_station", repr(line[:2]))
-    status = line[2]
-    if status != 0x20 and not (0x41 <= status <= 0x5A or 0x61 <= status <= 0x7A):
-        raise RecordError("bad_status", repr(status))
+    station, status = _fastrak_header(line, stations)
     scale = _check_units(units)
     position = orientation = None
     off = 3
@@ -420,9 +427,7 @@ def parse_fastrak_ascii(
             raise RecordError("bad_terminator")
         off += FASTRAK_ASCII_ITEMS[item]
     check_position(position, max_abs_m)
-    return PolhemusRecord(
-        line[1] - 0x30, position, orientation, None, 0 if status == 0x20 else status
-    )
+    return PolhemusRecord(station, position, orientation, None, status)
 
 
 # --------------------------------------------------------------------------- stream decoders
