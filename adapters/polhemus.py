@@ -56,6 +56,7 @@ from adapters.framing import (
     parse_bool,
     parse_float,
     parse_int,
+    scan_frames,
     unit_scale,
 )
 from mlsstream.errors import ConfigError
@@ -196,6 +197,13 @@ def encode_liberty(
     return header + payload
 
 
+def _fastrak_prefix(station: int, status: bytes) -> bytes:
+    """``'0'``, the station digit and the status byte that open every Fastrak record."""
+    if not 1 <= station <= 9:
+        raise ConfigError(f"station must be 1 to 9, got {station}")
+    return b"0" + str(station).encode() + status[:1]
+
+
 def encode_fastrak_binary(
     station: int,
     position_m: tuple[float, float, float],
@@ -215,12 +223,10 @@ def encode_fastrak_binary(
     (32, b'02 ', b' ')
     """
     items = _layout(items, FASTRAK_BINARY_ITEMS, "fastrak")
-    if not 1 <= station <= 9:
-        raise ConfigError(f"station must be 1 to 9, got {station}")
+    prefix = _fastrak_prefix(station, status)
     scale = _check_units(units)
     position = tuple(c / scale for c in position_m)
-    payload = _binary_items(items, position, quaternion, euler_deg, 0, 0)
-    return b"0" + str(station).encode() + status[:1] + payload
+    return prefix + _binary_items(items, position, quaternion, euler_deg, 0, 0)
 
 
 def format_fastrak_ascii(
@@ -245,10 +251,8 @@ def format_fastrak_ascii(
     b'01   12.34  -5.60   7.00  90.00  -1.50   0.25\\r\\n'
     """
     items = _layout(items, FASTRAK_ASCII_ITEMS, "fastrak-ascii")
-    if not 1 <= station <= 9:
-        raise ConfigError(f"station must be 1 to 9, got {station}")
+    parts = [_fastrak_prefix(station, status)]
     scale = _check_units(units)
-    parts = [b"0", str(station).encode(), status[:1]]
     for item in items:
         if item == 0:
             parts.append(b" ")
@@ -350,6 +354,20 @@ def parse_liberty(
     return PolhemusRecord(station, position, orientation, stamp, 0 if error == 0x20 else error)
 
 
+def _fastrak_header(record: bytes | bytearray, stations: int) -> tuple[int, int]:
+    """Check the ``'0'``, station digit and status byte of a Fastrak record.
+
+    Returns the station and the error code (0 for the status ``' '``); raises
+    :class:`RecordError` (``bad_station``, ``bad_status``).
+    """
+    if record[0] != 0x30 or not 1 <= record[1] - 0x30 <= stations:
+        raise RecordError("bad_station", repr(bytes(record[:2])))
+    status = record[2]
+    if status != 0x20 and not (0x41 <= status <= 0x5A or 0x61 <= status <= 0x7A):
+        raise RecordError("bad_status", repr(status))
+    return record[1] - 0x30, 0 if status == 0x20 else status
+
+
 def parse_fastrak_binary(
     frame: bytes | bytearray,
     *,
@@ -362,20 +380,14 @@ def parse_fastrak_binary(
     size = 3 + _payload_size(items, FASTRAK_BINARY_ITEMS)
     if len(frame) != size:
         raise RecordError("bad_length", f"{len(frame)} bytes, expected {size}")
-    if frame[0] != 0x30 or not 1 <= frame[1] - 0x30 <= stations:
-        raise RecordError("bad_station", repr(bytes(frame[:2])))
-    status = frame[2]
-    if status != 0x20 and not (0x41 <= status <= 0x5A or 0x61 <= status <= 0x7A):
-        raise RecordError("bad_status", repr(status))
+    station, status = _fastrak_header(frame, stations)
     if not _terminators_ok(frame, 3, items, FASTRAK_BINARY_ITEMS):
         raise RecordError("bad_terminator")
     position, orientation, _ = _binary_values(
         frame, 3, items, FASTRAK_BINARY_ITEMS, _check_units(units)
     )
     check_position(position, max_abs_m)
-    return PolhemusRecord(
-        frame[1] - 0x30, position, orientation, None, 0 if status == 0x20 else status
-    )
+    return PolhemusRecord(station, position, orientation, None, status)
 
 
 def parse_fastrak_ascii(
@@ -397,11 +409,7 @@ def parse_fastrak_ascii(
     size = 3 + _payload_size(items, FASTRAK_ASCII_ITEMS) - 2  # CRLF stripped
     if len(line) != size:
         raise RecordError("bad_length", f"{len(line)} characters, expected {size}")
-    if line[0] != 0x30 or not 1 <= line[1] - 0x30 <= stations:
-        raise RecordError("bad_station", repr(line[:2]))
-    status = line[2]
-    if status != 0x20 and not (0x41 <= status <= 0x5A or 0x61 <= status <= 0x7A):
-        raise RecordError("bad_status", repr(status))
+    station, status = _fastrak_header(line, stations)
     scale = _check_units(units)
     position = orientation = None
     off = 3
@@ -419,9 +427,7 @@ def parse_fastrak_ascii(
             raise RecordError("bad_terminator")
         off += FASTRAK_ASCII_ITEMS[item]
     check_position(position, max_abs_m)
-    return PolhemusRecord(
-        line[1] - 0x30, position, orientation, None, 0 if status == 0x20 else status
-    )
+    return PolhemusRecord(station, position, orientation, None, status)
 
 
 # --------------------------------------------------------------------------- stream decoders
@@ -561,47 +567,29 @@ class PolhemusDecoder:
         if self.variant == "fastrak-ascii":
             return self._feed_lines(data, t_read)
         out = Decoded()
-        buf = self._buf
-        buf += data
-        pos = 0
-        n = len(buf)
-        flen = self._frame_len
-        liberty = self.variant == "liberty"
-        while True:
-            m = self._start.search(buf, pos)
-            if m is None:
-                keep = max(pos, n - 1)  # the last byte may be half a start marker
-                if keep > pos:
-                    self._region.skipped()
-                pos = keep
-                break
-            if m.start() > pos:
-                self._region.skipped()
-            pos = m.start()
-            if liberty and n - pos >= 8:
-                station, count = buf[pos + 2], buf[pos + 6] | (buf[pos + 7] << 8)
-                if not 1 <= station <= self.stations:
-                    out.rejects += self._region.failed("bad_station")
-                    pos += 1
-                    continue
-                if count != self._payload:
-                    out.rejects += self._region.failed("bad_length")
-                    pos += 1
-                    continue
-            if n - pos < flen:
-                break  # wait for the rest
-            frame = buf[pos : pos + flen]
-            try:
-                rec = self._parse(frame)
-            except RecordError as rej:
-                out.rejects += self._region.failed(rej.reason)
-                pos += 1
-                continue
-            out.rejects += self._region.good()
-            pos += flen
-            self._emit(rec, t_read, out)
-        del buf[:pos]
+        self._buf += data
+        scan_frames(
+            self._buf,
+            self._region,
+            self._start,
+            self._frame_length,
+            self._parse,
+            lambda rec: self._emit(rec, t_read, out),
+            out.rejects,
+            marker_len=2,
+        )
         return out
+
+    def _frame_length(self, pos: int, n: int) -> int | str:
+        """The fixed record length, or why a Liberty/Patriot header at ``pos`` is impossible."""
+        buf = self._buf
+        if self.variant == "liberty" and n - pos >= 8:
+            station, count = buf[pos + 2], buf[pos + 6] | (buf[pos + 7] << 8)
+            if not 1 <= station <= self.stations:
+                return "bad_station"
+            if count != self._payload:
+                return "bad_length"
+        return self._frame_len
 
     def _feed_lines(self, data: bytes, t_read: float) -> Decoded:
         lines, rejects = self._lines.push(data)

@@ -29,22 +29,20 @@ Network sinks default to 127.0.0.1.  Formatting is pure
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 import math
 import os
 import socket
 import sys
-import tempfile
-from collections.abc import Callable, Iterator, Sequence
-from importlib.metadata import entry_points
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO, Protocol, runtime_checkable
 from urllib.parse import urlsplit
 
+from mlsstream.atomic import commit_temp, temp_beside
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
-from mlsstream.sources import parse_options
+from mlsstream.sources import load_factory, parse_options, scheme_registry
 
 
 @runtime_checkable
@@ -121,52 +119,6 @@ def format_json(sample: Sample) -> bytes:
         "flags": int(sample.flags),
     }
     return json.dumps(record, separators=(",", ":"), allow_nan=False).encode()
-
-
-# --------------------------------------------------------------------------- atomic files
-
-
-def _new_file_mode(target: Path) -> int:
-    """The mode a plain ``open(target, "w")`` would give (mkstemp makes files 0600)."""
-    try:
-        return target.stat().st_mode & 0o777
-    except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        return 0o666 & ~umask
-
-
-def temp_beside(path: str | os.PathLike[str]) -> Path:
-    """Create an empty temporary file next to ``path`` (same ending) and return its path."""
-    target = Path(path)
-    fd, temp = tempfile.mkstemp(
-        dir=target.parent, prefix=f".{target.name}.", suffix=f".tmp{target.suffix}"
-    )
-    os.close(fd)
-    return Path(temp)
-
-
-def commit_temp(temp: Path, path: str | os.PathLike[str]) -> None:
-    """Give ``temp`` the usual file mode and rename it onto ``path``."""
-    os.chmod(temp, _new_file_mode(Path(path)))
-    os.replace(temp, path)
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
-
-    The temporary file keeps the target's ending (some libraries insist on
-    it) and is removed if the body raises.
-    """
-    temp = temp_beside(path)
-    try:
-        yield temp
-        commit_temp(temp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temp)
-        raise
 
 
 # --------------------------------------------------------------------------- sinks
@@ -377,10 +329,7 @@ SINKS: dict[str, str] = {
 
 def sink_registry() -> dict[str, str]:
     """Built-in sink schemes plus those of the entry-point group ``mlsstream.sinks``."""
-    schemes = dict(SINKS)
-    for ep in entry_points(group="mlsstream.sinks"):
-        schemes.setdefault(ep.name, ep.value)
-    return schemes
+    return scheme_registry(SINKS, "mlsstream.sinks")
 
 
 def open_sink(url: str) -> Sink:
@@ -402,8 +351,7 @@ def open_sink(url: str) -> Sink:
         raise ConfigError(
             f"sink must look like SCHEME:SPEC with SCHEME one of {known}, got {url!r}"
         )
-    module_name, _, attr = schemes[scheme].partition(":")
-    sink = getattr(importlib.import_module(module_name), attr)(spec)
+    sink = load_factory(schemes[scheme])(spec)
     with contextlib.suppress(AttributeError):
         sink.url = url  # names the sink in the run's accounting
     return sink

@@ -13,39 +13,18 @@ from __future__ import annotations
 
 import contextlib
 import os
-import pty
 import queue
 import select
 import threading
-import tty
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Self
 
 import can
-from can.util import len2dlc
 
-
-def slcan_line(msg: can.Message) -> bytes:
-    """The SLCAN text a device sends for ``msg`` (without the trailing CR)."""
-    if msg.is_remote_frame:
-        kind = "R" if msg.is_extended_id else "r"
-        data = ""
-        dlc = str(msg.dlc)
-    else:
-        if msg.is_fd:
-            kind = (
-                ("B" if msg.bitrate_switch else "D")
-                if msg.is_extended_id
-                else ("b" if msg.bitrate_switch else "d")
-            )
-            dlc = f"{len2dlc(len(msg.data)):X}"
-        else:
-            kind = "T" if msg.is_extended_id else "t"
-            dlc = str(len(msg.data))
-        data = bytes(msg.data).hex().upper()
-    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
-    return f"{kind}{ident}{dlc}{data}".encode("ascii")
+from adapters.emulate import slcan_line
+from adapters.ptys import open_raw_pty_pair
+from mlsstream.atomic import replace_symlink
 
 
 class FakeSlcan:
@@ -73,15 +52,9 @@ class FakeSlcan:
         return str(self.link) if self.link is not None else self._tty
 
     def _plug(self) -> None:
-        self.master, self.slave = pty.openpty()
-        tty.setraw(self.master)
-        tty.setraw(self.slave)  # raw before anything is written (protocols.md 3.4, pitfall 3)
-        self._tty = os.ttyname(self.slave)
+        self.master, self.slave, self._tty = open_raw_pty_pair()
         if self.link is not None:
-            tmp = self.link.with_name(self.link.name + ".new")
-            tmp.unlink(missing_ok=True)
-            tmp.symlink_to(self._tty)
-            os.replace(tmp, self.link)
+            replace_symlink(self.link, self._tty)
         self.opened.clear()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, args=(self.master,), daemon=True)
@@ -116,7 +89,7 @@ class FakeSlcan:
     def send(self, frames: Iterable[can.Message]) -> None:
         """Queue frames; they are written once the host has opened the channel."""
         for msg in frames:
-            self._out.put(slcan_line(msg) + b"\r")
+            self._out.put(slcan_line(msg))
 
     def send_raw(self, line: bytes) -> None:
         """Queue raw bytes (e.g. a malformed line), written in order with the frames."""

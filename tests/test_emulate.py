@@ -17,6 +17,8 @@ import subprocess
 import sys
 import threading
 import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,13 +26,14 @@ import pytest
 
 pytest.importorskip("serial")
 
-from adapters.emulate import PtyDevice, serial_encoder, serve_serial
+from adapters.emulate import EmulationStats, PtyDevice, serial_encoder, serve_serial
 from adapters.recordings import read_recording
 from mlsstream.cli import main
 from mlsstream.errors import ConfigError
 from mlsstream.offline import smooth_timed
 from mlsstream.sample import Flag
-from mlsstream.sources import open_source
+from mlsstream.sources import Source, open_source
+from tests.canfixtures import MICROMETRE_FD_DBC, MICROMETRE_FD_MAP, write_mapping_files
 
 ROOT = Path(__file__).resolve().parents[1]
 TWO_HANDS = ROOT / "recordings" / "two_hands.csv"
@@ -112,14 +115,73 @@ def assert_matches(records: list[dict], expected: dict[str, dict[float, tuple]])
         assert err <= 1e-9, (tracker, err)
 
 
-def emulate_and_read(samples: list, protocol: str, options: str = "") -> list:
+@dataclass
+class TwoProcessRun:
+    """What :func:`emulate_then_run` saw: both exit codes, both stderr texts, the UDP records."""
+
+    emulator_code: int
+    emulator_err: str
+    run_code: int
+    run_err: str
+    records: list[dict]
+
+
+def emulate_then_run(
+    recording: Path,
+    target: str,
+    source_for: Callable[[str], str],
+    *,
+    emulator_args: Sequence[str] = (),
+    stop_emulator: bool = False,
+) -> TwoProcessRun:
+    """``mlsstream emulate RECORDING --as TARGET`` and ``mlsstream run SOURCE`` as two processes.
+
+    The emulator prints its pty path; ``source_for(path)`` gives the source URL of the
+    reader, which smooths in fixed-lag mode (lag 0.05 s, time scale 0.03) into a UDP
+    sink on 127.0.0.1.  ``stop_emulator`` sends SIGTERM once the reader is done (for an
+    emulator that lingers).
+    """
+    udp = UdpCollector()
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "mlsstream", "emulate", str(recording), "--as", target,
+         "--speed", "8", "--wait", "60", *emulator_args],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        path = emulator.stdout.readline().strip()
+        assert path.startswith("/dev/")
+        run = subprocess.run(
+            [sys.executable, "-m", "mlsstream", "run", source_for(path),
+             "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
+             "--sink", f"udp://127.0.0.1:{udp.port}"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+        if stop_emulator:
+            emulator.send_signal(signal.SIGTERM)
+        emulator_err = emulator.communicate(timeout=60)[1]
+    finally:
+        if emulator.poll() is None:
+            emulator.kill()
+        records = udp.close()
+    return TwoProcessRun(emulator.returncode, emulator_err, run.returncode, run.stderr, records)
+
+
+def emulate_and_read(
+    samples: list, protocol: str, options: str = "", *, settle: float = 1.0
+) -> tuple[list, EmulationStats, Source]:
     """Serve ``samples`` as a ``protocol`` device on a pty and read them back through
-    ``serial:PATH?protocol=...`` (no reconnection); returns what the source yielded."""
+    ``serial:PATH?protocol=...`` (no reconnection).
+
+    Returns what the source yielded, the emulator's statistics and the (closed) source.
+    """
     device = PtyDevice()
     stop = threading.Event()
-    server = threading.Thread(target=serve_serial,
-                              args=(samples, device, serial_encoder(protocol)),
-                              kwargs={"speed": math.inf, "stop": stop, "settle": 1.0})
+    served: list[EmulationStats] = []
+    server = threading.Thread(
+        target=lambda: served.append(
+            serve_serial(
+                samples, device, serial_encoder(protocol), speed=math.inf, stop=stop, settle=settle
+            )
+        )
+    )
     server.start()
     source = open_source(f"serial:{device.path}?protocol={protocol}{options}&reconnect=0")
     got: list = []
@@ -133,31 +195,13 @@ def emulate_and_read(samples: list, protocol: str, options: str = "") -> list:
         stop.set()
         source.close()
         device.close()
-    return got
+    return got, served[0], source
 
 
 def test_pty_emulation_round_trips_csv_lines_through_the_serial_source():
     samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING]
-    device = PtyDevice()
-    stop = threading.Event()
-    result = {}
-    server = threading.Thread(target=lambda: result.update(
-        stats=serve_serial(samples, device, serial_encoder("csv"), speed=math.inf, stop=stop,
-                           settle=0.3)))
-    server.start()
-    source = open_source(f"serial:{device.path}?protocol=csv&reconnect=0")
-    got = []
-    try:
-        reader = threading.Thread(target=lambda: got.extend(source))
-        reader.start()
-        server.join(60)
-        device.close()
-        reader.join(60)
-    finally:
-        stop.set()
-        source.close()
-        device.close()
-    assert result["stats"].samples == len(samples) == 1440 - 23
+    got, served, source = emulate_and_read(samples, "csv", settle=0.3)
+    assert served.samples == len(samples) == 1440 - 23
     assert [(s.t, s.position, s.tracker) for s in got] == [
         (s.t, s.position, s.tracker) for s in samples]
     assert source.stats.good == len(samples)
@@ -169,34 +213,21 @@ def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing(tm
     The first 4 s of two_hands: two trackers and the left hand's occlusion at 3.0-3.25 s.
     """
     recording = first_seconds(TWO_HANDS, 4.0, tmp_path)
-    udp = UdpCollector()
-    emulator = subprocess.Popen(
-        [sys.executable, "-m", "mlsstream", "emulate", str(recording), "--as", "serial:csv",
-         "--speed", "8", "--wait", "60"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        path = emulator.stdout.readline().strip()
-        assert path.startswith("/dev/")
-        run = subprocess.run(
-            [sys.executable, "-m", "mlsstream", "run", f"serial:{path}?protocol=csv&reconnect=0",
-             "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
-             "--sink", f"udp://127.0.0.1:{udp.port}"],
-            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
-        emulator_err = emulator.communicate(timeout=60)[1]
-    finally:
-        if emulator.poll() is None:
-            emulator.kill()
-        records = udp.close()
-    assert emulator.returncode == 0, emulator_err
-    assert run.returncode == 0, run.stderr
-    assert "received 697 = emitted 697 + rejected 0 + dropped 0" in run.stderr  # 720 - 23 gaps
-    assert_matches(records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03))
+    done = emulate_then_run(
+        recording, "serial:csv", lambda path: f"serial:{path}?protocol=csv&reconnect=0"
+    )
+    assert done.emulator_code == 0, done.emulator_err
+    assert done.run_code == 0, done.run_err
+    assert "received 697 = emitted 697 + rejected 0 + dropped 0" in done.run_err  # 720 - 23 gaps
+    assert_matches(
+        done.records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03)
+    )
 
 
 def test_polhemus_emulation_delivers_every_station():
     """Liberty binary over a pty: float32 inches, so positions agree to 1e-6 m."""
     samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING][:400]
-    got = emulate_and_read(samples, "polhemus")
+    got, _, _ = emulate_and_read(samples, "polhemus")
     stations = {"left": "1", "right": "2"}
     assert len(got) == len(samples)
     for want, have in zip(samples, got, strict=True):
@@ -214,26 +245,6 @@ def test_emulate_rejects_bad_targets(capsys):
 
 # --------------------------------------------------------------------------- CAN
 
-CAN_DBC = """VERSION ""
-NS_ :
-BS_:
-BU_: TRK HOST
-BO_ 800 TRK_POS_UM: 12 TRK
- SG_ X : 0|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
- SG_ Y : 32|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
- SG_ Z : 64|32@1- (1e-06,0) [-2147.483648|2147.483647] "m" HOST
-BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";
-BA_DEF_DEF_ "VFrameFormat" "StandardCAN";
-BA_ "VFrameFormat" BO_ 800 14;
-"""
-
-CAN_MAP = """[can.map]
-x = { message = "TRK_POS_UM", signal = "X" }
-y = { message = "TRK_POS_UM", signal = "Y" }
-z = { message = "TRK_POS_UM", signal = "Z" }
-"""
-
-
 def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
     """`mlsstream emulate --as can:virtual/..` and `mlsstream run can:virtual/..` in one process.
 
@@ -244,10 +255,7 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
     pytest.importorskip("cantools")
     from can.interfaces import virtual
 
-    dbc = tmp_path / "tracker.dbc"
-    dbc.write_text(CAN_DBC)
-    mapping = tmp_path / "map.toml"
-    mapping.write_text(CAN_MAP)
+    dbc, mapping = write_mapping_files(tmp_path, MICROMETRE_FD_DBC, MICROMETRE_FD_MAP)
     recording = first_seconds(HELIX, 4.0, tmp_path)
     channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
     target = f"can:virtual/{channel}?map={mapping}&dbc={dbc}"
@@ -283,7 +291,7 @@ def test_nmea_emulation_round_trips_positions_about_the_first_fix():
     pytest.importorskip("pymap3d")
     # GNSS rates: every 12th sample of a 120 Hz recording is 10 Hz (GGA time has 10 ms steps)
     samples = read_recording(ROOT / "recordings" / "reach_hold.csv")[::12]
-    got = emulate_and_read(samples, "nmea")
+    got, _, _ = emulate_and_read(samples, "nmea")
     assert len(got) == len(samples)
     first = np.array(samples[0].position)
     for want, have in zip(samples, got, strict=True):
@@ -294,7 +302,7 @@ def test_nmea_emulation_round_trips_positions_about_the_first_fix():
 def test_mavlink_emulation_round_trips_through_the_mavlink_decoder():
     pytest.importorskip("pymavlink")
     samples = [s for s in read_recording(TWO_HANDS) if not s.flags & Flag.MISSING][:300]
-    got = emulate_and_read(samples, "mavlink", "&enu=1")
+    got, _, _ = emulate_and_read(samples, "mavlink", "&enu=1")
     assert len(got) == len(samples)
     systems = {"left": "1.1:mocap", "right": "2.1:mocap"}
     for want, have in zip(samples, got, strict=True):
@@ -335,35 +343,22 @@ def test_two_processes_emulated_slcan_adapter_to_udp_equals_offline_smoothing(tm
     """
     pytest.importorskip("can")
     pytest.importorskip("cantools")
-    dbc = tmp_path / "tracker.dbc"
-    dbc.write_text(SLCAN_DBC)
-    mapping = tmp_path / "map.toml"
-    mapping.write_text(SLCAN_MAP)
+    dbc, mapping = write_mapping_files(tmp_path, SLCAN_DBC, SLCAN_MAP)
     recording = first_seconds(HELIX, 4.0, tmp_path)
-    udp = UdpCollector()
-    emulator = subprocess.Popen(
-        [sys.executable, "-m", "mlsstream", "emulate", str(recording), "--as",
-         f"can:slcan?map={mapping}&dbc={dbc}", "--speed", "8", "--wait", "60",
-         "--linger", "10"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        path = emulator.stdout.readline().strip()
-        assert path.startswith("/dev/")
-        run = subprocess.run(
-            [sys.executable, "-m", "mlsstream", "run",
-             (f"can:slcan/{path}?map={mapping}&dbc={dbc}&bitrate=500000&idle_timeout=1"
-             "&sleep_after_open=0"),
-             "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
-             "--sink", f"udp://127.0.0.1:{udp.port}"],
-            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
-        emulator.send_signal(signal.SIGTERM)  # the reader is done: stop lingering
-        emulator_err = emulator.communicate(timeout=60)[1]
-    finally:
-        if emulator.poll() is None:
-            emulator.kill()
-        records = udp.close()
-    assert emulator.returncode == 0, emulator_err
-    assert "sent 480 samples (960 records" in emulator_err
-    assert run.returncode == 0, run.stderr
-    assert "emitted 480" in run.stderr
-    assert_matches(records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03))
+    done = emulate_then_run(
+        recording,
+        f"can:slcan?map={mapping}&dbc={dbc}",
+        lambda path: (
+            f"can:slcan/{path}?map={mapping}&dbc={dbc}&bitrate=500000&idle_timeout=1"
+            "&sleep_after_open=0"
+        ),
+        emulator_args=["--linger", "10"],
+        stop_emulator=True,  # the reader is done: stop lingering
+    )
+    assert done.emulator_code == 0, done.emulator_err
+    assert "sent 480 samples (960 records" in done.emulator_err
+    assert done.run_code == 0, done.run_err
+    assert "emitted 480" in done.run_err
+    assert_matches(
+        done.records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03)
+    )
