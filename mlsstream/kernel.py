@@ -28,9 +28,16 @@ import numpy as np
 
 from mlsstream.config import WINDOW_SCALES, SmootherConfig
 from mlsstream.local import (
+    CORNER_CHI2,
+    CORNER_MIN_SIDE,
+    CORNER_REACH,
+    CORNER_SEP,
+    CORNER_SPANS,
     GAMMA,
     HAMPEL_HALF,
     HAMPEL_NOISES,
+    KNOT_MIN_SIDE,
+    KNOT_STEPS,
     MIN_BANDWIDTH,
     NOISE_BANDWIDTHS,
     RAMP,
@@ -48,6 +55,7 @@ _F_MEAN = int(Flag.FALLBACK_MEAN)
 _F_OUTLIER = int(Flag.OUTLIER)
 _F_INTERPOLATED = int(Flag.INTERPOLATED)
 _F_RAW = int(Flag.FALLBACK_RAW)
+_F_CORNER = int(Flag.CORNER)
 
 # Rows of the per-sample scratch ``rows`` (shape (_ROWS, capacity)): one value per window sample.
 _W = 0  # MLS weights
@@ -60,11 +68,14 @@ _MASK = 9  # 1.0 for an outlier (or the query of a virtual sample)
 _DEV = 10  # distance from the Hampel median, metres (-1: too few neighbours to test)
 _ALLOW = 11  # median step length between the neighbours, metres
 _VALS = 12  # noise residuals (rows 12, 13, 14: three per sample)
-_ROWS = 15
+_CSTAT = 15  # corner statistic of the sample (see local.corner_statistic)
+_CSPAN = 16  # its half-width, samples
+_ROWS = 17
 
 # Slots of the small scratch ``small`` (shape (_SLOTS, 8, 8)).
 _M, _RHS, _SOL, _L, _JA, _JV, _E, _VEC, _COEF, _TCOEF, _COV, _LINE, _PTS, _JT = range(14)
-_SLOTS = 14
+_CG, _CB = 14, 15  # corner test: Gram matrix and right-hand sides (see _corner_gram)
+_SLOTS = 16
 # Rows of small[_VEC]: short vectors.
 _PW, _Y, _U, _PREV, _CAND, _PK, _BUF, _STEPS = range(8)
 
@@ -817,6 +828,235 @@ def _select(
     return True, flags_out, mix_h, mix_s, mix_gain
 
 
+# ----------------------------------------------------------------- automatic corners
+# Kernel twins of local.corner_statistic, find_corner, corner_knot and corner_fit.  The
+# least-squares problems go through their normal equations: the basis of the test,
+# ordered 1, x, .., x**4, x+**2, x+**3, x+ (the null model first, the velocity jump
+# last), so that one Cholesky factor gives both residual sums of squares, and the
+# corner model 1, x, x**2, x+, x+**2 as the rows and columns _HINGE of that Gram matrix.
+
+_HINGE = (0, 1, 2, 7, 5)
+
+
+@_jit
+def _corner_basis(x, knot, pw):
+    """pw[:8] = 1, x, .., x**4, x+**2, x+**3, x+ with x+ = max(x - knot, 0)."""
+    pw[0] = 1.0
+    for a in range(1, 5):
+        pw[a] = pw[a - 1] * x
+    xp = max(x - knot, 0.0)
+    pw[7] = xp
+    pw[5] = xp * xp
+    pw[6] = xp * xp * xp
+
+
+@_jit
+def _corner_gram(tau_all, points, mask, j, lo, hi, scale, knot, nb, small):
+    """Gram matrix small[_CG] and right-hand sides small[_CB] (columns 0..2) of the first
+    ``nb`` basis functions on the measured samples lo..hi-1, positions relative to
+    sample j's; returns (sum of squared positions, number of measured samples)."""
+    g = small[_CG]
+    b = small[_CB]
+    pw = small[_VEC][_PW]
+    for a in range(nb):
+        for c in range(nb):
+            g[a, c] = 0.0
+        for c in range(3):
+            b[a, c] = 0.0
+    yy = 0.0
+    m = 0
+    tj = tau_all[j]
+    for i in range(lo, hi):
+        if mask[i] > 0.0:
+            continue
+        m += 1
+        _corner_basis((tau_all[i] - tj) / scale, knot, pw)
+        y0 = points[i, 0] - points[j, 0]
+        y1 = points[i, 1] - points[j, 1]
+        y2 = points[i, 2] - points[j, 2]
+        yy += y0 * y0 + y1 * y1 + y2 * y2
+        for a in range(nb):
+            pa = pw[a]
+            for c in range(a + 1):
+                g[a, c] += pa * pw[c]
+            b[a, 0] += pa * y0
+            b[a, 1] += pa * y1
+            b[a, 2] += pa * y2
+    for a in range(nb):
+        for c in range(a + 1, nb):
+            g[a, c] = g[c, a]
+    return yy, m
+
+
+@_jit
+def _explained(lmat, b, n, small):
+    """Sums over the 3 columns of z**2, z = lmat^-1 b (forward substitution): in
+    small[_SOL][:n, 0] the running total after each row."""
+    z = small[_SOL]
+    for c in range(3):
+        for i in range(n):
+            acc = b[i, c]
+            for kk in range(i):
+                acc -= lmat[i, kk] * z[kk, 4 + c]
+            z[i, 4 + c] = acc / lmat[i, i]
+    run = 0.0
+    for i in range(n):
+        run += z[i, 4] ** 2 + z[i, 5] ** 2 + z[i, 6] ** 2
+        z[i, 0] = run
+
+
+@_jit
+def _hinge_rss(yy, small):
+    """Residual sum of squares of the corner model from small[_CG], small[_CB] (8 columns)."""
+    g = small[_CG]
+    b = small[_CB]
+    m5 = small[_M]
+    b5 = small[_RHS]
+    for a in range(5):
+        for c in range(5):
+            m5[a, c] = g[_HINGE[a], _HINGE[c]]
+        for c in range(3):
+            b5[a, c] = b[_HINGE[a], c]
+    lmat = small[_L]
+    _cholesky(m5, 5, lmat)
+    _explained(lmat, b5, 5, small)
+    return yy - small[_SOL][4, 0]
+
+
+@_jit
+def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
+    """Kernel twin of local.corner_statistic: (statistic, half-width in samples)."""
+    var = noise * noise
+    best = 0.0
+    span = 0
+    last_lo = -1
+    last_hi = -1
+    for half in CORNER_SPANS:
+        lo = max(0, j - half)
+        hi = min(n_all, j + half + 1)
+        if lo == last_lo and hi == last_hi:
+            break
+        last_lo = lo
+        last_hi = hi
+        before = 0
+        after = 0
+        for i in range(lo, hi):
+            if mask[i] == 0.0:
+                if i < j:
+                    before += 1
+                elif i > j:
+                    after += 1
+        if before < CORNER_MIN_SIDE or after < CORNER_MIN_SIDE:
+            continue
+        scale = max(tau_all[j] - tau_all[lo], tau_all[hi - 1] - tau_all[j])
+        yy, m = _corner_gram(tau_all, points, mask, j, lo, hi, scale, 0.0, 8, small)
+        joined = _hinge_rss(yy, small)
+        dof = 3.0 * (m - 5.0)
+        if joined > var * (dof + gamma * math.sqrt(2.0 * dof)):
+            break
+        lmat = small[_L]
+        _cholesky(small[_CG], 8, lmat)
+        _explained(lmat, small[_CB], 8, small)
+        sol = small[_SOL]
+        best = max(best, (sol[7, 0] - sol[6, 0]) / var)
+        span = half
+    return best, span
+
+
+@_jit
+def _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small):
+    """Kernel twin of local.find_corner: (sample index, half-width), or (-1, 0)."""
+    reach = int(CORNER_REACH * CORNER_SPANS[-1])
+    lo = max(0, k - reach - CORNER_SEP)
+    hi = min(n_all, k + reach + CORNER_SEP + 1)
+    stat = rows[_CSTAT]
+    spans = rows[_CSPAN]
+    for j in range(lo, hi):
+        s, sp = _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small)
+        stat[j] = s
+        spans[j] = sp
+    best = -1
+    best_span = 0
+    for j in range(max(0, k - reach), min(n_all, k + reach + 1)):
+        s = stat[j]
+        if s <= CORNER_CHI2 or abs(k - j) > CORNER_REACH * spans[j]:
+            continue
+        peak = True
+        for i in range(max(lo, j - CORNER_SEP), min(hi, j + CORNER_SEP + 1)):
+            if (i < j and stat[i] >= s) or (i > j and stat[i] > s):
+                peak = False
+                break
+        if not peak:
+            continue
+        if best < 0 or abs(k - j) < abs(k - best):
+            best = j
+            best_span = int(spans[j])
+    return best, best_span
+
+
+@_jit
+def _corner_fit(tau_all, n_all, points, mask, j, half, k, out, small):
+    """Kernel twin of local.corner_fit (with corner_knot): the point into ``out``;
+    returns (noise gain, half-width in seconds)."""
+    lo = max(0, j - half)
+    hi = min(n_all, j + half + 1)
+    tj = tau_all[j]
+    scale = max(tj - tau_all[lo], tau_all[hi - 1] - tj)
+    total = 0
+    for i in range(lo, hi):
+        if mask[i] == 0.0:
+            total += 1
+    best = np.inf
+    where = 0.0
+    a = max(lo, j - CORNER_SEP)
+    b = min(hi - 1, j + CORNER_SEP)
+    for i in range(a, b + 1):
+        steps = KNOT_STEPS if i < b else 1
+        for q in range(steps):
+            xi = tau_all[i] - tj
+            knot = xi + q / KNOT_STEPS * (tau_all[i + 1] - tau_all[i]) if q else xi
+            before = 0
+            for ii in range(lo, hi):
+                if mask[ii] == 0.0 and tau_all[ii] - tj < knot:
+                    before += 1
+            if before < KNOT_MIN_SIDE or total - before < KNOT_MIN_SIDE:
+                continue
+            yy, _m = _corner_gram(tau_all, points, mask, j, lo, hi, scale, knot / scale, 8, small)
+            r = _hinge_rss(yy, small)
+            if r < best:
+                best = r
+                where = knot
+    # the fit at the join: coefficients of the corner model, and ell = W B (B^T W B)^-1 at
+    yy, _m = _corner_gram(tau_all, points, mask, j, lo, hi, scale, where / scale, 8, small)
+    _hinge_rss(yy, small)  # leaves the corner model's Cholesky factor in small[_L]
+    lmat = small[_L]
+    b5 = small[_RHS]
+    pw = small[_VEC][_PW]
+    e = small[_E]
+    _corner_basis((tau_all[k] - tj) / scale, where / scale, pw)
+    for aa in range(5):
+        e[aa, 0] = pw[_HINGE[aa]]
+    coef = small[_COEF]
+    _chol_solve(lmat, b5, 5, 3, coef, small)
+    zsol = small[_TCOEF]
+    _chol_solve(lmat, e, 5, 1, zsol, small)
+    for c in range(3):
+        acc = points[j, c]
+        for aa in range(5):
+            acc += e[aa, 0] * coef[aa, c]
+        out[c] = acc
+    gain = 0.0
+    for i in range(lo, hi):
+        if mask[i] > 0.0:
+            continue
+        _corner_basis((tau_all[i] - tj) / scale, where / scale, pw)
+        ell = 0.0
+        for aa in range(5):
+            ell += pw[_HINGE[aa]] * zsol[aa, 0]
+        gain += ell * ell
+    return 3.0 * gain, scale
+
+
 @_jit
 def _estimate(
     times,
@@ -872,6 +1112,12 @@ def _estimate(
         tau_all[i] = times[i] - tk
         if mask[i] == 0.0 and tau_all[i] > 0.0:
             ahead = True
+    if noise > 0.0 and not virtual:
+        j, half = _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small)
+        if j >= 0:  # the neighbourhood stops at the corner (see local.estimate)
+            gain, hs = _corner_fit(tau_all, n_all, points, mask, j, half, k, out, small)
+            flags_out = _F_CORNER | (_F_OUTLIER if mask[k] > 0.0 else 0)
+            return flags_out, hs / WINDOW_SCALES, floor, gain
     tdeg = time_degree
     deg = degree
     if virtual and not ahead:  # extrapolation: constant velocity at most (see local.estimate)
@@ -961,7 +1207,8 @@ def _tuning() -> tuple[float, ...]:
     return (
         GAMMA, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH, NOISE_BANDWIDTHS, RAMP, SCALE_RATIO,
         SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS, WINDOW_SCALES, DEFAULT_TOL,
-        DEFAULT_MAX_ITER,
+        DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
+        KNOT_MIN_SIDE, KNOT_STEPS, *CORNER_SPANS,
         _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING,
     )  # fmt: skip
 

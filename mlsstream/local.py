@@ -73,6 +73,26 @@ RAMP = 1.0
 #: Margin of the residual test, in standard deviations of the residual's chi-square, at smoothness 1.
 GAMMA = 3.0
 
+# Automatic sharp corners (see find_corner).
+#: Half-widths, in samples, of the windows on which a corner is tested, smallest first.
+CORNER_SPANS = (6, 9, 14, 21, 32, 48)
+#: Corner test threshold on the drop of the residual sum of squares, in noise variances.
+#: Under Gaussian noise the drop is a chi-square with 3 degrees of freedom on any path
+#: the null model fits: P(chi2_3 > 30) = 1.4e-6 per sample and span, below 8.3e-6 per
+#: sample over the 6 spans (about one false corner per 17 minutes of one 120 Hz tracker).
+CORNER_CHI2 = 30.0
+#: A corner is the largest test statistic within this many samples either side.
+CORNER_SEP = 3
+#: Measured samples needed on each side of a tested corner (5: the quartic of the test
+#: is determined by one side alone, so its least-squares problems are never singular).
+CORNER_MIN_SIDE = 5
+#: A corner fit serves queries within this fraction of its half-width from the corner.
+CORNER_REACH = 0.5
+#: The join of a corner fit is placed to this fraction of a sample interval.
+KNOT_STEPS = 4
+#: Measured samples the join of a corner fit keeps on each side.
+KNOT_MIN_SIDE = 3
+
 
 class LocalEstimate(NamedTuple):
     """A smoothed position and how it was obtained.
@@ -249,6 +269,12 @@ def estimate(
     query = medians[k] if spikes[k] and not virtual else points[k]
     floor = noise_bandwidth(noise) if config.bandwidth is None else config.bandwidth
     gamma = GAMMA * config.smoothness
+    if noise > 0.0 and not virtual:
+        corner = find_corner(tau_all, points, keep, k, noise, gamma)
+        if corner is not None:  # the neighbourhood stops at the corner
+            point, gain, half = corner_fit(tau_all, points, keep, corner[0], corner[1], k)
+            flags = Flag.CORNER | (Flag.OUTLIER if spikes[k] else Flag(0))
+            return LocalEstimate(point, flags, half / WINDOW_SCALES, floor, gain)
     scales = time_scales(times, config)
     # One-sided windows serve corners; around a dropout they would only extrapolate.
     sides = (0, -1, 1) if 0 < k < times.size - 1 and not virtual else (0,)
@@ -431,3 +457,163 @@ def _mix_in(est, share: float, point: FloatArray, mix: dict[str, float]) -> None
     mix["h"] += share * est[2]
     mix["s"] += share * est[3]
     mix["gain"] += share * est[4]
+
+
+# ----------------------------------------------------------------- automatic corners
+#
+# A sharp corner is a kink of the path in time: the velocity jumps.  At sample j the
+# test compares, on the window ``j - half .. j + half`` (x the time from t_j, scaled
+# to [-1, 1], and x+ = max(x, 0)):
+#
+# * null: a quartic in time plus jumps of acceleration and jerk at t_j
+#   (1, x, .., x**4, x+**2, x+**3): smooth paths, and the onsets of motion from rest,
+#   whose jerk jumps;
+# * alternative: the null plus a jump of velocity (x+).
+#
+# The models are nested, so under Gaussian noise on any path the null fits, the drop
+# of the residual sum of squares is sigma**2 chi2_3 (one direction per axis).  The
+# window grows through CORNER_SPANS while two quadratics joined at t_j (1, x, x**2,
+# x+, x+**2: the corner model) still fit it (the residual test of the time-scale
+# selection); the statistic is the largest drop.  The power grows fast with the
+# window: for a 72 degree turn at 0.4 m/s, 120 Hz, 2 mm noise the expected drop is
+# about 4, 14 and 46 noise variances at half-widths 21, 32 and 48 samples.
+# A quartic alone as null fired on the cubic onsets of motion of the benchmark, and
+# two quadratics joined with a continuous velocity fired on every smooth curve.  A
+# corner is a sample whose statistic exceeds CORNER_CHI2 and is the largest within
+# CORNER_SEP samples; queries within CORNER_REACH of its half-width take the corner
+# model's value, joined at the best place near the corner (:func:`corner_knot`), so
+# no neighbourhood reaches across the corner.
+
+
+def _hinge_basis(x: FloatArray, knot: float = 0.0) -> FloatArray:
+    xp = np.maximum(x - knot, 0.0)
+    return np.column_stack([np.ones_like(x), x, x * x, xp, xp * xp])
+
+
+def _null_basis(x: FloatArray) -> FloatArray:
+    xp = np.maximum(x, 0.0)
+    return np.column_stack([x**d for d in range(5)] + [xp * xp, xp**3])
+
+
+def _wrss(basis: FloatArray, w: FloatArray, y: FloatArray) -> float:
+    """Weighted residual sum of squares of the least-squares fit of y (m, 3) on basis."""
+    sw = np.sqrt(w)
+    coef = np.linalg.lstsq(basis * sw[:, None], y * sw[:, None], rcond=None)[0]
+    r = y - basis @ coef
+    return float(np.sum(w[:, None] * r * r))
+
+
+def corner_statistic(
+    tau: FloatArray, points: FloatArray, keep: npt.NDArray[np.bool_], j: int, noise: float,
+    gamma: float,
+) -> tuple[float, int]:
+    """The corner test at sample ``j`` of a window: (statistic, half-width in samples).
+
+    ``tau`` (n,) seconds, ``points`` (n, 3) metres, ``keep`` the measured,
+    non-outlier samples, ``noise`` the per-axis noise level (metres, > 0).
+    The statistic is the largest drop (in units of ``noise**2``) of the
+    residual sum of squares when a jump of velocity at ``tau[j]`` joins the
+    null model (see the notes above), over the half-widths of CORNER_SPANS
+    whose windows two quadratics joined at ``tau[j]`` fit; the half-width
+    returned is the largest such one (0 and statistic 0 when none).
+    """
+    n = tau.size
+    best, span = 0.0, 0
+    last = (-1, -1)
+    var = noise * noise
+    for half in CORNER_SPANS:
+        lo, hi = max(0, j - half), min(n, j + half + 1)
+        if (lo, hi) == last:  # the window ends on both sides: no larger span
+            break
+        last = (lo, hi)
+        w = keep[lo:hi].astype(np.float64)
+        if w[: j - lo].sum() < CORNER_MIN_SIDE or w[j - lo + 1 :].sum() < CORNER_MIN_SIDE:
+            continue
+        x = tau[lo:hi] - tau[j]
+        x = x / np.abs(x).max()
+        y = points[lo:hi] - points[j]
+        joined = _wrss(_hinge_basis(x), w, y)
+        dof = 3.0 * (w.sum() - 5.0)
+        if joined > var * (dof + gamma * math.sqrt(2.0 * dof)):
+            break  # the window reaches past the straight-ish pieces
+        null = _null_basis(x)
+        drop = _wrss(null, w, y) - _wrss(np.column_stack([null, np.maximum(x, 0.0)]), w, y)
+        best = max(best, drop / var)
+        span = half
+    return best, span
+
+
+def find_corner(
+    tau: FloatArray, points: FloatArray, keep: npt.NDArray[np.bool_], k: int, noise: float,
+    gamma: float,
+) -> tuple[int, int] | None:
+    """The detected corner whose fit serves query ``k``: (sample index, half-width), or None.
+
+    A corner is a sample ``j`` whose :func:`corner_statistic` exceeds
+    CORNER_CHI2 and is the largest within CORNER_SEP samples (ties: the
+    earlier); it serves the queries within ``CORNER_REACH * half-width``
+    samples.  The nearest serving corner wins (ties: the earlier).
+    """
+    n = tau.size
+    reach = int(CORNER_REACH * CORNER_SPANS[-1])
+    lo, hi = max(0, k - reach - CORNER_SEP), min(n, k + reach + CORNER_SEP + 1)
+    stats = [corner_statistic(tau, points, keep, j, noise, gamma) for j in range(lo, hi)]
+    best = None
+    for j in range(max(0, k - reach), min(n, k + reach + 1)):
+        s, span = stats[j - lo]
+        if s <= CORNER_CHI2 or abs(k - j) > CORNER_REACH * span:
+            continue
+        near = range(max(lo, j - CORNER_SEP), min(hi, j + CORNER_SEP + 1))
+        if any(stats[i - lo][0] >= s if i < j else stats[i - lo][0] > s for i in near if i != j):
+            continue
+        if best is None or abs(k - j) < abs(k - best[0]):
+            best = (j, span)
+    return best
+
+
+def corner_knot(
+    tau: FloatArray, points: FloatArray, keep: npt.NDArray[np.bool_], j: int, half: int
+) -> float:
+    """Where, in seconds relative to ``tau[j]``, two quadratics joined there fit the
+    window ``j - half .. j + half`` best.
+
+    The corner statistic locates a corner only roughly (each sample's test has its own
+    window); here the join moves over a common window, within CORNER_SEP samples of
+    ``j`` in steps of 1 / KNOT_STEPS sample interval, and keeps at least KNOT_MIN_SIDE
+    measured samples on each side.  Ties: the earlier.
+    """
+    lo, hi = max(0, j - half), min(tau.size, j + half + 1)
+    w = keep[lo:hi].astype(np.float64)
+    x = tau[lo:hi] - tau[j]
+    scale = np.abs(x).max()
+    y = points[lo:hi] - points[j]
+    best, where = np.inf, 0.0
+    a, b = max(lo, j - CORNER_SEP), min(hi - 1, j + CORNER_SEP)
+    for i in range(a, b + 1):
+        for q in range(KNOT_STEPS if i < b else 1):
+            knot = x[i - lo] + q / KNOT_STEPS * (x[i + 1 - lo] - x[i - lo]) if q else x[i - lo]
+            before = w[x < knot].sum()
+            if before < KNOT_MIN_SIDE or w.sum() - before < KNOT_MIN_SIDE:
+                continue
+            r = _wrss(_hinge_basis(x / scale, knot / scale), w, y)
+            if r < best:
+                best, where = r, float(knot)
+    return where
+
+
+def corner_fit(
+    tau: FloatArray, points: FloatArray, keep: npt.NDArray[np.bool_], j: int, half: int, k: int
+) -> tuple[FloatArray, float, float]:
+    """Two quadratics in time joined at the :func:`corner_knot` of corner ``j``, fitted on
+    ``j - half .. j + half``, evaluated at ``tau[k]``: (point (3,) metres, noise gain,
+    half-width in seconds)."""
+    lo, hi = max(0, j - half), min(tau.size, j + half + 1)
+    w = keep[lo:hi].astype(np.float64)
+    x = tau[lo:hi] - tau[j]
+    scale = np.abs(x).max()
+    knot = corner_knot(tau, points, keep, j, half) / scale
+    basis = _hinge_basis(x / scale, knot)
+    at = _hinge_basis(np.array([(tau[k] - tau[j]) / scale]), knot)[0]
+    # the fit's value at tau[k] is ell @ points, ell_i = w_i basis_i . (B^T W B)^-1 at
+    ell = w * (basis @ np.linalg.solve(basis.T @ (w[:, None] * basis), at))
+    return ell @ points[lo:hi], 3.0 * float(ell @ ell), float(scale)
