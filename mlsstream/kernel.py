@@ -1112,7 +1112,7 @@ def _estimate(
         tau_all[i] = times[i] - tk
         if mask[i] == 0.0 and tau_all[i] > 0.0:
             ahead = True
-    if noise > 0.0 and not virtual:
+    if noise > 0.0 and not virtual and cross_time:  # offline only, as local.estimate
         j, half = _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small)
         if j >= 0:  # the neighbourhood stops at the corner (see local.estimate)
             gain, hs = _corner_fit(tau_all, n_all, points, mask, j, half, k, out, small)

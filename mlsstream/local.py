@@ -269,7 +269,9 @@ def estimate(
     query = medians[k] if spikes[k] and not virtual else points[k]
     floor = noise_bandwidth(noise) if config.bandwidth is None else config.bandwidth
     gamma = GAMMA * config.smoothness
-    if noise > 0.0 and not virtual:
+    # Offline only (config.cross_on_time is the offline fit): streaming windows see too
+    # little of a corner's future side to detect it before the query has passed it.
+    if noise > 0.0 and not virtual and config.cross_on_time:
         corner = find_corner(tau_all, points, keep, k, noise, gamma)
         if corner is not None:  # the neighbourhood stops at the corner
             point, gain, half = corner_fit(tau_all, points, keep, corner[0], corner[1], k)
@@ -504,7 +506,11 @@ def _wrss(basis: FloatArray, w: FloatArray, y: FloatArray) -> float:
 
 
 def corner_statistic(
-    tau: FloatArray, points: FloatArray, keep: npt.NDArray[np.bool_], j: int, noise: float,
+    tau: FloatArray,
+    points: FloatArray,
+    keep: npt.NDArray[np.bool_],
+    j: int,
+    noise: float,
     gamma: float,
 ) -> tuple[float, int]:
     """The corner test at sample ``j`` of a window: (statistic, half-width in samples).
@@ -544,7 +550,11 @@ def corner_statistic(
 
 
 def find_corner(
-    tau: FloatArray, points: FloatArray, keep: npt.NDArray[np.bool_], k: int, noise: float,
+    tau: FloatArray,
+    points: FloatArray,
+    keep: npt.NDArray[np.bool_],
+    k: int,
+    noise: float,
     gamma: float,
 ) -> tuple[int, int] | None:
     """The detected corner whose fit serves query ``k``: (sample index, half-width), or None.

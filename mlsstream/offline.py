@@ -39,7 +39,8 @@ class TimedResult:
         The effective parameters, with automatic choices filled in
         (``bandwidth`` per tracker in metres, ``noise`` per tracker in metres).
     counts : dict
-        ``emitted``, ``missing``, ``rejected``, ``segments``, ``fallbacks``.
+        ``emitted``, ``missing``, ``rejected``, ``segments``, ``fallbacks``, ``corners``
+        (offline: samples estimated by an automatic corner fit, flagged ``CORNER``).
     """
 
     points: FloatArray
@@ -132,6 +133,7 @@ def smooth_timed(
         "rejected": 0,
         "segments": 0,
         "fallbacks": 0,
+        "corners": 0,
     }
     effective: dict[str, object] = cfg.as_dict()
     if engine not in ENGINES:
@@ -174,6 +176,7 @@ def smooth_timed(
             used_bw.extend(seg_bw)
             counts["emitted"] += seg.size
             counts["fallbacks"] += int(np.count_nonzero(seg_flags & _FALLBACKS))
+            counts["corners"] += int(np.count_nonzero(seg_flags & int(Flag.CORNER)))
         for row in missing:
             bridged = _bridge(tg, pg, float(t[row]), noise, cfg, engine)
             if bridged is not None:
