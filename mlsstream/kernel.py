@@ -29,6 +29,7 @@ import numpy as np
 from mlsstream.config import WINDOW_SCALES, SmootherConfig
 from mlsstream.local import (
     CORNER_CHI2,
+    CORNER_FULL_NULL,
     CORNER_MIN_SIDE,
     CORNER_REACH,
     CORNER_SEP,
@@ -69,8 +70,9 @@ _DEV = 10  # distance from the Hampel median, metres (-1: too few neighbours to 
 _ALLOW = 11  # median step length between the neighbours, metres
 _VALS = 12  # noise residuals (rows 12, 13, 14: three per sample)
 _CSTAT = 15  # corner statistic of the sample (see local.corner_statistic)
-_CSPAN = 16  # its half-width, samples
-_ROWS = 17
+_CLEFT = 16  # its window's samples before the sample
+_CRIGHT = 17  # and after
+_ROWS = 18
 
 # Slots of the small scratch ``small`` (shape (_SLOTS, 8, 8)).
 _M, _RHS, _SOL, _L, _JA, _JV, _E, _VEC, _COEF, _TCOEF, _COV, _LINE, _PTS, _JT = range(14)
@@ -836,6 +838,8 @@ def _select(
 # corner model 1, x, x**2, x+, x+**2 as the rows and columns _HINGE of that Gram matrix.
 
 _HINGE = (0, 1, 2, 7, 5)
+_SHORT = (0, 1, 2, 3, 4, 7)  # the quartic alone as null, then the velocity jump
+_FULL = (0, 1, 2, 3, 4, 5, 6, 7)
 
 
 @_jit
@@ -906,80 +910,130 @@ def _explained(lmat, b, n, small):
 
 
 @_jit
-def _hinge_rss(yy, small):
-    """Residual sum of squares of the corner model from small[_CG], small[_CB] (8 columns)."""
+def _subset_explained(idx, yy, small):
+    """Least squares on the basis functions ``idx`` (a tuple) of small[_CG], small[_CB]:
+    the Cholesky factor into small[_L], the right-hand sides into small[_RHS], and in
+    small[_SOL][:len(idx), 0] the explained sums of squares of each prefix of ``idx``."""
     g = small[_CG]
     b = small[_CB]
-    m5 = small[_M]
-    b5 = small[_RHS]
-    for a in range(5):
-        for c in range(5):
-            m5[a, c] = g[_HINGE[a], _HINGE[c]]
+    m = small[_M]
+    r = small[_RHS]
+    nn = len(idx)
+    for a in range(nn):
+        for c in range(nn):
+            m[a, c] = g[idx[a], idx[c]]
         for c in range(3):
-            b5[a, c] = b[_HINGE[a], c]
-    lmat = small[_L]
-    _cholesky(m5, 5, lmat)
-    _explained(lmat, b5, 5, small)
+            r[a, c] = b[idx[a], c]
+    _cholesky(m, nn, small[_L])
+    _explained(small[_L], r, nn, small)
+
+
+@_jit
+def _hinge_rss(yy, small):
+    """Residual sum of squares of the corner model from small[_CG], small[_CB] (8 columns)."""
+    _subset_explained(_HINGE, yy, small)
     return yy - small[_SOL][4, 0]
 
 
 @_jit
-def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
-    """Kernel twin of local.corner_statistic: (statistic, half-width in samples)."""
+def _corner_window(tau_all, n_all, points, mask, j, left, right, noise, gamma, small):
+    """Kernel twin of local._corner_window: (0, drop), (1, 0.0) for too few samples on a
+    side, (2, 0.0) for a misfit of the corner model."""
+    lo = max(0, j - left)
+    hi = min(n_all, j + right + 1)
+    before = 0
+    after = 0
+    for i in range(lo, hi):
+        if mask[i] == 0.0:
+            if i < j:
+                before += 1
+            elif i > j:
+                after += 1
+    if min(before, after) < CORNER_MIN_SIDE:
+        return 1, 0.0
+    scale = max(tau_all[j] - tau_all[lo], tau_all[hi - 1] - tau_all[j])
+    yy, m = _corner_gram(tau_all, points, mask, j, lo, hi, scale, 0.0, 8, small)
     var = noise * noise
+    dof = 3.0 * (m - 5.0)
+    if _hinge_rss(yy, small) > var * (dof + gamma * math.sqrt(2.0 * dof)):
+        return 2, 0.0
+    sol = small[_SOL]
+    if min(before, after) >= CORNER_FULL_NULL:
+        _subset_explained(_FULL, yy, small)
+        return 0, (sol[7, 0] - sol[6, 0]) / var
+    _subset_explained(_SHORT, yy, small)
+    return 0, (sol[5, 0] - sol[4, 0]) / var
+
+
+@_jit
+def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
+    """Kernel twin of local.corner_statistic: (statistic, samples before, after)."""
     best = 0.0
-    span = 0
-    last_lo = -1
-    last_hi = -1
+    left = 0
+    right = 0
+    grow_left = True
+    grow_right = True
     for half in CORNER_SPANS:
-        lo = max(0, j - half)
-        hi = min(n_all, j + half + 1)
-        if lo == last_lo and hi == last_hi:
-            break
-        last_lo = lo
-        last_hi = hi
-        before = 0
-        after = 0
-        for i in range(lo, hi):
-            if mask[i] == 0.0:
-                if i < j:
-                    before += 1
-                elif i > j:
-                    after += 1
-        if before < CORNER_MIN_SIDE or after < CORNER_MIN_SIDE:
+        if left == 0:
+            code, drop = _corner_window(
+                tau_all, n_all, points, mask, j, half, half, noise, gamma, small
+            )
+            if code == 2:
+                break
+            if code == 0:
+                best = drop
+                left = half
+                right = half
             continue
-        scale = max(tau_all[j] - tau_all[lo], tau_all[hi - 1] - tau_all[j])
-        yy, m = _corner_gram(tau_all, points, mask, j, lo, hi, scale, 0.0, 8, small)
-        joined = _hinge_rss(yy, small)
-        dof = 3.0 * (m - 5.0)
-        if joined > var * (dof + gamma * math.sqrt(2.0 * dof)):
+        for side in range(2):
+            if side == 0:
+                if not grow_left or j - left <= 0:
+                    grow_left = False
+                    continue
+                code, drop = _corner_window(
+                    tau_all, n_all, points, mask, j, half, right, noise, gamma, small
+                )
+                if code != 0:
+                    grow_left = False
+                    continue
+                left = half
+            else:
+                if not grow_right or j + right >= n_all - 1:
+                    grow_right = False
+                    continue
+                code, drop = _corner_window(
+                    tau_all, n_all, points, mask, j, left, half, noise, gamma, small
+                )
+                if code != 0:
+                    grow_right = False
+                    continue
+                right = half
+            best = max(best, drop)
+        if not grow_left and not grow_right:
             break
-        lmat = small[_L]
-        _cholesky(small[_CG], 8, lmat)
-        _explained(lmat, small[_CB], 8, small)
-        sol = small[_SOL]
-        best = max(best, (sol[7, 0] - sol[6, 0]) / var)
-        span = half
-    return best, span
+    return best, left, right
 
 
 @_jit
 def _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small):
-    """Kernel twin of local.find_corner: (sample index, half-width), or (-1, 0)."""
+    """Kernel twin of local.find_corner: (sample index, samples before, after), or -1."""
     reach = int(CORNER_REACH * CORNER_SPANS[-1])
     lo = max(0, k - reach - CORNER_SEP)
     hi = min(n_all, k + reach + CORNER_SEP + 1)
     stat = rows[_CSTAT]
-    spans = rows[_CSPAN]
+    lefts = rows[_CLEFT]
+    rights = rows[_CRIGHT]
     for j in range(lo, hi):
-        s, sp = _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small)
+        s, le, ri = _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small)
         stat[j] = s
-        spans[j] = sp
+        lefts[j] = le
+        rights[j] = ri
     best = -1
-    best_span = 0
     for j in range(max(0, k - reach), min(n_all, k + reach + 1)):
         s = stat[j]
-        if s <= CORNER_CHI2 or abs(k - j) > CORNER_REACH * spans[j]:
+        if s <= CORNER_CHI2 or (j - k) > CORNER_REACH * lefts[j]:
+            continue
+        if (k - j) > CORNER_REACH * rights[j]:
             continue
         peak = True
         for i in range(max(lo, j - CORNER_SEP), min(hi, j + CORNER_SEP + 1)):
@@ -990,16 +1044,17 @@ def _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small):
             continue
         if best < 0 or abs(k - j) < abs(k - best):
             best = j
-            best_span = int(spans[j])
-    return best, best_span
+    if best < 0:
+        return -1, 0, 0
+    return best, int(lefts[best]), int(rights[best])
 
 
 @_jit
-def _corner_fit(tau_all, n_all, points, mask, j, half, k, out, small):
+def _corner_fit(tau_all, n_all, points, mask, j, left, right, k, out, small):
     """Kernel twin of local.corner_fit (with corner_knot): the point into ``out``;
-    returns (noise gain, half-width in seconds)."""
-    lo = max(0, j - half)
-    hi = min(n_all, j + half + 1)
+    returns (noise gain, the window's larger half-width in seconds)."""
+    lo = max(0, j - left)
+    hi = min(n_all, j + right + 1)
     tj = tau_all[j]
     scale = max(tj - tau_all[lo], tau_all[hi - 1] - tj)
     total = 0
@@ -1113,9 +1168,9 @@ def _estimate(
         if mask[i] == 0.0 and tau_all[i] > 0.0:
             ahead = True
     if noise > 0.0 and not virtual and cross_time:  # offline only, as local.estimate
-        j, half = _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small)
+        j, le, ri = _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small)
         if j >= 0:  # the neighbourhood stops at the corner (see local.estimate)
-            gain, hs = _corner_fit(tau_all, n_all, points, mask, j, half, k, out, small)
+            gain, hs = _corner_fit(tau_all, n_all, points, mask, j, le, ri, k, out, small)
             flags_out = _F_CORNER | (_F_OUTLIER if mask[k] > 0.0 else 0)
             return flags_out, hs / WINDOW_SCALES, floor, gain
     tdeg = time_degree
@@ -1207,7 +1262,7 @@ def _tuning() -> tuple[float, ...]:
     return (
         GAMMA, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH, NOISE_BANDWIDTHS, RAMP, SCALE_RATIO,
         SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS, WINDOW_SCALES, DEFAULT_TOL,
-        DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
+        DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
         KNOT_MIN_SIDE, KNOT_STEPS, *CORNER_SPANS,
         _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING,
     )  # fmt: skip

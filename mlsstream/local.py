@@ -86,6 +86,11 @@ CORNER_SEP = 3
 #: Measured samples needed on each side of a tested corner (5: the quartic of the test
 #: is determined by one side alone, so its least-squares problems are never singular).
 CORNER_MIN_SIDE = 5
+#: With fewer measured samples than this on a side, the null model of the corner test is
+#: the quartic alone: over so short a side an acceleration or jerk jump cannot mimic a
+#: velocity jump, and the test keeps its power (measured without a false alarm on the
+#: benchmark's smooth cases, windows cut 5 to 16 samples after the tested sample).
+CORNER_FULL_NULL = 14
 #: A corner fit serves queries within this fraction of its half-width from the corner.
 CORNER_REACH = 0.5
 #: The join of a corner fit is placed to this fraction of a sample interval.
@@ -274,7 +279,7 @@ def estimate(
     if noise > 0.0 and not virtual and config.cross_on_time:
         corner = find_corner(tau_all, points, keep, k, noise, gamma)
         if corner is not None:  # the neighbourhood stops at the corner
-            point, gain, half = corner_fit(tau_all, points, keep, corner[0], corner[1], k)
+            point, gain, half = corner_fit(tau_all, points, keep, *corner, k)
             flags = Flag.CORNER | (Flag.OUTLIER if spikes[k] else Flag(0))
             return LocalEstimate(point, flags, half / WINDOW_SCALES, floor, gain)
     scales = time_scales(times, config)
@@ -505,6 +510,30 @@ def _wrss(basis: FloatArray, w: FloatArray, y: FloatArray) -> float:
     return float(np.sum(w[:, None] * r * r))
 
 
+def _corner_drop(x: FloatArray, w: FloatArray, y: FloatArray, full: bool) -> float:
+    """Drop of the residual sum of squares when a velocity jump at x = 0 joins the null."""
+    null = _null_basis(x) if full else _null_basis(x)[:, :5]
+    return _wrss(null, w, y) - _wrss(np.column_stack([null, np.maximum(x, 0.0)]), w, y)
+
+
+def _corner_window(tau, points, keep, j, left, right, noise, gamma) -> float | None:
+    """The corner test on samples ``j - left .. j + right``: the drop (noise variances);
+    NaN when a side has fewer than CORNER_MIN_SIDE measured samples, None when the
+    corner model misfits the window."""
+    lo, hi = max(0, j - left), min(tau.size, j + right + 1)
+    w = keep[lo:hi].astype(np.float64)
+    before, after = w[: j - lo].sum(), w[j - lo + 1 :].sum()
+    if min(before, after) < CORNER_MIN_SIDE:
+        return math.nan
+    x = tau[lo:hi] - tau[j]
+    x = x / np.abs(x).max()
+    y = points[lo:hi] - points[j]
+    dof = 3.0 * (w.sum() - 5.0)
+    if _wrss(_hinge_basis(x), w, y) > noise * noise * (dof + gamma * math.sqrt(2.0 * dof)):
+        return None  # the window reaches past the straight-ish pieces
+    return _corner_drop(x, w, y, min(before, after) >= CORNER_FULL_NULL) / (noise * noise)
+
+
 def corner_statistic(
     tau: FloatArray,
     points: FloatArray,
@@ -512,41 +541,46 @@ def corner_statistic(
     j: int,
     noise: float,
     gamma: float,
-) -> tuple[float, int]:
-    """The corner test at sample ``j`` of a window: (statistic, half-width in samples).
+) -> tuple[float, int, int]:
+    """The corner test at sample ``j`` of a window: (statistic, samples before, after).
 
     ``tau`` (n,) seconds, ``points`` (n, 3) metres, ``keep`` the measured,
     non-outlier samples, ``noise`` the per-axis noise level (metres, > 0).
     The statistic is the largest drop (in units of ``noise**2``) of the
     residual sum of squares when a jump of velocity at ``tau[j]`` joins the
-    null model (see the notes above), over the half-widths of CORNER_SPANS
-    whose windows two quadratics joined at ``tau[j]`` fit; the half-width
-    returned is the largest such one (0 and statistic 0 when none).
+    null model (see the notes above), over the windows that two quadratics
+    joined at ``tau[j]`` fit: the first half-width of CORNER_SPANS that
+    leaves CORNER_MIN_SIDE measured samples each side, then each side grown
+    on its own (the past first) through the larger ones until the fit fails
+    or the window ends there, so that a side stops short of a neighbouring
+    corner while the other still grows.  Returns the half-widths of the
+    largest accepted window (statistic 0 and 0, 0 when none).
     """
     n = tau.size
-    best, span = 0.0, 0
-    last = (-1, -1)
-    var = noise * noise
+    best, left, right = 0.0, 0, 0
+    growing = [True, True]
     for half in CORNER_SPANS:
-        lo, hi = max(0, j - half), min(n, j + half + 1)
-        if (lo, hi) == last:  # the window ends on both sides: no larger span
-            break
-        last = (lo, hi)
-        w = keep[lo:hi].astype(np.float64)
-        if w[: j - lo].sum() < CORNER_MIN_SIDE or w[j - lo + 1 :].sum() < CORNER_MIN_SIDE:
+        if left == 0:  # no window yet: both sides at once
+            drop = _corner_window(tau, points, keep, j, half, half, noise, gamma)
+            if drop is None:
+                break
+            if not math.isnan(drop):
+                best, left, right = drop, half, half
             continue
-        x = tau[lo:hi] - tau[j]
-        x = x / np.abs(x).max()
-        y = points[lo:hi] - points[j]
-        joined = _wrss(_hinge_basis(x), w, y)
-        dof = 3.0 * (w.sum() - 5.0)
-        if joined > var * (dof + gamma * math.sqrt(2.0 * dof)):
-            break  # the window reaches past the straight-ish pieces
-        null = _null_basis(x)
-        drop = _wrss(null, w, y) - _wrss(np.column_stack([null, np.maximum(x, 0.0)]), w, y)
-        best = max(best, drop / var)
-        span = half
-    return best, span
+        for side in (0, 1):
+            if not growing[side] or (j - left <= 0 if side == 0 else j + right >= n - 1):
+                growing[side] = False  # stopped, or the window ends on this side
+                continue
+            cand = (half, right) if side == 0 else (left, half)
+            drop = _corner_window(tau, points, keep, j, *cand, noise, gamma)
+            if drop is None or math.isnan(drop):
+                growing[side] = False
+                continue
+            best = max(best, drop)
+            left, right = cand
+        if not any(growing):
+            break
+    return best, left, right
 
 
 def find_corner(
@@ -556,13 +590,15 @@ def find_corner(
     k: int,
     noise: float,
     gamma: float,
-) -> tuple[int, int] | None:
-    """The detected corner whose fit serves query ``k``: (sample index, half-width), or None.
+) -> tuple[int, int, int] | None:
+    """The detected corner whose fit serves query ``k``: (sample index, samples before,
+    after), or None.
 
     A corner is a sample ``j`` whose :func:`corner_statistic` exceeds
     CORNER_CHI2 and is the largest within CORNER_SEP samples (ties: the
-    earlier); it serves the queries within ``CORNER_REACH * half-width``
-    samples.  The nearest serving corner wins (ties: the earlier).
+    earlier); it serves the queries within CORNER_REACH of its window's
+    half-width on their side.  The nearest serving corner wins (ties: the
+    earlier).
     """
     n = tau.size
     reach = int(CORNER_REACH * CORNER_SPANS[-1])
@@ -570,29 +606,34 @@ def find_corner(
     stats = [corner_statistic(tau, points, keep, j, noise, gamma) for j in range(lo, hi)]
     best = None
     for j in range(max(0, k - reach), min(n, k + reach + 1)):
-        s, span = stats[j - lo]
-        if s <= CORNER_CHI2 or abs(k - j) > CORNER_REACH * span:
+        s, left, right = stats[j - lo]
+        if s <= CORNER_CHI2 or (j - k) > CORNER_REACH * left or (k - j) > CORNER_REACH * right:
             continue
         near = range(max(lo, j - CORNER_SEP), min(hi, j + CORNER_SEP + 1))
         if any(stats[i - lo][0] >= s if i < j else stats[i - lo][0] > s for i in near if i != j):
             continue
         if best is None or abs(k - j) < abs(k - best[0]):
-            best = (j, span)
+            best = (j, left, right)
     return best
 
 
 def corner_knot(
-    tau: FloatArray, points: FloatArray, keep: npt.NDArray[np.bool_], j: int, half: int
+    tau: FloatArray,
+    points: FloatArray,
+    keep: npt.NDArray[np.bool_],
+    j: int,
+    left: int,
+    right: int,
 ) -> float:
     """Where, in seconds relative to ``tau[j]``, two quadratics joined there fit the
-    window ``j - half .. j + half`` best.
+    window ``j - left .. j + right`` best.
 
     The corner statistic locates a corner only roughly (each sample's test has its own
     window); here the join moves over a common window, within CORNER_SEP samples of
     ``j`` in steps of 1 / KNOT_STEPS sample interval, and keeps at least KNOT_MIN_SIDE
     measured samples on each side.  Ties: the earlier.
     """
-    lo, hi = max(0, j - half), min(tau.size, j + half + 1)
+    lo, hi = max(0, j - left), min(tau.size, j + right + 1)
     w = keep[lo:hi].astype(np.float64)
     x = tau[lo:hi] - tau[j]
     scale = np.abs(x).max()
@@ -612,16 +653,22 @@ def corner_knot(
 
 
 def corner_fit(
-    tau: FloatArray, points: FloatArray, keep: npt.NDArray[np.bool_], j: int, half: int, k: int
+    tau: FloatArray,
+    points: FloatArray,
+    keep: npt.NDArray[np.bool_],
+    j: int,
+    left: int,
+    right: int,
+    k: int,
 ) -> tuple[FloatArray, float, float]:
     """Two quadratics in time joined at the :func:`corner_knot` of corner ``j``, fitted on
-    ``j - half .. j + half``, evaluated at ``tau[k]``: (point (3,) metres, noise gain,
-    half-width in seconds)."""
-    lo, hi = max(0, j - half), min(tau.size, j + half + 1)
+    ``j - left .. j + right``, evaluated at ``tau[k]``: (point (3,) metres, noise gain,
+    the window's larger half-width in seconds)."""
+    lo, hi = max(0, j - left), min(tau.size, j + right + 1)
     w = keep[lo:hi].astype(np.float64)
     x = tau[lo:hi] - tau[j]
     scale = np.abs(x).max()
-    knot = corner_knot(tau, points, keep, j, half) / scale
+    knot = corner_knot(tau, points, keep, j, left, right) / scale
     basis = _hinge_basis(x / scale, knot)
     at = _hinge_basis(np.array([(tau[k] - tau[j]) / scale]), knot)[0]
     # the fit's value at tau[k] is ell @ points, ell_i = w_i basis_i . (B^T W B)^-1 at

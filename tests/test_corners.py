@@ -108,8 +108,8 @@ def test_the_corner_test_is_a_chi_square_with_3_degrees_of_freedom_under_noise()
     keep = np.ones(n, dtype=bool)
     for _ in range(400):
         p = np.outer(t, [0.3, 0.1, 0.0]) + rng.normal(0.0, SIGMA, (n, 3))
-        s, span = local.corner_statistic(t - t[j], p, keep, j, SIGMA, np.inf)
-        assert span == 9  # the window (6 then 9 samples either side) ends there
+        s, left, right = local.corner_statistic(t - t[j], p, keep, j, SIGMA, np.inf)
+        assert left == right == 9  # the window (6 then 9 samples either side) ends there
         drops.append(s)
     # the statistic is the larger of two correlated chi2_3 drops (half-widths 6 and 9)
     assert 3.0 < np.mean(drops) < 6.0
