@@ -30,6 +30,11 @@ the large scales show the model failing and a small scale is kept (little
 lag, little rounding).  A test on the estimates themselves (intersection of
 confidence intervals) was tried first and detected the bias of over-long
 windows on curved paths too late.
+
+Offline, near an automatically detected sharp corner (:func:`find_corner`: a
+nested least-squares test for a jump of velocity) the estimate is instead two
+quadratics in time joined at the corner (:func:`corner_fit`), flagged
+``CORNER``: no neighbourhood reaches across the corner.
 """
 
 from __future__ import annotations
@@ -91,7 +96,8 @@ CORNER_MIN_SIDE = 5
 #: velocity jump, and the test keeps its power (measured without a false alarm on the
 #: benchmark's smooth cases, windows cut 5 to 16 samples after the tested sample).
 CORNER_FULL_NULL = 14
-#: A corner fit serves queries within this fraction of its half-width from the corner.
+#: A corner fit serves queries within this fraction of its window's half-width on their
+#: side of the corner.
 CORNER_REACH = 0.5
 #: The join of a corner fit is placed to this fraction of a sample interval.
 KNOT_STEPS = 4
@@ -469,27 +475,30 @@ def _mix_in(est, share: float, point: FloatArray, mix: dict[str, float]) -> None
 # ----------------------------------------------------------------- automatic corners
 #
 # A sharp corner is a kink of the path in time: the velocity jumps.  At sample j the
-# test compares, on the window ``j - half .. j + half`` (x the time from t_j, scaled
+# test compares, on a window ``j - left .. j + right`` (x the time from t_j, scaled
 # to [-1, 1], and x+ = max(x, 0)):
 #
 # * null: a quartic in time plus jumps of acceleration and jerk at t_j
 #   (1, x, .., x**4, x+**2, x+**3): smooth paths, and the onsets of motion from rest,
-#   whose jerk jumps;
+#   whose jerk jumps; with fewer than CORNER_FULL_NULL samples on a side, the quartic
+#   alone;
 # * alternative: the null plus a jump of velocity (x+).
 #
 # The models are nested, so under Gaussian noise on any path the null fits, the drop
 # of the residual sum of squares is sigma**2 chi2_3 (one direction per axis).  The
-# window grows through CORNER_SPANS while two quadratics joined at t_j (1, x, x**2,
-# x+, x+**2: the corner model) still fit it (the residual test of the time-scale
-# selection); the statistic is the largest drop.  The power grows fast with the
-# window: for a 72 degree turn at 0.4 m/s, 120 Hz, 2 mm noise the expected drop is
-# about 4, 14 and 46 noise variances at half-widths 21, 32 and 48 samples.
-# A quartic alone as null fired on the cubic onsets of motion of the benchmark, and
-# two quadratics joined with a continuous velocity fired on every smooth curve.  A
-# corner is a sample whose statistic exceeds CORNER_CHI2 and is the largest within
-# CORNER_SEP samples; queries within CORNER_REACH of its half-width take the corner
-# model's value, joined at the best place near the corner (:func:`corner_knot`), so
-# no neighbourhood reaches across the corner.
+# window grows through CORNER_SPANS, each side on its own, while two quadratics
+# joined at t_j (1, x, x**2, x+, x+**2: the corner model) still fit it (the residual
+# test of the time-scale selection); the statistic is the largest drop.  The power
+# grows fast with the window: for a 72 degree turn at 0.4 m/s, 120 Hz, 2 mm noise the
+# expected drop is about 4, 14 and 46 noise variances at half-widths 21, 32 and 48
+# samples (full null).  A quartic alone as null on long sides fired on the cubic
+# onsets of motion of the benchmark, and two quadratics joined with a continuous
+# velocity fired on every smooth curve.  A corner is a sample whose statistic exceeds
+# CORNER_CHI2 and is the largest within CORNER_SEP samples; queries within
+# CORNER_REACH of its window's half-width on their side take the corner model's
+# value, joined at the best place near the corner (:func:`corner_knot`), so no
+# neighbourhood reaches across the corner.  Offline only: a streaming window holds
+# at most the lag of a corner's future side, too little to detect it in time.
 
 
 def _hinge_basis(x: FloatArray, knot: float = 0.0) -> FloatArray:
