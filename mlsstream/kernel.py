@@ -77,7 +77,8 @@ _ROWS = 18
 # Slots of the small scratch ``small`` (shape (_SLOTS, 8, 8)).
 _M, _RHS, _SOL, _L, _JA, _JV, _E, _VEC, _COEF, _TCOEF, _COV, _LINE, _PTS, _JT = range(14)
 _CG, _CB = 14, 15  # corner test: Gram matrix and right-hand sides (see _corner_gram)
-_SLOTS = 16
+_CR, _CRB, _CW, _CWB = 16, 17, 18, 19  # its unscaled sums: accepted window, candidate
+_SLOTS = 20
 # Rows of small[_VEC]: short vectors.
 _PW, _Y, _U, _PREV, _CAND, _PK, _BUF, _STEPS = range(8)
 
@@ -840,6 +841,7 @@ def _select(
 _HINGE = (0, 1, 2, 7, 5)
 _SHORT = (0, 1, 2, 3, 4, 7)  # the quartic alone as null, then the velocity jump
 _FULL = (0, 1, 2, 3, 4, 5, 6, 7)
+_POW = (0, 1, 2, 3, 4, 2, 3, 1)  # the degree of each basis function
 
 
 @_jit
@@ -936,9 +938,42 @@ def _hinge_rss(yy, small):
 
 
 @_jit
-def _corner_window(tau_all, n_all, points, mask, j, left, right, noise, gamma, small):
+def _corner_add(tau_all, points, mask, j, lo, hi, small):
+    """Add the measured samples lo..hi-1 to the unscaled sums of the corner test (basis
+    in seconds from t_j) in small[_CW] (Gram), small[_CWB] (right-hand sides; column 3,
+    row 0: sum of squared positions; row 1: number of samples)."""
+    g = small[_CW]
+    b = small[_CWB]
+    pw = small[_VEC][_PW]
+    tj = tau_all[j]
+    for i in range(lo, hi):
+        if mask[i] > 0.0:
+            continue
+        _corner_basis(tau_all[i] - tj, 0.0, pw)
+        y0 = points[i, 0] - points[j, 0]
+        y1 = points[i, 1] - points[j, 1]
+        y2 = points[i, 2] - points[j, 2]
+        b[0, 3] += y0 * y0 + y1 * y1 + y2 * y2
+        b[1, 3] += 1.0
+        for a in range(8):
+            pa = pw[a]
+            for c in range(a + 1):
+                g[a, c] += pa * pw[c]
+            b[a, 0] += pa * y0
+            b[a, 1] += pa * y1
+            b[a, 2] += pa * y2
+
+
+@_jit
+def _corner_window(tau_all, n_all, points, mask, j, alo, ahi, left, right, noise, gamma, small):
     """Kernel twin of local._corner_window: (0, drop), (1, 0.0) for too few samples on a
-    side, (2, 0.0) for a misfit of the corner model."""
+    side, (2, 0.0) for a misfit of the corner model.
+
+    The window grows from an accepted one, samples alo..ahi-1, whose unscaled sums are
+    in small[_CR], small[_CRB]: only the new samples are added (into small[_CW],
+    small[_CWB]), and the basis is rescaled to [-1, 1] through its powers (every basis
+    function is homogeneous in x), which leaves the least-squares fits unchanged.
+    """
     lo = max(0, j - left)
     hi = min(n_all, j + right + 1)
     before = 0
@@ -951,8 +986,27 @@ def _corner_window(tau_all, n_all, points, mask, j, left, right, noise, gamma, s
                 after += 1
     if min(before, after) < CORNER_MIN_SIDE:
         return 1, 0.0
+    small[_CW] = small[_CR]
+    small[_CWB] = small[_CRB]
+    _corner_add(tau_all, points, mask, j, lo, alo, small)
+    _corner_add(tau_all, points, mask, j, ahi, hi, small)
     scale = max(tau_all[j] - tau_all[lo], tau_all[hi - 1] - tau_all[j])
-    yy, m = _corner_gram(tau_all, points, mask, j, lo, hi, scale, 0.0, 8, small)
+    g = small[_CG]
+    bb = small[_CB]
+    raw = small[_CW]
+    rawb = small[_CWB]
+    inv = small[_VEC][_Y]  # 1 / scale**d for degrees 0..7
+    inv[0] = 1.0
+    for d in range(1, 8):
+        inv[d] = inv[d - 1] / scale
+    for a in range(8):
+        for c in range(a + 1):
+            g[a, c] = raw[a, c] * inv[_POW[a]] * inv[_POW[c]]
+            g[c, a] = g[a, c]
+        for c in range(3):
+            bb[a, c] = rawb[a, c] * inv[_POW[a]]
+    yy = rawb[0, 3]
+    m = rawb[1, 3]
     var = noise * noise
     dof = 3.0 * (m - 5.0)
     if _hinge_rss(yy, small) > var * (dof + gamma * math.sqrt(2.0 * dof)):
@@ -973,10 +1027,14 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
     right = 0
     grow_left = True
     grow_right = True
+    small[_CR] = 0.0  # no accepted window yet
+    small[_CRB] = 0.0
     for half in CORNER_SPANS:
+        alo = max(0, j - left)
+        ahi = min(n_all, j + right + 1) if left > 0 else alo
         if left == 0:
             code, drop = _corner_window(
-                tau_all, n_all, points, mask, j, half, half, noise, gamma, small
+                tau_all, n_all, points, mask, j, alo, ahi, half, half, noise, gamma, small
             )
             if code == 2:
                 break
@@ -984,14 +1042,18 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
                 best = drop
                 left = half
                 right = half
+                small[_CR] = small[_CW]
+                small[_CRB] = small[_CWB]
             continue
         for side in range(2):
+            alo = max(0, j - left)
+            ahi = min(n_all, j + right + 1)
             if side == 0:
                 if not grow_left or j - left <= 0:
                     grow_left = False
                     continue
                 code, drop = _corner_window(
-                    tau_all, n_all, points, mask, j, half, right, noise, gamma, small
+                    tau_all, n_all, points, mask, j, alo, ahi, half, right, noise, gamma, small
                 )
                 if code != 0:
                     grow_left = False
@@ -1002,12 +1064,14 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
                     grow_right = False
                     continue
                 code, drop = _corner_window(
-                    tau_all, n_all, points, mask, j, left, half, noise, gamma, small
+                    tau_all, n_all, points, mask, j, alo, ahi, left, half, noise, gamma, small
                 )
                 if code != 0:
                     grow_right = False
                     continue
                 right = half
+            small[_CR] = small[_CW]
+            small[_CRB] = small[_CWB]
             best = max(best, drop)
         if not grow_left and not grow_right:
             break
