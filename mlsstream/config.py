@@ -19,6 +19,16 @@ WINDOW_SCALES = 3.0
 #: as in the oracle's Savitzky-Golay order 4); the streaming modes keep 2.
 OFFLINE_DEGREE = 4
 STREAM_DEGREE = 2
+#: Default along-track (in time) degree in fixed-lag mode.  A window truncated ``lag``
+#: seconds after the query is one-sided at large time scales, and there the cubic term of
+#: the motion no longer cancels at the query as it does in a symmetric window: a quadratic
+#: lags behind every change of acceleration.  Degree 3 removes that leading bias, and in
+#: the near-symmetric small-scale windows it costs almost nothing (an odd term is nearly
+#: orthogonal to the value at the centre of a symmetric window).  With the benchmark's
+#: 50 ms lag it measured up to 26 % lower RMSE than 2 (helix at 1.5 m/s) on 11 of 14 cases
+#: (8 of 11 synthetic ones on a second seed; at most 5 % higher on the others) and lower
+#: corner error; degree 4 was no better, and degree 3 across the track worse.
+FIXED_LAG_TIME_DEGREE = 3
 #: Highest polynomial degree accepted.
 MAX_DEGREE = 4
 
@@ -59,7 +69,7 @@ class SmootherConfig:
         otherwise (see :attr:`fit_degree`).
     time_degree : int or None
         Degree of the along-track coordinate's fit against time, 0 to 4;
-        ``None``: 4 offline, 2 otherwise.
+        ``None``: 4 offline, 3 fixed-lag, 2 causal.
     max_gap : float
         Seconds; a longer gap between samples of one tracker starts a new segment.
     capacity : int
@@ -125,8 +135,11 @@ class SmootherConfig:
 
     @property
     def fit_time_degree(self) -> int:
-        """The along-track (in time) degree in use: ``time_degree``, or the mode's default."""
-        return self.time_degree if self.time_degree is not None else self._default_degree
+        """The along-track (in time) degree in use: ``time_degree``, or the mode's default
+        (see :data:`FIXED_LAG_TIME_DEGREE`)."""
+        if self.time_degree is not None:
+            return self.time_degree
+        return FIXED_LAG_TIME_DEGREE if self.mode == "fixed-lag" else self._default_degree
 
     @property
     def cross_on_time(self) -> bool:

@@ -12,8 +12,8 @@ For a query sample ``k`` of one tracker's window (times ``t``, positions
   time window short on a smooth path but still separate the branches of a
   hairpin;
 * :func:`mlsstream.mls.project` with the temporal fit of the along-line coordinate
-  (degrees ``config.fit_time_degree`` and ``config.fit_degree``: 4 offline, 2 when
-  streaming); offline the cross-track coordinates are fitted against time too
+  (degrees ``config.fit_time_degree`` and ``config.fit_degree``: 4 offline, 3 and 2
+  fixed-lag, 2 causal); offline the cross-track coordinates are fitted against time too
   (``config.cross_on_time``).  One-sided windows fit at most degree ``SIDE_DEGREE``.
 
 The time scale is either fixed or chosen per sample by a goodness-of-fit

@@ -322,11 +322,53 @@ def test_a_dropout_wider_than_a_fixed_window_stays_missing(engine):
 def test_degrees_default_by_mode_and_explicit_ones_win():
     offline, lagged = SmootherConfig(mode="offline"), SmootherConfig(mode="fixed-lag")
     assert (offline.fit_degree, offline.fit_time_degree, offline.cross_on_time) == (4, 4, True)
-    assert (lagged.fit_degree, lagged.fit_time_degree, lagged.cross_on_time) == (2, 2, False)
+    assert (lagged.fit_degree, lagged.fit_time_degree, lagged.cross_on_time) == (2, 3, False)
+    causal = SmootherConfig(mode="causal")
+    assert (causal.fit_degree, causal.fit_time_degree, causal.cross_on_time) == (2, 2, False)
     mine = SmootherConfig(mode="offline", degree=1, time_degree=3)
     assert (mine.fit_degree, mine.fit_time_degree) == (1, 3)
     assert spread_bandwidths(offline) == OFFLINE_SPREAD_BANDWIDTHS
     assert spread_bandwidths(lagged) == SPREAD_BANDWIDTHS
+
+
+def test_fixed_lag_default_follows_a_cubic_motion_in_a_truncated_window():
+    """At a time scale of 0.1 s a fixed-lag window reaches 0.3 s back but only 50 ms
+    ahead.  On a straight line travelled with a cubic law of motion the fixed-lag default
+    (cubic along-track) estimate is exact, in the reference and the kernel alike, while a
+    quadratic one, whose cubic term no longer cancels in the lopsided window, is not."""
+    from mlsstream import kernel
+    from mlsstream.local import estimate
+
+    t = np.arange(0.0, 2.0, 1.0 / 120.0)
+    s = 0.3 * (t - 1.0) ** 3
+    clean = np.column_stack([s, 0.5 * s, 0.2 * s])
+    k = 100
+    lo = int(np.searchsorted(t, t[k] - 0.3))
+    hi = int(np.searchsorted(t, t[k] + 0.05 + 1e-9, side="right"))
+    tw, pw = t[lo:hi], clean[lo:hi]
+    errors = {}
+    for time_degree in (None, 2):
+        cfg = SmootherConfig(
+            mode="fixed-lag", time_scale=0.1, bandwidth=1.0, time_degree=time_degree
+        )
+        ref = estimate(tw, pw, k - lo, noise=0.0, config=cfg).point
+        fast = kernel.estimate(
+            tw, pw, k - lo, noise=0.0, config=cfg, workspace=kernel.Workspace(tw.size)
+        )[0]
+        assert np.allclose(fast, ref, rtol=0.0, atol=1e-12)
+        errors[time_degree] = float(np.abs(ref - clean[k]).max())
+    assert errors[None] < 1e-12
+    assert errors[2] > 1e-6
+
+
+def test_fixed_lag_default_beats_a_quadratic_along_track_fit_on_a_helix():
+    """At automatic parameters, the fixed-lag default (cubic along-track fit) has lower
+    error on a noisy helix than the same smoother held at a quadratic (measured: 0.68x)."""
+    t, clean = helix(duration=4.0)
+    pts = noisy(clean, SIGMA, 3)
+    cubic = smooth_timed(t, pts, mode="fixed-lag", lag=0.05).points
+    quadratic = smooth_timed(t, pts, mode="fixed-lag", lag=0.05, time_degree=2).points
+    assert rms(cubic - clean) < 0.85 * rms(quadratic - clean)
 
 
 def test_offline_quartic_default_beats_quadratic_on_a_curved_path():

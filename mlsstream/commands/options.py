@@ -26,7 +26,10 @@ SMOOTHER_HELP: dict[str, str] = {
     "min_time_scale": "smallest automatic time scale, seconds",
     "max_time_scale": "largest automatic time scale, seconds",
     "degree": "polynomial degree of the cross-track fit, 0-4 (default 4 offline, else 2)",
-    "time_degree": "polynomial degree of the along-track fit against time (default as degree)",
+    "time_degree": (
+        "polynomial degree of the along-track fit against time "
+        "(default 4 offline, 3 fixed-lag, 2 causal)"
+    ),
     "max_gap": "a gap longer than this (seconds) starts a new segment",
     "capacity": "ring buffer size in samples per tracker",
     "noise": "measurement noise per axis in metres (default: estimated)",
