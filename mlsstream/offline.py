@@ -18,10 +18,10 @@ import numpy as np
 import numpy.typing as npt
 
 from mlsstream.config import SmootherConfig
+from mlsstream.engines import Engine, get_engine
 from mlsstream.errors import ConfigError
-from mlsstream.local import estimate, robust_noise
 from mlsstream.sample import Flag, FloatArray, Sample
-from mlsstream.smoother import ENGINES, StreamingSmoother, with_guess
+from mlsstream.smoother import StreamingSmoother, with_guess
 
 
 @dataclass(frozen=True)
@@ -134,8 +134,7 @@ def smooth_timed(
         "fallbacks": 0,
     }
     effective: dict[str, object] = cfg.as_dict()
-    if engine not in ENGINES:
-        raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    impl = get_engine(engine)
     if cfg.mode != "offline":
         _stream(cfg, t, p, ids, out, flags, counts, engine)
         return TimedResult(out, flags, effective, counts)
@@ -150,14 +149,7 @@ def smooth_timed(
         if good.size == 0:
             continue
         tg, pg = t[good], p[good]
-        if cfg.noise is not None:
-            noise = cfg.noise
-        elif engine == "compiled":
-            from mlsstream import kernel
-
-            noise = kernel.robust_noise(tg, pg)
-        else:
-            noise = robust_noise(tg, pg)
+        noise = cfg.noise if cfg.noise is not None else impl.noise(tg, pg)
         noises[tid] = noise
         used_scales, used_bw = [], []
         # Segments: split where the gap exceeds max_gap.
@@ -166,7 +158,7 @@ def smooth_timed(
             counts["segments"] += 1
             flags[good[seg[0]]] |= int(Flag.SEGMENT_START)
             ts, ps = tg[seg], pg[seg]
-            seg_out, seg_flags, seg_scales, seg_bw = _offline_segment(ts, ps, noise, cfg, engine)
+            seg_out, seg_flags, seg_scales, seg_bw = impl.segment(ts, ps, noise=noise, config=cfg)
             rows_out = good[seg]
             out[rows_out] = seg_out
             flags[rows_out] |= seg_flags
@@ -175,7 +167,7 @@ def smooth_timed(
             counts["emitted"] += seg.size
             counts["fallbacks"] += int(np.count_nonzero(seg_flags & _FALLBACKS))
         for row in missing:
-            bridged = _bridge(tg, pg, float(t[row]), noise, cfg, engine)
+            bridged = _bridge(tg, pg, float(t[row]), noise, cfg, impl)
             if bridged is not None:
                 out[row] = bridged[0]
                 flags[row] |= bridged[1]
@@ -195,32 +187,7 @@ def smooth_timed(
 _FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 
 
-def _offline_segment(ts, ps, noise, cfg, engine):
-    """Two-sided smoothing of one gap-free segment: (points, flags, time scales, bandwidths)."""
-    if engine == "compiled":
-        from mlsstream import kernel
-
-        return kernel.smooth_segment(ts, ps, noise=noise, config=cfg)
-    n = ts.size
-    out = np.empty((n, 3))
-    flags = np.zeros(n, dtype=np.int64)
-    scales = np.empty(n)
-    bws = np.empty(n)
-    lo = np.searchsorted(ts, ts - cfg.past_span, side="left")
-    hi = np.searchsorted(ts, ts + cfg.past_span, side="right")
-    for j in range(n):
-        a, b = lo[j], hi[j]
-        est = estimate(ts[a:b], ps[a:b], j - a, noise=noise, config=cfg)
-        out[j], flags[j], scales[j], bws[j] = (
-            est.point,
-            int(est.flags),
-            est.time_scale,
-            est.bandwidth,
-        )
-    return out, flags, scales, bws
-
-
-def _bridge(tg, pg, t_missing, noise, cfg, engine):
+def _bridge(tg, pg, t_missing, noise, cfg, impl: Engine):
     """Estimate a missing sample from its tracker's valid samples, or None across a long gap.
 
     Bridged only when the valid samples on both sides are at most ``max_gap``
@@ -242,22 +209,7 @@ def _bridge(tg, pg, t_missing, noise, cfg, engine):
     if hi <= lo:  # no valid sample within the span (a fixed time scale shorter than the gap)
         return None
     t_w, p_w = with_guess(tg[lo:hi], pg[lo:hi], j - lo, t_missing)
-    if engine == "compiled":
-        from mlsstream import kernel
-
-        point, f, _h, _s, _g = kernel.estimate(
-            t_w,
-            p_w,
-            j - lo,
-            noise=noise,
-            config=cfg,
-            workspace=kernel.Workspace(t_w.size),
-            virtual=True,
-        )
-        point, flags = point.copy(), int(f)
-    else:
-        est = estimate(t_w, p_w, j - lo, noise=noise, config=cfg, virtual=True)
-        point, flags = est.point, int(est.flags)
+    point, flags = impl.estimate(t_w, p_w, j - lo, noise=noise, config=cfg, virtual=True)
     return (point, flags) if np.isfinite(point).all() else None
 
 

@@ -34,8 +34,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from mlsstream.config import SmootherConfig
+from mlsstream.engines import get_engine
 from mlsstream.errors import ConfigError
-from mlsstream.local import estimate, robust_noise
 from mlsstream.ring import RingBuffer
 from mlsstream.sample import Flag, FloatArray, Sample
 
@@ -45,8 +45,6 @@ TIME_EPS = 1e-9
 _MISSING = int(Flag.MISSING)
 _FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 
-#: Implementations of the local estimate.
-ENGINES = ("compiled", "reference")
 
 
 @dataclass
@@ -109,8 +107,7 @@ class StreamingSmoother:
     def __init__(
         self, config: SmootherConfig | None = None, *, engine: str = "compiled", **params: object
     ) -> None:
-        if engine not in ENGINES:
-            raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+        self._impl = get_engine(engine)
         self.engine = engine
         base = config or SmootherConfig()
         if base.mode == "offline" and "mode" not in params:
@@ -238,13 +235,13 @@ class StreamingSmoother:
         if t_w.size == 0:  # a dropout farther than the window reaches from every measured sample
             return -1, np.full(3, np.nan)
         k = int(np.searchsorted(t_w, s.t))
-        noise = cfg.noise if cfg.noise is not None else robust_noise(t_w, p_w)
+        noise = cfg.noise if cfg.noise is not None else self._impl.noise(t_w, p_w)
         if virtual:
             t_w, p_w = with_guess(t_w, p_w, k, s.t)
-        est = estimate(t_w, p_w, k, noise=noise, config=cfg, virtual=virtual)
-        if virtual and not np.isfinite(est.point).all():
-            return -1, est.point
-        return int(est.flags), est.point
+        point, flags = self._impl.estimate(t_w, p_w, k, noise=noise, config=cfg, virtual=virtual)
+        if virtual and not np.isfinite(point).all():
+            return -1, point
+        return flags, point
 
 
 def with_guess(

@@ -1,0 +1,119 @@
+"""The two implementations of the local estimate behind one interface: compiled and reference.
+
+``compiled`` is the numba kernel (:mod:`mlsstream.kernel`), ``reference``
+the slow, obvious numpy code (:mod:`mlsstream.local`) it is tested against.
+Both answer the same three questions, so the drivers (:mod:`mlsstream.offline`)
+choose once and never branch again.  The streaming smoother's per-sample path
+is :class:`mlsstream.kernel.StreamKernel`.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from mlsstream.config import SmootherConfig
+from mlsstream.errors import ConfigError
+from mlsstream.sample import FloatArray
+
+#: Names of the implementations.
+ENGINES = ("compiled", "reference")
+
+
+class Engine(Protocol):
+    """What a driver needs from an implementation of the local estimate."""
+
+    def noise(self, times: FloatArray, points: FloatArray) -> float:
+        """Robust per-axis noise standard deviation (metres) of a sampled path."""
+        ...
+
+    def estimate(
+        self,
+        times: FloatArray,
+        points: FloatArray,
+        k: int,
+        *,
+        noise: float,
+        config: SmootherConfig,
+        virtual: bool = False,
+    ) -> tuple[FloatArray, int]:
+        """Smoothed position (3,) of sample ``k`` of a window, metres, and its flags."""
+        ...
+
+    def segment(
+        self, times: FloatArray, points: FloatArray, *, noise: float, config: SmootherConfig
+    ) -> tuple[FloatArray, npt.NDArray[np.int64], FloatArray, FloatArray]:
+        """Two-sided smoothing of a gap-free segment: points (n, 3), flags, time scales
+        (seconds) and bandwidths (metres) per sample."""
+        ...
+
+
+class ReferenceEngine:
+    """The numpy reference: :func:`mlsstream.local.estimate`, one window at a time."""
+
+    def noise(self, times: FloatArray, points: FloatArray) -> float:
+        from mlsstream.local import robust_noise
+
+        return robust_noise(times, points)
+
+    def estimate(self, times, points, k, *, noise, config, virtual=False):
+        from mlsstream.local import estimate
+
+        est = estimate(times, points, k, noise=noise, config=config, virtual=virtual)
+        return est.point, int(est.flags)
+
+    def segment(self, times, points, *, noise, config):
+        from mlsstream.local import estimate
+
+        n = times.size
+        out = np.empty((n, 3))
+        flags = np.zeros(n, dtype=np.int64)
+        scales = np.empty(n)
+        bws = np.empty(n)
+        lo = np.searchsorted(times, times - config.past_span, side="left")
+        hi = np.searchsorted(times, times + config.past_span, side="right")
+        for j in range(n):
+            a, b = lo[j], hi[j]
+            est = estimate(times[a:b], points[a:b], j - a, noise=noise, config=config)
+            out[j], flags[j] = est.point, int(est.flags)
+            scales[j], bws[j] = est.time_scale, est.bandwidth
+        return out, flags, scales, bws
+
+
+class CompiledEngine:
+    """The numba kernel; a whole segment runs in one compiled loop."""
+
+    def noise(self, times: FloatArray, points: FloatArray) -> float:
+        from mlsstream import kernel
+
+        return kernel.robust_noise(times, points)
+
+    def estimate(self, times, points, k, *, noise, config, virtual=False):
+        from mlsstream import kernel
+
+        point, flags, _h, _s, _g = kernel.estimate(
+            times,
+            points,
+            k,
+            noise=noise,
+            config=config,
+            workspace=kernel.Workspace(times.size),
+            virtual=virtual,
+        )
+        return point.copy(), flags
+
+    def segment(self, times, points, *, noise, config):
+        from mlsstream import kernel
+
+        return kernel.smooth_segment(times, points, noise=noise, config=config)
+
+
+def get_engine(name: str) -> Engine:
+    """The engine called ``name`` (one of :data:`ENGINES`)."""
+    if name == "compiled":
+        return CompiledEngine()
+    if name == "reference":
+        return ReferenceEngine()
+    raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {name!r}")
