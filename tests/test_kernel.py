@@ -128,3 +128,33 @@ def test_fixed_time_scale_and_bandwidth_streaming_equals_the_reference(motion):
 def test_the_compiled_code_uses_the_current_tuning_constants():
     compiled, current = kernel.compiled_constants()
     assert compiled == current, "stale numba cache: touch mlsstream/kernel.py"
+
+
+def test_quickselect_median_equals_numpy_with_ties_and_odd_even_lengths():
+    rng = np.random.default_rng(3)
+    for trial in range(400):
+        m = int(rng.integers(1, 120))
+        v = rng.normal(size=m) if trial % 2 else rng.integers(0, 4, m).astype(float)
+        assert kernel._median(v.copy(), m) == np.median(v)
+
+
+def test_cheap_conditioning_bound_never_accepts_what_the_rank_rule_rejects():
+    """The Cholesky bound is sufficient, not necessary: when it says "conditioned", the
+    eigenvalue ratio of the normal matrix is above the rank rule's threshold."""
+    from mlsstream.mls import _RCOND
+
+    rng = np.random.default_rng(4)
+    ws = kernel.Workspace(8)
+    accepted = 0
+    for _ in range(3000):
+        n = int(rng.integers(2, 5))
+        q, _r = np.linalg.qr(rng.normal(size=(n, n)))
+        ev = 10.0 ** rng.uniform(-16, 0, n)
+        m = np.zeros((8, 8))
+        m[:n, :n] = (q * ev) @ q.T
+        lmat = np.zeros((8, 8))
+        if kernel._cholesky(m, n, lmat) and kernel._surely_conditioned(m, n, lmat, ws.small):
+            accepted += 1
+            exact = np.linalg.eigvalsh(m[:n, :n])
+            assert exact.min() > _RCOND * exact.max()
+    assert accepted > 500  # the cheap test does decide most well-conditioned systems
