@@ -322,6 +322,42 @@ def _mls_weights(p, n, qx, qy, qz, two_s2, base, w):
 
 
 @_jit
+def _centroid_covariance(p, n, w, cov):
+    """Weighted centroid of p[:n] (returned) and weighted covariance about it (into ``cov``)."""
+    total = 0.0
+    cx = 0.0
+    cy = 0.0
+    cz = 0.0
+    for i in range(n):
+        total += w[i]
+        cx += w[i] * p[i, 0]
+        cy += w[i] * p[i, 1]
+        cz += w[i] * p[i, 2]
+    cx /= total
+    cy /= total
+    cz /= total
+    c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+    for i in range(n):
+        dx = p[i, 0] - cx
+        dy = p[i, 1] - cy
+        dz = p[i, 2] - cz
+        wi = w[i]
+        c00 += wi * dx * dx
+        c01 += wi * dx * dy
+        c02 += wi * dx * dz
+        c11 += wi * dy * dy
+        c12 += wi * dy * dz
+        c22 += wi * dz * dz
+    cov[0, 0] = c00 / total
+    cov[0, 1] = cov[1, 0] = c01 / total
+    cov[0, 2] = cov[2, 0] = c02 / total
+    cov[1, 1] = c11 / total
+    cov[1, 2] = cov[2, 1] = c12 / total
+    cov[2, 2] = c22 / total
+    return cx, cy, cz
+
+
+@_jit
 def _project(
     p, n, r, s, base, tau, degree, time_degree, cross_time, tol, max_iter, out, rows, small
 ):
@@ -355,36 +391,7 @@ def _project(
         _mls_weights(p, n, qx, qy, qz, two_s2, base, w)
         if it == max_iter:
             break
-        total = 0.0
-        cx = 0.0
-        cy = 0.0
-        cz = 0.0
-        for i in range(n):
-            total += w[i]
-            cx += w[i] * p[i, 0]
-            cy += w[i] * p[i, 1]
-            cz += w[i] * p[i, 2]
-        cx /= total
-        cy /= total
-        cz /= total
-        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-        for i in range(n):
-            dx = p[i, 0] - cx
-            dy = p[i, 1] - cy
-            dz = p[i, 2] - cz
-            wi = w[i]
-            c00 += wi * dx * dx
-            c01 += wi * dx * dy
-            c02 += wi * dx * dz
-            c11 += wi * dy * dy
-            c12 += wi * dy * dz
-            c22 += wi * dz * dz
-        cov[0, 0] = c00 / total
-        cov[0, 1] = cov[1, 0] = c01 / total
-        cov[0, 2] = cov[2, 0] = c02 / total
-        cov[1, 1] = c11 / total
-        cov[1, 2] = cov[2, 1] = c12 / total
-        cov[2, 2] = c22 / total
+        cx, cy, cz = _centroid_covariance(p, n, w, cov)
         lam = _principal_axis(small, it > 0)
         big = max(abs(cx), abs(cy), abs(cz))
         if lam <= _IDENTICAL_VAR * s * s + (_ROUNDING * big) ** 2:

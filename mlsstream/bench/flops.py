@@ -29,8 +29,8 @@ Rate
 The achievable rate for code of this shape (scalar double precision, short
 loops of multiply-adds over the window, no SIMD because the results must be
 reproducible) is measured in the same run with :func:`covariance_rate`, the
-kernel's own dominant loop (weighted centroid and covariance of a window)
-compiled alone, and the cost of one ``exp`` with :func:`exp_time`.
+kernel's own dominant loop (:func:`mlsstream.kernel._centroid_covariance`, the
+weighted centroid and covariance of a window) called alone, and the cost of one ``exp`` with :func:`exp_time`.
 ``flops / rate + exps * exp_time`` is then the arithmetic limit of one sample.
 """
 
@@ -45,6 +45,7 @@ import numba as nb
 import numpy as np
 
 from mlsstream.config import SmootherConfig
+from mlsstream.kernel import _centroid_covariance
 from mlsstream.local import estimate, robust_noise
 from mlsstream.sample import FloatArray
 
@@ -110,32 +111,12 @@ def count_flops(
 
 @nb.njit(cache=True, nogil=True)
 def _covariance_passes(p: FloatArray, w: FloatArray, reps: int) -> float:  # pragma: no cover
+    cov = np.zeros((3, 3))
     acc = 0.0
-    n = p.shape[0]
-    for r in range(reps):
-        total = cx = cy = cz = 0.0
-        for i in range(n):
-            wi = w[i]
-            total += wi
-            cx += wi * p[i, 0]
-            cy += wi * p[i, 1]
-            cz += wi * p[i, 2]
-        cx /= total
-        cy /= total
-        cz /= total
-        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-        for i in range(n):
-            dx = p[i, 0] - cx
-            dy = p[i, 1] - cy
-            dz = p[i, 2] - cz
-            wi = w[i]
-            c00 += wi * dx * dx
-            c01 += wi * dx * dy
-            c02 += wi * dx * dz
-            c11 += wi * dy * dy
-            c12 += wi * dy * dz
-            c22 += wi * dz * dz
-        acc += c00 + c01 + c02 + c11 + c12 + c22 + r * 1e-300
+    for _ in range(reps):
+        w[0] += 1e-300  # new input each pass: nothing can be hoisted out of the loop
+        cx, _cy, _cz = _centroid_covariance(p, p.shape[0], w, cov)
+        acc += cx + cov[0, 0]
     return acc
 
 
