@@ -282,6 +282,26 @@ def test_a_5cm_spike_is_flagged_and_barely_moves_its_neighbours():
     assert np.linalg.norm(res.points[150] - clean[150]) < 3 * SIGMA
 
 
+@pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 0.05), ("causal", 0.0)])
+def test_a_spike_moves_the_output_about_as_much_as_deleting_that_sample(mode, lag):
+    """Rejection is complete: what is left of a spike's effect on the other samples is the
+    influence the sample's own noise had on them, which deleting the sample removes too
+    (up to the small changes of the data-driven scale choice)."""
+    t, clean = reaches(count=2)
+    others = np.arange(t.size) != 120
+    for seed in (6, 7, 8):
+        pts = noisy(clean, SIGMA, seed)
+        spiked, deleted = pts.copy(), pts.copy()
+        spiked[120] += [0.0, 0.05, 0.0]
+        deleted[120] = np.nan
+        base, got, without = (
+            smooth_timed(t, x, mode=mode, lag=lag).points[others] for x in (pts, spiked, deleted)
+        )
+        by_spike = np.linalg.norm(got - base, axis=1).max()
+        by_deletion = np.linalg.norm(without - base, axis=1).max()
+        assert by_spike <= 1.1 * by_deletion + 1e-5, (seed, by_spike, by_deletion)
+
+
 def test_no_false_outliers_on_fast_clean_motion():
     t, clean = helix(speed=2.0)
     res = smooth_timed(t, noisy(clean, SIGMA, 2), mode="causal")
