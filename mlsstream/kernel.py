@@ -643,33 +643,29 @@ def _hampel_mask(n, noise, rows):
 
 @_jit
 def _noise(times, points, n, cleaned, rows):
-    """Kernel twin of mlsstream.local.estimate_noise; with ``cleaned`` the outliers of
-    rows[_MASK] count at their medians rows[_MED]."""
-    if n < 3:
-        return 0.0
+    """Kernel twin of mlsstream.local.estimate_noise; with ``cleaned`` of the window
+    without the outliers of rows[_MASK] (see mlsstream.local.robust_noise)."""
     vals = rows[_VALS : _VALS + 3].reshape(3 * rows.shape[1])
     mask = rows[_MASK]
-    med = rows[_MED : _MED + 3]
     m = 0
-    for i in range(1, n - 1):
-        dtp = times[i] - times[i - 1]
-        dtn = times[i + 1] - times[i]
-        b = dtp / (dtp + dtn)
-        a = 1.0 - b
-        f = math.sqrt(1.0 + a * a + b * b)
-        for c in range(3):
-            prev = points[i - 1, c]
-            here = points[i, c]
-            nxt = points[i + 1, c]
-            if cleaned:
-                if mask[i - 1] > 0.0:
-                    prev = med[c, i - 1]
-                if mask[i] > 0.0:
-                    here = med[c, i]
-                if mask[i + 1] > 0.0:
-                    nxt = med[c, i + 1]
-            vals[m] = abs((here - (a * prev + b * nxt)) / f)
-            m += 1
+    i0 = -1  # the two previous samples taken
+    i1 = -1
+    for j in range(n):
+        if cleaned and mask[j] > 0.0:
+            continue
+        if i0 >= 0:
+            dtp = times[i1] - times[i0]
+            dtn = times[j] - times[i1]
+            b = dtp / (dtp + dtn)
+            a = 1.0 - b
+            f = math.sqrt(1.0 + a * a + b * b)
+            for c in range(3):
+                vals[m] = abs((points[i1, c] - (a * points[i0, c] + b * points[j, c])) / f)
+                m += 1
+        i0 = i1
+        i1 = j
+    if m == 0:  # fewer than 3 samples
+        return 0.0
     return 1.4826 * _median(vals, m)
 
 

@@ -158,3 +158,17 @@ def test_cheap_conditioning_bound_never_accepts_what_the_rank_rule_rejects():
             exact = np.linalg.eigvalsh(m[:n, :n])
             assert exact.min() > _RCOND * exact.max()
     assert accepted > 500  # the cheap test does decide most well-conditioned systems
+
+
+@pytest.mark.parametrize("where", [1, 20, 38])
+def test_the_robust_noise_of_a_window_with_a_spike_is_that_of_the_window_without_it(where):
+    """A 5 cm spike at the window's edge or inside it: the robust level is the plain level
+    of the window with that sample deleted (not merely close to it), in both twins."""
+    t, clean = helix(duration=0.4)
+    pts = noisy(clean, 0.002, 5)
+    spiked = pts.copy()
+    spiked[where] += [0.05, 0.0, 0.0]
+    keep = np.arange(t.size) != where
+    without = local.estimate_noise(t[keep], pts[keep])
+    assert local.robust_noise(t, spiked) == pytest.approx(without, rel=1e-12)
+    assert kernel.robust_noise(t, spiked) == pytest.approx(without, rel=1e-12)
