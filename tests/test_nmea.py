@@ -15,7 +15,7 @@ pymap3d = pytest.importorskip("pymap3d")
 
 import itertools
 
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from adapters.csvlines import xor_checksum
@@ -104,13 +104,18 @@ def test_bad_sentences_name_their_reason(text, reason):
     tod=st.floats(0, 86399.99),
     talker=st.sampled_from(["GP", "GN", "GL", "GA", "GB"]),
 )
+@example(lat=0.0, lon=0.0, alt=0.0, sep=0.0, tod=0.005, talker="GP")  # an exact half centisecond
+@example(lat=0.0, lon=0.0, alt=0.0, sep=0.0, tod=86399.995, talker="GP")  # rounds to midnight
 def test_format_then_parse_round_trip(lat, lon, alt, sep, tod, talker):
     fix = parse_gga(format_gga(tod, lat, lon, alt, geoid_sep_m=sep, talker=talker).decode().strip())
     assert fix.lat_deg == pytest.approx(lat, abs=1e-9)  # 8 decimals of minutes
     assert fix.lon_deg == pytest.approx(lon, abs=1e-9)
     assert fix.height_m == pytest.approx(alt + round(sep, 3), abs=1e-3)
     assert fix.talker == talker
-    assert fix.time_of_day == pytest.approx(round(tod, 2) % 86400, abs=1e-6)
+    # hhmmss.ss: the nearest centisecond (either neighbour at an exact half), modulo a day
+    apart = (fix.time_of_day - tod) % 86400.0
+    assert min(apart, 86400.0 - apart) <= 0.005 + 1e-6
+    assert fix.time_of_day * 100 == pytest.approx(round(fix.time_of_day * 100), abs=1e-6)
 
 
 def test_enu_check_values_and_origin_at_first_fix():
