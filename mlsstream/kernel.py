@@ -336,6 +336,42 @@ def _mls_weights(p, n, qx, qy, qz, two_s2, base, w):
 
 
 @_jit
+def _centroid_covariance(p, n, w, cov):
+    """Weighted centroid of p[:n] (returned) and weighted covariance about it (into ``cov``)."""
+    total = 0.0
+    cx = 0.0
+    cy = 0.0
+    cz = 0.0
+    for i in range(n):
+        total += w[i]
+        cx += w[i] * p[i, 0]
+        cy += w[i] * p[i, 1]
+        cz += w[i] * p[i, 2]
+    cx /= total
+    cy /= total
+    cz /= total
+    c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+    for i in range(n):
+        dx = p[i, 0] - cx
+        dy = p[i, 1] - cy
+        dz = p[i, 2] - cz
+        wi = w[i]
+        c00 += wi * dx * dx
+        c01 += wi * dx * dy
+        c02 += wi * dx * dz
+        c11 += wi * dy * dy
+        c12 += wi * dy * dz
+        c22 += wi * dz * dz
+    cov[0, 0] = c00 / total
+    cov[0, 1] = cov[1, 0] = c01 / total
+    cov[0, 2] = cov[2, 0] = c02 / total
+    cov[1, 1] = c11 / total
+    cov[1, 2] = cov[2, 1] = c12 / total
+    cov[2, 2] = c22 / total
+    return cx, cy, cz
+
+
+@_jit
 def _project(
     p, n, r, s, base, tau, degree, time_degree, cross_time, tol, max_iter, out, rows, small
 ):
@@ -369,36 +405,7 @@ def _project(
         _mls_weights(p, n, qx, qy, qz, two_s2, base, w)
         if it == max_iter:
             break
-        total = 0.0
-        cx = 0.0
-        cy = 0.0
-        cz = 0.0
-        for i in range(n):
-            total += w[i]
-            cx += w[i] * p[i, 0]
-            cy += w[i] * p[i, 1]
-            cz += w[i] * p[i, 2]
-        cx /= total
-        cy /= total
-        cz /= total
-        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-        for i in range(n):
-            dx = p[i, 0] - cx
-            dy = p[i, 1] - cy
-            dz = p[i, 2] - cz
-            wi = w[i]
-            c00 += wi * dx * dx
-            c01 += wi * dx * dy
-            c02 += wi * dx * dz
-            c11 += wi * dy * dy
-            c12 += wi * dy * dz
-            c22 += wi * dz * dz
-        cov[0, 0] = c00 / total
-        cov[0, 1] = cov[1, 0] = c01 / total
-        cov[0, 2] = cov[2, 0] = c02 / total
-        cov[1, 1] = c11 / total
-        cov[1, 2] = cov[2, 1] = c12 / total
-        cov[2, 2] = c22 / total
+        cx, cy, cz = _centroid_covariance(p, n, w, cov)
         lam = _principal_axis(small, it > 0)
         big = max(abs(cx), abs(cy), abs(cz))
         if lam <= _IDENTICAL_VAR * s * s + (_ROUNDING * big) ** 2:
@@ -650,33 +657,29 @@ def _hampel_mask(n, noise, rows):
 
 @_jit
 def _noise(times, points, n, cleaned, rows):
-    """Kernel twin of mlsstream.local.estimate_noise; with ``cleaned`` the outliers of
-    rows[_MASK] count at their medians rows[_MED]."""
-    if n < 3:
-        return 0.0
+    """Kernel twin of mlsstream.local.estimate_noise; with ``cleaned`` of the window
+    without the outliers of rows[_MASK] (see mlsstream.local.robust_noise)."""
     vals = rows[_VALS : _VALS + 3].reshape(3 * rows.shape[1])
     mask = rows[_MASK]
-    med = rows[_MED : _MED + 3]
     m = 0
-    for i in range(1, n - 1):
-        dtp = times[i] - times[i - 1]
-        dtn = times[i + 1] - times[i]
-        b = dtp / (dtp + dtn)
-        a = 1.0 - b
-        f = math.sqrt(1.0 + a * a + b * b)
-        for c in range(3):
-            prev = points[i - 1, c]
-            here = points[i, c]
-            nxt = points[i + 1, c]
-            if cleaned:
-                if mask[i - 1] > 0.0:
-                    prev = med[c, i - 1]
-                if mask[i] > 0.0:
-                    here = med[c, i]
-                if mask[i + 1] > 0.0:
-                    nxt = med[c, i + 1]
-            vals[m] = abs((here - (a * prev + b * nxt)) / f)
-            m += 1
+    i0 = -1  # the two previous samples taken
+    i1 = -1
+    for j in range(n):
+        if cleaned and mask[j] > 0.0:
+            continue
+        if i0 >= 0:
+            dtp = times[i1] - times[i0]
+            dtn = times[j] - times[i1]
+            b = dtp / (dtp + dtn)
+            a = 1.0 - b
+            f = math.sqrt(1.0 + a * a + b * b)
+            for c in range(3):
+                vals[m] = abs((points[i1, c] - (a * points[i0, c] + b * points[j, c])) / f)
+                m += 1
+        i0 = i1
+        i1 = j
+    if m == 0:  # fewer than 3 samples
+        return 0.0
     return 1.4826 * _median(vals, m)
 
 

@@ -282,6 +282,26 @@ def test_a_5cm_spike_is_flagged_and_barely_moves_its_neighbours():
     assert np.linalg.norm(res.points[150] - clean[150]) < 3 * SIGMA
 
 
+@pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 0.05), ("causal", 0.0)])
+def test_a_spike_moves_the_output_about_as_much_as_deleting_that_sample(mode, lag):
+    """Rejection is complete: what is left of a spike's effect on the other samples is the
+    influence the sample's own noise had on them, which deleting the sample removes too
+    (up to the small changes of the data-driven scale choice)."""
+    t, clean = reaches(count=2)
+    others = np.arange(t.size) != 120
+    for seed in (6, 7, 8):
+        pts = noisy(clean, SIGMA, seed)
+        spiked, deleted = pts.copy(), pts.copy()
+        spiked[120] += [0.0, 0.05, 0.0]
+        deleted[120] = np.nan
+        base, got, without = (
+            smooth_timed(t, x, mode=mode, lag=lag).points[others] for x in (pts, spiked, deleted)
+        )
+        by_spike = np.linalg.norm(got - base, axis=1).max()
+        by_deletion = np.linalg.norm(without - base, axis=1).max()
+        assert by_spike <= 1.1 * by_deletion + 1e-5, (seed, by_spike, by_deletion)
+
+
 def test_no_false_outliers_on_fast_clean_motion():
     t, clean = helix(speed=2.0)
     res = smooth_timed(t, noisy(clean, SIGMA, 2), mode="causal")
@@ -322,11 +342,53 @@ def test_a_dropout_wider_than_a_fixed_window_stays_missing(engine):
 def test_degrees_default_by_mode_and_explicit_ones_win():
     offline, lagged = SmootherConfig(mode="offline"), SmootherConfig(mode="fixed-lag")
     assert (offline.fit_degree, offline.fit_time_degree, offline.cross_on_time) == (4, 4, True)
-    assert (lagged.fit_degree, lagged.fit_time_degree, lagged.cross_on_time) == (2, 2, False)
+    assert (lagged.fit_degree, lagged.fit_time_degree, lagged.cross_on_time) == (2, 3, False)
+    causal = SmootherConfig(mode="causal")
+    assert (causal.fit_degree, causal.fit_time_degree, causal.cross_on_time) == (2, 2, False)
     mine = SmootherConfig(mode="offline", degree=1, time_degree=3)
     assert (mine.fit_degree, mine.fit_time_degree) == (1, 3)
     assert spread_bandwidths(offline) == OFFLINE_SPREAD_BANDWIDTHS
     assert spread_bandwidths(lagged) == SPREAD_BANDWIDTHS
+
+
+def test_fixed_lag_default_follows_a_cubic_motion_in_a_truncated_window():
+    """At a time scale of 0.1 s a fixed-lag window reaches 0.3 s back but only 50 ms
+    ahead.  On a straight line travelled with a cubic law of motion the fixed-lag default
+    (cubic along-track) estimate is exact, in the reference and the kernel alike, while a
+    quadratic one, whose cubic term no longer cancels in the lopsided window, is not."""
+    from mlsstream import kernel
+    from mlsstream.local import estimate
+
+    t = np.arange(0.0, 2.0, 1.0 / 120.0)
+    s = 0.3 * (t - 1.0) ** 3
+    clean = np.column_stack([s, 0.5 * s, 0.2 * s])
+    k = 100
+    lo = int(np.searchsorted(t, t[k] - 0.3))
+    hi = int(np.searchsorted(t, t[k] + 0.05 + 1e-9, side="right"))
+    tw, pw = t[lo:hi], clean[lo:hi]
+    errors = {}
+    for time_degree in (None, 2):
+        cfg = SmootherConfig(
+            mode="fixed-lag", time_scale=0.1, bandwidth=1.0, time_degree=time_degree
+        )
+        ref = estimate(tw, pw, k - lo, noise=0.0, config=cfg).point
+        fast = kernel.estimate(
+            tw, pw, k - lo, noise=0.0, config=cfg, workspace=kernel.Workspace(tw.size)
+        )[0]
+        assert np.allclose(fast, ref, rtol=0.0, atol=1e-12)
+        errors[time_degree] = float(np.abs(ref - clean[k]).max())
+    assert errors[None] < 1e-12
+    assert errors[2] > 1e-6
+
+
+def test_fixed_lag_default_beats_a_quadratic_along_track_fit_on_a_helix():
+    """At automatic parameters, the fixed-lag default (cubic along-track fit) has lower
+    error on a noisy helix than the same smoother held at a quadratic (measured: 0.68x)."""
+    t, clean = helix(duration=4.0)
+    pts = noisy(clean, SIGMA, 3)
+    cubic = smooth_timed(t, pts, mode="fixed-lag", lag=0.05).points
+    quadratic = smooth_timed(t, pts, mode="fixed-lag", lag=0.05, time_degree=2).points
+    assert rms(cubic - clean) < 0.85 * rms(quadratic - clean)
 
 
 def test_offline_quartic_default_beats_quadratic_on_a_curved_path():
