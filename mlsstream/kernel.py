@@ -1024,10 +1024,13 @@ def _corner_window(tau_all, n_all, points, mask, j, alo, ahi, left, right, noise
 
 @_jit
 def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
-    """Kernel twin of local.corner_statistic: (statistic, samples before, after)."""
+    """Kernel twin of local.corner_statistic: (statistic, samples before, after, and the
+    rows ``[lo, hi)`` every window tried reads)."""
     best = 0.0
     left = 0
     right = 0
+    ext_lo = j
+    ext_hi = j + 1
     grow_left = True
     grow_right = True
     small[_CR] = 0.0  # no accepted window yet
@@ -1036,6 +1039,8 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
         alo = max(0, j - left)
         ahi = min(n_all, j + right + 1) if left > 0 else alo
         if left == 0:
+            ext_lo = min(ext_lo, max(0, j - half))
+            ext_hi = max(ext_hi, min(n_all, j + half + 1))
             code, drop = _corner_window(
                 tau_all, n_all, points, mask, j, alo, ahi, half, half, noise, gamma, small
             )
@@ -1055,6 +1060,7 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
                 if not grow_left or j - left <= 0:
                     grow_left = False
                     continue
+                ext_lo = min(ext_lo, max(0, j - half))
                 code, drop = _corner_window(
                     tau_all, n_all, points, mask, j, alo, ahi, half, right, noise, gamma, small
                 )
@@ -1066,6 +1072,7 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
                 if not grow_right or j + right >= n_all - 1:
                     grow_right = False
                     continue
+                ext_hi = max(ext_hi, min(n_all, j + half + 1))
                 code, drop = _corner_window(
                     tau_all, n_all, points, mask, j, alo, ahi, left, half, noise, gamma, small
                 )
@@ -1078,23 +1085,50 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
             best = max(best, drop)
         if not grow_left and not grow_right:
             break
-    return best, left, right
+    return best, left, right, ext_lo, ext_hi
 
 
 @_jit
-def _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small):
-    """Kernel twin of local.find_corner: (sample index, samples before, after), or -1."""
+def _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small, cache, offset):
+    """Kernel twin of local.find_corner: (sample index, samples before, after), or -1.
+
+    With ``offset >= 0`` (the window's first row in its segment), ``cache`` (6, segment
+    length) keeps each sample's statistic across the queries of a segment: (statistic,
+    before, after, first and last + 1 segment row read, valid).  A statistic that read
+    only rows at least HAMPEL_HALF inside a window (where the window's outlier mask is
+    the segment's, and no growth stopped at the window's ends) is the same in every such
+    window, so it is computed once.
+    """
     reach = int(CORNER_REACH * CORNER_SPANS[-1])
     lo = max(0, k - reach - CORNER_SEP)
     hi = min(n_all, k + reach + CORNER_SEP + 1)
     stat = rows[_CSTAT]
     lefts = rows[_CLEFT]
     rights = rows[_CRIGHT]
+    first = HAMPEL_HALF
+    stop = n_all - HAMPEL_HALF
     for j in range(lo, hi):
-        s, le, ri = _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small)
+        if offset >= 0:
+            c = offset + j
+            if cache[5, c] > 0.0 and cache[3, c] - offset >= first and cache[4, c] - offset <= stop:
+                stat[j] = cache[0, c]
+                lefts[j] = cache[1, c]
+                rights[j] = cache[2, c]
+                continue
+        s, le, ri, ext_lo, ext_hi = _corner_stat(
+            tau_all, n_all, points, mask, j, noise, gamma, small
+        )
         stat[j] = s
         lefts[j] = le
         rights[j] = ri
+        if offset >= 0 and ext_lo >= first and ext_hi <= stop:
+            c = offset + j
+            cache[0, c] = s
+            cache[1, c] = le
+            cache[2, c] = ri
+            cache[3, c] = offset + ext_lo
+            cache[4, c] = offset + ext_hi
+            cache[5, c] = 1.0
     best = -1
     for j in range(max(0, k - reach), min(n_all, k + reach + 1)):
         s = stat[j]
@@ -1199,10 +1233,14 @@ def _estimate(
     rows,
     small,
     stats_ready,
+    corners,
+    offset,
 ):
     """Kernel twin of mlsstream.local.estimate.  Returns (flags, time_scale, bandwidth, gain).
 
-    ``stats_ready``: rows already hold the window's Hampel statistics.
+    ``stats_ready``: rows already hold the window's Hampel statistics.  ``corners``,
+    ``offset``: the segment's corner-statistic cache and the window's first row in the
+    segment (see :func:`_find_corner`; ``offset < 0``: no cache).
     """
     n_all = times.shape[0]
     tk = times[k]
@@ -1235,7 +1273,9 @@ def _estimate(
         if mask[i] == 0.0 and tau_all[i] > 0.0:
             ahead = True
     if noise > 0.0 and not virtual and cross_time:  # offline only, as local.estimate
-        j, le, ri = _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small)
+        j, le, ri = _find_corner(
+            tau_all, n_all, points, mask, k, noise, gamma, rows, small, corners, offset
+        )
         if j >= 0:  # the neighbourhood stops at the corner (see local.estimate)
             gain, hs = _corner_fit(tau_all, n_all, points, mask, j, le, ri, k, out, small)
             flags_out = _F_CORNER | (_F_OUTLIER if mask[k] > 0.0 else 0)
@@ -1355,6 +1395,7 @@ class Workspace:
         self.times = np.zeros(cap)  # a window with an inserted guess (stream_estimate)
         self.points = np.zeros((cap, 3))
         self.out = np.zeros(3)
+        self.no_corners = np.zeros((6, 1))  # a single window has no corner cache
 
     def ensure(self, n: int) -> Workspace:
         """This workspace, or a larger one when a window exceeds the capacity."""
@@ -1424,6 +1465,8 @@ def estimate(
         ws.rows,
         ws.small,
         False,
+        ws.no_corners,
+        -1,
     )
     return ws.out, int(flags), float(h), float(s), float(gain)
 
@@ -1453,6 +1496,7 @@ def _stream_estimate(
     small,
     vtimes,
     vpoints,
+    no_corners,
 ):
     """One streaming sample, straight from a ring buffer's rows ``[start, end)``.
 
@@ -1516,6 +1560,8 @@ def _stream_estimate(
         rows,
         small,
         stats_ready,
+        no_corners,  # corners are found offline only
+        -1,
     )
     if virtual and not (np.isfinite(out[0]) and np.isfinite(out[1]) and np.isfinite(out[2])):
         return -1
@@ -1549,7 +1595,7 @@ class StreamKernel:
         return _stream_estimate(
             tbuf, pbuf, start, end, t, self.past_span, self.ahead, virtual, self.noise,
             bw, spread, sm, fixed, mn, mx, deg, tdeg, ctime, ws.out, ws.rows, ws.small,
-            ws.times, ws.points,
+            ws.times, ws.points, ws.no_corners,
         )  # fmt: skip
 
 
@@ -1581,6 +1627,7 @@ def _offline_segment(
     # neighbourhood inside the window has the segment's; only the two at each end differ.
     seg = np.empty((_ROWS, n))
     _hampel_stats(points, n, seg, small, 0, n)
+    corners = np.zeros((6, n))  # corner statistics, computed once per sample (_find_corner)
     for j in range(n):
         lo = np.searchsorted(times, times[j] - past_span, side="left")
         hi = np.searchsorted(times, times[j] + past_span, side="right")
@@ -1610,6 +1657,8 @@ def _offline_segment(
             rows,
             small,
             True,
+            corners,
+            lo,
         )
         out[j] = cand
         flags_out[j] = f
