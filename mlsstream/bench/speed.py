@@ -120,6 +120,11 @@ def run_speed(
     for name, kw in {**settings, "offline": {"mode": "offline"}}.items():
         cfg = SmootherConfig(capacity=window, time_scale=time_scale, **kw)  # type: ignore[arg-type]
         res.flops[name] = count_flops(t, p, cfg, queries=40)
+    res.notes.append(
+        "the flop model counts the MLS estimate only; offline it leaves out the automatic "
+        "corner test (one corner statistic per sample, mlsstream.local.corner_statistic), "
+        "so the offline measured / limit ratio overstates the distance to the limit"
+    )
     res.arithmetic_rate = covariance_rate(window, clock=clock)
     res.exp_cost = exp_time(clock=clock)
     return res
