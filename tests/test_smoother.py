@@ -283,10 +283,10 @@ def test_a_5cm_spike_is_flagged_and_barely_moves_its_neighbours():
 
 
 @pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 0.05), ("causal", 0.0)])
-def test_a_spike_moves_the_output_about_as_much_as_deleting_that_sample(mode, lag):
-    """Rejection is complete: what is left of a spike's effect on the other samples is the
-    influence the sample's own noise had on them, which deleting the sample removes too
-    (up to the small changes of the data-driven scale choice)."""
+def test_a_spike_changes_the_other_outputs_exactly_as_deleting_that_sample(mode, lag):
+    """Rejection is complete: the spike is left out of every fit and of the noise level,
+    so what remains of its effect on the other samples is the influence its own noise
+    had on them, which deleting the sample removes too."""
     t, clean = reaches(count=2)
     others = np.arange(t.size) != 120
     for seed in (6, 7, 8):
@@ -294,12 +294,9 @@ def test_a_spike_moves_the_output_about_as_much_as_deleting_that_sample(mode, la
         spiked, deleted = pts.copy(), pts.copy()
         spiked[120] += [0.0, 0.05, 0.0]
         deleted[120] = np.nan
-        base, got, without = (
-            smooth_timed(t, x, mode=mode, lag=lag).points[others] for x in (pts, spiked, deleted)
-        )
-        by_spike = np.linalg.norm(got - base, axis=1).max()
-        by_deletion = np.linalg.norm(without - base, axis=1).max()
-        assert by_spike <= 1.1 * by_deletion + 1e-5, (seed, by_spike, by_deletion)
+        got = smooth_timed(t, spiked, mode=mode, lag=lag).points[others]
+        without = smooth_timed(t, deleted, mode=mode, lag=lag).points[others]
+        np.testing.assert_allclose(got, without, rtol=0, atol=1e-9)
 
 
 def test_no_false_outliers_on_fast_clean_motion():
