@@ -1220,15 +1220,7 @@ def _estimate(
     k,
     virtual,
     noise,
-    bandwidth,
-    spread,
-    smoothness,
-    fixed_scale,
-    min_scale,
-    max_scale,
-    degree,
-    time_degree,
-    cross_time,
+    params,
     out,
     rows,
     small,
@@ -1242,6 +1234,17 @@ def _estimate(
     ``offset``: the segment's corner-statistic cache and the window's first row in the
     segment (see :func:`_find_corner`; ``offset < 0``: no cache).
     """
+    (
+        bandwidth,
+        spread,
+        smoothness,
+        fixed_scale,
+        min_scale,
+        max_scale,
+        degree,
+        time_degree,
+        cross_time,
+    ) = params
     n_all = times.shape[0]
     tk = times[k]
     if not stats_ready:
@@ -1404,7 +1407,7 @@ class Workspace:
 
 def _params(config: SmootherConfig) -> tuple[float, ...]:
     """bandwidth, spread, smoothness, time scale, min and max time scale, degree, time degree,
-    cross_time: the config as the compiled functions take it (in that order)."""
+    cross_time: the config as the one ``params`` tuple the compiled functions take."""
     return (
         -1.0 if config.bandwidth is None else float(config.bandwidth),
         float(spread_bandwidths(config)),
@@ -1445,29 +1448,10 @@ def estimate(
     time_scale, bandwidth, gain : float
     """
     ws = workspace.ensure(times.shape[0])
-    bw, spread, sm, fixed, mn, mx, deg, tdeg, ctime = _params(config)
     flags, h, s, gain = _estimate(
-        times,
-        points,
-        k,
-        virtual,
-        noise,
-        bw,
-        spread,
-        sm,
-        fixed,
-        mn,
-        mx,
-        deg,
-        tdeg,
-        ctime,
-        ws.out,
-        ws.rows,
-        ws.small,
-        False,
-        ws.no_corners,
-        -1,
-    )
+        times, points, k, virtual, noise, _params(config), ws.out, ws.rows, ws.small, False,
+        ws.no_corners, -1,
+    )  # fmt: skip
     return ws.out, int(flags), float(h), float(s), float(gain)
 
 
@@ -1482,15 +1466,7 @@ def _stream_estimate(
     ahead,
     virtual,
     noise,
-    bandwidth,
-    spread,
-    smoothness,
-    fixed_scale,
-    min_scale,
-    max_scale,
-    degree,
-    time_degree,
-    cross_time,
+    params,
     out,
     rows,
     small,
@@ -1547,15 +1523,7 @@ def _stream_estimate(
         k,
         virtual,
         noise,
-        bandwidth,
-        spread,
-        smoothness,
-        fixed_scale,
-        min_scale,
-        max_scale,
-        degree,
-        time_degree,
-        cross_time,
+        params,
         out,
         rows,
         small,
@@ -1591,11 +1559,9 @@ class StreamKernel:
         dropout is out of reach of every measured sample.
         """
         ws = self.ws
-        bw, spread, sm, fixed, mn, mx, deg, tdeg, ctime = self.params
         return _stream_estimate(
             tbuf, pbuf, start, end, t, self.past_span, self.ahead, virtual, self.noise,
-            bw, spread, sm, fixed, mn, mx, deg, tdeg, ctime, ws.out, ws.rows, ws.small,
-            ws.times, ws.points, ws.no_corners,
+            self.params, ws.out, ws.rows, ws.small, ws.times, ws.points, ws.no_corners,
         )  # fmt: skip
 
 
@@ -1605,15 +1571,7 @@ def _offline_segment(
     points,
     noise,
     past_span,
-    bandwidth,
-    spread,
-    smoothness,
-    fixed_scale,
-    min_scale,
-    max_scale,
-    degree,
-    time_degree,
-    cross_time,
+    params,
     out,
     flags_out,
     scale_out,
@@ -1644,15 +1602,7 @@ def _offline_segment(
             j - lo,
             False,
             noise,
-            bandwidth,
-            spread,
-            smoothness,
-            fixed_scale,
-            min_scale,
-            max_scale,
-            degree,
-            time_degree,
-            cross_time,
+            params,
             cand,
             rows,
             small,
@@ -1693,9 +1643,5 @@ def smooth_segment(
     flags = np.zeros(n, dtype=np.int64)
     scales = np.empty(n)
     bws = np.empty(n)
-    bw, spread, sm, fixed, mn, mx, deg, tdeg, ctime = _params(config)
-    _offline_segment(
-        t, p, noise, span, bw, spread, sm, fixed, mn, mx, deg, tdeg, ctime, out, flags, scales,
-        bws, ws.rows, ws.small,
-    )  # fmt: skip
+    _offline_segment(t, p, noise, span, _params(config), out, flags, scales, bws, ws.rows, ws.small)
     return out, flags, scales, bws
