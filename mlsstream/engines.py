@@ -65,8 +65,13 @@ class ReferenceEngine:
         return est.point, int(est.flags)
 
     def segment(self, times, points, *, noise, config):
-        from mlsstream.local import estimate
+        from mlsstream.local import GAMMA, estimate, segment_corner_statistics
 
+        corners = (
+            segment_corner_statistics(times, points, noise, GAMMA * config.smoothness)
+            if config.cross_on_time
+            else None
+        )
         n = times.size
         out = np.empty((n, 3))
         flags = np.zeros(n, dtype=np.int64)
@@ -76,7 +81,14 @@ class ReferenceEngine:
         hi = np.searchsorted(times, times + config.past_span, side="right")
         for j in range(n):
             a, b = lo[j], hi[j]
-            est = estimate(times[a:b], points[a:b], j - a, noise=noise, config=config)
+            est = estimate(
+                times[a:b],
+                points[a:b],
+                j - a,
+                noise=noise,
+                config=config,
+                corner_stats=None if corners is None else corners[a:b],
+            )
             out[j], flags[j] = est.point, int(est.flags)
             scales[j], bws[j] = est.time_scale, est.bandwidth
         return out, flags, scales, bws

@@ -1024,13 +1024,10 @@ def _corner_window(tau_all, n_all, points, mask, j, alo, ahi, left, right, noise
 
 @_jit
 def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
-    """Kernel twin of local.corner_statistic: (statistic, samples before, after, and the
-    rows ``[lo, hi)`` every window tried reads)."""
+    """Kernel twin of local.corner_statistic: (statistic, samples before, after)."""
     best = 0.0
     left = 0
     right = 0
-    ext_lo = j
-    ext_hi = j + 1
     grow_left = True
     grow_right = True
     small[_CR] = 0.0  # no accepted window yet
@@ -1039,8 +1036,6 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
         alo = max(0, j - left)
         ahi = min(n_all, j + right + 1) if left > 0 else alo
         if left == 0:
-            ext_lo = min(ext_lo, max(0, j - half))
-            ext_hi = max(ext_hi, min(n_all, j + half + 1))
             code, drop = _corner_window(
                 tau_all, n_all, points, mask, j, alo, ahi, half, half, noise, gamma, small
             )
@@ -1060,7 +1055,6 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
                 if not grow_left or j - left <= 0:
                     grow_left = False
                     continue
-                ext_lo = min(ext_lo, max(0, j - half))
                 code, drop = _corner_window(
                     tau_all, n_all, points, mask, j, alo, ahi, half, right, noise, gamma, small
                 )
@@ -1072,7 +1066,6 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
                 if not grow_right or j + right >= n_all - 1:
                     grow_right = False
                     continue
-                ext_hi = max(ext_hi, min(n_all, j + half + 1))
                 code, drop = _corner_window(
                     tau_all, n_all, points, mask, j, alo, ahi, left, half, noise, gamma, small
                 )
@@ -1085,19 +1078,16 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
             best = max(best, drop)
         if not grow_left and not grow_right:
             break
-    return best, left, right, ext_lo, ext_hi
+    return best, left, right
 
 
 @_jit
-def _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small, cache, offset):
+def _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small, corners, offset):
     """Kernel twin of local.find_corner: (sample index, samples before, after), or -1.
 
-    With ``offset >= 0`` (the window's first row in its segment), ``cache`` (6, segment
-    length) keeps each sample's statistic across the queries of a segment: (statistic,
-    before, after, first and last + 1 segment row read, valid).  A statistic that read
-    only rows at least HAMPEL_HALF inside a window (where the window's outlier mask is
-    the segment's, and no growth stopped at the window's ends) is the same in every such
-    window, so it is computed once.
+    With ``offset >= 0`` (the window's first row in its segment), ``corners`` (3,
+    segment length) holds every segment sample's statistic, before and after
+    (local.segment_corner_statistics); otherwise they are computed on the window.
     """
     reach = int(CORNER_REACH * CORNER_SPANS[-1])
     lo = max(0, k - reach - CORNER_SEP)
@@ -1105,30 +1095,16 @@ def _find_corner(tau_all, n_all, points, mask, k, noise, gamma, rows, small, cac
     stat = rows[_CSTAT]
     lefts = rows[_CLEFT]
     rights = rows[_CRIGHT]
-    first = HAMPEL_HALF
-    stop = n_all - HAMPEL_HALF
     for j in range(lo, hi):
         if offset >= 0:
-            c = offset + j
-            if cache[5, c] > 0.0 and cache[3, c] - offset >= first and cache[4, c] - offset <= stop:
-                stat[j] = cache[0, c]
-                lefts[j] = cache[1, c]
-                rights[j] = cache[2, c]
-                continue
-        s, le, ri, ext_lo, ext_hi = _corner_stat(
-            tau_all, n_all, points, mask, j, noise, gamma, small
-        )
-        stat[j] = s
-        lefts[j] = le
-        rights[j] = ri
-        if offset >= 0 and ext_lo >= first and ext_hi <= stop:
-            c = offset + j
-            cache[0, c] = s
-            cache[1, c] = le
-            cache[2, c] = ri
-            cache[3, c] = offset + ext_lo
-            cache[4, c] = offset + ext_hi
-            cache[5, c] = 1.0
+            stat[j] = corners[0, offset + j]
+            lefts[j] = corners[1, offset + j]
+            rights[j] = corners[2, offset + j]
+        else:
+            s, le, ri = _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small)
+            stat[j] = s
+            lefts[j] = le
+            rights[j] = ri
     best = -1
     for j in range(max(0, k - reach), min(n_all, k + reach + 1)):
         s = stat[j]
@@ -1231,8 +1207,8 @@ def _estimate(
     """Kernel twin of mlsstream.local.estimate.  Returns (flags, time_scale, bandwidth, gain).
 
     ``stats_ready``: rows already hold the window's Hampel statistics.  ``corners``,
-    ``offset``: the segment's corner-statistic cache and the window's first row in the
-    segment (see :func:`_find_corner`; ``offset < 0``: no cache).
+    ``offset``: the segment's corner statistics and the window's first row in the
+    segment (see :func:`_find_corner`; ``offset < 0``: computed on the window).
     """
     (
         bandwidth,
@@ -1398,7 +1374,7 @@ class Workspace:
         self.times = np.zeros(cap)  # a window with an inserted guess (stream_estimate)
         self.points = np.zeros((cap, 3))
         self.out = np.zeros(3)
-        self.no_corners = np.zeros((6, 1))  # a single window has no corner cache
+        self.no_corners = np.zeros((3, 1))  # a single window: corners found on the window
 
     def ensure(self, n: int) -> Workspace:
         """This workspace, or a larger one when a window exceeds the capacity."""
@@ -1585,7 +1561,19 @@ def _offline_segment(
     # neighbourhood inside the window has the segment's; only the two at each end differ.
     seg = np.empty((_ROWS, n))
     _hampel_stats(points, n, seg, small, 0, n)
-    corners = np.zeros((6, n))  # corner statistics, computed once per sample (_find_corner)
+    # Corner statistics once per sample on the whole segment (local.segment_corner_statistics).
+    corners = np.zeros((3, n))
+    if noise > 0.0 and params[8]:  # offline fits only (cross_time), as local.estimate
+        _hampel_mask(n, noise, seg)
+        tau = seg[_TAU]
+        for i in range(n):
+            tau[i] = times[i] - times[0]
+        gamma = GAMMA * params[2]
+        for i in range(n):
+            st, le, ri = _corner_stat(tau, n, points, seg[_MASK], i, noise, gamma, small)
+            corners[0, i] = st
+            corners[1, i] = le
+            corners[2, i] = ri
     for j in range(n):
         lo = np.searchsorted(times, times[j] - past_span, side="left")
         hi = np.searchsorted(times, times[j] + past_span, side="right")

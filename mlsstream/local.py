@@ -32,7 +32,8 @@ confidence intervals) was tried first and detected the bias of over-long
 windows on curved paths too late.
 
 Offline, near an automatically detected sharp corner (:func:`find_corner`: a
-nested least-squares test for a jump of velocity) the estimate is instead two
+nested least-squares test for a jump of velocity, computed once per sample on the
+whole segment by :func:`segment_corner_statistics`) the estimate is instead two
 quadratics in time joined at the corner (:func:`corner_fit`), flagged
 ``CORNER``: no neighbourhood reaches across the corner.
 """
@@ -40,6 +41,7 @@ quadratics in time joined at the corner (:func:`corner_fit`), flagged
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -251,6 +253,7 @@ def estimate(
     noise: float,
     config: SmootherConfig,
     virtual: bool = False,
+    corner_stats: Sequence[tuple[float, int, int]] | None = None,
 ) -> LocalEstimate:
     """Smoothed position of sample ``k`` of a window.
 
@@ -271,6 +274,10 @@ def estimate(
         its position is only a first guess (the interpolation of its
         neighbours), it takes no part in any fit, and the output is flagged
         ``INTERPOLATED``.
+    corner_stats : sequence of (float, int, int), optional
+        The corner statistic of every window sample, from its whole segment
+        (:func:`segment_corner_statistics`, offline); by default computed on
+        the window.
 
     Returns
     -------
@@ -287,7 +294,7 @@ def estimate(
     # Offline only (config.cross_on_time is the offline fit): streaming windows see too
     # little of a corner's future side to detect it before the query has passed it.
     if noise > 0.0 and not virtual and config.cross_on_time:
-        corner = find_corner(tau_all, points, keep, k, noise, gamma)
+        corner = find_corner(tau_all, points, keep, k, noise, gamma, corner_stats)
         if corner is not None:  # the neighbourhood stops at the corner
             point, gain, half = corner_fit(tau_all, points, keep, *corner, k)
             flags = Flag.CORNER | (Flag.OUTLIER if spikes[k] else Flag(0))
@@ -603,6 +610,7 @@ def find_corner(
     k: int,
     noise: float,
     gamma: float,
+    stats: Sequence[tuple[float, int, int]] | None = None,
 ) -> tuple[int, int, int] | None:
     """The detected corner whose fit serves query ``k``: (sample index, samples before,
     after), or None.
@@ -611,12 +619,17 @@ def find_corner(
     CORNER_CHI2 and is the largest within CORNER_SEP samples (ties: the
     earlier); it serves the queries within CORNER_REACH of its window's
     half-width on their side.  The nearest serving corner wins (ties: the
-    earlier).
+    earlier).  ``stats``: the statistic of every sample of the window, when
+    known from its whole segment (:func:`segment_corner_statistics`); by
+    default they are computed on the window.
     """
     n = tau.size
     reach = int(CORNER_REACH * CORNER_SPANS[-1])
     lo, hi = max(0, k - reach - CORNER_SEP), min(n, k + reach + CORNER_SEP + 1)
-    stats = [corner_statistic(tau, points, keep, j, noise, gamma) for j in range(lo, hi)]
+    if stats is None:
+        stats = [corner_statistic(tau, points, keep, j, noise, gamma) for j in range(lo, hi)]
+    else:
+        stats = list(stats[lo:hi])
     best = None
     for j in range(max(0, k - reach), min(n, k + reach + 1)):
         s, left, right = stats[j - lo]
@@ -628,6 +641,22 @@ def find_corner(
         if best is None or abs(k - j) < abs(k - best[0]):
             best = (j, left, right)
     return best
+
+
+def segment_corner_statistics(
+    times: FloatArray, points: FloatArray, noise: float, gamma: float
+) -> list[tuple[float, int, int]]:
+    """:func:`corner_statistic` of every sample of a gap-free segment (times in seconds,
+    points metres), its outliers (:func:`outliers` at ``noise``) left out.
+
+    Offline, a corner is a property of the path, not of a query's time window: the
+    statistics are computed once on the whole segment and shared by every query.
+    """
+    if noise <= 0.0:
+        return [(0.0, 0, 0)] * times.size
+    spikes, _medians = outliers(points, noise)
+    tau = times - times[0]
+    return [corner_statistic(tau, points, ~spikes, j, noise, gamma) for j in range(times.size)]
 
 
 def corner_knot(
