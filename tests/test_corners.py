@@ -114,3 +114,18 @@ def test_the_corner_test_is_a_chi_square_with_3_degrees_of_freedom_under_noise()
     # the statistic is the larger of two correlated chi2_3 drops (half-widths 6 and 9)
     assert 3.0 < np.mean(drops) < 6.0
     assert np.max(drops) < local.CORNER_CHI2
+
+
+def test_corners_belong_to_the_path_not_to_a_short_query_window():
+    """With a short fixed time scale (windows of +-30 ms, about 4 samples a side) the
+    corner statistics still see the whole segment, so the corner is still found (the
+    test needs at least 5 samples a side), and both engines agree."""
+    t, truth, c = _two_legs(leg=0.45)
+    pts = noisy(truth, SIGMA, 5)
+    fast = smooth_timed(t, pts, mode="offline", time_scale=0.01)
+    ref = smooth_timed(t, pts, mode="offline", time_scale=0.01, engine="reference")
+    np.testing.assert_allclose(fast.points, ref.points, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast.flags, ref.flags)
+    flagged = np.flatnonzero(fast.flags & CORNER)
+    assert flagged.size
+    assert flagged.min() <= c <= flagged.max()
