@@ -659,6 +659,14 @@ def segment_corner_statistics(
     return [corner_statistic(tau, points, ~spikes, j, noise, gamma) for j in range(times.size)]
 
 
+def _corner_span(tau, keep, j, left, right):
+    """The window ``j - left .. j + right`` of a corner: (lo, hi, weights (1 measured, 0
+    not), times relative to ``tau[j]`` in seconds, their largest magnitude)."""
+    lo, hi = max(0, j - left), min(tau.size, j + right + 1)
+    x = tau[lo:hi] - tau[j]
+    return lo, hi, keep[lo:hi].astype(np.float64), x, float(np.abs(x).max())
+
+
 def corner_knot(
     tau: FloatArray,
     points: FloatArray,
@@ -675,10 +683,7 @@ def corner_knot(
     ``j`` in steps of 1 / KNOT_STEPS sample interval, and keeps at least KNOT_MIN_SIDE
     measured samples on each side.  Ties: the earlier.
     """
-    lo, hi = max(0, j - left), min(tau.size, j + right + 1)
-    w = keep[lo:hi].astype(np.float64)
-    x = tau[lo:hi] - tau[j]
-    scale = np.abs(x).max()
+    lo, hi, w, x, scale = _corner_span(tau, keep, j, left, right)
     y = points[lo:hi] - points[j]
     best, where = np.inf, 0.0
     a, b = max(lo, j - CORNER_SEP), min(hi - 1, j + CORNER_SEP)
@@ -706,10 +711,7 @@ def corner_fit(
     """Two quadratics in time joined at the :func:`corner_knot` of corner ``j``, fitted on
     ``j - left .. j + right``, evaluated at ``tau[k]``: (point (3,) metres, noise gain,
     the window's larger half-width in seconds)."""
-    lo, hi = max(0, j - left), min(tau.size, j + right + 1)
-    w = keep[lo:hi].astype(np.float64)
-    x = tau[lo:hi] - tau[j]
-    scale = np.abs(x).max()
+    lo, hi, w, x, scale = _corner_span(tau, keep, j, left, right)
     knot = corner_knot(tau, points, keep, j, left, right) / scale
     basis = _hinge_basis(x / scale, knot)
     at = _hinge_basis(np.array([(tau[k] - tau[j]) / scale]), knot)[0]
