@@ -3,12 +3,12 @@
 :func:`mlsstream.local.estimate` (on top of :func:`mlsstream.mls.project`) is
 the slow, obvious reference: readable numpy, one call per time scale.  This
 module computes the same thing with numba and allocates nothing per sample:
-every intermediate lives in a :class:`Workspace` made once (two arrays, so a
-call from Python unboxes little), and small matrices are solved by hand
+every intermediate lives in a :class:`Workspace` made once (one flat array, so
+a call from Python unboxes little), and small matrices are solved by hand
 (Cholesky, cyclic Jacobi) instead of LAPACK calls.  Two drivers run whole
 loops in compiled code: :func:`smooth_segment` (offline, every window of a
-segment) and :func:`stream_estimate` (one streaming sample straight from a
-tracker's ring buffer).  The tests compare both with the reference on random
+segment) and :class:`StreamKernel` (one streaming sample, written into and
+smoothed straight from a tracker's ring buffer, in one call).  The tests compare both with the reference on random
 windows.
 
 Compilation is cached on disk (``cache=True``), so its cost (tens of seconds)
@@ -49,6 +49,7 @@ from mlsstream.local import (
     spread_bandwidths,
 )
 from mlsstream.mls import _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING, DEFAULT_MAX_ITER, DEFAULT_TOL
+from mlsstream.ring import RingBuffer
 from mlsstream.sample import Flag, FloatArray
 
 _F_DEGREE = int(Flag.FALLBACK_DEGREE)
@@ -688,10 +689,50 @@ def _robust_noise(times, points, n, rows, small):
     """Kernel twin of mlsstream.local.robust_noise; leaves the window's Hampel statistics
     in ``rows`` (see :func:`_hampel_stats`)."""
     _hampel_stats(points, n, rows, small, 0, n)
+    return _noise_given_stats(times, points, n, rows)
+
+
+@_jit
+def _noise_given_stats(times, points, n, rows):
+    """:func:`_robust_noise` when ``rows`` already hold the window's Hampel statistics."""
     noise = _noise(times, points, n, False, rows)
     if not _hampel_mask(n, noise, rows):
         return noise
     return _noise(times, points, n, True, rows)
+
+
+@_jit
+def _cached_hampel_stats(times, points, n, rows, small, cache, slot0):
+    """:func:`_hampel_stats` for a streaming window, reusing the ring's cached values.
+
+    A sample with its whole Hampel neighbourhood inside the window has the
+    same statistics in every window that holds that neighbourhood, so they
+    are kept per ring slot (``cache``, one row per slot: medians x y z,
+    distance, median step, and the times of the neighbourhood's first and
+    last samples, which identify it); window row ``i`` is slot
+    ``(slot0 + i) % len(cache)``.  Only the window's edge samples, and each
+    sample once, are computed.
+    """
+    c = cache.shape[0]
+    for i in range(n):
+        slot = (slot0 + i) % c
+        inner = HAMPEL_HALF <= i < n - HAMPEL_HALF
+        if inner and cache[slot, 5] == times[i - HAMPEL_HALF] and (
+            cache[slot, 6] == times[i + HAMPEL_HALF]
+        ):
+            for j in range(3):
+                rows[_MED + j, i] = cache[slot, j]
+            rows[_DEV, i] = cache[slot, 3]
+            rows[_ALLOW, i] = cache[slot, 4]
+            continue
+        _hampel_stats(points, n, rows, small, i, i + 1)
+        if inner:
+            for j in range(3):
+                cache[slot, j] = rows[_MED + j, i]
+            cache[slot, 3] = rows[_DEV, i]
+            cache[slot, 4] = rows[_ALLOW, i]
+            cache[slot, 5] = times[i - HAMPEL_HALF]
+            cache[slot, 6] = times[i + HAMPEL_HALF]
 
 
 @_jit
@@ -1362,19 +1403,45 @@ def compiled_constants() -> tuple[tuple[float, ...], tuple[float, ...]]:
     return tuple(float(v) for v in _compiled_tuning()), tuple(float(v) for v in _tuning())
 
 
+@_jit
+def _carve(flat, cap):
+    """The arrays of a :class:`Workspace` for windows of ``cap`` rows, as views of ``flat``:
+    rows, small, times, points, out, no_corners."""
+    a = _ROWS * cap
+    b = a + _SLOTS * 64
+    c = b + 4 * cap
+    rows = flat[:a].reshape((_ROWS, cap))
+    small = flat[a:b].reshape((_SLOTS, 8, 8))
+    times = flat[b : b + cap]
+    points = flat[b + cap : c].reshape((cap, 3))
+    return rows, small, times, points, flat[c : c + 3], flat[c + 3 : c + 6].reshape((3, 1))
+
+
+def _flat_size(cap: int) -> int:
+    """Length of the flat buffer that :func:`_carve` divides for windows of ``cap`` rows."""
+    return (_ROWS + 4) * cap + _SLOTS * 64 + 6
+
+
 class Workspace:
     """Preallocated scratch for windows of up to ``capacity`` samples (one spare row for
-    a bridged dropout's first guess)."""
+    a bridged dropout's first guess).
+
+    All arrays are views of one flat buffer, ``flat``, so that a compiled
+    call takes the whole workspace as one argument (see :func:`_carve`).
+    """
 
     def __init__(self, capacity: int) -> None:
         cap = max(int(capacity), 8) + 1
         self.capacity = cap - 1
-        self.rows = np.zeros((_ROWS, cap))
-        self.small = np.zeros((_SLOTS, 8, 8))
-        self.times = np.zeros(cap)  # a window with an inserted guess (stream_estimate)
-        self.points = np.zeros((cap, 3))
-        self.out = np.zeros(3)
-        self.no_corners = np.zeros((3, 1))  # a single window: corners found on the window
+        self.flat = np.zeros(_flat_size(cap))
+        (
+            self.rows,
+            self.small,
+            self.times,  # a window with an inserted guess (_stream_step)
+            self.points,
+            self.out,
+            self.no_corners,  # a single window: corners found on the window
+        ) = _carve(self.flat, cap)
 
     def ensure(self, n: int) -> Workspace:
         """This workspace, or a larger one when a window exceeds the capacity."""
@@ -1432,47 +1499,60 @@ def estimate(
 
 
 @_jit
-def _stream_estimate(
-    tbuf,
-    pbuf,
-    start,
-    end,
-    t_query,
-    past_span,
-    ahead,
-    virtual,
-    noise,
-    params,
-    out,
-    rows,
-    small,
-    vtimes,
-    vpoints,
-    no_corners,
-):
-    """One streaming sample, straight from a ring buffer's rows ``[start, end)``.
+def _stream_step(store, cache, flat, settings, head, size, write, t_new, x, y, z, t_query, virtual):
+    """One streaming sample, straight from a tracker's ring buffer.
 
-    The window is the rows within ``past_span`` before and ``ahead`` after
-    ``t_query``; ``noise < 0`` asks for the window's robust noise level.  A
-    ``virtual`` query (a dropout) is inserted at its place with the linear
-    interpolation of its neighbours as first guess (see smoother.with_guess).
-    Returns the flags, or -1 when no measured sample is in reach (the output is
-    then NaN).
+    ``store``, ``head``, ``size``: the ring (see :class:`mlsstream.ring.RingBuffer`);
+    with ``write``, the new sample ``(t_new, x, y, z)`` is first written at row
+    ``head`` (the caller then advances the ring).  ``cache``: the ring's Hampel
+    statistics (see :func:`_cached_hampel_stats`).  ``flat``: a workspace;
+    ``settings``: past span, ahead, noise (< 0: the window's robust noise
+    level), then :func:`_params`.  ``t_query`` NaN: only write.
+
+    The window is the rows within the past span before and ``ahead`` after
+    ``t_query``.  A ``virtual`` query (a dropout) is inserted at its place
+    with the linear interpolation of its neighbours as first guess (see
+    smoother.with_guess).  Returns the flags (the point is the workspace's
+    ``out``), or -1 when no measured sample is in reach (the output is then NaN).
     """
-    times = tbuf[start:end]
+    c = cache.shape[0]
+    if write:
+        tbuf = store[: 2 * c]
+        pbuf = store[2 * c :].reshape((2 * c, 3))
+        tbuf[head] = t_new
+        tbuf[head + c] = t_new
+        pbuf[head, 0] = pbuf[head + c, 0] = x
+        pbuf[head, 1] = pbuf[head + c, 1] = y
+        pbuf[head, 2] = pbuf[head + c, 2] = z
+        head = (head + 1) % c
+        size = min(size + 1, c)
+    if math.isnan(t_query):
+        return 0
+    rows, small, vtimes, vpoints, out, no_corners = _carve(
+        flat, (flat.shape[0] - 6 - _SLOTS * 64) // (_ROWS + 4)
+    )
+    past_span = settings[0]
+    noise = settings[2]
+    params = (
+        settings[3], settings[4], settings[5], settings[6], settings[7], settings[8],
+        int(settings[9]), int(settings[10]), settings[11] > 0.0,
+    )  # fmt: skip
+    end = head + c
+    start = end - size
+    times = store[start:end]
     lo = np.searchsorted(times, t_query - past_span, side="left")
-    hi = np.searchsorted(times, t_query + ahead, side="right")
+    hi = np.searchsorted(times, t_query + settings[1], side="right")
     n = hi - lo
     if n == 0:
         out[:] = np.nan
         return -1
     tw = times[lo:hi]
-    pw = pbuf[start + lo : start + hi]
+    pw = store[2 * c :].reshape((2 * c, 3))[start + lo : start + hi]
     k = np.searchsorted(tw, t_query)
-    stats_ready = False
+    _cached_hampel_stats(tw, pw, n, rows, small, cache, start + lo)
     if noise < 0.0:
-        noise = _robust_noise(tw, pw, n, rows, small)
-        stats_ready = not virtual  # a bridged window gains a row: its statistics differ
+        noise = _noise_given_stats(tw, pw, n, rows)
+    stats_ready = not virtual  # a bridged window gains a row: its statistics differ
     if virtual:
         for i in range(k):
             vtimes[i] = tw[i]
@@ -1515,29 +1595,47 @@ def _stream_estimate(
 class StreamKernel:
     """The compiled per-sample path of :class:`mlsstream.smoother.StreamingSmoother`.
 
-    Holds the configuration as plain numbers and one :class:`Workspace`, so a
-    call costs one compiled dispatch and no allocation.
+    Holds the configuration as one array of numbers and one :class:`Workspace`,
+    so a call costs one compiled dispatch and no allocation.
     """
 
     def __init__(self, config: SmootherConfig, *, ahead: float) -> None:
         self.ws = Workspace(config.capacity)
-        self.past_span = float(config.past_span)
-        self.ahead = float(ahead)
-        self.noise = -1.0 if config.noise is None else float(config.noise)
-        self.params = _params(config)
+        noise = -1.0 if config.noise is None else float(config.noise)
+        self.settings = np.array([float(config.past_span), float(ahead), noise, *_params(config)])
+        self._flat = self.ws.flat
+        #: The smoothed point of the last call, (3,) metres.
+        self.out = self.ws.out
+
+    @staticmethod
+    def new_cache(capacity: int) -> FloatArray:
+        """The Hampel cache of a ring of ``capacity`` samples (see :func:`_cached_hampel_stats`)."""
+        return np.full((int(capacity), 7), np.nan)
 
     def __call__(
-        self, tbuf: FloatArray, pbuf: FloatArray, start: int, end: int, t: float, virtual: bool
+        self,
+        ring: RingBuffer,
+        cache: FloatArray,
+        t: float,
+        virtual: bool,
+        new: tuple[float, float, float, float] | None = None,
     ) -> int:
-        """Smooth the sample at time ``t`` (seconds) of ring rows ``[start, end)``.
+        """Smooth the sample at time ``t`` (seconds) against the ring's samples.
 
-        Returns its flags (the point is in ``self.ws.out``), or -1 when a
-        dropout is out of reach of every measured sample.
+        ``new``: a sample ``(t, x, y, z)`` to write into the ring first (the
+        caller then calls ``ring.advance()``); ``t`` NaN: only write it.
+        Returns the flags (the point is in :attr:`out`), or -1 when a dropout
+        is out of reach of every measured sample.
         """
-        ws = self.ws
-        return _stream_estimate(
-            tbuf, pbuf, start, end, t, self.past_span, self.ahead, virtual, self.noise,
-            self.params, ws.out, ws.rows, ws.small, ws.times, ws.points, ws.no_corners,
+        if new is None:
+            return _stream_step(
+                ring.store, cache, self._flat, self.settings, ring.head, ring.size, False,
+                0.0, 0.0, 0.0, 0.0, t, virtual,
+            )  # fmt: skip
+        tn, x, y, z = new
+        return _stream_step(
+            ring.store, cache, self._flat, self.settings, ring.head, ring.size, True,
+            tn, x, y, z, t, virtual,
         )  # fmt: skip
 
 

@@ -63,23 +63,25 @@ def _check_inputs(times, points, trackers):
 
 
 def _valid_rows(t: FloatArray, p: FloatArray, rows: npt.NDArray, flags, counts):
-    """Of one tracker's rows: those with finite increasing time and a position, and the missing."""
-    keep = []
-    missing = []
-    last = -math.inf
-    for i in rows:
-        if not math.isfinite(t[i]) or t[i] <= last:
-            flags[i] |= int(Flag.REJECTED)
-            counts["rejected"] += 1
-            continue
-        last = t[i]
-        if not np.isfinite(p[i]).all():
-            flags[i] |= int(Flag.MISSING)
-            counts["missing"] += 1
-            missing.append(i)
-            continue
-        keep.append(i)
-    return np.asarray(keep, dtype=np.int64), missing
+    """Of one tracker's rows: those with finite increasing time and a position, and the missing.
+
+    A row's time must be finite and exceed every earlier accepted time, which
+    (rejected times never exceed it) is the running maximum of the earlier
+    finite times.
+    """
+    tr = t[rows]
+    finite = np.isfinite(tr)
+    before = np.maximum.accumulate(np.where(finite, tr, -np.inf))
+    before = np.concatenate(([-np.inf], before[:-1]))
+    timed = finite & (tr > before)
+    placed = np.isfinite(p[rows]).all(axis=1)
+    rejected = rows[~timed]
+    missing = rows[timed & ~placed]
+    flags[rejected] |= int(Flag.REJECTED)
+    flags[missing] |= int(Flag.MISSING)
+    counts["rejected"] += int(rejected.size)
+    counts["missing"] += int(missing.size)
+    return rows[timed & placed].astype(np.int64), missing.tolist()
 
 
 def smooth_timed(

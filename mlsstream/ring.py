@@ -2,7 +2,9 @@
 
 Each sample is written twice, at row ``i`` and row ``i + capacity`` of a
 ``2 * capacity`` buffer, so that the last ``k`` samples are always one
-contiguous slice: :meth:`RingBuffer.window` costs no copy.
+contiguous slice: :meth:`RingBuffer.window` costs no copy.  Times and
+positions share one flat array, :attr:`RingBuffer.store`, so that a compiled
+writer (:class:`mlsstream.kernel.StreamKernel`) takes the ring as one argument.
 """
 
 from __future__ import annotations
@@ -40,38 +42,41 @@ class RingBuffer:
             raise ConfigError(f"span must be a positive number of seconds, got {span!r}")
         self.capacity = int(capacity)
         self.span = span
-        self._t = np.zeros(2 * self.capacity)
-        self._p = np.zeros((2 * self.capacity, 3))
-        self._head = 0  # next write row in [0, capacity)
-        self._size = 0
+        c = self.capacity
+        #: Times (rows ``[0, 2 c)``) then positions (``2 c`` rows of 3), flat.
+        self.store = np.zeros(8 * c)
+        self._t = self.store[: 2 * c]
+        self._p = self.store[2 * c :].reshape(2 * c, 3)
+        #: Next write row in ``[0, capacity)``.
+        self.head = 0
+        #: Samples kept.
+        self.size = 0
 
     def __len__(self) -> int:
-        return self._size
+        return self.size
 
     def clear(self) -> None:
         """Forget every sample."""
-        self._head = 0
-        self._size = 0
+        self.head = 0
+        self.size = 0
 
     def append(self, t: float, position) -> None:
         """Add one sample; O(1).  The caller keeps times increasing."""
-        h = self._head
+        h = self.head
         c = self.capacity
         self._t[h] = self._t[h + c] = t
         self._p[h] = self._p[h + c] = position
-        self._head = (h + 1) % c
-        if self._size < c:
-            self._size += 1
+        self.advance()
 
-    def rows(self) -> tuple[FloatArray, FloatArray, int, int]:
-        """The raw buffers and the row range ``[start, end)`` of the kept samples, oldest first.
+    def advance(self) -> None:
+        """Count one sample written at rows ``head`` and ``head + capacity`` of :attr:`store`.
 
-        For compiled consumers that slice the window themselves
-        (:class:`mlsstream.kernel.StreamKernel`); the buffers are the ring's own
-        storage and must not be written.  ``span`` is not applied.
+        For compiled writers (:class:`mlsstream.kernel.StreamKernel`), which
+        write the row themselves; :meth:`append` is the Python writer.
         """
-        end = self._head + self.capacity
-        return self._t, self._p, end - self._size, end
+        self.head = (self.head + 1) % self.capacity
+        if self.size < self.capacity:
+            self.size += 1
 
     def window(self, count: int | None = None) -> tuple[FloatArray, FloatArray]:
         """The newest ``count`` samples (default: all kept), oldest first, as read-only views.
@@ -82,8 +87,8 @@ class RingBuffer:
         positions : (k, 3) ndarray
             Valid until the next :meth:`append`.
         """
-        k = self._size if count is None else min(int(count), self._size)
-        end = self._head + self.capacity  # one past the newest row in the upper copy
+        k = self.size if count is None else min(int(count), self.size)
+        end = self.head + self.capacity  # one past the newest row in the upper copy
         start = end - k
         t = self._t[start:end]
         p = self._p[start:end]

@@ -65,10 +65,15 @@ class SmootherStats:
 class _Track:
     """Per-tracker state: ring buffer, samples awaiting output, segment bookkeeping."""
 
-    __slots__ = ("last_real_t", "last_t", "pending", "ring", "segment_start")
+    __slots__ = ("cache", "last_real_t", "last_t", "pending", "ring", "segment_start", "unwritten")
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, cache: FloatArray | None) -> None:
         self.ring = RingBuffer(capacity)
+        #: The compiled path's Hampel statistics per ring slot (StreamKernel.new_cache).
+        self.cache = cache
+        #: The newest sample (t, x, y, z), not yet in the ring: the compiled path writes
+        #: it with the next kernel call, so that a sample costs one compiled call.
+        self.unwritten: tuple[float, float, float, float] | None = None
         self.pending: deque[Sample] = deque()
         self.last_t = -math.inf  # newest time seen (positions or not)
         self.last_real_t = -math.inf  # newest time with a position
@@ -125,6 +130,10 @@ class StreamingSmoother:
             from mlsstream.kernel import StreamKernel
 
             self._kernel = StreamKernel(self.config, ahead=self.config.effective_lag + TIME_EPS)
+        # The config is frozen: its hot fields as plain attributes (a property costs a call).
+        self._lag = self.config.effective_lag
+        self._max_gap = self.config.max_gap
+        self._capacity = self.config.capacity
 
     def reset(self) -> None:
         """Forget all trackers (pending samples are dropped without output)."""
@@ -139,45 +148,55 @@ class StreamingSmoother:
         """Add one sample; return the smoothed samples that became ready."""
         st = self.stats
         st.received += 1
+        t = sample.t
         tr = self._tracks.get(sample.tracker)
         if tr is None:
-            tr = self._tracks[sample.tracker] = _Track(self.config.capacity)
-        if not math.isfinite(sample.t):
+            cache = None if self._kernel is None else self._kernel.new_cache(self._capacity)
+            tr = self._tracks[sample.tracker] = _Track(self._capacity, cache)
+        if not math.isfinite(t):
             st.rejected["non_finite_time"] += 1
             return []
-        if sample.t <= tr.last_t:
+        if t <= tr.last_t:
             st.rejected["non_increasing_time"] += 1
             return []
+        out: list[Sample] = []
         x, y, z = sample.position
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            if len(tr.ring) and sample.t - tr.last_real_t <= self.config.max_gap:
+            if tr.ring.size and t - tr.last_real_t <= self._max_gap:
                 # A dropout shorter than max_gap: bridge it once the lag has elapsed.
-                tr.last_t = sample.t
+                tr.last_t = t
                 tr.pending.append(replace(sample, flags=sample.flags | Flag.MISSING))
-                return self._drain(tr, sample.t)
+                self._drain(tr, t, out)
+                return out
             st.rejected["missing"] += 1
-            return []
-        out: list[Sample] = []
-        if sample.t - tr.last_real_t > self.config.max_gap and len(tr.ring):
-            out.extend(self._drain(tr, math.inf))
+            return out
+        if t - tr.last_real_t > self._max_gap and tr.ring.size:
+            self._drain(tr, math.inf, out)
             tr.ring.clear()
             tr.segment_start = True
-        tr.last_t = tr.last_real_t = sample.t
-        tr.ring.append(sample.t, sample.position)
-        flags = sample.flags
+        tr.last_t = tr.last_real_t = t
+        if self._kernel is None:
+            tr.ring.append(t, sample.position)
+        else:
+            tr.unwritten = (t, x, y, z)
         if tr.segment_start:
-            flags |= Flag.SEGMENT_START
+            sample = replace(sample, flags=sample.flags | Flag.SEGMENT_START)
             tr.segment_start = False
             st.segments += 1
-        tr.pending.append(replace(sample, flags=flags) if flags != sample.flags else sample)
-        while len(tr.pending) >= self.config.capacity:
+        pending = tr.pending
+        pending.append(sample)
+        while len(pending) >= self._capacity:
             # The lag spans more samples than the ring holds: emit the oldest early,
             # while it is still in the buffer, and count it.
             st.lag_truncated += 1
-            done = self._smooth(tr, tr.pending.popleft())
+            done = self._smooth(tr, pending.popleft())
             if done is not None:
                 out.append(done)
-        out.extend(self._drain(tr, sample.t))
+        self._drain(tr, t, out)
+        if tr.unwritten is not None:  # no output was due: write the sample alone
+            self._kernel(tr.ring, tr.cache, math.nan, False, tr.unwritten)
+            tr.ring.advance()
+            tr.unwritten = None
         return out
 
     def update_many(self, samples: Iterable[Sample]) -> list[Sample]:
@@ -191,32 +210,34 @@ class StreamingSmoother:
         """End of stream: emit every sample still held back by the lag."""
         out: list[Sample] = []
         for tr in self._tracks.values():
-            out.extend(self._drain(tr, math.inf))
+            self._drain(tr, math.inf, out)
         return out
 
-    def _drain(self, tr: _Track, now: float) -> list[Sample]:
-        """Emit the pending samples whose lag has elapsed at time ``now``."""
-        lag = self.config.effective_lag
-        out = []
-        while tr.pending and tr.pending[0].t + lag <= now + TIME_EPS:
-            done = self._smooth(tr, tr.pending.popleft())
+    def _drain(self, tr: _Track, now: float, out: list[Sample]) -> None:
+        """Append to ``out`` the pending samples whose lag has elapsed at time ``now``."""
+        pending = tr.pending
+        due = now + TIME_EPS - self._lag
+        while pending and pending[0].t <= due:
+            done = self._smooth(tr, pending.popleft())
             if done is not None:
                 out.append(done)
-        return out
 
     def _smooth(self, tr: _Track, s: Sample) -> Sample | None:
         """The smoothed sample for ``s``; None (counted as rejected) for a dropout out of reach."""
         virtual = bool(int(s.flags) & _MISSING)  # int ops: an IntFlag operator costs a microsecond
-        if self._kernel is not None:
-            tbuf, pbuf, start, end = tr.ring.rows()
-            f = self._kernel(tbuf, pbuf, start, end, s.t, virtual)
-            point = self._kernel.ws.out
+        kernel = self._kernel
+        if kernel is not None:
+            f = kernel(tr.ring, tr.cache, s.t, virtual, tr.unwritten)
+            if tr.unwritten is not None:
+                tr.ring.advance()
+                tr.unwritten = None
+            point = kernel.out
         else:
             f, point = self._reference(tr, s, virtual)
-        if f < 0:
-            self.stats.rejected["missing"] += 1  # out of reach of every usable window
-            return None
         st = self.stats
+        if f < 0:
+            st.rejected["missing"] += 1  # out of reach of every usable window
+            return None
         st.emitted += 1
         if virtual:
             st.interpolated += 1

@@ -15,7 +15,8 @@ import pytest
 from mlsstream import kernel, local
 from mlsstream.config import SmootherConfig
 from mlsstream.offline import smooth_timed
-from mlsstream.smoother import with_guess
+from mlsstream.sample import Sample
+from mlsstream.smoother import StreamingSmoother, with_guess
 from tests.motions import helix, noisy, reaches, still
 
 SIGMA = 0.002
@@ -110,6 +111,44 @@ def test_recordings_with_spikes_dropouts_and_jitter_equal_the_reference(mode):
     np.testing.assert_allclose(fast.points, ref.points, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(fast.flags, ref.flags)
     assert fast.counts == ref.counts
+
+
+@pytest.mark.parametrize("mode", ["fixed-lag", "causal"])
+def test_interleaved_trackers_with_a_segment_break_equal_the_reference(mode):
+    """Two trackers through one streaming smoother, a gap longer than max_gap in one of them.
+
+    The ring is cleared at the break and its slots refilled, so a Hampel cache
+    keyed on the wrong thing (see kernel._cached_hampel_stats) would hand the new
+    segment the old one's statistics; a ring smaller than the window wraps its slots.
+    """
+    rng = np.random.default_rng(11)
+    t, clean = reaches(count=2)
+    a = noisy(clean, SIGMA, 3)
+    b = noisy(clean[::-1] + 0.3, SIGMA, 4)
+    a[rng.choice(t.size, 4, replace=False)] += 0.05
+    keep = (t < t[100]) | (t > t[100] + 0.4)  # a 0.4 s break in tracker a
+    stream = [
+        Sample(float(ti), tuple(map(float, pi)), "a")
+        for ti, pi, k in zip(t, a, keep, strict=True)
+        if k
+    ]
+    stream += [
+        Sample(float(ti) + 1e-4, tuple(map(float, pi)), "b") for ti, pi in zip(t, b, strict=True)
+    ]
+    stream.sort(key=lambda s: s.t)
+    lag = 0.05 if mode == "fixed-lag" else 0.0
+    outs = []
+    for engine in ("compiled", "reference"):
+        sm = StreamingSmoother(mode=mode, lag=lag, capacity=24, max_gap=0.2, engine=engine)
+        outs.append(sm.update_many(stream) + sm.flush())
+        assert sm.stats.segments == 3
+    fast, ref = outs
+    assert [(s.tracker, s.t, int(s.flags)) for s in fast] == [
+        (s.tracker, s.t, int(s.flags)) for s in ref
+    ]
+    np.testing.assert_allclose(
+        [s.position for s in fast], [s.position for s in ref], rtol=0, atol=1e-9
+    )
 
 
 @pytest.mark.parametrize("motion", [helix, still])

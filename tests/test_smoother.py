@@ -201,6 +201,46 @@ def test_bad_timestamps_and_missing_positions_are_rejected_or_bridged_and_counte
     assert bridged[0].position[0] == pytest.approx(0.002, abs=5e-4)
 
 
+def _row_checks_one_by_one(t, p, trackers):
+    """The slow, obvious reading of offline row checks: per tracker, in order, a row is
+    rejected unless its time is finite and later than the last accepted one, else missing
+    when its position is not finite."""
+    rejected, missing, last = set(), set(), {}
+    for i, tid in enumerate(trackers):
+        if not np.isfinite(t[i]) or t[i] <= last.get(tid, -np.inf):
+            rejected.add(i)
+        else:
+            last[tid] = t[i]
+            if not np.isfinite(p[i]).all():
+                missing.add(i)
+    return rejected, missing
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_offline_row_checks_equal_the_one_by_one_reading(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 60))
+    t = np.cumsum(rng.uniform(0.005, 0.015, n))
+    bad = rng.random(n)
+    t[bad < 0.1] -= rng.uniform(0.0, 0.05, int((bad < 0.1).sum()))  # backwards
+    t[(bad >= 0.1) & (bad < 0.15)] = np.nan
+    t[(bad >= 0.15) & (bad < 0.2)] = np.inf
+    dup = np.flatnonzero((bad >= 0.2) & (bad < 0.25))
+    t[dup] = t[np.maximum(dup - 1, 0)]  # repeated
+    p = rng.normal(0.0, 0.1, (n, 3))
+    p[rng.random(n) < 0.15, int(rng.integers(0, 3))] = np.nan
+    trackers = rng.choice(["a", "b"], n)
+    res = smooth_timed(t, p, trackers=trackers, bandwidth=0.01, time_scale=0.02)
+    rejected, missing = _row_checks_one_by_one(t, p, trackers)
+    flagged_rejected = {i for i in range(n) if res.flags[i] & Flag.REJECTED}
+    flagged_missing = {i for i in range(n) if res.flags[i] & Flag.MISSING}
+    assert flagged_rejected == rejected
+    assert flagged_missing == missing
+    assert res.counts["rejected"] == len(rejected)
+    assert res.counts["missing"] == len(missing)
+
+
 def test_gap_longer_than_the_limit_starts_a_new_segment():
     t = np.r_[np.arange(50) / 100.0, 2.0 + np.arange(50) / 100.0]
     pts = np.column_stack([t, 0 * t, 0 * t])
