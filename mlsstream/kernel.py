@@ -13,10 +13,11 @@ windows.
 
 Compilation is cached on disk (``cache=True``), so its cost (tens of seconds)
 is paid once per installation, not per run.  numba freezes the tuning
-constants imported from :mod:`mlsstream.local` into the cached code and
-re-validates the cache only against this file: after editing a constant
-there, touch this file (a test, via :func:`compiled_constants`, catches a
-stale cache).
+constants imported from :mod:`mlsstream.local` and :mod:`mlsstream.mls` into
+the cached code and re-validates the cache only against the contents of this
+file (a hash: touching it is not enough): after editing a constant there,
+delete ``mlsstream/__pycache__/kernel.*.nbi`` and ``.nbc`` (a test, via
+:func:`compiled_constants`, catches a stale cache).
 """
 
 from __future__ import annotations
@@ -985,7 +986,7 @@ def _hinge_rss(yy, small):
 def _corner_add(tau_all, points, mask, j, lo, hi, small):
     """Add the measured samples lo..hi-1 to the unscaled sums of the corner test (basis
     in seconds from t_j) in small[_CW] (Gram), small[_CWB] (right-hand sides; column 3,
-    row 0: sum of squared positions; row 1: number of samples)."""
+    rows 0 to 3: sum of squared positions, number of samples, of them before j, after j)."""
     g = small[_CW]
     b = small[_CWB]
     pw = small[_VEC][_PW]
@@ -999,6 +1000,10 @@ def _corner_add(tau_all, points, mask, j, lo, hi, small):
         y2 = points[i, 2] - points[j, 2]
         b[0, 3] += y0 * y0 + y1 * y1 + y2 * y2
         b[1, 3] += 1.0
+        if i < j:
+            b[2, 3] += 1.0
+        elif i > j:
+            b[3, 3] += 1.0
         for a in range(8):
             pa = pw[a]
             for c in range(a + 1):
@@ -1020,14 +1025,20 @@ def _corner_window(tau_all, n_all, points, mask, j, alo, ahi, left, right, noise
     """
     lo = max(0, j - left)
     hi = min(n_all, j + right + 1)
-    before = 0
-    after = 0
-    for i in range(lo, hi):
-        if mask[i] == 0.0:
+    before = small[_CRB][2, 3]  # the accepted window's, then the new samples'
+    after = small[_CRB][3, 3]
+    for i in range(lo, alo):
+        if mask[i] == 0.0 and i != j:
             if i < j:
-                before += 1
-            elif i > j:
-                after += 1
+                before += 1.0
+            else:
+                after += 1.0
+    for i in range(ahi, hi):
+        if mask[i] == 0.0 and i != j:
+            if i < j:
+                before += 1.0
+            else:
+                after += 1.0
     if min(before, after) < CORNER_MIN_SIDE:
         return 1, 0.0
     small[_CW] = small[_CR]

@@ -166,7 +166,7 @@ def test_fixed_time_scale_and_bandwidth_streaming_equals_the_reference(motion):
 
 def test_the_compiled_code_uses_the_current_tuning_constants():
     compiled, current = kernel.compiled_constants()
-    assert compiled == current, "stale numba cache: touch mlsstream/kernel.py"
+    assert compiled == current, "stale numba cache: delete mlsstream/__pycache__/kernel.*.nb[ic]"
 
 
 def test_quickselect_median_equals_numpy_with_ties_and_odd_even_lengths():
