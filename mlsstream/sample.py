@@ -98,3 +98,26 @@ class Sample:
     def is_finite(self) -> bool:
         """True when the time and all three coordinates are finite numbers."""
         return math.isfinite(self.t) and all(math.isfinite(c) for c in self.position)
+
+
+_new = object.__new__
+_SET_T, _SET_POSITION, _SET_TRACKER, _SET_FLAGS = (
+    Sample.__dict__[name].__set__ for name in ("t", "position", "tracker", "flags")
+)
+
+
+def new_sample(
+    t: float, position: tuple[float, float, float], tracker: str, flags: Flag
+) -> Sample:
+    """``Sample(t, position, tracker, flags)`` at about half the cost, for per-sample loops.
+
+    A frozen dataclass's ``__init__`` sets each field through
+    ``object.__setattr__``; this sets the slots directly.  Neither converts
+    or checks anything, and the result is the same frozen :class:`Sample`.
+    """
+    s = _new(Sample)
+    _SET_T(s, t)
+    _SET_POSITION(s, position)
+    _SET_TRACKER(s, tracker)
+    _SET_FLAGS(s, flags)
+    return s

@@ -37,7 +37,7 @@ from mlsstream.config import SmootherConfig
 from mlsstream.engines import get_engine
 from mlsstream.errors import ConfigError
 from mlsstream.ring import RingBuffer
-from mlsstream.sample import Flag, FloatArray, Sample
+from mlsstream.sample import Flag, FloatArray, Sample, new_sample
 
 #: Tolerance (seconds) of the lag comparison, so that 0.01 + 0.05 counts as 0.06.
 TIME_EPS = 1e-9
@@ -244,7 +244,7 @@ class StreamingSmoother:
         if f & _FALLBACKS:
             st.fallbacks += 1
         x, y, z = point.tolist()
-        return Sample(s.t, (x, y, z), s.tracker, s.flags | Flag(f) if f else s.flags)
+        return new_sample(s.t, (x, y, z), s.tracker, s.flags | Flag(f) if f else s.flags)
 
     def _reference(self, tr: _Track, s: Sample, virtual: bool) -> tuple[int, FloatArray]:
         """The numpy reference path of :meth:`_smooth`: (flags or -1 when out of reach, point)."""

@@ -11,6 +11,7 @@ import pytest
 
 from mlsstream import metrics
 from mlsstream.bench import cases, methods, report, runner
+from mlsstream.local import CORNER_SPANS
 
 NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?(?![\w.])")
 
@@ -265,3 +266,31 @@ def test_flop_model_counts_the_reference_work_of_each_mode():
     )
     assert lagged.projections == 3.0  # two-sided, past and future families
     assert lagged.flops > 2 * causal.flops
+
+
+def test_flop_model_counts_the_offline_corner_test_as_the_kernel_grows_it():
+    from mlsstream.bench.flops import PER_CORNER_SAMPLE, PER_CORNER_WINDOW, corner_work
+
+    largest = CORNER_SPANS[-1]
+    # a smooth path: both sides grow through every span, none fails
+    assert corner_work(largest, largest, 500, 1000) == (2 * largest + 1, 2 * len(CORNER_SPANS) - 1)
+    # the past stopped at the 4th span: one failed attempt at the 5th, whose samples were added
+    assert corner_work(CORNER_SPANS[3], largest, 500, 1000) == (
+        CORNER_SPANS[4] + largest + 1,
+        2 * len(CORNER_SPANS) - 1 - 1,
+    )
+    # near the start the past ends with the recording: no failed attempt, clipped samples
+    assert corner_work(largest, largest, 10, 1000) == (10 + largest + 1, 2 * len(CORNER_SPANS) - 1)
+    assert corner_work(0, 0, 3, 1000) == (2 * CORNER_SPANS[0] + 1, 1)
+
+    from mlsstream.bench.flops import count_flops
+    from mlsstream.config import SmootherConfig
+
+    rate, h = 1000.0, 32 / 3000
+    t = np.arange(400) / rate
+    p = np.column_stack([np.cos(t), np.sin(t), t]) + np.random.default_rng(0).normal(
+        0, 1e-3, (400, 3)
+    )
+    offline = count_flops(t, p, SmootherConfig(mode="offline", time_scale=h), queries=5)
+    smallest_corner_test = PER_CORNER_SAMPLE * (2 * CORNER_SPANS[0] + 1) + PER_CORNER_WINDOW
+    assert offline.flops > smallest_corner_test + 3 * 166 * offline.window / 2

@@ -6,10 +6,11 @@ Every ``+ - * /``, ``sqrt`` and comparison-free ``abs`` of the compiled
 kernel (:mod:`mlsstream.kernel`) counts as one flop; ``exp`` is counted
 separately.  Per window sample, the loops of the kernel cost:
 
-* once per estimate: Hampel statistics (36), the noise residuals (25) and
-  the outlier mask (2), :data:`PER_WINDOW_SAMPLE` = 63 (offline the
-  statistics are computed once per segment and the noise once per tracker:
-  38 per sample plus the mask);
+* once per estimate: the noise residuals (25) and the outlier mask (2),
+  :data:`PER_WINDOW_SAMPLE` = 27; the Hampel statistics (36 a sample) are
+  computed once per sample (streaming: cached per ring slot, so the new
+  sample and the window's edge samples, :data:`HAMPEL_PER_ESTIMATE`; offline:
+  once per segment, and the noise once per tracker);
 * per fixed-point iteration of a projection: the MLS weights (12, one exp),
   the weighted centroid (7) and covariance (21), :data:`PER_ITERATION_SAMPLE` = 40;
 * once per projection: the time weights and spread (15, one exp), the final
@@ -24,6 +25,14 @@ The counts of projections, iterations and window samples come from the
 reference implementation (:attr:`mlsstream.local.LocalEstimate.work`) run on
 the benchmark's own windows.
 
+Offline, each sample also gets the automatic corner test
+(:func:`mlsstream.local.corner_statistic`), grown as the kernel grows it:
+every sample it adds to its sums costs :data:`PER_CORNER_SAMPLE` = 137 (the
+8 basis functions, the 36 Gram and 24 right-hand-side products), and every
+window it tests :data:`PER_CORNER_WINDOW` = 940 (the rescaling, and the
+Cholesky factors and solves of the corner model and of the nested test).
+Those counts come from the reference statistic's accepted half-widths
+(:func:`corner_work`).
 Rate
 ----
 The achievable rate for code of this shape (scalar double precision, short
@@ -46,10 +55,23 @@ import numpy as np
 
 from mlsstream.config import SmootherConfig
 from mlsstream.kernel import _centroid_covariance
-from mlsstream.local import estimate, robust_noise
+from mlsstream.local import (
+    CORNER_SPANS,
+    GAMMA,
+    HAMPEL_HALF,
+    corner_statistic,
+    estimate,
+    outliers,
+    robust_noise,
+)
 from mlsstream.sample import FloatArray
 
-PER_WINDOW_SAMPLE = 63
+PER_WINDOW_SAMPLE = 27
+HAMPEL_PER_SAMPLE = 36
+#: Streaming: Hampel statistics of the new sample and of the window's edge samples.
+HAMPEL_PER_ESTIMATE = HAMPEL_PER_SAMPLE * (2 * HAMPEL_HALF + 1)
+PER_CORNER_SAMPLE = 137
+PER_CORNER_WINDOW = 940
 PER_ITERATION_SAMPLE = 40
 PER_PROJECTION_SAMPLE = 166
 PER_ITERATION = 500
@@ -67,6 +89,30 @@ class FlopCount:
     window: float
 
 
+def corner_work(left: int, right: int, j: int, n: int) -> tuple[int, int]:
+    """Samples added and windows tested by the kernel's corner test at sample ``j`` of ``n``.
+
+    ``left``, ``right``: the accepted half-widths.  The first window is the
+    smallest span; each side then grows through the larger spans and makes
+    one more, failed, attempt unless it reached the segment's end or the
+    largest span.
+    """
+    if left == 0:  # no window fitted: one test of the smallest
+        return min(n, 2 * CORNER_SPANS[0] + 1), 1
+    spans = list(CORNER_SPANS)
+    windows = 1
+    reach = []
+    for half, room in ((left, j), (right, n - 1 - j)):
+        grown = spans.index(half)
+        windows += grown
+        if half < room and grown + 1 < len(spans):
+            windows += 1
+            reach.append(min(spans[grown + 1], room))
+        else:
+            reach.append(min(half, room))
+    return reach[0] + reach[1] + 1, windows
+
+
 def count_flops(
     times: FloatArray, points: FloatArray, config: SmootherConfig, *, queries: int = 60
 ) -> FlopCount:
@@ -76,10 +122,21 @@ def count_flops(
     ``effective_lag`` ahead; offline ``past_span`` both ways) and the work of
     each is counted with the reference estimate.
     """
-    ahead = config.past_span if config.mode == "offline" else config.effective_lag
+    offline = config.mode == "offline"
+    ahead = config.past_span if offline else config.effective_lag
     first = int(np.searchsorted(times, times[0] + config.past_span))
     last = int(np.searchsorted(times, times[-1] - ahead, side="right")) - 1
     picks = np.linspace(first, max(first, last), queries).astype(int)
+    corner_flops = np.zeros(times.size)
+    if offline:  # the corner test on the whole recording, as one segment
+        noise = config.noise if config.noise is not None else robust_noise(times, points)
+        keep = ~outliers(points, noise)[0]
+        for j in picks:
+            _stat, left, right = corner_statistic(
+                times - times[0], points, keep, int(j), noise, GAMMA * config.smoothness
+            )
+            added, windows = corner_work(left, right, int(j), times.size)
+            corner_flops[j] = PER_CORNER_SAMPLE * added + PER_CORNER_WINDOW * windows
     totals = np.zeros(6)
     for k in picks:
         lo = int(np.searchsorted(times, times[k] - config.past_span, side="left"))
@@ -88,8 +145,10 @@ def count_flops(
         noise = config.noise if config.noise is not None else robust_noise(t_w, p_w)
         est = estimate(t_w, p_w, int(k - lo), noise=noise, config=config)
         projections, iterations, fitted, iterated = est.work
-        # offline: Hampel statistics once per segment sample, the noise once per tracker
-        per_window = 38 + 2 * t_w.size if config.mode == "offline" else PER_WINDOW_SAMPLE * t_w.size
+        if offline:  # Hampel statistics once per segment sample, the noise once per tracker
+            per_window = HAMPEL_PER_SAMPLE + 2 + 2 * t_w.size + corner_flops[k]
+        else:
+            per_window = PER_WINDOW_SAMPLE * t_w.size + HAMPEL_PER_ESTIMATE
         flops = (
             per_window
             + PER_ITERATION_SAMPLE * iterated

@@ -121,9 +121,9 @@ def run_speed(
         cfg = SmootherConfig(capacity=window, time_scale=time_scale, **kw)  # type: ignore[arg-type]
         res.flops[name] = count_flops(t, p, cfg, queries=40)
     res.notes.append(
-        "the flop model counts the MLS estimate only; offline it leaves out the automatic "
-        "corner test (one corner statistic per sample, mlsstream.local.corner_statistic), "
-        "so the offline measured / limit ratio overstates the distance to the limit"
+        "the flop model (mlsstream.bench.flops) counts the MLS estimate, the noise level and "
+        "the Hampel statistics (streaming: cached per ring slot), and offline the automatic "
+        "corner test (one corner statistic per sample)"
     )
     res.arithmetic_rate = covariance_rate(window, clock=clock)
     res.exp_cost = exp_time(clock=clock)
