@@ -866,6 +866,65 @@ def _select(
         h = h * SCALE_RATIO
     if not have_prev:
         return False, 0, 0.0, floor, 0.0
+    if side == 0 and alive > 0.0:
+        # held still: the window's mean, the last candidate (see local._select, still_fit)
+        h = prev_h
+        lo = np.searchsorted(tau_all[:n_all], -WINDOW_SCALES * h, side="left")
+        hi = np.searchsorted(tau_all[:n_all], WINDOW_SCALES * h, side="right")
+        n = hi - lo
+        sw = 0.0
+        sw2 = 0.0
+        mx = 0.0
+        my = 0.0
+        mz = 0.0
+        for i in range(n):
+            x = tau_all[lo + i] / h
+            wi = 0.0 if mask[lo + i] > 0.0 else math.exp(-0.5 * x * x)
+            wt[i] = wi
+            sw += wi
+            sw2 += wi * wi
+            mx += wi * points[lo + i, 0]
+            my += wi * points[lo + i, 1]
+            mz += wi * points[lo + i, 2]
+        mx /= sw
+        my /= sw
+        mz /= sw
+        acc = 0.0
+        for i in range(n):
+            dx = points[lo + i, 0] - mx
+            dy = points[lo + i, 1] - my
+            dz = points[lo + i, 2] - mz
+            acc += wt[i] * (dx * dx + dy * dy + dz * dz)
+        expected = 3.0 * noise * noise
+        if expected <= 0.0:
+            accept = 1.0 if acc <= 0.0 else 0.0
+        else:
+            z = (acc / sw / expected - 1.0) / math.sqrt(2.0 / (3.0 * (sw * sw / sw2)))
+            accept = min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+        gain = 3.0 * sw2 / (sw * sw)
+        # and agreement with the ladder's estimate at the query (local.agreement)
+        dd = (mx - prev[0]) ** 2 + (my - prev[1]) ** 2 + (mz - prev[2]) ** 2
+        var = noise * noise * max(prev_gain - gain, 0.1 * prev_gain) / 3.0
+        if var <= 0.0:
+            agree = 1.0 if dd <= 0.0 else 0.0
+        else:
+            z = (dd / var - 3.0) / math.sqrt(6.0)
+            agree = min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+        accept = min(accept, agree)
+        share = alive * (1.0 - accept)
+        if share > 0.0:
+            for j in range(3):
+                out[j] += share * prev[j]
+            mix_h += share * prev_h
+            mix_s += share * prev_s
+            mix_gain += share * prev_gain
+            flags_out |= prev_flags
+        alive *= accept
+        prev[0] = mx
+        prev[1] = my
+        prev[2] = mz
+        prev_flags = 0
+        prev_gain = gain
     if alive > 0.0:
         for j in range(3):
             out[j] += alive * prev[j]

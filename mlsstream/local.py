@@ -29,7 +29,11 @@ wins (maximum averaging); at a turn or a start of motion the residuals of
 the large scales show the model failing and a small scale is kept (little
 lag, little rounding).  A test on the estimates themselves (intersection of
 confidence intervals) was tried first and detected the bias of over-long
-windows on curved paths too late.
+windows on curved paths too late.  The two-sided family's last candidate is
+a tracker held still (:func:`still_fit`, the window's mean at the last
+accepted scale): it must pass the residual test and also agree with the
+fitted estimate at the query (:func:`agreement`), the place a slow drift
+would show as lag; it halves a still tracker's jitter.
 
 Offline, near an automatically detected sharp corner (:func:`find_corner`: a
 nested least-squares test for a jump of velocity, computed once per sample on the
@@ -438,6 +442,22 @@ def _select(
         prev = (res.point, res.flags & ~Flag.FRAME_ARBITRARY, h, s, res.gain)
     if prev is None:
         return None
+    if side == 0 and alive > 0.0:
+        # Held still: the window's mean, the last candidate of the ladder (its lowest variance)
+        _point, _flags, h, s, _gain = prev
+        lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h, side="left"))
+        hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h, side="right"))
+        w = np.exp(-0.5 * (tau_all[lo:hi] / h) ** 2) * keep[lo:hi]
+        mean, residual, gain = still_fit(points[lo:hi], w)
+        accept = min(
+            acceptance(residual, noise, w, gamma),
+            agreement(mean - prev[0], noise, prev[4] - gain, prev[4], gamma),
+        )
+        _mix_in(prev, alive * (1.0 - accept), point, mix)
+        if accept < 1.0:
+            flags |= prev[1]
+        alive *= accept
+        prev = (mean, Flag(0), h, s, gain)
     if alive > 0.0:
         _mix_in(prev, alive, point, mix)
         flags |= prev[1]
@@ -449,6 +469,20 @@ def _select(
         mix["gain"],
         (projections, iterations, fitted, iterated),
     )
+
+
+def still_fit(points: FloatArray, weights: FloatArray) -> tuple[FloatArray, float, float]:
+    """The model of a tracker held still: the weighted mean of a window.
+
+    Returns the mean (3,) metres, the weighted mean squared distance from it
+    (metres squared, the residual of the scale test) and its gain (the sum
+    over the 3 axes of the squared weights of the linear smoother).
+    """
+    total = float(weights.sum())
+    mean = weights @ points / total
+    d = points - mean
+    residual = float(weights @ np.einsum("ij,ij->i", d, d)) / total
+    return mean, residual, 3.0 * float(weights @ weights) / (total * total)
 
 
 def _bridgeable(tau: FloatArray, w: FloatArray, h: float) -> bool:
@@ -473,6 +507,28 @@ def acceptance(residual: float, noise: float, weights: FloatArray, gamma: float)
         return 1.0 if residual <= 0.0 else 0.0
     n_eff = float(weights.sum()) ** 2 / float(weights @ weights)
     z = (residual / expected - 1.0) / math.sqrt(2.0 / (3.0 * n_eff))
+    return min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+
+
+def agreement(
+    diff: FloatArray, noise: float, gain_gap: float, gain: float, gamma: float
+) -> float:
+    """Does a simpler estimate agree with the one it would replace, at the query?
+
+    ``diff`` (3,) metres is their difference, whose variance under the
+    simpler model is about ``noise**2 * gain_gap`` over the 3 axes (the gap of
+    the two gains, at least a tenth of the replaced ``gain``).  The statistic
+    is chi-square with 3 degrees of freedom when they agree; the acceptance
+    ramps as in :func:`acceptance`, in its standard deviations (sqrt 6) above 3.
+    The residual test alone averages the misfit over the window; this one
+    looks where the estimate is wanted, so a slow drift is not taken for a
+    tracker held still (a lag at the newest samples).
+    """
+    dd = float(diff @ diff)
+    var = noise * noise * max(gain_gap, 0.1 * gain) / 3.0
+    if var <= 0.0:
+        return 1.0 if dd <= 0.0 else 0.0
+    z = (dd / var - 3.0) / math.sqrt(6.0)
     return min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
 
 

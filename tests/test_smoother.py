@@ -110,14 +110,30 @@ def test_fixed_lag_output_is_emitted_exactly_lag_seconds_late():
 # --- what the smoothing achieves ---------------------------------------------------------------
 
 
-def test_still_tracker_jitter_drops_4x_at_50ms_lag_and_2x_causal():
+def test_a_tracker_held_still_is_averaged_jitter_drops_8x_offline_6x_lagged_5x_causal():
+    """The window's mean is the ladder's last candidate (local.still_fit); without it the
+    quadratic-in-time fits give drops of about 6.4, 4.7 and 3.5."""
     t, clean = still()
     pts = noisy(clean, SIGMA, 3)
     j_in = jitter(pts[100:])
+    offline = smooth_timed(t, pts).points
     fixed = smooth_timed(t, pts, mode="fixed-lag", lag=0.05).points
     causal = smooth_timed(t, pts, mode="causal").points
-    assert j_in / jitter(fixed[100:]) >= 4.0
-    assert j_in / jitter(causal[100:]) >= 2.0
+    assert j_in / jitter(offline[100:]) >= 8.0
+    assert j_in / jitter(fixed[100:]) >= 6.0
+    assert j_in / jitter(causal[100:]) >= 5.0
+
+
+def test_a_slow_drift_is_not_taken_for_a_tracker_held_still():
+    """1 cm/s in 2 mm noise: the mean of a long causal window would lag by ~1.4 mm, and the
+    residual test alone lets it through; local.agreement checks the query end."""
+    t = np.arange(3000) / 120.0
+    drift = np.column_stack([0.01 * t + 0.1, 0 * t + 0.2, 0 * t + 0.3])
+    lags = [
+        (smooth_timed(t, noisy(drift, SIGMA, seed), mode="causal").points - drift)[200:, 0].mean()
+        for seed in (4, 5, 6)
+    ]
+    assert abs(float(np.mean(lags))) < 0.9e-3
 
 
 @pytest.mark.parametrize("motion", [helix, reaches])
