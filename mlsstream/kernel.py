@@ -198,7 +198,9 @@ def _eigvals_ok(m, n, small):
 
 @_jit
 def _cholesky(m, n, lmat):
-    """Lower Cholesky factor of the n x n SPD matrix ``m`` into ``lmat``.
+    """Lower Cholesky factor of the n x n SPD matrix ``m`` into ``lmat``, with the
+    reciprocals of its diagonal on the diagonal (every use divides by them, and a
+    division costs several multiplications on the solves' critical path).
 
     Returns False when a pivot is not positive (it is then set to 1e-300, so
     a solve still runs, as it did before rank checks caught such systems).
@@ -211,12 +213,12 @@ def _cholesky(m, n, lmat):
                 acc -= lmat[i, kk] * lmat[j, kk]
             if i == j:
                 if acc > 0.0:
-                    lmat[i, i] = math.sqrt(acc)
+                    lmat[i, i] = 1.0 / math.sqrt(acc)
                 else:
-                    lmat[i, i] = 1e-300
+                    lmat[i, i] = 1e300
                     ok = False
             else:
-                lmat[i, j] = acc / lmat[j, j]
+                lmat[i, j] = acc * lmat[j, j]
     return ok
 
 
@@ -238,26 +240,26 @@ def _surely_conditioned(m, n, lmat, small):
             acc = 1.0 if i == c else 0.0
             for kk in range(c, i):
                 acc -= lmat[i, kk] * inv[kk, c]
-            inv[i, c] = acc / lmat[i, i] if i >= c else 0.0
+            inv[i, c] = acc * lmat[i, i] if i >= c else 0.0
             frob += inv[i, c] * inv[i, c]
     return _RCOND * 2.0 * tr * frob < 1.0  # a factor 2 of margin for rounding
 
 
 @_jit
 def _chol_solve(lmat, rhs, n, ncol, out, small):
-    """Solve (lmat lmat^T) x = rhs[:, :ncol] into out[:n, :ncol]."""
+    """Solve (L L^T) x = rhs[:, :ncol] into out[:n, :ncol]; ``lmat`` from :func:`_cholesky`."""
     y = small[_VEC][_Y]
     for c in range(ncol):
         for i in range(n):
             acc = rhs[i, c]
             for kk in range(i):
                 acc -= lmat[i, kk] * y[kk]
-            y[i] = acc / lmat[i, i]
+            y[i] = acc * lmat[i, i]
         for i in range(n - 1, -1, -1):
             acc = y[i]
             for kk in range(i + 1, n):
                 acc -= lmat[kk, i] * out[kk, c]
-            out[i, c] = acc / lmat[i, i]
+            out[i, c] = acc * lmat[i, i]
 
 
 @_jit
@@ -779,6 +781,10 @@ def _select(
     prev_h = h0
     prev_s = floor
     prev_gain = 0.0
+    prev_lo = 0
+    prev_n = 0
+    prev_sw = 0.0
+    prev_sw2 = 0.0
     h = h0
     first = True
     while first or h <= last:
@@ -860,6 +866,10 @@ def _select(
         prev_h = h
         prev_s = s
         prev_gain = gain
+        prev_lo = lo  # its window and time-weight sums (rows[_WT] keeps its weights)
+        prev_n = n
+        prev_sw = sw
+        prev_sw2 = sw2
         have_prev = True
         if fixed_scale > 0.0:
             break
@@ -867,22 +877,18 @@ def _select(
     if not have_prev:
         return False, 0, 0.0, floor, 0.0
     if side == 0 and alive > 0.0:
-        # held still: the window's mean, the last candidate (see local._select, still_fit)
-        h = prev_h
-        lo = np.searchsorted(tau_all[:n_all], -WINDOW_SCALES * h, side="left")
-        hi = np.searchsorted(tau_all[:n_all], WINDOW_SCALES * h, side="right")
-        n = hi - lo
-        sw = 0.0
-        sw2 = 0.0
+        # held still: the window's mean, the last candidate (see local._select, still_fit).
+        # The last scale tried is the last accepted one (alive > 0), so rows[_WT] holds
+        # its time weights.
+        lo = prev_lo
+        n = prev_n
+        sw = prev_sw
+        sw2 = prev_sw2
         mx = 0.0
         my = 0.0
         mz = 0.0
         for i in range(n):
-            x = tau_all[lo + i] / h
-            wi = 0.0 if mask[lo + i] > 0.0 else math.exp(-0.5 * x * x)
-            wt[i] = wi
-            sw += wi
-            sw2 += wi * wi
+            wi = wt[i]
             mx += wi * points[lo + i, 0]
             my += wi * points[lo + i, 1]
             mz += wi * points[lo + i, 2]
@@ -1008,7 +1014,7 @@ def _explained(lmat, b, n, small):
             acc = b[i, c]
             for kk in range(i):
                 acc -= lmat[i, kk] * z[kk, 4 + c]
-            z[i, 4 + c] = acc / lmat[i, i]
+            z[i, 4 + c] = acc * lmat[i, i]
     run = 0.0
     for i in range(n):
         run += z[i, 4] ** 2 + z[i, 5] ** 2 + z[i, 6] ** 2

@@ -11,6 +11,9 @@ separately.  Per window sample, the loops of the kernel cost:
   computed once per sample (streaming: cached per ring slot, so the new
   sample and the window's edge samples, :data:`HAMPEL_PER_ESTIMATE`; offline:
   once per segment, and the noise once per tracker);
+* once per estimate, the two-sided family's last candidate, a tracker held still
+  (:func:`mlsstream.local.still_fit`: the window's mean and its residual),
+  :data:`PER_STILL_SAMPLE` = 15;
 * per fixed-point iteration of a projection: the MLS weights (12, one exp),
   the weighted centroid (7) and covariance (21), :data:`PER_ITERATION_SAMPLE` = 40;
 * once per projection: the time weights and spread (15, one exp), the final
@@ -70,6 +73,7 @@ PER_WINDOW_SAMPLE = 27
 HAMPEL_PER_SAMPLE = 36
 #: Streaming: Hampel statistics of the new sample and of the window's edge samples.
 HAMPEL_PER_ESTIMATE = HAMPEL_PER_SAMPLE * (2 * HAMPEL_HALF + 1)
+PER_STILL_SAMPLE = 15
 PER_CORNER_SAMPLE = 137
 PER_CORNER_WINDOW = 940
 PER_ITERATION_SAMPLE = 40
@@ -151,6 +155,7 @@ def count_flops(
             per_window = PER_WINDOW_SAMPLE * t_w.size + HAMPEL_PER_ESTIMATE
         flops = (
             per_window
+            + PER_STILL_SAMPLE * t_w.size
             + PER_ITERATION_SAMPLE * iterated
             + PER_PROJECTION_SAMPLE * fitted
             + PER_ITERATION * iterations
@@ -188,24 +193,36 @@ def _exps(x: FloatArray, reps: int) -> float:  # pragma: no cover
     return acc
 
 
-def exp_time(reps: int = 20_000, clock: Callable[[], float] = time.perf_counter) -> float:
-    """Seconds per ``exp`` call in compiled code (the MLS weights' arguments)."""
+def fastest(run: Callable[[], object], repeats: int, clock: Callable[[], float]) -> float:
+    """The shortest wall time of ``repeats`` calls of ``run``, seconds (at least 1e-12)."""
+    best = float("inf")
+    for _ in range(max(1, repeats)):
+        start = clock()
+        run()
+        best = min(best, clock() - start)
+    return max(best, 1e-12)
+
+
+def exp_time(
+    reps: int = 20_000, repeats: int = 3, clock: Callable[[], float] = time.perf_counter
+) -> float:
+    """Seconds per ``exp`` call in compiled code (the MLS weights' arguments), fastest of
+    ``repeats`` runs."""
     x = -np.random.default_rng(2).uniform(0.0, 5.0, 64)
     _exps(x, 10)
-    start = clock()
-    _exps(x, reps)
-    return max(clock() - start, 1e-12) / (64 * reps)
+    return fastest(lambda: _exps(x, reps), repeats, clock) / (64 * reps)
 
 
 def covariance_rate(
-    window: int = 32, reps: int = 200_000, clock: Callable[[], float] = time.perf_counter
+    window: int = 32,
+    reps: int = 200_000,
+    repeats: int = 3,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> float:
-    """Flops per second of the kernel's centroid-and-covariance loop alone (28 flops a sample)."""
+    """Flops per second of the kernel's centroid-and-covariance loop alone (28 flops a
+    sample), fastest of ``repeats`` runs."""
     rng = np.random.default_rng(1)
     p = rng.normal(size=(window, 3))
     w = rng.uniform(0.1, 1.0, window)
     _covariance_passes(p, w, 10)  # compile (cached) before timing
-    start = clock()
-    _covariance_passes(p, w, reps)
-    elapsed = max(clock() - start, 1e-12)
-    return 28.0 * window * reps / elapsed
+    return 28.0 * window * reps / fastest(lambda: _covariance_passes(p, w, reps), repeats, clock)

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mlsstream.bench.flops import FlopCount, count_flops, covariance_rate, exp_time
+from mlsstream.bench.flops import FlopCount, count_flops, covariance_rate, exp_time, fastest
 from mlsstream.config import SmootherConfig
 from mlsstream.peers import OneEuroFilter
 from mlsstream.sample import Sample
@@ -61,18 +61,28 @@ def run_speed(
     trackers: int = 32,
     frames: int = 200,
     window: int = 32,
+    repeats: int = 3,
     clock: Callable[[], float] = time.perf_counter,
 ) -> SpeedResult:
-    """Measure the figures above; smaller arguments give a quick (noisier) run."""
+    """Measure the figures above; smaller arguments give a quick (noisier) run.
+
+    Each whole-run figure (1 euro, streaming, offline) is the fastest of
+    ``repeats`` runs, the usual guard against a shared machine's hiccups.
+    """
     t, p = _path(samples, rate)
     rows = [tuple(map(float, r)) for r in p]
-    filters = [OneEuroFilter(rate, 1.0, 0.0, 1.0) for _ in range(3)]
-    start = clock()
-    for ti, (x, y, z) in zip(t.tolist(), rows, strict=True):
-        filters[0](x, ti)
-        filters[1](y, ti)
-        filters[2](z, ti)
-    res = SpeedResult(rate=rate, samples=samples, one_euro=(clock() - start) / samples)
+    times = t.tolist()
+
+    def one_euro() -> None:
+        filters = [OneEuroFilter(rate, 1.0, 0.0, 1.0) for _ in range(3)]
+        for ti, (x, y, z) in zip(times, rows, strict=True):
+            filters[0](x, ti)
+            filters[1](y, ti)
+            filters[2](z, ti)
+
+    res = SpeedResult(
+        rate=rate, samples=samples, one_euro=fastest(one_euro, repeats, clock) / samples
+    )
     try:
         from mlsstream.offline import smooth_timed
         from mlsstream.smoother import StreamingSmoother
@@ -91,15 +101,19 @@ def run_speed(
             warm.update(s)
     smooth_timed(t[:50], p[:50], mode="offline", capacity=window, time_scale=time_scale)
     for name, kw in settings.items():
-        sm = StreamingSmoother(capacity=window, time_scale=time_scale, **kw)
-        start = clock()
-        for s in stream:
-            sm.update(s)
-        sm.flush()
-        res.streaming[name] = (clock() - start) / samples
-    start = clock()
-    smooth_timed(t, p, mode="offline", capacity=window, time_scale=time_scale)
-    res.offline_rate = samples / (clock() - start)
+
+        def streaming(kw=kw) -> None:
+            sm = StreamingSmoother(capacity=window, time_scale=time_scale, **kw)
+            for s in stream:
+                sm.update(s)
+            sm.flush()
+
+        res.streaming[name] = fastest(streaming, repeats, clock) / samples
+
+    def offline() -> None:
+        smooth_timed(t, p, mode="offline", capacity=window, time_scale=time_scale)
+
+    res.offline_rate = samples / fastest(offline, repeats, clock)
     sm = StreamingSmoother(mode="causal", capacity=window, time_scale=time_scale)
     ids = [str(k) for k in range(trackers)]
     offsets = np.random.default_rng(5).normal(0, 0.2, (trackers, 3))
@@ -121,12 +135,16 @@ def run_speed(
         cfg = SmootherConfig(capacity=window, time_scale=time_scale, **kw)  # type: ignore[arg-type]
         res.flops[name] = count_flops(t, p, cfg, queries=40)
     res.notes.append(
-        "the flop model (mlsstream.bench.flops) counts the MLS estimate, the noise level and "
-        "the Hampel statistics (streaming: cached per ring slot), and offline the automatic "
-        "corner test (one corner statistic per sample)"
+        f"1 euro, streaming, offline, rate and exp figures: the fastest of {max(1, repeats)} "
+        "runs each"
     )
-    res.arithmetic_rate = covariance_rate(window, clock=clock)
-    res.exp_cost = exp_time(clock=clock)
+    res.notes.append(
+        "the flop model (mlsstream.bench.flops) counts the MLS estimate, the noise level and "
+        "the Hampel statistics (streaming: cached per ring slot), the still-tracker "
+        "candidate, and offline the automatic corner test (one corner statistic per sample)"
+    )
+    res.arithmetic_rate = covariance_rate(window, repeats=repeats, clock=clock)
+    res.exp_cost = exp_time(repeats=repeats, clock=clock)
     return res
 
 
