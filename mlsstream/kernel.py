@@ -1005,39 +1005,46 @@ def _corner_gram(tau_all, points, mask, j, lo, hi, scale, knot, nb, small):
 
 
 @_jit
-def _explained(lmat, b, n, small):
-    """Sums over the 3 columns of z**2, z = lmat^-1 b (forward substitution): in
-    small[_SOL][:n, 0] the running total after each row."""
-    z = small[_SOL]
-    for c in range(3):
-        for i in range(n):
-            acc = b[i, c]
-            for kk in range(i):
-                acc -= lmat[i, kk] * z[kk, 4 + c]
-            z[i, 4 + c] = acc * lmat[i, i]
-    run = 0.0
-    for i in range(n):
-        run += z[i, 4] ** 2 + z[i, 5] ** 2 + z[i, 6] ** 2
-        z[i, 0] = run
-
-
-@_jit
 def _subset_explained(idx, yy, small):
     """Least squares on the basis functions ``idx`` (a tuple) of small[_CG], small[_CB]:
-    the Cholesky factor into small[_L], the right-hand sides into small[_RHS], and in
-    small[_SOL][:len(idx), 0] the explained sums of squares of each prefix of ``idx``."""
+    the Cholesky factor into small[_L] (as :func:`_cholesky`), the right-hand sides into
+    small[_RHS], and in small[_SOL][:len(idx), 0] the explained sums of squares of each
+    prefix of ``idx``: the running sums over the 3 columns of z**2, z = L^-1 b.
+
+    Row by row, the factor's row i and then z's (forward substitution, the 3 columns
+    side by side): the same operations as a factorisation followed by three solves, in
+    an order that keeps the short dependency chains of the 3 columns apart.
+    """
     g = small[_CG]
     b = small[_CB]
-    m = small[_M]
     r = small[_RHS]
-    nn = len(idx)
-    for a in range(nn):
-        for c in range(nn):
-            m[a, c] = g[idx[a], idx[c]]
-        for c in range(3):
-            r[a, c] = b[idx[a], c]
-    _cholesky(m, nn, small[_L])
-    _explained(small[_L], r, nn, small)
+    lmat = small[_L]
+    z = small[_SOL]
+    run = 0.0
+    for i in range(len(idx)):
+        ii = idx[i]
+        for j in range(i + 1):
+            acc = g[ii, idx[j]]
+            for kk in range(j):
+                acc -= lmat[i, kk] * lmat[j, kk]
+            if i == j:
+                lmat[i, i] = 1.0 / math.sqrt(acc) if acc > 0.0 else 1e300
+            else:
+                lmat[i, j] = acc * lmat[j, j]
+        a0 = r[i, 0] = b[ii, 0]
+        a1 = r[i, 1] = b[ii, 1]
+        a2 = r[i, 2] = b[ii, 2]
+        for kk in range(i):
+            lik = lmat[i, kk]
+            a0 -= lik * z[kk, 4]
+            a1 -= lik * z[kk, 5]
+            a2 -= lik * z[kk, 6]
+        d = lmat[i, i]
+        z[i, 4] = a0 * d
+        z[i, 5] = a1 * d
+        z[i, 6] = a2 * d
+        run += z[i, 4] ** 2 + z[i, 5] ** 2 + z[i, 6] ** 2
+        z[i, 0] = run
 
 
 @_jit
