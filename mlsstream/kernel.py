@@ -739,6 +739,38 @@ def _cached_hampel_stats(times, points, n, rows, small, cache, slot0):
 
 
 @_jit
+def _ramp(z, gamma):
+    """The acceptance ramp of the scale tests: 1 up to gamma - RAMP, 0 from gamma + RAMP."""
+    return min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+
+
+@_jit
+def _acceptance(residual, noise, n_eff, gamma):
+    """Kernel twin of mlsstream.local.acceptance (``n_eff`` of the window's weights)."""
+    expected = 3.0 * noise * noise
+    if expected <= 0.0:
+        return 1.0 if residual <= 0.0 else 0.0
+    return _ramp((residual / expected - 1.0) / math.sqrt(2.0 / (3.0 * n_eff)), gamma)
+
+
+@_jit
+def _agreement(dd, noise, gain_gap, gain, gamma):
+    """Kernel twin of mlsstream.local.agreement (``dd`` the squared difference)."""
+    var = noise * noise * max(gain_gap, 0.1 * gain) / 3.0
+    if var <= 0.0:
+        return 1.0 if dd <= 0.0 else 0.0
+    return _ramp((dd / var - 3.0) / math.sqrt(6.0), gamma)
+
+
+@_jit
+def _mix_in(out, point, share, h, s, gain, mix_h, mix_s, mix_gain):
+    """Add ``share`` of a candidate (point, time scale, bandwidth, gain) to the mixture."""
+    for j in range(3):
+        out[j] += share * point[j]
+    return mix_h + share * h, mix_s + share * s, mix_gain + share * gain
+
+
+@_jit
 def _select(
     tau_all,
     n_all,
@@ -842,20 +874,12 @@ def _select(
             small,
         )
         if have_prev:
-            expected = 3.0 * noise * noise
-            if expected <= 0.0:
-                accept = 1.0 if residual <= 0.0 else 0.0
-            else:
-                n_eff = sw * sw / sw2
-                z = (residual / expected - 1.0) / math.sqrt(2.0 / (3.0 * n_eff))
-                accept = min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+            accept = _acceptance(residual, noise, sw * sw / sw2, gamma)
             share = alive * (1.0 - accept)
             if share > 0.0:
-                for j in range(3):
-                    out[j] += share * prev[j]
-                mix_h += share * prev_h
-                mix_s += share * prev_s
-                mix_gain += share * prev_gain
+                mix_h, mix_s, mix_gain = _mix_in(
+                    out, prev, share, prev_h, prev_s, prev_gain, mix_h, mix_s, mix_gain
+                )
                 flags_out |= prev_flags
             alive *= accept
             if alive == 0.0:
@@ -901,29 +925,18 @@ def _select(
             dy = points[lo + i, 1] - my
             dz = points[lo + i, 2] - mz
             acc += wt[i] * (dx * dx + dy * dy + dz * dz)
-        expected = 3.0 * noise * noise
-        if expected <= 0.0:
-            accept = 1.0 if acc <= 0.0 else 0.0
-        else:
-            z = (acc / sw / expected - 1.0) / math.sqrt(2.0 / (3.0 * (sw * sw / sw2)))
-            accept = min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
         gain = 3.0 * sw2 / (sw * sw)
-        # and agreement with the ladder's estimate at the query (local.agreement)
+        # the residual test, and agreement with the ladder's estimate at the query
         dd = (mx - prev[0]) ** 2 + (my - prev[1]) ** 2 + (mz - prev[2]) ** 2
-        var = noise * noise * max(prev_gain - gain, 0.1 * prev_gain) / 3.0
-        if var <= 0.0:
-            agree = 1.0 if dd <= 0.0 else 0.0
-        else:
-            z = (dd / var - 3.0) / math.sqrt(6.0)
-            agree = min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
-        accept = min(accept, agree)
+        accept = min(
+            _acceptance(acc / sw, noise, sw * sw / sw2, gamma),
+            _agreement(dd, noise, prev_gain - gain, prev_gain, gamma),
+        )
         share = alive * (1.0 - accept)
         if share > 0.0:
-            for j in range(3):
-                out[j] += share * prev[j]
-            mix_h += share * prev_h
-            mix_s += share * prev_s
-            mix_gain += share * prev_gain
+            mix_h, mix_s, mix_gain = _mix_in(
+                out, prev, share, prev_h, prev_s, prev_gain, mix_h, mix_s, mix_gain
+            )
             flags_out |= prev_flags
         alive *= accept
         prev[0] = mx
@@ -932,11 +945,9 @@ def _select(
         prev_flags = 0
         prev_gain = gain
     if alive > 0.0:
-        for j in range(3):
-            out[j] += alive * prev[j]
-        mix_h += alive * prev_h
-        mix_s += alive * prev_s
-        mix_gain += alive * prev_gain
+        mix_h, mix_s, mix_gain = _mix_in(
+            out, prev, alive, prev_h, prev_s, prev_gain, mix_h, mix_s, mix_gain
+        )
         flags_out |= prev_flags
     return True, flags_out, mix_h, mix_s, mix_gain
 

@@ -494,6 +494,12 @@ def _bridgeable(tau: FloatArray, w: FloatArray, h: float) -> bool:
     return bool(measured.max() <= 0.0 and -measured.max() <= h)
 
 
+def ramp(z: float, gamma: float) -> float:
+    """The acceptance of a scale test's statistic ``z`` (in its standard deviations):
+    1 up to ``gamma - RAMP``, 0 from ``gamma + RAMP``, linear between."""
+    return min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+
+
 def acceptance(residual: float, noise: float, weights: FloatArray, gamma: float) -> float:
     """How far a scale's local model fits its window: 1 well inside the test, 0 beyond it.
 
@@ -506,8 +512,7 @@ def acceptance(residual: float, noise: float, weights: FloatArray, gamma: float)
     if expected <= 0.0:
         return 1.0 if residual <= 0.0 else 0.0
     n_eff = float(weights.sum()) ** 2 / float(weights @ weights)
-    z = (residual / expected - 1.0) / math.sqrt(2.0 / (3.0 * n_eff))
-    return min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+    return ramp((residual / expected - 1.0) / math.sqrt(2.0 / (3.0 * n_eff)), gamma)
 
 
 def agreement(
@@ -528,8 +533,7 @@ def agreement(
     var = noise * noise * max(gain_gap, 0.1 * gain) / 3.0
     if var <= 0.0:
         return 1.0 if dd <= 0.0 else 0.0
-    z = (dd / var - 3.0) / math.sqrt(6.0)
-    return min(1.0, max(0.0, 0.5 * (gamma + RAMP - z) / RAMP))
+    return ramp((dd / var - 3.0) / math.sqrt(6.0), gamma)
 
 
 def _mix_in(est, share: float, point: FloatArray, mix: dict[str, float]) -> None:
