@@ -15,9 +15,8 @@ Compilation is cached on disk (``cache=True``), so its cost (tens of seconds)
 is paid once per installation, not per run.  numba freezes the tuning
 constants imported from :mod:`mlsstream.local` and :mod:`mlsstream.mls` into
 the cached code and re-validates the cache only against the contents of this
-file (a hash: touching it is not enough): after editing a constant there,
-delete ``mlsstream/__pycache__/kernel.*.nbi`` and ``.nbc`` (a test, via
-:func:`compiled_constants`, catches a stale cache).
+file (a hash): :func:`refresh_stale_cache`, run at import, flushes a cache
+built with other constants, so an edit or an upgrade recompiles.
 """
 
 from __future__ import annotations
@@ -1486,6 +1485,7 @@ def _tuning() -> tuple[float, ...]:
         DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
         KNOT_MIN_SIDE, KNOT_STEPS, *CORNER_SPANS,
         _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING,
+        _F_DEGREE, _F_MEAN, _F_OUTLIER, _F_INTERPOLATED, _F_RAW, _F_CORNER,
     )  # fmt: skip
 
 
@@ -1495,6 +1495,29 @@ _compiled_tuning = _jit(_tuning)
 def compiled_constants() -> tuple[tuple[float, ...], tuple[float, ...]]:
     """The tuning constants as the compiled (possibly cached) code sees them, and as Python does."""
     return tuple(float(v) for v in _compiled_tuning()), tuple(float(v) for v in _tuning())
+
+
+def refresh_stale_cache() -> bool:
+    """Compile afresh instead of running cached code built with other constants.
+
+    numba freezes the constants this module imports (from :mod:`mlsstream.local`,
+    :mod:`mlsstream.mls`, :mod:`mlsstream.config` and the flag values) into its cached
+    machine code, and re-validates the cache against this file's contents only.  An
+    upgrade or an edit that changes a constant elsewhere would therefore run the old
+    value without a word (pip leaves numba's cache files behind).  Called at import:
+    when the cached constants differ from the current ones, every cache of this module
+    is flushed, so each function compiles on its first call with the current values.
+    Returns whether it flushed.
+    """
+    compiled, current = compiled_constants()
+    if compiled == current:
+        return False
+    for obj in list(globals().values()):
+        cache = getattr(obj, "_cache", None)
+        if isinstance(obj, nb.core.dispatcher.Dispatcher) and cache is not None:
+            cache.flush()
+    _compiled_tuning.recompile()
+    return True
 
 
 @_jit
@@ -1825,3 +1848,6 @@ def smooth_segment(
     bws = np.empty(n)
     _offline_segment(t, p, noise, span, _params(config), out, flags, scales, bws, ws.rows, ws.small)
     return out, flags, scales, bws
+
+
+refresh_stale_cache()

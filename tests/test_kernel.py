@@ -9,6 +9,12 @@ bridged dropout built inside the compiled call.
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -167,6 +173,35 @@ def test_fixed_time_scale_and_bandwidth_streaming_equals_the_reference(motion):
 def test_the_compiled_code_uses_the_current_tuning_constants():
     compiled, current = kernel.compiled_constants()
     assert compiled == current, "stale numba cache: delete mlsstream/__pycache__/kernel.*.nb[ic]"
+
+
+def test_a_cache_built_with_other_constants_is_recompiled_at_import(tmp_path):
+    """A constant of local.py changes after the cache was written (an edit, or an upgrade:
+    pip leaves numba's cache files behind): the next import must run the new value."""
+    pkg = tmp_path / "mlsstream"
+    shutil.copytree(
+        Path(kernel.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__")
+    )
+    probe = (
+        "from mlsstream import kernel; "
+        f"assert kernel.__file__.startswith({str(tmp_path)!r}); "
+        "print(kernel.compiled_constants()[0][0])"
+    )
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+
+    def compiled_gamma() -> float:
+        done = subprocess.run(
+            [sys.executable, "-c", probe], env=env, cwd=tmp_path, capture_output=True,
+            text=True, check=True, timeout=600,
+        )  # fmt: skip
+        return float(done.stdout.split()[-1])
+
+    assert compiled_gamma() == local.GAMMA  # compiles and writes the cache
+    source = pkg / "local.py"
+    text = source.read_text()
+    assert f"GAMMA = {local.GAMMA!r}\n" in text
+    source.write_text(text.replace(f"GAMMA = {local.GAMMA!r}\n", "GAMMA = 2.75\n", 1))
+    assert compiled_gamma() == 2.75
 
 
 def test_quickselect_median_equals_numpy_with_ties_and_odd_even_lengths():
