@@ -1744,16 +1744,14 @@ class StreamKernel:
         Returns the flags (the point is in :attr:`out`), or -1 when a dropout
         is out of reach of every measured sample.
         """
-        if new is None:
-            return _stream_step(
-                ring.store, cache, self._flat, self.settings, ring.head, ring.size, False,
-                0.0, 0.0, 0.0, 0.0, t, virtual,
-            )  # fmt: skip
-        tn, x, y, z = new
+        tn, x, y, z = _NOTHING_NEW if new is None else new
         return _stream_step(
-            ring.store, cache, self._flat, self.settings, ring.head, ring.size, True,
+            ring.store, cache, self._flat, self.settings, ring.head, ring.size, new is not None,
             tn, x, y, z, t, virtual,
         )  # fmt: skip
+
+
+_NOTHING_NEW = (0.0, 0.0, 0.0, 0.0)
 
 
 @_jit
