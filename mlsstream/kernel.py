@@ -7,9 +7,9 @@ every intermediate lives in a :class:`Workspace` made once (one flat array, so
 a call from Python unboxes little), and small matrices are solved by hand
 (Cholesky, cyclic Jacobi) instead of LAPACK calls.  Two drivers run whole
 loops in compiled code: :func:`smooth_segment` (offline, every window of a
-segment) and :class:`StreamKernel` (one streaming sample, written into and
-smoothed straight from a tracker's ring buffer, in one call).  The tests compare both with the reference on random
-windows.
+segment) and :class:`StreamTracks` (the streaming state machine: a sample, or a
+block of samples, in and the samples it releases out, in one call).  The tests
+compare both with the reference on random windows and streams.
 
 Compilation is cached on disk (``cache=True``), so its cost (tens of seconds)
 is paid once per installation, not per run.  numba freezes the tuning
@@ -49,7 +49,6 @@ from mlsstream.local import (
     spread_bandwidths,
 )
 from mlsstream.mls import _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING, DEFAULT_MAX_ITER, DEFAULT_TOL
-from mlsstream.ring import RingBuffer
 from mlsstream.sample import Flag, FloatArray
 
 _F_DEGREE = int(Flag.FALLBACK_DEGREE)
@@ -1616,15 +1615,13 @@ def estimate(
 
 
 @_jit
-def _stream_step(store, cache, flat, settings, head, size, write, t_new, x, y, z, t_query, virtual):
-    """One streaming sample, straight from a tracker's ring buffer.
+def _stream_step(store, cache, flat, settings, head, size, t_query, virtual):
+    """Smooth the streaming sample at time ``t_query`` (seconds) against a tracker's ring.
 
     ``store``, ``head``, ``size``: the ring (see :class:`mlsstream.ring.RingBuffer`);
-    with ``write``, the new sample ``(t_new, x, y, z)`` is first written at row
-    ``head`` (the caller then advances the ring).  ``cache``: the ring's Hampel
-    statistics (see :func:`_cached_hampel_stats`).  ``flat``: a workspace;
-    ``settings``: past span, ahead, noise (< 0: the window's robust noise
-    level), then :func:`_params`.  ``t_query`` NaN: only write.
+    ``cache``: its Hampel statistics (see :func:`_cached_hampel_stats`).  ``flat``:
+    a workspace; ``settings``: past span, ahead, noise (< 0: the window's robust
+    noise level), then :func:`_params` (see :class:`StreamTracks`).
 
     The window is the rows within the past span before and ``ahead`` after
     ``t_query``.  A ``virtual`` query (a dropout) is inserted at its place
@@ -1633,18 +1630,6 @@ def _stream_step(store, cache, flat, settings, head, size, write, t_new, x, y, z
     ``out``), or -1 when no measured sample is in reach (the output is then NaN).
     """
     c = cache.shape[0]
-    if write:
-        tbuf = store[: 2 * c]
-        pbuf = store[2 * c :].reshape((2 * c, 3))
-        tbuf[head] = t_new
-        tbuf[head + c] = t_new
-        pbuf[head, 0] = pbuf[head + c, 0] = x
-        pbuf[head, 1] = pbuf[head + c, 1] = y
-        pbuf[head, 2] = pbuf[head + c, 2] = z
-        head = (head + 1) % c
-        size = min(size + 1, c)
-    if math.isnan(t_query):
-        return 0
     rows, small, vtimes, vpoints, out, no_corners = _carve(
         flat, (flat.shape[0] - 6 - _SLOTS * 64) // (_ROWS + 4)
     )
@@ -1709,49 +1694,299 @@ def _stream_step(store, cache, flat, settings, head, size, write, t_new, x, y, z
     return flags
 
 
-class StreamKernel:
-    """The compiled per-sample path of :class:`mlsstream.smoother.StreamingSmoother`.
+# ---------------------------------------------------------------- streaming state machine
+# The per-tracker state of StreamingSmoother in one flat array (see _track_parts), so
+# that a sample in, and the samples it releases out, cost one compiled call.  The Python
+# state machine of StreamingSmoother (reference engine) is its slow, obvious twin.
+_T_HEAD = 0  # ring: next write row
+_T_SIZE = 1  # ring: samples kept
+_T_PHEAD = 2  # pending queue: oldest entry
+_T_PCOUNT = 3  # pending queue: entries
+_T_START = 4  # 1.0: the next measured sample starts a segment
+_T_LAST = 5  # newest time seen (with a position or not)
+_T_LAST_REAL = 6  # newest time with a position
+_T_CAP = 7  # ring capacity c
+_T_PCAP = 8  # pending queue capacity
+# counters (SmootherStats)
+_T_RECEIVED = 9
+_T_EMITTED = 10
+_T_NON_FINITE = 11  # rejected: non_finite_time
+_T_NON_INCREASING = 12  # rejected: non_increasing_time
+_T_UNREACHED = 13  # rejected: missing (a dropout out of reach)
+_T_SEGMENTS = 14
+_T_FALLBACKS = 15
+_T_TRUNCATED = 16
+_T_INTERPOLATED = 17
+_T_HEADER = 18
+#: Columns of a streaming output row: t, x, y, z, flags, row.
+OUT_COLUMNS = 6
+_F_MISSING = int(Flag.MISSING)
+_F_SEGMENT = int(Flag.SEGMENT_START)
+_F_FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
+# settings beyond _stream_step's: the lag, max_gap and the lag comparison's tolerance
+_S_LAG = 12
+_S_MAX_GAP = 13
+_S_EPS = 14
 
-    Holds the configuration as one array of numbers and one :class:`Workspace`,
-    so a call costs one compiled dispatch and no allocation.
+
+def _track_size(capacity: int, pending: int) -> int:
+    """Length of a track array for a ring of ``capacity`` and ``pending`` queue entries."""
+    return _T_HEADER + 15 * capacity + 3 * pending
+
+
+@_jit
+def _track_parts(track):
+    """Views of a track array: the ring's store (see RingBuffer.store), its Hampel cache
+    (c, 7) and the pending queue (P, 3): time, flags, row."""
+    c = int(track[_T_CAP])
+    p = int(track[_T_PCAP])
+    a = _T_HEADER + 8 * c
+    b = a + 7 * c
+    store = track[_T_HEADER:a]
+    cache = track[a:b].reshape((c, 7))
+    pend = track[b : b + 3 * p].reshape((p, 3))
+    return store, cache, pend
+
+
+@_jit
+def _emit_oldest(track, store, cache, pend, flat, settings, out, nout):
+    """Smooth the oldest pending sample into ``out[nout]``; returns the new output count."""
+    npend = pend.shape[0]
+    ph = int(track[_T_PHEAD])
+    tq = pend[ph, 0]
+    fl = int(pend[ph, 1])
+    row = pend[ph, 2]
+    track[_T_PHEAD] = (ph + 1) % npend
+    track[_T_PCOUNT] -= 1
+    virtual = (fl & _F_MISSING) != 0
+    f = _stream_step(
+        store, cache, flat, settings, int(track[_T_HEAD]), int(track[_T_SIZE]), tq, virtual
+    )
+    if f < 0:
+        track[_T_UNREACHED] += 1  # out of reach of every usable window
+        return nout
+    track[_T_EMITTED] += 1
+    if virtual:
+        track[_T_INTERPOLATED] += 1
+    if f & _F_FALLBACKS:
+        track[_T_FALLBACKS] += 1
+    point = _carve(flat, (flat.shape[0] - 6 - _SLOTS * 64) // (_ROWS + 4))[4]
+    out[nout, 0] = tq
+    out[nout, 1] = point[0]
+    out[nout, 2] = point[1]
+    out[nout, 3] = point[2]
+    out[nout, 4] = fl | f
+    out[nout, 5] = row
+    return nout + 1
+
+
+@_jit
+def _drain_track(track, store, cache, pend, flat, settings, now, out, nout):
+    """Emit the pending samples whose lag has elapsed at time ``now`` (inf: all)."""
+    due = now + settings[_S_EPS] - settings[_S_LAG]
+    while track[_T_PCOUNT] > 0 and pend[int(track[_T_PHEAD]), 0] <= due:
+        nout = _emit_oldest(track, store, cache, pend, flat, settings, out, nout)
+    return nout
+
+
+@_jit
+def _push_pending(track, pend, t, flags, row):
+    npend = pend.shape[0]
+    at = (int(track[_T_PHEAD]) + int(track[_T_PCOUNT])) % npend
+    pend[at, 0] = t
+    pend[at, 1] = flags
+    pend[at, 2] = row
+    track[_T_PCOUNT] += 1
+
+
+@_jit
+def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
+    """One sample into its tracker's state (the compiled StreamingSmoother.update).
+
+    Appends the samples it releases to ``out`` from row ``nout`` and returns
+    the new count, or -1 (nothing changed) when the pending queue is full and
+    must grow first (see :class:`StreamTracks`).  ``row`` < 0: the sample's
+    index in its tracker's stream.
+    """
+    store, cache, pend = _track_parts(track)
+    if track[_T_PCOUNT] >= pend.shape[0]:
+        return -1
+    if row < 0:
+        row = track[_T_RECEIVED]
+    track[_T_RECEIVED] += 1
+    if not math.isfinite(t):
+        track[_T_NON_FINITE] += 1
+        return nout
+    if t <= track[_T_LAST]:
+        track[_T_NON_INCREASING] += 1
+        return nout
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        if track[_T_SIZE] > 0 and t - track[_T_LAST_REAL] <= settings[_S_MAX_GAP]:
+            # a dropout shorter than max_gap: bridged once the lag has elapsed
+            track[_T_LAST] = t
+            _push_pending(track, pend, t, flags | _F_MISSING, row)
+            return _drain_track(track, store, cache, pend, flat, settings, t, out, nout)
+        track[_T_UNREACHED] += 1
+        return nout
+    if t - track[_T_LAST_REAL] > settings[_S_MAX_GAP] and track[_T_SIZE] > 0:
+        nout = _drain_track(track, store, cache, pend, flat, settings, np.inf, out, nout)
+        track[_T_HEAD] = 0
+        track[_T_SIZE] = 0
+        track[_T_START] = 1.0
+    track[_T_LAST] = t
+    track[_T_LAST_REAL] = t
+    c = cache.shape[0]
+    head = int(track[_T_HEAD])
+    store[head] = store[head + c] = t
+    pbuf = store[2 * c :].reshape((2 * c, 3))
+    pbuf[head, 0] = pbuf[head + c, 0] = x
+    pbuf[head, 1] = pbuf[head + c, 1] = y
+    pbuf[head, 2] = pbuf[head + c, 2] = z
+    track[_T_HEAD] = (head + 1) % c
+    track[_T_SIZE] = min(track[_T_SIZE] + 1, c)
+    if track[_T_START] > 0.0:
+        flags |= _F_SEGMENT
+        track[_T_START] = 0.0
+        track[_T_SEGMENTS] += 1
+    _push_pending(track, pend, t, flags, row)
+    while track[_T_PCOUNT] >= c:
+        # the lag spans more samples than the ring holds: emit the oldest early,
+        # while it is still in the buffer, and count it
+        track[_T_TRUNCATED] += 1
+        nout = _emit_oldest(track, store, cache, pend, flat, settings, out, nout)
+    return _drain_track(track, store, cache, pend, flat, settings, t, out, nout)
+
+
+@_jit
+def _feed_block(track, flat, settings, times, points, flags, rows, first, out):
+    """Samples ``first, first + 1, ...`` of a block through :func:`_feed`.
+
+    Returns (outputs, next sample): the next sample is ``len(times)`` unless the
+    pending queue must grow first.
+    """
+    nout = 0
+    for i in range(first, times.shape[0]):
+        got = _feed(
+            track, flat, settings, times[i], points[i, 0], points[i, 1], points[i, 2],
+            flags[i], rows[i], out, nout,
+        )  # fmt: skip
+        if got < 0:
+            return nout, i
+        nout = got
+    return nout, times.shape[0]
+
+
+@_jit
+def _flush_track(track, flat, settings, out):
+    """End of stream for one tracker: emit every pending sample into ``out``."""
+    store, cache, pend = _track_parts(track)
+    return _drain_track(track, store, cache, pend, flat, settings, np.inf, out, 0)
+
+
+class StreamTracks:
+    """The compiled streaming state machine of :class:`mlsstream.smoother.StreamingSmoother`.
+
+    Each tracker's state (ring buffer, Hampel cache, samples held back by the
+    lag, counters) is one flat array made by :meth:`new_track`; :meth:`feed`
+    takes one sample and :meth:`feed_block` many, each in one compiled call
+    that writes the released samples into :attr:`out` as rows of
+    :data:`OUT_COLUMNS`: t (seconds), x, y, z (metres), flags, row (the
+    caller's row id, or the sample's index in its tracker's stream).
     """
 
-    def __init__(self, config: SmootherConfig, *, ahead: float) -> None:
-        self.ws = Workspace(config.capacity)
+    def __init__(self, config: SmootherConfig, *, time_eps: float) -> None:
+        self.capacity = int(config.capacity)
+        self.ws = Workspace(self.capacity)
         noise = -1.0 if config.noise is None else float(config.noise)
-        self.settings = np.array([float(config.past_span), float(ahead), noise, *_params(config)])
+        lag = float(config.effective_lag)
+        self.settings = np.array(
+            [
+                float(config.past_span), lag + time_eps, noise, *_params(config),
+                lag, float(config.max_gap), float(time_eps),
+            ]
+        )  # fmt: skip
         self._flat = self.ws.flat
-        #: The smoothed point of the last call, (3,) metres.
-        self.out = self.ws.out
+        self._pending = 2 * self.capacity
+        #: Output rows of the last call (valid until the next).
+        self.out = np.zeros((self._pending + 1, OUT_COLUMNS))
+
+    def new_track(self) -> FloatArray:
+        """The state of a new tracker."""
+        return self._make(self.capacity, 2 * self.capacity)
+
+    def _make(self, capacity: int, pending: int) -> FloatArray:
+        track = np.full(_track_size(capacity, pending), np.nan)
+        track[:_T_HEADER] = 0.0
+        track[_T_START] = 1.0
+        track[_T_LAST] = track[_T_LAST_REAL] = -np.inf
+        track[_T_CAP] = capacity
+        track[_T_PCAP] = pending
+        return track
+
+    def grow(self, track: FloatArray) -> FloatArray:
+        """The same state with a pending queue twice as long (a long bridged dropout)."""
+        c = int(track[_T_CAP])
+        old = int(track[_T_PCAP])
+        bigger = self._make(c, 2 * old)
+        body = _T_HEADER + 15 * c
+        bigger[:body] = track[:body]
+        bigger[_T_PCAP] = 2 * old
+        count = int(track[_T_PCOUNT])
+        order = (int(track[_T_PHEAD]) + np.arange(count)) % old
+        queue = track[body:].reshape(old, 3)
+        bigger[body : body + 3 * count] = queue[order].reshape(-1)
+        bigger[_T_PHEAD] = 0
+        self._pending = max(self._pending, 2 * old)
+        if self.out.shape[0] < self._pending + 1:
+            self.out = np.zeros((self._pending + 1, OUT_COLUMNS))
+        return bigger
+
+    def feed(self, track: FloatArray, t: float, x: float, y: float, z: float, flags: int) -> int:
+        """One sample (seconds, metres, input flags); returns the rows written to :attr:`out`.
+
+        Returns -1 when the track must :meth:`grow` first (nothing was changed).
+        """
+        return _feed(track, self._flat, self.settings, t, x, y, z, flags, -1.0, self.out, 0)
+
+    def feed_block(
+        self, track: FloatArray, times: FloatArray, points: FloatArray, flags: np.ndarray,
+        rows: FloatArray, first: int,
+    ) -> tuple[int, int]:  # fmt: skip
+        """Samples ``first, ...`` of a block; returns (rows written to :attr:`out`, next sample).
+
+        :attr:`out` must have room for the track's pending samples plus the block.
+        """
+        return _feed_block(track, self._flat, self.settings, times, points, flags, rows, first,
+                           self.out)  # fmt: skip
+
+    def reserve(self, rows: int) -> None:
+        """Make :attr:`out` hold at least ``rows`` rows."""
+        if self.out.shape[0] < rows:
+            self.out = np.zeros((rows, OUT_COLUMNS))
+
+    def flush(self, track: FloatArray) -> int:
+        """Emit every pending sample of one tracker; returns the rows written to :attr:`out`."""
+        return _flush_track(track, self._flat, self.settings, self.out)
 
     @staticmethod
-    def new_cache(capacity: int) -> FloatArray:
-        """The Hampel cache of a ring of ``capacity`` samples (see :func:`_cached_hampel_stats`)."""
-        return np.full((int(capacity), 7), np.nan)
+    def pending(track: FloatArray) -> int:
+        """Samples held back by the lag."""
+        return int(track[_T_PCOUNT])
 
-    def __call__(
-        self,
-        ring: RingBuffer,
-        cache: FloatArray,
-        t: float,
-        virtual: bool,
-        new: tuple[float, float, float, float] | None = None,
-    ) -> int:
-        """Smooth the sample at time ``t`` (seconds) against the ring's samples.
-
-        ``new``: a sample ``(t, x, y, z)`` to write into the ring first (the
-        caller then calls ``ring.advance()``); ``t`` NaN: only write it.
-        Returns the flags (the point is in :attr:`out`), or -1 when a dropout
-        is out of reach of every measured sample.
-        """
-        tn, x, y, z = _NOTHING_NEW if new is None else new
-        return _stream_step(
-            ring.store, cache, self._flat, self.settings, ring.head, ring.size, new is not None,
-            tn, x, y, z, t, virtual,
-        )  # fmt: skip
-
-
-_NOTHING_NEW = (0.0, 0.0, 0.0, 0.0)
+    @staticmethod
+    def counters(track: FloatArray) -> dict[str, int]:
+        """The tracker's counters, by :class:`mlsstream.smoother.SmootherStats` field."""
+        return {
+            "received": int(track[_T_RECEIVED]),
+            "emitted": int(track[_T_EMITTED]),
+            "non_finite_time": int(track[_T_NON_FINITE]),
+            "non_increasing_time": int(track[_T_NON_INCREASING]),
+            "missing": int(track[_T_UNREACHED]),
+            "segments": int(track[_T_SEGMENTS]),
+            "fallbacks": int(track[_T_FALLBACKS]),
+            "lag_truncated": int(track[_T_TRUNCATED]),
+            "interpolated": int(track[_T_INTERPOLATED]),
+        }
 
 
 @_jit

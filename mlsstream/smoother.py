@@ -32,6 +32,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import numpy.typing as npt
 
 from mlsstream.config import SmootherConfig
 from mlsstream.engines import get_engine
@@ -42,7 +43,6 @@ from mlsstream.sample import Flag, FloatArray, Sample, new_sample
 #: Tolerance (seconds) of the lag comparison, so that 0.01 + 0.05 counts as 0.06.
 TIME_EPS = 1e-9
 
-_MISSING = int(Flag.MISSING)
 _FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 
 
@@ -61,20 +61,92 @@ class SmootherStats:
     #: Missing samples (dropouts shorter than ``max_gap``) emitted as bridged estimates.
     interpolated: int = 0
 
+    @classmethod
+    def from_counts(cls, counts: dict[str, int]) -> SmootherStats:
+        """From the counters of :meth:`mlsstream.kernel.StreamTracks.counters`, summed."""
+        rejected = Counter({k: counts[k] for k in _REJECTIONS if counts.get(k)})
+        return cls(
+            received=counts.get("received", 0),
+            emitted=counts.get("emitted", 0),
+            rejected=rejected,
+            segments=counts.get("segments", 0),
+            fallbacks=counts.get("fallbacks", 0),
+            lag_truncated=counts.get("lag_truncated", 0),
+            interpolated=counts.get("interpolated", 0),
+        )
+
+
+_REJECTIONS = ("non_finite_time", "non_increasing_time", "missing")
+
+
+@dataclass(frozen=True)
+class SmoothedBlock:
+    """Outputs of :meth:`StreamingSmoother.update_block`, one tracker, in emission order.
+
+    Attributes
+    ----------
+    times : (m,) ndarray
+        Each output's input time, seconds.
+    points : (m, 3) ndarray
+        Smoothed positions, metres.
+    flags : (m,) ndarray of int
+        :class:`~mlsstream.sample.Flag` values.
+    rows : (m,) ndarray of int
+        The row id given with each sample, or its index in its tracker's stream.
+    tracker : str
+    """
+
+    times: FloatArray
+    points: FloatArray
+    flags: npt.NDArray[np.int64]
+    rows: npt.NDArray[np.int64]
+    tracker: str
+
+    @classmethod
+    def from_rows(cls, out: FloatArray, tracker: str) -> SmoothedBlock:
+        """From output rows t, x, y, z, flags, row (see :data:`mlsstream.kernel.OUT_COLUMNS`)."""
+        return cls(
+            out[:, 0].copy(),
+            out[:, 1:4].copy(),
+            out[:, 4].astype(np.int64),
+            out[:, 5].astype(np.int64),
+            tracker,
+        )
+
+    def __len__(self) -> int:
+        return int(self.times.shape[0])
+
+    def samples(self) -> list[Sample]:
+        """The outputs as :class:`~mlsstream.sample.Sample` objects."""
+        return [
+            new_sample(t, (x, y, z), self.tracker, _flag(f))
+            for t, (x, y, z), f in zip(
+                self.times.tolist(), self.points.tolist(), self.flags.tolist(), strict=True
+            )
+        ]
+
+
+_FLAGS: dict[int, Flag] = {}
+
+
+def _flag(value: int) -> Flag:
+    """``Flag(value)``, memoised (building an IntFlag costs about a microsecond)."""
+    try:
+        return _FLAGS[value]
+    except KeyError:
+        return _FLAGS.setdefault(value, Flag(value))
+
 
 class _Track:
-    """Per-tracker state: ring buffer, samples awaiting output, segment bookkeeping."""
+    """Per-tracker state of the reference state machine: ring, samples awaiting output."""
 
-    __slots__ = ("cache", "last_real_t", "last_t", "pending", "ring", "segment_start", "unwritten")
+    __slots__ = ("last_real_t", "last_t", "pending", "received", "ring", "segment_start")
 
-    def __init__(self, capacity: int, cache: FloatArray | None) -> None:
+    def __init__(self, capacity: int) -> None:
         self.ring = RingBuffer(capacity)
-        #: The compiled path's Hampel statistics per ring slot (StreamKernel.new_cache).
-        self.cache = cache
-        #: The newest sample (t, x, y, z), not yet in the ring: the compiled path writes
-        #: it with the next kernel call, so that a sample costs one compiled call.
-        self.unwritten: tuple[float, float, float, float] | None = None
-        self.pending: deque[Sample] = deque()
+        #: (sample, row) pairs held back by the lag.
+        self.pending: deque[tuple[Sample, int]] = deque()
+        self.received = 0
         self.last_t = -math.inf  # newest time seen (positions or not)
         self.last_real_t = -math.inf  # newest time with a position
         self.segment_start = True
@@ -88,8 +160,10 @@ class StreamingSmoother:
     config : SmootherConfig, optional
         All parameters; keyword arguments override its fields.
     engine : {"compiled", "reference"}
-        ``compiled`` (default): the numba kernel of :mod:`mlsstream.kernel`;
-        ``reference``: the slow, obvious numpy implementation it is tested against.
+        ``compiled`` (default): the numba kernel of :mod:`mlsstream.kernel`, whose
+        state machine (:class:`mlsstream.kernel.StreamTracks`) handles a sample, or
+        a block of one tracker's samples, in one compiled call; ``reference``: the
+        slow, obvious Python and numpy implementation it is tested against.
     **params
         Fields of :class:`SmootherConfig` (``mode``, ``lag``, ``bandwidth``, ...).
 
@@ -100,6 +174,8 @@ class StreamingSmoother:
     after a longer interval may release several held-back samples at once.
     Output samples keep their input time ``t`` (the time the position is
     for); in fixed-lag mode they are emitted ``lag`` seconds later.
+    :meth:`update_block` takes many samples of one tracker as arrays and
+    returns its outputs as arrays, without a Python step per sample.
 
     Examples
     --------
@@ -123,49 +199,180 @@ class StreamingSmoother:
                 "mode must be causal or fixed-lag for streaming "
                 "(offline smoothing: mlsstream.offline.smooth_timed)"
             )
-        self.stats = SmootherStats()
+        self._stats = SmootherStats()  # the reference engine's; the compiled one's retired
+        self._retired: Counter[str] = Counter()  # counters of tracks forgotten by reset()
         self._tracks: dict[str, _Track] = {}
-        self._kernel = None
+        self._compiled: dict[str, FloatArray] = {}
+        self._stream = None
         if engine == "compiled":
-            from mlsstream.kernel import StreamKernel
+            from mlsstream.kernel import StreamTracks
 
-            self._kernel = StreamKernel(self.config, ahead=self.config.effective_lag + TIME_EPS)
+            self._stream = StreamTracks(self.config, time_eps=TIME_EPS)
         # The config is frozen: its hot fields as plain attributes (a property costs a call).
         self._lag = self.config.effective_lag
         self._max_gap = self.config.max_gap
         self._capacity = self.config.capacity
 
+    @property
+    def stats(self) -> SmootherStats:
+        """Accounting over all trackers (a snapshot with the compiled engine)."""
+        if self._stream is None:
+            return self._stats
+        total = Counter(self._retired)
+        for track in self._compiled.values():
+            total.update(self._stream.counters(track))
+        return SmootherStats.from_counts(total)
+
     def reset(self) -> None:
         """Forget all trackers (pending samples are dropped without output)."""
+        if self._stream is not None:
+            for track in self._compiled.values():
+                self._retired.update(self._stream.counters(track))
         self._tracks.clear()
+        self._compiled.clear()
 
     @property
     def pending(self) -> int:
         """Samples held back by the lag, over all trackers."""
+        if self._stream is not None:
+            return sum(self._stream.pending(tr) for tr in self._compiled.values())
         return sum(len(tr.pending) for tr in self._tracks.values())
 
     def update(self, sample: Sample) -> list[Sample]:
         """Add one sample; return the smoothed samples that became ready."""
-        st = self.stats
+        stream = self._stream
+        if stream is None:
+            return [s for s, _row in self._reference_update(sample, -1)]
+        tracker = sample.tracker
+        track = self._compiled.get(tracker)
+        if track is None:
+            track = self._compiled[tracker] = stream.new_track()
+        x, y, z = sample.position
+        n = stream.feed(track, sample.t, x, y, z, int(sample.flags))
+        if n < 0:  # a long bridged dropout filled the pending queue
+            track = self._compiled[tracker] = stream.grow(track)
+            n = stream.feed(track, sample.t, x, y, z, int(sample.flags))
+        if not n:
+            return []
+        return [
+            new_sample(t, (px, py, pz), tracker, _flag(int(f)))
+            for t, px, py, pz, f, _row in stream.out[:n].tolist()
+        ]
+
+    def update_many(self, samples: Iterable[Sample]) -> list[Sample]:
+        """Feed samples in order; return every output that became ready."""
+        out: list[Sample] = []
+        for s in samples:
+            out.extend(self.update(s))
+        return out
+
+    def update_block(
+        self,
+        times: npt.ArrayLike,
+        points: npt.ArrayLike,
+        *,
+        tracker: str = "0",
+        flags: npt.ArrayLike | None = None,
+        rows: npt.ArrayLike | None = None,
+    ) -> SmoothedBlock:
+        """Feed one tracker's samples in order; return every output that became ready.
+
+        The same outputs as :meth:`update` sample by sample, without a Python
+        step per sample (compiled engine).
+
+        Parameters
+        ----------
+        times : (n,) array_like
+            Seconds.
+        points : (n, 3) array_like
+            Metres; NaN rows are missing positions.
+        tracker : str
+        flags : (n,) array_like of int, optional
+            Input :class:`~mlsstream.sample.Flag` values, carried to the outputs.
+        rows : (n,) array_like of int, optional
+            Ids returned with each output (default: the sample's index in its
+            tracker's stream, counting every sample received).
+        """
+        t = np.ascontiguousarray(times, dtype=np.float64).reshape(-1)
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        n = t.shape[0]
+        if p.shape[0] != n:
+            raise ConfigError(
+                f"times and points must have the same length, got {n} and {p.shape[0]}"
+            )
+        fl = np.zeros(n, np.int64) if flags is None else np.asarray(flags, np.int64).reshape(-1)
+        ids = np.full(n, -1.0) if rows is None else np.asarray(rows, np.float64).reshape(-1)
+        if fl.shape[0] != n or ids.shape[0] != n:
+            raise ConfigError(f"flags and rows must have one value per sample ({n})")
+        stream = self._stream
+        if stream is None:
+            got = []
+            for i in range(n):
+                s = Sample(float(t[i]), tuple(p[i].tolist()), tracker, Flag(int(fl[i])))  # type: ignore[arg-type]
+                got += self._reference_update(s, int(ids[i]))
+            return _block_of(got, tracker)
+        track = self._compiled.get(tracker)
+        if track is None:
+            track = self._compiled[tracker] = stream.new_track()
+        parts = []
+        first = 0
+        while True:
+            stream.reserve(stream.pending(track) + n - first + 1)
+            count, first = stream.feed_block(track, t, p, fl, ids, first)
+            parts.append(stream.out[:count].copy())
+            if first == n:
+                break
+            track = self._compiled[tracker] = stream.grow(track)
+        return SmoothedBlock.from_rows(np.concatenate(parts), tracker)
+
+    def flush(self) -> list[Sample]:
+        """End of stream: emit every sample still held back by the lag."""
+        out: list[Sample] = []
+        for tracker in list(self._compiled) + list(self._tracks):
+            out += self.flush_block(tracker).samples()
+        return out
+
+    def flush_block(self, tracker: str = "0") -> SmoothedBlock:
+        """End of one tracker's stream: its held-back samples, as arrays."""
+        stream = self._stream
+        if stream is None:
+            tr = self._tracks.get(tracker)
+            got: list[tuple[Sample, int]] = []
+            if tr is not None:
+                self._drain(tr, math.inf, got)
+            return _block_of(got, tracker)
+        track = self._compiled.get(tracker)
+        if track is None:
+            return _block_of([], tracker)
+        stream.reserve(stream.pending(track) + 1)
+        count = stream.flush(track)
+        return SmoothedBlock.from_rows(stream.out[:count].copy(), tracker)
+
+    # ------------------------------------------------------------ the reference state machine
+
+    def _reference_update(self, sample: Sample, row: int) -> list[tuple[Sample, int]]:
+        """:meth:`update` of the reference engine: (output, row) pairs."""
+        st = self._stats
         st.received += 1
         t = sample.t
         tr = self._tracks.get(sample.tracker)
         if tr is None:
-            cache = None if self._kernel is None else self._kernel.new_cache(self._capacity)
-            tr = self._tracks[sample.tracker] = _Track(self._capacity, cache)
+            tr = self._tracks[sample.tracker] = _Track(self._capacity)
+        if row < 0:
+            row = tr.received
+        tr.received += 1
         if not math.isfinite(t):
             st.rejected["non_finite_time"] += 1
             return []
         if t <= tr.last_t:
             st.rejected["non_increasing_time"] += 1
             return []
-        out: list[Sample] = []
-        x, y, z = sample.position
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        out: list[tuple[Sample, int]] = []
+        if not np.isfinite(sample.position).all():
             if tr.ring.size and t - tr.last_real_t <= self._max_gap:
                 # A dropout shorter than max_gap: bridge it once the lag has elapsed.
                 tr.last_t = t
-                tr.pending.append(replace(sample, flags=sample.flags | Flag.MISSING))
+                tr.pending.append((replace(sample, flags=sample.flags | Flag.MISSING), row))
                 self._drain(tr, t, out)
                 return out
             st.rejected["missing"] += 1
@@ -175,76 +382,43 @@ class StreamingSmoother:
             tr.ring.clear()
             tr.segment_start = True
         tr.last_t = tr.last_real_t = t
-        if self._kernel is None:
-            tr.ring.append(t, sample.position)
-        else:
-            tr.unwritten = (t, x, y, z)
+        tr.ring.append(t, sample.position)
         if tr.segment_start:
             sample = replace(sample, flags=sample.flags | Flag.SEGMENT_START)
             tr.segment_start = False
             st.segments += 1
         pending = tr.pending
-        pending.append(sample)
+        pending.append((sample, row))
         while len(pending) >= self._capacity:
             # The lag spans more samples than the ring holds: emit the oldest early,
             # while it is still in the buffer, and count it.
             st.lag_truncated += 1
-            done = self._smooth(tr, pending.popleft())
-            if done is not None:
-                out.append(done)
+            self._smooth(tr, *pending.popleft(), out)
         self._drain(tr, t, out)
-        if tr.unwritten is not None:  # no output was due: write the sample alone
-            self._kernel(tr.ring, tr.cache, math.nan, False, tr.unwritten)
-            tr.ring.advance()
-            tr.unwritten = None
         return out
 
-    def update_many(self, samples: Iterable[Sample]) -> list[Sample]:
-        """Feed samples in order; return every output that became ready."""
-        out: list[Sample] = []
-        for s in samples:
-            out.extend(self.update(s))
-        return out
-
-    def flush(self) -> list[Sample]:
-        """End of stream: emit every sample still held back by the lag."""
-        out: list[Sample] = []
-        for tr in self._tracks.values():
-            self._drain(tr, math.inf, out)
-        return out
-
-    def _drain(self, tr: _Track, now: float, out: list[Sample]) -> None:
+    def _drain(self, tr: _Track, now: float, out: list[tuple[Sample, int]]) -> None:
         """Append to ``out`` the pending samples whose lag has elapsed at time ``now``."""
         pending = tr.pending
         due = now + TIME_EPS - self._lag
-        while pending and pending[0].t <= due:
-            done = self._smooth(tr, pending.popleft())
-            if done is not None:
-                out.append(done)
+        while pending and pending[0][0].t <= due:
+            self._smooth(tr, *pending.popleft(), out)
 
-    def _smooth(self, tr: _Track, s: Sample) -> Sample | None:
-        """The smoothed sample for ``s``; None (counted as rejected) for a dropout out of reach."""
-        virtual = bool(int(s.flags) & _MISSING)  # int ops: an IntFlag operator costs a microsecond
-        kernel = self._kernel
-        if kernel is not None:
-            f = kernel(tr.ring, tr.cache, s.t, virtual, tr.unwritten)
-            if tr.unwritten is not None:
-                tr.ring.advance()
-                tr.unwritten = None
-            point = kernel.out
-        else:
-            f, point = self._reference(tr, s, virtual)
-        st = self.stats
+    def _smooth(self, tr: _Track, s: Sample, row: int, out: list[tuple[Sample, int]]) -> None:
+        """Append the smoothed sample for ``s``; a dropout out of reach is counted as rejected."""
+        virtual = bool(s.flags & Flag.MISSING)
+        f, point = self._reference(tr, s, virtual)
+        st = self._stats
         if f < 0:
             st.rejected["missing"] += 1  # out of reach of every usable window
-            return None
+            return
         st.emitted += 1
         if virtual:
             st.interpolated += 1
         if f & _FALLBACKS:
             st.fallbacks += 1
         x, y, z = point.tolist()
-        return new_sample(s.t, (x, y, z), s.tracker, s.flags | Flag(f) if f else s.flags)
+        out.append((new_sample(s.t, (x, y, z), s.tracker, s.flags | Flag(f)), row))
 
     def _reference(self, tr: _Track, s: Sample, virtual: bool) -> tuple[int, FloatArray]:
         """The numpy reference path of :meth:`_smooth`: (flags or -1 when out of reach, point)."""
@@ -263,6 +437,14 @@ class StreamingSmoother:
         if virtual and not np.isfinite(point).all():
             return -1, point
         return flags, point
+
+
+def _block_of(got: list[tuple[Sample, int]], tracker: str) -> SmoothedBlock:
+    """A :class:`SmoothedBlock` from the reference engine's (output, row) pairs."""
+    rows = np.array(
+        [(s.t, *s.position, int(s.flags), row) for s, row in got], dtype=np.float64
+    ).reshape(-1, 6)
+    return SmoothedBlock.from_rows(rows, tracker)
 
 
 def with_guess(

@@ -1,0 +1,172 @@
+"""The compiled streaming state machine (kernel.StreamTracks) against the reference one.
+
+``StreamingSmoother(engine="reference")`` keeps the slow, obvious state
+machine in Python (deque of pending samples, ring buffer object, counters);
+the compiled engine runs the same rules on flat arrays in one call per
+sample, or per block of samples.  Hostile random streams (duplicate,
+backward and NaN times, missing positions, dropouts longer than the pending
+queue, gaps that start new segments, a lag longer than the ring) must give
+the same outputs, flags and counters in both, sample by sample and in blocks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mlsstream.errors import ConfigError
+from mlsstream.sample import Flag, Sample
+from mlsstream.smoother import StreamingSmoother
+
+_CARRIED = (0, int(Flag.FRAME_ARBITRARY), int(Flag.CORNER))  # input flags carried through
+
+
+def _hostile_stream(seed: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Times, points, input flags and tracker ids of two interleaved trackers."""
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0.004, 0.012, n))
+    t[rng.random(n) < 0.03] += 0.4  # gaps longer than max_gap: new segments
+    t = np.maximum.accumulate(t)
+    phase = t * 4.0
+    p = np.column_stack([0.2 * np.cos(phase), 0.2 * np.sin(phase), 0.05 * t])
+    p += rng.normal(0.0, 0.002, p.shape)
+    p[rng.random(n) < 0.02] += 0.05  # spikes
+    bad = rng.random(n)
+    t[bad < 0.03] = t[np.maximum(np.flatnonzero(bad < 0.03) - 1, 0)]  # duplicate times
+    t[(bad >= 0.03) & (bad < 0.05)] -= 0.02  # backwards
+    t[(bad >= 0.05) & (bad < 0.06)] = np.nan
+    starts = rng.choice(n, 3, replace=False)
+    for s, length in zip(starts, rng.integers(1, 30, 3), strict=True):
+        p[s : s + length] = np.nan  # dropouts, some longer than the pending queue
+    flags = rng.choice(_CARRIED, n)
+    ids = rng.choice(["a", "b"], n).tolist()
+    return t, p, flags, ids
+
+
+def _key(samples: list[Sample]) -> list[tuple[str, float, int]]:
+    return [(s.tracker, s.t, int(s.flags)) for s in samples]
+
+
+def _assert_same(fast: list[Sample], ref: list[Sample]) -> None:
+    assert _key(fast) == _key(ref)
+    np.testing.assert_allclose(
+        np.array([s.position for s in fast]).reshape(-1, 3),
+        np.array([s.position for s in ref]).reshape(-1, 3),
+        rtol=0,
+        atol=1e-9,
+    )
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    mode=st.sampled_from(["causal", "fixed-lag"]),
+    capacity=st.integers(6, 40),
+)
+def test_hostile_streams_give_the_reference_outputs_flags_and_counters(seed, mode, capacity):
+    t, p, flags, ids = _hostile_stream(seed, 120)
+    samples = [
+        Sample(float(t[i]), tuple(p[i].tolist()), ids[i], Flag(int(flags[i])))
+        for i in range(t.size)
+    ]
+    lag = 0.06 if mode == "fixed-lag" else 0.0  # at 8 ms steps: more than a small ring holds
+    outs, stats, pending = [], [], []
+    for engine in ("compiled", "reference"):
+        sm = StreamingSmoother(
+            mode=mode, lag=lag, capacity=capacity, max_gap=0.25, engine=engine
+        )
+        out = sm.update_many(samples)
+        pending.append(sm.pending)
+        out += sm.flush()
+        outs.append(out)
+        stats.append(sm.stats)
+        st_ = sm.stats
+        assert st_.received == len(samples) == st_.emitted + sum(st_.rejected.values())
+    _assert_same(*outs)
+    assert stats[0] == stats[1]
+    assert pending[0] == pending[1]
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(["causal", "fixed-lag"]))
+def test_blocks_in_random_chunks_equal_sample_by_sample(seed, mode):
+    """update_block, cut anywhere, gives update's outputs with the caller's row ids."""
+    rng = np.random.default_rng(seed)
+    t, p, flags, ids = _hostile_stream(seed, 150)
+    lag = 0.05 if mode == "fixed-lag" else 0.0
+    for engine in ("compiled", "reference"):
+        one = StreamingSmoother(mode=mode, lag=lag, capacity=12, max_gap=0.25, engine=engine)
+        blocks = StreamingSmoother(mode=mode, lag=lag, capacity=12, max_gap=0.25, engine=engine)
+        for tracker in ("a", "b"):
+            rows = np.flatnonzero(np.array(ids) == tracker)
+            expected = one.update_many(
+                Sample(float(t[i]), tuple(p[i].tolist()), tracker, Flag(int(flags[i])))
+                for i in rows
+            )
+            expected += one.flush()
+            got_t, got_p, got_f, got_rows = [], [], [], []
+            cuts = np.sort(rng.choice(rows.size + 1, 4))
+            pieces = [rows[a:b] for a, b in zip([0, *cuts], [*cuts, rows.size], strict=True)]
+            for piece in pieces:
+                block = blocks.update_block(
+                    t[piece], p[piece], tracker=tracker, flags=flags[piece], rows=piece
+                )
+                got_t += block.times.tolist()
+                got_p += block.points.tolist()
+                got_f += block.flags.tolist()
+                got_rows += block.rows.tolist()
+            last = blocks.flush_block(tracker)
+            got_t += last.times.tolist()
+            got_p += last.points.tolist()
+            got_f += last.flags.tolist()
+            got_rows += last.rows.tolist()
+            assert got_t == [s.t for s in expected]
+            assert got_f == [int(s.flags) for s in expected]
+            np.testing.assert_allclose(
+                np.array(got_p).reshape(-1, 3),
+                np.array([s.position for s in expected]).reshape(-1, 3),
+                rtol=0,
+                atol=1e-12,
+            )
+            np.testing.assert_array_equal(t[got_rows], got_t)  # each output on its own row
+        assert blocks.stats == one.stats
+
+
+def test_a_dropout_longer_than_the_pending_queue_grows_it_and_is_bridged():
+    """Missing samples within max_gap wait in the pending queue (twice the ring's
+    capacity when made); a longer dropout must grow it, not lose or reorder samples."""
+    t = np.arange(200) * 0.001
+    p = np.column_stack([t, 0 * t, 0 * t])
+    p[50:120] = np.nan  # 70 missing samples > 2 x capacity 16, within max_gap 0.25 s
+    outs = []
+    for engine in ("compiled", "reference"):
+        sm = StreamingSmoother(mode="fixed-lag", lag=0.01, capacity=16, max_gap=0.25, engine=engine)
+        outs.append(sm.update_many(Sample(float(a), tuple(b)) for a, b in zip(t, p, strict=True)))
+        outs[-1] += sm.flush()
+        assert sm.stats.received == 200
+        assert sm.stats.emitted + sum(sm.stats.rejected.values()) == 200
+    _assert_same(*outs)
+    bridged = [s for s in outs[0] if s.flags & Flag.INTERPOLATED]
+    assert len(bridged) > 0
+    assert [s.t for s in outs[0]] == sorted(s.t for s in outs[0])
+
+
+def test_reset_keeps_the_counts_of_forgotten_trackers():
+    sm = StreamingSmoother(mode="fixed-lag", lag=0.02)
+    sm.update_block(np.arange(10) * 0.01, np.zeros((10, 3)))
+    held = sm.pending
+    assert held > 0
+    sm.reset()
+    assert sm.pending == 0
+    assert sm.stats.received == 10
+    assert sm.stats.emitted == 10 - held
+
+
+def test_a_block_with_mismatched_lengths_names_the_rule():
+    sm = StreamingSmoother(mode="causal")
+    with pytest.raises(ConfigError, match="same length"):
+        sm.update_block(np.arange(3.0), np.zeros((4, 3)))
+    with pytest.raises(ConfigError, match="one value per sample"):
+        sm.update_block(np.arange(3.0), np.zeros((3, 3)), rows=[1, 2])
