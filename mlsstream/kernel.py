@@ -35,6 +35,7 @@ from mlsstream.local import (
     CORNER_SEP,
     CORNER_SPANS,
     GAMMA,
+    HAMPEL_GAP,
     HAMPEL_HALF,
     HAMPEL_NOISES,
     KNOT_MIN_SIDE,
@@ -595,10 +596,11 @@ def _select_kth(v, m, k):
 
 
 @_jit
-def _hampel_stats(points, n, rows, small, first, stop):
+def _hampel_stats(times, points, n, rows, small, first, stop):
     """The noise-free half of the Hampel test (see mlsstream.local.outliers) for samples
     ``first <= i < stop`` of a window of ``n``: the medians rows[_MED], the distance from
-    them rows[_DEV] (-1 with fewer than 3 samples in reach) and the median step rows[_ALLOW]."""
+    them rows[_DEV] (-1 when not tested: fewer than 3 samples in reach, or too far in time
+    from the nearest) and the median step rows[_ALLOW]."""
     med = rows[_MED : _MED + 3]
     dev = rows[_DEV]
     allow = rows[_ALLOW]
@@ -613,6 +615,19 @@ def _hampel_stats(points, n, rows, small, first, stop):
         a = max(0, i - HAMPEL_HALF)
         b = min(n, i + HAMPEL_HALF + 1)
         if b - a < 3:
+            continue
+        m = 0
+        prev = -1
+        nearest = np.inf
+        for j in range(a, b):
+            if j == i:
+                continue
+            nearest = min(nearest, abs(times[j] - times[i]))
+            if prev >= 0:
+                buf[m] = times[j] - times[prev]
+                m += 1
+            prev = j
+        if nearest > HAMPEL_GAP * _median_small(buf, m):
             continue
         for c in range(3):
             m = 0
@@ -689,7 +704,7 @@ def _noise(times, points, n, cleaned, rows):
 def _robust_noise(times, points, n, rows, small):
     """Kernel twin of mlsstream.local.robust_noise; leaves the window's Hampel statistics
     in ``rows`` (see :func:`_hampel_stats`)."""
-    _hampel_stats(points, n, rows, small, 0, n)
+    _hampel_stats(times, points, n, rows, small, 0, n)
     return _noise_given_stats(times, points, n, rows)
 
 
@@ -726,7 +741,7 @@ def _cached_hampel_stats(times, points, n, rows, small, cache, slot0):
             rows[_DEV, i] = cache[slot, 3]
             rows[_ALLOW, i] = cache[slot, 4]
             continue
-        _hampel_stats(points, n, rows, small, i, i + 1)
+        _hampel_stats(times, points, n, rows, small, i, i + 1)
         if inner:
             for j in range(3):
                 cache[slot, j] = rows[_MED + j, i]
@@ -1357,7 +1372,7 @@ def _estimate(
     n_all = times.shape[0]
     tk = times[k]
     if not stats_ready:
-        _hampel_stats(points, n_all, rows, small, 0, n_all)
+        _hampel_stats(times, points, n_all, rows, small, 0, n_all)
     _hampel_mask(n_all, noise, rows)
     mask = rows[_MASK]
     pk = small[_VEC][_PK]
@@ -1479,7 +1494,7 @@ def _estimate(
 
 def _tuning() -> tuple[float, ...]:
     return (
-        GAMMA, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH, NOISE_BANDWIDTHS, RAMP, SCALE_RATIO,
+        GAMMA, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH, NOISE_BANDWIDTHS, RAMP, SCALE_RATIO,
         SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS, WINDOW_SCALES, DEFAULT_TOL,
         DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
         KNOT_MIN_SIDE, KNOT_STEPS, *CORNER_SPANS,
@@ -2008,7 +2023,7 @@ def _offline_segment(
     # Hampel statistics once for the segment: a window's sample with its whole
     # neighbourhood inside the window has the segment's; only the two at each end differ.
     seg = np.empty((_ROWS, n))
-    _hampel_stats(points, n, seg, small, 0, n)
+    _hampel_stats(times, points, n, seg, small, 0, n)
     # Corner statistics once per sample on the whole segment (local.segment_corner_statistics).
     corners = np.zeros((3, n))
     if noise > 0.0 and params[8]:  # offline fits only (cross_time), as local.estimate
@@ -2030,8 +2045,9 @@ def _offline_segment(
             for i in range(HAMPEL_HALF, m - HAMPEL_HALF):
                 rows[r, i] = seg[r, lo + i]
         window = points[lo:hi]
-        _hampel_stats(window, m, rows, small, 0, min(HAMPEL_HALF, m))
-        _hampel_stats(window, m, rows, small, max(HAMPEL_HALF, m - HAMPEL_HALF), m)
+        tw = times[lo:hi]
+        _hampel_stats(tw, window, m, rows, small, 0, min(HAMPEL_HALF, m))
+        _hampel_stats(tw, window, m, rows, small, max(HAMPEL_HALF, m - HAMPEL_HALF), m)
         f, h, s, _g = _estimate(
             times[lo:hi],
             window,

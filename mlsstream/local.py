@@ -71,6 +71,11 @@ SCALE_RATIO = 1.5
 HAMPEL_NOISES = 4.0
 #: Half-width (samples) of the Hampel neighbourhood.
 HAMPEL_HALF = 2
+#: A sample farther in time than this many of its neighbours' median sample intervals
+#: from its nearest neighbour (the first one after a dropout, at a window's end) is not
+#: tested: it has nothing close to be compared with.  Tested, it was taken for a spike
+#: whenever the tracker moved during the dropout, and causal output jumped 2 cm.
+HAMPEL_GAP = 2.0
 
 #: One-sided estimates join the fusion when their variance is below this many times the
 #: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
@@ -170,7 +175,9 @@ def estimate_noise(times: FloatArray, points: FloatArray) -> float:
     return float(1.4826 * np.median(np.abs(scaled)))
 
 
-def outliers(points: FloatArray, noise: float) -> tuple[npt.NDArray[np.bool_], FloatArray]:
+def outliers(
+    times: FloatArray, points: FloatArray, noise: float
+) -> tuple[npt.NDArray[np.bool_], FloatArray]:
     """Flag spikes in a window with a Hampel test against the neighbours in time.
 
     Sample ``i`` is an outlier when it lies farther from the componentwise
@@ -178,7 +185,18 @@ def outliers(points: FloatArray, noise: float) -> tuple[npt.NDArray[np.bool_], F
     ``4 sqrt(3) sigma`` plus the median step length between its neighbours
     (so fast motion is not mistaken for a spike).  For white noise a false
     alarm has a probability of about 1e-12; a spike of 10 sigma is caught
-    on a still or slow path.
+    on a still or slow path.  A sample more than ``HAMPEL_GAP`` median
+    sample intervals (of its neighbours) from its nearest neighbour in time
+    is not tested.
+
+    Parameters
+    ----------
+    times : (n,) ndarray
+        Seconds, increasing.
+    points : (n, 3) ndarray
+        Metres.
+    noise : float
+        Per-axis noise level, metres (0: nothing is tested).
 
     Returns
     -------
@@ -197,8 +215,11 @@ def outliers(points: FloatArray, noise: float) -> tuple[npt.NDArray[np.bool_], F
         a, b = max(0, i - HAMPEL_HALF), min(n, i + HAMPEL_HALF + 1)
         if b - a < 3:
             continue
-        medians[i] = np.median(points[a:b], axis=0)
         others = [j for j in range(a, b) if j != i]
+        nearest = min(abs(times[j] - times[i]) for j in others)
+        if nearest > HAMPEL_GAP * float(np.median(np.diff(times[others]))):
+            continue
+        medians[i] = np.median(points[a:b], axis=0)
         steps = np.linalg.norm(np.diff(points[others], axis=0), axis=1)
         mask[i] = np.linalg.norm(points[i] - medians[i]) > base + float(np.median(steps))
     return mask, medians
@@ -216,7 +237,7 @@ def robust_noise(times: FloatArray, points: FloatArray) -> float:
     a fixed-lag output 0.5 mm away at a change of acceleration.
     """
     noise = estimate_noise(times, points)
-    mask, _medians = outliers(points, noise)
+    mask, _medians = outliers(times, points, noise)
     if not mask.any():
         return noise
     return estimate_noise(times[~mask], points[~mask])
@@ -288,7 +309,7 @@ def estimate(
     LocalEstimate
     """
     tau_all = times - times[k]
-    spikes, medians = outliers(points, noise)
+    spikes, medians = outliers(times, points, noise)
     keep = ~spikes
     if virtual:
         keep[k] = False
@@ -714,7 +735,7 @@ def segment_corner_statistics(
     """
     if noise <= 0.0:
         return [(0.0, 0, 0)] * times.size
-    spikes, _medians = outliers(points, noise)
+    spikes, _medians = outliers(times, points, noise)
     tau = times - times[0]
     return [corner_statistic(tau, points, ~spikes, j, noise, gamma) for j in range(times.size)]
 

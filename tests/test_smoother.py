@@ -361,6 +361,31 @@ def test_no_false_outliers_on_fast_clean_motion():
     assert not np.any(res.flags & int(Flag.OUTLIER))
 
 
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_the_first_sample_after_a_dropout_is_not_taken_for_a_spike(engine):
+    """Causal, the first sample after a 100 ms dropout is the window's newest and its
+    Hampel neighbours are from before the dropout: compared with them it looked like a
+    spike whenever the tracker had moved, and was replaced by a 2 cm extrapolation."""
+    t, clean = reaches(count=3)
+    pts = noisy(clean, SIGMA, 4)
+    firsts = []
+    for start in (80, 150, 220, 290):
+        pts[start : start + 12] = np.nan
+        firsts.append(start + 12)
+    res = smooth_timed(t, pts, mode="causal", engine=engine)
+    assert not np.any(res.flags[firsts] & int(Flag.OUTLIER))
+    assert np.linalg.norm(res.points[firsts] - clean[firsts], axis=1).max() < 4 * SIGMA
+
+
+def test_a_spike_is_still_caught_next_to_a_one_sample_dropout():
+    t, clean = reaches(count=2)
+    pts = noisy(clean, SIGMA, 5)
+    pts[99] = np.nan
+    pts[100] += [0.0, 0.0, 0.05]
+    res = smooth_timed(t, pts, mode="causal")
+    assert res.flags[100] & int(Flag.OUTLIER)
+
+
 @pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 0.05)])
 def test_a_100ms_dropout_is_bridged_and_flagged(mode, lag):
     t, clean = reaches(count=3)

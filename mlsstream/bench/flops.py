@@ -134,7 +134,7 @@ def count_flops(
     corner_flops = np.zeros(times.size)
     if offline:  # the corner test on the whole recording, as one segment
         noise = config.noise if config.noise is not None else robust_noise(times, points)
-        keep = ~outliers(points, noise)[0]
+        keep = ~outliers(times, points, noise)[0]
         for j in picks:
             _stat, left, right = corner_statistic(
                 times - times[0], points, keep, int(j), noise, GAMMA * config.smoothness
