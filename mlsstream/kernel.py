@@ -562,6 +562,77 @@ def _median(v, m):
 
 
 @_jit
+def _median_near(v, m, guess, top):
+    """:func:`_median` of v[:m] (reorders it) when a ``guess`` close to it is known.
+
+    Streaming windows slide by a sample, so their noise residuals' median moves a
+    few ranks at most: one branch-free partition at the guess, then the few values
+    between the guess and the median found with ``top`` (at least 8 long) as an
+    insertion buffer, cost about a third of a quickselect.  Exact: the median is an
+    order statistic whatever the guess; a guess more than 6 ranks away falls back
+    to :func:`_median`.
+    """
+    k = m // 2
+    below = 0  # v[:below] < guess after the partition
+    for i in range(m):
+        x = v[i]
+        lt = x < guess
+        y = v[below]
+        v[i] = y if lt else x
+        v[below] = x if lt else y
+        below += 1 if lt else 0
+    # ranks k (the median's) and k - 1 (its lower neighbour, for even m)
+    if below > k:  # both are the (below - 1 - k)-th and (below - k)-th largest below the guess
+        d = below - k
+        if d > 6:
+            return _median(v, m)
+        count = 0
+        for i in range(below):  # the d + 1 largest, descending
+            x = v[i]
+            if count <= d:
+                j = count
+                count += 1
+            elif x > top[d]:
+                j = d
+            else:
+                continue
+            while j > 0 and top[j - 1] < x:
+                top[j] = top[j - 1]
+                j -= 1
+            top[j] = x
+        hi = top[d - 1]
+        lo = top[d]
+    else:  # rank k is the (k - below)-th smallest at or above the guess
+        d = k - below
+        if d > 6:
+            return _median(v, m)
+        count = 0
+        for i in range(below, m):  # the d + 1 smallest, ascending
+            x = v[i]
+            if count <= d:
+                j = count
+                count += 1
+            elif x < top[d]:
+                j = d
+            else:
+                continue
+            while j > 0 and top[j - 1] > x:
+                top[j] = top[j - 1]
+                j -= 1
+            top[j] = x
+        hi = top[d]
+        if d >= 1:
+            lo = top[d - 1]
+        else:  # rank k - 1 is the largest below the guess
+            lo = -np.inf
+            for i in range(below):
+                lo = max(lo, v[i])
+    if m % 2 == 1:
+        return hi
+    return 0.5 * (lo + hi)
+
+
+@_jit
 def _select_kth(v, m, k):
     """The k-th smallest of v[:m] (Hoare's quickselect, median-of-three pivots)."""
     left = 0
@@ -673,9 +744,10 @@ def _hampel_mask(n, noise, rows):
 
 
 @_jit
-def _noise(times, points, n, cleaned, rows):
+def _noise(times, points, n, cleaned, rows, guess, top):
     """Kernel twin of mlsstream.local.estimate_noise; with ``cleaned`` of the window
-    without the outliers of rows[_MASK] (see mlsstream.local.robust_noise)."""
+    without the outliers of rows[_MASK] (see mlsstream.local.robust_noise).  ``guess``
+    >= 0: a level close to the result (see :func:`_median_near`; ``top`` its buffer)."""
     vals = rows[_VALS : _VALS + 3].reshape(3 * rows.shape[1])
     mask = rows[_MASK]
     m = 0
@@ -697,6 +769,8 @@ def _noise(times, points, n, cleaned, rows):
         i1 = j
     if m == 0:  # fewer than 3 samples
         return 0.0
+    if guess >= 0.0:
+        return 1.4826 * _median_near(vals, m, guess / 1.4826, top)
     return 1.4826 * _median(vals, m)
 
 
@@ -705,16 +779,17 @@ def _robust_noise(times, points, n, rows, small):
     """Kernel twin of mlsstream.local.robust_noise; leaves the window's Hampel statistics
     in ``rows`` (see :func:`_hampel_stats`)."""
     _hampel_stats(times, points, n, rows, small, 0, n)
-    return _noise_given_stats(times, points, n, rows)
+    return _noise_given_stats(times, points, n, rows, -1.0, small[_VEC][_BUF])
 
 
 @_jit
-def _noise_given_stats(times, points, n, rows):
-    """:func:`_robust_noise` when ``rows`` already hold the window's Hampel statistics."""
-    noise = _noise(times, points, n, False, rows)
+def _noise_given_stats(times, points, n, rows, guess, top):
+    """:func:`_robust_noise` when ``rows`` already hold the window's Hampel statistics
+    (``guess``, ``top``: see :func:`_noise`)."""
+    noise = _noise(times, points, n, False, rows, guess, top)
     if not _hampel_mask(n, noise, rows):
         return noise
-    return _noise(times, points, n, True, rows)
+    return _noise(times, points, n, True, rows, guess, top)
 
 
 @_jit
@@ -1630,13 +1705,14 @@ def estimate(
 
 
 @_jit
-def _stream_step(store, cache, flat, settings, head, size, t_query, virtual):
+def _stream_step(track, flat, settings, t_query, virtual):
     """Smooth the streaming sample at time ``t_query`` (seconds) against a tracker's ring.
 
-    ``store``, ``head``, ``size``: the ring (see :class:`mlsstream.ring.RingBuffer`);
-    ``cache``: its Hampel statistics (see :func:`_cached_hampel_stats`).  ``flat``:
-    a workspace; ``settings``: past span, ahead, noise (< 0: the window's robust
-    noise level), then :func:`_params` (see :class:`StreamTracks`).
+    ``track``: the tracker's state (see :func:`_track_parts`: the ring, as
+    :class:`mlsstream.ring.RingBuffer` keeps it, and its Hampel statistics, see
+    :func:`_cached_hampel_stats`).  ``flat``: a workspace; ``settings``: past
+    span, ahead, noise (< 0: the window's robust noise level, started from the
+    tracker's last), then :func:`_params` (see :class:`StreamTracks`).
 
     The window is the rows within the past span before and ``ahead`` after
     ``t_query``.  A ``virtual`` query (a dropout) is inserted at its place
@@ -1644,7 +1720,10 @@ def _stream_step(store, cache, flat, settings, head, size, t_query, virtual):
     smoother.with_guess).  Returns the flags (the point is the workspace's
     ``out``), or -1 when no measured sample is in reach (the output is then NaN).
     """
+    store, cache, _pend = _track_parts(track)
     c = cache.shape[0]
+    head = int(track[_T_HEAD])
+    size = int(track[_T_SIZE])
     rows, small, vtimes, vpoints, out, no_corners = _carve(
         flat, (flat.shape[0] - 6 - _SLOTS * 64) // (_ROWS + 4)
     )
@@ -1668,7 +1747,8 @@ def _stream_step(store, cache, flat, settings, head, size, t_query, virtual):
     k = np.searchsorted(tw, t_query)
     _cached_hampel_stats(tw, pw, n, rows, small, cache, start + lo)
     if noise < 0.0:
-        noise = _noise_given_stats(tw, pw, n, rows)
+        noise = _noise_given_stats(tw, pw, n, rows, track[_T_NOISE], small[_VEC][_BUF])
+        track[_T_NOISE] = noise
     stats_ready = not virtual  # a bridged window gains a row: its statistics differ
     if virtual:
         for i in range(k):
@@ -1732,7 +1812,8 @@ _T_SEGMENTS = 14
 _T_FALLBACKS = 15
 _T_TRUNCATED = 16
 _T_INTERPOLATED = 17
-_T_HEADER = 18
+_T_NOISE = 18  # the last window's noise level (-1: none yet), a start for the next
+_T_HEADER = 19
 #: Columns of a streaming output row: t, x, y, z, flags, row.
 OUT_COLUMNS = 6
 _F_MISSING = int(Flag.MISSING)
@@ -1764,7 +1845,7 @@ def _track_parts(track):
 
 
 @_jit
-def _emit_oldest(track, store, cache, pend, flat, settings, out, nout):
+def _emit_oldest(track, pend, flat, settings, out, nout):
     """Smooth the oldest pending sample into ``out[nout]``; returns the new output count."""
     npend = pend.shape[0]
     ph = int(track[_T_PHEAD])
@@ -1774,9 +1855,7 @@ def _emit_oldest(track, store, cache, pend, flat, settings, out, nout):
     track[_T_PHEAD] = (ph + 1) % npend
     track[_T_PCOUNT] -= 1
     virtual = (fl & _F_MISSING) != 0
-    f = _stream_step(
-        store, cache, flat, settings, int(track[_T_HEAD]), int(track[_T_SIZE]), tq, virtual
-    )
+    f = _stream_step(track, flat, settings, tq, virtual)
     if f < 0:
         track[_T_UNREACHED] += 1  # out of reach of every usable window
         return nout
@@ -1796,11 +1875,11 @@ def _emit_oldest(track, store, cache, pend, flat, settings, out, nout):
 
 
 @_jit
-def _drain_track(track, store, cache, pend, flat, settings, now, out, nout):
+def _drain_track(track, pend, flat, settings, now, out, nout):
     """Emit the pending samples whose lag has elapsed at time ``now`` (inf: all)."""
     due = now + settings[_S_EPS] - settings[_S_LAG]
     while track[_T_PCOUNT] > 0 and pend[int(track[_T_PHEAD]), 0] <= due:
-        nout = _emit_oldest(track, store, cache, pend, flat, settings, out, nout)
+        nout = _emit_oldest(track, pend, flat, settings, out, nout)
     return nout
 
 
@@ -1840,11 +1919,11 @@ def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
             # a dropout shorter than max_gap: bridged once the lag has elapsed
             track[_T_LAST] = t
             _push_pending(track, pend, t, flags | _F_MISSING, row)
-            return _drain_track(track, store, cache, pend, flat, settings, t, out, nout)
+            return _drain_track(track, pend, flat, settings, t, out, nout)
         track[_T_UNREACHED] += 1
         return nout
     if t - track[_T_LAST_REAL] > settings[_S_MAX_GAP] and track[_T_SIZE] > 0:
-        nout = _drain_track(track, store, cache, pend, flat, settings, np.inf, out, nout)
+        nout = _drain_track(track, pend, flat, settings, np.inf, out, nout)
         track[_T_HEAD] = 0
         track[_T_SIZE] = 0
         track[_T_START] = 1.0
@@ -1868,8 +1947,18 @@ def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
         # the lag spans more samples than the ring holds: emit the oldest early,
         # while it is still in the buffer, and count it
         track[_T_TRUNCATED] += 1
-        nout = _emit_oldest(track, store, cache, pend, flat, settings, out, nout)
-    return _drain_track(track, store, cache, pend, flat, settings, t, out, nout)
+        nout = _emit_oldest(track, pend, flat, settings, out, nout)
+    return _drain_track(track, pend, flat, settings, t, out, nout)
+
+
+@_jit
+def _feed_one(track, flat, settings, t, x, y, z, flags, out):
+    """:func:`_feed` of one sample, returning (count, then the first output row's t, x, y, z,
+    flags): reading scalars back costs Python less than a row of ``out``."""
+    n = _feed(track, flat, settings, t, x, y, z, flags, -1.0, out, 0)
+    if n <= 0:
+        return n, 0.0, 0.0, 0.0, 0.0, 0
+    return n, out[0, 0], out[0, 1], out[0, 2], out[0, 3], int(out[0, 4])
 
 
 @_jit
@@ -1894,8 +1983,8 @@ def _feed_block(track, flat, settings, times, points, flags, rows, first, out):
 @_jit
 def _flush_track(track, flat, settings, out):
     """End of stream for one tracker: emit every pending sample into ``out``."""
-    store, cache, pend = _track_parts(track)
-    return _drain_track(track, store, cache, pend, flat, settings, np.inf, out, 0)
+    _store, _cache, pend = _track_parts(track)
+    return _drain_track(track, pend, flat, settings, np.inf, out, 0)
 
 
 class StreamTracks:
@@ -1934,6 +2023,7 @@ class StreamTracks:
         track[:_T_HEADER] = 0.0
         track[_T_START] = 1.0
         track[_T_LAST] = track[_T_LAST_REAL] = -np.inf
+        track[_T_NOISE] = -1.0
         track[_T_CAP] = capacity
         track[_T_PCAP] = pending
         return track
@@ -1956,12 +2046,16 @@ class StreamTracks:
             self.out = np.zeros((self._pending + 1, OUT_COLUMNS))
         return bigger
 
-    def feed(self, track: FloatArray, t: float, x: float, y: float, z: float, flags: int) -> int:
-        """One sample (seconds, metres, input flags); returns the rows written to :attr:`out`.
+    def feed(
+        self, track: FloatArray, t: float, x: float, y: float, z: float, flags: int
+    ) -> tuple[int, float, float, float, float, int]:
+        """One sample (seconds, metres, input flags).
 
-        Returns -1 when the track must :meth:`grow` first (nothing was changed).
+        Returns the rows written to :attr:`out` (-1 when the track must
+        :meth:`grow` first; nothing was changed), then the first row's t, x,
+        y, z and flags.
         """
-        return _feed(track, self._flat, self.settings, t, x, y, z, flags, -1.0, self.out, 0)
+        return _feed_one(track, self._flat, self.settings, t, x, y, z, flags, self.out)
 
     def feed_block(
         self, track: FloatArray, times: FloatArray, points: FloatArray, flags: np.ndarray,

@@ -10,7 +10,6 @@ sample is smoothed against neighbours on both sides, with the noise level
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -20,7 +19,7 @@ import numpy.typing as npt
 from mlsstream.config import SmootherConfig
 from mlsstream.engines import Engine, get_engine
 from mlsstream.errors import ConfigError
-from mlsstream.sample import Flag, FloatArray, Sample
+from mlsstream.sample import Flag, FloatArray
 from mlsstream.smoother import StreamingSmoother, with_guess
 
 
@@ -219,30 +218,23 @@ def _bridge(tg, pg, t_missing, noise, cfg, impl: Engine):
 
 
 def _stream(cfg, t, p, ids, out, flags, counts, engine) -> None:
-    """Causal and fixed-lag: run the streaming smoother and put each output on its row."""
+    """Causal and fixed-lag: each tracker's rows through the streaming smoother in one block.
+
+    Trackers are independent, so feeding them one after the other gives each
+    row the value the interleaved live stream would have emitted for it.
+    """
     sm = StreamingSmoother(cfg, engine=engine)
-    row_of: dict[tuple[str, float], int] = {}
-    last: dict[str, float] = {}
-    outputs: list[Sample] = []
-    for i in range(len(t)):
-        tid = ids[i]
-        ok_time = math.isfinite(t[i]) and t[i] > last.get(tid, -math.inf)
-        if ok_time:
-            last[tid] = t[i]
-            row_of[(tid, float(t[i]))] = i
-            if not np.isfinite(p[i]).all():
-                flags[i] |= int(Flag.MISSING)
-                counts["missing"] += 1
-        else:
-            flags[i] |= int(Flag.REJECTED)
-            counts["rejected"] += 1
-        outputs.extend(sm.update(Sample(float(t[i]), tuple(p[i]), tid)))  # type: ignore[arg-type]
-    outputs.extend(sm.flush())
-    for s in outputs:
-        row = row_of[(s.tracker, s.t)]
-        out[row] = s.position
-        flags[row] |= int(s.flags)
-    counts["emitted"] = sm.stats.emitted
-    counts["segments"] = sm.stats.segments
-    counts["fallbacks"] = sm.stats.fallbacks
-    counts["interpolated"] = sm.stats.interpolated
+    by_tracker: dict[str, list[int]] = {}
+    for i, tid in enumerate(ids):
+        by_tracker.setdefault(tid, []).append(i)
+    for tid, rows in by_tracker.items():
+        idx = np.asarray(rows, dtype=np.int64)
+        _valid_rows(t, p, idx, flags, counts)  # flags REJECTED and MISSING rows, as the smoother
+        for block in (sm.update_block(t[idx], p[idx], tracker=tid, rows=idx), sm.flush_block(tid)):
+            out[block.rows] = block.points
+            flags[block.rows] |= block.flags
+    st = sm.stats
+    counts["emitted"] = st.emitted
+    counts["segments"] = st.segments
+    counts["fallbacks"] = st.fallbacks
+    counts["interpolated"] = st.interpolated

@@ -248,15 +248,18 @@ class StreamingSmoother:
         if track is None:
             track = self._compiled[tracker] = stream.new_track()
         x, y, z = sample.position
-        n = stream.feed(track, sample.t, x, y, z, int(sample.flags))
+        n, t0, x0, y0, z0, f0 = stream.feed(track, sample.t, x, y, z, int(sample.flags))
         if n < 0:  # a long bridged dropout filled the pending queue
             track = self._compiled[tracker] = stream.grow(track)
-            n = stream.feed(track, sample.t, x, y, z, int(sample.flags))
-        if not n:
+            n, t0, x0, y0, z0, f0 = stream.feed(track, sample.t, x, y, z, int(sample.flags))
+        if n <= 0:
             return []
-        return [
+        first = new_sample(t0, (x0, y0, z0), tracker, _flag(f0))
+        if n == 1:
+            return [first]
+        return [first] + [
             new_sample(t, (px, py, pz), tracker, _flag(int(f)))
-            for t, px, py, pz, f, _row in stream.out[:n].tolist()
+            for t, px, py, pz, f, _row in stream.out[1:n].tolist()
         ]
 
     def update_many(self, samples: Iterable[Sample]) -> list[Sample]:

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mlsstream import kernel, local
 from mlsstream.config import SmootherConfig
@@ -246,3 +248,23 @@ def test_the_robust_noise_of_a_window_with_a_spike_is_that_of_the_window_without
     without = local.estimate_noise(t[keep], pts[keep])
     assert local.robust_noise(t, spiked) == pytest.approx(without, rel=1e-12)
     assert kernel.robust_noise(t, spiked) == pytest.approx(without, rel=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    m=st.integers(1, 120),
+    ties=st.booleans(),
+    offset=st.integers(-10, 10),
+)
+def test_the_median_started_from_a_guess_is_numpys_median(seed, m, ties, offset):
+    """kernel._median_near (streaming noise levels) against np.median: guesses at,
+    near and far from the median (far ones fall back to quickselect), with ties."""
+    rng = np.random.default_rng(seed)
+    v = np.abs(rng.normal(size=m))
+    if ties:
+        v = np.round(v, 1)
+    ranked = np.sort(v)
+    guess = ranked[min(max(m // 2 + offset, 0), m - 1)] + rng.choice([-1e-3, 0.0, 1e-3])
+    top = np.empty(8)
+    assert kernel._median_near(v.copy(), m, guess, top) == np.median(v)

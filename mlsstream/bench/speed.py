@@ -4,7 +4,8 @@
   :class:`~mlsstream.peers.OneEuroFilter` per sample, the reference cost);
 * mlsstream's streaming cost per sample, causal and fixed-lag, one tracker,
   windows of at most 32 samples (``capacity=32``), and the ratios to the
-  1 euro cost (target <= 1);
+  1 euro cost (target <= 1): sample by sample (``update``, a ``Sample`` in and
+  out) and in blocks of a source read (``update_block``, arrays in and out);
 * offline throughput of ``smooth_timed`` in samples per second (target >= 200,000);
 * 32 trackers at 1 kHz through one causal streaming smoother: per-frame
   latency (32 updates), median and p99 (target p99 < 1 ms).
@@ -34,6 +35,9 @@ class SpeedResult:
     samples: int
     one_euro: float
     streaming: dict[str, float] = field(default_factory=dict)
+    #: Per mode: seconds per sample through update_block, blocks of ``block`` samples.
+    blocks: dict[str, float] = field(default_factory=dict)
+    block: int = 0
     offline_rate: float = float("nan")
     frame_median: float = float("nan")
     frame_p99: float = float("nan")
@@ -61,6 +65,7 @@ def run_speed(
     trackers: int = 32,
     frames: int = 200,
     window: int = 32,
+    block: int = 100,
     repeats: int = 3,
     clock: Callable[[], float] = time.perf_counter,
 ) -> SpeedResult:
@@ -109,6 +114,15 @@ def run_speed(
             sm.flush()
 
         res.streaming[name] = fastest(streaming, repeats, clock) / samples
+
+        def blocks(kw=kw) -> None:
+            sm = StreamingSmoother(capacity=window, time_scale=time_scale, **kw)
+            for i in range(0, samples, block):
+                sm.update_block(t[i : i + block], p[i : i + block])
+            sm.flush_block()
+
+        res.blocks[name] = fastest(blocks, repeats, clock) / samples
+    res.block = block
 
     def offline() -> None:
         smooth_timed(t, p, mode="offline", capacity=window, time_scale=time_scale)
@@ -175,6 +189,11 @@ def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, dat
             f"| mlsstream streaming {name}, per sample | {v * us:.2f} us | "
             f"ratio to 1 euro {v / res.one_euro:.2f} (target <= 1) |"
         )
+    for name, v in res.blocks.items():
+        lines.append(
+            f"| mlsstream streaming {name}, blocks of {res.block} (update_block), per sample | "
+            f"{v * us:.2f} us | ratio to 1 euro {v / res.one_euro:.2f} (target <= 1) |"
+        )
     if np.isfinite(res.offline_rate):
         lines.append(
             f"| mlsstream offline throughput | {res.offline_rate:,.0f} samples/s | "
@@ -206,17 +225,19 @@ def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, dat
             "",
             (
                 "| mode | window samples | projections | fixed-point iterations | flops | exp | "
-                "limit | measured | measured / limit |"
+                "limit | measured | measured / limit (target <= 3) | in blocks | "
+                "in blocks / limit |"
             ),
-            "|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, fc in res.flops.items():
             limit = fc.flops / res.arithmetic_rate + fc.exps * res.exp_cost
             cost = costs.get(name, float("nan"))
+            blocked = res.blocks.get(name, float("nan"))
             lines.append(
                 f"| {name} | {fc.window:.1f} | {fc.projections:.2f} | {fc.iterations:.1f} | "
                 f"{fc.flops:,.0f} | {fc.exps:.0f} | {limit * us:.2f} us | {cost * us:.2f} us | "
-                f"{cost / limit:.2f} (target <= 3) |"
+                f"{cost / limit:.2f} | {blocked * us:.2f} us | {blocked / limit:.2f} |"
             )
     lines += [""] + [f"- {n}" for n in res.notes] + [""]
     return "\n".join(lines)
