@@ -28,6 +28,7 @@ import numpy as np
 
 from mlsstream.config import WINDOW_SCALES, SmootherConfig
 from mlsstream.local import (
+    AGREEMENT_MAX_GAIN,
     CORNER_CHI2,
     CORNER_FULL_NULL,
     CORNER_MIN_SIDE,
@@ -963,6 +964,10 @@ def _select(
         )
         if have_prev:
             accept = _acceptance(residual, noise, sw * sw / sw2, gamma)
+            # offline, a larger scale must also agree at the query (see local.AGREEMENT_MAX_GAIN)
+            if cross_time and not virtual and prev_gain <= AGREEMENT_MAX_GAIN:
+                dd = (cand[0] - prev[0]) ** 2 + (cand[1] - prev[1]) ** 2 + (cand[2] - prev[2]) ** 2
+                accept = min(accept, _agreement(dd, noise, prev_gain - gain, prev_gain, gamma))
             share = alive * (1.0 - accept)
             if share > 0.0:
                 mix_h, mix_s, mix_gain = _mix_in(
@@ -1569,9 +1574,9 @@ def _estimate(
 
 def _tuning() -> tuple[float, ...]:
     return (
-        GAMMA, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH, NOISE_BANDWIDTHS, RAMP, SCALE_RATIO,
-        SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS, WINDOW_SCALES, DEFAULT_TOL,
-        DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
+        GAMMA, AGREEMENT_MAX_GAIN, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
+        NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
+        WINDOW_SCALES, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
         KNOT_MIN_SIDE, KNOT_STEPS, *CORNER_SPANS,
         _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING,
         _F_DEGREE, _F_MEAN, _F_OUTLIER, _F_INTERPOLATED, _F_RAW, _F_CORNER,

@@ -77,6 +77,15 @@ HAMPEL_HALF = 2
 #: whenever the tracker moved during the dropout, and causal output jumped 2 cm.
 HAMPEL_GAP = 2.0
 
+#: Offline, a larger time scale must also agree at the query with the smaller one it would
+#: replace (:func:`agreement`), when that one is at least as precise as a raw sample (a
+#: gain of 3, the three axes' noise).  The residual test averages the misfit over the
+#: window, so it lets a scale grow past where its bias at the query matters; with this
+#: test offline RMSE measured 1-10 % lower on 9 of the 11 synthetic cases (2.5 % higher
+#: on the jittered timestamps).  Streaming, it was measured to stop the ladder early on
+#: still segments too (causal still jitter +45 %), so it is not used there.
+AGREEMENT_MAX_GAIN = 3.0
+
 #: One-sided estimates join the fusion when their variance is below this many times the
 #: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
 SIDE_PREFERENCE = 4.0
@@ -452,6 +461,10 @@ def _select(
         if not res.flags & Flag.FALLBACK_MEAN:
             init = res.frame  # warm start of the next, larger scale
         accept = 1.0 if prev is None else acceptance(res.residual, noise, w, gamma)
+        trusted = prev is not None and prev[4] <= AGREEMENT_MAX_GAIN
+        if trusted and config.cross_on_time and not virtual:  # offline: agree at the query too
+            diff = res.point - prev[0]
+            accept = min(accept, agreement(diff, noise, prev[4] - res.gain, prev[4], gamma))
         if prev is not None:
             share = alive * (1.0 - accept)  # probability that the previous scale was the last
             if share > 0.0:
