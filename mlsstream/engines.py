@@ -3,8 +3,8 @@
 ``compiled`` is the numba kernel (:mod:`mlsstream.kernel`), ``reference``
 the slow, obvious numpy code (:mod:`mlsstream.local`) it is tested against.
 Both answer the same three questions, so the drivers (:mod:`mlsstream.offline`)
-choose once and never branch again.  The streaming smoother's per-sample path
-is :class:`mlsstream.kernel.StreamKernel`.
+choose once and never branch again.  The streaming smoother's compiled path
+is its own state machine, :class:`mlsstream.kernel.StreamTracks`.
 """
 
 from __future__ import annotations

@@ -3,8 +3,9 @@
 Each sample is written twice, at row ``i`` and row ``i + capacity`` of a
 ``2 * capacity`` buffer, so that the last ``k`` samples are always one
 contiguous slice: :meth:`RingBuffer.window` costs no copy.  Times and
-positions share one flat array, :attr:`RingBuffer.store`, so that a compiled
-writer (:class:`mlsstream.kernel.StreamKernel`) takes the ring as one argument.
+positions share one flat array, :attr:`RingBuffer.store`; the compiled
+streaming state machine (:class:`mlsstream.kernel.StreamTracks`) keeps each
+tracker's ring in the same layout inside its state array.
 """
 
 from __future__ import annotations
@@ -66,16 +67,8 @@ class RingBuffer:
         c = self.capacity
         self._t[h] = self._t[h + c] = t
         self._p[h] = self._p[h + c] = position
-        self.advance()
-
-    def advance(self) -> None:
-        """Count one sample written at rows ``head`` and ``head + capacity`` of :attr:`store`.
-
-        For compiled writers (:class:`mlsstream.kernel.StreamKernel`), which
-        write the row themselves; :meth:`append` is the Python writer.
-        """
-        self.head = (self.head + 1) % self.capacity
-        if self.size < self.capacity:
+        self.head = (h + 1) % c
+        if self.size < c:
             self.size += 1
 
     def window(self, count: int | None = None) -> tuple[FloatArray, FloatArray]:
