@@ -74,13 +74,17 @@ _VALS = 12  # noise residuals (rows 12, 13, 14: three per sample)
 _CSTAT = 15  # corner statistic of the sample (see local.corner_statistic)
 _CLEFT = 16  # its window's samples before the sample
 _CRIGHT = 17  # and after
-_ROWS = 18
+_D2 = 18  # squared distance from the query point, metres squared (automatic bandwidth)
+_WC = 19  # time weights of the two-sided family per ladder level (rows 19 .. 19 + _LEVELS)
+_LEVELS = 16
+_ROWS = _WC + _LEVELS
 
 # Slots of the small scratch ``small`` (shape (_SLOTS, 8, 8)).
 _M, _RHS, _SOL, _L, _JA, _JV, _E, _VEC, _COEF, _TCOEF, _COV, _LINE, _PTS, _JT = range(14)
 _CG, _CB = 14, 15  # corner test: Gram matrix and right-hand sides (see _corner_gram)
 _CR, _CRB, _CW, _CWB = 16, 17, 18, 19  # its unscaled sums: accepted window, candidate
-_SLOTS = 20
+_WR = 20  # the window (first, stop) of each rows[_WC + level], at [level // 4, 2 (level % 4)]
+_SLOTS = 21
 # Rows of small[_VEC]: short vectors.
 _PW, _Y, _U, _PREV, _CAND, _PK, _BUF, _STEPS = range(8)
 
@@ -906,10 +910,14 @@ def _select(
     prev_n = 0
     prev_sw = 0.0
     prev_sw2 = 0.0
+    d2 = rows[_D2]
+    ranges = small[_WR]
     h = h0
+    level = -1
     first = True
     while first or h <= last:
         first = False
+        level += 1
         left = -WINDOW_SCALES * h if side <= 0 else 0.0
         right = WINDOW_SCALES * h if side >= 0 else 0.0
         lo = np.searchsorted(tau_all[:n_all], left, side="left")
@@ -918,17 +926,29 @@ def _select(
         sw = 0.0
         sw2 = 0.0
         sd = 0.0
+        # The families climb the same ladder, and a one-sided window lies inside the
+        # two-sided one of its level: its time weights are those (see _estimate).
+        keep = level < _LEVELS
+        wc = rows[_WC + level] if keep else wt
+        r0 = level // 4 if keep else 0
+        r1 = 2 * (level % 4)
+        shared = keep and side != 0 and ranges[r0, r1] <= lo and hi <= ranges[r0, r1 + 1]
         for i in range(n):
-            x = tau_all[lo + i] / h
-            wi = 0.0 if mask[lo + i] > 0.0 else math.exp(-0.5 * x * x)
+            if shared:
+                wi = wc[lo + i]
+            else:
+                x = tau_all[lo + i] / h
+                wi = 0.0 if mask[lo + i] > 0.0 else math.exp(-0.5 * x * x)
             wt[i] = wi
             sw += wi
             sw2 += wi * wi
             if bandwidth <= 0.0:
-                dx = points[lo + i, 0] - pk[0]
-                dy = points[lo + i, 1] - pk[1]
-                dz = points[lo + i, 2] - pk[2]
-                sd += wi * (dx * dx + dy * dy + dz * dz)
+                sd += wi * d2[lo + i]
+        if keep and side == 0:
+            for i in range(n):
+                wc[lo + i] = wt[i]
+            ranges[r0, r1] = lo
+            ranges[r0, r1 + 1] = hi
         usable = sw > 0.0  # some measured sample this close (not the middle of a dropout)
         if usable and virtual:
             # bridgeable: measured samples on both sides, or (nothing measured ahead)
@@ -1494,6 +1514,17 @@ def _estimate(
         if cross_time:
             deg = min(degree, 1)
     nsides = 3 if 0 < k < n_all - 1 and not virtual else 1
+    if bandwidth <= 0.0:  # each family's window spread, from one distance per sample
+        d2 = rows[_D2]
+        for i in range(n_all):
+            dx = points[i, 0] - pk[0]
+            dy = points[i, 1] - pk[1]
+            dz = points[i, 2] - pk[2]
+            d2[i] = dx * dx + dy * dy + dz * dz
+    ranges = small[_WR]
+    for level in range(_LEVELS):  # no two-sided time weights kept yet (see _select)
+        ranges[level // 4, 2 * (level % 4)] = 1.0
+        ranges[level // 4, 2 * (level % 4) + 1] = 0.0
     pts = small[_PTS]  # rows: point, then (flags, time scale, bandwidth, gain) per family
     nfound = 0
     for si in range(nsides):
@@ -2121,7 +2152,7 @@ def _offline_segment(
     cand = np.empty(3)
     # Hampel statistics once for the segment: a window's sample with its whole
     # neighbourhood inside the window has the segment's; only the two at each end differ.
-    seg = np.empty((_ROWS, n))
+    seg = np.empty((_D2, n))  # the rows a segment's statistics use
     _hampel_stats(times, points, n, seg, small, 0, n)
     # Corner statistics once per sample on the whole segment (local.segment_corner_statistics).
     corners = np.zeros((3, n))

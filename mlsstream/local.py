@@ -140,10 +140,13 @@ class LocalEstimate(NamedTuple):
         Metres; the spatial bandwidth used.
     gain : float
         Noise gain of the estimate (see :class:`mlsstream.mls.Projection`).
-    work : tuple of 4 int
+    work : tuple of 6 int
         Work counters for the flop model of ``mlsstream bench --speed``,
         summed over every projection made: projections, fixed-point
-        iterations, window samples, window samples times iterations.
+        iterations, window samples, window samples times iterations; then
+        the window samples whose time weights the kernel computes (a one-sided
+        window takes the two-sided family's at the same ladder level), and the
+        ladder levels visited.
     """
 
     point: FloatArray
@@ -151,7 +154,7 @@ class LocalEstimate(NamedTuple):
     time_scale: float
     bandwidth: float
     gain: float
-    work: tuple[int, int, int, int] = (0, 0, 0, 0)
+    work: tuple[int, ...] = (0, 0, 0, 0, 0, 0)
 
 
 def estimate_noise(times: FloatArray, points: FloatArray) -> float:
@@ -345,6 +348,7 @@ def estimate(
     if extrapolating:
         tdeg = min(tdeg, 1)
         deg = min(deg, 1) if config.cross_on_time else deg
+    shared = 0  # ladder levels whose two-sided time weights exist (work counters only)
     for side in sides:
         est = _select(
             tau_all,
@@ -360,7 +364,10 @@ def estimate(
             deg if side == 0 else min(deg, SIDE_DEGREE),
             tdeg if side == 0 else min(tdeg, SIDE_DEGREE),
             virtual,
+            shared,
         )
+        if side == 0:
+            shared = len(scales) if est is None else est.work[5]
         if est is not None:
             found.append(est)
     if not found:  # no measured sample within reach of any scale
@@ -409,7 +416,20 @@ def estimate(
 
 
 def _select(
-    tau_all, points, keep, query, scales, side, noise, floor, gamma, config, deg, tdeg, virtual
+    tau_all,
+    points,
+    keep,
+    query,
+    scales,
+    side,
+    noise,
+    floor,
+    gamma,
+    config,
+    deg,
+    tdeg,
+    virtual,
+    shared=0,
 ):
     """Soft selection of the time scale for one window family.
 
@@ -418,6 +438,8 @@ def _select(
     linear ramp around the threshold); the output mixes the estimates with the
     probability that scale j is the last one accepted, so it moves continuously with
     the data.  Returns a LocalEstimate, or None when no scale reaches a measured sample.
+    ``shared``: the ladder levels whose two-sided time weights the kernel has kept
+    (counted in ``work`` only; the weights are the same).
     """
     point = np.zeros(3)
     flags = Flag(0)
@@ -425,10 +447,13 @@ def _select(
     alive = 1.0  # probability that every scale so far was accepted
     prev: tuple[FloatArray, Flag, float, float, float] | None = None
     init: Frame | None = None
-    projections = iterations = fitted = iterated = 0
-    for h in scales:
+    projections = iterations = fitted = iterated = weighted = levels = 0
+    for level, h in enumerate(scales):
+        levels = level + 1
         lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h if side <= 0 else 0.0, side="left"))
         hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h if side >= 0 else 0.0, side="right"))
+        if side == 0 or level >= shared:
+            weighted += hi - lo
         tau = tau_all[lo:hi]
         p = points[lo:hi]
         w = np.exp(-0.5 * (tau / h) ** 2) * keep[lo:hi]
@@ -501,7 +526,7 @@ def _select(
         mix["h"],
         mix["s"],
         mix["gain"],
-        (projections, iterations, fitted, iterated),
+        (projections, iterations, fitted, iterated, weighted, levels),
     )
 
 

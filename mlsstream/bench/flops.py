@@ -16,10 +16,11 @@ separately.  Per window sample, the loops of the kernel cost:
   :data:`PER_STILL_SAMPLE` = 15;
 * per fixed-point iteration of a projection: the MLS weights (12, one exp),
   the weighted centroid (7) and covariance (21), :data:`PER_ITERATION_SAMPLE` = 40;
-* once per projection: the time weights and spread (15, one exp), the final
-  weights (12, one exp), the frame coordinates (18), the time fit and its
-  gain (37), the cross-track fit and its gain (43) and the residual (41),
-  :data:`PER_PROJECTION_SAMPLE` = 166.
+* once per projection: the time weights and spread (15, one exp; a one-sided
+  window takes the two-sided family's weights at the same ladder level, so
+  its exps are not counted again), the final weights (12, one exp), the frame
+  coordinates (18), the time fit and its gain (37), the cross-track fit and
+  its gain (43) and the residual (41), :data:`PER_PROJECTION_SAMPLE` = 166.
 
 Independent of the window size: a 3 x 3 Jacobi eigen-solve per iteration
 (:data:`PER_ITERATION` = 500, about two sweeps) and the small Cholesky
@@ -148,7 +149,7 @@ def count_flops(
         t_w, p_w = times[lo:hi], points[lo:hi]
         noise = config.noise if config.noise is not None else robust_noise(t_w, p_w)
         est = estimate(t_w, p_w, int(k - lo), noise=noise, config=config)
-        projections, iterations, fitted, iterated = est.work
+        projections, iterations, fitted, iterated, weighted, _levels = est.work
         if offline:  # Hampel statistics once per segment sample, the noise once per tracker
             per_window = HAMPEL_PER_SAMPLE + 2 + 2 * t_w.size + corner_flops[k]
         else:
@@ -161,7 +162,7 @@ def count_flops(
             + PER_ITERATION * iterations
             + PER_PROJECTION * projections
         )
-        exps = iterated + 2 * fitted
+        exps = iterated + fitted + weighted  # MLS weights, final weights, time weights
         totals += (flops, exps, projections, iterations, fitted, t_w.size)
     mean = totals / picks.size
     return FlopCount(
