@@ -416,21 +416,9 @@ def estimate(
 
 
 def _select(
-    tau_all,
-    points,
-    keep,
-    query,
-    scales,
-    side,
-    noise,
-    floor,
-    gamma,
-    config,
-    deg,
-    tdeg,
-    virtual,
+    tau_all, points, keep, query, scales, side, noise, floor, gamma, config, deg, tdeg, virtual,
     shared=0,
-):
+):  # fmt: skip
     """Soft selection of the time scale for one window family.
 
     ``side`` 0: two-sided windows ``|tau| <= 3h``; -1: the past half ``-3h <= tau <= 0``;
