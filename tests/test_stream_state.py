@@ -170,3 +170,19 @@ def test_a_block_with_mismatched_lengths_names_the_rule():
         sm.update_block(np.arange(3.0), np.zeros((4, 3)))
     with pytest.raises(ConfigError, match="one value per sample"):
         sm.update_block(np.arange(3.0), np.zeros((3, 3)), rows=[1, 2])
+
+
+def test_samples_and_blocks_of_one_tracker_can_be_mixed():
+    """update and update_block share the tracker's state: any mix gives update's outputs."""
+    t, p, flags, _ids = _hostile_stream(3, 200)
+    rows = np.arange(t.size)
+    samples = [Sample(float(t[i]), tuple(p[i].tolist()), "a", Flag(int(flags[i]))) for i in rows]
+    whole = StreamingSmoother(mode="fixed-lag", lag=0.05, capacity=16, max_gap=0.25)
+    expected = whole.update_many(samples) + whole.flush()
+    mixed = StreamingSmoother(mode="fixed-lag", lag=0.05, capacity=16, max_gap=0.25)
+    got = mixed.update_many(samples[:70])
+    got += mixed.update_block(t[70:150], p[70:150], tracker="a", flags=flags[70:150]).samples()
+    got += mixed.update_many(samples[150:])
+    got += mixed.flush()
+    _assert_same(got, expected)
+    assert mixed.stats == whole.stats
