@@ -864,6 +864,23 @@ def _mix_in(out, point, share, h, s, gain, mix_h, mix_s, mix_gain):
 
 
 @_jit
+def _soft_step(
+    out, prev, alive, accept, prev_h, prev_s, prev_gain, prev_flags, mix_h, mix_s, mix_gain,
+    flags_out,
+):  # fmt: skip
+    """One step of the soft scale ladder: the previous candidate keeps the probability that
+    it was the last accepted, ``alive * (1 - accept)``.  Returns the new ``alive``, the
+    mixture's time scale, bandwidth and gain, and its flags."""
+    share = alive * (1.0 - accept)
+    if share > 0.0:
+        mix_h, mix_s, mix_gain = _mix_in(
+            out, prev, share, prev_h, prev_s, prev_gain, mix_h, mix_s, mix_gain
+        )
+        flags_out |= prev_flags
+    return alive * accept, mix_h, mix_s, mix_gain, flags_out
+
+
+@_jit
 def _select(
     tau_all,
     n_all,
@@ -988,13 +1005,10 @@ def _select(
             if cross_time and not virtual and prev_gain <= AGREEMENT_MAX_GAIN:
                 dd = (cand[0] - prev[0]) ** 2 + (cand[1] - prev[1]) ** 2 + (cand[2] - prev[2]) ** 2
                 accept = min(accept, _agreement(dd, noise, prev_gain - gain, prev_gain, gamma))
-            share = alive * (1.0 - accept)
-            if share > 0.0:
-                mix_h, mix_s, mix_gain = _mix_in(
-                    out, prev, share, prev_h, prev_s, prev_gain, mix_h, mix_s, mix_gain
-                )
-                flags_out |= prev_flags
-            alive *= accept
+            alive, mix_h, mix_s, mix_gain, flags_out = _soft_step(
+                out, prev, alive, accept, prev_h, prev_s, prev_gain, prev_flags,
+                mix_h, mix_s, mix_gain, flags_out,
+            )  # fmt: skip
             if alive == 0.0:
                 break
         for j in range(3):
@@ -1045,13 +1059,10 @@ def _select(
             _acceptance(acc / sw, noise, sw * sw / sw2, gamma),
             _agreement(dd, noise, prev_gain - gain, prev_gain, gamma),
         )
-        share = alive * (1.0 - accept)
-        if share > 0.0:
-            mix_h, mix_s, mix_gain = _mix_in(
-                out, prev, share, prev_h, prev_s, prev_gain, mix_h, mix_s, mix_gain
-            )
-            flags_out |= prev_flags
-        alive *= accept
+        alive, mix_h, mix_s, mix_gain, flags_out = _soft_step(
+            out, prev, alive, accept, prev_h, prev_s, prev_gain, prev_flags,
+            mix_h, mix_s, mix_gain, flags_out,
+        )  # fmt: skip
         prev[0] = mx
         prev[1] = my
         prev[2] = mz
