@@ -1675,6 +1675,12 @@ def _flat_size(cap: int) -> int:
     return (_ROWS + 4) * cap + _SLOTS * 64 + 6
 
 
+@_jit
+def _flat_capacity(flat):
+    """The ``cap`` of a flat workspace buffer: the inverse of :func:`_flat_size`."""
+    return (flat.shape[0] - 6 - _SLOTS * 64) // (_ROWS + 4)
+
+
 class Workspace:
     """Preallocated scratch for windows of up to ``capacity`` samples (one spare row for
     a bridged dropout's first guess).
@@ -1771,9 +1777,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
     c = cache.shape[0]
     head = int(track[_T_HEAD])
     size = int(track[_T_SIZE])
-    rows, small, vtimes, vpoints, out, no_corners = _carve(
-        flat, (flat.shape[0] - 6 - _SLOTS * 64) // (_ROWS + 4)
-    )
+    rows, small, vtimes, vpoints, out, no_corners = _carve(flat, _flat_capacity(flat))
     past_span = settings[0]
     noise = settings[2]
     params = (
@@ -1911,7 +1915,7 @@ def _emit_oldest(track, pend, flat, settings, out, nout):
         track[_T_INTERPOLATED] += 1
     if f & _F_FALLBACKS:
         track[_T_FALLBACKS] += 1
-    point = _carve(flat, (flat.shape[0] - 6 - _SLOTS * 64) // (_ROWS + 4))[4]
+    point = _carve(flat, _flat_capacity(flat))[4]
     out[nout, 0] = tq
     out[nout, 1] = point[0]
     out[nout, 2] = point[1]
