@@ -13,6 +13,13 @@ MODES: tuple[str, ...] = ("causal", "fixed-lag", "offline")
 
 #: Time window half-width in time scales (Gaussian weights beyond are < 1.1 %).
 WINDOW_SCALES = 3.0
+#: Tolerance of every comparison of times (seconds): window edges, the lag, ``max_gap``
+#: and the Hampel time rule.  Regular timestamps put samples exactly on window edges
+#: (the smallest time scale is the sample interval), and timestamps in Unix-epoch seconds
+#: (about 1.7e9) are spaced 2.4e-7 s apart in double precision, so without a tolerance a
+#: shift of the time origin moved the output (0.13 mm causal, 0.5 mm fixed-lag, at 120 Hz).
+#: One microsecond is far below any tracker's sample interval.
+TIME_EPS = 1e-6
 #: Default polynomial degrees (across the track, along it in time) offline and streaming.
 #: Offline every local coordinate is fitted against time, and degree 4 measured 10-35 %
 #: lower RMSE than 2 on the benchmark's smooth paths (a fourth-order equivalent kernel,
@@ -163,7 +170,7 @@ class SmootherConfig:
     def past_span(self) -> float:
         """How far back (and, offline, forward) the window reaches, seconds."""
         scale = self.time_scale if self.time_scale is not None else self.max_time_scale
-        return WINDOW_SCALES * scale
+        return WINDOW_SCALES * scale + TIME_EPS
 
     def as_dict(self) -> dict[str, object]:
         """The parameters as a plain dict (for reports and ``-v``)."""

@@ -26,7 +26,7 @@ import math
 import numba as nb
 import numpy as np
 
-from mlsstream.config import WINDOW_SCALES, SmootherConfig
+from mlsstream.config import TIME_EPS, WINDOW_SCALES, SmootherConfig
 from mlsstream.local import (
     AGREEMENT_MAX_GAIN,
     CORNER_CHI2,
@@ -703,7 +703,7 @@ def _hampel_stats(times, points, n, rows, small, first, stop):
                 buf[m] = times[j] - times[prev]
                 m += 1
             prev = j
-        if nearest > HAMPEL_GAP * _median_small(buf, m):
+        if nearest > HAMPEL_GAP * _median_small(buf, m) + TIME_EPS:
             continue
         for c in range(3):
             m = 0
@@ -935,8 +935,8 @@ def _select(
     while first or h <= last:
         first = False
         level += 1
-        left = -WINDOW_SCALES * h if side <= 0 else 0.0
-        right = WINDOW_SCALES * h if side >= 0 else 0.0
+        left = -WINDOW_SCALES * h - TIME_EPS if side <= 0 else 0.0
+        right = WINDOW_SCALES * h + TIME_EPS if side >= 0 else 0.0
         lo = np.searchsorted(tau_all[:n_all], left, side="left")
         hi = np.searchsorted(tau_all[:n_all], right, side="right")
         n = hi - lo
@@ -1618,7 +1618,7 @@ def _tuning() -> tuple[float, ...]:
     return (
         GAMMA, AGREEMENT_MAX_GAIN, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
         NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
-        WINDOW_SCALES, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
+        WINDOW_SCALES, TIME_EPS, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
         KNOT_MIN_SIDE, KNOT_STEPS, *CORNER_SPANS,
         _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING,
         _F_DEGREE, _F_MEAN, _F_OUTLIER, _F_INTERPOLATED, _F_RAW, _F_CORNER,
@@ -2057,7 +2057,7 @@ class StreamTracks:
         self.settings = np.array(
             [
                 float(config.past_span), lag + time_eps, noise, *_params(config),
-                lag, float(config.max_gap), float(time_eps),
+                lag, float(config.max_gap) + time_eps, float(time_eps),
             ]
         )  # fmt: skip
         self._flat = self.ws.flat

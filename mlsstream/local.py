@@ -51,7 +51,7 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from mlsstream.config import WINDOW_SCALES, SmootherConfig
+from mlsstream.config import TIME_EPS, WINDOW_SCALES, SmootherConfig
 from mlsstream.mls import Frame, project
 from mlsstream.sample import Flag, FloatArray
 
@@ -229,7 +229,7 @@ def outliers(
             continue
         others = [j for j in range(a, b) if j != i]
         nearest = min(abs(times[j] - times[i]) for j in others)
-        if nearest > HAMPEL_GAP * float(np.median(np.diff(times[others]))):
+        if nearest > HAMPEL_GAP * float(np.median(np.diff(times[others]))) + TIME_EPS:
             continue
         medians[i] = np.median(points[a:b], axis=0)
         steps = np.linalg.norm(np.diff(points[others], axis=0), axis=1)
@@ -438,8 +438,9 @@ def _select(
     projections = iterations = fitted = iterated = weighted = levels = 0
     for level, h in enumerate(scales):
         levels = level + 1
-        lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h if side <= 0 else 0.0, side="left"))
-        hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h if side >= 0 else 0.0, side="right"))
+        edge = WINDOW_SCALES * h + TIME_EPS
+        lo = int(np.searchsorted(tau_all, -edge if side <= 0 else 0.0, side="left"))
+        hi = int(np.searchsorted(tau_all, edge if side >= 0 else 0.0, side="right"))
         if side == 0 or level >= shared:
             weighted += hi - lo
         tau = tau_all[lo:hi]
@@ -492,8 +493,8 @@ def _select(
     if side == 0 and alive > 0.0:
         # Held still: the window's mean, the last candidate of the ladder (its lowest variance)
         _point, _flags, h, s, _gain = prev
-        lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h, side="left"))
-        hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h, side="right"))
+        lo = int(np.searchsorted(tau_all, -WINDOW_SCALES * h - TIME_EPS, side="left"))
+        hi = int(np.searchsorted(tau_all, WINDOW_SCALES * h + TIME_EPS, side="right"))
         w = np.exp(-0.5 * (tau_all[lo:hi] / h) ** 2) * keep[lo:hi]
         mean, residual, gain = still_fit(points[lo:hi], w)
         accept = min(

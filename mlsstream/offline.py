@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 
-from mlsstream.config import SmootherConfig
+from mlsstream.config import TIME_EPS, SmootherConfig
 from mlsstream.engines import Engine, get_engine
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, FloatArray
@@ -156,7 +156,7 @@ def smooth_timed(
         noises[tid] = noise
         used_scales, used_bw = [], []
         # Segments: split where the gap exceeds max_gap.
-        breaks = np.flatnonzero(np.diff(tg) > cfg.max_gap) + 1
+        breaks = np.flatnonzero(np.diff(tg) > cfg.max_gap + TIME_EPS) + 1
         for seg in np.split(np.arange(good.size), breaks):
             counts["segments"] += 1
             flags[good[seg[0]]] |= int(Flag.SEGMENT_START)
@@ -198,12 +198,12 @@ def _bridge(tg, pg, t_missing, noise, cfg, impl: Engine):
     apart (the same rule that splits segments).
     """
     j = int(np.searchsorted(tg, t_missing))
-    if j == 0 or j == tg.size or tg[j] - tg[j - 1] > cfg.max_gap:
+    if j == 0 or j == tg.size or tg[j] - tg[j - 1] > cfg.max_gap + TIME_EPS:
         return None
     # The window: valid samples within the span, not crossing a segment break.
     lo = int(np.searchsorted(tg, t_missing - cfg.past_span, side="left"))
     hi = int(np.searchsorted(tg, t_missing + cfg.past_span, side="right"))
-    gaps = np.flatnonzero(np.diff(tg[lo:hi]) > cfg.max_gap)
+    gaps = np.flatnonzero(np.diff(tg[lo:hi]) > cfg.max_gap + TIME_EPS)
     for g in gaps:
         if lo + g + 1 <= j - 1:
             lo = lo + g + 1

@@ -34,14 +34,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import numpy.typing as npt
 
-from mlsstream.config import SmootherConfig
+from mlsstream.config import TIME_EPS, SmootherConfig
 from mlsstream.engines import get_engine
 from mlsstream.errors import ConfigError
 from mlsstream.ring import RingBuffer
 from mlsstream.sample import Flag, FloatArray, Sample, new_sample
-
-#: Tolerance (seconds) of the lag comparison, so that 0.01 + 0.05 counts as 0.06.
-TIME_EPS = 1e-9
 
 _FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 
@@ -210,7 +207,7 @@ class StreamingSmoother:
             self._stream = StreamTracks(self.config, time_eps=TIME_EPS)
         # The config is frozen: its hot fields as plain attributes (a property costs a call).
         self._lag = self.config.effective_lag
-        self._max_gap = self.config.max_gap
+        self._max_gap = self.config.max_gap + TIME_EPS
         self._capacity = self.config.capacity
 
     @property

@@ -173,6 +173,44 @@ def test_irregular_timestamps_cost_little(rng):
     assert irregular <= 1.15 * regular
 
 
+@pytest.mark.parametrize(
+    ("mode", "lag", "engine"),
+    [
+        ("offline", 0.0, "compiled"),
+        ("fixed-lag", 0.05, "compiled"),
+        ("causal", 0.0, "compiled"),
+        ("causal", 0.0, "reference"),
+    ],
+)
+def test_unix_epoch_timestamps_give_the_output_of_times_from_zero(mode, lag, engine):
+    """A regular 120 Hz clock puts samples exactly on window edges (the smallest time
+    scale is the sample interval, and 50 ms is 6 intervals); in epoch seconds (1.7e9,
+    spaced 2.4e-7 s in doubles) rounding used to drop or keep them: 0.13 mm causal and
+    0.5 mm fixed-lag.  What remains is the timestamps' own rounding, 0.24 us at 1 m/s."""
+    t, clean = reaches(count=1)
+    t, clean = t[:360], clean[:360]
+    pts = noisy(clean, SIGMA, 4)
+    pts[150:160] = np.nan  # a dropout, bridged in both
+    kw = {"mode": mode, "lag": lag, "engine": engine}
+    zero = smooth_timed(t, pts, **kw)
+    epoch = smooth_timed(t + 1.7e9, pts, **kw)
+    np.testing.assert_allclose(epoch.points, zero.points, rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(epoch.flags, zero.flags)
+    assert epoch.counts == zero.counts
+
+
+def test_a_gap_of_exactly_max_gap_is_bridged_whatever_the_time_origin():
+    """0.25 s at 120 Hz is 30 intervals: a 29-sample dropout is just within max_gap."""
+    t, clean = reaches(count=1)
+    pts = noisy(clean, SIGMA, 2)
+    pts[101:130] = np.nan  # samples 100 and 130 are 0.25 s apart
+    for origin in (0.0, 1.7e9, 1.7e9 + 0.3):
+        for mode, lag in (("offline", 0.0), ("fixed-lag", 0.05)):
+            res = smooth_timed(t + origin, pts, mode=mode, lag=lag, max_gap=0.25)
+            assert res.counts["segments"] == 1, (origin, mode)
+            assert np.all(res.flags[101:130] & int(Flag.INTERPOLATED)), (origin, mode)
+
+
 @pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 0.05)])
 def test_two_interleaved_trackers_are_smoothed_as_if_alone(mode, lag):
     t, a = reaches(count=2)
