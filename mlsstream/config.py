@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Literal
 
 from mlsstream.errors import ConfigError
@@ -38,6 +38,36 @@ STREAM_DEGREE = 2
 FIXED_LAG_TIME_DEGREE = 3
 #: Highest polynomial degree accepted.
 MAX_DEGREE = 4
+#: The automatic limits (``max_time_scale``, ``max_gap`` left at None), seconds: these
+#: values, or a number of the tracker's sample intervals where that is longer.  At 60 Hz
+#: and above the seconds win; a GNSS receiver at 1 Hz gets a 15 s top time scale (a 45 s
+#: window) and bridges dropouts of up to 3 fixes.  With the seconds alone, a 5 Hz stream
+#: was smoothed over 4 samples (noisier than its input) and a 1 Hz one not at all (every
+#: fix 1 s after the last started a new segment).
+MAX_TIME_SCALE = 0.25
+MAX_GAP = 0.25
+AUTO_SCALE_INTERVALS = 15.0
+AUTO_GAP_INTERVALS = 4.0
+#: Streaming: a tracker's sample interval is the median of its last this many intervals
+#: between measured samples (kept across segment breaks).
+INTERVAL_HISTORY = 8
+
+
+def auto_limits(
+    max_time_scale: float | None,
+    max_gap: float | None,
+    min_time_scale: float,
+    interval: float | None,
+) -> tuple[float, float]:
+    """The top time scale and the gap limit (seconds) for a tracker sampled every
+    ``interval`` seconds (None: not known yet); a given value is kept as it is."""
+    known = interval is not None and math.isfinite(interval) and interval > 0.0
+    if max_time_scale is None:
+        top = max(MAX_TIME_SCALE, min_time_scale)
+        max_time_scale = max(top, AUTO_SCALE_INTERVALS * interval) if known else top
+    if max_gap is None:
+        max_gap = max(MAX_GAP, AUTO_GAP_INTERVALS * interval) if known else MAX_GAP
+    return float(max_time_scale), float(max_gap)
 
 
 @dataclass(frozen=True)
@@ -66,8 +96,13 @@ class SmootherConfig:
     smoothness : float
         Unit-free knob of the automatic choice: 1 is the default, larger
         values accept more smoothing (wider windows), smaller values less.
-    min_time_scale, max_time_scale : float
-        Seconds; the range of automatic time scales.
+    min_time_scale : float
+        Seconds; the smallest automatic time scale (the ladder starts at the
+        larger of it and the window's median sample interval).
+    max_time_scale : float or None
+        Seconds; the largest automatic time scale.  ``None`` (default): 0.25 s,
+        or 15 sample intervals of the tracker where that is longer (below 60 Hz;
+        see :func:`auto_limits`).
     degree : int or None
         Degree of the cross-track polynomials (the paper: 2), 0 to 4.  In
         offline mode they are fitted against time (like the along-track
@@ -77,8 +112,10 @@ class SmootherConfig:
     time_degree : int or None
         Degree of the along-track coordinate's fit against time, 0 to 4;
         ``None``: 4 offline, 3 fixed-lag, 2 causal.
-    max_gap : float
-        Seconds; a longer gap between samples of one tracker starts a new segment.
+    max_gap : float or None
+        Seconds; a longer gap between samples of one tracker starts a new
+        segment, a shorter dropout is bridged.  ``None`` (default): 0.25 s, or 4
+        sample intervals of the tracker where that is longer.
     capacity : int
         Ring buffer size in samples per tracker (bounds the window at high rates).
     noise : float or None
@@ -91,21 +128,22 @@ class SmootherConfig:
     time_scale: float | None = None
     smoothness: float = 1.0
     min_time_scale: float = 0.004
-    max_time_scale: float = 0.25
+    max_time_scale: float | None = None
     degree: int | None = None
     time_degree: int | None = None
-    max_gap: float = 0.25
+    max_gap: float | None = None
     capacity: int = 256
     noise: float | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
-        _positive("max_gap", self.max_gap, "seconds")
         _positive("smoothness", self.smoothness, "(unit-free)")
         _positive("min_time_scale", self.min_time_scale, "seconds")
-        _positive("max_time_scale", self.max_time_scale, "seconds")
-        if self.min_time_scale > self.max_time_scale:
+        for name in ("max_time_scale", "max_gap"):
+            if getattr(self, name) is not None:
+                _positive(name, getattr(self, name), "seconds")
+        if self.max_time_scale is not None and self.min_time_scale > self.max_time_scale:
             raise ConfigError(
                 f"min_time_scale ({self.min_time_scale}) must not exceed "
                 f"max_time_scale ({self.max_time_scale})"
@@ -168,9 +206,23 @@ class SmootherConfig:
 
     @property
     def past_span(self) -> float:
-        """How far back (and, offline, forward) the window reaches, seconds."""
-        scale = self.time_scale if self.time_scale is not None else self.max_time_scale
-        return WINDOW_SCALES * scale + TIME_EPS
+        """How far back (and, offline, forward) the window reaches, seconds (with
+        automatic limits: at a high rate; see :meth:`for_interval`)."""
+        if self.time_scale is not None:
+            return WINDOW_SCALES * self.time_scale + TIME_EPS
+        return WINDOW_SCALES * self.limits(None)[0] + TIME_EPS
+
+    def limits(self, interval: float | None) -> tuple[float, float]:
+        """``(max_time_scale, max_gap)`` in seconds for a tracker sampled every
+        ``interval`` seconds (None: not known); see :func:`auto_limits`."""
+        return auto_limits(self.max_time_scale, self.max_gap, self.min_time_scale, interval)
+
+    def for_interval(self, interval: float | None) -> SmootherConfig:
+        """This config with the automatic limits fixed for a sample interval (seconds)."""
+        top, gap = self.limits(interval)
+        if top == self.max_time_scale and gap == self.max_gap:
+            return self
+        return replace(self, max_time_scale=top, max_gap=gap)
 
     def as_dict(self) -> dict[str, object]:
         """The parameters as a plain dict (for reports and ``-v``)."""

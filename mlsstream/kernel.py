@@ -26,7 +26,16 @@ import math
 import numba as nb
 import numpy as np
 
-from mlsstream.config import TIME_EPS, WINDOW_SCALES, SmootherConfig
+from mlsstream.config import (
+    AUTO_GAP_INTERVALS,
+    AUTO_SCALE_INTERVALS,
+    INTERVAL_HISTORY,
+    MAX_GAP,
+    MAX_TIME_SCALE,
+    TIME_EPS,
+    WINDOW_SCALES,
+    SmootherConfig,
+)
 from mlsstream.local import (
     AGREEMENT_MAX_GAIN,
     CORNER_CHI2,
@@ -69,7 +78,7 @@ _WT = 5  # time weights
 _MED = 6  # Hampel medians, x y z (rows 6, 7, 8)
 _MASK = 9  # 1.0 for an outlier (or the query of a virtual sample)
 _DEV = 10  # distance from the Hampel median, metres (-1: too few neighbours to test)
-_ALLOW = 11  # median step length between the neighbours, metres
+_ALLOW = 11  # the step allowance (median step between the neighbours), metres
 _VALS = 12  # noise residuals (rows 12, 13, 14: three per sample)
 _CSTAT = 15  # corner statistic of the sample (see local.corner_statistic)
 _CLEFT = 16  # its window's samples before the sample
@@ -676,7 +685,7 @@ def _hampel_stats(times, points, n, rows, small, first, stop):
     """The noise-free half of the Hampel test (see mlsstream.local.outliers) for samples
     ``first <= i < stop`` of a window of ``n``: the medians rows[_MED], the distance from
     them rows[_DEV] (-1 when not tested: fewer than 3 samples in reach, or too far in time
-    from the nearest) and the median step rows[_ALLOW]."""
+    from the nearest) and the step allowance rows[_ALLOW] (see local.outliers)."""
     med = rows[_MED : _MED + 3]
     dev = rows[_DEV]
     allow = rows[_ALLOW]
@@ -703,8 +712,14 @@ def _hampel_stats(times, points, n, rows, small, first, stop):
                 buf[m] = times[j] - times[prev]
                 m += 1
             prev = j
-        if nearest > HAMPEL_GAP * _median_small(buf, m) + TIME_EPS:
+        interval = _median_small(buf, m)
+        if nearest > HAMPEL_GAP * interval + TIME_EPS:
             continue
+        m = 0
+        for j in range(a, b):
+            buf[m] = times[j]
+            m += 1
+        offset = abs(times[i] - _median_small(buf, m))
         for c in range(3):
             m = 0
             for j in range(a, b):
@@ -723,7 +738,7 @@ def _hampel_stats(times, points, n, rows, small, first, stop):
                 steps[m] = math.sqrt(dx * dx + dy * dy + dz * dz)
                 m += 1
             prev = j
-        allow[i] = _median_small(steps, m)
+        allow[i] = _median_small(steps, m) * max(1.0, offset / interval)
         dx = points[i, 0] - med[0, i]
         dy = points[i, 1] - med[1, i]
         dz = points[i, 2] - med[2, i]
@@ -1516,7 +1531,9 @@ def _estimate(
         )
         if j >= 0:  # the neighbourhood stops at the corner (see local.estimate)
             gain, hs = _corner_fit(tau_all, n_all, points, mask, j, le, ri, k, out, small)
-            flags_out = _F_CORNER | (_F_OUTLIER if mask[k] > 0.0 else 0)
+            flags_out = _F_CORNER
+            if mask[k] > 0.0:
+                flags_out |= _F_OUTLIER | _implausible(out, points, k, rows)
             return flags_out, hs / WINDOW_SCALES, floor, gain
     tdeg = time_degree
     deg = degree
@@ -1609,16 +1626,100 @@ def _estimate(
             mix_gain += share * pts[i, 6]
     if virtual:
         flags_out |= _F_INTERPOLATED
+        flags_out |= _implausible_bridge(out, times, points, mask, k, n_all, noise, small)
     elif mask[k] > 0.0:
-        flags_out |= _F_OUTLIER
+        flags_out |= _F_OUTLIER | _implausible(out, points, k, rows)
     return flags_out, mix_h, mix_s, mix_gain
+
+
+@_jit
+def _implausible_bridge(out, times, points, mask, k, n, noise, small):
+    """Kernel twin of local.implausible_bridge: puts the straight line (or the last
+    position) into ``out`` and returns _F_DEGREE when the bridged estimate strays."""
+    base = HAMPEL_NOISES * math.sqrt(3.0) * noise
+    a = k - 1
+    while a >= 0 and mask[a] > 0.0:
+        a -= 1
+    b = k + 1
+    while b < n and mask[b] > 0.0:
+        b += 1
+    guess = small[_VEC][_Y]
+    if a >= 0 and b < n:
+        f = (times[k] - times[a]) / (times[b] - times[a])
+        chord = 0.0
+        for j in range(3):
+            guess[j] = (1.0 - f) * points[a, j] + f * points[b, j]
+            chord += (points[b, j] - points[a, j]) ** 2
+        allow = 0.5 * math.sqrt(chord) + base
+    else:
+        side = small[_VEC][_STEPS]  # the nearest measured samples on the one side, in order
+        m = 0
+        if a >= 0:
+            i = a
+            while i >= 0 and m < HAMPEL_HALF + 2:
+                if mask[i] == 0.0:
+                    side[m] = i
+                    m += 1
+                i -= 1
+            for q in range(m // 2):  # increasing time, as local.implausible_bridge
+                side[q], side[m - 1 - q] = side[m - 1 - q], side[q]
+            ref = int(side[m - 1])
+        else:
+            i = b
+            while i < n and m < HAMPEL_HALF + 2:
+                if mask[i] == 0.0:
+                    side[m] = i
+                    m += 1
+                i += 1
+            ref = int(side[0])
+        speed = 0.0
+        if m > 1:
+            buf = small[_VEC][_BUF]
+            for q in range(m - 1):
+                i0 = int(side[q])
+                i1 = int(side[q + 1])
+                dx = points[i1, 0] - points[i0, 0]
+                dy = points[i1, 1] - points[i0, 1]
+                dz = points[i1, 2] - points[i0, 2]
+                buf[q] = math.sqrt(dx * dx + dy * dy + dz * dz) / (times[i1] - times[i0])
+            speed = _median_small(buf, m - 1)
+        for j in range(3):
+            guess[j] = points[ref, j]
+        allow = 2.0 * speed * abs(times[k] - times[ref]) + base
+    d = 0.0
+    for j in range(3):
+        d += (out[j] - guess[j]) ** 2
+    if math.sqrt(d) <= allow:
+        return 0
+    for j in range(3):
+        out[j] = guess[j]
+    return _F_DEGREE
+
+
+@_jit
+def _implausible(out, points, k, rows):
+    """Kernel twin of local.implausible_replacement: puts sample k back into ``out`` and
+    returns _F_RAW when the outlier's replacement lies farther from its Hampel median
+    than the sample itself; else 0."""
+    d_out = 0.0
+    d_in = 0.0
+    for j in range(3):
+        m = rows[_MED + j, k]
+        d_out += (out[j] - m) ** 2
+        d_in += (points[k, j] - m) ** 2
+    if d_out <= d_in:
+        return 0
+    for j in range(3):
+        out[j] = points[k, j]
+    return _F_RAW
 
 
 def _tuning() -> tuple[float, ...]:
     return (
         GAMMA, AGREEMENT_MAX_GAIN, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
         NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
-        WINDOW_SCALES, TIME_EPS, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
+        WINDOW_SCALES, TIME_EPS, MAX_TIME_SCALE, MAX_GAP, AUTO_SCALE_INTERVALS,
+        AUTO_GAP_INTERVALS, INTERVAL_HISTORY, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
         KNOT_MIN_SIDE, KNOT_STEPS, *CORNER_SPANS,
         _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING,
         _F_DEGREE, _F_MEAN, _F_OUTLIER, _F_INTERPOLATED, _F_RAW, _F_CORNER,
@@ -1716,7 +1817,7 @@ def _params(config: SmootherConfig) -> tuple[float, ...]:
         float(config.smoothness),
         -1.0 if config.time_scale is None else float(config.time_scale),
         float(config.min_time_scale),
-        float(config.max_time_scale),
+        float(config.limits(None)[0]),
         int(config.fit_degree),
         int(config.fit_time_degree),
         bool(config.cross_on_time),
@@ -1764,8 +1865,10 @@ def _stream_step(track, flat, settings, t_query, virtual):
     ``track``: the tracker's state (see :func:`_track_parts`: the ring, as
     :class:`mlsstream.ring.RingBuffer` keeps it, and its Hampel statistics, see
     :func:`_cached_hampel_stats`).  ``flat``: a workspace; ``settings``: past
-    span, ahead, noise (< 0: the window's robust noise level, started from the
-    tracker's last), then :func:`_params` (see :class:`StreamTracks`).
+    span (< 0: from the automatic top time scale), ahead, noise (< 0: the
+    window's robust noise level, started from the tracker's last), then
+    :func:`_params` (the top time scale < 0: automatic, see :func:`_limits`;
+    see :class:`StreamTracks`).
 
     The window is the rows within the past span before and ``ahead`` after
     ``t_query``.  A ``virtual`` query (a dropout) is inserted at its place
@@ -1778,10 +1881,11 @@ def _stream_step(track, flat, settings, t_query, virtual):
     head = int(track[_T_HEAD])
     size = int(track[_T_SIZE])
     rows, small, vtimes, vpoints, out, no_corners = _carve(flat, _flat_capacity(flat))
-    past_span = settings[0]
+    top = _limits(settings, track[_T_INTERVAL])[0]
+    past_span = settings[0] if settings[0] >= 0.0 else WINDOW_SCALES * top + TIME_EPS
     noise = settings[2]
     params = (
-        settings[3], settings[4], settings[5], settings[6], settings[7], settings[8],
+        settings[3], settings[4], settings[5], settings[6], settings[7], top,
         int(settings[9]), int(settings[10]), settings[11] > 0.0,
     )  # fmt: skip
     end = head + c
@@ -1864,16 +1968,56 @@ _T_FALLBACKS = 15
 _T_TRUNCATED = 16
 _T_INTERPOLATED = 17
 _T_NOISE = 18  # the last window's noise level (-1: none yet), a start for the next
-_T_HEADER = 19
+# the tracker's sample interval (for the automatic limits): the median of a history of
+# its last intervals between measured samples, kept across segment breaks
+_T_INTERVAL = 19  # -1: none yet
+_T_IVCOUNT = 20  # intervals in the history
+_T_IVHEAD = 21  # its next slot
+_T_IVALS = 22  # the history, INTERVAL_HISTORY slots, then as many for sorting a copy
+_T_HEADER = _T_IVALS + 2 * INTERVAL_HISTORY
 #: Columns of a streaming output row: t, x, y, z, flags, row.
 OUT_COLUMNS = 6
 _F_MISSING = int(Flag.MISSING)
 _F_SEGMENT = int(Flag.SEGMENT_START)
 _F_FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
-# settings beyond _stream_step's: the lag, max_gap and the lag comparison's tolerance
+# settings beyond _stream_step's: the lag, max_gap (< 0: automatic) and the time tolerance
 _S_LAG = 12
 _S_MAX_GAP = 13
 _S_EPS = 14
+_S_TOP = 8  # the top time scale, one of _params (< 0: automatic)
+_S_MIN_SCALE = 7
+
+
+@_jit
+def _limits(settings, interval):
+    """Kernel twin of config.auto_limits: (top time scale, gap limit), seconds, for a
+    sample interval (< 0: not known yet)."""
+    top = settings[_S_TOP]
+    gap = settings[_S_MAX_GAP]
+    if top < 0.0:
+        top = max(MAX_TIME_SCALE, settings[_S_MIN_SCALE])
+        if interval > 0.0:
+            top = max(top, AUTO_SCALE_INTERVALS * interval)
+    if gap < 0.0:
+        gap = MAX_GAP
+        if interval > 0.0:
+            gap = max(gap, AUTO_GAP_INTERVALS * interval)
+    return top, gap
+
+
+@_jit
+def _push_interval(track, dt):
+    """Add an interval (seconds) to the tracker's history and update its median."""
+    m = INTERVAL_HISTORY
+    head = int(track[_T_IVHEAD])
+    track[_T_IVALS + head] = dt
+    track[_T_IVHEAD] = (head + 1) % m
+    count = min(int(track[_T_IVCOUNT]) + 1, m)
+    track[_T_IVCOUNT] = count
+    buf = track[_T_IVALS + m : _T_IVALS + 2 * m]
+    for i in range(count):
+        buf[i] = track[_T_IVALS + i]
+    track[_T_INTERVAL] = _median_small(buf, count)
 
 
 def _track_size(capacity: int, pending: int) -> int:
@@ -1965,19 +2109,22 @@ def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
     if t <= track[_T_LAST]:
         track[_T_NON_INCREASING] += 1
         return nout
+    max_gap = _limits(settings, track[_T_INTERVAL])[1] + settings[_S_EPS]
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-        if track[_T_SIZE] > 0 and t - track[_T_LAST_REAL] <= settings[_S_MAX_GAP]:
+        if track[_T_SIZE] > 0 and t - track[_T_LAST_REAL] <= max_gap:
             # a dropout shorter than max_gap: bridged once the lag has elapsed
             track[_T_LAST] = t
             _push_pending(track, pend, t, flags | _F_MISSING, row)
             return _drain_track(track, pend, flat, settings, t, out, nout)
         track[_T_UNREACHED] += 1
         return nout
-    if t - track[_T_LAST_REAL] > settings[_S_MAX_GAP] and track[_T_SIZE] > 0:
+    if t - track[_T_LAST_REAL] > max_gap and track[_T_SIZE] > 0:
         nout = _drain_track(track, pend, flat, settings, np.inf, out, nout)
         track[_T_HEAD] = 0
         track[_T_SIZE] = 0
         track[_T_START] = 1.0
+    if math.isfinite(track[_T_LAST_REAL]):
+        _push_interval(track, t - track[_T_LAST_REAL])
     track[_T_LAST] = t
     track[_T_LAST_REAL] = t
     c = cache.shape[0]
@@ -2054,12 +2201,16 @@ class StreamTracks:
         self.ws = Workspace(self.capacity)
         noise = -1.0 if config.noise is None else float(config.noise)
         lag = float(config.effective_lag)
+        auto_top = config.max_time_scale is None and config.time_scale is None
         self.settings = np.array(
             [
-                float(config.past_span), lag + time_eps, noise, *_params(config),
-                lag, float(config.max_gap) + time_eps, float(time_eps),
+                -1.0 if auto_top else float(config.past_span), lag + time_eps, noise,
+                *_params(config), lag, -1.0 if config.max_gap is None else float(config.max_gap),
+                float(time_eps),
             ]
         )  # fmt: skip
+        if config.max_time_scale is None:
+            self.settings[_S_TOP] = -1.0
         self._flat = self.ws.flat
         self._pending = 2 * self.capacity
         #: Output rows of the last call (valid until the next).
@@ -2075,6 +2226,7 @@ class StreamTracks:
         track[_T_START] = 1.0
         track[_T_LAST] = track[_T_LAST_REAL] = -np.inf
         track[_T_NOISE] = -1.0
+        track[_T_INTERVAL] = -1.0
         track[_T_CAP] = capacity
         track[_T_PCAP] = pending
         return track
@@ -2132,6 +2284,11 @@ class StreamTracks:
     def pending(track: FloatArray) -> int:
         """Samples held back by the lag."""
         return int(track[_T_PCOUNT])
+
+    @staticmethod
+    def interval(track: FloatArray) -> float | None:
+        """The tracker's sample interval (seconds; see :func:`_push_interval`), or None."""
+        return float(track[_T_INTERVAL]) if track[_T_INTERVAL] > 0.0 else None
 
     @staticmethod
     def counters(track: FloatArray) -> dict[str, int]:

@@ -201,6 +201,15 @@ def outliers(
     sample intervals (of its neighbours) from its nearest neighbour in time
     is not tested.
 
+    The step allowance covers the motion between the sample and the median
+    when they are at most one sample interval apart in time (the newest
+    sample of a causal window is one interval after its neighbourhood's
+    median); farther (a lopsided neighbourhood: a dropout or a rejected
+    sample on one side), it grows in proportion: ``step * max(1, |t_i -
+    median time| / median interval)``.  Without that, the first sample after a
+    missing one on a 1 Hz stream moving 0.3 rad a sample was flagged and
+    replaced by an estimate 2 m off.
+
     Parameters
     ----------
     times : (n,) ndarray
@@ -233,7 +242,10 @@ def outliers(
             continue
         medians[i] = np.median(points[a:b], axis=0)
         steps = np.linalg.norm(np.diff(points[others], axis=0), axis=1)
-        mask[i] = np.linalg.norm(points[i] - medians[i]) > base + float(np.median(steps))
+        interval = float(np.median(np.diff(times[others])))
+        offset = abs(times[i] - float(np.median(times[a:b])))
+        allow = float(np.median(steps)) * max(1.0, offset / interval)
+        mask[i] = np.linalg.norm(points[i] - medians[i]) > base + allow
     return mask, medians
 
 
@@ -270,14 +282,16 @@ def time_scales(times: FloatArray, config: SmootherConfig) -> list[float]:
 
     A fixed ``config.time_scale`` gives one candidate.  Otherwise a geometric
     series of ratio 1.5 from ``max(min_time_scale, median interval)`` up to
-    ``max_time_scale``.
+    ``max_time_scale`` (automatic: as at a high rate; the drivers fix it per
+    tracker, :meth:`SmootherConfig.for_interval`).
     """
     if config.time_scale is not None:
         return [config.time_scale]
     dt = float(np.median(np.diff(times))) if times.size > 1 else config.min_time_scale
     h = max(config.min_time_scale, dt)
     out = [h]
-    while out[-1] * SCALE_RATIO <= config.max_time_scale * (1 + 1e-12):
+    top = config.limits(None)[0]
+    while out[-1] * SCALE_RATIO <= top * (1 + 1e-12):
         out.append(out[-1] * SCALE_RATIO)
     return out
 
@@ -334,7 +348,10 @@ def estimate(
         corner = find_corner(tau_all, points, keep, k, noise, gamma, corner_stats)
         if corner is not None:  # the neighbourhood stops at the corner
             point, gain, half = corner_fit(tau_all, points, keep, *corner, k)
-            flags = Flag.CORNER | (Flag.OUTLIER if spikes[k] else Flag(0))
+            flags = Flag.CORNER
+            if spikes[k]:
+                point, guard = implausible_replacement(point, points[k], medians[k])
+                flags |= Flag.OUTLIER | guard
             return LocalEstimate(point, flags, half / WINDOW_SCALES, floor, gain)
     scales = time_scales(times, config)
     # One-sided windows serve corners; around a dropout they would only extrapolate.
@@ -409,10 +426,72 @@ def estimate(
         s = float(sum(f * e.bandwidth for f, e in zip(share, found, strict=True)))
         gain = float(sum(f * e.gain for f, e in zip(share, found, strict=True)))
     if virtual:
-        flags |= Flag.INTERPOLATED
+        point, guard = implausible_bridge(point, times, points, keep, k, noise)
+        flags |= Flag.INTERPOLATED | guard
     elif spikes[k]:
-        flags |= Flag.OUTLIER
+        point, guard = implausible_replacement(point, points[k], medians[k])
+        flags |= Flag.OUTLIER | guard
     return LocalEstimate(point, flags, h, s, gain, work)
+
+
+def implausible_bridge(
+    point: FloatArray,
+    times: FloatArray,
+    points: FloatArray,
+    keep: npt.NDArray[np.bool_],
+    k: int,
+    noise: float,
+) -> tuple[FloatArray, Flag]:
+    """Keep a bridged estimate at sample ``k`` (a dropout) only if it stays near its
+    measured neighbours.
+
+    Between two measured samples the path is taken to stay within half their
+    distance of the straight line joining them (a quarter circle's sagitta is 0.29
+    of its chord) plus ``4 sqrt(3) sigma``; past the last one (extrapolating), within
+    twice the distance the median speed of its last steps covers.  Outside, the
+    estimate is the line (or the last position) instead, flagged ``FALLBACK_DEGREE``.
+    A neighbour with a wrong timestamp (a fix stamped a second early on a 1 Hz
+    stream) otherwise made the fit through it run 11 m away.
+    """
+    base = HAMPEL_NOISES * math.sqrt(3.0) * noise
+    before = np.flatnonzero(keep[:k])
+    after = k + 1 + np.flatnonzero(keep[k + 1 :])
+    if before.size and after.size:
+        a, b = before[-1], after[0]
+        f = (times[k] - times[a]) / (times[b] - times[a])
+        guess = (1.0 - f) * points[a] + f * points[b]
+        allow = 0.5 * float(np.linalg.norm(points[b] - points[a])) + base
+    else:
+        side = before[-HAMPEL_HALF - 2 :] if before.size else after[: HAMPEL_HALF + 2]
+        ref = side[-1] if before.size else side[0]
+        guess = points[ref].copy()
+        speed = 0.0
+        if side.size > 1:
+            steps = np.linalg.norm(np.diff(points[side], axis=0), axis=1)
+            speed = float(np.median(steps / np.diff(times[side])))
+        allow = 2.0 * speed * abs(times[k] - times[ref]) + base
+    if float(np.linalg.norm(point - guess)) <= allow:
+        return point, Flag(0)
+    return guess, Flag.FALLBACK_DEGREE
+
+
+def implausible_replacement(
+    point: FloatArray, sample: FloatArray, median: FloatArray
+) -> tuple[FloatArray, Flag]:
+    """Keep an outlier's replacement only if it is no farther from the Hampel median of
+    the sample's neighbours than the sample itself.
+
+    The replacement is fitted without the sample, so it extrapolates when the sample is
+    the window's newest (causal) or sits after a dropout.  Neighbours with wrong
+    timestamps (a sample stamped a second early on a 1 Hz stream, a burst of
+    duplicates) make that extrapolation run away (by 52 m and 4 km on such hostile
+    streams) while also getting the sample flagged.  An outlier's replacement that
+    looks less like the neighbours than the sample does is not a correction: the
+    sample (metres, (3,)) is passed through, flagged ``FALLBACK_RAW``.
+    """
+    if float(np.sum((point - median) ** 2)) <= float(np.sum((sample - median) ** 2)):
+        return point, Flag(0)
+    return sample.copy(), Flag.FALLBACK_RAW
 
 
 def _select(

@@ -36,7 +36,9 @@ class TimedResult:
         ``REJECTED``, ``SEGMENT_START``, fallbacks, ...).
     params : dict
         The effective parameters, with automatic choices filled in
-        (``bandwidth`` per tracker in metres, ``noise`` per tracker in metres).
+        (``bandwidth`` per tracker in metres, ``noise`` per tracker in metres,
+        ``limits`` per tracker: its sample interval, ``max_time_scale`` and
+        ``max_gap`` in seconds; streaming: at the end of the recording).
     counts : dict
         ``emitted``, ``missing``, ``rejected``, ``segments``, ``fallbacks``, ``corners``
         (offline: samples estimated by an automatic corner fit, flagged ``CORNER``).
@@ -139,7 +141,7 @@ def smooth_timed(
     effective: dict[str, object] = cfg.as_dict()
     impl = get_engine(engine)
     if cfg.mode != "offline":
-        _stream(cfg, t, p, ids, out, flags, counts, engine)
+        effective["limits"] = _stream(cfg, t, p, ids, out, flags, counts, engine)
         return TimedResult(out, flags, effective, counts)
 
     by_tracker: dict[str, list[int]] = {}
@@ -147,13 +149,23 @@ def smooth_timed(
         by_tracker.setdefault(tid, []).append(i)
     noises: dict[str, float] = {}
     scale_stats: dict[str, dict[str, float]] = {}
+    limits: dict[str, dict[str, float | None]] = {}
+    base = cfg
     for tid, rows in by_tracker.items():
         good, missing = _valid_rows(t, p, np.asarray(rows), flags, counts)
         if good.size == 0:
             continue
         tg, pg = t[good], p[good]
-        noise = cfg.noise if cfg.noise is not None else impl.noise(tg, pg)
+        noise = base.noise if base.noise is not None else impl.noise(tg, pg)
         noises[tid] = noise
+        # The automatic limits follow the tracker's sampling interval.
+        interval = float(np.median(np.diff(tg))) if tg.size > 1 else None
+        cfg = base.for_interval(interval)
+        limits[tid] = {
+            "interval": interval,
+            "max_time_scale": cfg.max_time_scale,
+            "max_gap": cfg.max_gap,
+        }
         used_scales, used_bw = [], []
         # Segments: split where the gap exceeds max_gap.
         breaks = np.flatnonzero(np.diff(tg) > cfg.max_gap + TIME_EPS) + 1
@@ -185,6 +197,7 @@ def smooth_timed(
             }
     effective["noise"] = noises
     effective["chosen"] = scale_stats
+    effective["limits"] = limits
     return TimedResult(out, flags, effective, counts)
 
 
@@ -217,8 +230,9 @@ def _bridge(tg, pg, t_missing, noise, cfg, impl: Engine):
     return (point, flags) if np.isfinite(point).all() else None
 
 
-def _stream(cfg, t, p, ids, out, flags, counts, engine) -> None:
-    """Causal and fixed-lag: each tracker's rows through the streaming smoother in one block.
+def _stream(cfg, t, p, ids, out, flags, counts, engine) -> dict[str, dict]:
+    """Causal and fixed-lag: each tracker's rows through the streaming smoother in one block;
+    returns each tracker's limits at the end (StreamingSmoother.limits).
 
     Trackers are independent, so feeding them one after the other gives each
     row the value the interleaved live stream would have emitted for it.
@@ -238,3 +252,4 @@ def _stream(cfg, t, p, ids, out, flags, counts, engine) -> None:
     counts["segments"] = st.segments
     counts["fallbacks"] = st.fallbacks
     counts["interpolated"] = st.interpolated
+    return {tid: sm.limits(tid) for tid in by_tracker}

@@ -27,11 +27,14 @@ class Flag(enum.IntFlag):
     INTERPOLATED = enum.auto()
     #: The input sample was judged an outlier and left out of every fit.
     OUTLIER = enum.auto()
-    #: The local fit used a lower polynomial degree than asked (too few or degenerate points).
+    #: The local fit used a lower polynomial degree than asked (too few or degenerate points);
+    #: with INTERPOLATED: a bridged estimate strayed from its neighbours and was replaced
+    #: by the straight line between them (see local.implausible_bridge).
     FALLBACK_DEGREE = enum.auto()
     #: No reference line could be fitted (identical points); the weighted mean was used.
     FALLBACK_MEAN = enum.auto()
-    #: No usable neighbours; the raw input position was passed through.
+    #: No usable neighbours; the raw input position was passed through.  With OUTLIER: the
+    #: replacement lay farther from the neighbours than the sample (local.implausible_replacement).
     FALLBACK_RAW = enum.auto()
     #: The query lay on its reference line, so the frame's second axis was chosen arbitrarily.
     #: The projection does not depend on that choice; the flag is informational.

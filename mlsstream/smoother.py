@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import numpy.typing as npt
 
-from mlsstream.config import TIME_EPS, SmootherConfig
+from mlsstream.config import INTERVAL_HISTORY, TIME_EPS, SmootherConfig
 from mlsstream.engines import get_engine
 from mlsstream.errors import ConfigError
 from mlsstream.ring import RingBuffer
@@ -137,7 +137,9 @@ def _flag(value: int) -> Flag:
 class _Track:
     """Per-tracker state of the reference state machine: ring, samples awaiting output."""
 
-    __slots__ = ("last_real_t", "last_t", "pending", "received", "ring", "segment_start")
+    __slots__ = (
+        "intervals", "last_real_t", "last_t", "pending", "received", "ring", "segment_start",
+    )  # fmt: skip
 
     def __init__(self, capacity: int) -> None:
         self.ring = RingBuffer(capacity)
@@ -147,6 +149,13 @@ class _Track:
         self.last_t = -math.inf  # newest time seen (positions or not)
         self.last_real_t = -math.inf  # newest time with a position
         self.segment_start = True
+        #: The last intervals between measured samples, seconds (kept across segments).
+        self.intervals: deque[float] = deque(maxlen=INTERVAL_HISTORY)
+
+    @property
+    def interval(self) -> float | None:
+        """The tracker's sample interval: the median of its recent intervals (seconds)."""
+        return float(np.median(self.intervals)) if self.intervals else None
 
 
 class StreamingSmoother:
@@ -207,7 +216,6 @@ class StreamingSmoother:
             self._stream = StreamTracks(self.config, time_eps=TIME_EPS)
         # The config is frozen: its hot fields as plain attributes (a property costs a call).
         self._lag = self.config.effective_lag
-        self._max_gap = self.config.max_gap + TIME_EPS
         self._capacity = self.config.capacity
 
     @property
@@ -234,6 +242,19 @@ class StreamingSmoother:
         if self._stream is not None:
             return sum(self._stream.pending(tr) for tr in self._compiled.values())
         return sum(len(tr.pending) for tr in self._tracks.values())
+
+    def limits(self, tracker: str = "0") -> dict[str, float | None]:
+        """The limits in use for a tracker, seconds: its sample interval (the median of
+        its last intervals between measured samples; None before the second),
+        ``max_time_scale`` and ``max_gap`` (automatic ones follow the interval)."""
+        if self._stream is None:
+            tr = self._tracks.get(tracker)
+            interval = tr.interval if tr is not None else None
+        else:
+            track = self._compiled.get(tracker)
+            interval = self._stream.interval(track) if track is not None else None
+        top, gap = self.config.limits(interval)
+        return {"interval": interval, "max_time_scale": top, "max_gap": gap}
 
     def update(self, sample: Sample) -> list[Sample]:
         """Add one sample; return the smoothed samples that became ready."""
@@ -368,8 +389,9 @@ class StreamingSmoother:
             st.rejected["non_increasing_time"] += 1
             return []
         out: list[tuple[Sample, int]] = []
+        max_gap = self.config.limits(tr.interval)[1] + TIME_EPS
         if not np.isfinite(sample.position).all():
-            if tr.ring.size and t - tr.last_real_t <= self._max_gap:
+            if tr.ring.size and t - tr.last_real_t <= max_gap:
                 # A dropout shorter than max_gap: bridge it once the lag has elapsed.
                 tr.last_t = t
                 tr.pending.append((replace(sample, flags=sample.flags | Flag.MISSING), row))
@@ -377,10 +399,12 @@ class StreamingSmoother:
                 return out
             st.rejected["missing"] += 1
             return out
-        if t - tr.last_real_t > self._max_gap and tr.ring.size:
+        if t - tr.last_real_t > max_gap and tr.ring.size:
             self._drain(tr, math.inf, out)
             tr.ring.clear()
             tr.segment_start = True
+        if math.isfinite(tr.last_real_t):
+            tr.intervals.append(t - tr.last_real_t)
         tr.last_t = tr.last_real_t = t
         tr.ring.append(t, sample.position)
         if tr.segment_start:
@@ -422,7 +446,7 @@ class StreamingSmoother:
 
     def _reference(self, tr: _Track, s: Sample, virtual: bool) -> tuple[int, FloatArray]:
         """The numpy reference path of :meth:`_smooth`: (flags or -1 when out of reach, point)."""
-        cfg = self.config
+        cfg = self.config.for_interval(tr.interval)
         times, points = tr.ring.window()
         lo = int(np.searchsorted(times, s.t - cfg.past_span, side="left"))
         hi = int(np.searchsorted(times, s.t + cfg.effective_lag + TIME_EPS, side="right"))

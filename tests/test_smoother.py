@@ -211,6 +211,71 @@ def test_a_gap_of_exactly_max_gap_is_bridged_whatever_the_time_origin():
             assert np.all(res.flags[101:130] & int(Flag.INTERPOLATED)), (origin, mode)
 
 
+def test_automatic_limits_are_seconds_at_high_rates_and_sample_intervals_below():
+    cfg = SmootherConfig()
+    assert cfg.limits(1 / 120) == (0.25, 0.25)
+    assert cfg.limits(None) == (0.25, 0.25)
+    assert cfg.limits(1.0) == (15.0, 4.0)
+    assert cfg.limits(0.2) == pytest.approx((3.0, 0.8))
+    assert SmootherConfig(max_time_scale=1.0, max_gap=0.5).limits(1.0) == (1.0, 0.5)
+    assert SmootherConfig(min_time_scale=0.5).limits(1 / 120)[0] == 0.5
+    assert cfg.for_interval(1.0).max_time_scale == 15.0
+    assert cfg.for_interval(1.0).past_span == pytest.approx(45.0)
+
+
+def _gnss_track(rate: float, seconds: float = 300.0):
+    """A car at 1.5 m/s on a 30 m circle, 2 cm noise per axis."""
+    t = np.arange(0.0, seconds, 1.0 / rate)
+    truth = np.column_stack([30 * np.cos(0.05 * t), 30 * np.sin(0.05 * t), 0 * t])
+    return t, truth, noisy(truth, 0.02, 1)
+
+
+@pytest.mark.parametrize(("rate", "gain"), [(1.0, 0.45), (5.0, 0.35), (10.0, 0.35)])
+def test_a_slow_gnss_receiver_is_smoothed_with_automatic_limits(rate, gain):
+    """With limits in seconds only, a 1 Hz track was left raw (every fix 1 s after the
+    last started a segment) and a 5 Hz one was smoothed over 4 samples."""
+    t, truth, pts = _gnss_track(rate)
+    raw = rms(pts - truth)
+    res = smooth_timed(t, pts)
+    assert rms(res.points - truth) < gain * raw
+    assert res.counts["segments"] == 1
+    limits = res.params["limits"]["0"]
+    assert limits["interval"] == pytest.approx(1 / rate)
+    assert limits["max_time_scale"] == pytest.approx(15 / rate)
+    lagged = smooth_timed(t, pts, mode="fixed-lag", lag=3.0)
+    assert rms(lagged.points - truth) < 0.7 * raw
+
+
+@pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 3.0)])
+def test_a_1hz_track_bridges_three_missing_fixes_and_splits_at_an_outage(mode, lag):
+    t, truth, pts = _gnss_track(1.0)
+    pts[100:103] = np.nan  # 4 s from fix 99 to fix 103: within 4 intervals
+    keep = (t < 200) | (t >= 230)  # a 30 s outage
+    res = smooth_timed(t[keep], pts[keep], mode=mode, lag=lag)
+    bridged = res.flags[100:103] & int(Flag.INTERPOLATED)
+    assert np.all(bridged)
+    assert rms(res.points[100:103] - truth[100:103]) < 0.06  # 3 sigma
+    assert np.flatnonzero(res.flags & int(Flag.SEGMENT_START)).tolist()[-1] == 200
+    assert res.counts["segments"] == (2 if mode == "offline" else 3)  # streaming: see README
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_the_first_fix_after_a_missing_one_in_a_fast_turn_is_not_an_outlier(engine):
+    """1 Hz, 0.3 rad a fix: the fix after a missing one is two intervals from the median
+    of its (past) neighbourhood, so it sits two steps from it.  A one-step allowance
+    flagged it and replaced it by an estimate 2 m off."""
+    t = np.arange(60.0)
+    truth = np.column_stack([3 * np.cos(0.3 * t), 3 * np.sin(0.3 * t), 0.03 * t])
+    pts = noisy(truth, 0.01, 3)
+    missing = [20, 33, 47]
+    pts[missing] = np.nan
+    for mode, lag in (("causal", 0.0), ("fixed-lag", 0.5)):
+        res = smooth_timed(t, pts, mode=mode, lag=lag, engine=engine)
+        after = [m + 1 for m in missing]
+        assert not np.any(res.flags[after] & int(Flag.OUTLIER)), mode
+        assert np.linalg.norm(res.points[after] - truth[after], axis=1).max() < 0.1, mode
+
+
 @pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 0.05)])
 def test_two_interleaved_trackers_are_smoothed_as_if_alone(mode, lag):
     t, a = reaches(count=2)

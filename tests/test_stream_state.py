@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mlsstream.errors import ConfigError
+from mlsstream.offline import smooth_timed
 from mlsstream.sample import Flag, Sample
 from mlsstream.smoother import StreamingSmoother
 
@@ -186,3 +187,89 @@ def test_samples_and_blocks_of_one_tracker_can_be_mixed():
     got += mixed.flush()
     _assert_same(got, expected)
     assert mixed.stats == whole.stats
+
+
+def _circle(t: np.ndarray) -> np.ndarray:
+    """3 m radius, 0.3 rad/s (0.9 m/s): 0.3 rad a sample at 1 Hz."""
+    return np.column_stack([np.cos(0.3 * t), np.sin(0.3 * t), 0.01 * t]) * 3.0
+
+
+def _changing_rate_stream(seed: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One tracker whose rate jumps between 1 and 120 Hz, with dropouts, outages and
+    samples stamped a second early (their positions belong to the right time): times,
+    points (1 cm noise) and which samples are mis-stamped."""
+    rng = np.random.default_rng(seed)
+    rates = rng.choice([1.0, 4.0, 15.0, 120.0], 4)
+    steps = np.concatenate([np.full(n // 4, 1.0 / r) for r in rates])
+    steps *= rng.uniform(0.9, 1.1, steps.size)
+    steps[rng.random(steps.size) < 0.02] += rng.uniform(0.5, 20.0)  # outages
+    t = np.cumsum(steps)
+    p = _circle(t) + rng.normal(0.0, 0.01, (t.size, 3))
+    p[rng.random(t.size) < 0.05] = np.nan  # dropouts of a sample or two
+    early = rng.random(t.size) < 0.02
+    t[early] -= 1.0  # backwards, or forwards but a second early
+    return t, p, early
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(["causal", "fixed-lag"]))
+def test_automatic_limits_follow_a_changing_rate_as_in_the_reference(seed, mode):
+    """max_time_scale and max_gap left automatic: both engines track the sample interval
+    (the median of the last intervals) the same way, through rate changes, outages
+    (segment breaks, which keep the interval) and dropouts (bridged or not by it)."""
+    t, p, _early = _changing_rate_stream(seed, 120)
+    lag = 0.5 if mode == "fixed-lag" else 0.0
+    outs, stats, limits = [], [], []
+    for engine in ("compiled", "reference"):
+        sm = StreamingSmoother(mode=mode, lag=lag, capacity=32, engine=engine)
+        out = []
+        seen = []
+        for i in range(t.size):
+            out += sm.update(Sample(float(t[i]), tuple(p[i].tolist()), "a"))
+            seen.append(sm.limits("a"))
+        out += sm.flush()
+        outs.append(out)
+        stats.append(sm.stats)
+        limits.append(seen)
+    _assert_same(*outs)
+    assert stats[0] == stats[1]
+    for fast, ref in zip(*limits, strict=True):
+        assert fast.keys() == ref.keys()
+        for key in fast:
+            assert fast[key] == pytest.approx(ref[key], rel=1e-12), key
+
+
+@pytest.mark.parametrize(("mode", "lag"), [("causal", 0.0), ("fixed-lag", 0.5), ("offline", 0.0)])
+def test_mis_stamped_neighbours_never_make_the_output_run_away(mode, lag):
+    """A fit through a sample stamped a second early extrapolates wildly; an outlier's
+    replacement or a bridged estimate built on it was passed on (52 m, 4 km and 11 m
+    on such streams).  Now a replacement farther from the neighbours than the sample is
+    dropped for the sample, and a bridge straying from its neighbours for the straight
+    line.  What is left is honest extrapolation across gaps of up to 4 s of a 3 m circle
+    (causal), within 1.5 m; every measured sample stays within 0.5 m."""
+    worst_measured = worst_bridged = 0.0
+    for seed in range(40):
+        t, p, early = _changing_rate_stream(seed, 200)
+        res = smooth_timed(t, p, mode=mode, lag=lag)
+        truth = _circle(t)
+        out = np.isfinite(res.points).all(axis=1) & ~early
+        err = np.linalg.norm(res.points[out] - truth[out], axis=1)
+        bridged = (res.flags[out] & int(Flag.INTERPOLATED)) != 0
+        worst_measured = max(worst_measured, float(err[~bridged].max()))
+        if bridged.any():
+            worst_bridged = max(worst_bridged, float(err[bridged].max()))
+    assert worst_measured < 0.5
+    assert worst_bridged < 1.5
+
+
+def test_hostile_120hz_streams_stay_near_their_input():
+    """Duplicate, backward and NaN times, bursts of equal times, 5 cm spikes: a fixed-lag
+    output once landed 52 m from its input (an outlier replaced by a runaway fit)."""
+    worst = 0.0
+    for seed in range(30):
+        t, p, _flags, ids = _hostile_stream(seed, 300)
+        for mode, lag in (("causal", 0.0), ("fixed-lag", 0.06), ("offline", 0.0)):
+            res = smooth_timed(t, p, trackers=ids, mode=mode, lag=lag)
+            both = np.isfinite(res.points).all(axis=1) & np.isfinite(p).all(axis=1)
+            worst = max(worst, float(np.linalg.norm(res.points[both] - p[both], axis=1).max()))
+    assert worst < 0.15  # a 5 cm spike and the motion past it

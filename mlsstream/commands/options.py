@@ -24,13 +24,19 @@ SMOOTHER_HELP: dict[str, str] = {
     "time_scale": "temporal Gaussian standard deviation in seconds (default: automatic per sample)",
     "smoothness": "unit-free knob of the automatic time scale: >1 smooths more, <1 less (default 1)",
     "min_time_scale": "smallest automatic time scale, seconds",
-    "max_time_scale": "largest automatic time scale, seconds",
+    "max_time_scale": (
+        "largest automatic time scale, seconds (default: 0.25, or 15 sample intervals "
+        "below 60 Hz)"
+    ),
     "degree": "polynomial degree of the cross-track fit, 0-4 (default 4 offline, else 2)",
     "time_degree": (
         "polynomial degree of the along-track fit against time "
         "(default 4 offline, 3 fixed-lag, 2 causal)"
     ),
-    "max_gap": "a gap longer than this (seconds) starts a new segment",
+    "max_gap": (
+        "a gap longer than this (seconds) starts a new segment (default: 0.25, or 4 "
+        "sample intervals below 16 Hz)"
+    ),
     "capacity": "ring buffer size in samples per tracker",
     "noise": "measurement noise per axis in metres (default: estimated)",
 }

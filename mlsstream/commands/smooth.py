@@ -90,6 +90,7 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
     c = res.counts
     noise = res.params["noise"]
     chosen = res.params.get("chosen", {})
+    limits = res.params.get("limits", {})
     parts = []
     if not isinstance(noise, dict):
         parts.append(
@@ -108,6 +109,12 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
             text += (
                 f", time scale median {1000 * ch['time_scale_median']:.0f} ms, "
                 f"bandwidth median {1000 * ch['bandwidth_median']:.3g} mm"
+            )
+        lim = limits.get(tid)
+        if lim and lim["interval"] and (lim["max_time_scale"], lim["max_gap"]) != (0.25, 0.25):
+            text += (
+                f", sample interval {1000 * lim['interval']:.3g} ms: max time scale "
+                f"{lim['max_time_scale']:.3g} s, max gap {lim['max_gap']:.3g} s"
             )
         parts.append(text)
     print(
