@@ -715,11 +715,9 @@ def _hampel_stats(times, points, n, rows, small, first, stop):
         interval = _median_small(buf, m)
         if nearest > HAMPEL_GAP * interval + TIME_EPS:
             continue
-        m = 0
-        for j in range(a, b):
-            buf[m] = times[j]
-            m += 1
-        offset = abs(times[i] - _median_small(buf, m))
+        mid = a + (b - a) // 2  # the times are increasing: their median by index
+        t_mid = times[mid] if (b - a) % 2 == 1 else 0.5 * (times[mid - 1] + times[mid])
+        offset = abs(times[i] - t_mid)
         for c in range(3):
             m = 0
             for j in range(a, b):
@@ -1881,7 +1879,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
     head = int(track[_T_HEAD])
     size = int(track[_T_SIZE])
     rows, small, vtimes, vpoints, out, no_corners = _carve(flat, _flat_capacity(flat))
-    top = _limits(settings, track[_T_INTERVAL])[0]
+    top = _limits(settings, _interval(track))[0]
     past_span = settings[0] if settings[0] >= 0.0 else WINDOW_SCALES * top + TIME_EPS
     noise = settings[2]
     params = (
@@ -1970,11 +1968,13 @@ _T_INTERPOLATED = 17
 _T_NOISE = 18  # the last window's noise level (-1: none yet), a start for the next
 # the tracker's sample interval (for the automatic limits): the median of a history of
 # its last intervals between measured samples, kept across segment breaks
-_T_INTERVAL = 19  # -1: none yet
+_T_IVSLOW = 19  # intervals in the history long enough to matter (see _interval)
 _T_IVCOUNT = 20  # intervals in the history
 _T_IVHEAD = 21  # its next slot
 _T_IVALS = 22  # the history, INTERVAL_HISTORY slots, then as many for sorting a copy
 _T_HEADER = _T_IVALS + 2 * INTERVAL_HISTORY
+#: Intervals up to this (seconds) leave the automatic limits at their seconds.
+_SHORT_INTERVAL = min(MAX_TIME_SCALE / AUTO_SCALE_INTERVALS, MAX_GAP / AUTO_GAP_INTERVALS)
 #: Columns of a streaming output row: t, x, y, z, flags, row.
 OUT_COLUMNS = 6
 _F_MISSING = int(Flag.MISSING)
@@ -2007,17 +2007,34 @@ def _limits(settings, interval):
 
 @_jit
 def _push_interval(track, dt):
-    """Add an interval (seconds) to the tracker's history and update its median."""
+    """Add an interval (seconds) to the tracker's history (the oldest falls out)."""
     m = INTERVAL_HISTORY
     head = int(track[_T_IVHEAD])
+    if track[_T_IVCOUNT] == m and track[_T_IVALS + head] > _SHORT_INTERVAL:
+        track[_T_IVSLOW] -= 1
+    if dt > _SHORT_INTERVAL:
+        track[_T_IVSLOW] += 1
     track[_T_IVALS + head] = dt
     track[_T_IVHEAD] = (head + 1) % m
-    count = min(int(track[_T_IVCOUNT]) + 1, m)
-    track[_T_IVCOUNT] = count
+    track[_T_IVCOUNT] = min(track[_T_IVCOUNT] + 1, m)
+
+
+@_jit
+def _interval(track):
+    """The tracker's sample interval as the limits need it: the median of its history
+    (-1: empty).  While every interval in it is short enough that the limits are their
+    seconds whatever the median (the newest stands in: same limits), no median is taken:
+    it cost 0.15 us a sample."""
+    count = int(track[_T_IVCOUNT])
+    if count == 0:
+        return -1.0
+    m = INTERVAL_HISTORY
+    if track[_T_IVSLOW] == 0:
+        return track[_T_IVALS + (int(track[_T_IVHEAD]) - 1) % m]
     buf = track[_T_IVALS + m : _T_IVALS + 2 * m]
     for i in range(count):
         buf[i] = track[_T_IVALS + i]
-    track[_T_INTERVAL] = _median_small(buf, count)
+    return _median_small(buf, count)
 
 
 def _track_size(capacity: int, pending: int) -> int:
@@ -2109,7 +2126,7 @@ def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
     if t <= track[_T_LAST]:
         track[_T_NON_INCREASING] += 1
         return nout
-    max_gap = _limits(settings, track[_T_INTERVAL])[1] + settings[_S_EPS]
+    max_gap = _limits(settings, _interval(track))[1] + settings[_S_EPS]
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
         if track[_T_SIZE] > 0 and t - track[_T_LAST_REAL] <= max_gap:
             # a dropout shorter than max_gap: bridged once the lag has elapsed
@@ -2226,7 +2243,6 @@ class StreamTracks:
         track[_T_START] = 1.0
         track[_T_LAST] = track[_T_LAST_REAL] = -np.inf
         track[_T_NOISE] = -1.0
-        track[_T_INTERVAL] = -1.0
         track[_T_CAP] = capacity
         track[_T_PCAP] = pending
         return track
@@ -2287,8 +2303,11 @@ class StreamTracks:
 
     @staticmethod
     def interval(track: FloatArray) -> float | None:
-        """The tracker's sample interval (seconds; see :func:`_push_interval`), or None."""
-        return float(track[_T_INTERVAL]) if track[_T_INTERVAL] > 0.0 else None
+        """The tracker's sample interval: the median of its history (seconds), or None."""
+        count = int(track[_T_IVCOUNT])
+        if count == 0:
+            return None
+        return float(np.median(track[_T_IVALS : _T_IVALS + count]))
 
     @staticmethod
     def counters(track: FloatArray) -> dict[str, int]:
