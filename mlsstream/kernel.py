@@ -2127,7 +2127,11 @@ def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
         track[_T_NON_INCREASING] += 1
         return nout
     max_gap = _limits(settings, _interval(track))[1] + settings[_S_EPS]
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+    measured = math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+    if measured and track[_T_IVCOUNT] == 0 and track[_T_SIZE] > 0:
+        # the tracker's first interval: its rate, not a gap (as smoother._reference_update)
+        max_gap = _limits(settings, t - track[_T_LAST_REAL])[1] + settings[_S_EPS]
+    if not measured:
         if track[_T_SIZE] > 0 and t - track[_T_LAST_REAL] <= max_gap:
             # a dropout shorter than max_gap: bridged once the lag has elapsed
             track[_T_LAST] = t

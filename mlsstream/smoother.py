@@ -390,7 +390,12 @@ class StreamingSmoother:
             return []
         out: list[tuple[Sample, int]] = []
         max_gap = self.config.limits(tr.interval)[1] + TIME_EPS
-        if not np.isfinite(sample.position).all():
+        measured = bool(np.isfinite(sample.position).all())
+        if measured and not tr.intervals and tr.ring.size:
+            # The tracker's first interval is its rate, not a gap (a 1 Hz stream would
+            # otherwise start with a segment of one fix).
+            max_gap = self.config.limits(t - tr.last_real_t)[1] + TIME_EPS
+        if not measured:
             if tr.ring.size and t - tr.last_real_t <= max_gap:
                 # A dropout shorter than max_gap: bridge it once the lag has elapsed.
                 tr.last_t = t

@@ -244,6 +244,7 @@ def test_a_slow_gnss_receiver_is_smoothed_with_automatic_limits(rate, gain):
     assert limits["max_time_scale"] == pytest.approx(15 / rate)
     lagged = smooth_timed(t, pts, mode="fixed-lag", lag=3.0)
     assert rms(lagged.points - truth) < 0.7 * raw
+    assert lagged.counts["segments"] == 1  # the first interval is the rate, not a gap
 
 
 @pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 3.0)])
@@ -256,7 +257,7 @@ def test_a_1hz_track_bridges_three_missing_fixes_and_splits_at_an_outage(mode, l
     assert np.all(bridged)
     assert rms(res.points[100:103] - truth[100:103]) < 0.06  # 3 sigma
     assert np.flatnonzero(res.flags & int(Flag.SEGMENT_START)).tolist()[-1] == 200
-    assert res.counts["segments"] == (2 if mode == "offline" else 3)  # streaming: see README
+    assert res.counts["segments"] == 2
 
 
 @pytest.mark.parametrize("engine", ["compiled", "reference"])
