@@ -7,6 +7,7 @@ import math
 import threading
 from collections import Counter
 
+import numpy as np
 import pytest
 
 pytest.importorskip("serial")
@@ -322,3 +323,27 @@ def test_pty_reconnection(tmp_path):
     assert src.stats.rejected == Counter(truncated=1)
     # the ENU origin survives the reconnection
     assert samples[8].position == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("name", "segments"), [("bundg_zeus_9.log", 1), ("ublox-zed-f9p_hpg1.11.log", 1)]
+)
+def test_1hz_receiver_logs_are_smoothed_not_cut_into_single_fixes(shared_data, name, segments):
+    """Real 1 Hz logs (a boat under way with a 3 s gap; a static antenna's wander). With
+    limits in seconds only every fix, 1 s after the last, started a segment of its own and
+    came out raw; the automatic limits follow the receiver's interval."""
+    from mlsstream.offline import smooth_timed
+
+    data = (shared_data("gpsd_serial") / name).read_bytes()
+    fixes = decode_all(NmeaDecoder(), [data]).samples
+    t = np.array([s.t for s in fixes])
+    p = np.array([s.position for s in fixes])
+    res = smooth_timed(t, p)
+    assert res.counts["segments"] == segments
+    assert res.params["limits"]["0"]["max_time_scale"] == pytest.approx(15.0)
+
+    def second_differences(q: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum(np.diff(q, 2, axis=0) ** 2, axis=1))))
+
+    assert second_differences(res.points) < 0.9 * second_differences(p)
+    assert np.linalg.norm(res.points - p, axis=1).max() < 0.5  # metres: follows the fixes
