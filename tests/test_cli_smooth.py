@@ -77,6 +77,20 @@ def test_timed_modes_keep_each_rows_time(tmp_path, capsys, mode):
     assert "emitted" in err
 
 
+@pytest.mark.parametrize("mode", ["offline", "causal"])
+def test_a_1hz_track_reports_the_limits_its_interval_chose(tmp_path, capsys, mode):
+    t = np.arange(120.0)
+    pts = noisy(np.column_stack([20 * np.cos(0.05 * t), 20 * np.sin(0.05 * t), 0 * t]), 0.02, 3)
+    src = tmp_path / "in.csv"
+    rows = (",".join(repr(float(v)) for v in (a, *p)) for a, p in zip(t, pts, strict=True))
+    src.write_text("t,x,y,z\n" + "\n".join(rows) + "\n")
+    code, _, err = run_cli(capsys, "smooth", str(src), "-o", str(tmp_path / "o.csv"),
+                           "--mode", mode)  # fmt: skip
+    assert code == 0, err
+    assert "1 segments" in err
+    assert "sample interval 1e+03 ms: max time scale 15 s, max gap 4 s" in err
+
+
 BAD = [
     ("x,y\n1,2\n3,4\n", "missing column(s) z", 1),
     ("x,y,z\n1,2,3\n1,abc,3\n", "'abc' is not a number", 3),

@@ -102,6 +102,8 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
             )
         )
         noise = {}
+        parts += [f"tracker {tid}: {_limits_text(lim)[2:]}" for tid, lim in limits.items()
+                  if _limits_text(lim)]  # fmt: skip
     for tid, sigma in noise.items():
         text = f"tracker {tid}: noise {1000 * sigma:.3g} mm"
         if tid in chosen:
@@ -110,13 +112,7 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
                 f", time scale median {1000 * ch['time_scale_median']:.0f} ms, "
                 f"bandwidth median {1000 * ch['bandwidth_median']:.3g} mm"
             )
-        lim = limits.get(tid)
-        if lim and lim["interval"] and (lim["max_time_scale"], lim["max_gap"]) != (0.25, 0.25):
-            text += (
-                f", sample interval {1000 * lim['interval']:.3g} ms: max time scale "
-                f"{lim['max_time_scale']:.3g} s, max gap {lim['max_gap']:.3g} s"
-            )
-        parts.append(text)
+        parts.append(text + _limits_text(limits.get(tid)))
     print(
         f"smoothed {len(table.points)} rows of {table.source} in {config.mode} mode "
         f"(lag {config.effective_lag:g} s): {c['emitted']} emitted, {c['missing']} missing, "
@@ -125,6 +121,16 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def _limits_text(lim: dict | None) -> str:
+    """The automatic limits of a tracker, when its sample interval moved them off 0.25 s."""
+    if not lim or not lim["interval"] or (lim["max_time_scale"], lim["max_gap"]) == (0.25, 0.25):
+        return ""
+    return (
+        f", sample interval {1000 * lim['interval']:.3g} ms: max time scale "
+        f"{lim['max_time_scale']:.3g} s, max gap {lim['max_gap']:.3g} s"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
