@@ -1205,16 +1205,18 @@ def _hinge_rss(yy, small):
 @_jit
 def _corner_add(tau_all, points, mask, j, lo, hi, small):
     """Add the measured samples lo..hi-1 to the unscaled sums of the corner test (basis
-    in seconds from t_j) in small[_CW] (Gram), small[_CWB] (right-hand sides; column 3,
-    rows 0 to 3: sum of squared positions, number of samples, of them before j, after j)."""
+    in seconds from t_j, knot at t_j).  The Gram matrix of the basis is a matrix of power
+    sums: small[_CW] row 0 holds sum x**d (d = 0..7) and [1, 0] sum x**8, row 2 sum x+**d
+    (d = 0..7), since every product of two basis functions is a power of x, or of x+ when
+    one of them is a jump.  small[_CWB]: right-hand sides (columns 0..2); column 3, rows 0
+    to 3: sum of squared positions, number of samples, of them before j, after j."""
     g = small[_CW]
     b = small[_CWB]
-    pw = small[_VEC][_PW]
     tj = tau_all[j]
     for i in range(lo, hi):
         if mask[i] > 0.0:
             continue
-        _corner_basis(tau_all[i] - tj, 0.0, pw)
+        x = tau_all[i] - tj
         y0 = points[i, 0] - points[j, 0]
         y1 = points[i, 1] - points[j, 1]
         y2 = points[i, 2] - points[j, 2]
@@ -1224,10 +1226,19 @@ def _corner_add(tau_all, points, mask, j, lo, hi, small):
             b[2, 3] += 1.0
         elif i > j:
             b[3, 3] += 1.0
-        for a in range(8):
-            pa = pw[a]
-            for c in range(a + 1):
-                g[a, c] += pa * pw[c]
+        pos = 1.0 if x > 0.0 else 0.0
+        xk = 1.0
+        for d in range(8):
+            g[0, d] += xk
+            g[2, d] += pos * xk
+            if d < 5:
+                b[d, 0] += xk * y0
+                b[d, 1] += xk * y1
+                b[d, 2] += xk * y2
+            xk *= x
+        g[1, 0] += xk
+        xp = max(x, 0.0)  # the jumps' right-hand sides, as _corner_basis
+        for a, pa in ((7, xp), (5, xp * xp), (6, xp * xp * xp)):
             b[a, 0] += pa * y0
             b[a, 1] += pa * y1
             b[a, 2] += pa * y2
@@ -1276,7 +1287,10 @@ def _corner_window(tau_all, n_all, points, mask, j, alo, ahi, left, right, noise
         inv[d] = inv[d - 1] / scale
     for a in range(8):
         for c in range(a + 1):
-            g[a, c] = raw[a, c] * inv[_POW[a]] * inv[_POW[c]]
+            d = _POW[a] + _POW[c]
+            jump = a >= 5 or c >= 5  # a power sum of x+
+            v = raw[2, d] if jump else (raw[0, d] if d < 8 else raw[1, 0])
+            g[a, c] = v * inv[_POW[a]] * inv[_POW[c]]
             g[c, a] = g[a, c]
         for c in range(3):
             bb[a, c] = rawb[a, c] * inv[_POW[a]]

@@ -31,8 +31,9 @@ the benchmark's own windows.
 
 Offline, each sample also gets the automatic corner test
 (:func:`mlsstream.local.corner_statistic`), grown as the kernel grows it:
-every sample it adds to its sums costs :data:`PER_CORNER_SAMPLE` = 137 (the
-8 basis functions, the 36 Gram and 24 right-hand-side products), and every
+every sample it adds to its sums costs :data:`PER_CORNER_SAMPLE` = 94 (the
+powers of x up to the 8th, the 17 power sums the Gram matrix is made of, and the
+24 right-hand-side products), and every
 window it tests :data:`PER_CORNER_WINDOW` = 940 (the rescaling, and the
 Cholesky factors and solves of the corner model and of the nested test).
 Those counts come from the reference statistic's accepted half-widths
@@ -75,7 +76,7 @@ HAMPEL_PER_SAMPLE = 36
 #: Streaming: Hampel statistics of the new sample and of the window's edge samples.
 HAMPEL_PER_ESTIMATE = HAMPEL_PER_SAMPLE * (2 * HAMPEL_HALF + 1)
 PER_STILL_SAMPLE = 15
-PER_CORNER_SAMPLE = 137
+PER_CORNER_SAMPLE = 94
 PER_CORNER_WINDOW = 940
 PER_ITERATION_SAMPLE = 40
 PER_PROJECTION_SAMPLE = 166
