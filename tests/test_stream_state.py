@@ -236,7 +236,10 @@ def test_automatic_limits_follow_a_changing_rate_as_in_the_reference(seed, mode)
     for fast, ref in zip(*limits, strict=True):
         assert fast.keys() == ref.keys()
         for key in fast:
-            assert fast[key] == pytest.approx(ref[key], rel=1e-12), key
+            if ref[key] is None:  # no interval before the second measured sample
+                assert fast[key] is None, key
+            else:
+                assert fast[key] == pytest.approx(ref[key], rel=1e-12), key
 
 
 @pytest.mark.parametrize(("mode", "lag"), [("causal", 0.0), ("fixed-lag", 0.5), ("offline", 0.0)])
