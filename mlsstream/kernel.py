@@ -38,6 +38,7 @@ from mlsstream.config import (
 )
 from mlsstream.local import (
     AGREEMENT_MAX_GAIN,
+    BRIDGE_SPEED_SAMPLES,
     CORNER_CHI2,
     CORNER_FULL_NULL,
     CORNER_MIN_SIDE,
@@ -1668,7 +1669,7 @@ def _implausible_bridge(out, times, points, mask, k, n, noise, small):
         m = 0
         if a >= 0:
             i = a
-            while i >= 0 and m < HAMPEL_HALF + 2:
+            while i >= 0 and m < BRIDGE_SPEED_SAMPLES:
                 if mask[i] == 0.0:
                     side[m] = i
                     m += 1
@@ -1678,7 +1679,7 @@ def _implausible_bridge(out, times, points, mask, k, n, noise, small):
             ref = int(side[m - 1])
         else:
             i = b
-            while i < n and m < HAMPEL_HALF + 2:
+            while i < n and m < BRIDGE_SPEED_SAMPLES:
                 if mask[i] == 0.0:
                     side[m] = i
                     m += 1
@@ -1728,7 +1729,7 @@ def _implausible(out, points, k, rows):
 
 def _tuning() -> tuple[float, ...]:
     return (
-        GAMMA, AGREEMENT_MAX_GAIN, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
+        GAMMA, AGREEMENT_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
         NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
         WINDOW_SCALES, TIME_EPS, MAX_TIME_SCALE, MAX_GAP, AUTO_SCALE_INTERVALS,
         AUTO_GAP_INTERVALS, INTERVAL_HISTORY, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,

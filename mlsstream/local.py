@@ -76,6 +76,9 @@ HAMPEL_HALF = 2
 #: tested: it has nothing close to be compared with.  Tested, it was taken for a spike
 #: whenever the tracker moved during the dropout, and causal output jumped 2 cm.
 HAMPEL_GAP = 2.0
+#: A bridge past the last measured sample may stray twice as far as the median speed of
+#: this many nearest measured samples carries it (see :func:`implausible_bridge`).
+BRIDGE_SPEED_SAMPLES = 4
 
 #: Offline, a larger time scale must also agree at the query with the smaller one it would
 #: replace (:func:`agreement`), when that one is at least as precise as a raw sample (a
@@ -238,11 +241,11 @@ def outliers(
             continue
         others = [j for j in range(a, b) if j != i]
         nearest = min(abs(times[j] - times[i]) for j in others)
-        if nearest > HAMPEL_GAP * float(np.median(np.diff(times[others]))) + TIME_EPS:
+        interval = float(np.median(np.diff(times[others])))
+        if nearest > HAMPEL_GAP * interval + TIME_EPS:
             continue
         medians[i] = np.median(points[a:b], axis=0)
         steps = np.linalg.norm(np.diff(points[others], axis=0), axis=1)
-        interval = float(np.median(np.diff(times[others])))
         offset = abs(times[i] - float(np.median(times[a:b])))
         allow = float(np.median(steps)) * max(1.0, offset / interval)
         mask[i] = np.linalg.norm(points[i] - medians[i]) > base + allow
@@ -462,7 +465,8 @@ def implausible_bridge(
         guess = (1.0 - f) * points[a] + f * points[b]
         allow = 0.5 * float(np.linalg.norm(points[b] - points[a])) + base
     else:
-        side = before[-HAMPEL_HALF - 2 :] if before.size else after[: HAMPEL_HALF + 2]
+        n = BRIDGE_SPEED_SAMPLES
+        side = before[-n:] if before.size else after[:n]
         ref = side[-1] if before.size else side[0]
         guess = points[ref].copy()
         speed = 0.0

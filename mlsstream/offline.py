@@ -150,30 +150,29 @@ def smooth_timed(
     noises: dict[str, float] = {}
     scale_stats: dict[str, dict[str, float]] = {}
     limits: dict[str, dict[str, float | None]] = {}
-    base = cfg
     for tid, rows in by_tracker.items():
         good, missing = _valid_rows(t, p, np.asarray(rows), flags, counts)
         if good.size == 0:
             continue
         tg, pg = t[good], p[good]
-        noise = base.noise if base.noise is not None else impl.noise(tg, pg)
+        noise = cfg.noise if cfg.noise is not None else impl.noise(tg, pg)
         noises[tid] = noise
         # The automatic limits follow the tracker's sampling interval.
         interval = float(np.median(np.diff(tg))) if tg.size > 1 else None
-        cfg = base.for_interval(interval)
+        tcfg = cfg.for_interval(interval)  # this tracker's config
         limits[tid] = {
             "interval": interval,
-            "max_time_scale": cfg.max_time_scale,
-            "max_gap": cfg.max_gap,
+            "max_time_scale": tcfg.max_time_scale,
+            "max_gap": tcfg.max_gap,
         }
         used_scales, used_bw = [], []
         # Segments: split where the gap exceeds max_gap.
-        breaks = np.flatnonzero(np.diff(tg) > cfg.max_gap + TIME_EPS) + 1
+        breaks = np.flatnonzero(np.diff(tg) > tcfg.max_gap + TIME_EPS) + 1
         for seg in np.split(np.arange(good.size), breaks):
             counts["segments"] += 1
             flags[good[seg[0]]] |= int(Flag.SEGMENT_START)
             ts, ps = tg[seg], pg[seg]
-            seg_out, seg_flags, seg_scales, seg_bw = impl.segment(ts, ps, noise=noise, config=cfg)
+            seg_out, seg_flags, seg_scales, seg_bw = impl.segment(ts, ps, noise=noise, config=tcfg)
             rows_out = good[seg]
             out[rows_out] = seg_out
             flags[rows_out] |= seg_flags
@@ -183,7 +182,7 @@ def smooth_timed(
             counts["fallbacks"] += int(np.count_nonzero(seg_flags & _FALLBACKS))
             counts["corners"] += int(np.count_nonzero(seg_flags & int(Flag.CORNER)))
         for row in missing:
-            bridged = _bridge(tg, pg, float(t[row]), noise, cfg, impl)
+            bridged = _bridge(tg, pg, float(t[row]), noise, tcfg, impl)
             if bridged is not None:
                 out[row] = bridged[0]
                 flags[row] |= bridged[1]
