@@ -45,6 +45,7 @@ from mlsstream.local import (
     CORNER_REACH,
     CORNER_SEP,
     CORNER_SPANS,
+    EXTRAPOLATION_MAX_GAIN,
     GAMMA,
     HAMPEL_GAP,
     HAMPEL_HALF,
@@ -277,10 +278,11 @@ def _chol_solve(lmat, rhs, n, ncol, out, small):
 
 
 @_jit
-def _poly_fit(x, y, ncols, w, n, degree, scale, x0, coef, small):
-    """Kernel twin of mls._poly_fit: ``y[c, :n]`` against powers of ``x / scale``.
+def _poly_fit(x, shift, y, ncols, w, n, degree, scale, x0, tangent, coef, small):
+    """Kernel twin of mls._poly_fit: ``y[c, :n]`` against powers of ``(x - shift) / scale``.
 
-    Returns (degree used, gain); coefficients into ``coef[:, c]``.
+    Returns (degree used, gain); coefficients into ``coef[:, c]``.  ``tangent``:
+    the gain is that of the tangent at 0 evaluated at ``x0`` (mls._poly_powers).
     """
     m = small[_M]
     rhs = small[_RHS]
@@ -295,7 +297,7 @@ def _poly_fit(x, y, ncols, w, n, degree, scale, x0, coef, small):
             for c in range(ncols):
                 rhs[a, c] = 0.0
         for i in range(n):
-            xs = x[i] / scale
+            xs = (x[i] - shift) / scale
             pw[0] = 1.0
             for a in range(1, nc):
                 pw[a] = pw[a - 1] * xs
@@ -317,15 +319,11 @@ def _poly_fit(x, y, ncols, w, n, degree, scale, x0, coef, small):
             _chol_solve(lmat, rhs, nc, ncols, coef, small)
             # gain: z = m^-1 powers(x0); ell_i = w_i * (v_i . z)
             e = small[_E]
-            xs0 = x0 / scale
-            pv = 1.0
-            for a in range(nc):
-                e[a, 0] = pv
-                pv *= xs0
+            _poly_powers(x0, nc, scale, tangent, e)
             _chol_solve(lmat, e, nc, 1, sol, small)
             gain = 0.0
             for i in range(n):
-                xs = x[i] / scale
+                xs = (x[i] - shift) / scale
                 acc = 0.0
                 pv = 1.0
                 for a in range(nc):
@@ -335,6 +333,16 @@ def _poly_fit(x, y, ncols, w, n, degree, scale, x0, coef, small):
                 gain += ell * ell
             return deg, gain
     return 0, 0.0  # unreachable
+
+
+@_jit
+def _poly_powers(x, nc, scale, tangent, e):
+    """Kernel twin of mls._poly_powers, into ``e[:nc, 0]``."""
+    xs = x / scale
+    pv = 1.0
+    for a in range(nc):
+        e[a, 0] = pv if not tangent or a < 2 else 0.0
+        pv *= xs
 
 
 @_jit
@@ -391,11 +399,13 @@ def _centroid_covariance(p, n, w, cov):
 
 @_jit
 def _project(
-    p, n, r, s, base, tau, degree, time_degree, cross_time, tol, max_iter, out, rows, small
-):
+    p, n, r, s, base, tau, degree, time_degree, cross_time, tangent, end, tol, max_iter, out,
+    rows, small,
+):  # fmt: skip
     """Kernel twin of mls.project with weights, times and ``init``.  Returns (flags, gain, residual).
 
-    ``cross_time``: mls.project's ``cross_on_time``.
+    ``cross_time``: mls.project's ``cross_on_time``; ``tangent``, ``end``: its
+    ``time_end`` (on the axis of ``tau``, the query at 0), when the query lies beyond it.
 
     small[_LINE] rows 0 and 1 hold the warm-start line (origin, direction; a
     zero direction means none) on entry and the fitted line on exit.
@@ -491,36 +501,49 @@ def _project(
         t_along[0, i] = dx * u0 + dy * u1 + dz * u2
         cross[0, i] = dx * e20 + dy * e21 + dz * e22
         cross[1, i] = dx * e30 + dy * e31 + dz * e32
+    # the fits' time axis: 0 at the query, or (extrapolating) at the data's end
+    origin = end if tangent else 0.0
+    at = 0.0 - end if tangent else 0.0
     tscale = 1e-12
     for i in range(n):
         if base[i] > 0.0:
-            tscale = max(tscale, abs(tau[i]))
+            tscale = max(tscale, abs(tau[i] - origin))
     tcoef = small[_TCOEF]
     coef = small[_COEF]
-    tused, gain_along = _poly_fit(tau, t_along, 1, w, n, time_degree, tscale, 0.0, tcoef, small)
+    tused, gain_along = _poly_fit(
+        tau, origin, t_along, 1, w, n, time_degree, tscale, at, tangent, tcoef, small
+    )
     if tused < time_degree:
         flags |= _F_DEGREE
-    t_star = tcoef[0, 0]
-    # cross-track regressor: time (at 0) or the along-line coordinate (at t*)
+    e = small[_E]
+    _poly_powers(at, tused + 1, tscale, tangent, e)
+    t_star = 0.0
+    for a in range(tused + 1):
+        t_star += e[a, 0] * tcoef[a, 0]
+    # cross-track regressor: time (at the query) or the along-line coordinate (at t*)
     if cross_time:
         xreg = tau
+        xshift = origin
         xscale = tscale
-        x0 = 0.0
+        x0 = at
+        xtan = tangent
     else:
         xreg = t_along[0]
+        xshift = 0.0
         xscale = s
         x0 = t_star
-    used, gain_cross = _poly_fit(xreg, cross, 2, w, n, degree, xscale, x0, coef, small)
+        xtan = False
+    used, gain_cross = _poly_fit(
+        xreg, xshift, cross, 2, w, n, degree, xscale, x0, xtan, coef, small
+    )
     if used < degree:
         flags |= _F_DEGREE
-    xs = x0 / xscale
+    _poly_powers(x0, used + 1, xscale, xtan, e)
     v = 0.0
     ww = 0.0
-    pv = 1.0
     for a in range(used + 1):
-        v += pv * coef[a, 0]
-        ww += pv * coef[a, 1]
-        pv *= xs
+        v += e[a, 0] * coef[a, 0]
+        ww += e[a, 0] * coef[a, 1]
     out[0] = qx + t_star * u0 + v * e20 + ww * e30
     out[1] = qy + t_star * u1 + v * e21 + ww * e31
     out[2] = qz + t_star * u2 + v * e22 + ww * e32
@@ -528,7 +551,7 @@ def _project(
     sw = 0.0
     acc = 0.0
     for i in range(n):
-        xi = xreg[i] / xscale
+        xi = (xreg[i] - xshift) / xscale
         cv = 0.0
         cw = 0.0
         pv = 1.0
@@ -536,7 +559,7 @@ def _project(
             cv += pv * coef[a, 0]
             cw += pv * coef[a, 1]
             pv *= xi
-        ti = tau[i] / tscale
+        ti = (tau[i] - origin) / tscale
         ca = 0.0
         pv = 1.0
         for a in range(tused + 1):
@@ -912,11 +935,16 @@ def _select(
     time_degree,
     cross_time,
     virtual,
+    has_end,
+    end,
     out,
     rows,
     small,
 ):
-    """Kernel twin of mlsstream.local._select.  Returns (found, flags, time_scale, bandwidth, gain)."""
+    """Kernel twin of mlsstream.local._select.  Returns (found, flags, time_scale, bandwidth, gain).
+
+    ``has_end``, ``end``: extrapolating past the last measured sample, at ``end``.
+    """
     wt = rows[_WT]
     mask = rows[_MASK]
     vec = small[_VEC]
@@ -943,6 +971,12 @@ def _select(
     prev_sw2 = 0.0
     d2 = rows[_D2]
     ranges = small[_WR]
+    if has_end:
+        judge = EXTRAPOLATION_MAX_GAIN
+    elif cross_time and not virtual:
+        judge = AGREEMENT_MAX_GAIN
+    else:
+        judge = -1.0
     h = h0
     level = -1
     first = True
@@ -1006,7 +1040,9 @@ def _select(
             tau_all[lo:hi],
             degree,
             time_degree,
-            cross_time,
+            cross_time or virtual,
+            has_end,
+            end,
             DEFAULT_TOL,
             DEFAULT_MAX_ITER,
             cand,
@@ -1015,8 +1051,8 @@ def _select(
         )
         if have_prev:
             accept = _acceptance(residual, noise, sw * sw / sw2, gamma)
-            # offline, a larger scale must also agree at the query (see local.AGREEMENT_MAX_GAIN)
-            if cross_time and not virtual and prev_gain <= AGREEMENT_MAX_GAIN:
+            # a larger scale must also agree at the query (see local._select)
+            if prev_gain <= judge:
                 dd = (cand[0] - prev[0]) ** 2 + (cand[1] - prev[1]) ** 2 + (cand[2] - prev[2]) ** 2
                 accept = min(accept, _agreement(dd, noise, prev_gain - gain, prev_gain, gamma))
             alive, mix_h, mix_s, mix_gain, flags_out = _soft_step(
@@ -1534,10 +1570,14 @@ def _estimate(
         last = max_scale * (1 + 1e-12)
     tau_all = rows[_TAU]
     ahead = False
+    end = -np.inf  # the last measured sample's tau (see local.estimate)
     for i in range(n_all):
         tau_all[i] = times[i] - tk
-        if mask[i] == 0.0 and tau_all[i] > 0.0:
-            ahead = True
+        if mask[i] == 0.0:
+            if tau_all[i] > 0.0:
+                ahead = True
+            end = max(end, tau_all[i])
+    has_end = virtual and not ahead and end > -np.inf
     if noise > 0.0 and not virtual and cross_time:  # offline only, as local.estimate
         j, le, ri = _find_corner(
             tau_all, n_all, points, mask, k, noise, gamma, rows, small, corners, offset
@@ -1550,10 +1590,6 @@ def _estimate(
             return flags_out, hs / WINDOW_SCALES, floor, gain
     tdeg = time_degree
     deg = degree
-    if virtual and not ahead:  # extrapolation: constant velocity at most (see local.estimate)
-        tdeg = min(time_degree, 1)
-        if cross_time:
-            deg = min(degree, 1)
     nsides = 3 if 0 < k < n_all - 1 and not virtual else 1
     if bandwidth <= 0.0:  # each family's window spread, from one distance per sample
         d2 = rows[_D2]
@@ -1587,6 +1623,8 @@ def _estimate(
             tdeg if side == 0 else min(tdeg, SIDE_DEGREE),
             cross_time,
             virtual,
+            has_end,
+            end,
             pts[nfound],
             rows,
             small,
@@ -1729,7 +1767,7 @@ def _implausible(out, points, k, rows):
 
 def _tuning() -> tuple[float, ...]:
     return (
-        GAMMA, AGREEMENT_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
+        GAMMA, AGREEMENT_MAX_GAIN, EXTRAPOLATION_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
         NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
         WINDOW_SCALES, TIME_EPS, MAX_TIME_SCALE, MAX_GAP, AUTO_SCALE_INTERVALS,
         AUTO_GAP_INTERVALS, INTERVAL_HISTORY, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,

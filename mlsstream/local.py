@@ -88,6 +88,13 @@ BRIDGE_SPEED_SAMPLES = 4
 #: on the jittered timestamps).  Streaming, it was measured to stop the ladder early on
 #: still segments too (causal still jitter +45 %), so it is not used there.
 AGREEMENT_MAX_GAIN = 3.0
+#: In every mode, a scale extrapolating a dropout (nothing measured after it) must agree
+#: with the smaller one too, when that one's gain is at most this (its error about 1.8
+#: raw samples').  The residual test cannot see a bias where nothing is measured.  On the
+#: gap case over 12 seeds (fixed lag 50 ms), the gap RMSE averaged 2.17 noise sigmas
+#: without the test and 1.86 with it; without this bound, a wild estimate at the smallest
+#: scale (gain 51) rejected the better larger ones (2.07).
+EXTRAPOLATION_MAX_GAIN = 10.0
 
 #: One-sided estimates join the fusion when their variance is below this many times the
 #: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
@@ -361,13 +368,12 @@ def estimate(
     sides = (0, -1, 1) if 0 < k < times.size - 1 and not virtual else (0,)
     found = []
     # Bridging a dropout with no measured sample after it is extrapolation: a quadratic
-    # in time runs away within a few of its window lengths, constant velocity does not.
-    # (The same holds for cross-track coordinates fitted against time, offline.)
-    extrapolating = virtual and not np.any(keep & (tau_all > 0.0))
+    # in time runs away within a few of its window lengths, so the fits against time
+    # are continued by their tangent at the last measured sample (constant velocity).
+    end = None
+    if virtual and not np.any(keep & (tau_all > 0.0)) and keep.any():
+        end = float(tau_all[keep][-1])
     tdeg, deg = config.fit_time_degree, config.fit_degree
-    if extrapolating:
-        tdeg = min(tdeg, 1)
-        deg = min(deg, 1) if config.cross_on_time else deg
     shared = 0  # ladder levels whose two-sided time weights exist (work counters only)
     for side in sides:
         est = _select(
@@ -385,6 +391,7 @@ def estimate(
             tdeg if side == 0 else min(tdeg, SIDE_DEGREE),
             virtual,
             shared,
+            end,
         )
         if side == 0:
             shared = len(scales) if est is None else est.work[5]
@@ -500,7 +507,7 @@ def implausible_replacement(
 
 def _select(
     tau_all, points, keep, query, scales, side, noise, floor, gamma, config, deg, tdeg, virtual,
-    shared=0,
+    shared=0, end=None,
 ):  # fmt: skip
     """Soft selection of the time scale for one window family.
 
@@ -510,7 +517,9 @@ def _select(
     probability that scale j is the last one accepted, so it moves continuously with
     the data.  Returns a LocalEstimate, or None when no scale reaches a measured sample.
     ``shared``: the ladder levels whose two-sided time weights the kernel has kept
-    (counted in ``work`` only; the weights are the same).
+    (counted in ``work`` only; the weights are the same).  ``end``: extrapolating a
+    dropout, the last measured sample's time (seconds from the query, negative): the
+    fits against time continue by their tangents there (:func:`mlsstream.mls.project`).
     """
     point = np.zeros(3)
     flags = Flag(0)
@@ -519,6 +528,14 @@ def _select(
     prev: tuple[FloatArray, Flag, float, float, float] | None = None
     init: Frame | None = None
     projections = iterations = fitted = iterated = weighted = levels = 0
+    # A larger scale must also agree at the query with the smaller one it would replace,
+    # when that one's gain is at most ``judge``: offline, and extrapolating in every mode.
+    if end is not None:
+        judge = EXTRAPOLATION_MAX_GAIN
+    elif config.cross_on_time and not virtual:
+        judge = AGREEMENT_MAX_GAIN
+    else:
+        judge = -1.0
     for level, h in enumerate(scales):
         levels = level + 1
         edge = WINDOW_SCALES * h + TIME_EPS
@@ -548,7 +565,8 @@ def _select(
             times=tau,
             query_time=0.0,
             time_degree=tdeg,
-            cross_on_time=config.cross_on_time,
+            cross_on_time=config.cross_on_time or virtual,
+            time_end=end,
             init=init,
         )
         projections += 1
@@ -558,8 +576,7 @@ def _select(
         if not res.flags & Flag.FALLBACK_MEAN:
             init = res.frame  # warm start of the next, larger scale
         accept = 1.0 if prev is None else acceptance(res.residual, noise, w, gamma)
-        trusted = prev is not None and prev[4] <= AGREEMENT_MAX_GAIN
-        if trusted and config.cross_on_time and not virtual:  # offline: agree at the query too
+        if prev is not None and prev[4] <= judge:  # agree at the query too
             diff = res.point - prev[0]
             accept = min(accept, agreement(diff, noise, prev[4] - res.gain, prev[4], gamma))
         if prev is not None:

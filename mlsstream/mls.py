@@ -258,7 +258,13 @@ def _powell_line(
 
 
 def _poly_fit(
-    x: FloatArray, y: FloatArray, w: FloatArray, degree: int, scale: float, x0: float = 0.0
+    x: FloatArray,
+    y: FloatArray,
+    w: FloatArray,
+    degree: int,
+    scale: float,
+    x0: float = 0.0,
+    tangent: bool = False,
 ) -> tuple[FloatArray, int, float]:
     """Weighted least-squares polynomial fit of ``y`` (n, k) on ``x`` (n,), by normal equations.
 
@@ -268,7 +274,8 @@ def _poly_fit(
     ``1e-12`` of its largest); and the noise gain of the fit evaluated at
     ``x0``: the sum of squared equivalent-kernel weights, so that for
     independent noise of variance ``sigma**2`` in ``y`` the fitted value at
-    ``x0`` has variance ``sigma**2 * gain``.
+    ``x0`` has variance ``sigma**2 * gain``.  With ``tangent`` the value is
+    taken on the fit's tangent at ``x = 0`` instead (:func:`_poly_powers`).
     """
     xs = x / scale
     for deg in range(degree, -1, -1):
@@ -278,7 +285,7 @@ def _poly_fit(
         ev = np.linalg.eigvalsh(m)
         if deg == 0 or ev[0] > _RCOND * ev[-1]:
             coef = np.linalg.solve(m, vw.T @ y)
-            z = np.linalg.solve(m, (x0 / scale) ** np.arange(deg + 1))
+            z = np.linalg.solve(m, _poly_powers(x0, deg, scale, tangent))
             ell = vw @ z
             return coef, deg, float(ell @ ell)
     raise AssertionError("a degree-0 weighted fit is never rank deficient")  # pragma: no cover
@@ -289,10 +296,27 @@ def _poly_values(coef: FloatArray, x: FloatArray, scale: float) -> FloatArray:
     return np.vander(x / scale, coef.shape[0], increasing=True) @ coef
 
 
-def _poly_eval(coef: FloatArray, x: float, scale: float) -> FloatArray:
-    """Evaluate coefficients from :func:`_poly_fit` at ``x`` (same units as the fit's x)."""
-    powers = (x / scale) ** np.arange(coef.shape[0])
-    return powers @ coef
+def _poly_powers(x: float, degree: int, scale: float, tangent: bool = False) -> FloatArray:
+    """The row that evaluates a fit's coefficients (powers of ``x / scale``) at ``x``.
+
+    With ``tangent``, the value at ``x`` of the polynomial's tangent at 0,
+    ``c(0) + c'(0) x``: the row ``1, x / scale, 0, ..``.  Beyond the last
+    measured sample a polynomial in time runs away within a few window lengths
+    (a quadratic's curvature term grows with the square of the distance); its
+    tangent continues the motion at the velocity fitted where the data end.
+    """
+    if tangent:
+        row = np.zeros(degree + 1)
+        row[0] = 1.0
+        row[1:2] = x / scale
+        return row
+    return (x / scale) ** np.arange(degree + 1)
+
+
+def _poly_eval(coef: FloatArray, x: float, scale: float, tangent: bool = False) -> FloatArray:
+    """Evaluate coefficients from :func:`_poly_fit` at ``x`` (same units as the fit's x),
+    or with ``tangent`` their tangent at 0 there (:func:`_poly_powers`)."""
+    return _poly_powers(x, coef.shape[0] - 1, scale, tangent) @ coef
 
 
 def project(
@@ -306,6 +330,7 @@ def project(
     query_time: float | None = None,
     time_degree: int = 1,
     cross_on_time: bool = False,
+    time_end: float | None = None,
     solver: Solver = "fast",
     init: Frame | None = None,
     tol: float = DEFAULT_TOL,
@@ -339,6 +364,12 @@ def project(
         (degree ``degree``) and evaluate every coordinate at ``query_time``,
         instead of fitting them against the (noisy) along-line coordinate
         and evaluating at ``t*``.
+    time_end : float, optional
+        Seconds, on the axis of ``times``: the time of the last measured
+        sample, when ``query_time`` lies beyond it (bridging a dropout with
+        nothing measured after it).  The fits against time are then continued
+        by their tangent at ``time_end`` (constant velocity), not evaluated
+        as polynomials, which run away outside their data.
     solver : {"fast", "powell"}
         Reference-line solver (see the module notes).
     init : Frame, optional
@@ -375,7 +406,12 @@ def project(
         raise ConfigError(f"solver must be 'fast' or 'powell', got {solver!r}")
     base = None if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
     timed = times is not None and query_time is not None
-    tau = None if not timed else np.asarray(times, dtype=np.float64).reshape(-1) - query_time
+    # The time axis of the fits: 0 at the query, or (extrapolating) at the data's end,
+    # where the fits are continued by their tangents; ``at`` is the query on it.
+    tangent = timed and time_end is not None and time_end < query_time
+    origin = time_end if tangent else query_time
+    at = query_time - origin if tangent else 0.0
+    tau = None if not timed else np.asarray(times, dtype=np.float64).reshape(-1) - origin
 
     if base is not None:
         keep = base > 0.0
@@ -434,18 +470,21 @@ def project(
     gain_along = 1.0
     if tau is not None:
         tscale = max(float(np.max(np.abs(tau))), 1e-12)
-        tcoef, tused, gain_along = _poly_fit(tau, t_along[:, None], w, time_degree, tscale)
+        tcoef, tused, gain_along = _poly_fit(
+            tau, t_along[:, None], w, time_degree, tscale, at, tangent
+        )
         if tused < time_degree:
             flags |= Flag.FALLBACK_DEGREE
-        t_star = float(tcoef[0, 0])
+        t_star = float(_poly_eval(tcoef, at, tscale, tangent)[0])
     on_time = cross_on_time and tau is not None
-    # The cross-track regressor: time (evaluated at the query time, 0) or the along-line
+    # The cross-track regressor: time (evaluated at the query time) or the along-line
     # coordinate (evaluated at t*), with its scale.
-    x, xscale, x0 = (tau, tscale, 0.0) if on_time else (t_along, s, t_star)
-    coef, used, gain_cross = _poly_fit(x, cross, w, degree, xscale, x0)
+    x, xscale, x0 = (tau, tscale, at) if on_time else (t_along, s, t_star)
+    xtan = tangent and on_time
+    coef, used, gain_cross = _poly_fit(x, cross, w, degree, xscale, x0, xtan)
     if used < degree:
         flags |= Flag.FALLBACK_DEGREE
-    vw = _poly_eval(coef, x0, xscale)
+    vw = _poly_eval(coef, x0, xscale, xtan)
     point = q + t_star * u + vw[0] * e2 + vw[1] * e3
     gain = gain_along + 2.0 * gain_cross
     # Weighted mean squared residual of the points about the fitted local curve.

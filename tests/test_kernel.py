@@ -103,6 +103,22 @@ def test_a_bridged_dropout_equals_the_reference():
         _compare(tw, pw, k, local.robust_noise(t, p), _config(rng), virtual=True)
 
 
+def test_extrapolating_past_the_last_sample_equals_the_reference():
+    """Bridged times with nothing measured after them: the fits continue on their tangents
+    (mls.project's time_end) and larger scales must agree at the query."""
+    rng = np.random.default_rng(12)
+    for kind in ("helix", "turn", "line", "still"):
+        for _ in range(8):
+            n = int(rng.integers(4, 50))
+            t, p = _window(kind, rng, n)
+            t_missing = float(t[-1] + rng.uniform(0.001, 0.08))
+            tw, pw = with_guess(t, p, n, t_missing)
+            cfg = _config(rng)
+            if rng.random() < 0.5:
+                cfg = SmootherConfig(mode=str(rng.choice(["causal", "fixed-lag"])))
+            _compare(tw, pw, n, local.robust_noise(t, p), cfg, virtual=True)
+
+
 @pytest.mark.parametrize("mode", ["offline", "fixed-lag", "causal"])
 def test_recordings_with_spikes_dropouts_and_jitter_equal_the_reference(mode):
     """Whole recordings through the offline segment loop and the streaming kernel."""

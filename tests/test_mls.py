@@ -283,3 +283,50 @@ def test_cross_track_fit_on_time_reproduces_a_quartic_path_exactly():
         path, path[k], bandwidth=0.2, degree=4, times=tau, query_time=tau[k], time_degree=4
     )
     assert np.linalg.norm(on_along.point - path[k]) > 1e-6
+
+
+@pytest.mark.parametrize("deg", [1, 2, 3])
+def test_past_the_data_the_time_fits_continue_on_their_tangent(deg):
+    """Beyond ``time_end`` (a dropout with nothing measured after it) each coordinate
+    continues on its fitted polynomial's tangent at the last sample: noise-free positions
+    of a polynomial path extrapolate to ``p(te) + p'(te) (t - te)``, not to ``p(t)``."""
+    tau = np.linspace(-0.2, 0.0, 41)
+    a = np.array([[0.1, -0.3, 0.2], [0.8, 0.5, -0.4], [2.0, -3.0, 1.5], [-4.0, 6.0, 5.0]])
+
+    def path(t):
+        return sum(a[j] * np.asarray(t)[..., None] ** j for j in range(deg + 1))
+
+    def speed(t):
+        return sum(j * a[j] * t ** (j - 1) for j in range(1, deg + 1))
+
+    pts = path(tau)
+    for ahead in (0.01, 0.05, 0.1):
+        res = project(
+            pts,
+            pts[-1],
+            bandwidth=0.3,
+            degree=deg,
+            times=tau,
+            query_time=ahead,
+            time_degree=deg,
+            cross_on_time=True,
+            time_end=0.0,
+        )
+        np.testing.assert_allclose(res.point, pts[-1] + speed(0.0) * ahead, rtol=0, atol=1e-10)
+        assert res.residual < 1e-20
+        plain = project(
+            pts, pts[-1], bandwidth=0.3, degree=deg, times=tau, query_time=ahead,
+            time_degree=deg, cross_on_time=True,
+        )  # fmt: skip
+        np.testing.assert_allclose(plain.point, path(ahead), rtol=0, atol=1e-10)
+
+
+def test_time_end_at_or_after_the_query_changes_nothing(rng):
+    tau = np.sort(rng.uniform(-0.1, 0.1, 30))
+    pts = np.column_stack([tau, np.sin(5 * tau), tau**2]) + rng.normal(0, 0.001, (30, 3))
+    kw = {"bandwidth": 0.05, "degree": 2, "times": tau, "query_time": 0.0, "time_degree": 2}
+    plain = project(pts, pts[15], **kw)
+    for end in (0.0, 0.05):
+        res = project(pts, pts[15], time_end=end, **kw)
+        np.testing.assert_array_equal(res.point, plain.point)
+        assert res.gain == plain.gain

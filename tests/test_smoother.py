@@ -3,16 +3,24 @@
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mlsstream.bench.cases import make_synthetic, synthetic_specs
 from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
-from mlsstream.local import OFFLINE_SPREAD_BANDWIDTHS, SPREAD_BANDWIDTHS, spread_bandwidths
+from mlsstream.local import (
+    OFFLINE_SPREAD_BANDWIDTHS,
+    SPREAD_BANDWIDTHS,
+    estimate_noise,
+    spread_bandwidths,
+)
 from mlsstream.offline import smooth_timed
+from mlsstream.peers import kalman_cv
 from mlsstream.ring import RingBuffer
 from mlsstream.sample import Flag, Sample
 from mlsstream.smoother import StreamingSmoother
@@ -502,6 +510,33 @@ def test_a_100ms_dropout_is_bridged_and_flagged(mode, lag):
     assert all(res.flags[gap] & int(Flag.MISSING))
     assert res.counts["interpolated"] == len(gap)
     assert rms(res.points[gap] - clean[gap]) < 3 * SIGMA
+
+
+@pytest.mark.parametrize(("mode", "lag", "bound"), [("fixed-lag", 0.05, 2.2), ("causal", 0.0, 6.0)])
+def test_streaming_bridges_100ms_dropouts_better_than_a_constant_velocity_kalman(mode, lag, bound):
+    """Past the last sample the fits continue on their tangents and the scale must agree
+    at the query: on the benchmark's dropout case (lissajous, 2 mm noise, five 100 ms
+    dropouts), over four seeds, the gap RMSE is lower than that of the Kalman filter
+    predicting at constant velocity with the same lag (its benchmark defaults).  Before,
+    it was higher: fixed-lag 2.80 against 2.52 noise sigmas, causal 7.46 against 6.59."""
+    spec = next(s for s in synthetic_specs() if s.dropouts)
+    ours, theirs = [], []
+    for seed in range(4):
+        case = make_synthetic(replace(spec, seed=seed))
+        gap = case.gap
+
+        def gap_rmse(out, case=case, gap=gap):
+            return rms(out[gap] - case.truth[gap]) / case.sigma
+
+        res = smooth_timed(case.times, case.noisy, mode=mode, lag=lag)
+        assert np.all(res.flags[gap] & int(Flag.INTERPOLATED))
+        ours.append(gap_rmse(res.points))
+        noise = estimate_noise(case.times[~gap], case.noisy[~gap])
+        lag_samples = round(lag * case.rate)
+        kalman = kalman_cv(case.times, case.noisy, q=1.0, sigma=noise, lag=lag_samples)
+        theirs.append(gap_rmse(kalman))
+    assert np.mean(ours) < np.mean(theirs)
+    assert np.mean(ours) < bound
 
 
 @pytest.mark.parametrize("engine", ["compiled", "reference"])
