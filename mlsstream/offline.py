@@ -63,6 +63,16 @@ def _check_inputs(times, points, trackers):
     return t, p, ids
 
 
+def _rows_by_tracker(ids: Sequence[str]) -> dict[str, npt.NDArray[np.int64]]:
+    """Each tracker's row indices (increasing), trackers in order of first appearance."""
+    if not ids:
+        return {}
+    keys, first, inverse = np.unique(np.asarray(ids), return_index=True, return_inverse=True)
+    order = np.argsort(inverse, kind="stable")
+    groups = np.split(order, np.cumsum(np.bincount(inverse, minlength=keys.size))[:-1])
+    return {str(keys[k]): groups[k].astype(np.int64) for k in np.argsort(first)}
+
+
 def _valid_rows(t: FloatArray, p: FloatArray, rows: npt.NDArray, flags, counts):
     """Of one tracker's rows: those with finite increasing time and a position, and the missing.
 
@@ -144,14 +154,11 @@ def smooth_timed(
         effective["limits"] = _stream(cfg, t, p, ids, out, flags, counts, engine)
         return TimedResult(out, flags, effective, counts)
 
-    by_tracker: dict[str, list[int]] = {}
-    for i, tid in enumerate(ids):
-        by_tracker.setdefault(tid, []).append(i)
     noises: dict[str, float] = {}
     scale_stats: dict[str, dict[str, float]] = {}
     limits: dict[str, dict[str, float | None]] = {}
-    for tid, rows in by_tracker.items():
-        good, missing = _valid_rows(t, p, np.asarray(rows), flags, counts)
+    for tid, rows in _rows_by_tracker(ids).items():
+        good, missing = _valid_rows(t, p, rows, flags, counts)
         if good.size == 0:
             continue
         tg, pg = t[good], p[good]
@@ -176,8 +183,8 @@ def smooth_timed(
             rows_out = good[seg]
             out[rows_out] = seg_out
             flags[rows_out] |= seg_flags
-            used_scales.extend(seg_scales)
-            used_bw.extend(seg_bw)
+            used_scales.append(seg_scales)
+            used_bw.append(seg_bw)
             counts["emitted"] += seg.size
             counts["fallbacks"] += int(np.count_nonzero(seg_flags & _FALLBACKS))
             counts["corners"] += int(np.count_nonzero(seg_flags & int(Flag.CORNER)))
@@ -188,11 +195,12 @@ def smooth_timed(
                 flags[row] |= bridged[1]
                 counts["interpolated"] += 1
         if used_scales:
+            scales = np.concatenate(used_scales)
             scale_stats[tid] = {
-                "time_scale_median": float(np.median(used_scales)),
-                "time_scale_min": float(np.min(used_scales)),
-                "time_scale_max": float(np.max(used_scales)),
-                "bandwidth_median": float(np.median(used_bw)),
+                "time_scale_median": float(np.median(scales)),
+                "time_scale_min": float(np.min(scales)),
+                "time_scale_max": float(np.max(scales)),
+                "bandwidth_median": float(np.median(np.concatenate(used_bw))),
             }
     effective["noise"] = noises
     effective["chosen"] = scale_stats
@@ -237,11 +245,8 @@ def _stream(cfg, t, p, ids, out, flags, counts, engine) -> dict[str, dict]:
     row the value the interleaved live stream would have emitted for it.
     """
     sm = StreamingSmoother(cfg, engine=engine)
-    by_tracker: dict[str, list[int]] = {}
-    for i, tid in enumerate(ids):
-        by_tracker.setdefault(tid, []).append(i)
-    for tid, rows in by_tracker.items():
-        idx = np.asarray(rows, dtype=np.int64)
+    by_tracker = _rows_by_tracker(ids)
+    for tid, idx in by_tracker.items():
         _valid_rows(t, p, idx, flags, counts)  # flags REJECTED and MISSING rows, as the smoother
         for block in (sm.update_block(t[idx], p[idx], tracker=tid, rows=idx), sm.flush_block(tid)):
             out[block.rows] = block.points
