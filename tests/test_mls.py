@@ -330,3 +330,25 @@ def test_time_end_at_or_after_the_query_changes_nothing(rng):
         res = project(pts, pts[15], time_end=end, **kw)
         np.testing.assert_array_equal(res.point, plain.point)
         assert res.gain == plain.gain
+
+
+def test_the_gain_of_a_tangent_extrapolation_is_its_noise_variance(rng):
+    """The gain reported past ``time_end`` is the variance (in noise variances, summed
+    over the axes) of the tangent's value, as the scale tests take it: checked against
+    2000 noise draws."""
+    tau = np.linspace(-0.12, 0.0, 25)
+    base = np.exp(-0.5 * ((tau - 0.03) / 0.05) ** 2)
+    path = np.column_stack([0.5 * tau, 0.2 * np.sin(8 * tau), 0.3 * tau**2])
+    sigma = 0.001
+    kw = {"bandwidth": 0.5, "degree": 2, "weights": base, "times": tau, "query_time": 0.03}
+    kw |= {"time_degree": 2, "cross_on_time": True, "time_end": 0.0}
+    gains, points = [], []
+    for _ in range(2000):
+        pts = path + rng.normal(0.0, sigma, path.shape)
+        res = project(pts, pts[-1], **kw)
+        gains.append(res.gain)
+        points.append(res.point)
+    spread = np.sum(np.var(np.array(points), axis=0)) / sigma**2
+    assert np.ptp(gains) < 0.01 * np.mean(gains)  # the spatial weights hardly move it
+    assert spread == pytest.approx(np.mean(gains), rel=0.1)
+    assert np.mean(gains) > 3.0  # an extrapolation is noisier than a raw sample
