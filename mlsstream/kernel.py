@@ -1588,8 +1588,6 @@ def _estimate(
             if mask[k] > 0.0:
                 flags_out |= _F_OUTLIER | _implausible(out, points, k, rows)
             return flags_out, hs / WINDOW_SCALES, floor, gain
-    tdeg = time_degree
-    deg = degree
     nsides = 3 if 0 < k < n_all - 1 and not virtual else 1
     if bandwidth <= 0.0:  # each family's window spread, from one distance per sample
         d2 = rows[_D2]
@@ -1619,8 +1617,8 @@ def _estimate(
             gamma,
             bandwidth,
             spread,
-            deg if side == 0 else min(deg, SIDE_DEGREE),
-            tdeg if side == 0 else min(tdeg, SIDE_DEGREE),
+            degree if side == 0 else min(degree, SIDE_DEGREE),
+            time_degree if side == 0 else min(time_degree, SIDE_DEGREE),
             cross_time,
             virtual,
             has_end,

@@ -91,9 +91,10 @@ AGREEMENT_MAX_GAIN = 3.0
 #: In every mode, a scale extrapolating a dropout (nothing measured after it) must agree
 #: with the smaller one too, when that one's gain is at most this (its error about 1.8
 #: raw samples').  The residual test cannot see a bias where nothing is measured.  On the
-#: gap case over 12 seeds (fixed lag 50 ms), the gap RMSE averaged 2.17 noise sigmas
-#: without the test and 1.86 with it; without this bound, a wild estimate at the smallest
-#: scale (gain 51) rejected the better larger ones (2.07).
+#: bridged rows of the benchmark's dropout case over 12 seeds (fixed lag 50 ms, each row
+#: estimated on its own window), the gap RMSE averaged 2.17 noise sigmas without the test
+#: and 1.86 with it; without this bound, a wild estimate at the smallest scale (gain 51)
+#: rejected the better larger ones (2.07).
 EXTRAPOLATION_MAX_GAIN = 10.0
 
 #: One-sided estimates join the fusion when their variance is below this many times the
@@ -565,6 +566,7 @@ def _select(
             times=tau,
             query_time=0.0,
             time_degree=tdeg,
+            # a bridged time has no measured position to project: every axis in time
             cross_on_time=config.cross_on_time or virtual,
             time_end=end,
             init=init,
