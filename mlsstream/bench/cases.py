@@ -416,8 +416,8 @@ def synthetic_specs(quick: bool = False) -> list[SyntheticSpec]:
 
 
 # ----------------------------------------------------------------- real recordings
-# TODO: switch these private readers to adapters/recordings.py (CSV/TUM/C3D readers,
-# written by the pipeline engineer) once it is on main.
+# Read with the project's recording adapters (adapters.recordings), as `mlsstream run`
+# and `replay` read them.
 
 
 def shared_data_dir() -> Path:
@@ -429,34 +429,39 @@ def shared_data_dir() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[3] / "shared" / "data"
 
 
+def _one_track(samples) -> tuple[FloatArray, FloatArray]:
+    """Times (s) and positions (m) of a recording holding one tracker."""
+    from adapters.recordings import split_tracks
+
+    (track,) = split_tracks(samples).values()
+    return track.times, track.points
+
+
 def _read_tum(path: Path) -> tuple[FloatArray, FloatArray]:
-    data = np.loadtxt(path, comments="#")
-    return data[:, 0], data[:, 1:4]
+    from adapters.recordings import iter_tum
+
+    return _one_track(iter_tum(path))
 
 
 def _read_quest_head(path: Path) -> tuple[FloatArray, FloatArray]:
-    import csv
+    from adapters.recordings import iter_csv
 
-    with path.open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    t = np.array([float(r["time"]) for r in rows])
-    p = np.array([[float(r["HeadPosX"]), float(r["HeadPosY"]), float(r["HeadPosZ"])] for r in rows])
-    return t, p
+    head = ("HeadPosX", "HeadPosY", "HeadPosZ")
+    return _one_track(iter_csv(path, time_column="time", position_columns=head))
 
 
 def _read_c3d(path: Path) -> tuple[float, list[str], FloatArray]:
-    """(rate, labels, points (frames, markers, 3) metres with NaN where occluded)."""
-    import ezc3d
+    """(rate, labels, points (frames, markers, 3) metres with NaN where occluded).
 
-    c = ezc3d.c3d(str(path))
-    rate = float(c["parameters"]["POINT"]["RATE"]["value"][0])
-    labels = list(c["parameters"]["POINT"]["LABELS"]["value"])
-    units = c["parameters"]["POINT"]["UNITS"]["value"][0].strip().lower()
-    pts = np.array(c["data"]["points"][:3], dtype=np.float64)  # (3, markers, frames)
-    resid = np.array(c["data"]["meta_points"]["residuals"])[0]  # (markers, frames)
-    pts[:, resid < 0] = np.nan
-    scale = {"m": 1.0, "mm": 1e-3, "cm": 1e-2}.get(units, 1.0)
-    return rate, labels, np.transpose(pts, (2, 1, 0)) * scale
+    The rate is the frame interval's inverse, to a microhertz (C3D stores it as a
+    float; the reader yields times).
+    """
+    from adapters.recordings import iter_c3d, split_tracks
+
+    tracks = split_tracks(iter_c3d(path))
+    labels = list(tracks)
+    rate = round(1.0 / float(np.median(np.diff(tracks[labels[0]].times))), 6)
+    return rate, labels, np.stack([tracks[label].points for label in labels], axis=1)
 
 
 def _still_from_truth(
