@@ -1137,6 +1137,8 @@ _HINGE = (0, 1, 2, 7, 5)
 _SHORT = (0, 1, 2, 3, 4, 7)  # the quartic alone as null, then the velocity jump
 _FULL = (0, 1, 2, 3, 4, 5, 6, 7)
 _POW = (0, 1, 2, 3, 4, 2, 3, 1)  # the degree of each basis function
+_SHARED = 3  # the leading basis functions that _HINGE, _SHORT and _FULL have in common
+assert _HINGE[:_SHARED] == _SHORT[:_SHARED] == _FULL[:_SHARED]
 
 
 @_jit
@@ -1190,11 +1192,13 @@ def _corner_gram(tau_all, points, mask, j, lo, hi, scale, knot, nb, small):
 
 
 @_jit
-def _subset_explained(idx, yy, small):
+def _subset_explained(idx, yy, small, first):
     """Least squares on the basis functions ``idx`` (a tuple) of small[_CG], small[_CB]:
     the Cholesky factor into small[_L] (as :func:`_cholesky`), the right-hand sides into
     small[_RHS], and in small[_SOL][:len(idx), 0] the explained sums of squares of each
     prefix of ``idx``: the running sums over the 3 columns of z**2, z = L^-1 b.
+    Rows before ``first`` are taken as done: a subset that begins as the last one did
+    (the same Gram matrix) shares them.
 
     Row by row, the factor's row i and then z's (forward substitution, the 3 columns
     side by side): the same operations as a factorisation followed by three solves, in
@@ -1205,8 +1209,8 @@ def _subset_explained(idx, yy, small):
     r = small[_RHS]
     lmat = small[_L]
     z = small[_SOL]
-    run = 0.0
-    for i in range(len(idx)):
+    run = z[first - 1, 0] if first > 0 else 0.0
+    for i in range(first, len(idx)):
         ii = idx[i]
         for j in range(i + 1):
             acc = g[ii, idx[j]]
@@ -1235,20 +1239,18 @@ def _subset_explained(idx, yy, small):
 @_jit
 def _hinge_rss(yy, small):
     """Residual sum of squares of the corner model from small[_CG], small[_CB] (8 columns)."""
-    _subset_explained(_HINGE, yy, small)
+    _subset_explained(_HINGE, yy, small, 0)
     return yy - small[_SOL][4, 0]
 
 
 @_jit
-def _corner_add(tau_all, points, mask, j, lo, hi, small):
+def _corner_add(tau_all, points, mask, j, lo, hi, g, b):
     """Add the measured samples lo..hi-1 to the unscaled sums of the corner test (basis
     in seconds from t_j, knot at t_j).  The Gram matrix of the basis is a matrix of power
-    sums: small[_CW] row 0 holds sum x**d (d = 0..7) and [1, 0] sum x**8, row 2 sum x+**d
+    sums: ``g`` row 0 holds sum x**d (d = 0..7) and [1, 0] sum x**8, row 2 sum x+**d
     (d = 0..7), since every product of two basis functions is a power of x, or of x+ when
-    one of them is a jump.  small[_CWB]: right-hand sides (columns 0..2); column 3, rows 0
+    one of them is a jump.  ``b``: right-hand sides (columns 0..2); column 3, rows 0
     to 3: sum of squared positions, number of samples, of them before j, after j."""
-    g = small[_CW]
-    b = small[_CWB]
     tj = tau_all[j]
     for i in range(lo, hi):
         if mask[i] > 0.0:
@@ -1263,61 +1265,66 @@ def _corner_add(tau_all, points, mask, j, lo, hi, small):
             b[2, 3] += 1.0
         elif i > j:
             b[3, 3] += 1.0
-        pos = 1.0 if x > 0.0 else 0.0
+        jump = x > 0.0  # x+ = max(x, 0): the jumps' sums gain nothing before the knot
         xk = 1.0
         for d in range(8):
             g[0, d] += xk
-            g[2, d] += pos * xk
+            if jump:
+                g[2, d] += xk
             if d < 5:
                 b[d, 0] += xk * y0
                 b[d, 1] += xk * y1
                 b[d, 2] += xk * y2
             xk *= x
         g[1, 0] += xk
-        xp = max(x, 0.0)  # the jumps' right-hand sides, as _corner_basis
-        for a, pa in ((7, xp), (5, xp * xp), (6, xp * xp * xp)):
-            b[a, 0] += pa * y0
-            b[a, 1] += pa * y1
-            b[a, 2] += pa * y2
+        if jump:
+            x2 = x * x
+            for a, pa in ((7, x), (5, x2), (6, x2 * x)):  # as _corner_basis
+                b[a, 0] += pa * y0
+                b[a, 1] += pa * y1
+                b[a, 2] += pa * y2
 
 
 @_jit
-def _corner_window(tau_all, n_all, points, mask, j, alo, ahi, left, right, noise, gamma, small):
+def _corner_sums_copy(src_g, src_b, dst_g, dst_b):
+    """Copy the entries of a slot pair of corner sums that _corner_add fills."""
+    for d in range(8):
+        dst_g[0, d] = src_g[0, d]
+        dst_g[2, d] = src_g[2, d]
+        dst_b[d, 0] = src_b[d, 0]
+        dst_b[d, 1] = src_b[d, 1]
+        dst_b[d, 2] = src_b[d, 2]
+    dst_g[1, 0] = src_g[1, 0]
+    for r in range(4):
+        dst_b[r, 3] = src_b[r, 3]
+
+
+@_jit
+def _corner_window(
+    tau_all, n_all, points, mask, j, alo, ahi, left, right, noise, gamma, small, acc, cand
+):
     """Kernel twin of local._corner_window: (0, drop), (1, 0.0) for too few samples on a
     side, (2, 0.0) for a misfit of the corner model.
 
     The window grows from an accepted one, samples alo..ahi-1, whose unscaled sums are
-    in small[_CR], small[_CRB]: only the new samples are added (into small[_CW],
-    small[_CWB]), and the basis is rescaled to [-1, 1] through its powers (every basis
+    in small[acc], small[acc + 1]: only the new samples are added (into small[cand],
+    small[cand + 1]), and the basis is rescaled to [-1, 1] through its powers (every basis
     function is homogeneous in x), which leaves the least-squares fits unchanged.
     """
     lo = max(0, j - left)
     hi = min(n_all, j + right + 1)
-    before = small[_CRB][2, 3]  # the accepted window's, then the new samples'
-    after = small[_CRB][3, 3]
-    for i in range(lo, alo):
-        if mask[i] == 0.0 and i != j:
-            if i < j:
-                before += 1.0
-            else:
-                after += 1.0
-    for i in range(ahi, hi):
-        if mask[i] == 0.0 and i != j:
-            if i < j:
-                before += 1.0
-            else:
-                after += 1.0
+    raw = small[cand]
+    rawb = small[cand + 1]
+    _corner_sums_copy(small[acc], small[acc + 1], raw, rawb)
+    _corner_add(tau_all, points, mask, j, lo, alo, raw, rawb)
+    _corner_add(tau_all, points, mask, j, ahi, hi, raw, rawb)
+    before = rawb[2, 3]  # measured samples on each side of j
+    after = rawb[3, 3]
     if min(before, after) < CORNER_MIN_SIDE:
         return 1, 0.0
-    small[_CW] = small[_CR]
-    small[_CWB] = small[_CRB]
-    _corner_add(tau_all, points, mask, j, lo, alo, small)
-    _corner_add(tau_all, points, mask, j, ahi, hi, small)
     scale = max(tau_all[j] - tau_all[lo], tau_all[hi - 1] - tau_all[j])
     g = small[_CG]
     bb = small[_CB]
-    raw = small[_CW]
-    rawb = small[_CWB]
     inv = small[_VEC][_Y]  # 1 / scale**d for degrees 0..7
     inv[0] = 1.0
     for d in range(1, 8):
@@ -1338,38 +1345,45 @@ def _corner_window(tau_all, n_all, points, mask, j, alo, ahi, left, right, noise
     if _hinge_rss(yy, small) > var * (dof + gamma * math.sqrt(2.0 * dof)):
         return 2, 0.0
     sol = small[_SOL]
+    # both begin 1, x, x**2, as the corner model does: its factor's first rows are theirs
     if min(before, after) >= CORNER_FULL_NULL:
-        _subset_explained(_FULL, yy, small)
+        _subset_explained(_FULL, yy, small, _SHARED)
         return 0, (sol[7, 0] - sol[6, 0]) / var
-    _subset_explained(_SHORT, yy, small)
+    _subset_explained(_SHORT, yy, small, _SHARED)
     return 0, (sol[5, 0] - sol[4, 0]) / var
 
 
 @_jit
 def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
-    """Kernel twin of local.corner_statistic: (statistic, samples before, after)."""
+    """Kernel twin of local.corner_statistic: (statistic, samples before, after).
+
+    The accepted window's sums and the candidate's are two slot pairs, _CR and _CW,
+    that trade roles when a candidate is accepted.
+    """
     best = 0.0
     left = 0
     right = 0
     grow_left = True
     grow_right = True
-    small[_CR] = 0.0  # no accepted window yet
-    small[_CRB] = 0.0
+    acc = _CR
+    cand = _CW
+    small[acc] = 0.0  # no accepted window yet
+    small[acc + 1] = 0.0
     for half in CORNER_SPANS:
         alo = max(0, j - left)
         ahi = min(n_all, j + right + 1) if left > 0 else alo
         if left == 0:
             code, drop = _corner_window(
-                tau_all, n_all, points, mask, j, alo, ahi, half, half, noise, gamma, small
-            )
+                tau_all, n_all, points, mask, j, alo, ahi, half, half, noise, gamma, small,
+                acc, cand,
+            )  # fmt: skip
             if code == 2:
                 break
             if code == 0:
                 best = drop
                 left = half
                 right = half
-                small[_CR] = small[_CW]
-                small[_CRB] = small[_CWB]
+                acc, cand = cand, acc
             continue
         for side in range(2):
             alo = max(0, j - left)
@@ -1379,8 +1393,9 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
                     grow_left = False
                     continue
                 code, drop = _corner_window(
-                    tau_all, n_all, points, mask, j, alo, ahi, half, right, noise, gamma, small
-                )
+                    tau_all, n_all, points, mask, j, alo, ahi, half, right, noise, gamma,
+                    small, acc, cand,
+                )  # fmt: skip
                 if code != 0:
                     grow_left = False
                     continue
@@ -1390,14 +1405,14 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
                     grow_right = False
                     continue
                 code, drop = _corner_window(
-                    tau_all, n_all, points, mask, j, alo, ahi, left, half, noise, gamma, small
-                )
+                    tau_all, n_all, points, mask, j, alo, ahi, left, half, noise, gamma,
+                    small, acc, cand,
+                )  # fmt: skip
                 if code != 0:
                     grow_right = False
                     continue
                 right = half
-            small[_CR] = small[_CW]
-            small[_CRB] = small[_CWB]
+            acc, cand = cand, acc
             best = max(best, drop)
         if not grow_left and not grow_right:
             break
