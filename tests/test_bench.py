@@ -269,19 +269,45 @@ def test_flop_model_counts_the_reference_work_of_each_mode():
 
 
 def test_flop_model_counts_the_offline_corner_test_as_the_kernel_grows_it():
-    from mlsstream.bench.flops import PER_CORNER_SAMPLE, PER_CORNER_WINDOW, corner_work
+    from mlsstream.bench.flops import (
+        PER_CORNER_FULL,
+        PER_CORNER_JUMP,
+        PER_CORNER_SAMPLE,
+        PER_CORNER_SHORT,
+        PER_CORNER_WINDOW,
+        CornerWork,
+        corner_work,
+    )
+    from mlsstream.local import CORNER_FULL_NULL
 
     largest = CORNER_SPANS[-1]
+    n_spans = len(CORNER_SPANS)
+    # windows whose both sides have CORNER_FULL_NULL samples get the full nested test
+    full_from = next(k for k, s in enumerate(CORNER_SPANS) if s >= CORNER_FULL_NULL)
     # a smooth path: both sides grow through every span, none fails
-    assert corner_work(largest, largest, 500, 1000) == (2 * largest + 1, 2 * len(CORNER_SPANS) - 1)
-    # the past stopped at the 4th span: one failed attempt at the 5th, whose samples were added
-    assert corner_work(CORNER_SPANS[3], largest, 500, 1000) == (
-        CORNER_SPANS[4] + largest + 1,
-        2 * len(CORNER_SPANS) - 1 - 1,
+    assert corner_work(largest, largest, 500, 1000) == CornerWork(
+        2 * largest + 1, largest, 2 * n_spans - 1, 2 * (n_spans - full_from) - 1, 2 * full_from
     )
-    # near the start the past ends with the recording: no failed attempt, clipped samples
-    assert corner_work(largest, largest, 10, 1000) == (10 + largest + 1, 2 * len(CORNER_SPANS) - 1)
-    assert corner_work(0, 0, 3, 1000) == (2 * CORNER_SPANS[0] + 1, 1)
+    # the past stopped at the 4th span: one failed attempt at the 5th, whose samples were added
+    stopped = corner_work(CORNER_SPANS[3], largest, 500, 1000)
+    assert (stopped.added, stopped.after, stopped.windows) == (
+        CORNER_SPANS[4] + largest + 1,
+        largest,
+        2 * n_spans - 1 - 1,
+    )
+    assert stopped.full + stopped.short == stopped.windows - 1
+    # near the start the past ends with the recording: no failed attempt, clipped samples,
+    # and too few past samples for the full test
+    near = corner_work(largest, largest, 10, 1000)
+    assert (near.added, near.windows, near.full) == (10 + largest + 1, 2 * n_spans - 1, 0)
+    assert corner_work(0, 0, 3, 1000) == CornerWork(
+        3 + CORNER_SPANS[0] + 1, CORNER_SPANS[0], 1, 0, 0
+    )
+    one = CornerWork(added=2, after=1, windows=3, full=1, short=2)
+    assert one.flops == (
+        2 * PER_CORNER_SAMPLE + PER_CORNER_JUMP + 3 * PER_CORNER_WINDOW
+        + PER_CORNER_FULL + 2 * PER_CORNER_SHORT
+    )  # fmt: skip
 
     from mlsstream.bench.flops import count_flops
     from mlsstream.config import SmootherConfig
@@ -292,5 +318,5 @@ def test_flop_model_counts_the_offline_corner_test_as_the_kernel_grows_it():
         0, 1e-3, (400, 3)
     )
     offline = count_flops(t, p, SmootherConfig(mode="offline", time_scale=h), queries=5)
-    smallest_corner_test = PER_CORNER_SAMPLE * (2 * CORNER_SPANS[0] + 1) + PER_CORNER_WINDOW
+    smallest_corner_test = corner_work(CORNER_SPANS[0], CORNER_SPANS[0], 200, 400).flops
     assert offline.flops > smallest_corner_test + 3 * 166 * offline.window / 2

@@ -30,14 +30,19 @@ reference implementation (:attr:`mlsstream.local.LocalEstimate.work`) run on
 the benchmark's own windows.
 
 Offline, each sample also gets the automatic corner test
-(:func:`mlsstream.local.corner_statistic`), grown as the kernel grows it:
-every sample it adds to its sums costs :data:`PER_CORNER_SAMPLE` = 94 (the
-powers of x up to the 8th, the 17 power sums the Gram matrix is made of, and the
-24 right-hand-side products), and every
-window it tests :data:`PER_CORNER_WINDOW` = 940 (the rescaling, and the
-Cholesky factors and solves of the corner model and of the nested test).
-Those counts come from the reference statistic's accepted half-widths
-(:func:`corner_work`).
+(:func:`mlsstream.local.corner_statistic`), grown as the kernel grows it
+(``kernel._corner_stat``).  Every sample it adds to its sums costs
+:data:`PER_CORNER_SAMPLE` = 59 (its offsets and squared norm, the powers of x up
+to the 8th and their 9 sums, the 15 right-hand-side products), and one after the
+query :data:`PER_CORNER_JUMP` = 28 more (the 8 sums of x+ powers, the 9 products
+of the jumps).  Every window tested costs :data:`PER_CORNER_WINDOW` = 279: the
+rescaling (105), the misfit threshold (8) and the corner model's Cholesky factor
+and solves (166).  An accepted window then completes the nested test's factor
+from the corner model's 3 shared rows: :data:`PER_CORNER_FULL` = 392 for 8 basis
+functions, :data:`PER_CORNER_SHORT` = 181 for 6 (fewer than
+``CORNER_FULL_NULL`` samples on a side).  A factor row ``i`` with its three
+solves costs ``i**2 + 8 i + 11``.  The windows come from the reference
+statistic's accepted half-widths (:func:`corner_work`).
 Rate
 ----
 The achievable rate for code of this shape (scalar double precision, short
@@ -61,6 +66,7 @@ import numpy as np
 from mlsstream.config import SmootherConfig
 from mlsstream.kernel import _centroid_covariance
 from mlsstream.local import (
+    CORNER_FULL_NULL,
     CORNER_SPANS,
     GAMMA,
     HAMPEL_HALF,
@@ -76,8 +82,11 @@ HAMPEL_PER_SAMPLE = 36
 #: Streaming: Hampel statistics of the new sample and of the window's edge samples.
 HAMPEL_PER_ESTIMATE = HAMPEL_PER_SAMPLE * (2 * HAMPEL_HALF + 1)
 PER_STILL_SAMPLE = 15
-PER_CORNER_SAMPLE = 94
-PER_CORNER_WINDOW = 940
+PER_CORNER_SAMPLE = 59
+PER_CORNER_JUMP = 28
+PER_CORNER_WINDOW = 279
+PER_CORNER_FULL = 392
+PER_CORNER_SHORT = 181
 PER_ITERATION_SAMPLE = 40
 PER_PROJECTION_SAMPLE = 166
 PER_ITERATION = 500
@@ -95,28 +104,62 @@ class FlopCount:
     window: float
 
 
-def corner_work(left: int, right: int, j: int, n: int) -> tuple[int, int]:
-    """Samples added and windows tested by the kernel's corner test at sample ``j`` of ``n``.
+@dataclass(frozen=True)
+class CornerWork:
+    """The work of the kernel's corner test at one sample: samples added to its sums (of
+    them after the query), windows tested, and accepted ones with the full nested test
+    or the short one."""
+
+    added: int
+    after: int
+    windows: int
+    full: int
+    short: int
+
+    @property
+    def flops(self) -> int:
+        """The work in flops (see the module's flop model)."""
+        return (
+            PER_CORNER_SAMPLE * self.added
+            + PER_CORNER_JUMP * self.after
+            + PER_CORNER_WINDOW * self.windows
+            + PER_CORNER_FULL * self.full
+            + PER_CORNER_SHORT * self.short
+        )
+
+
+def corner_work(left: int, right: int, j: int, n: int) -> CornerWork:
+    """The work of the kernel's corner test at sample ``j`` of ``n``.
 
     ``left``, ``right``: the accepted half-widths.  The first window is the
-    smallest span; each side then grows through the larger spans and makes
-    one more, failed, attempt unless it reached the segment's end or the
-    largest span.
+    smallest span; each side then grows through the larger spans, past side first,
+    and makes one more, failed, attempt unless it reached the segment's end or the
+    largest span.  Every window tested adds its new samples to the sums.
     """
+    room = (j, n - 1 - j)
+    first = CORNER_SPANS[0]
     if left == 0:  # no window fitted: one test of the smallest
-        return min(n, 2 * CORNER_SPANS[0] + 1), 1
+        after = min(first, room[1])
+        return CornerWork(min(first, room[0]) + after + 1, after, 1, 0, 0)
     spans = list(CORNER_SPANS)
-    windows = 1
-    reach = []
-    for half, room in ((left, j), (right, n - 1 - j)):
-        grown = spans.index(half)
-        windows += grown
-        if half < room and grown + 1 < len(spans):
-            windows += 1
-            reach.append(min(spans[grown + 1], room))
-        else:
-            reach.append(min(half, room))
-    return reach[0] + reach[1] + 1, windows
+    grown = (spans.index(left), spans.index(right))
+    counts = [min(first, room[0]), min(first, room[1])]  # the accepted window's sides
+    extra = [0, 0]  # samples summed by a side's failed attempt
+    windows, full = 1, 0
+    accepted = [min(counts)]
+    for level in range(1, len(spans)):
+        for side in range(2):
+            reach = min(spans[level], room[side])
+            if level <= grown[side]:
+                counts[side] = reach
+                accepted.append(min(counts))
+                windows += 1
+            elif level == grown[side] + 1 and spans[grown[side]] < room[side]:
+                extra[side] = reach - counts[side]
+                windows += 1
+    full = sum(c >= CORNER_FULL_NULL for c in accepted)
+    after = counts[1] + extra[1]
+    return CornerWork(counts[0] + extra[0] + after + 1, after, windows, full, len(accepted) - full)
 
 
 def count_flops(
@@ -141,8 +184,7 @@ def count_flops(
             _stat, left, right = corner_statistic(
                 times - times[0], points, keep, int(j), noise, GAMMA * config.smoothness
             )
-            added, windows = corner_work(left, right, int(j), times.size)
-            corner_flops[j] = PER_CORNER_SAMPLE * added + PER_CORNER_WINDOW * windows
+            corner_flops[j] = corner_work(left, right, int(j), times.size).flops
     totals = np.zeros(6)
     for k in picks:
         lo = int(np.searchsorted(times, times[k] - config.past_span, side="left"))
