@@ -88,7 +88,9 @@ _CRIGHT = 17  # and after
 _D2 = 18  # squared distance from the query point, metres squared (automatic bandwidth)
 _WC = 19  # time weights of the two-sided family per ladder level (rows 19 .. 19 + _LEVELS)
 _LEVELS = 16
-_ROWS = _WC + _LEVELS
+_XT = _WC + _LEVELS  # the time fit's abscissae, (tau - origin) / scale
+_XC = _XT + 1  # the cross-track fit's
+_ROWS = _XC + 1
 
 # Slots of the small scratch ``small`` (shape (_SLOTS, 8, 8)).
 _M, _RHS, _SOL, _L, _JA, _JV, _E, _VEC, _COEF, _TCOEF, _COV, _LINE, _PTS, _JT = range(14)
@@ -278,38 +280,96 @@ def _chol_solve(lmat, rhs, n, ncol, out, small):
 
 
 @_jit
-def _poly_fit(x, shift, y, ncols, w, n, degree, scale, x0, tangent, coef, small):
+def _normal_equations(xs, y, ncols, w, n, nc, m, rhs):
+    """The weighted normal equations of a polynomial fit of degree nc - 1 (at most
+    MAX_DEGREE = 4): ``m[:nc, :nc] = sum_i w_i v_i v_i^T`` and ``rhs[:nc, c] = sum_i w_i
+    v_i y[c, i]`` (c < ncols <= 2), ``v_i`` the powers of ``xs_i``.
+
+    Each sum runs over the samples in order with the operations of the obvious loop
+    (``w_i v_a`` times ``v_b``), so the results are the same to the last bit; but the
+    sums are locals, held in registers.  In ``m`` and ``rhs`` they were 4-5 times
+    slower: those share their buffer with the inputs, so every store forced reloads.
+    """
+    m00 = m10 = m11 = m20 = m21 = m22 = m30 = m31 = m32 = m33 = 0.0
+    m40 = m41 = m42 = m43 = m44 = 0.0
+    r00 = r01 = r10 = r11 = r20 = r21 = r30 = r31 = r40 = r41 = 0.0
+    two = ncols > 1
+    for i in range(n):
+        x1 = xs[i]
+        wi = w[i]
+        y0 = y[0, i]
+        y1 = y[1, i] if two else 0.0
+        m00 += wi  # v_0 = 1
+        r00 += wi * y0
+        r01 += wi * y1
+        if nc > 1:
+            wa = wi * x1
+            m10 += wa
+            m11 += wa * x1
+            r10 += wa * y0
+            r11 += wa * y1
+            if nc > 2:
+                x2 = x1 * x1
+                wa = wi * x2
+                m20 += wa
+                m21 += wa * x1
+                m22 += wa * x2
+                r20 += wa * y0
+                r21 += wa * y1
+                if nc > 3:
+                    x3 = x2 * x1
+                    wa = wi * x3
+                    m30 += wa
+                    m31 += wa * x1
+                    m32 += wa * x2
+                    m33 += wa * x3
+                    r30 += wa * y0
+                    r31 += wa * y1
+                    if nc > 4:
+                        x4 = x3 * x1
+                        wa = wi * x4
+                        m40 += wa
+                        m41 += wa * x1
+                        m42 += wa * x2
+                        m43 += wa * x3
+                        m44 += wa * x4
+                        r40 += wa * y0
+                        r41 += wa * y1
+    sums = (
+        (m00, m10, m20, m30, m40),
+        (m10, m11, m21, m31, m41),
+        (m20, m21, m22, m32, m42),
+        (m30, m31, m32, m33, m43),
+        (m40, m41, m42, m43, m44),
+    )
+    right = ((r00, r01), (r10, r11), (r20, r21), (r30, r31), (r40, r41))
+    for a in range(nc):
+        row = sums[a]
+        for b in range(nc):
+            m[a, b] = row[b]
+        rr = right[a]
+        rhs[a, 0] = rr[0]
+        if two:
+            rhs[a, 1] = rr[1]
+
+
+@_jit
+def _poly_fit(x, shift, y, ncols, w, n, degree, scale, x0, tangent, coef, small, xs):
     """Kernel twin of mls._poly_fit: ``y[c, :n]`` against powers of ``(x - shift) / scale``.
 
     Returns (degree used, gain); coefficients into ``coef[:, c]``.  ``tangent``:
     the gain is that of the tangent at 0 evaluated at ``x0`` (mls._poly_powers).
+    The abscissae ``(x - shift) / scale`` are left in ``xs[:n]`` (for the residual).
     """
     m = small[_M]
     rhs = small[_RHS]
     sol = small[_SOL]
     lmat = small[_L]
-    pw = small[_VEC][_PW]
+    for i in range(n):
+        xs[i] = (x[i] - shift) / scale
     for deg in range(degree, -1, -1):
         nc = deg + 1
-        for a in range(nc):
-            for b in range(nc):
-                m[a, b] = 0.0
-            for c in range(ncols):
-                rhs[a, c] = 0.0
-        for i in range(n):
-            xs = (x[i] - shift) / scale
-            pw[0] = 1.0
-            for a in range(1, nc):
-                pw[a] = pw[a - 1] * xs
-            for a in range(nc):
-                wa = w[i] * pw[a]
-                for b in range(a + 1):
-                    m[a, b] += wa * pw[b]
-                for c in range(ncols):
-                    rhs[a, c] += wa * y[c, i]
-        for a in range(nc):
-            for b in range(a + 1, nc):
-                m[a, b] = m[b, a]
+        _normal_equations(xs, y, ncols, w, n, nc, m, rhs)
         pd = _cholesky(m, nc, lmat)
         if (
             deg == 0
@@ -323,12 +383,12 @@ def _poly_fit(x, shift, y, ncols, w, n, degree, scale, x0, tangent, coef, small)
             _chol_solve(lmat, e, nc, 1, sol, small)
             gain = 0.0
             for i in range(n):
-                xs = (x[i] - shift) / scale
+                xi = xs[i]
                 acc = 0.0
                 pv = 1.0
                 for a in range(nc):
                     acc += pv * sol[a, 0]
-                    pv *= xs
+                    pv *= xi
                 ell = w[i] * acc
                 gain += ell * ell
             return deg, gain
@@ -510,8 +570,9 @@ def _project(
             tscale = max(tscale, abs(tau[i] - origin))
     tcoef = small[_TCOEF]
     coef = small[_COEF]
+    xt = rows[_XT]
     tused, gain_along = _poly_fit(
-        tau, origin, t_along, 1, w, n, time_degree, tscale, at, tangent, tcoef, small
+        tau, origin, t_along, 1, w, n, time_degree, tscale, at, tangent, tcoef, small, xt
     )
     if tused < time_degree:
         flags |= _F_DEGREE
@@ -533,8 +594,9 @@ def _project(
         xscale = s
         x0 = t_star
         xtan = False
+    xc = rows[_XC]
     used, gain_cross = _poly_fit(
-        xreg, xshift, cross, 2, w, n, degree, xscale, x0, xtan, coef, small
+        xreg, xshift, cross, 2, w, n, degree, xscale, x0, xtan, coef, small, xc
     )
     if used < degree:
         flags |= _F_DEGREE
@@ -551,7 +613,7 @@ def _project(
     sw = 0.0
     acc = 0.0
     for i in range(n):
-        xi = (xreg[i] - xshift) / xscale
+        xi = xc[i]
         cv = 0.0
         cw = 0.0
         pv = 1.0
@@ -559,7 +621,7 @@ def _project(
             cv += pv * coef[a, 0]
             cw += pv * coef[a, 1]
             pv *= xi
-        ti = (tau[i] - origin) / tscale
+        ti = xt[i]
         ca = 0.0
         pv = 1.0
         for a in range(tused + 1):

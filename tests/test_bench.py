@@ -309,7 +309,7 @@ def test_flop_model_counts_the_offline_corner_test_as_the_kernel_grows_it():
         + PER_CORNER_FULL + 2 * PER_CORNER_SHORT
     )  # fmt: skip
 
-    from mlsstream.bench.flops import count_flops
+    from mlsstream.bench.flops import PER_PROJECTION_SAMPLE, count_flops
     from mlsstream.config import SmootherConfig
 
     rate, h = 1000.0, 32 / 3000
@@ -319,4 +319,4 @@ def test_flop_model_counts_the_offline_corner_test_as_the_kernel_grows_it():
     )
     offline = count_flops(t, p, SmootherConfig(mode="offline", time_scale=h), queries=5)
     smallest_corner_test = corner_work(CORNER_SPANS[0], CORNER_SPANS[0], 200, 400).flops
-    assert offline.flops > smallest_corner_test + 3 * 166 * offline.window / 2
+    assert offline.flops > smallest_corner_test + 3 * PER_PROJECTION_SAMPLE * offline.window / 2

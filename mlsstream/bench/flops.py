@@ -19,8 +19,10 @@ separately.  Per window sample, the loops of the kernel cost:
 * once per projection: the time weights and spread (15, one exp; a one-sided
   window takes the two-sided family's weights at the same ladder level, so
   its exps are not counted again), the final weights (12, one exp), the frame
-  coordinates (18), the time fit and its gain (37), the cross-track fit and
-  its gain (43) and the residual (41), :data:`PER_PROJECTION_SAMPLE` = 166.
+  coordinates (18), the time fit and its gain (35), the cross-track fit and
+  its gain (41) and the residual (37), :data:`PER_PROJECTION_SAMPLE` = 158
+  (each fit's abscissae are computed once, for its normal equations, its gain
+  and the residual).
 
 Independent of the window size: a 3 x 3 Jacobi eigen-solve per iteration
 (:data:`PER_ITERATION` = 500, about two sweeps) and the small Cholesky
@@ -88,7 +90,7 @@ PER_CORNER_WINDOW = 279
 PER_CORNER_FULL = 392
 PER_CORNER_SHORT = 181
 PER_ITERATION_SAMPLE = 40
-PER_PROJECTION_SAMPLE = 166
+PER_PROJECTION_SAMPLE = 158
 PER_ITERATION = 500
 PER_PROJECTION = 200
 
