@@ -48,6 +48,15 @@ MAX_TIME_SCALE = 0.25
 MAX_GAP = 0.25
 AUTO_SCALE_INTERVALS = 15.0
 AUTO_GAP_INTERVALS = 4.0
+#: Causal mode: above this share of ``max_time_scale`` (0.1 s at 60 Hz and above) a
+#: measured sample's time scale is accepted only while its window also fits a tracker
+#: held still.  The residual test averages the misfit over the window, so it cannot see
+#: the bias of a causal estimate at the window's end, and large scales passed it and
+#: lagged the motion; a still tracker has no such bias.  On the bench's 14 cases the
+#: causal moving RMSE at default parameters fell by 11.7 % (geometric mean; reach 2.55
+#: -> 2.01 mm, lissajous 3.02 -> 2.26 mm; the Quest headset 2.6 % higher) with the
+#: still jitter unchanged; shares of 0.25 and 0.6 gave 5.1 and 5.4 %.
+CAUSAL_TOP_SHARE = 0.4
 #: Streaming: a tracker's sample interval is the median of its last this many intervals
 #: between measured samples (kept across segment breaks).
 INTERVAL_HISTORY = 8
@@ -102,7 +111,9 @@ class SmootherConfig:
     max_time_scale : float or None
         Seconds; the largest automatic time scale.  ``None`` (default): 0.25 s,
         or 15 sample intervals of the tracker where that is longer (below 60 Hz;
-        see :func:`auto_limits`).
+        see :func:`auto_limits`).  In causal mode a measured sample climbs above
+        :data:`CAUSAL_TOP_SHARE` of it only while its window fits a tracker held
+        still.
     degree : int or None
         Degree of the cross-track polynomials (the paper: 2), 0 to 4.  In
         offline mode they are fitted against time (like the along-track
@@ -211,6 +222,13 @@ class SmootherConfig:
         if self.time_scale is not None:
             return WINDOW_SCALES * self.time_scale + TIME_EPS
         return WINDOW_SCALES * self.limits(None)[0] + TIME_EPS
+
+    @property
+    def top_share(self) -> float:
+        """The share of ``max_time_scale`` above which a measured sample's time scale
+        must also fit a tracker held still: :data:`CAUSAL_TOP_SHARE` in causal mode,
+        else 1 (no such test)."""
+        return CAUSAL_TOP_SHARE if self.mode == "causal" else 1.0
 
     def limits(self, interval: float | None) -> tuple[float, float]:
         """``(max_time_scale, max_gap)`` in seconds for a tracker sampled every

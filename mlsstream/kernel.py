@@ -980,12 +980,37 @@ def _soft_step(
 
 
 @_jit
+def _still_fit(points, lo, n, wt, sw):
+    """Kernel twin of local.still_fit on points[lo:lo + n] with weights wt[:n] (sum sw):
+    the mean (x, y, z) and the weighted mean squared distance from it."""
+    mx = 0.0
+    my = 0.0
+    mz = 0.0
+    for i in range(n):
+        wi = wt[i]
+        mx += wi * points[lo + i, 0]
+        my += wi * points[lo + i, 1]
+        mz += wi * points[lo + i, 2]
+    mx /= sw
+    my /= sw
+    mz /= sw
+    acc = 0.0
+    for i in range(n):
+        dx = points[lo + i, 0] - mx
+        dy = points[lo + i, 1] - my
+        dz = points[lo + i, 2] - mz
+        acc += wt[i] * (dx * dx + dy * dy + dz * dz)
+    return mx, my, mz, acc / sw
+
+
+@_jit
 def _select(
     tau_all,
     n_all,
     points,
     h0,
     last,
+    still_above,
     fixed_scale,
     side,
     noise,
@@ -1006,6 +1031,7 @@ def _select(
     """Kernel twin of mlsstream.local._select.  Returns (found, flags, time_scale, bandwidth, gain).
 
     ``has_end``, ``end``: extrapolating past the last measured sample, at ``end``.
+    ``still_above``: a larger scale must also fit a tracker held still (local._select).
     """
     wt = rows[_WT]
     mask = rows[_MASK]
@@ -1113,6 +1139,9 @@ def _select(
         )
         if have_prev:
             accept = _acceptance(residual, noise, sw * sw / sw2, gamma)
+            if h > still_above:
+                _mx, _my, _mz, still_residual = _still_fit(points, lo, n, wt, sw)
+                accept = min(accept, _acceptance(still_residual, noise, sw * sw / sw2, gamma))
             # a larger scale must also agree at the query (see local._select)
             if prev_gain <= judge:
                 dd = (cand[0] - prev[0]) ** 2 + (cand[1] - prev[1]) ** 2 + (cand[2] - prev[2]) ** 2
@@ -1143,32 +1172,14 @@ def _select(
         # held still: the window's mean, the last candidate (see local._select, still_fit).
         # The last scale tried is the last accepted one (alive > 0), so rows[_WT] holds
         # its time weights.
-        lo = prev_lo
-        n = prev_n
         sw = prev_sw
         sw2 = prev_sw2
-        mx = 0.0
-        my = 0.0
-        mz = 0.0
-        for i in range(n):
-            wi = wt[i]
-            mx += wi * points[lo + i, 0]
-            my += wi * points[lo + i, 1]
-            mz += wi * points[lo + i, 2]
-        mx /= sw
-        my /= sw
-        mz /= sw
-        acc = 0.0
-        for i in range(n):
-            dx = points[lo + i, 0] - mx
-            dy = points[lo + i, 1] - my
-            dz = points[lo + i, 2] - mz
-            acc += wt[i] * (dx * dx + dy * dy + dz * dz)
+        mx, my, mz, still_residual = _still_fit(points, prev_lo, prev_n, wt, sw)
         gain = 3.0 * sw2 / (sw * sw)
         # the residual test, and agreement with the ladder's estimate at the query
         dd = (mx - prev[0]) ** 2 + (my - prev[1]) ** 2 + (mz - prev[2]) ** 2
         accept = min(
-            _acceptance(acc / sw, noise, sw * sw / sw2, gamma),
+            _acceptance(still_residual, noise, sw * sw / sw2, gamma),
             _agreement(dd, noise, prev_gain - gain, prev_gain, gamma),
         )
         alive, mix_h, mix_s, mix_gain, flags_out = _soft_step(
@@ -1620,6 +1631,7 @@ def _estimate(
         degree,
         time_degree,
         cross_time,
+        top_share,
     ) = params
     n_all = times.shape[0]
     tk = times[k]
@@ -1638,6 +1650,7 @@ def _estimate(
         floor = max(NOISE_BANDWIDTHS * math.sqrt(3.0) * noise, MIN_BANDWIDTH)
     gamma = GAMMA * smoothness
     # candidate scales
+    still_above = np.inf  # see local._select
     if fixed_scale > 0.0:
         h0 = fixed_scale
         last = fixed_scale
@@ -1645,6 +1658,8 @@ def _estimate(
         dt = np.median(times[1:n_all] - times[: n_all - 1]) if n_all > 1 else min_scale
         h0 = max(min_scale, dt)
         last = max_scale * (1 + 1e-12)
+        if not virtual:
+            still_above = max_scale * top_share * (1 + 1e-12)
     tau_all = rows[_TAU]
     ahead = False
     end = -np.inf  # the last measured sample's tau (see local.estimate)
@@ -1687,6 +1702,7 @@ def _estimate(
             points,
             h0,
             last,
+            still_above,
             fixed_scale,
             side,
             noise,
@@ -1936,7 +1952,8 @@ class Workspace:
 
 def _params(config: SmootherConfig) -> tuple[float, ...]:
     """bandwidth, spread, smoothness, time scale, min and max time scale, degree, time degree,
-    cross_time: the config as the one ``params`` tuple the compiled functions take."""
+    cross_time, top share (see local._select's still_above): the config as the one
+    ``params`` tuple the compiled functions take."""
     return (
         -1.0 if config.bandwidth is None else float(config.bandwidth),
         float(spread_bandwidths(config)),
@@ -1947,6 +1964,7 @@ def _params(config: SmootherConfig) -> tuple[float, ...]:
         int(config.fit_degree),
         int(config.fit_time_degree),
         bool(config.cross_on_time),
+        float(config.top_share),
     )
 
 
@@ -2012,7 +2030,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
     noise = settings[2]
     params = (
         settings[3], settings[4], settings[5], settings[6], settings[7], top,
-        int(settings[9]), int(settings[10]), settings[11] > 0.0,
+        int(settings[9]), int(settings[10]), settings[11] > 0.0, settings[12],
     )  # fmt: skip
     end = head + c
     start = end - size
@@ -2109,9 +2127,9 @@ _F_MISSING = int(Flag.MISSING)
 _F_SEGMENT = int(Flag.SEGMENT_START)
 _F_FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 # settings beyond _stream_step's: the lag, max_gap (< 0: automatic) and the time tolerance
-_S_LAG = 12
-_S_MAX_GAP = 13
-_S_EPS = 14
+_S_LAG = 13
+_S_MAX_GAP = 14
+_S_EPS = 15
 _S_TOP = 8  # the top time scale, one of _params (< 0: automatic)
 _S_MIN_SCALE = 7
 

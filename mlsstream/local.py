@@ -365,6 +365,8 @@ def estimate(
                 flags |= Flag.OUTLIER | guard
             return LocalEstimate(point, flags, half / WINDOW_SCALES, floor, gain)
     scales = time_scales(times, config)
+    # causal: above this scale a measured sample's fit must also pass for a still tracker
+    still_above = math.inf if virtual else config.limits(None)[0] * config.top_share * (1 + 1e-12)
     # One-sided windows serve corners; around a dropout they would only extrapolate.
     sides = (0, -1, 1) if 0 < k < times.size - 1 and not virtual else (0,)
     found = []
@@ -393,6 +395,7 @@ def estimate(
             virtual,
             shared,
             end,
+            still_above,
         )
         if side == 0:
             shared = len(scales) if est is None else est.work[5]
@@ -508,7 +511,7 @@ def implausible_replacement(
 
 def _select(
     tau_all, points, keep, query, scales, side, noise, floor, gamma, config, deg, tdeg, virtual,
-    shared=0, end=None,
+    shared=0, end=None, still_above=math.inf,
 ):  # fmt: skip
     """Soft selection of the time scale for one window family.
 
@@ -521,6 +524,11 @@ def _select(
     (counted in ``work`` only; the weights are the same).  ``end``: extrapolating a
     dropout, the last measured sample's time (seconds from the query, negative): the
     fits against time continue by their tangents there (:func:`mlsstream.mls.project`).
+    ``still_above``: a scale larger than this (seconds) is accepted only while its window
+    also fits a tracker held still (:func:`still_fit`).  In causal mode that is
+    :data:`mlsstream.config.CAUSAL_TOP_SHARE` of the top scale: the residual test averages
+    the misfit over the window and cannot see the bias of a causal estimate at the
+    window's end, which a still tracker does not have.
     """
     point = np.zeros(3)
     flags = Flag(0)
@@ -578,6 +586,9 @@ def _select(
         if not res.flags & Flag.FALLBACK_MEAN:
             init = res.frame  # warm start of the next, larger scale
         accept = 1.0 if prev is None else acceptance(res.residual, noise, w, gamma)
+        if prev is not None and h > still_above:
+            _mean, still_residual, _gain = still_fit(p, w)
+            accept = min(accept, acceptance(still_residual, noise, w, gamma))
         if prev is not None and prev[4] <= judge:  # agree at the query too
             diff = res.point - prev[0]
             accept = min(accept, agreement(diff, noise, prev[4] - res.gain, prev[4], gamma))

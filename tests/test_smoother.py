@@ -649,3 +649,34 @@ def test_one_sided_windows_keep_corners_sharper():
     err = np.linalg.norm(fused - clean, axis=1)
     assert err[near].max() < 2.5 * SIGMA
     assert rms(fused - clean) < rms(pts - clean) / 3
+
+
+def test_causal_scales_above_the_top_share_must_fit_a_tracker_held_still(monkeypatch):
+    """The residual test cannot see a causal estimate's bias at the window's end, so large
+    scales passed it and lagged the motion: above CAUSAL_TOP_SHARE of the top scale a scale
+    must also fit a tracker held still.  On three seeds each of the benchmark's reach and
+    lissajous cases the moving RMSE is at least 10 % lower than with the test switched off
+    (share 1, the old ladder), and the still jitter at most 10 % higher."""
+    import mlsstream.config as config_module
+
+    specs = [
+        s
+        for s in synthetic_specs()
+        if s.path in ("reach", "lissajous") and s.rate == 120 and not (s.spikes or s.dropouts)
+    ]
+    assert len(specs) == 2
+    cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in range(3)]
+
+    def run(share):
+        monkeypatch.setattr(config_module, "CAUSAL_TOP_SHARE", share)
+        errors, jitters = [], []
+        for case in cases:
+            out = smooth_timed(case.times, case.noisy, mode="causal").points
+            errors.append(rms(out[case.moving] - case.truth[case.moving]))
+            jitters.append(jitter(out[case.still_first]))
+        return np.array(errors), np.array(jitters)
+
+    errors, jitters = run(config_module.CAUSAL_TOP_SHARE)
+    old_errors, old_jitters = run(1.0)
+    assert np.mean(errors / old_errors) < 0.9
+    assert np.all(jitters < 1.1 * old_jitters)
