@@ -1118,6 +1118,16 @@ def _select(
                 break
             h = h * SCALE_RATIO
             continue
+        still_accept = 1.0
+        if have_prev and h > still_above:  # see local._select
+            _mx, _my, _mz, still_residual = _still_fit(points, lo, n, wt, sw)
+            still_accept = _acceptance(still_residual, noise, sw * sw / sw2, gamma)
+            if still_accept == 0.0:  # this scale's fit would carry no weight: stop here
+                alive, mix_h, mix_s, mix_gain, flags_out = _soft_step(
+                    out, prev, alive, 0.0, prev_h, prev_s, prev_gain, prev_flags,
+                    mix_h, mix_s, mix_gain, flags_out,
+                )  # fmt: skip
+                break
         s = max(floor, spread * math.sqrt(sd / sw)) if bandwidth <= 0.0 else floor
         flags, gain, residual = _project(
             points[lo:hi],
@@ -1138,10 +1148,7 @@ def _select(
             small,
         )
         if have_prev:
-            accept = _acceptance(residual, noise, sw * sw / sw2, gamma)
-            if h > still_above:
-                _mx, _my, _mz, still_residual = _still_fit(points, lo, n, wt, sw)
-                accept = min(accept, _acceptance(still_residual, noise, sw * sw / sw2, gamma))
+            accept = min(_acceptance(residual, noise, sw * sw / sw2, gamma), still_accept)
             # a larger scale must also agree at the query (see local._select)
             if prev_gain <= judge:
                 dd = (cand[0] - prev[0]) ** 2 + (cand[1] - prev[1]) ** 2 + (cand[2] - prev[2]) ** 2

@@ -559,6 +559,15 @@ def _select(
             continue  # no measured sample this close (the middle of a dropout)
         if virtual and not _bridgeable(tau, w, h):
             continue
+        still_accept = 1.0
+        if prev is not None and h > still_above:
+            _mean, still_residual, _gain = still_fit(p, w)
+            still_accept = acceptance(still_residual, noise, w, gamma)
+            if still_accept == 0.0:  # this scale's fit would carry no weight: stop here
+                _mix_in(prev, alive, point, mix)
+                flags |= prev[1]
+                alive = 0.0
+                break
         if config.bandwidth is None:
             d = p - query
             spread = math.sqrt(float(w @ np.einsum("ij,ij->i", d, d)) / float(w.sum()))
@@ -585,10 +594,9 @@ def _select(
         iterated += tau.size * res.iterations
         if not res.flags & Flag.FALLBACK_MEAN:
             init = res.frame  # warm start of the next, larger scale
-        accept = 1.0 if prev is None else acceptance(res.residual, noise, w, gamma)
-        if prev is not None and h > still_above:
-            _mean, still_residual, _gain = still_fit(p, w)
-            accept = min(accept, acceptance(still_residual, noise, w, gamma))
+        accept = 1.0
+        if prev is not None:
+            accept = min(acceptance(res.residual, noise, w, gamma), still_accept)
         if prev is not None and prev[4] <= judge:  # agree at the query too
             diff = res.point - prev[0]
             accept = min(accept, agreement(diff, noise, prev[4] - res.gain, prev[4], gamma))
