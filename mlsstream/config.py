@@ -50,12 +50,15 @@ AUTO_SCALE_INTERVALS = 15.0
 AUTO_GAP_INTERVALS = 4.0
 #: Causal mode: above this share of ``max_time_scale`` (0.1 s at 60 Hz and above) a
 #: measured sample's time scale is accepted only while its window also fits a tracker
-#: held still.  The residual test averages the misfit over the window, so it cannot see
-#: the bias of a causal estimate at the window's end, and large scales passed it and
-#: lagged the motion; a still tracker has no such bias.  On the bench's 14 cases the
-#: causal moving RMSE at default parameters fell by 11.7 % (geometric mean; reach 2.55
-#: -> 2.01 mm, lissajous 3.02 -> 2.26 mm; the Quest headset 2.6 % higher) with the
-#: still jitter unchanged; shares of 0.25 and 0.6 gave 5.1 and 5.4 %.
+#: held still, or its estimate agrees at the query with the smaller scale's.  The
+#: residual test averages the misfit over the window, so it cannot see the bias of a
+#: causal estimate at the window's end: large scales passed it and lagged the motion.
+#: A still tracker has no such bias, and the agreement test measures it (without that
+#: alternative, a noisy GNSS track on a gentle curve lost 27 %).  On the bench's 14
+#: cases the causal moving RMSE at default parameters fell by 8.3 % (geometric mean;
+#: reach 2.55 -> 2.23 mm, lissajous 3.02 -> 2.43 mm; none higher) with the still jitter
+#: unchanged; shares of 0.25 and 0.6 gave 9.6 and 3.6 %, 0.25 with 6 % more error on
+#: the 120 Hz GNSS track.
 CAUSAL_TOP_SHARE = 0.4
 #: Streaming: a tracker's sample interval is the median of its last this many intervals
 #: between measured samples (kept across segment breaks).
@@ -113,7 +116,7 @@ class SmootherConfig:
         or 15 sample intervals of the tracker where that is longer (below 60 Hz;
         see :func:`auto_limits`).  In causal mode a measured sample climbs above
         :data:`CAUSAL_TOP_SHARE` of it only while its window fits a tracker held
-        still.
+        still or its estimate agrees at the query with the smaller scale's.
     degree : int or None
         Degree of the cross-track polynomials (the paper: 2), 0 to 4.  In
         offline mode they are fitted against time (like the along-track
@@ -226,8 +229,8 @@ class SmootherConfig:
     @property
     def top_share(self) -> float:
         """The share of ``max_time_scale`` above which a measured sample's time scale
-        must also fit a tracker held still: :data:`CAUSAL_TOP_SHARE` in causal mode,
-        else 1 (no such test)."""
+        must also fit a tracker held still or agree at the query:
+        :data:`CAUSAL_TOP_SHARE` in causal mode, else 1 (no such test)."""
         return CAUSAL_TOP_SHARE if self.mode == "causal" else 1.0
 
     def limits(self, interval: float | None) -> tuple[float, float]:

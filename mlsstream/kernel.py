@@ -1031,7 +1031,8 @@ def _select(
     """Kernel twin of mlsstream.local._select.  Returns (found, flags, time_scale, bandwidth, gain).
 
     ``has_end``, ``end``: extrapolating past the last measured sample, at ``end``.
-    ``still_above``: a larger scale must also fit a tracker held still (local._select).
+    ``still_above``: a larger scale must also fit a tracker held still or agree at the
+    query (local._select).
     """
     wt = rows[_WT]
     mask = rows[_MASK]
@@ -1118,16 +1119,6 @@ def _select(
                 break
             h = h * SCALE_RATIO
             continue
-        still_accept = 1.0
-        if have_prev and h > still_above:  # see local._select
-            _mx, _my, _mz, still_residual = _still_fit(points, lo, n, wt, sw)
-            still_accept = _acceptance(still_residual, noise, sw * sw / sw2, gamma)
-            if still_accept == 0.0:  # this scale's fit would carry no weight: stop here
-                alive, mix_h, mix_s, mix_gain, flags_out = _soft_step(
-                    out, prev, alive, 0.0, prev_h, prev_s, prev_gain, prev_flags,
-                    mix_h, mix_s, mix_gain, flags_out,
-                )  # fmt: skip
-                break
         s = max(floor, spread * math.sqrt(sd / sw)) if bandwidth <= 0.0 else floor
         flags, gain, residual = _project(
             points[lo:hi],
@@ -1148,7 +1139,16 @@ def _select(
             small,
         )
         if have_prev:
-            accept = min(_acceptance(residual, noise, sw * sw / sw2, gamma), still_accept)
+            accept = _acceptance(residual, noise, sw * sw / sw2, gamma)
+            if h > still_above:  # fit a tracker held still, or agree at the query
+                _mx, _my, _mz, still_residual = _still_fit(points, lo, n, wt, sw)
+                still_accept = _acceptance(still_residual, noise, sw * sw / sw2, gamma)
+                if still_accept < 1.0:
+                    dd = 0.0
+                    for j in range(3):
+                        dd += (cand[j] - prev[j]) ** 2
+                    agree = _agreement(dd, noise, prev_gain - gain, prev_gain, gamma)
+                    accept = min(accept, max(still_accept, agree))
             # a larger scale must also agree at the query (see local._select)
             if prev_gain <= judge:
                 dd = (cand[0] - prev[0]) ** 2 + (cand[1] - prev[1]) ** 2 + (cand[2] - prev[2]) ** 2

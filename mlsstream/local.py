@@ -525,10 +525,11 @@ def _select(
     dropout, the last measured sample's time (seconds from the query, negative): the
     fits against time continue by their tangents there (:func:`mlsstream.mls.project`).
     ``still_above``: a scale larger than this (seconds) is accepted only while its window
-    also fits a tracker held still (:func:`still_fit`).  In causal mode that is
+    also fits a tracker held still (:func:`still_fit`) or its estimate agrees at the query
+    with the smaller scale's (:func:`agreement`).  In causal mode that is
     :data:`mlsstream.config.CAUSAL_TOP_SHARE` of the top scale: the residual test averages
     the misfit over the window and cannot see the bias of a causal estimate at the
-    window's end, which a still tracker does not have.
+    window's end, which a still tracker does not have and the agreement test measures.
     """
     point = np.zeros(3)
     flags = Flag(0)
@@ -559,15 +560,6 @@ def _select(
             continue  # no measured sample this close (the middle of a dropout)
         if virtual and not _bridgeable(tau, w, h):
             continue
-        still_accept = 1.0
-        if prev is not None and h > still_above:
-            _mean, still_residual, _gain = still_fit(p, w)
-            still_accept = acceptance(still_residual, noise, w, gamma)
-            if still_accept == 0.0:  # this scale's fit would carry no weight: stop here
-                _mix_in(prev, alive, point, mix)
-                flags |= prev[1]
-                alive = 0.0
-                break
         if config.bandwidth is None:
             d = p - query
             spread = math.sqrt(float(w @ np.einsum("ij,ij->i", d, d)) / float(w.sum()))
@@ -594,9 +586,14 @@ def _select(
         iterated += tau.size * res.iterations
         if not res.flags & Flag.FALLBACK_MEAN:
             init = res.frame  # warm start of the next, larger scale
-        accept = 1.0
-        if prev is not None:
-            accept = min(acceptance(res.residual, noise, w, gamma), still_accept)
+        accept = 1.0 if prev is None else acceptance(res.residual, noise, w, gamma)
+        if prev is not None and h > still_above:  # fit a tracker held still, or agree
+            _mean, still_residual, _gain = still_fit(p, w)
+            still_accept = acceptance(still_residual, noise, w, gamma)
+            if still_accept < 1.0:
+                diff = res.point - prev[0]
+                agree = agreement(diff, noise, prev[4] - res.gain, prev[4], gamma)
+                accept = min(accept, max(still_accept, agree))
         if prev is not None and prev[4] <= judge:  # agree at the query too
             diff = res.point - prev[0]
             accept = min(accept, agreement(diff, noise, prev[4] - res.gain, prev[4], gamma))

@@ -651,12 +651,15 @@ def test_one_sided_windows_keep_corners_sharper():
     assert rms(fused - clean) < rms(pts - clean) / 3
 
 
-def test_causal_scales_above_the_top_share_must_fit_a_tracker_held_still(monkeypatch):
+def test_causal_scales_above_the_top_share_must_fit_still_or_agree_at_the_query(monkeypatch):
     """The residual test cannot see a causal estimate's bias at the window's end, so large
     scales passed it and lagged the motion: above CAUSAL_TOP_SHARE of the top scale a scale
-    must also fit a tracker held still.  On three seeds each of the benchmark's reach and
-    lissajous cases the moving RMSE is at least 10 % lower than with the test switched off
-    (share 1, the old ladder), and the still jitter at most 10 % higher."""
+    must also fit a tracker held still or agree at the query with the smaller scale.  On
+    three seeds each of the benchmark's reach and lissajous cases the moving RMSE is at
+    least 10 % lower than with the test switched off (share 1, the old ladder; measured
+    0.86), and the still jitter at most 5 % higher.  A noisy car on a gentle curve, where
+    long windows are right, loses nothing: with the still test alone it lost 27 % at 10 Hz
+    (20.4 -> 26.7 mm)."""
     import mlsstream.config as config_module
 
     specs = [
@@ -679,4 +682,11 @@ def test_causal_scales_above_the_top_share_must_fit_a_tracker_held_still(monkeyp
     errors, jitters = run(config_module.CAUSAL_TOP_SHARE)
     old_errors, old_jitters = run(1.0)
     assert np.mean(errors / old_errors) < 0.9
-    assert np.all(jitters < 1.1 * old_jitters)
+    assert np.all(jitters < 1.05 * old_jitters)
+
+    def car(share):
+        monkeypatch.setattr(config_module, "CAUSAL_TOP_SHARE", share)
+        t, truth, pts = _gnss_track(10.0)
+        return rms(smooth_timed(t, pts, mode="causal").points - truth)
+
+    assert car(0.4) < 1.02 * car(1.0)
