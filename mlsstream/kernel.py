@@ -1140,18 +1140,15 @@ def _select(
         )
         if have_prev:
             accept = _acceptance(residual, noise, sw * sw / sw2, gamma)
+            dd = (cand[0] - prev[0]) ** 2 + (cand[1] - prev[1]) ** 2 + (cand[2] - prev[2]) ** 2
             if h > still_above:  # fit a tracker held still, or agree at the query
                 _mx, _my, _mz, still_residual = _still_fit(points, lo, n, wt, sw)
                 still_accept = _acceptance(still_residual, noise, sw * sw / sw2, gamma)
                 if still_accept < 1.0:
-                    dd = 0.0
-                    for j in range(3):
-                        dd += (cand[j] - prev[j]) ** 2
                     agree = _agreement(dd, noise, prev_gain - gain, prev_gain, gamma)
                     accept = min(accept, max(still_accept, agree))
             # a larger scale must also agree at the query (see local._select)
             if prev_gain <= judge:
-                dd = (cand[0] - prev[0]) ** 2 + (cand[1] - prev[1]) ** 2 + (cand[2] - prev[2]) ** 2
                 accept = min(accept, _agreement(dd, noise, prev_gain - gain, prev_gain, gamma))
             alive, mix_h, mix_s, mix_gain, flags_out = _soft_step(
                 out, prev, alive, accept, prev_h, prev_s, prev_gain, prev_flags,
