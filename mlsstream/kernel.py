@@ -367,9 +367,10 @@ def _poly_fit(x, shift, y, ncols, w, n, degree, scale, x0, tangent, coef, small,
     lmat = small[_L]
     for i in range(n):
         xs[i] = (x[i] - shift) / scale
+    # a lower degree's normal equations are the leading block of these (the same sums)
+    _normal_equations(xs, y, ncols, w, n, degree + 1, m, rhs)
     for deg in range(degree, -1, -1):
         nc = deg + 1
-        _normal_equations(xs, y, ncols, w, n, nc, m, rhs)
         pd = _cholesky(m, nc, lmat)
         if (
             deg == 0
