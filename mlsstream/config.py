@@ -202,15 +202,33 @@ class SmootherConfig:
 
     @property
     def cross_on_time(self) -> bool:
-        """Whether the cross-track coordinates are fitted against time (offline) rather
-        than against the along-track coordinate (streaming).
+        """Whether the cross-track coordinates are fitted against time (offline and
+        fixed-lag) rather than against the along-track coordinate (causal).
 
         The along-track coordinates of the neighbours carry the noise too, so
         a cross-track fit on them is an errors-in-variables regression,
         evaluated at a noisy abscissa; offline, with the future at hand, the
         fit on the exact timestamps measured 10-30 % lower RMSE at the same
-        time scale.  In fixed-lag and causal modes it was not better overall,
-        so they keep the paper's parametrisation.
+        time scale.  With it come the wider automatic bandwidth
+        (:func:`mlsstream.local.spread_bandwidths`) and the agreement test of
+        the time-scale ladder (:data:`mlsstream.local.AGREEMENT_MAX_GAIN`).
+        With a 50 ms lag (and the cubic along-track fit) the three measured
+        11 % lower moving RMSE than the paper's parametrisation (geometric mean
+        over the bench's 11 synthetic cases; wander -19 %, reach -17 %, at most
+        +0.6 % on the real recordings) and a lower still jitter.  Causally the
+        fit alone was no better overall (helix at 1 kHz +17 %), so causal mode
+        keeps the paper's parametrisation.
+        """
+        return self.mode != "causal"
+
+    @property
+    def automatic_corners(self) -> bool:
+        """Whether sharp corners are detected automatically (offline only).
+
+        A streaming window sees too little of a corner's future side to detect it
+        before the query has passed it; with a 50 ms lag, corner detection on each
+        window left the bench's polygon corner error unchanged (3.79 mm) for the
+        cost of a corner test over some 50 samples per output.
         """
         return self.mode == "offline"
 

@@ -69,7 +69,7 @@ class ReferenceEngine:
 
         corners = (
             segment_corner_statistics(times, points, noise, GAMMA * config.smoothness)
-            if config.cross_on_time
+            if config.automatic_corners
             else None
         )
         n = times.size

@@ -1637,6 +1637,7 @@ def _estimate(
         time_degree,
         cross_time,
         top_share,
+        corners_on,
     ) = params
     n_all = times.shape[0]
     tk = times[k]
@@ -1675,7 +1676,7 @@ def _estimate(
                 ahead = True
             end = max(end, tau_all[i])
     has_end = virtual and not ahead and end > -np.inf
-    if noise > 0.0 and not virtual and cross_time:  # offline only, as local.estimate
+    if noise > 0.0 and not virtual and corners_on:  # offline only, as local.estimate
         j, le, ri = _find_corner(
             tau_all, n_all, points, mask, k, noise, gamma, rows, small, corners, offset
         )
@@ -1957,8 +1958,8 @@ class Workspace:
 
 def _params(config: SmootherConfig) -> tuple[float, ...]:
     """bandwidth, spread, smoothness, time scale, min and max time scale, degree, time degree,
-    cross_time, top share (see local._select's still_above): the config as the one
-    ``params`` tuple the compiled functions take."""
+    cross_time, top share (see local._select's still_above), corners_on: the config as the
+    one ``params`` tuple the compiled functions take."""
     return (
         -1.0 if config.bandwidth is None else float(config.bandwidth),
         float(spread_bandwidths(config)),
@@ -1970,6 +1971,7 @@ def _params(config: SmootherConfig) -> tuple[float, ...]:
         int(config.fit_time_degree),
         bool(config.cross_on_time),
         float(config.top_share),
+        bool(config.automatic_corners),
     )
 
 
@@ -2035,7 +2037,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
     noise = settings[2]
     params = (
         settings[3], settings[4], settings[5], settings[6], settings[7], top,
-        int(settings[9]), int(settings[10]), settings[11] > 0.0, settings[12],
+        int(settings[9]), int(settings[10]), settings[11] > 0.0, settings[12], settings[13] > 0.0,
     )  # fmt: skip
     end = head + c
     start = end - size
@@ -2132,9 +2134,9 @@ _F_MISSING = int(Flag.MISSING)
 _F_SEGMENT = int(Flag.SEGMENT_START)
 _F_FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 # settings beyond _stream_step's: the lag, max_gap (< 0: automatic) and the time tolerance
-_S_LAG = 13
-_S_MAX_GAP = 14
-_S_EPS = 15
+_S_LAG = 14
+_S_MAX_GAP = 15
+_S_EPS = 16
 _S_TOP = 8  # the top time scale, one of _params (< 0: automatic)
 _S_MIN_SCALE = 7
 
@@ -2502,7 +2504,7 @@ def _offline_segment(
     _hampel_stats(times, points, n, seg, small, 0, n)
     # Corner statistics once per sample on the whole segment (local.segment_corner_statistics).
     corners = np.zeros((3, n))
-    if noise > 0.0 and params[8]:  # offline fits only (cross_time), as local.estimate
+    if noise > 0.0 and params[10]:  # offline only (corners_on), as local.estimate
         _hampel_mask(n, noise, seg)
         tau = seg[_TAU]
         for i in range(n):

@@ -13,8 +13,8 @@ For a query sample ``k`` of one tracker's window (times ``t``, positions
   hairpin;
 * :func:`mlsstream.mls.project` with the temporal fit of the along-line coordinate
   (degrees ``config.fit_time_degree`` and ``config.fit_degree``: 4 offline, 3 and 2
-  fixed-lag, 2 causal); offline the cross-track coordinates are fitted against time too
-  (``config.cross_on_time``).  One-sided windows fit at most degree ``SIDE_DEGREE``.
+  fixed-lag, 2 causal); offline and fixed-lag the cross-track coordinates are fitted
+  against time too (``config.cross_on_time``).  One-sided windows fit at most degree ``SIDE_DEGREE``.
 
 The time scale is either fixed or chosen per sample by a goodness-of-fit
 rule in the spirit of Lepski's method: time scales grow geometrically
@@ -35,7 +35,7 @@ accepted scale): it must pass the residual test and also agree with the
 fitted estimate at the query (:func:`agreement`), the place a slow drift
 would show as lag; it cuts a still tracker's jitter by 25-45 %.
 
-Offline, near an automatically detected sharp corner (:func:`find_corner`: a
+Offline (``config.automatic_corners``), near an automatically detected sharp corner (:func:`find_corner`: a
 nested least-squares test for a jump of velocity, computed once per sample on the
 whole segment by :func:`segment_corner_statistics`) the estimate is instead two
 quadratics in time joined at the corner (:func:`corner_fit`), flagged
@@ -59,9 +59,10 @@ from mlsstream.sample import Flag, FloatArray
 NOISE_BANDWIDTHS = 3.0
 #: Automatic bandwidth: this many time-weighted RMS distances of the window from the query.
 SPREAD_BANDWIDTHS = 1.5
-#: The same offline, where every local coordinate is fitted against time and the spatial
-#: weights no longer shape the fit along a curve: nearly flat over the window (weight 0.95
-#: at the RMS distance) measured 3-8 % lower RMSE than 1.5 on the benchmark's smooth paths.
+#: The same offline and fixed-lag, where every local coordinate is fitted against time
+#: and the spatial weights no longer shape the fit along a curve: nearly flat over the
+#: window (weight 0.95 at the RMS distance) measured 3-8 % lower RMSE than 1.5 on the
+#: benchmark's smooth paths offline (fixed-lag: as low on the whole, helix at 1.5 m/s -7 %).
 OFFLINE_SPREAD_BANDWIDTHS = 3.0
 #: Smallest automatic bandwidth, metres (no tracker is better than 0.1 mm).
 MIN_BANDWIDTH = 1e-4
@@ -80,13 +81,15 @@ HAMPEL_GAP = 2.0
 #: this many nearest measured samples carries it (see :func:`implausible_bridge`).
 BRIDGE_SPEED_SAMPLES = 4
 
-#: Offline, a larger time scale must also agree at the query with the smaller one it would
-#: replace (:func:`agreement`), when that one is at least as precise as a raw sample (a
-#: gain of 3, the three axes' noise).  The residual test averages the misfit over the
-#: window, so it lets a scale grow past where its bias at the query matters; with this
-#: test offline RMSE measured 1-10 % lower on 9 of the 11 synthetic cases (2.5 % higher
-#: on the jittered timestamps).  Streaming, it was measured to stop the ladder early on
-#: still segments too (causal still jitter +45 %), so it is not used there.
+#: Offline and fixed-lag (the fits on time, ``config.cross_on_time``), a larger time scale
+#: must also agree at the query with the smaller one it would replace (:func:`agreement`),
+#: when that one is at least as precise as a raw sample (a gain of 3, the three axes'
+#: noise).  The residual test averages the misfit over the window, so it lets a scale grow
+#: past where its bias at the query matters; with this test offline RMSE measured 1-10 %
+#: lower on 9 of the 11 synthetic cases (2.5 % higher on the jittered timestamps), and
+#: fixed-lag 50 ms 6-17 % lower on 8 of them than without it.  Causally it was measured
+#: to stop the ladder early on still segments too (still jitter +45 %), so there it only
+#: serves the scales above ``config.top_share`` (see :func:`_select`).
 AGREEMENT_MAX_GAIN = 3.0
 #: In every mode, a scale extrapolating a dropout (nothing measured after it) must agree
 #: with the smaller one too, when that one's gain is at most this (its error about 1.8
@@ -353,9 +356,8 @@ def estimate(
     query = medians[k] if spikes[k] and not virtual else points[k]
     floor = noise_bandwidth(noise) if config.bandwidth is None else config.bandwidth
     gamma = GAMMA * config.smoothness
-    # Offline only (config.cross_on_time is the offline fit): streaming windows see too
-    # little of a corner's future side to detect it before the query has passed it.
-    if noise > 0.0 and not virtual and config.cross_on_time:
+    # Offline only (see SmootherConfig.automatic_corners).
+    if noise > 0.0 and not virtual and config.automatic_corners:
         corner = find_corner(tau_all, points, keep, k, noise, gamma, corner_stats)
         if corner is not None:  # the neighbourhood stops at the corner
             point, gain, half = corner_fit(tau_all, points, keep, *corner, k)

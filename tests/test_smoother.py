@@ -559,13 +559,49 @@ def test_a_dropout_wider_than_a_fixed_window_stays_missing(engine):
 def test_degrees_default_by_mode_and_explicit_ones_win():
     offline, lagged = SmootherConfig(mode="offline"), SmootherConfig(mode="fixed-lag")
     assert (offline.fit_degree, offline.fit_time_degree, offline.cross_on_time) == (4, 4, True)
-    assert (lagged.fit_degree, lagged.fit_time_degree, lagged.cross_on_time) == (2, 3, False)
+    assert (lagged.fit_degree, lagged.fit_time_degree, lagged.cross_on_time) == (2, 3, True)
     causal = SmootherConfig(mode="causal")
     assert (causal.fit_degree, causal.fit_time_degree, causal.cross_on_time) == (2, 2, False)
+    assert (offline.automatic_corners, lagged.automatic_corners) == (True, False)
+    assert not causal.automatic_corners
     mine = SmootherConfig(mode="offline", degree=1, time_degree=3)
     assert (mine.fit_degree, mine.fit_time_degree) == (1, 3)
-    assert spread_bandwidths(offline) == OFFLINE_SPREAD_BANDWIDTHS
-    assert spread_bandwidths(lagged) == SPREAD_BANDWIDTHS
+    assert spread_bandwidths(offline) == spread_bandwidths(lagged) == OFFLINE_SPREAD_BANDWIDTHS
+    assert spread_bandwidths(causal) == SPREAD_BANDWIDTHS
+
+
+def test_fixed_lag_fits_across_the_track_on_time(monkeypatch):
+    """With a 50 ms lag the cross-track fit on the exact timestamps (with the wider
+    bandwidth and the agreement test that come with it) beats the paper's fit on the noisy
+    along-track coordinate: on three fresh seeds each of the benchmark's reach, wander,
+    lissajous and fast helix the moving RMSE is at least 8 % lower on average (measured
+    0.87), lower on every run, and the still jitter at most 15 % higher on average (measured 1.08,
+    0.81-1.35 per run)."""
+    specs = [
+        s
+        for s in synthetic_specs()
+        if s.rate == 120
+        and (s.path in ("reach", "wander", "lissajous") or s.speed == 1.5)
+        and not (s.spikes or s.dropouts or s.time_jitter)
+    ]
+    assert len(specs) == 4
+    cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12, 13)]
+
+    def run():
+        errors, jitters = [], []
+        for case in cases:
+            out = smooth_timed(case.times, case.noisy, mode="fixed-lag", lag=0.05).points
+            errors.append(rms(out[case.moving] - case.truth[case.moving]))
+            jitters.append(jitter(out[case.still_first]))
+        return np.array(errors), np.array(jitters)
+
+    errors, jitters = run()
+    paper = property(lambda self: self.mode == "offline")  # the parametrisation before
+    monkeypatch.setattr(SmootherConfig, "cross_on_time", paper)
+    old_errors, old_jitters = run()
+    assert np.mean(errors / old_errors) < 0.92
+    assert np.all(errors < old_errors)
+    assert np.mean(jitters / old_jitters) < 1.15
 
 
 def test_fixed_lag_default_follows_a_cubic_motion_in_a_truncated_window():
