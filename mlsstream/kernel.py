@@ -46,6 +46,7 @@ from mlsstream.local import (
     CORNER_SEP,
     CORNER_SPANS,
     EXTRAPOLATION_MAX_GAIN,
+    GAIN_MARGIN,
     GAMMA,
     HAMPEL_GAP,
     HAMPEL_HALF,
@@ -1149,7 +1150,7 @@ def _select(
                     agree = _agreement(dd, noise, prev_gain - gain, prev_gain, gamma)
                     accept = min(accept, max(still_accept, agree))
             # a larger scale must also agree at the query (see local._select)
-            if prev_gain <= judge:
+            if prev_gain < judge * GAIN_MARGIN:
                 accept = min(accept, _agreement(dd, noise, prev_gain - gain, prev_gain, gamma))
             alive, mix_h, mix_s, mix_gain, flags_out = _soft_step(
                 out, prev, alive, accept, prev_h, prev_s, prev_gain, prev_flags,

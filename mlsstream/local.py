@@ -83,7 +83,7 @@ BRIDGE_SPEED_SAMPLES = 4
 
 #: Offline and fixed-lag (the fits on time, ``config.cross_on_time``), a larger time scale
 #: must also agree at the query with the smaller one it would replace (:func:`agreement`),
-#: when that one is at least as precise as a raw sample (a gain of 3, the three axes'
+#: when that one is more precise than a raw sample (a gain below 3, the three axes'
 #: noise).  The residual test averages the misfit over the window, so it lets a scale grow
 #: past where its bias at the query matters; with this test offline RMSE measured 1-10 %
 #: lower on 9 of the 11 synthetic cases (2.5 % higher on the jittered timestamps), and
@@ -99,6 +99,12 @@ AGREEMENT_MAX_GAIN = 3.0
 #: and 1.86 with it; without this bound, a wild estimate at the smallest scale (gain 51)
 #: rejected the better larger ones (2.07).
 EXTRAPOLATION_MAX_GAIN = 10.0
+#: A gain must be below those bounds by this relative margin: a fit through all of its
+#: samples (three samples, a quadratic) has a gain of exactly 3, a raw sample's, and
+#: compared bare, rounding put it on either side of AGREEMENT_MAX_GAIN in the two
+#: engines (outputs of short windows differed by up to 4 mm, one of the bench's Quest
+#: rows by 0.6 mm).  Such a fit does not judge the next scale: it only repeats its samples.
+GAIN_MARGIN = 1.0 - 1e-9
 
 #: One-sided estimates join the fusion when their variance is below this many times the
 #: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
@@ -596,7 +602,7 @@ def _select(
                 diff = res.point - prev[0]
                 agree = agreement(diff, noise, prev[4] - res.gain, prev[4], gamma)
                 accept = min(accept, max(still_accept, agree))
-        if prev is not None and prev[4] <= judge:  # agree at the query too
+        if prev is not None and prev[4] < judge * GAIN_MARGIN:  # agree at the query too
             diff = res.point - prev[0]
             accept = min(accept, agreement(diff, noise, prev[4] - res.gain, prev[4], gamma))
         if prev is not None:
