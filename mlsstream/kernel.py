@@ -158,38 +158,94 @@ def _jacobi(a, v, n, vectors, reset):
                         v[k, q] = sn * vkp + c * vkq
 
 
+#: Rayleigh-quotient steps tried for the principal axis before falling back to Jacobi sweeps.
+_AXIS_STEPS = 5
+#: An axis is taken when it is provably within this angle (radians) of the exact principal
+#: eigenvector: far below what the fixed-point iteration's tolerance asks.
+_AXIS_ANGLE = 1e-13
+
+
 @_jit
-def _principal_axis(small, warm):
+def _rayleigh_axis(cov, u, start):
+    """Principal unit eigenvector of the 3 x 3 covariance ``cov`` by Rayleigh-quotient
+    iteration, into ``u``.
+
+    ``start``: begin from ``u`` (the previous fixed-point iteration's axis, or the
+    warm-start line's), else from the column of the largest diagonal entry.  Each step
+    is an inverse iteration shifted by the Rayleigh quotient rho, ``adj(cov - rho I) x``
+    (cubic convergence: a start 1e-3 rad off is exact to rounding in two steps).
+    Returns rho, or -1.0 (``u`` then undefined) when after ``_AXIS_STEPS`` the angle to
+    the exact eigenvector is not provably below ``_AXIS_ANGLE``: by the sin-theta theorem
+    it is at most ``|cov x - rho x| / gap``, and for a covariance (positive semi-definite)
+    the gap to the second eigenvalue is at least ``2 rho - trace``.  A tracker's window
+    is nearly a line and that bound holds; a still tracker's is nearly isotropic, and
+    the Jacobi sweeps take over.
+    """
+    a00, a01, a02 = cov[0, 0], cov[0, 1], cov[0, 2]
+    a11, a12, a22 = cov[1, 1], cov[1, 2], cov[2, 2]
+    trace = a00 + a11 + a22
+    if start:
+        x, y, z = u[0], u[1], u[2]
+    elif a00 >= a11 and a00 >= a22:
+        x, y, z = a00, a01, a02
+    elif a11 >= a22:
+        x, y, z = a01, a11, a12
+    else:
+        x, y, z = a02, a12, a22
+    for _step in range(_AXIS_STEPS):
+        norm = math.sqrt(x * x + y * y + z * z)
+        if not norm > 0.0:
+            return -1.0
+        x, y, z = x / norm, y / norm, z / norm
+        nx = a00 * x + a01 * y + a02 * z
+        ny = a01 * x + a11 * y + a12 * z
+        nz = a02 * x + a12 * y + a22 * z
+        rho = x * nx + y * ny + z * nz
+        rx, ry, rz = nx - rho * x, ny - rho * y, nz - rho * z
+        gap = 2.0 * rho - trace
+        if gap > 0.0 and rx * rx + ry * ry + rz * rz <= (_AXIS_ANGLE * gap) ** 2:
+            u[0], u[1], u[2] = x, y, z
+            return rho
+        b00, b11, b22 = a00 - rho, a11 - rho, a22 - rho  # adj(cov - rho I) x
+        c00 = b11 * b22 - a12 * a12
+        c01 = a02 * a12 - a01 * b22
+        c02 = a01 * a12 - a02 * b11
+        c11 = b00 * b22 - a02 * a02
+        c12 = a01 * a02 - b00 * a12
+        c22 = b00 * b11 - a01 * a01
+        x, y, z = (
+            c00 * x + c01 * y + c02 * z,
+            c01 * x + c11 * y + c12 * z,
+            c02 * x + c12 * y + c22 * z,
+        )
+    return -1.0
+
+
+@_jit
+def _principal_axis(small, start):
     """Largest eigenvalue of the 3 x 3 covariance in small[_COV]; its unit eigenvector into
     small[_VEC][_U].
 
-    ``warm``: start from the eigenvectors of the previous call (small[_JV]),
-    which the fixed-point iteration changes little: the covariance is first
-    rotated into that basis, where it is nearly diagonal, and one or two
-    Jacobi sweeps finish it.
+    Rayleigh-quotient iteration first (:func:`_rayleigh_axis`; ``start``: from the
+    vector already in small[_VEC][_U]), cyclic Jacobi sweeps when it cannot prove
+    convergence.
     """
-    a = small[_JA]
     cov = small[_COV]
+    u = small[_VEC][_U]
+    lam = _rayleigh_axis(cov, u, start)
+    if lam >= 0.0:
+        return lam
+    a = small[_JA]
     v = small[_JV]
-    if warm:
-        tmp = small[_JT]
-        for i in range(3):
-            for j in range(3):
-                tmp[i, j] = cov[i, 0] * v[0, j] + cov[i, 1] * v[1, j] + cov[i, 2] * v[2, j]
-        for i in range(3):
-            for j in range(3):
-                a[i, j] = v[0, i] * tmp[0, j] + v[1, i] * tmp[1, j] + v[2, i] * tmp[2, j]
-    else:
-        for i in range(3):
-            for j in range(3):
-                a[i, j] = cov[i, j]
-    _jacobi(a, v, 3, True, not warm)
+    for i in range(3):
+        for j in range(3):
+            a[i, j] = cov[i, j]
+    _jacobi(a, v, 3, True, True)
     best = 0
     if a[1, 1] > a[best, best]:
         best = 1
     if a[2, 2] > a[best, best]:
         best = 2
-    u = small[_VEC][_U]
     norm = math.sqrt(v[0, best] ** 2 + v[1, best] ** 2 + v[2, best] ** 2)
     for k in range(3):
         u[k] = v[k, best] / norm
@@ -490,13 +546,16 @@ def _project(
         qx = line[0, 0] + along0 * line[1, 0]
         qy = line[0, 1] + along0 * line[1, 1]
         qz = line[0, 2] + along0 * line[1, 2]
+    start = line[1, 0] != 0.0 or line[1, 1] != 0.0 or line[1, 2] != 0.0
+    if start:  # the principal axis starts from the warm-start line's direction
+        u[0], u[1], u[2] = line[1, 0], line[1, 1], line[1, 2]
     have_line = False
     for it in range(max_iter + 1):
         _mls_weights(p, n, qx, qy, qz, two_s2, base, w)
         if it == max_iter:
             break
         cx, cy, cz = _centroid_covariance(p, n, w, cov)
-        lam = _principal_axis(small, it > 0)
+        lam = _principal_axis(small, start or it > 0)
         big = max(abs(cx), abs(cy), abs(cz))
         if lam <= _IDENTICAL_VAR * s * s + (_ROUNDING * big) ** 2:
             out[0] = cx

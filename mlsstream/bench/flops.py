@@ -24,8 +24,10 @@ separately.  Per window sample, the loops of the kernel cost:
   (each fit's abscissae are computed once, for its normal equations, its gain
   and the residual).
 
-Independent of the window size: a 3 x 3 Jacobi eigen-solve per iteration
-(:data:`PER_ITERATION` = 500, about two sweeps) and the small Cholesky
+Independent of the window size: the principal axis per iteration
+(:data:`PER_ITERATION` = 200: Rayleigh-quotient iteration, about 80 flops a step,
+two steps and the check that proves convergence on a tracker's window; a still
+tracker's nearly isotropic window falls back to Jacobi sweeps, about 500) and the small Cholesky
 solves and conditioning bounds per projection (:data:`PER_PROJECTION` = 200).
 The counts of projections, iterations and window samples come from the
 reference implementation (:attr:`mlsstream.local.LocalEstimate.work`) run on
@@ -91,7 +93,7 @@ PER_CORNER_FULL = 392
 PER_CORNER_SHORT = 181
 PER_ITERATION_SAMPLE = 40
 PER_PROJECTION_SAMPLE = 158
-PER_ITERATION = 500
+PER_ITERATION = 200
 PER_PROJECTION = 200
 
 
