@@ -90,6 +90,25 @@ def test_hostile_streams_give_the_reference_outputs_flags_and_counters(seed, mod
     assert pending[0] == pending[1]
 
 
+@pytest.mark.parametrize(("seed", "capacity"), [(1, 8), (3, 12), (13, 8), (28, 20)])
+def test_short_fixed_lag_windows_give_the_reference_outputs(seed, capacity):
+    """Streams on which the two engines once differed by up to 1 mm: a fit through all of
+    its samples has a gain of exactly 3, the agreement test's bound, and rounding put it
+    on either side of it in each engine (see local.GAIN_MARGIN)."""
+    t, p, flags, ids = _hostile_stream(seed, 120)
+    samples = [
+        Sample(float(t[i]), tuple(p[i].tolist()), ids[i], Flag(int(flags[i])))
+        for i in range(t.size)
+    ]
+    outs = []
+    for engine in ("compiled", "reference"):
+        sm = StreamingSmoother(
+            mode="fixed-lag", lag=0.06, capacity=capacity, max_gap=0.25, engine=engine
+        )
+        outs.append(sm.update_many(samples) + sm.flush())
+    _assert_same(*outs)
+
+
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(["causal", "fixed-lag"]))
 def test_blocks_in_random_chunks_equal_sample_by_sample(seed, mode):
