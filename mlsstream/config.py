@@ -216,7 +216,7 @@ class SmootherConfig:
         11 % lower moving RMSE than the paper's parametrisation (geometric mean
         over the bench's 11 synthetic cases; wander -19 %, reach -17 %, at most
         +0.6 % on the real recordings) and a lower still jitter.  Causally the
-        fit alone was no better overall (helix at 1 kHz +17 %), so causal mode
+        fit alone was no better overall (helix at 1 kHz +16 %), so causal mode
         keeps the paper's parametrisation.
         """
         return self.mode != "causal"
