@@ -87,7 +87,8 @@ BRIDGE_SPEED_SAMPLES = 4
 #: noise).  The residual test averages the misfit over the window, so it lets a scale grow
 #: past where its bias at the query matters; with this test offline RMSE measured 1-10 %
 #: lower on 9 of the 11 synthetic cases (2.5 % higher on the jittered timestamps), and
-#: fixed-lag 50 ms 6-17 % lower on 8 of them than without it.  Causally it was measured
+#: fixed-lag 50 ms 1-28 % lower on 8 of them than without it (helix at 1 kHz -28 %,
+#: polygon -15 %; at most 2 % higher on the other three).  Causally it was measured
 #: to stop the ladder early on still segments too (still jitter +45 %), so there it only
 #: serves the scales above ``config.top_share`` (see :func:`_select`).
 AGREEMENT_MAX_GAIN = 3.0
