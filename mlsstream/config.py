@@ -222,6 +222,19 @@ class SmootherConfig:
         return self.mode != "causal"
 
     @property
+    def bias_test(self) -> bool:
+        """Whether the time-scale ladder also tests the along-track fit's bias at the
+        query (causal mode; see :data:`mlsstream.local.BIAS_GAMMAS`).
+
+        A causal window ends at the query, where a polynomial in time is at its
+        worst: the residual test averages the misfit over the window and let
+        scales through whose estimate lagged or overshot the motion at its
+        newest sample.  The two-sided windows of the other modes put the query
+        inside, where the next odd term nearly cancels.
+        """
+        return self.mode == "causal"
+
+    @property
     def automatic_corners(self) -> bool:
         """Whether sharp corners are detected automatically (offline only).
 

@@ -38,6 +38,7 @@ from mlsstream.config import (
 )
 from mlsstream.local import (
     AGREEMENT_MAX_GAIN,
+    BIAS_GAMMAS,
     BRIDGE_SPEED_SAMPLES,
     CORNER_CHI2,
     CORNER_FULL_NULL,
@@ -517,13 +518,15 @@ def _centroid_covariance(p, n, w, cov):
 
 @_jit
 def _project(
-    p, n, r, s, base, tau, degree, time_degree, cross_time, tangent, end, tol, max_iter, out,
-    rows, small,
+    p, n, r, s, base, tau, degree, time_degree, cross_time, tangent, end, bias_test, tol,
+    max_iter, out, rows, small,
 ):  # fmt: skip
-    """Kernel twin of mls.project with weights, times and ``init``.  Returns (flags, gain, residual).
+    """Kernel twin of mls.project with weights, times and ``init``.  Returns (flags, gain,
+    residual, bias_shift, bias_gap).
 
     ``cross_time``: mls.project's ``cross_on_time``; ``tangent``, ``end``: its
-    ``time_end`` (on the axis of ``tau``, the query at 0), when the query lies beyond it.
+    ``time_end`` (on the axis of ``tau``, the query at 0), when the query lies beyond it;
+    ``bias_test``: its ``bias_test``.
 
     small[_LINE] rows 0 and 1 hold the warm-start line (origin, direction; a
     zero direction means none) on entry and the fitted line on exit.
@@ -566,7 +569,7 @@ def _project(
             for i in range(n):
                 sw += w[i]
                 sw2 += w[i] * w[i]
-            return _F_MEAN, 3.0 * sw2 / (sw * sw), 0.0
+            return _F_MEAN, 3.0 * sw2 / (sw * sw), 0.0, 0.0, 0.0
         proj = (r[0] - cx) * u[0] + (r[1] - cy) * u[1] + (r[2] - cz) * u[2]
         nx = cx + proj * u[0]
         ny = cy + proj * u[1]
@@ -581,7 +584,7 @@ def _project(
         out[0] = r[0]
         out[1] = r[1]
         out[2] = r[2]
-        return 0, 3.0, 0.0
+        return 0, 3.0, 0.0, 0.0, 0.0
     flags = 0
     ox = r[0] - qx
     oy = r[1] - qy
@@ -632,12 +635,22 @@ def _project(
     tcoef = small[_TCOEF]
     coef = small[_COEF]
     xt = rows[_XT]
+    e = small[_E]
+    bias_t = 0.0  # t* of the fit one degree higher (first, in the same coefficient slot)
+    bias_gain = 0.0
+    bias_used = -1
+    if bias_test and not tangent:
+        bias_used, bias_gain = _poly_fit(
+            tau, origin, t_along, 1, w, n, time_degree + 1, tscale, at, tangent, tcoef, small, xt
+        )
+        _poly_powers(at, bias_used + 1, tscale, tangent, e)
+        for a in range(bias_used + 1):
+            bias_t += e[a, 0] * tcoef[a, 0]
     tused, gain_along = _poly_fit(
         tau, origin, t_along, 1, w, n, time_degree, tscale, at, tangent, tcoef, small, xt
     )
     if tused < time_degree:
         flags |= _F_DEGREE
-    e = small[_E]
     _poly_powers(at, tused + 1, tscale, tangent, e)
     t_star = 0.0
     for a in range(tused + 1):
@@ -691,7 +704,12 @@ def _project(
         r2 = (cross[0, i] - cv) ** 2 + (cross[1, i] - cw) ** 2 + (t_along[0, i] - ca) ** 2
         acc += w[i] * r2
         sw += w[i]
-    return flags, gain_along + 2.0 * gain_cross, acc / sw
+    bias_shift = 0.0
+    bias_gap = 0.0
+    if bias_used > time_degree:
+        bias_shift = bias_t - t_star
+        bias_gap = bias_gain - gain_along
+    return flags, gain_along + 2.0 * gain_cross, acc / sw, bias_shift, bias_gap
 
 
 @_jit
@@ -1016,6 +1034,15 @@ def _agreement(dd, noise, gain_gap, gain, gamma):
 
 
 @_jit
+def _bias_acceptance(shift, gap, noise, gamma):
+    """Kernel twin of local.bias_acceptance."""
+    var = noise * noise * gap
+    if var <= 0.0:
+        return 1.0 if shift == 0.0 else 0.0
+    return _ramp((shift * shift / var - 1.0) / math.sqrt(2.0), BIAS_GAMMAS * gamma)
+
+
+@_jit
 def _mix_in(out, point, share, h, s, gain, mix_h, mix_s, mix_gain):
     """Add ``share`` of a candidate (point, time scale, bandwidth, gain) to the mixture."""
     for j in range(3):
@@ -1082,6 +1109,7 @@ def _select(
     degree,
     time_degree,
     cross_time,
+    bias_test,
     virtual,
     has_end,
     end,
@@ -1091,6 +1119,7 @@ def _select(
 ):
     """Kernel twin of mlsstream.local._select.  Returns (found, flags, time_scale, bandwidth, gain).
 
+    ``bias_test``: config.bias_test (local.bias_acceptance).
     ``has_end``, ``end``: extrapolating past the last measured sample, at ``end``.
     ``still_above``: a larger scale must also fit a tracker held still or agree at the
     query (local._select).
@@ -1181,7 +1210,7 @@ def _select(
             h = h * SCALE_RATIO
             continue
         s = max(floor, spread * math.sqrt(sd / sw)) if bandwidth <= 0.0 else floor
-        flags, gain, residual = _project(
+        flags, gain, residual, bias_shift, bias_gap = _project(
             points[lo:hi],
             n,
             pk,
@@ -1193,6 +1222,7 @@ def _select(
             cross_time or virtual,
             has_end,
             end,
+            bias_test and have_prev and not virtual,
             DEFAULT_TOL,
             DEFAULT_MAX_ITER,
             cand,
@@ -1201,6 +1231,8 @@ def _select(
         )
         if have_prev:
             accept = _acceptance(residual, noise, sw * sw / sw2, gamma)
+            if bias_gap > 0.0:  # causal: the fit in time must be unbiased at the query
+                accept = min(accept, _bias_acceptance(bias_shift, bias_gap, noise, gamma))
             dd = (cand[0] - prev[0]) ** 2 + (cand[1] - prev[1]) ** 2 + (cand[2] - prev[2]) ** 2
             if h > still_above:  # fit a tracker held still, or agree at the query
                 _mx, _my, _mz, still_residual = _still_fit(points, lo, n, wt, sw)
@@ -1698,6 +1730,7 @@ def _estimate(
         cross_time,
         top_share,
         corners_on,
+        bias_test,
     ) = params
     n_all = times.shape[0]
     tk = times[k]
@@ -1779,6 +1812,7 @@ def _estimate(
             degree if side == 0 else min(degree, SIDE_DEGREE),
             time_degree if side == 0 else min(time_degree, SIDE_DEGREE),
             cross_time,
+            bias_test,
             virtual,
             has_end,
             end,
@@ -1924,7 +1958,7 @@ def _implausible(out, points, k, rows):
 
 def _tuning() -> tuple[float, ...]:
     return (
-        GAMMA, AGREEMENT_MAX_GAIN, EXTRAPOLATION_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
+        GAMMA, AGREEMENT_MAX_GAIN, BIAS_GAMMAS, EXTRAPOLATION_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
         NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
         WINDOW_SCALES, TIME_EPS, MAX_TIME_SCALE, MAX_GAP, AUTO_SCALE_INTERVALS,
         AUTO_GAP_INTERVALS, INTERVAL_HISTORY, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
@@ -2018,8 +2052,8 @@ class Workspace:
 
 def _params(config: SmootherConfig) -> tuple[float, ...]:
     """bandwidth, spread, smoothness, time scale, min and max time scale, degree, time degree,
-    cross_time, top share (see local._select's still_above), corners_on: the config as the
-    one ``params`` tuple the compiled functions take."""
+    cross_time, top share (see local._select's still_above), corners_on, bias_test: the
+    config as the one ``params`` tuple the compiled functions take."""
     return (
         -1.0 if config.bandwidth is None else float(config.bandwidth),
         float(spread_bandwidths(config)),
@@ -2032,6 +2066,7 @@ def _params(config: SmootherConfig) -> tuple[float, ...]:
         bool(config.cross_on_time),
         float(config.top_share),
         bool(config.automatic_corners),
+        bool(config.bias_test),
     )
 
 
@@ -2098,6 +2133,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
     params = (
         settings[3], settings[4], settings[5], settings[6], settings[7], top,
         int(settings[9]), int(settings[10]), settings[11] > 0.0, settings[12], settings[13] > 0.0,
+        settings[14] > 0.0,
     )  # fmt: skip
     end = head + c
     start = end - size
@@ -2194,9 +2230,9 @@ _F_MISSING = int(Flag.MISSING)
 _F_SEGMENT = int(Flag.SEGMENT_START)
 _F_FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 # settings beyond _stream_step's: the lag, max_gap (< 0: automatic) and the time tolerance
-_S_LAG = 14
-_S_MAX_GAP = 15
-_S_EPS = 16
+_S_LAG = 15
+_S_MAX_GAP = 16
+_S_EPS = 17
 _S_TOP = 8  # the top time scale, one of _params (< 0: automatic)
 _S_MIN_SCALE = 7
 

@@ -106,6 +106,19 @@ EXTRAPOLATION_MAX_GAIN = 10.0
 #: engines (outputs of short windows differed by up to 4 mm, one of the bench's Quest
 #: rows by 0.6 mm).  Such a fit does not judge the next scale: it only repeats its samples.
 GAIN_MARGIN = 1.0 - 1e-9
+#: Causal mode (``config.bias_test``): a larger time scale must also pass the bias test
+#: at the query (:func:`bias_acceptance`): a fit of the along-track coordinate with one
+#: degree more in time must not move the estimate beyond its noise.  Its threshold is
+#: this many times the other tests' ``gamma``: at 1 (each scale's false alarms about 5 %)
+#: the test stopped still trackers early (still jitter +22 % on the bench's wander), at
+#: 1.5 it left every still jitter of the bench unchanged.  On the bench's 14 cases it cut
+#: the causal moving RMSE at default parameters by 3.5 % (geometric mean; every case
+#: lower: the 1 kHz helix -16 %, reach -5.5 %, the real recordings -0.1 to -0.3 %), and
+#: a noisy GNSS car on a gentle curve, where long windows are right, lost 1.7 % at 10 Hz.
+#: Comparing the whole projections at degrees 2 and 3 instead (the cross-track curve at
+#: the other t* too) needed a gain floor and a minimum scale to keep still trackers, and
+#: measured no better but on the fast helix.
+BIAS_GAMMAS = 1.5
 
 #: One-sided estimates join the fusion when their variance is below this many times the
 #: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
@@ -587,6 +600,7 @@ def _select(
             # a bridged time has no measured position to project: every axis in time
             cross_on_time=config.cross_on_time or virtual,
             time_end=end,
+            bias_test=config.bias_test and prev is not None and not virtual,
             init=init,
         )
         projections += 1
@@ -596,6 +610,8 @@ def _select(
         if not res.flags & Flag.FALLBACK_MEAN:
             init = res.frame  # warm start of the next, larger scale
         accept = 1.0 if prev is None else acceptance(res.residual, noise, w, gamma)
+        if res.bias_gap > 0.0:  # causal: the fit in time must be unbiased at the query
+            accept = min(accept, bias_acceptance(res.bias_shift, res.bias_gap, noise, gamma))
         if prev is not None and h > still_above:  # fit a tracker held still, or agree
             _mean, still_residual, _gain = still_fit(p, w)
             still_accept = acceptance(still_residual, noise, w, gamma)
@@ -709,6 +725,24 @@ def agreement(
     if var <= 0.0:
         return 1.0 if dd <= 0.0 else 0.0
     return ramp((dd / var - 3.0) / math.sqrt(6.0), gamma)
+
+
+def bias_acceptance(shift: float, gap: float, noise: float, gamma: float) -> float:
+    """Is a fit in time unbiased at the query?  The acceptance of the bias test.
+
+    ``shift`` (metres) is how far one degree more moves the fit's value at the
+    query and ``gap`` its gain gap (:class:`mlsstream.mls.Projection`'s
+    ``bias_shift`` and ``bias_gap``); without bias ``shift**2 / (noise**2 gap)``
+    is chi-square with one degree of freedom.  The acceptance ramps as in
+    :func:`acceptance`, in its standard deviations (sqrt 2) above 1, against
+    :data:`BIAS_GAMMAS` times ``gamma``.  A causal window ends at the query: the
+    residual averages the misfit over the window, and this test looks where the
+    estimate is wanted.
+    """
+    var = noise * noise * gap
+    if var <= 0.0:
+        return 1.0 if shift == 0.0 else 0.0
+    return ramp((shift * shift / var - 1.0) / math.sqrt(2.0), BIAS_GAMMAS * gamma)
 
 
 def _mix_in(est, share: float, point: FloatArray, mix: dict[str, float]) -> None:

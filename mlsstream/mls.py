@@ -112,6 +112,15 @@ class Projection(NamedTuple):
         Weighted mean squared distance (m**2) of the points from the fitted
         local curve (cross-track, plus along-track against time when timed):
         about ``3 sigma**2`` (``2 sigma**2`` untimed) when the local model fits.
+    bias_shift : float
+        With ``bias_test``: how far (metres, along the line) a fit of the
+        along-line coordinate with one degree more moves ``t*``; else 0.
+    bias_gap : float
+        Its noise gain less the fit's: with the same weights the two fits are
+        nested, so for independent noise of per-axis variance ``sigma**2``
+        ``bias_shift`` has variance ``sigma**2 * bias_gap`` when the lower
+        degree is unbiased at the query.  0 when not computed (no
+        ``bias_test``, or the higher degree fell back).
     """
 
     point: FloatArray
@@ -122,6 +131,8 @@ class Projection(NamedTuple):
     along: float
     gain: float
     residual: float
+    bias_shift: float = 0.0
+    bias_gap: float = 0.0
 
 
 def gaussian_weights(sq_dist: npt.ArrayLike, bandwidth: float) -> FloatArray:
@@ -331,6 +342,7 @@ def project(
     time_degree: int = 1,
     cross_on_time: bool = False,
     time_end: float | None = None,
+    bias_test: bool = False,
     solver: Solver = "fast",
     init: Frame | None = None,
     tol: float = DEFAULT_TOL,
@@ -370,6 +382,11 @@ def project(
         nothing measured after it).  The fits against time are then continued
         by their tangent at ``time_end`` (constant velocity), not evaluated
         as polynomials, which run away outside their data.
+    bias_test : bool
+        With ``times`` (and no ``time_end`` tangent): also fit the along-line
+        coordinate with degree ``time_degree + 1`` and report how far that
+        moves ``t*`` (``bias_shift``, ``bias_gap``), a test of the fit's bias at
+        the query (a causal window's end, where the residual cannot see it).
     solver : {"fast", "powell"}
         Reference-line solver (see the module notes).
     init : Frame, optional
@@ -468,6 +485,7 @@ def project(
 
     t_star = 0.0
     gain_along = 1.0
+    bias_shift = bias_gap = 0.0
     if tau is not None:
         tscale = max(float(np.max(np.abs(tau))), 1e-12)
         tcoef, tused, gain_along = _poly_fit(
@@ -476,6 +494,11 @@ def project(
         if tused < time_degree:
             flags |= Flag.FALLBACK_DEGREE
         t_star = float(_poly_eval(tcoef, at, tscale, tangent)[0])
+        if bias_test and not tangent:
+            bcoef, bused, bgain = _poly_fit(tau, t_along[:, None], w, time_degree + 1, tscale, at)
+            if bused > time_degree:
+                bias_shift = float(_poly_eval(bcoef, at, tscale)[0]) - t_star
+                bias_gap = bgain - gain_along
     on_time = cross_on_time and tau is not None
     # The cross-track regressor: time (evaluated at the query time) or the along-line
     # coordinate (evaluated at t*), with its scale.
@@ -493,5 +516,14 @@ def project(
         res_sq += (t_along - _poly_values(tcoef, tau, tscale)[:, 0]) ** 2
     residual = float(w @ res_sq) / float(w.sum())
     return Projection(
-        point, frame, iterations, flags, line_objective(p, frame, s, base), t_star, gain, residual
+        point,
+        frame,
+        iterations,
+        flags,
+        line_objective(p, frame, s, base),
+        t_star,
+        gain,
+        residual,
+        bias_shift,
+        bias_gap,
     )

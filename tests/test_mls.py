@@ -352,3 +352,40 @@ def test_the_gain_of_a_tangent_extrapolation_is_its_noise_variance(rng):
     assert np.ptp(gains) < 0.01 * np.mean(gains)  # the spatial weights hardly move it
     assert spread == pytest.approx(np.mean(gains), rel=0.1)
     assert np.mean(gains) > 3.0  # an extrapolation is noisier than a raw sample
+
+
+def test_bias_test_is_the_shift_of_the_along_fit_one_degree_up_and_its_gain_gap(rng):
+    """``bias_test``: the along-line coordinate fitted in time at ``time_degree + 1`` too,
+    at the same weights and frame; ``bias_shift`` is the change of its value at the query
+    and ``bias_gap`` the change of the noise gain (numpy least squares and the fit's
+    equivalent kernel, computed here from the returned frame)."""
+    n = 30
+    tau = np.sort(rng.uniform(-0.25, 0.0, n))
+    tau[-1] = 0.0  # a causal window: the query is its newest sample
+    u = np.array([2.0, 1.0, -2.0]) / 3.0
+    along = 0.8 * tau + 3.0 * tau**2 + 40.0 * tau**3  # a jerk the quadratic misses
+    path = along[:, None] * u + 0.05 * np.column_stack([tau**2, 0 * tau, -(tau**2)])
+    pts = path + rng.normal(0.0, 0.001, path.shape)
+    base = np.exp(-0.5 * (tau / 0.08) ** 2)
+    s = 0.05
+    kw = {"bandwidth": s, "weights": base, "times": tau, "query_time": 0.0, "time_degree": 2}
+    res = project(pts, pts[-1], bias_test=True, **kw)
+    plain = project(pts, pts[-1], **kw)
+    np.testing.assert_array_equal(res.point, plain.point)  # the test changes no output
+    assert plain.bias_shift == 0.0
+    assert plain.bias_gap == 0.0
+    d = pts - res.frame.origin
+    w = base * np.exp(-np.einsum("ij,ij->i", d, d) / (2 * s * s))
+    t_along = d @ res.frame.direction
+    fits = []
+    for deg in (2, 3):
+        v = np.vander(tau / 0.25, deg + 1, increasing=True) * np.sqrt(w)[:, None]
+        ell = np.linalg.pinv(v)[0] * np.sqrt(w)  # value at tau = 0 as weights on the samples
+        fits.append((ell @ t_along, ell @ ell))
+    assert res.bias_shift == pytest.approx(fits[1][0] - fits[0][0], rel=1e-9, abs=1e-13)
+    assert res.bias_gap == pytest.approx(fits[1][1] - fits[0][1], rel=1e-9)
+    assert abs(res.bias_shift) > 2 * 0.001 * np.sqrt(res.bias_gap)  # the jerk shows
+    # degree 3 falls back on three samples: no test
+    short = {**kw, "weights": base[-3:], "times": tau[-3:]}
+    few = project(pts[-3:], pts[-1], bias_test=True, **short)
+    assert few.bias_gap == 0.0

@@ -691,11 +691,13 @@ def test_causal_scales_above_the_top_share_must_fit_still_or_agree_at_the_query(
     """The residual test cannot see a causal estimate's bias at the window's end, so large
     scales passed it and lagged the motion: above CAUSAL_TOP_SHARE of the top scale a scale
     must also fit a tracker held still or agree at the query with the smaller scale.  On
-    three seeds each of the benchmark's reach and lissajous cases the moving RMSE is at
-    least 10 % lower than with the test switched off (share 1, the old ladder; measured
-    0.86), and the still jitter at most 5 % higher.  A noisy car on a gentle curve, where
-    long windows are right, loses nothing: with the still test alone it lost 27 % at 10 Hz
-    (20.4 -> 26.7 mm)."""
+    three seeds each of the benchmark's reach and lissajous cases the moving RMSE is lower
+    than with the test switched off (share 1), and the still jitter at most 5 % higher.
+    Before the bias test (test_causal_ladder_tests_the_time_fit_for_bias_at_the_query) it
+    was 14 % lower; the bias test does most of that work now, and the share still takes
+    3.2 % off (measured 0.968: reach 0-1 %, lissajous 4-7 %).  A noisy car on a gentle
+    curve, where long windows are right, loses nothing: with the still test alone it lost
+    27 % at 10 Hz (20.4 -> 26.7 mm)."""
     import mlsstream.config as config_module
 
     specs = [
@@ -717,7 +719,7 @@ def test_causal_scales_above_the_top_share_must_fit_still_or_agree_at_the_query(
 
     errors, jitters = run(config_module.CAUSAL_TOP_SHARE)
     old_errors, old_jitters = run(1.0)
-    assert np.mean(errors / old_errors) < 0.9
+    assert np.mean(errors / old_errors) < 0.98
     assert np.all(jitters < 1.05 * old_jitters)
 
     def car(share):
@@ -726,3 +728,41 @@ def test_causal_scales_above_the_top_share_must_fit_still_or_agree_at_the_query(
         return rms(smooth_timed(t, pts, mode="causal").points - truth)
 
     assert car(0.4) < 1.02 * car(1.0)
+
+
+def test_causal_ladder_tests_the_time_fit_for_bias_at_the_query(monkeypatch):
+    """A causal window ends at the query, where a polynomial in time is at its worst; the
+    residual averages the misfit over the window and let scales through whose estimate
+    lagged the motion there.  With the bias test (local.bias_acceptance: one degree more
+    in time must not move the estimate beyond its noise) the moving RMSE is lower on each
+    of three fresh seeds of the benchmark's reach, fast helix, 1 kHz helix and lissajous
+    (measured 0.745-0.973, mean 0.925; 0.948 over all 8 clean paths x 3 seeds, none
+    higher), the still jitter stays (at most +4.4 % on one run), and a noisy GNSS car on a
+    gentle curve, where long windows are right, loses at most 3 % (measured +1.7 %)."""
+    specs = [
+        s
+        for s in synthetic_specs()
+        if not (s.spikes or s.dropouts or s.time_jitter)
+        and ((s.path in ("reach", "lissajous") and s.rate == 120) or s.speed in (1.0, 1.5))
+    ]
+    assert len(specs) == 4
+    cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12, 13)]
+    t, truth, pts = _gnss_track(10.0)
+
+    def run(on):
+        if not on:
+            monkeypatch.setattr(SmootherConfig, "bias_test", property(lambda self: False))
+        errors, jitters = [], []
+        for case in cases:
+            out = smooth_timed(case.times, case.noisy, mode="causal").points
+            errors.append(rms(out[case.moving] - case.truth[case.moving]))
+            jitters.append(jitter(out[case.still_first]))
+        car = rms(smooth_timed(t, pts, mode="causal").points - truth)
+        return np.array(errors), np.array(jitters), car
+
+    errors, jitters, car = run(True)
+    old_errors, old_jitters, old_car = run(False)
+    assert np.all(errors < old_errors)
+    assert np.mean(errors / old_errors) < 0.95
+    assert np.all(jitters < 1.06 * old_jitters)
+    assert car < 1.03 * old_car

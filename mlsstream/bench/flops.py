@@ -31,7 +31,9 @@ tracker's nearly isotropic window falls back to Jacobi sweeps, about 500) and th
 solves and conditioning bounds per projection (:data:`PER_PROJECTION` = 200).
 The counts of projections, iterations and window samples come from the
 reference implementation (:attr:`mlsstream.local.LocalEstimate.work`) run on
-the benchmark's own windows.
+the benchmark's own windows.  The causal ladder's bias test (one more time fit
+per ladder level after the first, :func:`mlsstream.local.bias_acceptance`) is
+not in the model: the speed benchmark runs one fixed time scale, where it never runs.
 
 Offline, each sample also gets the automatic corner test
 (:func:`mlsstream.local.corner_statistic`), grown as the kernel grows it
