@@ -30,6 +30,7 @@ from mlsstream.config import (
     AUTO_GAP_INTERVALS,
     AUTO_SCALE_INTERVALS,
     INTERVAL_HISTORY,
+    MAX_DEGREE,
     MAX_GAP,
     MAX_TIME_SCALE,
     TIME_EPS,
@@ -1222,7 +1223,7 @@ def _select(
             cross_time or virtual,
             has_end,
             end,
-            bias_test and have_prev and not virtual,
+            bias_test and have_prev and not virtual and time_degree < MAX_DEGREE,
             DEFAULT_TOL,
             DEFAULT_MAX_ITER,
             cand,
@@ -1958,7 +1959,7 @@ def _implausible(out, points, k, rows):
 
 def _tuning() -> tuple[float, ...]:
     return (
-        GAMMA, AGREEMENT_MAX_GAIN, BIAS_GAMMAS, EXTRAPOLATION_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
+        GAMMA, AGREEMENT_MAX_GAIN, BIAS_GAMMAS, MAX_DEGREE, EXTRAPOLATION_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
         NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
         WINDOW_SCALES, TIME_EPS, MAX_TIME_SCALE, MAX_GAP, AUTO_SCALE_INTERVALS,
         AUTO_GAP_INTERVALS, INTERVAL_HISTORY, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,

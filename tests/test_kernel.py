@@ -137,6 +137,19 @@ def test_recordings_with_spikes_dropouts_and_jitter_equal_the_reference(mode):
     assert fast.counts == ref.counts
 
 
+@pytest.mark.parametrize("time_degree", [0, 1, 2, 3, 4])
+def test_every_causal_time_degree_equals_the_reference(time_degree):
+    """The causal bias test refits in time one degree higher; at MAX_DEGREE there is no
+    such fit (the kernel's normal equations stop at degree 4: time_degree 4 raised an
+    IndexError), so the test is skipped there, in both engines alike."""
+    t, clean = reaches(count=1)
+    pts = noisy(clean, SIGMA, 3)
+    fast = smooth_timed(t, pts, mode="causal", time_degree=time_degree)
+    ref = smooth_timed(t, pts, mode="causal", time_degree=time_degree, engine="reference")
+    np.testing.assert_allclose(fast.points, ref.points, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast.flags, ref.flags)
+
+
 @pytest.mark.parametrize("mode", ["fixed-lag", "causal"])
 def test_interleaved_trackers_with_a_segment_break_equal_the_reference(mode):
     """Two trackers through one streaming smoother, a gap longer than max_gap in one of them.
