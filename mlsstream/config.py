@@ -63,6 +63,14 @@ CAUSAL_TOP_SHARE = 0.4
 #: Streaming: a tracker's sample interval is the median of its last this many intervals
 #: between measured samples (kept across segment breaks).
 INTERVAL_HISTORY = 8
+#: Fixed lag: the lag is met to within this share of the tracker's sample interval.  A
+#: sample is emitted once one at least ``lag`` minus that share later has arrived, and its
+#: window reaches ``lag`` plus that share ahead.  Lags are often a whole number of sample
+#: intervals (50 ms at 60, 100 or 120 Hz), and real timestamps jitter: a Quest headset's
+#: third sample after each one lands at 49.5-50.5 ms, so with the edge at exactly 50 ms
+#: half the windows lost it (fixed-lag RMSE 0.700 mm; 0.654 with it), and each output
+#: waited for the fourth (66 ms).  Regular timestamps are unchanged.
+LAG_TOLERANCE = 0.25
 
 
 def auto_limits(
@@ -93,7 +101,8 @@ class SmootherConfig:
         ``fixed-lag``: each sample smoothed against ``lag`` seconds of future too.
         ``offline``: the whole recording, two-sided.
     lag : float
-        Seconds; the fixed lag (ignored in the other modes).
+        Seconds; the fixed lag (ignored in the other modes), met to within
+        :data:`LAG_TOLERANCE` of the tracker's sample interval.
     bandwidth : float or None
         Spatial Gaussian standard deviation in metres.  ``None`` (default):
         per query, the larger of 3 noise standard deviations (3-D) and 1.5
@@ -184,8 +193,17 @@ class SmootherConfig:
 
     @property
     def effective_lag(self) -> float:
-        """The output delay in seconds: ``lag`` in fixed-lag mode, else 0."""
+        """The output delay in seconds: ``lag`` in fixed-lag mode, else 0 (met to within
+        :data:`LAG_TOLERANCE` of the tracker's sample interval, see :meth:`lag_tolerance`)."""
         return self.lag if self.mode == "fixed-lag" else 0.0
+
+    def lag_tolerance(self, interval: float | None) -> float:
+        """Seconds by which a fixed lag may be missed for a tracker sampled every
+        ``interval`` seconds (None: not known yet, 0): :data:`LAG_TOLERANCE` of it, and
+        0 without a lag."""
+        if self.effective_lag <= 0.0 or interval is None:
+            return 0.0
+        return LAG_TOLERANCE * interval
 
     @property
     def fit_degree(self) -> int:

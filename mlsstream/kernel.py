@@ -30,6 +30,7 @@ from mlsstream.config import (
     AUTO_GAP_INTERVALS,
     AUTO_SCALE_INTERVALS,
     INTERVAL_HISTORY,
+    LAG_TOLERANCE,
     MAX_DEGREE,
     MAX_GAP,
     MAX_TIME_SCALE,
@@ -1962,7 +1963,7 @@ def _tuning() -> tuple[float, ...]:
         GAMMA, AGREEMENT_MAX_GAIN, BIAS_GAMMAS, MAX_DEGREE, EXTRAPOLATION_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
         NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
         WINDOW_SCALES, TIME_EPS, MAX_TIME_SCALE, MAX_GAP, AUTO_SCALE_INTERVALS,
-        AUTO_GAP_INTERVALS, INTERVAL_HISTORY, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
+        AUTO_GAP_INTERVALS, INTERVAL_HISTORY, LAG_TOLERANCE, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
         KNOT_MIN_SIDE, KNOT_STEPS, *CORNER_SPANS,
         _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING,
         _F_DEGREE, _F_MEAN, _F_OUTLIER, _F_INTERPOLATED, _F_RAW, _F_CORNER,
@@ -2140,7 +2141,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
     start = end - size
     times = store[start:end]
     lo = np.searchsorted(times, t_query - past_span, side="left")
-    hi = np.searchsorted(times, t_query + settings[1], side="right")
+    hi = np.searchsorted(times, t_query + settings[1] + _lag_tolerance(track, settings), side="right")
     n = hi - lo
     if n == 0:
         out[:] = np.nan
@@ -2278,13 +2279,30 @@ def _interval(track):
     count = int(track[_T_IVCOUNT])
     if count == 0:
         return -1.0
-    m = INTERVAL_HISTORY
     if track[_T_IVSLOW] == 0:
-        return track[_T_IVALS + (int(track[_T_IVHEAD]) - 1) % m]
+        return track[_T_IVALS + (int(track[_T_IVHEAD]) - 1) % INTERVAL_HISTORY]
+    return _median_interval(track)
+
+
+@_jit
+def _median_interval(track):
+    """The median of the tracker's interval history (-1: empty), as smoother._Track.interval."""
+    count = int(track[_T_IVCOUNT])
+    if count == 0:
+        return -1.0
+    m = INTERVAL_HISTORY
     buf = track[_T_IVALS + m : _T_IVALS + 2 * m]
     for i in range(count):
         buf[i] = track[_T_IVALS + i]
     return _median_small(buf, count)
+
+
+@_jit
+def _lag_tolerance(track, settings):
+    """SmootherConfig.lag_tolerance for the tracker's interval (0 without a lag)."""
+    if settings[_S_LAG] <= 0.0 or track[_T_IVCOUNT] == 0:
+        return 0.0
+    return LAG_TOLERANCE * _median_interval(track)
 
 
 def _track_size(capacity: int, pending: int) -> int:
@@ -2339,7 +2357,7 @@ def _emit_oldest(track, pend, flat, settings, out, nout):
 @_jit
 def _drain_track(track, pend, flat, settings, now, out, nout):
     """Emit the pending samples whose lag has elapsed at time ``now`` (inf: all)."""
-    due = now + settings[_S_EPS] - settings[_S_LAG]
+    due = now + settings[_S_EPS] + _lag_tolerance(track, settings) - settings[_S_LAG]
     while track[_T_PCOUNT] > 0 and pend[int(track[_T_PHEAD]), 0] <= due:
         nout = _emit_oldest(track, pend, flat, settings, out, nout)
     return nout

@@ -13,7 +13,10 @@ Modes
 ``fixed-lag``
     the sample ``lag`` seconds back is smoothed against neighbours on both
     sides; its output is emitted when the first sample at or after
-    ``t_k + lag`` arrives, so the output is delayed by that lag.
+    ``t_k + lag`` arrives, so the output is delayed by that lag (to within a
+    quarter of the sample interval, :data:`mlsstream.config.LAG_TOLERANCE`, so
+    that timestamp jitter does not decide whether the sample nearest the lag is
+    used).
 ``offline``
     the whole recording, two-sided windows (see :mod:`mlsstream.offline`).
 
@@ -429,7 +432,7 @@ class StreamingSmoother:
     def _drain(self, tr: _Track, now: float, out: list[tuple[Sample, int]]) -> None:
         """Append to ``out`` the pending samples whose lag has elapsed at time ``now``."""
         pending = tr.pending
-        due = now + TIME_EPS - self._lag
+        due = now + TIME_EPS + self.config.lag_tolerance(tr.interval) - self._lag
         while pending and pending[0][0].t <= due:
             self._smooth(tr, *pending.popleft(), out)
 
@@ -454,7 +457,8 @@ class StreamingSmoother:
         cfg = self.config.for_interval(tr.interval)
         times, points = tr.ring.window()
         lo = int(np.searchsorted(times, s.t - cfg.past_span, side="left"))
-        hi = int(np.searchsorted(times, s.t + cfg.effective_lag + TIME_EPS, side="right"))
+        ahead = cfg.effective_lag + cfg.lag_tolerance(tr.interval) + TIME_EPS
+        hi = int(np.searchsorted(times, s.t + ahead, side="right"))
         t_w, p_w = times[lo:hi], points[lo:hi]
         if t_w.size == 0:  # a dropout farther than the window reaches from every measured sample
             return -1, np.full(3, np.nan)

@@ -16,7 +16,9 @@ from mlsstream.errors import ConfigError
 from mlsstream.local import (
     OFFLINE_SPREAD_BANDWIDTHS,
     SPREAD_BANDWIDTHS,
+    estimate,
     estimate_noise,
+    robust_noise,
     spread_bandwidths,
 )
 from mlsstream.offline import smooth_timed
@@ -113,6 +115,40 @@ def test_fixed_lag_output_is_emitted_exactly_lag_seconds_late():
         assert when == pytest.approx(tk + 0.05, abs=1e-12)
     tail = sm.flush()
     assert [s.t for s in tail] == pytest.approx(list(t[-5:]))
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_jittered_timestamps_meet_the_lag_to_a_quarter_interval(engine):
+    """At 60 Hz a 50 ms lag is three intervals, and real timestamps jitter (a Quest headset
+    logs the third sample 49.5-50.5 ms later): with the edge at exactly 50 ms half of the
+    windows lost that sample and each output waited for the fourth, 66 ms late.  With the
+    lag met to within LAG_TOLERANCE (a quarter) of the interval each output leaves when
+    the third later sample arrives, and its window holds that sample, not the fourth."""
+    rng = np.random.default_rng(3)
+    n = 240
+    t = np.arange(n) / 60.0 + rng.uniform(-0.0008, 0.0008, n)
+    truth = np.column_stack([0.3 * np.sin(2.0 * t), 0.2 * np.cos(3.0 * t), 0.1 * t])
+    pts = noisy(truth, 0.001, 4)
+    sm = StreamingSmoother(mode="fixed-lag", lag=0.05, engine=engine)
+    emitted_by = {}
+    for j in range(n):
+        for out in sm.update(Sample(float(t[j]), tuple(pts[j].tolist()))):
+            emitted_by[int(np.searchsorted(t, out.t))] = j
+    lagged = {k: j - k for k, j in emitted_by.items() if k >= 10}
+    assert set(lagged.values()) == {3}
+    assert min(lagged) == 10
+    assert max(lagged) == n - 4
+    # each window reaches the third later sample: cut there, the estimate is the same
+    batch = smooth_timed(t, pts, mode="fixed-lag", lag=0.05, engine=engine).points
+    for k in (40, 41, 150):
+        # the tracker's interval when k is emitted: the median of its last 8 intervals
+        interval = float(np.median(np.diff(t)[k + 3 - 8 : k + 3]))
+        cfg = SmootherConfig(mode="fixed-lag", lag=0.05).for_interval(interval)
+        lo = int(np.searchsorted(t, t[k] - cfg.past_span))
+        win_t, win_p = t[lo : k + 4], pts[lo : k + 4]
+        noise = robust_noise(win_t, win_p)
+        alone = estimate(win_t, win_p, k - lo, noise=noise, config=cfg).point
+        np.testing.assert_allclose(batch[k], alone, rtol=0, atol=1e-9)
 
 
 # --- what the smoothing achieves ---------------------------------------------------------------
