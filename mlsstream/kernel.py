@@ -2141,7 +2141,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
     start = end - size
     times = store[start:end]
     lo = np.searchsorted(times, t_query - past_span, side="left")
-    hi = np.searchsorted(times, t_query + settings[1] + _lag_tolerance(track, settings), side="right")
+    hi = np.searchsorted(times, t_query + settings[1] + track[_T_TOL], side="right")
     n = hi - lo
     if n == 0:
         out[:] = np.nan
@@ -2223,7 +2223,10 @@ _T_IVSLOW = 19  # intervals in the history long enough to matter (see _interval)
 _T_IVCOUNT = 20  # intervals in the history
 _T_IVHEAD = 21  # its next slot
 _T_IVALS = 22  # the history, INTERVAL_HISTORY slots, then as many for sorting a copy
-_T_HEADER = _T_IVALS + 2 * INTERVAL_HISTORY
+# fixed lag: the lag tolerance (config.lag_tolerance) for the history's median, kept as
+# each interval comes in (one median a sample: _drain_track and _stream_step read it)
+_T_TOL = _T_IVALS + 2 * INTERVAL_HISTORY
+_T_HEADER = _T_TOL + 1
 #: Intervals up to this (seconds) leave the automatic limits at their seconds.
 _SHORT_INTERVAL = min(MAX_TIME_SCALE / AUTO_SCALE_INTERVALS, MAX_GAP / AUTO_GAP_INTERVALS)
 #: Columns of a streaming output row: t, x, y, z, flags, row.
@@ -2298,11 +2301,11 @@ def _median_interval(track):
 
 
 @_jit
-def _lag_tolerance(track, settings):
-    """SmootherConfig.lag_tolerance for the tracker's interval (0 without a lag)."""
-    if settings[_S_LAG] <= 0.0 or track[_T_IVCOUNT] == 0:
-        return 0.0
-    return LAG_TOLERANCE * _median_interval(track)
+def _update_lag_tolerance(track, settings):
+    """track[_T_TOL] = SmootherConfig.lag_tolerance for the tracker's interval (0 without
+    a lag or an interval)."""
+    if settings[_S_LAG] > 0.0 and track[_T_IVCOUNT] > 0:
+        track[_T_TOL] = LAG_TOLERANCE * _median_interval(track)
 
 
 def _track_size(capacity: int, pending: int) -> int:
@@ -2357,7 +2360,7 @@ def _emit_oldest(track, pend, flat, settings, out, nout):
 @_jit
 def _drain_track(track, pend, flat, settings, now, out, nout):
     """Emit the pending samples whose lag has elapsed at time ``now`` (inf: all)."""
-    due = now + settings[_S_EPS] + _lag_tolerance(track, settings) - settings[_S_LAG]
+    due = now + settings[_S_EPS] + track[_T_TOL] - settings[_S_LAG]
     while track[_T_PCOUNT] > 0 and pend[int(track[_T_PHEAD]), 0] <= due:
         nout = _emit_oldest(track, pend, flat, settings, out, nout)
     return nout
@@ -2414,6 +2417,7 @@ def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
         track[_T_START] = 1.0
     if math.isfinite(track[_T_LAST_REAL]):
         _push_interval(track, t - track[_T_LAST_REAL])
+        _update_lag_tolerance(track, settings)
     track[_T_LAST] = t
     track[_T_LAST_REAL] = t
     c = cache.shape[0]
