@@ -174,11 +174,15 @@ def count_flops(
     """Mean flops per sample of ``config``'s mode on ``queries`` samples of a recording.
 
     Windows are cut as the streaming smoother cuts them (``past_span`` back,
-    ``effective_lag`` ahead; offline ``past_span`` both ways) and the work of
-    each is counted with the reference estimate.
+    ``effective_lag`` and its tolerance for the recording's median interval ahead;
+    offline ``past_span`` both ways) and the work of each is counted with the
+    reference estimate.
     """
     offline = config.mode == "offline"
+    interval = float(np.median(np.diff(times))) if times.size > 1 else None
     ahead = config.past_span if offline else config.effective_lag
+    if not offline:
+        ahead += config.lag_tolerance(interval)
     first = int(np.searchsorted(times, times[0] + config.past_span))
     last = int(np.searchsorted(times, times[-1] - ahead, side="right")) - 1
     picks = np.linspace(first, max(first, last), queries).astype(int)
