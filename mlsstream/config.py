@@ -68,7 +68,7 @@ INTERVAL_HISTORY = 8
 #: window reaches ``lag`` plus that share ahead.  Lags are often a whole number of sample
 #: intervals (50 ms at 60, 100 or 120 Hz), and real timestamps jitter: a Quest headset's
 #: third sample after each one lands at 49.5-50.5 ms, so with the edge at exactly 50 ms
-#: half the windows lost it (fixed-lag RMSE 0.700 mm; 0.654 with it), and each output
+#: half the windows lost it (fixed-lag RMSE 0.700 mm; 0.653 with it), and each output
 #: waited for the fourth (66 ms).  Regular timestamps are unchanged.
 LAG_TOLERANCE = 0.25
 

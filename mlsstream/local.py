@@ -33,7 +33,11 @@ windows on curved paths too late.  The two-sided family's last candidate is
 a tracker held still (:func:`still_fit`, the window's mean at the last
 accepted scale): it must pass the residual test and also agree with the
 fitted estimate at the query (:func:`agreement`), the place a slow drift
-would show as lag; it cuts a still tracker's jitter by 25-45 %.
+would show as lag; it cuts a still tracker's jitter by 25-45 %.  Causally
+(``config.bias_test``) each scale after the first must also pass a test at the
+query itself, the newest sample, where the residual cannot see a causal fit's
+error: one degree more in time must not move the estimate beyond its noise
+(:func:`bias_acceptance`).
 
 Offline (``config.automatic_corners``), near an automatically detected sharp corner (:func:`find_corner`: a
 nested least-squares test for a jump of velocity, computed once per sample on the
