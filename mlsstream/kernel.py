@@ -421,14 +421,22 @@ def _poly_fit(x, shift, y, ncols, w, n, degree, scale, x0, tangent, coef, small,
     the gain is that of the tangent at 0 evaluated at ``x0`` (mls._poly_powers).
     The abscissae ``(x - shift) / scale`` are left in ``xs[:n]`` (for the residual).
     """
+    for i in range(n):
+        xs[i] = (x[i] - shift) / scale
+    # a lower degree's normal equations are the leading block of these (the same sums)
+    _normal_equations(xs, y, ncols, w, n, degree + 1, small[_M], small[_RHS])
+    return _poly_solve(ncols, w, n, degree, scale, x0, tangent, coef, small, xs)
+
+
+@_jit
+def _poly_solve(ncols, w, n, degree, scale, x0, tangent, coef, small, xs):
+    """The solve of :func:`_poly_fit` at ``degree`` from normal equations already in
+    ``small[_M]``, ``small[_RHS]`` for that degree or a higher one (their leading block,
+    the same sums) and abscissae in ``xs``: a refit one degree lower costs no new sums."""
     m = small[_M]
     rhs = small[_RHS]
     sol = small[_SOL]
     lmat = small[_L]
-    for i in range(n):
-        xs[i] = (x[i] - shift) / scale
-    # a lower degree's normal equations are the leading block of these (the same sums)
-    _normal_equations(xs, y, ncols, w, n, degree + 1, m, rhs)
     for deg in range(degree, -1, -1):
         nc = deg + 1
         pd = _cholesky(m, nc, lmat)
@@ -648,9 +656,12 @@ def _project(
         _poly_powers(at, bias_used + 1, tscale, tangent, e)
         for a in range(bias_used + 1):
             bias_t += e[a, 0] * tcoef[a, 0]
-    tused, gain_along = _poly_fit(
-        tau, origin, t_along, 1, w, n, time_degree, tscale, at, tangent, tcoef, small, xt
-    )
+    if bias_used >= 0:  # the same sums: their leading block
+        tused, gain_along = _poly_solve(1, w, n, time_degree, tscale, at, tangent, tcoef, small, xt)
+    else:
+        tused, gain_along = _poly_fit(
+            tau, origin, t_along, 1, w, n, time_degree, tscale, at, tangent, tcoef, small, xt
+        )
     if tused < time_degree:
         flags |= _F_DEGREE
     _poly_powers(at, tused + 1, tscale, tangent, e)
