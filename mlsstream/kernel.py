@@ -428,7 +428,7 @@ def _poly_fit(x, shift, y, ncols, w, n, degree, scale, x0, tangent, coef, small,
     return _poly_solve(ncols, w, n, degree, scale, x0, tangent, coef, small, xs)
 
 
-@_jit
+@nb.njit(cache=True, fastmath=False, nogil=True, inline="always")  # as _jit, inlined
 def _poly_solve(ncols, w, n, degree, scale, x0, tangent, coef, small, xs):
     """The solve of :func:`_poly_fit` at ``degree`` from normal equations already in
     ``small[_M]``, ``small[_RHS]`` for that degree or a higher one (their leading block,
