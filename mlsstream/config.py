@@ -248,9 +248,11 @@ class SmootherConfig:
         worst: the residual test averages the misfit over the window and let
         scales through whose estimate lagged or overshot the motion at its
         newest sample.  The two-sided windows of the other modes put the query
-        inside, where the next odd term nearly cancels.
+        inside, where the next odd term nearly cancels.  Not at ``MAX_DEGREE``:
+        the refit one degree higher has no compiled form (the kernel's normal
+        equations stop there).
         """
-        return self.mode == "causal"
+        return self.mode == "causal" and self.fit_time_degree < MAX_DEGREE
 
     @property
     def automatic_corners(self) -> bool:

@@ -31,7 +31,6 @@ from mlsstream.config import (
     AUTO_SCALE_INTERVALS,
     INTERVAL_HISTORY,
     LAG_TOLERANCE,
-    MAX_DEGREE,
     MAX_GAP,
     MAX_TIME_SCALE,
     TIME_EPS,
@@ -109,14 +108,14 @@ _jit = nb.njit(cache=True, fastmath=False, nogil=True)
 
 
 @_jit
-def _jacobi(a, v, n, vectors, reset):
+def _jacobi(a, v, n, vectors):
     """Diagonalise the symmetric leading n x n block of ``a`` in place (cyclic Jacobi).
 
-    With ``vectors`` the rotations are accumulated into the columns of ``v``
-    (``reset``: starting from the identity).  Accurate to rounding even for
+    With ``vectors`` the rotations are accumulated into the columns of ``v``,
+    starting from the identity.  Accurate to rounding even for
     close eigenvalues, and far cheaper than a LAPACK call from compiled code.
     """
-    if vectors and reset:
+    if vectors:
         for i in range(n):
             for j in range(n):
                 v[i, j] = 1.0 if i == j else 0.0
@@ -243,7 +242,7 @@ def _principal_axis(small, start):
     for i in range(3):
         for j in range(3):
             a[i, j] = cov[i, j]
-    _jacobi(a, v, 3, True, True)
+    _jacobi(a, v, 3, True)
     best = 0
     if a[1, 1] > a[best, best]:
         best = 1
@@ -264,7 +263,7 @@ def _eigvals_ok(m, n, small):
     for i in range(n):
         for j in range(n):
             a[i, j] = m[i, j]
-    _jacobi(a, small[_JV], n, False, False)
+    _jacobi(a, small[_JV], n, False)
     lo = a[0, 0]
     hi = a[0, 0]
     for i in range(1, n):
@@ -548,7 +547,8 @@ def _project(
     cov = small[_COV]
     u = small[_VEC][_U]
     two_s2 = 2.0 * s * s
-    if line[1, 0] == 0.0 and line[1, 1] == 0.0 and line[1, 2] == 0.0:
+    start = line[1, 0] != 0.0 or line[1, 1] != 0.0 or line[1, 2] != 0.0
+    if not start:  # no warm-start line
         qx, qy, qz = r[0], r[1], r[2]
     else:
         along0 = (
@@ -559,7 +559,6 @@ def _project(
         qx = line[0, 0] + along0 * line[1, 0]
         qy = line[0, 1] + along0 * line[1, 1]
         qz = line[0, 2] + along0 * line[1, 2]
-    start = line[1, 0] != 0.0 or line[1, 1] != 0.0 or line[1, 2] != 0.0
     if start:  # the principal axis starts from the warm-start line's direction
         u[0], u[1], u[2] = line[1, 0], line[1, 1], line[1, 2]
     have_line = False
@@ -1235,7 +1234,7 @@ def _select(
             cross_time or virtual,
             has_end,
             end,
-            bias_test and have_prev and not virtual and time_degree < MAX_DEGREE,
+            bias_test and have_prev and not virtual,
             DEFAULT_TOL,
             DEFAULT_MAX_ITER,
             cand,
@@ -1971,7 +1970,7 @@ def _implausible(out, points, k, rows):
 
 def _tuning() -> tuple[float, ...]:
     return (
-        GAMMA, AGREEMENT_MAX_GAIN, BIAS_GAMMAS, MAX_DEGREE, EXTRAPOLATION_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
+        GAMMA, AGREEMENT_MAX_GAIN, BIAS_GAMMAS, EXTRAPOLATION_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
         NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
         WINDOW_SCALES, TIME_EPS, MAX_TIME_SCALE, MAX_GAP, AUTO_SCALE_INTERVALS,
         AUTO_GAP_INTERVALS, INTERVAL_HISTORY, LAG_TOLERANCE, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,

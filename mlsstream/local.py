@@ -55,7 +55,7 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from mlsstream.config import MAX_DEGREE, TIME_EPS, WINDOW_SCALES, SmootherConfig
+from mlsstream.config import TIME_EPS, WINDOW_SCALES, SmootherConfig
 from mlsstream.mls import Frame, project
 from mlsstream.sample import Flag, FloatArray
 
@@ -604,8 +604,7 @@ def _select(
             # a bridged time has no measured position to project: every axis in time
             cross_on_time=config.cross_on_time or virtual,
             time_end=end,
-            # (a degree above MAX_DEGREE has no compiled fit: no test at the top degree)
-            bias_test=config.bias_test and prev is not None and not virtual and tdeg < MAX_DEGREE,
+            bias_test=config.bias_test and prev is not None and not virtual,
             init=init,
         )
         projections += 1
