@@ -266,6 +266,18 @@ class SmootherConfig:
         return self.mode == "offline"
 
     @property
+    def smooths_scales(self) -> bool:
+        """Whether the two-sided time scale is chosen in two passes (offline, automatic
+        time scale; see :func:`mlsstream.local.smoothed_scales`).
+
+        The ladder's choice at each sample is noisy: its tests see one window's
+        noise.  Offline every sample's choice is known before any output is
+        needed, so each sample is estimated again at the geometric mean of its
+        neighbours' choices.  Streaming, the next samples' choices are not known.
+        """
+        return self.mode == "offline" and self.time_scale is None
+
+    @property
     def _default_degree(self) -> int:
         return OFFLINE_DEGREE if self.mode == "offline" else STREAM_DEGREE
 

@@ -16,7 +16,7 @@ import numpy.typing as npt
 
 from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
-from mlsstream.sample import FloatArray
+from mlsstream.sample import Flag, FloatArray
 
 #: Names of the implementations.
 ENGINES = ("compiled", "reference")
@@ -65,7 +65,7 @@ class ReferenceEngine:
         return est.point, int(est.flags)
 
     def segment(self, times, points, *, noise, config):
-        from mlsstream.local import GAMMA, estimate, segment_corner_statistics
+        from mlsstream.local import GAMMA, estimate, segment_corner_statistics, smoothed_scales
 
         corners = (
             segment_corner_statistics(times, points, noise, GAMMA * config.smoothness)
@@ -77,9 +77,11 @@ class ReferenceEngine:
         flags = np.zeros(n, dtype=np.int64)
         scales = np.empty(n)
         bws = np.empty(n)
+        two = np.empty(n)
         lo = np.searchsorted(times, times - config.past_span, side="left")
         hi = np.searchsorted(times, times + config.past_span, side="right")
-        for j in range(n):
+
+        def one(j: int, two_sided_scale: float | None = None) -> None:
             a, b = lo[j], hi[j]
             est = estimate(
                 times[a:b],
@@ -88,9 +90,17 @@ class ReferenceEngine:
                 noise=noise,
                 config=config,
                 corner_stats=None if corners is None else corners[a:b],
+                two_sided_scale=two_sided_scale,
             )
             out[j], flags[j] = est.point, int(est.flags)
-            scales[j], bws[j] = est.time_scale, est.bandwidth
+            scales[j], bws[j], two[j] = est.time_scale, est.bandwidth, est.two_sided_scale
+
+        for j in range(n):
+            one(j)
+        if config.smooths_scales:  # the second pass (local.smoothed_scales)
+            second = smoothed_scales(times, two, (flags & int(Flag.OUTLIER)) == 0)
+            for j in np.flatnonzero(np.isfinite(second)):
+                one(int(j), float(second[j]))
         return out, flags, scales, bws
 
 

@@ -59,6 +59,7 @@ from mlsstream.local import (
     NOISE_BANDWIDTHS,
     RAMP,
     SCALE_RATIO,
+    SCALE_SMOOTHING,
     SIDE_DEGREE,
     SIDE_PREFERENCE,
     SPREAD_BANDWIDTHS,
@@ -100,7 +101,8 @@ _M, _RHS, _SOL, _L, _JA, _JV, _E, _VEC, _COEF, _TCOEF, _COV, _LINE, _PTS, _JT = 
 _CG, _CB = 14, 15  # corner test: Gram matrix and right-hand sides (see _corner_gram)
 _CR, _CRB, _CW, _CWB = 16, 17, 18, 19  # its unscaled sums: accepted window, candidate
 _WR = 20  # the window (first, stop) of each rows[_WC + level], at [level // 4, 2 (level % 4)]
-_SLOTS = 21
+_SIDES = 21  # a scratch for _estimate's side_cache where there is none
+_SLOTS = 22
 # Rows of small[_VEC]: short vectors.
 _PW, _Y, _U, _PREV, _CAND, _PK, _BUF, _STEPS = range(8)
 
@@ -1723,12 +1725,22 @@ def _estimate(
     stats_ready,
     corners,
     offset,
+    two_scale,
+    side_cache,
+    side_mode,
 ):
-    """Kernel twin of mlsstream.local.estimate.  Returns (flags, time_scale, bandwidth, gain).
+    """Kernel twin of mlsstream.local.estimate.  Returns (flags, time_scale, bandwidth,
+    gain, two-sided time scale).
 
     ``stats_ready``: rows already hold the window's Hampel statistics.  ``corners``,
     ``offset``: the segment's corner statistics and the window's first row in the
     segment (see :func:`_find_corner`; ``offset < 0``: computed on the window).
+    ``two_scale > 0``: the two-sided family's one time scale (``two_sided_scale``).
+    The two-sided time scale returned is NaN when that family found nothing.
+    ``side_cache`` (2, 8): the one-sided families' estimates (the rows of ``pts``, then
+    1.0 when found), stored (``side_mode`` 1) or taken instead of computed (2): they do
+    not depend on the two-sided family's scale, so the second pass of
+    ``smoothed_scales`` need not climb their ladders again.
     """
     (
         bandwidth,
@@ -1790,7 +1802,7 @@ def _estimate(
             flags_out = _F_CORNER
             if mask[k] > 0.0:
                 flags_out |= _F_OUTLIER | _implausible(out, points, k, rows)
-            return flags_out, hs / WINDOW_SCALES, floor, gain
+            return flags_out, hs / WINDOW_SCALES, floor, gain, np.nan
     nsides = 3 if 0 < k < n_all - 1 and not virtual else 1
     if bandwidth <= 0.0:  # each family's window spread, from one distance per sample
         d2 = rows[_D2]
@@ -1805,16 +1817,24 @@ def _estimate(
         ranges[level // 4, 2 * (level % 4) + 1] = 0.0
     pts = small[_PTS]  # rows: point, then (flags, time scale, bandwidth, gain) per family
     nfound = 0
+    h_two = np.nan
     for si in range(nsides):
         side = 0 if si == 0 else (-1 if si == 1 else 1)
+        fixed = side == 0 and two_scale > 0.0
+        if si > 0 and side_mode == 2:  # as the first pass found them
+            if side_cache[si - 1, 7] > 0.0:
+                for j in range(7):
+                    pts[nfound, j] = side_cache[si - 1, j]
+                nfound += 1
+            continue
         found, f, h, s, g = _select(
             tau_all,
             n_all,
             points,
-            h0,
-            last,
+            two_scale if fixed else h0,
+            two_scale if fixed else last,
             still_above,
-            fixed_scale,
+            two_scale if fixed else fixed_scale,
             side,
             noise,
             floor,
@@ -1832,19 +1852,29 @@ def _estimate(
             rows,
             small,
         )
+        if fixed:  # a scale off the ladder: its time weights serve no one-sided window
+            for level in range(_LEVELS):
+                ranges[level // 4, 2 * (level % 4)] = 1.0
+                ranges[level // 4, 2 * (level % 4) + 1] = 0.0
         if found:
+            if side == 0:
+                h_two = h
             pts[nfound, 3] = f
             pts[nfound, 4] = h
             pts[nfound, 5] = s
             pts[nfound, 6] = g
             nfound += 1
+        if si > 0 and side_mode == 1:
+            side_cache[si - 1, 7] = 1.0 if found else 0.0
+            for j in range(7):
+                side_cache[si - 1, j] = pts[nfound - 1, j] if found else 0.0
     if nfound == 0:  # no measured sample within reach of any scale
         if virtual:  # not bridged: the dropout stays missing
             out[:] = np.nan
-            return 0, 0.0, floor, np.inf
+            return 0, 0.0, floor, np.inf, h_two
         for j in range(3):
             out[j] = pk[j]
-        return _F_RAW, 0.0, floor, 3.0
+        return _F_RAW, 0.0, floor, 3.0, h_two
     if nfound == 1 or noise <= 0.0:
         for j in range(3):
             out[j] = pts[0, j]
@@ -1883,7 +1913,7 @@ def _estimate(
         flags_out |= _implausible_bridge(out, times, points, mask, k, n_all, noise, small)
     elif mask[k] > 0.0:
         flags_out |= _F_OUTLIER | _implausible(out, points, k, rows)
-    return flags_out, mix_h, mix_s, mix_gain
+    return flags_out, mix_h, mix_s, mix_gain, h_two
 
 
 @_jit
@@ -2098,8 +2128,10 @@ def estimate(
     config: SmootherConfig,
     workspace: Workspace,
     virtual: bool = False,
+    two_sided_scale: float | None = None,
 ) -> tuple[FloatArray, int, float, float, float]:
-    """Compiled twin of :func:`mlsstream.local.estimate`.
+    """Compiled twin of :func:`mlsstream.local.estimate` (on its window: corner
+    statistics are computed there).
 
     Returns
     -------
@@ -2109,9 +2141,10 @@ def estimate(
     time_scale, bandwidth, gain : float
     """
     ws = workspace.ensure(times.shape[0])
-    flags, h, s, gain = _estimate(
+    flags, h, s, gain, _two = _estimate(
         times, points, k, virtual, noise, _params(config), ws.out, ws.rows, ws.small, False,
-        ws.no_corners, -1,
+        ws.no_corners, -1, 0.0 if two_sided_scale is None else float(two_sided_scale),
+        ws.small[_SIDES], 0,
     )  # fmt: skip
     return ws.out, int(flags), float(h), float(s), float(gain)
 
@@ -2184,7 +2217,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
                 vpoints[k, j] = pw[nearest, j]
         tw = vtimes[: n + 1]
         pw = vpoints[: n + 1]
-    flags, _h, _s, _g = _estimate(
+    flags, _h, _s, _g, _two = _estimate(
         tw,
         pw,
         k,
@@ -2197,6 +2230,9 @@ def _stream_step(track, flat, settings, t_query, virtual):
         stats_ready,
         no_corners,  # corners are found offline only
         -1,
+        0.0,
+        small[_SIDES],
+        0,
     )
     if virtual and not (np.isfinite(out[0]) and np.isfinite(out[1]) and np.isfinite(out[2])):
         return -1
@@ -2612,12 +2648,40 @@ class StreamTracks:
 
 
 @_jit
+def _smoothed_scales(times, scales, pools, out):
+    """Kernel twin of mlsstream.local.smoothed_scales: ``out`` (n,) seconds, NaN where
+    ``scales`` is; ``pools`` (n,) bool."""
+    n = times.shape[0]
+    logs = np.empty(n)
+    for i in range(n):
+        logs[i] = math.log(scales[i]) if np.isfinite(scales[i]) and pools[i] else np.nan
+    for j in range(n):
+        out[j] = np.nan
+        if not np.isfinite(scales[j]):
+            continue
+        sd = SCALE_SMOOTHING * scales[j]
+        lo = np.searchsorted(times, times[j] - 3.0 * sd, side="left")
+        hi = np.searchsorted(times, times[j] + 3.0 * sd, side="right")
+        sw = 0.0
+        sl = 0.0
+        for i in range(lo, hi):
+            if np.isfinite(logs[i]):
+                x = (times[i] - times[j]) / sd
+                w = math.exp(-0.5 * x * x)
+                sw += w
+                sl += w * logs[i]
+        if sw > 0.0:
+            out[j] = math.exp(sl / sw)
+
+
+@_jit
 def _offline_segment(
     times,
     points,
     noise,
     past_span,
     params,
+    smooth_scales,
     out,
     flags_out,
     scale_out,
@@ -2644,41 +2708,54 @@ def _offline_segment(
             corners[0, i] = st
             corners[1, i] = le
             corners[2, i] = ri
-    for j in range(n):
-        lo = np.searchsorted(times, times[j] - past_span, side="left")
-        hi = np.searchsorted(times, times[j] + past_span, side="right")
-        m = hi - lo
-        for r in (_MED, _MED + 1, _MED + 2, _DEV, _ALLOW):
-            for i in range(HAMPEL_HALF, m - HAMPEL_HALF):
-                rows[r, i] = seg[r, lo + i]
-        window = points[lo:hi]
-        tw = times[lo:hi]
-        _hampel_stats(tw, window, m, rows, small, 0, min(HAMPEL_HALF, m))
-        _hampel_stats(tw, window, m, rows, small, max(HAMPEL_HALF, m - HAMPEL_HALF), m)
-        f, h, s, _g = _estimate(
-            times[lo:hi],
-            window,
-            j - lo,
-            False,
-            noise,
-            params,
-            cand,
-            rows,
-            small,
-            True,
-            corners,
-            lo,
-        )
-        out[j] = cand
-        flags_out[j] = f
-        scale_out[j] = h
-        bw_out[j] = s
+    two = np.empty(n)  # the two-sided family's time scale of the first pass
+    second = np.zeros(n)  # the second pass's (local.smoothed_scales); 0: the ladder
+    sides = np.zeros((n if smooth_scales else 1, 2, 8))  # the first pass's one-sided
+    for npass in range(2 if smooth_scales else 1):
+        if npass == 1:  # an outlier's choice does not pool (local.smoothed_scales)
+            _smoothed_scales(times, two, (flags_out & _F_OUTLIER) == 0, second)
+        for j in range(n):
+            if npass == 1 and not second[j] > 0.0:  # no second pass (a corner fit)
+                continue
+            lo = np.searchsorted(times, times[j] - past_span, side="left")
+            hi = np.searchsorted(times, times[j] + past_span, side="right")
+            m = hi - lo
+            for r in (_MED, _MED + 1, _MED + 2, _DEV, _ALLOW):
+                for i in range(HAMPEL_HALF, m - HAMPEL_HALF):
+                    rows[r, i] = seg[r, lo + i]
+            window = points[lo:hi]
+            tw = times[lo:hi]
+            _hampel_stats(tw, window, m, rows, small, 0, min(HAMPEL_HALF, m))
+            _hampel_stats(tw, window, m, rows, small, max(HAMPEL_HALF, m - HAMPEL_HALF), m)
+            f, h, s, _g, h_two = _estimate(
+                times[lo:hi],
+                window,
+                j - lo,
+                False,
+                noise,
+                params,
+                cand,
+                rows,
+                small,
+                True,
+                corners,
+                lo,
+                second[j],
+                sides[j if smooth_scales else 0],
+                npass + 1 if smooth_scales else 0,
+            )
+            out[j] = cand
+            flags_out[j] = f
+            scale_out[j] = h
+            bw_out[j] = s
+            two[j] = h_two
 
 
 def smooth_segment(
     times: FloatArray, points: FloatArray, *, noise: float, config: SmootherConfig
 ) -> tuple[FloatArray, np.ndarray, FloatArray, FloatArray]:
-    """Offline two-sided smoothing of one gap-free segment in one compiled loop.
+    """Offline two-sided smoothing of one gap-free segment in one compiled loop (two
+    passes when ``config.smooths_scales``, as the reference engine's segment).
 
     Returns the smoothed points (n, 3), flags (n,), and the time scale and
     bandwidth used per sample.
@@ -2702,7 +2779,10 @@ def smooth_segment(
     flags = np.zeros(n, dtype=np.int64)
     scales = np.empty(n)
     bws = np.empty(n)
-    _offline_segment(t, p, noise, span, _params(config), out, flags, scales, bws, ws.rows, ws.small)
+    _offline_segment(
+        t, p, noise, span, _params(config), config.smooths_scales, out, flags, scales, bws,
+        ws.rows, ws.small,
+    )  # fmt: skip
     return out, flags, scales, bws
 
 

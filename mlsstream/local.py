@@ -37,7 +37,9 @@ would show as lag; it cuts a still tracker's jitter by 25-45 %.  Causally
 (``config.bias_test``) each scale after the first must also pass a test at the
 query itself, the newest sample, where the residual cannot see a causal fit's
 error: one degree more in time must not move the estimate beyond its noise
-(:func:`bias_acceptance`).
+(:func:`bias_acceptance`).  Offline (``config.smooths_scales``) the two-sided
+family's choice is made twice: each sample is estimated again at the geometric mean of
+its neighbours' first choices (:func:`smoothed_scales`).
 
 Offline (``config.automatic_corners``), near an automatically detected sharp corner (:func:`find_corner`: a
 nested least-squares test for a jump of velocity, computed once per sample on the
@@ -124,6 +126,11 @@ GAIN_MARGIN = 1.0 - 1e-9
 #: measured no better but on the fast helix.
 BIAS_GAMMAS = 1.5
 
+#: Offline (``config.smooths_scales``), the second pass's two-sided time scale at a sample
+#: is the geometric mean of the ladder's choices at its neighbours, Gaussian-weighted in
+#: time with this many of the sample's own chosen scale as standard deviation (cut at 3).
+SCALE_SMOOTHING = 1.0
+
 #: One-sided estimates join the fusion when their variance is below this many times the
 #: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
 SIDE_PREFERENCE = 4.0
@@ -185,6 +192,9 @@ class LocalEstimate(NamedTuple):
         the window samples whose time weights the kernel computes (a one-sided
         window takes the two-sided family's at the same ladder level), and the
         ladder levels visited.
+    two_sided_scale : float
+        Seconds; the time scale of the two-sided family alone, before the fusion
+        with the one-sided ones (NaN when it has none, as at a corner fit).
     """
 
     point: FloatArray
@@ -193,6 +203,7 @@ class LocalEstimate(NamedTuple):
     bandwidth: float
     gain: float
     work: tuple[int, ...] = (0, 0, 0, 0, 0, 0)
+    two_sided_scale: float = math.nan
 
 
 def estimate_noise(times: FloatArray, points: FloatArray) -> float:
@@ -334,6 +345,54 @@ def time_scales(times: FloatArray, config: SmootherConfig) -> list[float]:
     return out
 
 
+def smoothed_scales(
+    times: FloatArray, scales: FloatArray, pools: npt.NDArray[np.bool_] | None = None
+) -> FloatArray:
+    """The second-pass time scales of a segment: each the geometric mean of the others.
+
+    The ladder's choice at one sample sees that window's noise only, so along
+    a steady stretch it jumps between rungs, and the rungs (ratio 1.5) may
+    straddle the best scale.  The scale a sample is smoothed with changes far
+    more slowly than the positions, so the choices of its neighbours are
+    pooled: at sample ``j`` the mean of ``log scales`` weighted by
+    ``exp(-(t_i - t_j)**2 / (2 (c h_j)**2))`` over ``|t_i - t_j| <= 3 c h_j``,
+    with ``c`` = :data:`SCALE_SMOOTHING` and ``h_j`` its own choice.  A change
+    of motion (a turn, a start) is pooled only over one window length, the
+    reach of the choice itself.
+
+    Parameters
+    ----------
+    times : (n,) ndarray
+        Seconds, increasing; one segment.
+    scales : (n,) ndarray
+        Seconds; each sample's two-sided time scale of the first pass
+        (:attr:`LocalEstimate.two_sided_scale`), NaN where there is none (a
+        corner fit): those samples neither pool nor are pooled.
+    pools : (n,) bool ndarray, optional
+        The samples whose choices are pooled (default: every finite one).  An
+        outlier's choice is left out, as the outlier is left out of every fit,
+        so that a spike changes no other output (its own gets the others').
+
+    Returns
+    -------
+    (n,) ndarray
+        Seconds, NaN where ``scales`` is (or nothing within reach pools).
+    """
+    finite = np.isfinite(scales)
+    have = np.flatnonzero(finite if pools is None else finite & pools)
+    t = times[have]
+    log_h = np.log(scales[have])
+    out = np.full(times.size, np.nan)
+    for j in np.flatnonzero(finite):
+        sd = SCALE_SMOOTHING * float(scales[j])
+        lo = int(np.searchsorted(t, times[j] - 3.0 * sd, side="left"))
+        hi = int(np.searchsorted(t, times[j] + 3.0 * sd, side="right"))
+        if lo < hi:
+            w = np.exp(-0.5 * ((t[lo:hi] - times[j]) / sd) ** 2)
+            out[j] = math.exp(float(w @ log_h[lo:hi]) / float(w.sum()))
+    return out
+
+
 def estimate(
     times: FloatArray,
     points: FloatArray,
@@ -343,6 +402,7 @@ def estimate(
     config: SmootherConfig,
     virtual: bool = False,
     corner_stats: Sequence[tuple[float, int, int]] | None = None,
+    two_sided_scale: float | None = None,
 ) -> LocalEstimate:
     """Smoothed position of sample ``k`` of a window.
 
@@ -367,6 +427,10 @@ def estimate(
         The corner statistic of every window sample, from its whole segment
         (:func:`segment_corner_statistics`, offline); by default computed on
         the window.
+    two_sided_scale : float, optional
+        Seconds: the two-sided family takes this one time scale instead of
+        climbing the ladder (the second pass of :func:`smoothed_scales`); the
+        one-sided families climb theirs.
 
     Returns
     -------
@@ -404,13 +468,15 @@ def estimate(
         end = float(tau_all[keep][-1])
     tdeg, deg = config.fit_time_degree, config.fit_degree
     shared = 0  # ladder levels whose two-sided time weights exist (work counters only)
+    two_h = math.nan
     for side in sides:
+        fixed = side == 0 and two_sided_scale is not None
         est = _select(
             tau_all,
             points,
             keep,
             query,
-            scales,
+            [two_sided_scale] if fixed else scales,
             side,
             noise,
             floor,
@@ -424,7 +490,9 @@ def estimate(
             still_above,
         )
         if side == 0:
-            shared = len(scales) if est is None else est.work[5]
+            # a scale off the ladder shares no time weights with the one-sided families
+            shared = 0 if fixed else len(scales) if est is None else est.work[5]
+            two_h = math.nan if est is None else est.time_scale
         if est is not None:
             found.append(est)
     if not found:  # no measured sample within reach of any scale
@@ -471,7 +539,7 @@ def estimate(
     elif spikes[k]:
         point, guard = implausible_replacement(point, points[k], medians[k])
         flags |= Flag.OUTLIER | guard
-    return LocalEstimate(point, flags, h, s, gain, work)
+    return LocalEstimate(point, flags, h, s, gain, work, two_h)
 
 
 def implausible_bridge(

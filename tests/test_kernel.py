@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 from mlsstream import kernel, local
 from mlsstream.config import SmootherConfig
 from mlsstream.offline import smooth_timed
-from mlsstream.sample import Sample
+from mlsstream.sample import Flag, Sample
 from mlsstream.smoother import StreamingSmoother, with_guess
 from tests.motions import helix, noisy, reaches, still
 
@@ -297,3 +297,79 @@ def test_the_median_started_from_a_guess_is_numpys_median(seed, m, ties, offset)
     guess = ranked[min(max(m // 2 + offset, 0), m - 1)] + rng.choice([-1e-3, 0.0, 1e-3])
     top = np.empty(8)
     assert kernel._median_near(v.copy(), m, guess, top) == np.median(v)
+
+
+def test_smoothed_scales_are_the_gaussian_geometric_mean_in_both_engines():
+    """local.smoothed_scales and its kernel twin against the formula written out: the
+    corner fits' NaN neither pool nor are pooled, the outliers' choices are pooled into
+    but do not pool."""
+    rng = np.random.default_rng(9)
+    t = np.cumsum(rng.uniform(0.004, 0.012, 300))
+    scales = np.exp(rng.normal(np.log(0.05), 0.5, t.size))
+    scales[rng.choice(t.size, 20, replace=False)] = np.nan
+    pools = rng.random(t.size) > 0.1
+    ref = local.smoothed_scales(t, scales, pools)
+    fast = np.empty(t.size)
+    kernel._smoothed_scales(t, scales, pools, fast)
+    c = local.SCALE_SMOOTHING
+    for j in range(t.size):
+        if np.isnan(scales[j]):
+            assert np.isnan(ref[j])
+            assert np.isnan(fast[j])
+            continue
+        num = den = 0.0
+        for i in range(t.size):
+            x = (t[i] - t[j]) / (c * scales[j])
+            if abs(x) <= 3.0 and not np.isnan(scales[i]) and pools[i]:
+                num += np.exp(-0.5 * x * x) * np.log(scales[i])
+                den += np.exp(-0.5 * x * x)
+        assert ref[j] == pytest.approx(np.exp(num / den), rel=1e-12)
+        assert fast[j] == pytest.approx(ref[j], rel=1e-12)
+    steady = np.full(t.size, 0.07)
+    np.testing.assert_allclose(local.smoothed_scales(t, steady), steady, rtol=1e-12)
+
+
+def test_the_second_offline_pass_is_each_sample_at_its_smoothed_scale():
+    """The offline segment re-estimates each sample with the two-sided family at the
+    smoothed scale of the first pass's choices; the kernel keeps the first pass's
+    one-sided estimates for it, which must equal climbing their ladders again."""
+    rng = np.random.default_rng(21)
+    t, clean = reaches(count=1)
+    pts = noisy(clean, SIGMA, 4)
+    pts[rng.choice(t.size, 3, replace=False)] += 0.05
+    cfg = SmootherConfig(mode="offline").for_interval(float(np.median(np.diff(t))))
+    noise = local.robust_noise(t, pts)
+    span = cfg.past_span
+    corners = local.segment_corner_statistics(t, pts, noise, local.GAMMA * cfg.smoothness)
+
+    def window(j):
+        lo = int(np.searchsorted(t, t[j] - span, side="left"))
+        hi = int(np.searchsorted(t, t[j] + span, side="right"))
+        return lo, hi
+
+    first = []
+    for j in range(t.size):
+        lo, hi = window(j)
+        first.append(
+            local.estimate(
+                t[lo:hi], pts[lo:hi], j - lo, noise=noise, config=cfg, corner_stats=corners[lo:hi]
+            )
+        )
+    pools = np.array([not e.flags & Flag.OUTLIER for e in first])
+    assert not pools.all()  # the spikes
+    second = local.smoothed_scales(t, np.array([e.two_sided_scale for e in first]), pools)
+    fast, _flags, _h, _s = kernel.smooth_segment(t, pts, noise=noise, config=cfg)
+    picks = rng.choice(t.size, 40, replace=False)
+    for j in picks:
+        lo, hi = window(j)
+        if np.isnan(second[j]):  # a corner fit: one pass
+            expected = first[j].point
+        else:
+            expected = local.estimate(
+                t[lo:hi], pts[lo:hi], j - lo, noise=noise, config=cfg,
+                corner_stats=corners[lo:hi], two_sided_scale=float(second[j]),
+            ).point  # fmt: skip
+        np.testing.assert_allclose(fast[j], expected, rtol=0, atol=1e-9)
+    moved = [j for j in picks if np.isfinite(second[j])]
+    assert moved
+    assert any(np.abs(fast[j] - first[j].point).max() > 1e-6 for j in moved)

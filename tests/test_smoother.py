@@ -802,3 +802,31 @@ def test_causal_ladder_tests_the_time_fit_for_bias_at_the_query(monkeypatch):
     assert np.mean(errors / old_errors) < 0.95
     assert np.all(jitters < 1.06 * old_jitters)
     assert car < 1.03 * old_car
+
+
+def test_offline_smooths_the_chosen_time_scales_over_time(monkeypatch):
+    """Offline, each sample is estimated again at the geometric mean of its neighbours'
+    ladder choices (local.smoothed_scales): one window's choice jumps between rungs of
+    the ladder with the noise.  On fresh seeds of the benchmark's 8 clean paths the moving
+    RMSE falls on average (measured: mean ratio 0.984 over seeds 11-13, 0.950 to 1.015)
+    and the still jitter on the whole (mean ratio 0.86, at most 1.061)."""
+    specs = [s for s in synthetic_specs() if not (s.spikes or s.dropouts or s.time_jitter)]
+    assert len(specs) == 8
+    cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12)]
+
+    def run(on):
+        if not on:
+            monkeypatch.setattr(SmootherConfig, "smooths_scales", property(lambda self: False))
+        errors, jitters = [], []
+        for case in cases:
+            out = smooth_timed(case.times, case.noisy, mode="offline").points
+            errors.append(rms(out[case.moving] - case.truth[case.moving]))
+            jitters.append(jitter(out[case.still_first]))
+        return np.array(errors), np.array(jitters)
+
+    errors, jitters = run(True)
+    old_errors, old_jitters = run(False)
+    assert np.mean(errors / old_errors) < 0.99
+    assert np.all(errors < 1.03 * old_errors)
+    assert np.mean(jitters / old_jitters) < 1.0
+    assert np.all(jitters < 1.1 * old_jitters)

@@ -176,7 +176,8 @@ def count_flops(
     Windows are cut as the streaming smoother cuts them (``past_span`` back,
     ``effective_lag`` and its tolerance for the recording's median interval ahead;
     offline ``past_span`` both ways) and the work of each is counted with the
-    reference estimate.
+    reference estimate.  The second offline pass of an automatic time scale
+    (``config.smooths_scales``) is not counted: the speed benchmark fixes the scale.
     """
     offline = config.mode == "offline"
     interval = float(np.median(np.diff(times))) if times.size > 1 else None
