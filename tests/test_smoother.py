@@ -766,6 +766,16 @@ def test_causal_scales_above_the_top_share_must_fit_still_or_agree_at_the_query(
     assert car(0.4) < 1.02 * car(1.0)
 
 
+def _moving_error_and_still_jitter(cases, mode):
+    """Per case: the RMS error in motion and the jitter on the first still segment."""
+    errors, jitters = [], []
+    for case in cases:
+        out = smooth_timed(case.times, case.noisy, mode=mode).points
+        errors.append(rms(out[case.moving] - case.truth[case.moving]))
+        jitters.append(jitter(out[case.still_first]))
+    return np.array(errors), np.array(jitters)
+
+
 def test_causal_ladder_tests_the_time_fit_for_bias_at_the_query(monkeypatch):
     """A causal window ends at the query, where a polynomial in time is at its worst; the
     residual averages the misfit over the window and let scales through whose estimate
@@ -785,19 +795,11 @@ def test_causal_ladder_tests_the_time_fit_for_bias_at_the_query(monkeypatch):
     cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12, 13)]
     t, truth, pts = _gnss_track(10.0)
 
-    def run(on):
-        if not on:
-            monkeypatch.setattr(SmootherConfig, "bias_test", property(lambda self: False))
-        errors, jitters = [], []
-        for case in cases:
-            out = smooth_timed(case.times, case.noisy, mode="causal").points
-            errors.append(rms(out[case.moving] - case.truth[case.moving]))
-            jitters.append(jitter(out[case.still_first]))
-        car = rms(smooth_timed(t, pts, mode="causal").points - truth)
-        return np.array(errors), np.array(jitters), car
-
-    errors, jitters, car = run(True)
-    old_errors, old_jitters, old_car = run(False)
+    errors, jitters = _moving_error_and_still_jitter(cases, "causal")
+    car = rms(smooth_timed(t, pts, mode="causal").points - truth)
+    monkeypatch.setattr(SmootherConfig, "bias_test", property(lambda self: False))
+    old_errors, old_jitters = _moving_error_and_still_jitter(cases, "causal")
+    old_car = rms(smooth_timed(t, pts, mode="causal").points - truth)
     assert np.all(errors < old_errors)
     assert np.mean(errors / old_errors) < 0.95
     assert np.all(jitters < 1.06 * old_jitters)
@@ -814,18 +816,9 @@ def test_offline_smooths_the_chosen_time_scales_over_time(monkeypatch):
     assert len(specs) == 8
     cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12)]
 
-    def run(on):
-        if not on:
-            monkeypatch.setattr(SmootherConfig, "smooths_scales", property(lambda self: False))
-        errors, jitters = [], []
-        for case in cases:
-            out = smooth_timed(case.times, case.noisy, mode="offline").points
-            errors.append(rms(out[case.moving] - case.truth[case.moving]))
-            jitters.append(jitter(out[case.still_first]))
-        return np.array(errors), np.array(jitters)
-
-    errors, jitters = run(True)
-    old_errors, old_jitters = run(False)
+    errors, jitters = _moving_error_and_still_jitter(cases, "offline")
+    monkeypatch.setattr(SmootherConfig, "smooths_scales", property(lambda self: False))
+    old_errors, old_jitters = _moving_error_and_still_jitter(cases, "offline")
     assert np.mean(errors / old_errors) < 0.99
     assert np.all(errors < 1.03 * old_errors)
     assert np.mean(jitters / old_jitters) < 1.0
