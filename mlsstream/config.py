@@ -110,10 +110,13 @@ class SmootherConfig:
     time_scale : float or None
         Standard deviation of the Gaussian time weights, seconds.  ``None``
         (default): chosen per sample from ``min_time_scale`` ..
-        ``max_time_scale`` by the intersection-of-confidence-intervals rule
-        (the largest scale whose estimate agrees with every smaller scale's
-        within their noise), so still segments are averaged over long windows
-        and fast turns over short ones.
+        ``max_time_scale`` on a ladder of ratio 1.5: a larger scale is taken
+        while the local model still fits its window within the noise (and,
+        where :mod:`mlsstream.local` says, agrees at the query with the smaller
+        scale's estimate), so still segments are averaged over long windows and
+        fast turns over short ones.  Offline each sample is then estimated
+        again at the geometric mean of its neighbours' choices
+        (:attr:`smooths_scales`).
     smoothness : float
         Unit-free knob of the automatic choice: 1 is the default, larger
         values accept more smoothing (wider windows), smaller values less.
