@@ -348,7 +348,8 @@ def time_scales(times: FloatArray, config: SmootherConfig) -> list[float]:
 def smoothed_scales(
     times: FloatArray, scales: FloatArray, pools: npt.NDArray[np.bool_] | None = None
 ) -> FloatArray:
-    """The second-pass time scales of a segment: each the geometric mean of the others.
+    """The second-pass time scales of a segment: each a geometric mean of the first
+    pass's choices around it (its own included).
 
     The ladder's choice at one sample sees that window's noise only, so along
     a steady stretch it jumps between rungs, and the rungs (ratio 1.5) may
