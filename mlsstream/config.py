@@ -60,6 +60,16 @@ AUTO_GAP_INTERVALS = 4.0
 #: unchanged; shares of 0.25 and 0.6 gave 9.6 and 3.6 %, 0.25 with 6 % more error on
 #: the 120 Hz GNSS track.
 CAUSAL_TOP_SHARE = 0.4
+#: Fixed-lag mode: the same rule above this share (0.1 s at 60 Hz and above).  Its
+#: agreement is with the estimate at the last scale within the share, not with the
+#: previous rung: a lag leaves the fixed-lag windows' bias small per rung, and it grew
+#: rung by rung undetected (on the bench's reach, median 0.21 s in motion where 0.1 s
+#: fits best).  Measured (reference engine): reach 1.005 -> 0.990 mm, lissajous 1.035 ->
+#: 1.019 mm (still jitter 0.124 -> 0.103), wander, TUM, Quest and the polygon within
+#: 0.3 %, the 10 Hz GNSS car 20.50 -> 20.60 mm.  With the still test alone the synthetic
+#: paths gained 7-9 % but TUM lost 2.9 %, the corner error rose 3.79 -> 4.52 mm and the
+#: GNSS car 33 %; with a share of 0.25 the GNSS car lost 3.4 % for less gain.
+FIXED_LAG_TOP_SHARE = 0.4
 #: Streaming: a tracker's sample interval is the median of its last this many intervals
 #: between measured samples (kept across segment breaks).
 INTERVAL_HISTORY = 8
@@ -296,8 +306,11 @@ class SmootherConfig:
     def top_share(self) -> float:
         """The share of ``max_time_scale`` above which a measured sample's time scale
         must also fit a tracker held still or agree at the query:
-        :data:`CAUSAL_TOP_SHARE` in causal mode, else 1 (no such test)."""
-        return CAUSAL_TOP_SHARE if self.mode == "causal" else 1.0
+        :data:`CAUSAL_TOP_SHARE` in causal mode, :data:`FIXED_LAG_TOP_SHARE` with a
+        lag, else 1 (no such test)."""
+        if self.mode == "causal":
+            return CAUSAL_TOP_SHARE
+        return FIXED_LAG_TOP_SHARE if self.mode == "fixed-lag" else 1.0
 
     def limits(self, interval: float | None) -> tuple[float, float]:
         """``(max_time_scale, max_gap)`` in seconds for a tracker sampled every

@@ -1162,6 +1162,8 @@ def _select(
     prev_n = 0
     prev_sw = 0.0
     prev_sw2 = 0.0
+    have_anchor = False  # the last scale within still_above (see local._select)
+    anchor_x = anchor_y = anchor_z = anchor_gain = 0.0
     d2 = rows[_D2]
     ranges = small[_WR]
     if has_end:
@@ -1251,8 +1253,16 @@ def _select(
             if h > still_above:  # fit a tracker held still, or agree at the query
                 _mx, _my, _mz, still_residual = _still_fit(points, lo, n, wt, sw)
                 still_accept = _acceptance(still_residual, noise, sw * sw / sw2, gamma)
-                if still_accept < 1.0:
-                    agree = _agreement(dd, noise, prev_gain - gain, prev_gain, gamma)
+                if still_accept < 1.0:  # agree with the last scale within the share
+                    if have_anchor:
+                        da = (
+                            (cand[0] - anchor_x) ** 2
+                            + (cand[1] - anchor_y) ** 2
+                            + (cand[2] - anchor_z) ** 2
+                        )
+                        agree = _agreement(da, noise, anchor_gain - gain, anchor_gain, gamma)
+                    else:
+                        agree = _agreement(dd, noise, prev_gain - gain, prev_gain, gamma)
                     accept = min(accept, max(still_accept, agree))
             # a larger scale must also agree at the query (see local._select)
             if prev_gain < judge * GAIN_MARGIN:
@@ -1274,6 +1284,12 @@ def _select(
         prev_sw = sw
         prev_sw2 = sw2
         have_prev = True
+        if h <= still_above:
+            have_anchor = True
+            anchor_x = cand[0]
+            anchor_y = cand[1]
+            anchor_z = cand[2]
+            anchor_gain = gain
         if fixed_scale > 0.0:
             break
         h = h * SCALE_RATIO

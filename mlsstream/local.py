@@ -621,16 +621,18 @@ def _select(
     fits against time continue by their tangents there (:func:`mlsstream.mls.project`).
     ``still_above``: a scale larger than this (seconds) is accepted only while its window
     also fits a tracker held still (:func:`still_fit`) or its estimate agrees at the query
-    with the smaller scale's (:func:`agreement`).  In causal mode that is
-    :data:`mlsstream.config.CAUSAL_TOP_SHARE` of the top scale: the residual test averages
-    the misfit over the window and cannot see the bias of a causal estimate at the
-    window's end, which a still tracker does not have and the agreement test measures.
+    with the estimate of the last scale at most ``still_above`` (:func:`agreement`).  In
+    causal mode that is :data:`mlsstream.config.CAUSAL_TOP_SHARE` of the top scale, with
+    a lag :data:`mlsstream.config.FIXED_LAG_TOP_SHARE`: the residual test averages the
+    misfit over the window and cannot see the bias of an estimate near the window's end,
+    which a still tracker does not have and the agreement test measures.
     """
     point = np.zeros(3)
     flags = Flag(0)
     mix = {"h": 0.0, "s": 0.0, "gain": 0.0}
     alive = 1.0  # probability that every scale so far was accepted
     prev: tuple[FloatArray, Flag, float, float, float] | None = None
+    anchor: tuple[FloatArray, float] | None = None  # the last scale within still_above
     init: Frame | None = None
     projections = iterations = fitted = iterated = weighted = levels = 0
     # A larger scale must also agree at the query with the smaller one it would replace,
@@ -688,9 +690,9 @@ def _select(
         if prev is not None and h > still_above:  # fit a tracker held still, or agree
             _mean, still_residual, _gain = still_fit(p, w)
             still_accept = acceptance(still_residual, noise, w, gamma)
-            if still_accept < 1.0:
-                diff = res.point - prev[0]
-                agree = agreement(diff, noise, prev[4] - res.gain, prev[4], gamma)
+            if still_accept < 1.0:  # agree with the last scale within the share
+                ref_point, ref_gain = anchor if anchor is not None else (prev[0], prev[4])
+                agree = agreement(res.point - ref_point, noise, ref_gain - res.gain, ref_gain, gamma)
                 accept = min(accept, max(still_accept, agree))
         if prev is not None and prev[4] < judge * GAIN_MARGIN:  # agree at the query too
             diff = res.point - prev[0]
@@ -704,6 +706,8 @@ def _select(
         if alive == 0.0:
             break
         prev = (res.point, res.flags & ~Flag.FRAME_ARBITRARY, h, s, res.gain)
+        if h <= still_above:
+            anchor = (res.point, res.gain)
     if prev is None:
         return None
     if side == 0 and alive > 0.0:

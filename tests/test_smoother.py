@@ -726,14 +726,15 @@ def test_one_sided_windows_keep_corners_sharper():
 def test_causal_scales_above_the_top_share_must_fit_still_or_agree_at_the_query(monkeypatch):
     """The residual test cannot see a causal estimate's bias at the window's end, so large
     scales passed it and lagged the motion: above CAUSAL_TOP_SHARE of the top scale a scale
-    must also fit a tracker held still or agree at the query with the smaller scale.  On
-    three seeds each of the benchmark's reach and lissajous cases the moving RMSE is lower
-    than with the test switched off (share 1), and the still jitter at most 5 % higher.
-    Before the bias test (test_causal_ladder_tests_the_time_fit_for_bias_at_the_query) it
-    was 14 % lower; the bias test does most of that work now, and the share still takes
-    3.2 % off (measured 0.968: reach 0-1 %, lissajous 4-7 %).  A noisy car on a gentle
-    curve, where long windows are right, loses nothing: with the still test alone it lost
-    27 % at 10 Hz (20.4 -> 26.7 mm)."""
+    must also fit a tracker held still or agree at the query with the last scale within
+    the share.  On three seeds each of the benchmark's reach and lissajous cases the
+    moving RMSE is lower than with the test switched off (share 1), and the still jitter
+    at most 5 % higher.  Before the bias test
+    (test_causal_ladder_tests_the_time_fit_for_bias_at_the_query) it was 14 % lower; the
+    bias test does most of that work now, and the share still takes 3.3 % off (measured
+    0.967: reach 0.5-1 %, lissajous 3.4-7 %; 0.968 when it agreed with the previous rung
+    instead).  A noisy car on a gentle curve, where long windows are right, loses
+    nothing: with the still test alone it lost 27 % at 10 Hz (20.4 -> 26.7 mm)."""
     import mlsstream.config as config_module
 
     specs = [
@@ -766,11 +767,39 @@ def test_causal_scales_above_the_top_share_must_fit_still_or_agree_at_the_query(
     assert car(0.4) < 1.02 * car(1.0)
 
 
-def _moving_error_and_still_jitter(cases, mode):
+def test_fixed_lag_scales_above_the_top_share_must_fit_still_or_agree_within_it(monkeypatch):
+    """With a lag, a scale above FIXED_LAG_TOP_SHARE of the top must fit a tracker held
+    still or agree at the query with the last scale within the share: the bias of the
+    fixed-lag windows grew rung by rung, each step too small for the agreement with the
+    previous rung.  On fresh seeds of the benchmark's 8 clean paths the moving RMSE is
+    lower on the whole (measured: mean ratio 0.996, at most 1.0027; reach and lissajous
+    to 0.984), the still jitter unchanged (at most +0.1 %), and the noisy GNSS car on a
+    gentle curve, where long windows are right, loses under 1 % (measured +0.46 %)."""
+    import mlsstream.config as config_module
+
+    specs = [s for s in synthetic_specs() if not (s.spikes or s.dropouts or s.time_jitter)]
+    cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (0, 1, 2)]
+    t, truth, pts = _gnss_track(10.0)
+
+    def run(share):
+        monkeypatch.setattr(config_module, "FIXED_LAG_TOP_SHARE", share)
+        errors, jitters = _moving_error_and_still_jitter(cases, "fixed-lag", lag=0.05)
+        car = rms(smooth_timed(t, pts, mode="fixed-lag", lag=0.05).points - truth)
+        return errors, jitters, car
+
+    errors, jitters, car = run(config_module.FIXED_LAG_TOP_SHARE)
+    old_errors, old_jitters, old_car = run(1.0)
+    assert np.mean(errors / old_errors) < 0.999
+    assert np.all(errors < 1.01 * old_errors)
+    assert np.all(jitters < 1.01 * old_jitters)
+    assert car < 1.01 * old_car
+
+
+def _moving_error_and_still_jitter(cases, mode, **params):
     """Per case: the RMS error in motion and the jitter on the first still segment."""
     errors, jitters = [], []
     for case in cases:
-        out = smooth_timed(case.times, case.noisy, mode=mode).points
+        out = smooth_timed(case.times, case.noisy, mode=mode, **params).points
         errors.append(rms(out[case.moving] - case.truth[case.moving]))
         jitters.append(jitter(out[case.still_first]))
     return np.array(errors), np.array(jitters)
