@@ -50,7 +50,9 @@ AUTO_SCALE_INTERVALS = 15.0
 AUTO_GAP_INTERVALS = 4.0
 #: Causal mode: above this share of ``max_time_scale`` (0.1 s at 60 Hz and above) a
 #: measured sample's time scale is accepted only while its window also fits a tracker
-#: held still, or its estimate agrees at the query with the smaller scale's.  The
+#: held still, or its estimate agrees at the query with that of the last scale within
+#: the share (the previous scale until the fixed-lag rule below; 0.968 -> 0.967 on
+#: tests/test_smoother.py's measure, still jitter -0.4 to +2.5 % on the bench).  The
 #: residual test averages the misfit over the window, so it cannot see the bias of a
 #: causal estimate at the window's end: large scales passed it and lagged the motion.
 #: A still tracker has no such bias, and the agreement test measures it (without that
@@ -136,13 +138,15 @@ class SmootherConfig:
     max_time_scale : float or None
         Seconds; the largest automatic time scale.  ``None`` (default): 0.25 s,
         or 15 sample intervals of the tracker where that is longer (below 60 Hz;
-        see :func:`auto_limits`).  In causal mode a measured sample climbs above
-        :data:`CAUSAL_TOP_SHARE` of it only while its window fits a tracker held
-        still or its estimate agrees at the query with the smaller scale's.
+        see :func:`auto_limits`).  In the streaming modes a measured sample
+        climbs above :data:`CAUSAL_TOP_SHARE` (causal) or
+        :data:`FIXED_LAG_TOP_SHARE` of it only while its window fits a tracker
+        held still or its estimate agrees at the query with that of the last
+        scale within the share.
     degree : int or None
-        Degree of the cross-track polynomials (the paper: 2), 0 to 4.  In
-        offline mode they are fitted against time (like the along-track
-        coordinate), in the streaming modes against the along-track
+        Degree of the cross-track polynomials (the paper: 2), 0 to 4.  Offline
+        and with a fixed lag they are fitted against time (like the along-track
+        coordinate; :attr:`cross_on_time`), causally against the along-track
         coordinate (the paper's curve).  ``None`` (default): 4 offline, 2
         otherwise (see :attr:`fit_degree`).
     time_degree : int or None
