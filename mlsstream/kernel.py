@@ -1728,6 +1728,15 @@ def _corner_fit(tau_all, n_all, points, mask, j, left, right, k, out, small):
 
 
 @_jit
+def _forget_time_weights(ranges):
+    """Mark every ladder level's two-sided time weights as not kept (an empty window,
+    first 1 and stop 0, in small[_WR]; see _select)."""
+    for level in range(_LEVELS):
+        ranges[level // 4, 2 * (level % 4)] = 1.0
+        ranges[level // 4, 2 * (level % 4) + 1] = 0.0
+
+
+@_jit
 def _estimate(
     times,
     points,
@@ -1828,9 +1837,7 @@ def _estimate(
             dz = points[i, 2] - pk[2]
             d2[i] = dx * dx + dy * dy + dz * dz
     ranges = small[_WR]
-    for level in range(_LEVELS):  # no two-sided time weights kept yet (see _select)
-        ranges[level // 4, 2 * (level % 4)] = 1.0
-        ranges[level // 4, 2 * (level % 4) + 1] = 0.0
+    _forget_time_weights(ranges)  # none kept yet (see _select)
     pts = small[_PTS]  # rows: point, then (flags, time scale, bandwidth, gain) per family
     nfound = 0
     h_two = np.nan
@@ -1869,9 +1876,7 @@ def _estimate(
             small,
         )
         if fixed:  # a scale off the ladder: its time weights serve no one-sided window
-            for level in range(_LEVELS):
-                ranges[level // 4, 2 * (level % 4)] = 1.0
-                ranges[level // 4, 2 * (level % 4) + 1] = 0.0
+            _forget_time_weights(ranges)
         if found:
             if side == 0:
                 h_two = h
