@@ -272,6 +272,28 @@ class SmootherConfig:
         return self.mode == "causal" and self.fit_time_degree < MAX_DEGREE
 
     @property
+    def degree_family(self) -> bool:
+        """Whether the estimate also climbs a second time-scale ladder with the fit in
+        time one degree higher, fused with the first by inverse variance (causal mode
+        with an automatic time scale; see :func:`mlsstream.local.estimate`).
+
+        A quadratic in time fails its bias test at the newest sample as soon as
+        the motion's acceleration changes within the window, which stops its
+        ladder at short scales on a curve; a cubic passes there and climbs
+        further, so its estimate can be the less noisy one, while on a still
+        or straight stretch the quadratic climbs as far and is the less noisy.
+        Each ladder stops where its own tests find a bias, so the fusion weighs
+        variance alone.  With a fixed time scale no test has vouched for either
+        fit's bias, so the second one is left out; it also needs its own bias
+        test, one degree higher still (``fit_time_degree + 2 <= MAX_DEGREE``).
+        """
+        return (
+            self.bias_test
+            and self.time_scale is None
+            and self.fit_time_degree + 2 <= MAX_DEGREE
+        )
+
+    @property
     def automatic_corners(self) -> bool:
         """Whether sharp corners are detected automatically (offline only).
 

@@ -1780,6 +1780,7 @@ def _estimate(
         top_share,
         corners_on,
         bias_test,
+        degree_family,
     ) = params
     n_all = times.shape[0]
     tk = times[k]
@@ -1889,6 +1890,20 @@ def _estimate(
             side_cache[si - 1, 7] = 1.0 if found else 0.0
             for j in range(7):
                 side_cache[si - 1, j] = pts[nfound - 1, j] if found else 0.0
+    # causal: the ladder one degree higher in time (config.degree_family, local.estimate)
+    ramped = nfound
+    if degree_family and not virtual and nfound > 0:
+        found, f, h, s, g = _select(
+            tau_all, n_all, points, h0, last, still_above, fixed_scale, 0, noise, floor,
+            gamma, bandwidth, spread, degree, time_degree + 1, cross_time, bias_test,
+            virtual, has_end, end, pts[nfound], rows, small,
+        )  # fmt: skip
+        if found:
+            pts[nfound, 3] = f
+            pts[nfound, 4] = h
+            pts[nfound, 5] = s
+            pts[nfound, 6] = g
+            nfound += 1
     if nfound == 0:  # no measured sample within reach of any scale
         if virtual:  # not bridged: the dropout stays missing
             out[:] = np.nan
@@ -1904,14 +1919,17 @@ def _estimate(
         mix_s = pts[0, 5]
         mix_gain = pts[0, 6]
     else:
-        # fusion weights gain**-2, one-sided families ramped in (see local.estimate)
+        # fusion weights gain**-2, one-sided families ramped in, the higher degree not
+        # (see local.estimate)
         wts = small[_VEC][_BUF]
         g0 = pts[0, 6]
         wts[0] = g0**-2
         total = wts[0]
         for i in range(1, nfound):
             gi = pts[i, 6]
-            wts[i] = gi**-2 * min(1.0, max(0.0, SIDE_PREFERENCE * g0 / gi - 1.0))
+            wts[i] = gi**-2
+            if i < ramped:
+                wts[i] *= min(1.0, max(0.0, SIDE_PREFERENCE * g0 / gi - 1.0))
             total += wts[i]
         for j in range(3):
             out[j] = 0.0
@@ -2115,8 +2133,8 @@ class Workspace:
 
 def _params(config: SmootherConfig) -> tuple[float, ...]:
     """bandwidth, spread, smoothness, time scale, min and max time scale, degree, time degree,
-    cross_time, top share (see local._select's still_above), corners_on, bias_test: the
-    config as the one ``params`` tuple the compiled functions take."""
+    cross_time, top share (see local._select's still_above), corners_on, bias_test,
+    degree_family: the config as the one ``params`` tuple the compiled functions take."""
     return (
         -1.0 if config.bandwidth is None else float(config.bandwidth),
         float(spread_bandwidths(config)),
@@ -2130,6 +2148,7 @@ def _params(config: SmootherConfig) -> tuple[float, ...]:
         float(config.top_share),
         bool(config.automatic_corners),
         bool(config.bias_test),
+        bool(config.degree_family),
     )
 
 
@@ -2199,7 +2218,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
     params = (
         settings[3], settings[4], settings[5], settings[6], settings[7], top,
         int(settings[9]), int(settings[10]), settings[11] > 0.0, settings[12], settings[13] > 0.0,
-        settings[14] > 0.0,
+        settings[14] > 0.0, settings[15] > 0.0,
     )  # fmt: skip
     end = head + c
     start = end - size
@@ -2302,9 +2321,9 @@ _F_MISSING = int(Flag.MISSING)
 _F_SEGMENT = int(Flag.SEGMENT_START)
 _F_FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 # settings beyond _stream_step's: the lag, max_gap (< 0: automatic) and the time tolerance
-_S_LAG = 15
-_S_MAX_GAP = 16
-_S_EPS = 17
+_S_LAG = 16
+_S_MAX_GAP = 17
+_S_EPS = 18
 _S_TOP = 8  # the top time scale, one of _params (< 0: automatic)
 _S_MIN_SCALE = 7
 

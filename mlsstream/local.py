@@ -496,6 +496,16 @@ def estimate(
             two_h = math.nan if est is None else est.time_scale
         if est is not None:
             found.append(est)
+    # Causal: a second ladder fits in time one degree higher (config.degree_family); it
+    # joins the fusion by its variance alone, without the one-sided families' ramp.
+    ramped = len(found)
+    if config.degree_family and not virtual and found:
+        est = _select(
+            tau_all, points, keep, query, scales, 0, noise, floor, gamma, config,
+            deg, tdeg + 1, virtual, 0, end, still_above,
+        )  # fmt: skip
+        if est is not None:
+            found.append(est)
     if not found:  # no measured sample within reach of any scale
         if virtual:  # not bridged: the dropout stays missing
             return LocalEstimate(np.full(3, np.nan), Flag(0), 0.0, floor, np.inf)
@@ -516,14 +526,16 @@ def estimate(
         # below SIDE_PREFERENCE times the two-sided one's (ramping in), because on a
         # smooth curve its extrapolation is biased.  At a corner the two-sided scale
         # stays small while the side lying on one straight stretch grows, so the
-        # window effectively stops at the corner.
+        # window effectively stops at the corner.  The higher degree's estimate
+        # (causal) joins with its weight alone.
         two = found[0].gain
         inv = np.array(
             [two**-2]
             + [
                 e.gain**-2 * min(1.0, max(0.0, SIDE_PREFERENCE * two / e.gain - 1.0))
-                for e in found[1:]
+                for e in found[1:ramped]
             ]
+            + [e.gain**-2 for e in found[ramped:]]
         )
         share = inv / inv.sum()
         point = sum(f * e.point for f, e in zip(share, found, strict=True))
