@@ -102,7 +102,10 @@ _CG, _CB = 14, 15  # corner test: Gram matrix and right-hand sides (see _corner_
 _CR, _CRB, _CW, _CWB = 16, 17, 18, 19  # its unscaled sums: accepted window, candidate
 _WR = 20  # the window (first, stop) of each rows[_WC + level], at [level // 4, 2 (level % 4)]
 _SIDES = 21  # a scratch for _estimate's side_cache where there is none
-_SLOTS = 22
+# The fitted line of each ladder level of the two-sided family, small[_FR + level // 8,
+# level % 8]: 1 (0: none), origin, direction (see _select's ``frames``).
+_FR = 22
+_SLOTS = 24
 # Rows of small[_VEC]: short vectors.
 _PW, _Y, _U, _PREV, _CAND, _PK, _BUF, _STEPS = range(8)
 
@@ -530,7 +533,7 @@ def _centroid_covariance(p, n, w, cov):
 @_jit
 def _project(
     p, n, r, s, base, tau, degree, time_degree, cross_time, tangent, end, bias_test, tol,
-    max_iter, out, rows, small,
+    max_iter, out, rows, small, given=False,
 ):  # fmt: skip
     """Kernel twin of mls.project with weights, times and ``init``.  Returns (flags, gain,
     residual, bias_shift, bias_gap).
@@ -540,7 +543,9 @@ def _project(
     ``bias_test``: its ``bias_test``.
 
     small[_LINE] rows 0 and 1 hold the warm-start line (origin, direction; a
-    zero direction means none) on entry and the fitted line on exit.
+    zero direction means none) on entry and the fitted line on exit.  ``given``: the
+    line on entry is the fitted one already (the same window, query, bandwidth and
+    weights fitted before, stored by _select): its fixed point is not iterated again.
     """
     w = rows[_W]
     t_along = rows[_ALONG : _ALONG + 1]
@@ -563,8 +568,11 @@ def _project(
         qz = line[0, 2] + along0 * line[1, 2]
     if start:  # the principal axis starts from the warm-start line's direction
         u[0], u[1], u[2] = line[1, 0], line[1, 1], line[1, 2]
-    have_line = False
-    for it in range(max_iter + 1):
+    have_line = given
+    if given:
+        qx, qy, qz = line[0, 0], line[0, 1], line[0, 2]
+        _mls_weights(p, n, qx, qy, qz, two_s2, base, w)
+    for it in range(0 if given else max_iter + 1):
         _mls_weights(p, n, qx, qy, qz, two_s2, base, w)
         if it == max_iter:
             break
@@ -1130,6 +1138,7 @@ def _select(
     out,
     rows,
     small,
+    frames,
 ):
     """Kernel twin of mlsstream.local._select.  Returns (found, flags, time_scale, bandwidth, gain).
 
@@ -1137,6 +1146,11 @@ def _select(
     ``has_end``, ``end``: extrapolating past the last measured sample, at ``end``.
     ``still_above``: a larger scale must also fit a tracker held still or agree at the
     query (local._select).
+    ``frames``: 1 stores each level's fitted line (small[_FR]), 2 takes the stored ones
+    instead of fitting them again, 0 neither.  The line depends on the window, the query,
+    the bandwidth and the weights, not on the degrees, and each level's warm start is the
+    last fitted line: a ladder one degree higher (the causal degree family) fits the
+    same lines on the levels the first visited.
     """
     wt = rows[_WT]
     mask = rows[_MASK]
@@ -1148,6 +1162,9 @@ def _select(
     for j in range(3):
         out[j] = 0.0
         line[1, j] = 0.0  # no warm-start line yet
+    if frames == 1:
+        for level in range(_LEVELS):
+            small[_FR + level // 8, level % 8, 0] = 0.0
     flags_out = 0
     mix_h = 0.0
     mix_s = 0.0
@@ -1192,7 +1209,13 @@ def _select(
         wc = rows[_WC + level] if keep else wt
         r0 = level // 4 if keep else 0
         r1 = 2 * (level % 4)
-        shared = keep and side != 0 and ranges[r0, r1] <= lo and hi <= ranges[r0, r1 + 1]
+        # (and the degree family's, frames == 2, are those of the first two-sided ladder)
+        shared = (
+            keep
+            and (side != 0 or frames == 2)
+            and ranges[r0, r1] <= lo
+            and hi <= ranges[r0, r1 + 1]
+        )
         for i in range(n):
             if shared:
                 wi = wc[lo + i]
@@ -1204,7 +1227,7 @@ def _select(
             sw2 += wi * wi
             if bandwidth <= 0.0:
                 sd += wi * d2[lo + i]
-        if keep and side == 0:
+        if keep and side == 0 and not shared:
             for i in range(n):
                 wc[lo + i] = wt[i]
             ranges[r0, r1] = lo
@@ -1226,6 +1249,14 @@ def _select(
             h = h * SCALE_RATIO
             continue
         s = max(floor, spread * math.sqrt(sd / sw)) if bandwidth <= 0.0 else floor
+        given = False
+        if frames == 2 and level < _LEVELS:
+            fr = small[_FR + level // 8, level % 8]
+            if fr[0] > 0.0:
+                for j in range(3):
+                    line[0, j] = fr[1 + j]
+                    line[1, j] = fr[4 + j]
+                given = True
         flags, gain, residual, bias_shift, bias_gap = _project(
             points[lo:hi],
             n,
@@ -1244,7 +1275,14 @@ def _select(
             cand,
             rows,
             small,
+            given,
         )
+        if frames == 1 and level < _LEVELS:
+            fr = small[_FR + level // 8, level % 8]
+            fr[0] = 0.0 if flags & _F_MEAN else 1.0
+            for j in range(3):
+                fr[1 + j] = line[0, j]
+                fr[4 + j] = line[1, j]
         if have_prev:
             accept = _acceptance(residual, noise, sw * sw / sw2, gamma)
             if bias_gap > 0.0:  # causal: the fit in time must be unbiased at the query
@@ -1875,6 +1913,7 @@ def _estimate(
             pts[nfound],
             rows,
             small,
+            1 if side == 0 and degree_family and not virtual else 0,
         )
         if fixed:  # a scale off the ladder: its time weights serve no one-sided window
             _forget_time_weights(ranges)
@@ -1896,7 +1935,7 @@ def _estimate(
         found, f, h, s, g = _select(
             tau_all, n_all, points, h0, last, still_above, fixed_scale, 0, noise, floor,
             gamma, bandwidth, spread, degree, time_degree + 1, cross_time, bias_test,
-            virtual, has_end, end, pts[nfound], rows, small,
+            virtual, has_end, end, pts[nfound], rows, small, 2,
         )  # fmt: skip
         if found:
             pts[nfound, 3] = f
