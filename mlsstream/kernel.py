@@ -1162,9 +1162,9 @@ def _select(
     for j in range(3):
         out[j] = 0.0
         line[1, j] = 0.0  # no warm-start line yet
-    if frames == 1:
-        for level in range(_LEVELS):
-            small[_FR + level // 8, level % 8, 0] = 0.0
+    if frames == 1:  # no level's line stored yet
+        for lv in range(_LEVELS):
+            small[_FR + lv // 8, lv % 8, 0] = 0.0
     flags_out = 0
     mix_h = 0.0
     mix_s = 0.0
