@@ -272,26 +272,34 @@ class SmootherConfig:
         return self.mode == "causal" and self.fit_time_degree < MAX_DEGREE
 
     @property
-    def degree_family(self) -> bool:
-        """Whether the estimate also climbs a second time-scale ladder with the fit in
-        time one degree higher, fused with the first by inverse variance (causal mode
-        with an automatic time scale; see :func:`mlsstream.local.estimate`).
+    def family_time_degree(self) -> int | None:
+        """The degree in time of a second time-scale ladder whose estimate is fused with
+        the first one's, or None (see :func:`mlsstream.local.estimate`).  Only with an
+        automatic time scale: with a fixed one no test vouches for either fit's bias.
 
-        A quadratic in time fails its bias test at the newest sample as soon as
-        the motion's acceleration changes within the window, which stops its
-        ladder at short scales on a curve; a cubic passes there and climbs
-        further, so its estimate can be the less noisy one, while on a still
-        or straight stretch the quadratic climbs as far and is the less noisy.
-        Each ladder stops where its own tests find a bias, so the fusion weighs
-        variance alone.  With a fixed time scale no test has vouched for either
-        fit's bias, so the second one is left out; it also needs its own bias
-        test, one degree higher still (``fit_time_degree + 2 <= MAX_DEGREE``).
+        Causally one degree higher (a cubic), where it has its own bias test
+        (``fit_time_degree + 2 <= MAX_DEGREE``).  A quadratic in time fails its
+        bias test at the newest sample as soon as the acceleration changes within
+        the window, which stops its ladder at short scales on a curve; a cubic
+        passes there and climbs further, so its estimate can be the less noisy
+        one, while on a still or straight stretch the quadratic climbs as far and
+        is the less noisy.  Each ladder stops where its own tests find a bias, so
+        the two are fused by variance alone.
+
+        With a lag one degree lower (a quadratic against the cubic), with the bias
+        test against the cubic.  Far from the window's end the lower degree's bias
+        at the query is hard to test, so it joins only where it is clearly the less
+        noisy (:data:`mlsstream.local.FAMILY_PREFERENCE`): where it climbed as far
+        as the cubic, on still and straight stretches, for less still jitter.
         """
-        return (
-            self.bias_test
-            and self.time_scale is None
-            and self.fit_time_degree + 2 <= MAX_DEGREE
-        )
+        if self.time_scale is not None:
+            return None
+        tdeg = self.fit_time_degree
+        if self.mode == "causal" and self.bias_test and tdeg + 2 <= MAX_DEGREE:
+            return tdeg + 1
+        if self.mode == "fixed-lag" and tdeg >= 1:
+            return tdeg - 1
+        return None
 
     @property
     def automatic_corners(self) -> bool:

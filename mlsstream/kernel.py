@@ -48,6 +48,7 @@ from mlsstream.local import (
     CORNER_SEP,
     CORNER_SPANS,
     EXTRAPOLATION_MAX_GAIN,
+    FAMILY_PREFERENCE,
     GAIN_MARGIN,
     GAMMA,
     HAMPEL_GAP,
@@ -1818,7 +1819,7 @@ def _estimate(
         top_share,
         corners_on,
         bias_test,
-        degree_family,
+        family_degree,
     ) = params
     n_all = times.shape[0]
     tk = times[k]
@@ -1913,7 +1914,7 @@ def _estimate(
             pts[nfound],
             rows,
             small,
-            1 if side == 0 and degree_family and not virtual else 0,
+            1 if side == 0 and family_degree >= 0 and not virtual else 0,
         )
         if fixed:  # a scale off the ladder: its time weights serve no one-sided window
             _forget_time_weights(ranges)
@@ -1929,12 +1930,12 @@ def _estimate(
             side_cache[si - 1, 7] = 1.0 if found else 0.0
             for j in range(7):
                 side_cache[si - 1, j] = pts[nfound - 1, j] if found else 0.0
-    # causal: the ladder one degree higher in time (config.degree_family, local.estimate)
+    # the ladder one degree apart in time, with the bias test (config.family_time_degree)
     ramped = nfound
-    if degree_family and not virtual and nfound > 0:
+    if family_degree >= 0 and not virtual and nfound > 0:
         found, f, h, s, g = _select(
             tau_all, n_all, points, h0, last, still_above, fixed_scale, 0, noise, floor,
-            gamma, bandwidth, spread, degree, time_degree + 1, cross_time, bias_test,
+            gamma, bandwidth, spread, degree, family_degree, cross_time, True,
             virtual, has_end, end, pts[nfound], rows, small, 2,
         )  # fmt: skip
         if found:
@@ -1958,8 +1959,8 @@ def _estimate(
         mix_s = pts[0, 5]
         mix_gain = pts[0, 6]
     else:
-        # fusion weights gain**-2, one-sided families ramped in, the higher degree not
-        # (see local.estimate)
+        # fusion weights gain**-2, one-sided families ramped in, a lower degree too, a
+        # higher one not (see local.estimate)
         wts = small[_VEC][_BUF]
         g0 = pts[0, 6]
         wts[0] = g0**-2
@@ -1969,6 +1970,8 @@ def _estimate(
             wts[i] = gi**-2
             if i < ramped:
                 wts[i] *= min(1.0, max(0.0, SIDE_PREFERENCE * g0 / gi - 1.0))
+            elif family_degree < time_degree:
+                wts[i] *= min(1.0, max(0.0, FAMILY_PREFERENCE * g0 / gi - 1.0))
             total += wts[i]
         for j in range(3):
             out[j] = 0.0
@@ -2079,8 +2082,8 @@ def _implausible(out, points, k, rows):
 def _tuning() -> tuple[float, ...]:
     return (
         GAMMA, AGREEMENT_MAX_GAIN, BIAS_GAMMAS, EXTRAPOLATION_MAX_GAIN, BRIDGE_SPEED_SAMPLES, HAMPEL_GAP, HAMPEL_HALF, HAMPEL_NOISES, MIN_BANDWIDTH,
-        NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, SPREAD_BANDWIDTHS,
-        WINDOW_SCALES, TIME_EPS, MAX_TIME_SCALE, MAX_GAP, AUTO_SCALE_INTERVALS,
+        NOISE_BANDWIDTHS, RAMP, SCALE_RATIO, SIDE_DEGREE, SIDE_PREFERENCE, FAMILY_PREFERENCE,
+        SPREAD_BANDWIDTHS, WINDOW_SCALES, TIME_EPS, MAX_TIME_SCALE, MAX_GAP, AUTO_SCALE_INTERVALS,
         AUTO_GAP_INTERVALS, INTERVAL_HISTORY, LAG_TOLERANCE, DEFAULT_TOL, DEFAULT_MAX_ITER, CORNER_CHI2, CORNER_FULL_NULL, CORNER_MIN_SIDE, CORNER_REACH, CORNER_SEP,
         KNOT_MIN_SIDE, KNOT_STEPS, *CORNER_SPANS,
         _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING,
@@ -2173,7 +2176,8 @@ class Workspace:
 def _params(config: SmootherConfig) -> tuple[float, ...]:
     """bandwidth, spread, smoothness, time scale, min and max time scale, degree, time degree,
     cross_time, top share (see local._select's still_above), corners_on, bias_test,
-    degree_family: the config as the one ``params`` tuple the compiled functions take."""
+    family degree (config.family_time_degree, -1 for none): the config as the one
+    ``params`` tuple the compiled functions take."""
     return (
         -1.0 if config.bandwidth is None else float(config.bandwidth),
         float(spread_bandwidths(config)),
@@ -2187,7 +2191,7 @@ def _params(config: SmootherConfig) -> tuple[float, ...]:
         float(config.top_share),
         bool(config.automatic_corners),
         bool(config.bias_test),
-        bool(config.degree_family),
+        -1 if config.family_time_degree is None else int(config.family_time_degree),
     )
 
 
@@ -2257,7 +2261,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
     params = (
         settings[3], settings[4], settings[5], settings[6], settings[7], top,
         int(settings[9]), int(settings[10]), settings[11] > 0.0, settings[12], settings[13] > 0.0,
-        settings[14] > 0.0, settings[15] > 0.0,
+        settings[14] > 0.0, int(settings[15]),
     )  # fmt: skip
     end = head + c
     start = end - size

@@ -134,6 +134,15 @@ SCALE_SMOOTHING = 1.0
 #: One-sided estimates join the fusion when their variance is below this many times the
 #: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
 SIDE_PREFERENCE = 4.0
+#: With a lag, the second ladder's estimate, one degree lower in time
+#: (:attr:`SmootherConfig.family_time_degree`), joins the fusion only when its variance is
+#: below this many times the first one's (fully below half of it).  Fused by variance
+#: alone, the quadratic lowered the fixed-lag RMSE on 12 of the bench's 14 cases, but on
+#: the fast helix it rose 7 %: there the two ladders stop at about the same short scale,
+#: where the quadratic's bias near the window's middle escapes its test.  Ramped in, it
+#: joins where it climbed as far as the cubic (still and straight stretches): still jitter
+#: 7-18 % lower, moving RMSE within 0.3 % (bench, session 11).
+FAMILY_PREFERENCE = 1.0
 #: One-sided windows fit polynomials of at most this degree: the variance of a fit at the
 #: end of its window grows about as (degree + 1)**2, so quartic one-sided estimates would
 #: hardly ever be precise enough to join the fusion, and corners would be rounded.
@@ -496,13 +505,13 @@ def estimate(
             two_h = math.nan if est is None else est.time_scale
         if est is not None:
             found.append(est)
-    # Causal: a second ladder fits in time one degree higher (config.degree_family); it
-    # joins the fusion by its variance alone, without the one-sided families' ramp.
+    # A second ladder one degree apart in time, with the bias test (config.family_time_degree)
     ramped = len(found)
-    if config.degree_family and not virtual and found:
+    family = config.family_time_degree
+    if family is not None and not virtual and found:
         est = _select(
             tau_all, points, keep, query, scales, 0, noise, floor, gamma, config,
-            deg, tdeg + 1, virtual, 0, end, still_above,
+            deg, family, virtual, 0, end, still_above, bias_test=True,
         )  # fmt: skip
         if est is not None:
             found.append(est)
@@ -526,17 +535,19 @@ def estimate(
         # below SIDE_PREFERENCE times the two-sided one's (ramping in), because on a
         # smooth curve its extrapolation is biased.  At a corner the two-sided scale
         # stays small while the side lying on one straight stretch grows, so the
-        # window effectively stops at the corner.  The higher degree's estimate
-        # (causal) joins with its weight alone.
+        # window effectively stops at the corner.  A higher degree's estimate (causal)
+        # joins with its weight alone, a lower one's (fixed lag) ramped in below
+        # FAMILY_PREFERENCE times the two-sided one's variance.
         two = found[0].gain
-        inv = np.array(
-            [two**-2]
-            + [
-                e.gain**-2 * min(1.0, max(0.0, SIDE_PREFERENCE * two / e.gain - 1.0))
-                for e in found[1:ramped]
-            ]
-            + [e.gain**-2 for e in found[ramped:]]
-        )
+        prefer = SIDE_PREFERENCE
+        inv = []
+        for i, e in enumerate(found):
+            if i == ramped:
+                prefer = FAMILY_PREFERENCE if family is not None and family < tdeg else math.inf
+            inv.append(
+                e.gain**-2 if i == 0 else e.gain**-2 * min(1.0, max(0.0, prefer * two / e.gain - 1.0))
+            )
+        inv = np.array(inv)
         share = inv / inv.sum()
         point = sum(f * e.point for f, e in zip(share, found, strict=True))
         flags = Flag(0)
@@ -618,7 +629,7 @@ def implausible_replacement(
 
 def _select(
     tau_all, points, keep, query, scales, side, noise, floor, gamma, config, deg, tdeg, virtual,
-    shared=0, end=None, still_above=math.inf,
+    shared=0, end=None, still_above=math.inf, bias_test=None,
 ):  # fmt: skip
     """Soft selection of the time scale for one window family.
 
@@ -631,6 +642,9 @@ def _select(
     (counted in ``work`` only; the weights are the same).  ``end``: extrapolating a
     dropout, the last measured sample's time (seconds from the query, negative): the
     fits against time continue by their tangents there (:func:`mlsstream.mls.project`).
+    ``bias_test``: whether every scale after the first must pass the bias test at the query
+    (:func:`bias_acceptance`; default ``config.bias_test``; the second ladder of
+    :attr:`SmootherConfig.family_time_degree` always has it).
     ``still_above``: a scale larger than this (seconds) is accepted only while its window
     also fits a tracker held still (:func:`still_fit`) or its estimate agrees at the query
     with the estimate of the last scale at most ``still_above`` (:func:`agreement`).  In
@@ -687,7 +701,9 @@ def _select(
             # a bridged time has no measured position to project: every axis in time
             cross_on_time=config.cross_on_time or virtual,
             time_end=end,
-            bias_test=config.bias_test and prev is not None and not virtual,
+            bias_test=(config.bias_test if bias_test is None else bias_test)
+            and prev is not None
+            and not virtual,
             init=init,
         )
         projections += 1

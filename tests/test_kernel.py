@@ -150,6 +150,20 @@ def test_every_causal_time_degree_equals_the_reference(time_degree):
     np.testing.assert_array_equal(fast.flags, ref.flags)
 
 
+@pytest.mark.parametrize("time_degree", [1, 2, 4])
+def test_every_fixed_lag_time_degree_equals_the_reference(time_degree):
+    """With a lag the second ladder fits in time one degree lower, with the bias test
+    against the first one's degree (config.family_time_degree): degree 0 against 1 at
+    time_degree 1, and against a quartic at time_degree 4, in both engines alike."""
+    t, clean = reaches(count=1)
+    pts = noisy(clean, SIGMA, 3)
+    kw = {"mode": "fixed-lag", "lag": 0.05, "time_degree": time_degree}
+    fast = smooth_timed(t, pts, **kw)
+    ref = smooth_timed(t, pts, **kw, engine="reference")
+    np.testing.assert_allclose(fast.points, ref.points, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast.flags, ref.flags)
+
+
 @pytest.mark.parametrize("mode", ["fixed-lag", "causal"])
 def test_interleaved_trackers_with_a_segment_break_equal_the_reference(mode):
     """Two trackers through one streaming smoother, a gap longer than max_gap in one of them.

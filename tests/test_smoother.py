@@ -780,6 +780,8 @@ def test_fixed_lag_scales_above_the_top_share_must_fit_still_or_agree_within_it(
     specs = [s for s in synthetic_specs() if not (s.spikes or s.dropouts or s.time_jitter)]
     cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (0, 1, 2)]
     t, truth, pts = _gnss_track(10.0)
+    # the rule alone, as measured before the second ladder (config.family_time_degree)
+    monkeypatch.setattr(SmootherConfig, "family_time_degree", property(lambda self: None))
 
     def run(share):
         monkeypatch.setattr(config_module, "FIXED_LAG_TOP_SHARE", share)
@@ -823,8 +825,8 @@ def test_causal_ladder_tests_the_time_fit_for_bias_at_the_query(monkeypatch):
     assert len(specs) == 4
     cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12, 13)]
     t, truth, pts = _gnss_track(10.0)
-    # the bias test alone: the second ladder needs it (config.degree_family)
-    monkeypatch.setattr(SmootherConfig, "degree_family", property(lambda self: False))
+    # the bias test alone: the second ladder needs it (config.family_time_degree)
+    monkeypatch.setattr(SmootherConfig, "family_time_degree", property(lambda self: None))
 
     errors, jitters = _moving_error_and_still_jitter(cases, "causal")
     car = rms(smooth_timed(t, pts, mode="causal").points - truth)
@@ -840,7 +842,7 @@ def test_causal_ladder_tests_the_time_fit_for_bias_at_the_query(monkeypatch):
 def test_causal_estimate_also_climbs_a_ladder_one_degree_higher_in_time(monkeypatch):
     """A causal quadratic in time fails its bias test at the newest sample wherever the
     acceleration changes within the window, and its ladder stops at short, noisy scales;
-    a cubic passes there and climbs further (config.degree_family).  Fused by inverse
+    a cubic passes there and climbs further (config.family_time_degree).  Fused by inverse
     variance, on fresh seeds of the benchmark's 8 clean paths the moving RMSE falls
     (measured over seeds 11-13: mean ratio 0.937, 0.848 on a helix to 1.005 on the
     polygon), the still jitter stays on the whole (mean 0.98, at most 1.08), and the noisy
@@ -851,13 +853,14 @@ def test_causal_estimate_also_climbs_a_ladder_one_degree_higher_in_time(monkeypa
     assert len(specs) == 8
     cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12)]
     t, truth, pts = _gnss_track(10.0)
-    assert SmootherConfig(mode="causal").degree_family
-    assert not SmootherConfig(mode="causal", time_scale=0.05).degree_family
-    assert not SmootherConfig(mode="fixed-lag", lag=0.05).degree_family
+    assert SmootherConfig(mode="causal").family_time_degree == 3
+    assert SmootherConfig(mode="causal", time_scale=0.05).family_time_degree is None
+    assert SmootherConfig(mode="causal", time_degree=3).family_time_degree is None
+    assert SmootherConfig(mode="offline").family_time_degree is None
 
     errors, jitters = _moving_error_and_still_jitter(cases, "causal")
     car = rms(smooth_timed(t, pts, mode="causal").points - truth)
-    monkeypatch.setattr(SmootherConfig, "degree_family", property(lambda self: False))
+    monkeypatch.setattr(SmootherConfig, "family_time_degree", property(lambda self: None))
     old_errors, old_jitters = _moving_error_and_still_jitter(cases, "causal")
     old_car = rms(smooth_timed(t, pts, mode="causal").points - truth)
     ratios = errors / old_errors
@@ -866,6 +869,30 @@ def test_causal_estimate_also_climbs_a_ladder_one_degree_higher_in_time(monkeypa
     assert np.mean(jitters / old_jitters) < 1.03
     assert np.all(jitters < 1.12 * old_jitters)
     assert car < 1.04 * old_car
+
+
+def test_fixed_lag_estimate_also_climbs_a_ladder_one_degree_lower_in_time(monkeypatch):
+    """With a lag, a second ladder fits in time one degree lower (a quadratic against
+    the cubic, with the bias test against it; config.family_time_degree) and joins the
+    fusion only where it is clearly the less noisy (local.FAMILY_PREFERENCE): where it
+    climbed as far as the cubic.  On fresh seeds of the benchmark's 8 clean paths the
+    still jitter falls (measured over seeds 11-13: mean ratio 0.917, 0.70 to 1.00), the
+    moving RMSE stays (0.987 to 1.002), and the noisy GNSS car gains (measured -2.0 %)."""
+    specs = [s for s in synthetic_specs() if not (s.spikes or s.dropouts or s.time_jitter)]
+    cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12)]
+    t, truth, pts = _gnss_track(10.0)
+    assert SmootherConfig(mode="fixed-lag", lag=0.05).family_time_degree == 2
+    assert SmootherConfig(mode="fixed-lag", lag=0.05, time_scale=0.05).family_time_degree is None
+
+    errors, jitters = _moving_error_and_still_jitter(cases, "fixed-lag", lag=0.05)
+    car = rms(smooth_timed(t, pts, mode="fixed-lag", lag=0.05).points - truth)
+    monkeypatch.setattr(SmootherConfig, "family_time_degree", property(lambda self: None))
+    old_errors, old_jitters = _moving_error_and_still_jitter(cases, "fixed-lag", lag=0.05)
+    old_car = rms(smooth_timed(t, pts, mode="fixed-lag", lag=0.05).points - truth)
+    assert np.mean(jitters / old_jitters) < 0.95
+    assert np.all(jitters < 1.02 * old_jitters)
+    assert np.all(errors < 1.01 * old_errors)
+    assert car < old_car
 
 
 def test_offline_smooths_the_chosen_time_scales_over_time(monkeypatch):
