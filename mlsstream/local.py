@@ -136,13 +136,14 @@ SCALE_SMOOTHING = 1.0
 SIDE_PREFERENCE = 4.0
 #: With a lag, the second ladder's estimate, one degree lower in time
 #: (:attr:`SmootherConfig.family_time_degree`), joins the fusion only when its variance is
-#: below this many times the first one's (fully below half of it).  Fused by variance
+#: below this many times the first one's (fully below half of that).  Fused by variance
 #: alone, the quadratic lowered the fixed-lag RMSE on 12 of the bench's 14 cases, but on
 #: the fast helix it rose 7 %: there the two ladders stop at about the same short scale,
 #: where the quadratic's bias near the window's middle escapes its test.  Ramped in, it
-#: joins where it climbed as far as the cubic (still and straight stretches): still jitter
-#: 7-18 % lower, moving RMSE within 0.3 % (bench, session 11).
-FAMILY_PREFERENCE = 1.0
+#: joins where it climbed further than the cubic (still and straight stretches): on the
+#: bench still jitter 6-15 % lower, moving RMSE -1.3 % to +0.3 %.  At 1 the polygon's
+#: corner error rose from 3.79 to 3.90 mm; at 0.8 it stays (0.6 gains less jitter).
+FAMILY_PREFERENCE = 0.8
 #: One-sided windows fit polynomials of at most this degree: the variance of a fit at the
 #: end of its window grows about as (degree + 1)**2, so quartic one-sided estimates would
 #: hardly ever be precise enough to join the fusion, and corners would be rounded.
