@@ -178,7 +178,7 @@ def count_flops(
     offline ``past_span`` both ways) and the work of each is counted with the
     reference estimate.  The second offline pass of an automatic time scale
     (``config.smooths_scales``) is not counted: the speed benchmark fixes the scale.
-    The causal second ladder of an automatic time scale (``config.degree_family``) is
+    The second ladder of an automatic time scale (``config.family_time_degree``) is
     counted as the reference runs it, fixed-point iterations included, though the
     kernel takes those lines from the first ladder.
     """
