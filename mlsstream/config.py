@@ -289,8 +289,8 @@ class SmootherConfig:
         With a lag one degree lower (a quadratic against the cubic), with the bias
         test against the cubic.  Far from the window's end the lower degree's bias
         at the query is hard to test, so it joins only where it is clearly the less
-        noisy (:data:`mlsstream.local.FAMILY_PREFERENCE`): where it climbed as far
-        as the cubic, on still and straight stretches, for less still jitter.
+        noisy (:data:`mlsstream.local.FAMILY_PREFERENCE`): where it climbed further
+        than the cubic, on still and straight stretches, for less still jitter.
         """
         if self.time_scale is not None:
             return None

@@ -540,15 +540,15 @@ def estimate(
         # joins with its weight alone, a lower one's (fixed lag) ramped in below
         # FAMILY_PREFERENCE times the two-sided one's variance.
         two = found[0].gain
-        prefer = SIDE_PREFERENCE
-        inv = []
-        for i, e in enumerate(found):
-            if i == ramped:
-                prefer = FAMILY_PREFERENCE if family is not None and family < tdeg else math.inf
-            inv.append(
-                e.gain**-2 if i == 0 else e.gain**-2 * min(1.0, max(0.0, prefer * two / e.gain - 1.0))
-            )
-        inv = np.array(inv)
+        lower = family is not None and family < tdeg
+        inv = np.array(
+            [two**-2]
+            + [_ramped_in(e.gain, two, SIDE_PREFERENCE) for e in found[1:ramped]]
+            + [
+                _ramped_in(e.gain, two, FAMILY_PREFERENCE) if lower else e.gain**-2
+                for e in found[ramped:]
+            ]
+        )
         share = inv / inv.sum()
         point = sum(f * e.point for f, e in zip(share, found, strict=True))
         flags = Flag(0)
@@ -849,6 +849,12 @@ def bias_acceptance(shift: float, gap: float, noise: float, gamma: float) -> flo
     if var <= 0.0:
         return 1.0 if shift == 0.0 else 0.0
     return ramp((shift * shift / var - 1.0) / math.sqrt(2.0), BIAS_GAMMAS * gamma)
+
+
+def _ramped_in(gain: float, two: float, preference: float) -> float:
+    """Fusion weight ``gain**-2`` of an estimate that joins only while its gain is below
+    ``preference`` times the two-sided one's ``two``, fully below half of that."""
+    return gain**-2 * min(1.0, max(0.0, preference * two / gain - 1.0))
 
 
 def _mix_in(est, share: float, point: FloatArray, mix: dict[str, float]) -> None:
