@@ -1150,8 +1150,8 @@ def _select(
     ``frames``: 1 stores each level's fitted line (small[_FR]), 2 takes the stored ones
     instead of fitting them again, 0 neither.  The line depends on the window, the query,
     the bandwidth and the weights, not on the degrees, and each level's warm start is the
-    last fitted line: a ladder one degree higher (the causal degree family) fits the
-    same lines on the levels the first visited.
+    last fitted line: the second ladder of config.family_time_degree, one degree apart,
+    fits the same lines on the levels the first visited.
     """
     wt = rows[_WT]
     mask = rows[_MASK]
@@ -1967,11 +1967,12 @@ def _estimate(
         total = wts[0]
         for i in range(1, nfound):
             gi = pts[i, 6]
-            wts[i] = gi**-2
             if i < ramped:
-                wts[i] *= min(1.0, max(0.0, SIDE_PREFERENCE * g0 / gi - 1.0))
+                wts[i] = _ramped_in(gi, g0, SIDE_PREFERENCE)
             elif family_degree < time_degree:
-                wts[i] *= min(1.0, max(0.0, FAMILY_PREFERENCE * g0 / gi - 1.0))
+                wts[i] = _ramped_in(gi, g0, FAMILY_PREFERENCE)
+            else:
+                wts[i] = gi**-2
             total += wts[i]
         for j in range(3):
             out[j] = 0.0
@@ -1995,6 +1996,13 @@ def _estimate(
     elif mask[k] > 0.0:
         flags_out |= _F_OUTLIER | _implausible(out, points, k, rows)
     return flags_out, mix_h, mix_s, mix_gain, h_two
+
+
+@_jit
+def _ramped_in(gain, two, preference):
+    """Kernel twin of local._ramped_in: the fusion weight gain**-2, ramped in below
+    ``preference`` times the two-sided gain ``two``."""
+    return gain**-2 * min(1.0, max(0.0, preference * two / gain - 1.0))
 
 
 @_jit

@@ -852,23 +852,17 @@ def test_causal_estimate_also_climbs_a_ladder_one_degree_higher_in_time(monkeypa
     specs = [s for s in synthetic_specs() if not (s.spikes or s.dropouts or s.time_jitter)]
     assert len(specs) == 8
     cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12)]
-    t, truth, pts = _gnss_track(10.0)
     assert SmootherConfig(mode="causal").family_time_degree == 3
     assert SmootherConfig(mode="causal", time_scale=0.05).family_time_degree is None
     assert SmootherConfig(mode="causal", time_degree=3).family_time_degree is None
     assert SmootherConfig(mode="offline").family_time_degree is None
 
-    errors, jitters = _moving_error_and_still_jitter(cases, "causal")
-    car = rms(smooth_timed(t, pts, mode="causal").points - truth)
-    monkeypatch.setattr(SmootherConfig, "family_time_degree", property(lambda self: None))
-    old_errors, old_jitters = _moving_error_and_still_jitter(cases, "causal")
-    old_car = rms(smooth_timed(t, pts, mode="causal").points - truth)
-    ratios = errors / old_errors
+    ratios, jitters, car = _second_ladder_effect(monkeypatch, cases, "causal")
     assert np.mean(ratios) < 0.96
     assert np.all(ratios < 1.02)
-    assert np.mean(jitters / old_jitters) < 1.03
-    assert np.all(jitters < 1.12 * old_jitters)
-    assert car < 1.04 * old_car
+    assert np.mean(jitters) < 1.03
+    assert np.all(jitters < 1.12)
+    assert car < 1.04
 
 
 def test_fixed_lag_estimate_also_climbs_a_ladder_one_degree_lower_in_time(monkeypatch):
@@ -880,19 +874,27 @@ def test_fixed_lag_estimate_also_climbs_a_ladder_one_degree_lower_in_time(monkey
     moving RMSE stays (0.987 to 1.001), and the noisy GNSS car too (measured -0.2 %)."""
     specs = [s for s in synthetic_specs() if not (s.spikes or s.dropouts or s.time_jitter)]
     cases = [make_synthetic(replace(s, seed=seed)) for s in specs for seed in (11, 12)]
-    t, truth, pts = _gnss_track(10.0)
     assert SmootherConfig(mode="fixed-lag", lag=0.05).family_time_degree == 2
     assert SmootherConfig(mode="fixed-lag", lag=0.05, time_scale=0.05).family_time_degree is None
 
-    errors, jitters = _moving_error_and_still_jitter(cases, "fixed-lag", lag=0.05)
-    car = rms(smooth_timed(t, pts, mode="fixed-lag", lag=0.05).points - truth)
+    ratios, jitters, car = _second_ladder_effect(monkeypatch, cases, "fixed-lag", lag=0.05)
+    assert np.mean(jitters) < 0.95
+    assert np.all(jitters < 1.02)
+    assert np.all(ratios < 1.01)
+    assert car < 1.01
+
+
+def _second_ladder_effect(monkeypatch, cases, mode, **params):
+    """With the second ladder (config.family_time_degree) against without it: per case
+    the ratios of the moving RMSE and of the still jitter, and the noisy GNSS car's RMSE
+    ratio."""
+    t, truth, pts = _gnss_track(10.0)
+    errors, jitters = _moving_error_and_still_jitter(cases, mode, **params)
+    car = rms(smooth_timed(t, pts, mode=mode, **params).points - truth)
     monkeypatch.setattr(SmootherConfig, "family_time_degree", property(lambda self: None))
-    old_errors, old_jitters = _moving_error_and_still_jitter(cases, "fixed-lag", lag=0.05)
-    old_car = rms(smooth_timed(t, pts, mode="fixed-lag", lag=0.05).points - truth)
-    assert np.mean(jitters / old_jitters) < 0.95
-    assert np.all(jitters < 1.02 * old_jitters)
-    assert np.all(errors < 1.01 * old_errors)
-    assert car < 1.01 * old_car
+    old_errors, old_jitters = _moving_error_and_still_jitter(cases, mode, **params)
+    old_car = rms(smooth_timed(t, pts, mode=mode, **params).points - truth)
+    return errors / old_errors, jitters / old_jitters, car / old_car
 
 
 def test_offline_smooths_the_chosen_time_scales_over_time(monkeypatch):
