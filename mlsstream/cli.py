@@ -33,6 +33,25 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+#: Commands that run the compiled kernel.
+SMOOTHING_COMMANDS = ("demo", "smooth", "run", "emulate", "bench")
+
+
+def _announce_first_compile() -> None:
+    """One line on stderr before numba compiles the kernel (the first run only)."""
+    try:
+        from mlsstream.kernel import compiled_on_disk
+    except ImportError:  # numba missing: the command says so itself
+        return
+    if not compiled_on_disk():
+        print(
+            "mlsstream: compiling the numeric kernel (once; about 2 minutes on 2 cores, "
+            "then cached on disk)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the top-level parser with every available command registered."""
     parser = _Parser(
@@ -56,6 +75,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the process exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in SMOOTHING_COMMANDS:
+        _announce_first_compile()
     try:
         return int(args.func(args))
     except (ConfigError, InputError) as err:

@@ -22,6 +22,7 @@ built with other constants, so an edit or an upgrade recompiles.
 from __future__ import annotations
 
 import math
+import os
 
 import numba as nb
 import numpy as np
@@ -111,6 +112,16 @@ _SLOTS = 24
 _PW, _Y, _U, _PREV, _CAND, _PK, _BUF, _STEPS = range(8)
 
 _jit = nb.njit(cache=True, fastmath=False, nogil=True)
+# numba optimizes each compiled function with everything it calls linked in, so every
+# level of a call chain optimizes the estimate's code again: the streaming state machine's
+# small levels (_feed, _drain_track, _emit_oldest) are inlined into their callers instead,
+# which took the first compile from about 3 minutes to about 2 on the build machine.
+_jit_inline = nb.njit(cache=True, fastmath=False, nogil=True, inline="always")
+# A constant argument is typed as a literal, and numba compiles a callee once per
+# literal besides its general signature: _estimate and everything below it were compiled
+# three times.  Wrapping a constant in these at a call site gives it the general type.
+_I64 = np.int64
+_BOOL = np.bool_
 
 
 @_jit
@@ -433,7 +444,7 @@ def _poly_fit(x, shift, y, ncols, w, n, degree, scale, x0, tangent, coef, small,
     return _poly_solve(ncols, w, n, degree, scale, x0, tangent, coef, small, xs)
 
 
-@nb.njit(cache=True, fastmath=False, nogil=True, inline="always")  # as _jit, inlined
+@_jit_inline
 def _poly_solve(ncols, w, n, degree, scale, x0, tangent, coef, small, xs):
     """The solve of :func:`_poly_fit` at ``degree`` from normal equations already in
     ``small[_M]``, ``small[_RHS]`` for that degree or a higher one (their leading block,
@@ -1166,13 +1177,13 @@ def _select(
     if frames == 1:  # no level's line stored yet
         for lv in range(_LEVELS):
             small[_FR + lv // 8, lv % 8, 0] = 0.0
-    flags_out = 0
+    flags_out = _I64(0)
     mix_h = 0.0
     mix_s = 0.0
     mix_gain = 0.0
     alive = 1.0
     have_prev = False
-    prev_flags = 0
+    prev_flags = _I64(0)
     prev_h = h0
     prev_s = floor
     prev_gain = 0.0
@@ -1600,12 +1611,12 @@ def _corner_stat(tau_all, n_all, points, mask, j, noise, gamma, small):
     that trade roles when a candidate is accepted.
     """
     best = 0.0
-    left = 0
-    right = 0
+    left = _I64(0)
+    right = _I64(0)
     grow_left = True
     grow_right = True
-    acc = _CR
-    cand = _CW
+    acc = _I64(_CR)
+    cand = _I64(_CW)
     small[acc] = 0.0  # no accepted window yet
     small[acc + 1] = 0.0
     for half in CORNER_SPANS:
@@ -1934,9 +1945,9 @@ def _estimate(
     ramped = nfound
     if family_degree >= 0 and not virtual and nfound > 0:
         found, f, h, s, g = _select(
-            tau_all, n_all, points, h0, last, still_above, fixed_scale, 0, noise, floor,
-            gamma, bandwidth, spread, degree, family_degree, cross_time, True,
-            virtual, has_end, end, pts[nfound], rows, small, 2,
+            tau_all, n_all, points, h0, last, still_above, fixed_scale, _I64(0), noise, floor,
+            gamma, bandwidth, spread, degree, family_degree, cross_time, _BOOL(True),
+            virtual, has_end, end, pts[nfound], rows, small, _I64(2),
         )  # fmt: skip
         if found:
             pts[nfound, 3] = f
@@ -2130,6 +2141,21 @@ def refresh_stale_cache() -> bool:
     return True
 
 
+def compiled_on_disk() -> bool:
+    """Whether every entry point of this module has cached machine code on disk.
+
+    Where one has not, its first call compiles (about 2 minutes on the 2-core build
+    machine for all of them); the command line says so first.  True where numba's cache
+    layout cannot be read (nothing to announce then).
+    """
+    for entry in (_estimate, _offline_segment, _feed_block, _flush_track):
+        cache_file = getattr(getattr(entry, "_cache", None), "_cache_file", None)
+        index = getattr(cache_file, "_index_path", None)
+        if isinstance(index, str) and not os.path.exists(index):
+            return False
+    return True
+
+
 @_jit
 def _carve(flat, cap):
     """The arrays of a :class:`Workspace` for windows of ``cap`` rows, as views of ``flat``:
@@ -2320,10 +2346,10 @@ def _stream_step(track, flat, settings, t_query, virtual):
         small,
         stats_ready,
         no_corners,  # corners are found offline only
-        -1,
+        _I64(-1),
         0.0,
         small[_SIDES],
-        0,
+        _I64(0),
     )
     if virtual and not (np.isfinite(out[0]) and np.isfinite(out[1]) and np.isfinite(out[2])):
         return -1
@@ -2464,7 +2490,7 @@ def _track_parts(track):
     return store, cache, pend
 
 
-@_jit
+@_jit_inline
 def _emit_oldest(track, pend, flat, settings, out, nout):
     """Smooth the oldest pending sample into ``out[nout]``; returns the new output count."""
     npend = pend.shape[0]
@@ -2494,7 +2520,7 @@ def _emit_oldest(track, pend, flat, settings, out, nout):
     return nout + 1
 
 
-@_jit
+@_jit_inline
 def _drain_track(track, pend, flat, settings, now, out, nout):
     """Emit the pending samples whose lag has elapsed at time ``now`` (inf: all)."""
     due = now + settings[_S_EPS] + track[_T_TOL] - settings[_S_LAG]
@@ -2513,7 +2539,7 @@ def _push_pending(track, pend, t, flags, row):
     track[_T_PCOUNT] += 1
 
 
-@_jit
+@_jit_inline
 def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
     """One sample into its tracker's state (the compiled StreamingSmoother.update).
 
@@ -2583,7 +2609,7 @@ def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
 def _feed_one(track, flat, settings, t, x, y, z, flags, out):
     """:func:`_feed` of one sample, returning (count, then the first output row's t, x, y, z,
     flags): reading scalars back costs Python less than a row of ``out``."""
-    n = _feed(track, flat, settings, t, x, y, z, flags, -1.0, out, 0)
+    n = _feed(track, flat, settings, t, x, y, z, flags, -1.0, out, _I64(0))
     if n <= 0:
         return n, 0.0, 0.0, 0.0, 0.0, 0
     return n, out[0, 0], out[0, 1], out[0, 2], out[0, 3], int(out[0, 4])
@@ -2596,7 +2622,7 @@ def _feed_block(track, flat, settings, times, points, flags, rows, first, out):
     Returns (outputs, next sample): the next sample is ``len(times)`` unless the
     pending queue must grow first.
     """
-    nout = 0
+    nout = _I64(0)
     for i in range(first, times.shape[0]):
         got = _feed(
             track, flat, settings, times[i], points[i, 0], points[i, 1], points[i, 2],
@@ -2612,7 +2638,7 @@ def _feed_block(track, flat, settings, times, points, flags, rows, first, out):
 def _flush_track(track, flat, settings, out):
     """End of stream for one tracker: emit every pending sample into ``out``."""
     _store, _cache, pend = _track_parts(track)
-    return _drain_track(track, pend, flat, settings, np.inf, out, 0)
+    return _drain_track(track, pend, flat, settings, np.inf, out, _I64(0))
 
 
 class StreamTracks:
@@ -2822,13 +2848,13 @@ def _offline_segment(
                 times[lo:hi],
                 window,
                 j - lo,
-                False,
+                _BOOL(False),
                 noise,
                 params,
                 cand,
                 rows,
                 small,
-                True,
+                _BOOL(True),
                 corners,
                 lo,
                 second[j],

@@ -177,3 +177,14 @@ def test_output_file_values_round_trip_exactly(tmp_path, capsys):
         rows = list(csv.DictReader(f))
     assert all(math.isfinite(float(r["x"])) for r in rows)
     assert [r["t"] for r in rows] == [f"{float(f'{i / 120:.6f}')!r}" for i in range(len(rows))]
+
+
+@pytest.mark.parametrize("cached", [False, True])
+def test_a_first_compile_is_announced_on_stderr_and_only_then(tmp_path, capsys, monkeypatch, cached):
+    from mlsstream import kernel
+
+    monkeypatch.setattr(kernel, "compiled_on_disk", lambda: cached)
+    src = circle_csv(tmp_path / "in.csv", with_t=True)
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(tmp_path / "out.csv"))
+    assert code == 0
+    assert ("compiling the numeric kernel" in err) is not cached

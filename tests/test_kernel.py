@@ -387,3 +387,16 @@ def test_the_second_offline_pass_is_each_sample_at_its_smoothed_scale():
     moved = [j for j in picks if np.isfinite(second[j])]
     assert moved
     assert any(np.abs(fast[j] - first[j].point).max() > 1e-6 for j in moved)
+
+
+def test_compiled_on_disk_tells_an_empty_cache_from_a_filled_one(tmp_path):
+    """The session fixture compiled every entry point into the cache; a cache folder of
+    its own is empty (numba's NUMBA_CACHE_DIR), so there the kernel would compile."""
+    assert kernel.compiled_on_disk()
+    probe = "from mlsstream import kernel; print(kernel.compiled_on_disk())"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty")}
+    done = subprocess.run(
+        [sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True,
+        timeout=120,
+    )  # fmt: skip
+    assert done.stdout.split()[-1] == "False"
