@@ -26,6 +26,7 @@ import os
 
 import numba as nb
 import numpy as np
+from numba.core.cpu import CPUTargetOptions
 
 from mlsstream.config import (
     AUTO_GAP_INTERVALS,
@@ -111,12 +112,21 @@ _SLOTS = 24
 # Rows of small[_VEC]: short vectors.
 _PW, _Y, _U, _PREV, _CAND, _PK, _BUF, _STEPS = range(8)
 
-_jit = nb.njit(cache=True, fastmath=False, nogil=True)
+# Every kernel function but the two offline ones that allocate is compiled without numba's
+# reference counting (its CPU target option _nrt): each array view, slice or array
+# argument otherwise costs an atomic increment and decrement (a "lock" instruction and a
+# call), about 130 per streaming sample and 30 % of its time on the build machine.  Such a
+# function must not allocate (numba refuses to compile it then) and must not return an
+# array to Python or to a counted caller (nothing would hold the view's owner); every
+# array it touches is owned by the Python caller for the whole call.
+_NO_REFCOUNTS = {"_nrt": False} if hasattr(CPUTargetOptions, "_nrt") else {}
+_jit = nb.njit(cache=True, fastmath=False, nogil=True, **_NO_REFCOUNTS)
+_jit_counted = nb.njit(cache=True, fastmath=False, nogil=True)  # allocates: see above
 # numba optimizes each compiled function with everything it calls linked in, so every
 # level of a call chain optimizes the estimate's code again: the streaming state machine's
 # small levels (_feed, _drain_track, _emit_oldest) are inlined into their callers instead,
 # which took the first compile from about 3 minutes to about 2 on the build machine.
-_jit_inline = nb.njit(cache=True, fastmath=False, nogil=True, inline="always")
+_jit_inline = nb.njit(cache=True, fastmath=False, nogil=True, inline="always", **_NO_REFCOUNTS)
 # A constant argument is typed as a literal, and numba compiles a callee once per
 # literal besides its general signature: _estimate and everything below it were compiled
 # three times.  Wrapping a constant in these at a call site gives it the general type.
@@ -1854,7 +1864,13 @@ def _estimate(
         h0 = fixed_scale
         last = fixed_scale
     else:
-        dt = np.median(times[1:n_all] - times[: n_all - 1]) if n_all > 1 else min_scale
+        if n_all > 1:  # the median interval, in a row that is free until the distances below
+            gaps = rows[_D2]
+            for i in range(n_all - 1):
+                gaps[i] = times[i + 1] - times[i]
+            dt = _median(gaps, n_all - 1)
+        else:
+            dt = min_scale
         h0 = max(min_scale, dt)
         last = max_scale * (1 + 1e-12)
         if not virtual:
@@ -2200,7 +2216,7 @@ class Workspace:
             self.points,
             self.out,
             self.no_corners,  # a single window: corners found on the window
-        ) = _carve(self.flat, cap)
+        ) = getattr(_carve, "py_func", _carve)(self.flat, cap)  # numpy views: see _NO_REFCOUNTS
 
     def ensure(self, n: int) -> Workspace:
         """This workspace, or a larger one when a window exceeds the capacity."""
@@ -2764,7 +2780,7 @@ class StreamTracks:
         }
 
 
-@_jit
+@_jit_counted
 def _smoothed_scales(times, scales, pools, out):
     """Kernel twin of mlsstream.local.smoothed_scales: ``out`` (n,) seconds, NaN where
     ``scales`` is; ``pools`` (n,) bool."""
@@ -2791,7 +2807,7 @@ def _smoothed_scales(times, scales, pools, out):
             out[j] = math.exp(sl / sw)
 
 
-@_jit
+@_jit_counted
 def _offline_segment(
     times,
     points,
