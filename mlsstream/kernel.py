@@ -61,6 +61,7 @@ from mlsstream.local import (
     MIN_BANDWIDTH,
     NOISE_BANDWIDTHS,
     RAMP,
+    ROUNDING_NOISE,
     SCALE_RATIO,
     SCALE_SMOOTHING,
     SIDE_DEGREE,
@@ -1896,6 +1897,11 @@ def _estimate(
                 flags_out |= _F_OUTLIER | _implausible(out, points, k, rows)
             return flags_out, hs / WINDOW_SCALES, floor, gain, np.nan
     nsides = 3 if 0 < k < n_all - 1 and not virtual else 1
+    size = 0.0  # the scale tests' noise is at least rounding (see local.ROUNDING_NOISE)
+    for i in range(n_all):
+        for j in range(3):
+            size = max(size, abs(points[i, j]))
+    test_noise = max(noise, ROUNDING_NOISE * size)
     if bandwidth <= 0.0:  # each family's window spread, from one distance per sample
         d2 = rows[_D2]
         for i in range(n_all):
@@ -1926,7 +1932,7 @@ def _estimate(
             still_above,
             two_scale if fixed else fixed_scale,
             side,
-            noise,
+            test_noise,
             floor,
             gamma,
             bandwidth,
@@ -1961,7 +1967,7 @@ def _estimate(
     ramped = nfound
     if family_degree >= 0 and not virtual and nfound > 0:
         found, f, h, s, g = _select(
-            tau_all, n_all, points, h0, last, still_above, fixed_scale, _I64(0), noise, floor,
+            tau_all, n_all, points, h0, last, still_above, fixed_scale, _I64(0), test_noise, floor,
             gamma, bandwidth, spread, degree, family_degree, cross_time, _BOOL(True),
             virtual, has_end, end, pts[nfound], rows, small, _I64(2),
         )  # fmt: skip

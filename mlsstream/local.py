@@ -112,6 +112,13 @@ EXTRAPOLATION_MAX_GAIN = 10.0
 #: engines (outputs of short windows differed by up to 4 mm, one of the bench's Quest
 #: rows by 0.6 mm).  Such a fit does not judge the next scale: it only repeats its samples.
 GAIN_MARGIN = 1.0 - 1e-9
+#: The scale tests of a window with no noise estimate (fewer than 3 samples measured, or
+#: exact data) take this fraction of the window's largest coordinate (metres) as their
+#: noise: its estimates are the same only up to rounding, and the tests' exact
+#: comparisons with zero (is the residual 0, do two estimates of one sample agree) came
+#: out either way in the two engines (a bridged sample with one measured neighbour was
+#: flagged FALLBACK_MEAN in one of them).  Real noise lies orders of magnitude above it.
+ROUNDING_NOISE = 1e-10
 #: Causal mode (``config.bias_test``): a larger time scale must also pass the bias test
 #: at the query (:func:`bias_acceptance`): a fit of the along-track coordinate with one
 #: degree more in time must not move the estimate beyond its noise.  Its threshold is
@@ -478,6 +485,7 @@ def estimate(
     if virtual and not np.any(keep & (tau_all > 0.0)) and keep.any():
         end = float(tau_all[keep][-1])
     tdeg, deg = config.fit_time_degree, config.fit_degree
+    test_noise = max(noise, ROUNDING_NOISE * float(np.max(np.abs(points))))
     shared = 0  # ladder levels whose two-sided time weights exist (work counters only)
     two_h = math.nan
     for side in sides:
@@ -489,7 +497,7 @@ def estimate(
             query,
             [two_sided_scale] if fixed else scales,
             side,
-            noise,
+            test_noise,
             floor,
             gamma,
             config,
@@ -511,7 +519,7 @@ def estimate(
     family = config.family_time_degree
     if family is not None and not virtual and found:
         est = _select(
-            tau_all, points, keep, query, scales, 0, noise, floor, gamma, config,
+            tau_all, points, keep, query, scales, 0, test_noise, floor, gamma, config,
             deg, family, virtual, 0, end, still_above, bias_test=True,
         )  # fmt: skip
         if est is not None:

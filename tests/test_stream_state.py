@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from mlsstream.errors import ConfigError
@@ -66,6 +66,10 @@ def _assert_same(fast: list[Sample], ref: list[Sample]) -> None:
     mode=st.sampled_from(["causal", "fixed-lag"]),
     capacity=st.integers(6, 40),
 )
+# A bridged sample with one measured sample in reach (no noise estimate): the engines'
+# estimates at two scales differed by rounding (1e-17 m) and one of them took it for a
+# disagreement (see local.ROUNDING_NOISE).
+@example(seed=360000, mode="causal", capacity=6)
 def test_hostile_streams_give_the_reference_outputs_flags_and_counters(seed, mode, capacity):
     t, p, flags, ids = _hostile_stream(seed, 120)
     samples = [
