@@ -302,3 +302,41 @@ def test_hostile_120hz_streams_stay_near_their_input():
             both = np.isfinite(res.points).all(axis=1) & np.isfinite(p).all(axis=1)
             worst = max(worst, float(np.linalg.norm(res.points[both] - p[both], axis=1).max()))
     assert worst < 0.2  # a 5 cm spike and the motion past it
+
+
+@pytest.mark.parametrize("mode", ["causal", "fixed-lag"])
+@pytest.mark.parametrize("time_scale", [None, 0.01])
+def test_compiled_streaming_allocates_nothing_per_sample(mode, time_scale):
+    """Issue 9: no per-call allocation in streaming.  Counted by numba's runtime (its
+    allocation statistics), which sees every array a compiled function allocates; the
+    offline path, which does allocate, shows that the count works."""
+    nrt = pytest.importorskip("numba.core.runtime._nrt_python")
+    from numba.core.runtime import rtsys
+
+    rng = np.random.default_rng(5)
+    t = np.arange(2400) / 1000.0
+    p = np.column_stack([np.cos(t), np.sin(t), 0.1 * t]) + rng.normal(0.0, 0.002, (t.size, 3))
+    p[1500] += 0.05  # a spike, and a dropout to bridge
+    p[1700:1720] = np.nan
+    sm = StreamingSmoother(
+        mode=mode, lag=0.01 if mode == "fixed-lag" else 0.0, capacity=32, time_scale=time_scale
+    )
+    sm.update_block(t[:1000], p[:1000])  # compiled and warm
+    was_on = nrt.memsys_stats_enabled()
+    nrt.memsys_enable_stats()
+    try:
+        before = rtsys.get_allocation_stats().alloc
+        block = sm.update_block(t[1000:2000], p[1000:2000])
+        for i in range(2000, 2200):
+            sm.update(Sample(float(t[i]), tuple(p[i].tolist()), "0"))
+        streaming = rtsys.get_allocation_stats().alloc - before
+        before = rtsys.get_allocation_stats().alloc
+        smooth_timed(t[:300], p[:300])
+        offline = rtsys.get_allocation_stats().alloc - before
+    finally:
+        if not was_on:
+            nrt.memsys_disable_stats()
+    assert len(block.times) > 900
+    assert np.any(block.flags & int(Flag.INTERPOLATED))
+    assert streaming == 0
+    assert offline > 0
