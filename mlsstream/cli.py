@@ -45,7 +45,7 @@ def _announce_first_compile() -> None:
         return
     if not compiled_on_disk():
         print(
-            "mlsstream: compiling the numeric kernel (once; about 2 minutes on 2 cores, "
+            "mlsstream: compiling the numeric kernel (once; 1 to 2 minutes on 2 cores, "
             "then cached on disk)",
             file=sys.stderr,
             flush=True,

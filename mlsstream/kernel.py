@@ -2166,7 +2166,7 @@ def refresh_stale_cache() -> bool:
 def compiled_on_disk() -> bool:
     """Whether every entry point of this module has cached machine code on disk.
 
-    Where one has not, its first call compiles (about 2 minutes on the 2-core build
+    Where one has not, its first call compiles (1 to 2 minutes on the 2-core build
     machine for all of them); the command line says so first.  True where numba's cache
     layout cannot be read (nothing to announce then).
     """
