@@ -216,6 +216,63 @@ def test_small_run_report_is_complete_and_finite(tmp_path):
     assert {r["protocol"] for r in data["rows"]} == {"a", "b", "c"}
 
 
+def test_corner_cases_repeat_at_other_seeds_and_the_report_counts_them(tmp_path):
+    spec = next(s for s in cases.synthetic_specs(quick=True) if s.path == "polygon")
+    case = cases.make_synthetic(spec)
+    repeats = cases.corner_seed_cases([case], quick=True)
+    assert [r.name for r in repeats] == [f"{case.name} seed {k}" for k in cases.QUICK_CORNER_SEEDS]
+    reach = cases.make_synthetic(cases.synthetic_specs(quick=True)[0])
+    assert cases.corner_seed_cases([reach], quick=True) == []
+    for r in repeats:  # the same recipe, other noise
+        assert r.tags == case.tags
+        assert r.n == case.n
+        assert not np.allclose(r.noisy, case.noisy)
+    peers = [m for m in methods.registry(include_mlsstream=False) if m.name != "gcv-spline"]
+    ms = [methods.mlsstream_methods(quick=True)[0], *peers]
+    result = runner.run_benchmark(cases=[case], methods=ms, quick=True, corner_seeds=True)
+    assert result.errors == []
+    assert {(r.case, r.method) for r in result.corner_rows} == {
+        (c.name, m.name) for c in repeats for m in ms
+    }
+    assert {r.protocol for r in result.corner_rows} == {"a"}
+    # each repeat's figure is the method at its defaults on that case, nothing else
+    sg = next(m for m in ms if m.name == "sg-centred")
+    last = repeats[-1]
+    signal = methods.Signal.from_input(last.times, last.noisy)
+    direct = metrics.corner_error(
+        sg.run(signal, sg.default(signal)).points, last.truth, last.corners,
+        half_width=round(0.05 * last.rate),
+    )[0]  # fmt: skip
+    row = next(r for r in result.corner_rows if r.case == last.name and r.method == "sg-centred")
+    assert row.corner == pytest.approx(direct, rel=1e-12)
+    tgt = report.targets(result)
+    title = f"Corner position error on {case.name} at protocol (a) over several seeds"
+    table = next(t for t in tgt["tables"] if t[0].startswith(title))
+    seeds = 1 + len(repeats)
+    assert table[1][1 : 1 + seeds] == ["seed 0"] + [f"seed {k}" for k in cases.QUICK_CORNER_SEEDS]
+    errors = {
+        m: [next(r.corner for r in [*result.rows, *result.corner_rows]
+                 if r.case == n and r.method == m and r.protocol == "a")
+            for n in [case.name] + [c.name for c in repeats]]
+        for m in (x.name for x in ms)
+    }  # fmt: skip
+    best = np.min([e for m, e in errors.items() if m != "mls-offline"], axis=0)
+    below = int(np.sum(np.asarray(errors["mls-offline"]) < best))
+    line = next(x for x in tgt["lines"] if x.startswith(f"corner error over {seeds} seeds"))
+    assert f"mls-offline below every peer's on {below}/{seeds}" in line
+    mean = float(np.mean(errors["mls-offline"]))
+    best_mean = min(float(np.mean(e)) for m, e in errors.items() if m != "mls-offline")
+    behind = f"corner error on {case.name} over {seeds} seeds: mls-offline"
+    assert any(b.startswith(behind) for b in tgt["behind"]) == (not mean < best_mean)
+    row = next(r for r in table[2] if r[0] == "mls-offline")
+    assert row[-1] == f"{below}/{seeds}"
+    assert row[-2] == report.fmt(max(errors["mls-offline"]), 2, 1e3)
+    text = report.write_report(result, tmp_path, command="test", plots=False).read_text()
+    check_report_complete(text, [case.name], [m.name for m in ms])
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert len(data["corner_rows"]) == len(result.corner_rows)
+
+
 @pytest.mark.slow
 def test_quick_cli_run_writes_a_complete_finite_report(tmp_path, capsys):
     from mlsstream.cli import main

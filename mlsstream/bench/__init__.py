@@ -79,7 +79,12 @@ def run(
     if not cases:
         raise ConfigError(f"select matches no case, got {select!r}")
     result = run_benchmark(
-        quick=quick, cases=cases, jitter_ratio=jitter_ratio, progress=progress, jobs=jobs
+        quick=quick,
+        cases=cases,
+        jitter_ratio=jitter_ratio,
+        progress=progress,
+        jobs=jobs,
+        corner_seeds=True,
     )
     cmd = command or f"mlsstream.bench.run({str(out_dir)!r}, quick={quick})"
     return result, write_report(result, out_dir, command=cmd, plots=plots)

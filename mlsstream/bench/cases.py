@@ -13,8 +13,8 @@ and of injected spikes.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +60,8 @@ class Case:
         ``"corner"``, ``"spike"``, ``"gap"``, ``"time-jitter"``, ``"real-gaps"``.
     source : str
         Where the truth came from (generator or file).
+    spec : SyntheticSpec or None
+        The recipe of a synthetic case (None for a recording).
     """
 
     name: str
@@ -77,6 +79,7 @@ class Case:
     spikes: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
     tags: frozenset[str] = frozenset()
     source: str = ""
+    spec: SyntheticSpec | None = None
 
     @property
     def n(self) -> int:
@@ -378,6 +381,7 @@ def make_synthetic(spec: SyntheticSpec) -> Case:
         spikes=spikes,
         tags=frozenset(tags),
         source=f"mlsstream.bench.cases.{spec.path} (seed {spec.seed})",
+        spec=spec,
     )
 
 
@@ -622,6 +626,33 @@ def spike_probe(case: Case, *, amplitude: float = 0.05, seed: int = 7) -> tuple[
     cand = np.nonzero(ok)[0]
     idx = int(cand[np.argmin(np.abs(cand - case.n // 2))])
     return add_spikes(case.noisy, np.array([idx]), amplitude, rng), idx
+
+
+#: Seeds of the corner cases' repeats (:func:`corner_seed_cases`) besides the case's own
+#: (seed 0).  The corner error is a maximum over a few corners: at one seed a corner
+#: the detector misses, or a lucky draw, decides it (the offline figure ranged from
+#: 1.8 to 4.6 mm over seeds 0-9, the Kalman RTS smoother's from 2.3 to 4.0 mm).
+CORNER_SEEDS = (1, 2, 3, 4)
+#: The same in a ``--quick`` run.
+QUICK_CORNER_SEEDS = (1, 2)
+
+
+def corner_seed_cases(run: Sequence[Case], quick: bool = False) -> list[Case]:
+    """The synthetic corner cases of a run again, with other noise and corners.
+
+    Every case of ``run`` made from a recipe (:attr:`Case.spec`) and tagged ``"corner"``
+    is made again at each seed of :data:`CORNER_SEEDS` (``quick``:
+    :data:`QUICK_CORNER_SEEDS`) other than its own, named ``"<case> seed <k>"``.
+    """
+    out = []
+    for case in run:
+        if case.spec is None or "corner" not in case.tags:
+            continue
+        for seed in QUICK_CORNER_SEEDS if quick else CORNER_SEEDS:
+            if seed != case.spec.seed:
+                again = make_synthetic(replace(case.spec, seed=seed))
+                out.append(replace(again, name=f"{again.name} seed {seed}"))
+    return out
 
 
 def build_cases(

@@ -502,6 +502,8 @@ def targets(result: BenchResult) -> dict[str, Any]:
         )
     )
 
+    _corner_seeds(result, out, mls)
+
     # 6. gaps
     rows = []
     for c in result.cases:
@@ -630,6 +632,61 @@ FULL_HEADER = [
     "no output %",
     "us/sample",
 ]
+
+
+def _corner_seeds(result: BenchResult, out: dict[str, Any], mls: bool) -> None:
+    """5b. The corner error of every method at (a) over the corner cases' seeds."""
+    for c in result.cases:
+        repeats = sorted(
+            {r.case for r in result.corner_rows if r.case.startswith(f"{c.name} seed ")}
+        )
+        if "corner" not in c.tags or not repeats:
+            continue
+        names = [c.name, *repeats]
+        by: dict[str, dict[str, float]] = {}
+        for r in [*result.rows, *result.corner_rows]:
+            if r.case in names and r.protocol == "a" and r.method != "raw input":
+                by.setdefault(r.method, {})[r.case] = r.corner
+        # methods with a corner error at every seed: (method, per-seed errors)
+        complete = [
+            (m, [v.get(n, math.nan) for n in names])
+            for m, v in by.items()
+            if all(math.isfinite(v.get(n, math.nan)) for n in names)
+        ]
+        peers = [e for m, e in complete if _peer(m)]
+        best = np.min(peers, axis=0) if peers else np.full(len(names), np.nan)
+        best_mean = min((float(np.mean(e)) for e in peers), default=math.nan)
+        rows = []
+        for m, e in sorted(complete, key=lambda me: float(np.mean(me[1]))):
+            below = int(np.sum(np.asarray(e) < best))
+            mean = float(np.mean(e))
+            share = f"{below}/{len(names)}" if m.startswith("mls-") else DASH
+            rows.append(
+                [m, *(fmt(x, 2, MM) for x in e), fmt(mean, 2, MM), fmt(max(e), 2, MM), share]
+            )
+            if mls and m in ("mls-offline", "mls-fixed-lag-50ms"):
+                out["lines"].append(
+                    f"corner error over {len(names)} seeds (a): {m} below every peer's on "
+                    f"{below}/{len(names)}, mean {mean * MM:.2f} mm vs the best peer's "
+                    f"{best_mean * MM:.2f} mm"
+                )
+                if not mean < best_mean:
+                    out["behind"].append(
+                        f"corner error on {c.name} over {len(names)} seeds: {m} (a) mean "
+                        f"{mean * MM:.2f} mm vs the best peer's mean {best_mean * MM:.2f} mm"
+                    )
+        seeds = ["seed 0"] + [n[len(c.name) + 1 :] for n in repeats]
+        out["tables"].append(
+            (
+                (
+                    f"Corner position error on {c.name} at protocol (a) over several seeds (seed 0 "
+                    "is the case above; the others are the same recipe with other noise and "
+                    "corners, no oracle search), mm"
+                ),
+                ["method", *seeds, "mean", "worst", "below every peer"],
+                rows,
+            )
+        )
 
 
 def _full_row(r: Row) -> list[str]:
@@ -810,7 +867,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
-def _json_rows(result: BenchResult) -> list[dict[str, Any]]:
+def _json_rows(rows: Sequence[Row]) -> list[dict[str, Any]]:
     def clean(v: Any) -> Any:
         if isinstance(v, float | np.floating):
             return float(v) if math.isfinite(v) else None
@@ -820,7 +877,7 @@ def _json_rows(result: BenchResult) -> list[dict[str, Any]]:
             return [clean(x) for x in v]
         return v
 
-    return [clean(dict(r.__dict__)) for r in result.rows]
+    return [clean(dict(r.__dict__)) for r in rows]
 
 
 def write_report(
@@ -843,7 +900,8 @@ def write_report(
             {
                 "settings": result.settings,
                 "machine": machine_info(),
-                "rows": _json_rows(result),
+                "rows": _json_rows(result.rows),
+                "corner_rows": _json_rows(result.corner_rows),
                 "errors": result.errors,
             },
             indent=1,

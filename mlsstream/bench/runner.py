@@ -13,7 +13,10 @@ Savitzky-Golay fit can be near zero while its RMSE is five times worse
 
 Besides the per-case metrics, two probes run per method: one 5 cm spike on
 the spike-probe case (leakage, at (a) and (b) parameters) and the cost per
-sample of a single run.
+sample of a single run.  The corner cases also run again at other seeds
+(:func:`mlsstream.bench.cases.corner_seed_cases`), every method at its protocol (a)
+parameters only (an oracle search per seed would multiply the run's time), so that
+the corner error is judged on more than one draw of a few corners.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from mlsstream import metrics
-from mlsstream.bench.cases import Case, build_cases, spike_probe
+from mlsstream.bench.cases import Case, build_cases, corner_seed_cases, spike_probe
 from mlsstream.bench.methods import Method, Params, Signal, lag_samples, registry
 
 #: Target jitter of protocol (c), as a fraction of the input's jitter (peers.md 3.1).
@@ -87,6 +90,9 @@ class BenchResult:
     errors: list[str] = field(default_factory=list)
     #: Protocol (a) outputs by (case, method), for plots.
     outputs: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
+    #: Protocol (a) rows of the corner cases' repeats at other seeds (case names
+    #: ``"<case> seed <k>"``, not in :attr:`cases`).
+    corner_rows: list[Row] = field(default_factory=list)
 
     def select(
         self, *, protocol: str | None = None, case: str | None = None, method: str | None = None
@@ -399,6 +405,28 @@ def _worker(case: Case, quick: bool, jitter_ratio: float, probe: bool):
     )
 
 
+def _default_rows(case: Case, methods: Sequence[Method]) -> tuple[list[Row], list[str]]:
+    """Every method on one case at its protocol (a) parameters: (rows, errors)."""
+    warm_up(methods)
+    signal = Signal.from_input(case.times, case.noisy)
+    rows: list[Row] = []
+    errors: list[str] = []
+    for method in methods:
+        try:
+            run = method.run(signal, method.default(signal))
+        except Exception as err:  # noqa: BLE001 - one failing method must not stop the run
+            errors.append(f"{method.name} on {case.name}: {type(err).__name__}: {err}")
+            continue
+        row = Row(case.name, method.name, method.mode, "a", run.params)
+        rows.append(evaluate(case, run.points, row))
+    return rows, errors
+
+
+def _default_worker(case: Case, quick: bool) -> tuple[list[Row], list[str]]:
+    """Process-pool entry of :func:`_default_rows`."""
+    return _default_rows(case, registry(quick=quick))
+
+
 def run_benchmark(
     *,
     quick: bool = False,
@@ -409,15 +437,21 @@ def run_benchmark(
     progress: Callable[[str], None] | None = None,
     real: bool = True,
     jobs: int = 1,
+    corner_seeds: bool | None = None,
 ) -> BenchResult:
     """Run all protocols; returns the rows (see :class:`Row`) and settings used.
 
     ``jobs > 1`` runs cases in that many worker processes; it applies only
     with the default registry (``methods=None``) and the default clock.
     Costs per sample are then measured with the workers running side by side.
+    ``corner_seeds``: also run the corner cases of the run at other seeds
+    (:attr:`BenchResult.corner_rows`); by default only when ``cases`` is not given.
     """
     start = clock()
+    if corner_seeds is None:
+        corner_seeds = cases is None
     cases = build_cases(quick, real=real) if cases is None else cases
+    repeats = corner_seed_cases(cases, quick) if corner_seeds else []
     parallel = jobs > 1 and methods is None and clock is time.perf_counter and len(cases) > 1
     methods = registry(quick=quick) if methods is None else methods
     rows: list[Row] = []
@@ -433,16 +467,26 @@ def run_benchmark(
         ctx = mp.get_context("spawn")
         with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
             futures = [pool.submit(_worker, c, quick, jitter_ratio, c is probe_case) for c in cases]
+            extra = [pool.submit(_default_worker, c, quick) for c in repeats]
             results = []
             for case, fut in zip(cases, futures, strict=True):
                 results.append(fut.result())
                 say(f"{case.name}: done")
+            repeated = [fut.result() for fut in extra]
     else:
         results = [_run_case(c, methods, jitter_ratio, clock, c is probe_case, say) for c in cases]
+        repeated = []
+        for c in repeats:
+            say(f"{c.name}: every method at (a)")
+            repeated.append(_default_rows(c, methods))
     for case, (r, o, info, e) in zip(cases, results, strict=True):
         rows += r
         outputs.update(o)
         residuals[case.name] = info
+        errors += e
+    corner_rows: list[Row] = []
+    for r, e in repeated:
+        corner_rows += r
         errors += e
     settings = {
         "quick": quick,
@@ -450,8 +494,11 @@ def run_benchmark(
         "jobs": jobs if parallel else 1,
         "jitter_tolerance": JITTER_TOLERANCE,
         "spike_probe_case": probe_case.name,
+        "corner_seed_cases": [c.name for c in repeats],
     }
-    return BenchResult(cases, methods, rows, settings, residuals, clock() - start, errors, outputs)
+    return BenchResult(
+        cases, methods, rows, settings, residuals, clock() - start, errors, outputs, corner_rows
+    )
 
 
 def peers_fill(case: Case) -> np.ndarray:
