@@ -98,7 +98,7 @@ class ReferenceEngine:
         for j in range(n):
             one(j)
         if config.smooths_scales:  # the second pass (local.smoothed_scales)
-            second = smoothed_scales(times, two, (flags & int(Flag.OUTLIER)) == 0)
+            second = smoothed_scales(times, two, (flags & int(Flag.OUTLIER)) == 0, corners)
             for j in np.flatnonzero(np.isfinite(second)):
                 one(int(j), float(second[j]))
         return out, flags, scales, bws

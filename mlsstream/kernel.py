@@ -67,6 +67,7 @@ from mlsstream.local import (
     SIDE_DEGREE,
     SIDE_PREFERENCE,
     SPREAD_BANDWIDTHS,
+    SUSPECTED_CORNER,
     spread_bandwidths,
 )
 from mlsstream.mls import _IDENTICAL_VAR, _ON_LINE, _RCOND, _ROUNDING, DEFAULT_MAX_ITER, DEFAULT_TOL
@@ -2787,9 +2788,9 @@ class StreamTracks:
 
 
 @_jit_counted
-def _smoothed_scales(times, scales, pools, out):
+def _smoothed_scales(times, scales, pools, out, stats):
     """Kernel twin of mlsstream.local.smoothed_scales: ``out`` (n,) seconds, NaN where
-    ``scales`` is; ``pools`` (n,) bool."""
+    ``scales`` is; ``pools`` (n,) bool; ``stats`` (n,) the corner statistics (0: none)."""
     n = times.shape[0]
     logs = np.empty(n)
     for i in range(n):
@@ -2811,6 +2812,10 @@ def _smoothed_scales(times, scales, pools, out):
                 sl += w * logs[i]
         if sw > 0.0:
             out[j] = math.exp(sl / sw)
+            for i in range(max(0, j - CORNER_SEP), min(n, j + CORNER_SEP + 1)):
+                if stats[i] > SUSPECTED_CORNER * CORNER_CHI2:  # keep the ladder's dip
+                    out[j] = min(out[j], scales[j])
+                    break
 
 
 @_jit_counted
@@ -2852,7 +2857,7 @@ def _offline_segment(
     sides = np.zeros((n if smooth_scales else 1, 2, 8))  # the first pass's one-sided
     for npass in range(2 if smooth_scales else 1):
         if npass == 1:  # an outlier's choice does not pool (local.smoothed_scales)
-            _smoothed_scales(times, two, (flags_out & _F_OUTLIER) == 0, second)
+            _smoothed_scales(times, two, (flags_out & _F_OUTLIER) == 0, second, corners[0])
         for j in range(n):
             if npass == 1 and not second[j] > 0.0:  # no second pass (a corner fit)
                 continue

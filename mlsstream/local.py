@@ -137,6 +137,17 @@ BIAS_GAMMAS = 1.5
 #: is the geometric mean of the ladder's choices at its neighbours, Gaussian-weighted in
 #: time with this many of the sample's own chosen scale as standard deviation (cut at 3).
 SCALE_SMOOTHING = 1.0
+#: ... but never above the sample's own choice within CORNER_SEP samples of a suspected
+#: corner: a corner statistic above this fraction of CORNER_CHI2 that the test did not
+#: confirm (P(chi2_3 > 15) = 0.18 % per sample and span on a path the null fits).  There
+#: the ladder stops early, as it should, and its neighbours' longer scales pooled in
+#: rounded the turn: on the bench's polygon at seeds 0-4 the corner test missed turns of
+#: 46-75 degrees (statistics 18-22, beside the motion's start or stop, where a window
+#: cannot grow), and the second pass raised their corner error from 2.5-4.1 to 3.9-4.6 mm.
+#: With this rule the corner error over the 5 seeds averaged 3.06 mm instead of 3.72; the
+#: other cases' RMSE moved by -0.5 % to +1.4 % (geometric mean +0.16 %).  Never raising any
+#: sample's scale gave the same corners but cost the reaches and the wander 2-4 %.
+SUSPECTED_CORNER = 0.5
 
 #: One-sided estimates join the fusion when their variance is below this many times the
 #: two-sided one's (fully below half of it): they matter at corners and cannot bias curves.
@@ -363,7 +374,10 @@ def time_scales(times: FloatArray, config: SmootherConfig) -> list[float]:
 
 
 def smoothed_scales(
-    times: FloatArray, scales: FloatArray, pools: npt.NDArray[np.bool_] | None = None
+    times: FloatArray,
+    scales: FloatArray,
+    pools: npt.NDArray[np.bool_] | None = None,
+    corner_stats: Sequence[tuple[float, int, int]] | None = None,
 ) -> FloatArray:
     """The second-pass time scales of a segment: each a geometric mean of the first
     pass's choices around it (its own included).
@@ -376,7 +390,8 @@ def smoothed_scales(
     ``exp(-(t_i - t_j)**2 / (2 (c h_j)**2))`` over ``|t_i - t_j| <= 3 c h_j``,
     with ``c`` = :data:`SCALE_SMOOTHING` and ``h_j`` its own choice.  A change
     of motion (a turn, a start) is pooled only over one window length, the
-    reach of the choice itself.
+    reach of the choice itself.  Near a suspected corner (:data:`SUSPECTED_CORNER`)
+    the pooled scale is at most the sample's own.
 
     Parameters
     ----------
@@ -390,6 +405,9 @@ def smoothed_scales(
         The samples whose choices are pooled (default: every finite one).  An
         outlier's choice is left out, as the outlier is left out of every fit,
         so that a spike changes no other output (its own gets the others').
+    corner_stats : sequence of (float, int, int), optional
+        The segment's corner statistics (:func:`segment_corner_statistics`); without
+        them no corner is suspected.
 
     Returns
     -------
@@ -408,6 +426,9 @@ def smoothed_scales(
         if lo < hi:
             w = np.exp(-0.5 * ((t[lo:hi] - times[j]) / sd) ** 2)
             out[j] = math.exp(float(w @ log_h[lo:hi]) / float(w.sum()))
+            near = corner_stats[max(0, j - CORNER_SEP) : j + CORNER_SEP + 1] if corner_stats else ()
+            if any(s > SUSPECTED_CORNER * CORNER_CHI2 for s, _left, _right in near):
+                out[j] = min(out[j], float(scales[j]))
     return out
 
 

@@ -324,7 +324,7 @@ def test_smoothed_scales_are_the_gaussian_geometric_mean_in_both_engines():
     pools = rng.random(t.size) > 0.1
     ref = local.smoothed_scales(t, scales, pools)
     fast = np.empty(t.size)
-    kernel._smoothed_scales(t, scales, pools, fast)
+    kernel._smoothed_scales(t, scales, pools, fast, np.zeros(t.size))
     c = local.SCALE_SMOOTHING
     for j in range(t.size):
         if np.isnan(scales[j]):
@@ -341,6 +341,33 @@ def test_smoothed_scales_are_the_gaussian_geometric_mean_in_both_engines():
         assert fast[j] == pytest.approx(ref[j], rel=1e-12)
     steady = np.full(t.size, 0.07)
     np.testing.assert_allclose(local.smoothed_scales(t, steady), steady, rtol=1e-12)
+
+
+def test_second_pass_keeps_the_ladders_dip_at_a_suspected_corner_in_both_engines():
+    """Within CORNER_SEP samples of a corner statistic above SUSPECTED_CORNER * CORNER_CHI2
+    the pooled scale is at most the sample's own; elsewhere, and at a statistic just
+    below the threshold, it is the plain pooled one."""
+    rng = np.random.default_rng(11)
+    t = np.cumsum(rng.uniform(0.006, 0.010, 200))
+    scales = np.exp(rng.normal(np.log(0.05), 0.3, t.size))
+    scales[95:106] = 0.02  # the ladder stopped early around a turn
+    pools = np.ones(t.size, dtype=bool)
+    limit = local.SUSPECTED_CORNER * local.CORNER_CHI2
+    stats = np.zeros(t.size)
+    stats[100] = limit * 1.01
+    stats[40] = limit * 0.99  # below: no suspicion
+    plain = local.smoothed_scales(t, scales, pools)
+    ref = local.smoothed_scales(t, scales, pools, [(s, 6, 6) for s in stats])
+    fast = np.empty(t.size)
+    kernel._smoothed_scales(t, scales, pools, fast, stats)
+    np.testing.assert_allclose(fast, ref, rtol=1e-12)
+    sep = local.CORNER_SEP
+    near = np.zeros(t.size, dtype=bool)
+    near[100 - sep : 100 + sep + 1] = True
+    np.testing.assert_allclose(ref[near], np.minimum(plain[near], scales[near]), rtol=1e-12)
+    np.testing.assert_array_equal(ref[~near], plain[~near])
+    assert np.all(plain[near] > scales[near])  # the neighbours would have filled the dip
+    assert np.all(ref[near] == scales[near])
 
 
 def test_the_second_offline_pass_is_each_sample_at_its_smoothed_scale():
@@ -371,7 +398,7 @@ def test_the_second_offline_pass_is_each_sample_at_its_smoothed_scale():
         )
     pools = np.array([not e.flags & Flag.OUTLIER for e in first])
     assert not pools.all()  # the spikes
-    second = local.smoothed_scales(t, np.array([e.two_sided_scale for e in first]), pools)
+    second = local.smoothed_scales(t, np.array([e.two_sided_scale for e in first]), pools, corners)
     fast, _flags, _h, _s = kernel.smooth_segment(t, pts, noise=noise, config=cfg)
     picks = rng.choice(t.size, 40, replace=False)
     for j in picks:
