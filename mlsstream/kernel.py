@@ -2026,7 +2026,7 @@ def _estimate(
             mix_gain += share * pts[i, 6]
     if virtual:
         flags_out |= _F_INTERPOLATED
-        flags_out |= _implausible_bridge(out, times, points, mask, k, n_all, noise, small)
+        flags_out |= _implausible_bridge(out, times, points, mask, k, n_all, test_noise, small)
     elif mask[k] > 0.0:
         flags_out |= _F_OUTLIER | _implausible(out, points, k, rows)
     return flags_out, mix_h, mix_s, mix_gain, h_two

@@ -588,7 +588,9 @@ def estimate(
         s = float(sum(f * e.bandwidth for f, e in zip(share, found, strict=True)))
         gain = float(sum(f * e.gain for f, e in zip(share, found, strict=True)))
     if virtual:
-        point, guard = implausible_bridge(point, times, points, keep, k, noise)
+        # at rounding's noise at least: a bridge past one exact sample is that sample, up
+        # to rounding, and compared bare the engines' guards fell either way
+        point, guard = implausible_bridge(point, times, points, keep, k, test_noise)
         flags |= Flag.INTERPOLATED | guard
     elif spikes[k]:
         point, guard = implausible_replacement(point, points[k], medians[k])

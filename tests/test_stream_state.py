@@ -70,6 +70,9 @@ def _assert_same(fast: list[Sample], ref: list[Sample]) -> None:
 # estimates at two scales differed by rounding (1e-17 m) and one of them took it for a
 # disagreement (see local.ROUNDING_NOISE).
 @example(seed=360000, mode="causal", capacity=6)
+# Extrapolating past one exact sample (no noise estimate): the bridge is that sample up to
+# rounding, and the bridge guard compared the 1e-17 m difference with an allowance of 0.
+@example(seed=411383818, mode="causal", capacity=6)
 def test_hostile_streams_give_the_reference_outputs_flags_and_counters(seed, mode, capacity):
     t, p, flags, ids = _hostile_stream(seed, 120)
     samples = [
