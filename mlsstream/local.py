@@ -138,8 +138,9 @@ BIAS_GAMMAS = 1.5
 #: time with this many of the sample's own chosen scale as standard deviation (cut at 3).
 SCALE_SMOOTHING = 1.0
 #: ... but never above the sample's own choice within CORNER_SEP samples of a suspected
-#: corner: a corner statistic above this fraction of CORNER_CHI2 that the test did not
-#: confirm (P(chi2_3 > 15) = 0.18 % per sample and span on a path the null fits).  There
+#: corner: a corner statistic above this fraction of CORNER_CHI2, confirmed or not (the
+#: samples a confirmed corner's fit serves have no second pass at all; P(chi2_3 > 15) =
+#: 0.18 % per sample and span on a path the null fits).  There
 #: the ladder stops early, as it should, and its neighbours' longer scales pooled in
 #: rounded the turn: on the bench's polygon at seeds 0-4 the corner test missed turns of
 #: 46-75 degrees (statistics 18-22, beside the motion's start or stop, where a window

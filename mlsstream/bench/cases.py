@@ -630,8 +630,9 @@ def spike_probe(case: Case, *, amplitude: float = 0.05, seed: int = 7) -> tuple[
 
 #: Seeds of the corner cases' repeats (:func:`corner_seed_cases`) besides the case's own
 #: (seed 0).  The corner error is a maximum over a few corners: at one seed a corner
-#: the detector misses, or a lucky draw, decides it (the offline figure ranged from
-#: 1.8 to 4.6 mm over seeds 0-9, the Kalman RTS smoother's from 2.3 to 4.0 mm).
+#: the detector misses, or a lucky draw, decides it (over seeds 0-9 the offline figure
+#: ranged from 1.8 to 4.6 mm before local.SUSPECTED_CORNER, 1.8 to 4.1 mm with it, the
+#: Kalman RTS smoother's from 2.3 to 4.0 mm).
 CORNER_SEEDS = (1, 2, 3, 4)
 #: The same in a ``--quick`` run.
 QUICK_CORNER_SEEDS = (1, 2)
