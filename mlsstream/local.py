@@ -142,9 +142,10 @@ SCALE_SMOOTHING = 1.0
 #: samples a confirmed corner's fit serves have no second pass at all; P(chi2_3 > 15) =
 #: 0.18 % per sample and span on a path the null fits).  There
 #: the ladder stops early, as it should, and its neighbours' longer scales pooled in
-#: rounded the turn: on the bench's polygon at seeds 0-4 the corner test missed turns of
-#: 46-75 degrees (statistics 18-22, beside the motion's start or stop, where a window
-#: cannot grow), and the second pass raised their corner error from 2.5-4.1 to 3.9-4.6 mm.
+#: rounded the turn: on the bench's polygon at seeds 1-4 the corner test missed turns of
+#: 46-75 degrees (statistics 18-22: shallow turns, or beside the motion's start or stop,
+#: where a window cannot grow), and the second pass raised the corner error there from
+#: 2.5-4.1 mm (first pass alone) to 3.3-4.6 mm.
 #: With this rule the corner error over the 5 seeds averaged 3.06 mm instead of 3.72; the
 #: other cases' RMSE moved by -0.5 % to +1.4 % (geometric mean +0.16 %).  Never raising any
 #: sample's scale gave the same corners but cost the reaches and the wander 2-4 %.

@@ -637,8 +637,9 @@ FULL_HEADER = [
 def _corner_seeds(result: BenchResult, out: dict[str, Any], mls: bool) -> None:
     """5b. The corner error of every method at (a) over the corner cases' seeds."""
     for c in result.cases:
-        repeats = sorted(
-            {r.case for r in result.corner_rows if r.case.startswith(f"{c.name} seed ")}
+        # in the order they ran (seed order; sorted names would put "seed 10" before "seed 2")
+        repeats = list(
+            dict.fromkeys(r.case for r in result.corner_rows if r.case.startswith(f"{c.name} seed "))
         )
         if "corner" not in c.tags or not repeats:
             continue
