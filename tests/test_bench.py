@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mlsstream import metrics
-from mlsstream.bench import cases, methods, report, runner
+from mlsstream.bench import bounds, cases, methods, report, runner
 from mlsstream.local import CORNER_SPANS
 
 NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?(?![\w.])")
@@ -377,3 +377,45 @@ def test_flop_model_counts_the_offline_corner_test_as_the_kernel_grows_it():
     offline = count_flops(t, p, SmootherConfig(mode="offline", time_scale=h), queries=5)
     smallest_corner_test = corner_work(CORNER_SPANS[0], CORNER_SPANS[0], 200, 400).flops
     assert offline.flops > smallest_corner_test + 3 * PER_PROJECTION_SAMPLE * offline.window / 2
+
+
+def test_the_report_gives_the_spike_beyond_its_lost_sample_and_the_linear_floors(tmp_path):
+    cs = [
+        cases.make_synthetic(cases.SyntheticSpec("reach", 120, 0.002, duration=5.0)),
+        cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, duration=3.5, dropouts=1)),
+    ]
+    ms = [m for m in methods.registry(include_mlsstream=False) if m.name in ("sg-centred", "kalman-cv")]
+    result = runner.run_benchmark(cases=cs, methods=ms)
+    assert result.errors == []
+    probe = cs[0]
+    assert result.settings["spike_probe_case"] == probe.name
+    # the shift beyond the lost sample: the spiked run against the run without that sample
+    sg = next(m for m in ms if m.name == "sg-centred")
+    signal = methods.Signal.from_input(probe.times, probe.noisy)
+    spiked, idx = cases.spike_probe(probe)
+    lost = probe.noisy.copy()
+    lost[idx] = np.nan
+    params = sg.default(signal)
+    a = sg.run(methods.Signal(probe.times, spiked, signal.rate, signal.sigma), params).points
+    b = sg.run(methods.Signal(probe.times, lost, signal.rate, signal.sigma), params).points
+    row = next(r for r in result.select(protocol="a", case=probe.name, method="sg-centred"))
+    assert row.leak_beyond_loss == pytest.approx(metrics.leakage(a, b, exclude=idx), rel=1e-12)
+    assert row.leak_beyond_loss > 1e-3  # a linear filter spreads the spike itself
+    tgt = report.targets(result)
+    spike = next(t for t in tgt["tables"] if t[0].startswith("One 5 cm spike"))
+    assert spike[1][-1].startswith("shift at neighbours beyond")
+    assert report.fmt(row.leak_beyond_loss, 3, 1e3) in [r[-1] for r in spike[2] if r[:2] == ["sg-centred", "a"]]
+    # the floors: per case and mode, in the fixed-lag and offline tables and results.json
+    fixed = next(t for t in tgt["tables"] if t[0].startswith("Fixed lag 50 ms"))
+    offline = next(t for t in tgt["tables"] if t[0].startswith("Offline at automatic"))
+    for c, fl, off in zip(cs, fixed[2], offline[2], strict=True):
+        assert fl[0] == off[0] == c.name
+        assert fl[-2] == report.fmt(bounds.linear_floor(c, methods.FIXED_LAG), 3, 1e3)
+        assert off[-1] == report.fmt(bounds.linear_floor(c, bounds.SUPPORT), 3, 1e3)
+    assert fixed[2][0][-2] != report.DASH
+    assert fixed[2][1][-2] == report.DASH  # a dropout: no whole window for every sample
+    report.write_report(result, tmp_path, command="test", plots=False)
+    data = json.loads((tmp_path / "results.json").read_text())
+    floors = data["cases"][probe.name]["linear_floor"]
+    assert floors["offline"] == pytest.approx(bounds.linear_floor(probe, bounds.SUPPORT), rel=1e-12)
+    assert data["cases"][cs[1].name]["linear_floor"]["fixed-lag"] is None

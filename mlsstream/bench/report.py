@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import scipy
 
+from mlsstream.bench.bounds import SUPPORT
 from mlsstream.bench.runner import BenchResult, Row
 
 DASH = "—"
@@ -168,6 +169,22 @@ def best_peer(
     return min(cands, key=lambda r: r.rmse) if cands else None
 
 
+FLOOR_NOTE = (
+    "Linear floor (mlsstream.bench.bounds): the RMSE of the time-invariant linear filter "
+    f"over {SUPPORT:g} s of past input (and the look-ahead named) whose taps are fitted to the "
+    "truth by least squares on the case's own moving samples. No Savitzky-Golay, moving-average, "
+    "Butterworth or steady-state Kalman filter of that reach can score below it; an adaptive "
+    "smoother can. A dash: some moving sample has no whole window of input (dropouts, or "
+    "motion at the record's ends)."
+)
+
+
+def _floor(result: BenchResult, case: str, mode: str) -> float | None:
+    """The case's linear floor (:func:`mlsstream.bench.bounds.linear_floor`) in ``mode``."""
+    value = result.residuals.get(case, {}).get("linear_floor", {}).get(mode)
+    return value if value is not None and math.isfinite(value) else None
+
+
 def has_mls(result: BenchResult) -> bool:
     """True when the run included mlsstream entries."""
     return any(m.family == "mlsstream" for m in result.methods)
@@ -281,6 +298,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 fmt(peer.rmse if peer else None, 3, MM),
                 fmt(ratio, 3),
                 ("yes" if met else "NO") if mine else DASH,
+                fmt(_floor(result, c.name, "offline"), 3, MM),
             ]
         )
         if mine and peer and not met and c.kind == "synthetic":
@@ -304,13 +322,15 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 "peer RMSE mm",
                 "ratio",
                 "met",
+                "linear floor, centred, mm",
             ],
             rows,
+            FLOOR_NOTE,
         )
     )
     if mls:
-        done = [r for r in rows if r[0] in {c.name for c in synthetic} and r[-1] != DASH]
-        n_met = sum(r[-1] == "yes" for r in done)
+        done = [r for r in rows if r[0] in {c.name for c in synthetic} and r[-2] != DASH]
+        n_met = sum(r[-2] == "yes" for r in done)
         out["lines"].append(
             f"offline (a) vs best oracle peer: met on {n_met}/{len(done)} synthetic cases"
         )
@@ -322,6 +342,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
         mine = _rows(result, "a", c.name).get("mls-fixed-lag-50ms")
         ratio = mine.rmse / peer.rmse if mine and peer else math.nan
         met = ratio <= FIXED_LAG_MARGIN
+        floor = _floor(result, c.name, "fixed-lag")
         rows.append(
             [
                 c.name,
@@ -330,6 +351,8 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 fmt(peer.rmse if peer else None, 3, MM),
                 fmt(ratio, 3),
                 ("yes" if met else "NO") if mine else DASH,
+                fmt(floor, 3, MM),
+                fmt(floor / peer.rmse if peer and floor else None, 3),
             ]
         )
         if mine and peer and not met:
@@ -351,15 +374,21 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 "peer RMSE mm",
                 "ratio",
                 "met",
+                "linear floor at 50 ms mm",
+                "floor / peer",
             ],
             rows,
+            FLOOR_NOTE,
         )
     )
     if mls:
-        n_met = sum(r[-1] == "yes" for r in rows)
+        n_met = sum(r[5] == "yes" for r in rows)
+        floors = [float(r[-1]) for r in rows if r[-1] != DASH]
         out["lines"].append(
             f"fixed-lag 50 ms vs best offline peer: within "
-            f"{FIXED_LAG_MARGIN:g}x on {n_met}/{len(rows)} cases"
+            f"{FIXED_LAG_MARGIN:g}x on {n_met}/{len(rows)} cases; the linear floor at 50 ms "
+            f"is within it on {sum(f <= FIXED_LAG_MARGIN for f in floors)}/{len(floors)} "
+            "cases with a floor"
         )
 
     # 3. causal at matched jitter
@@ -429,6 +458,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
                     fmt(r.leak, 2, MM),
                     fmt(r.leak_neighbours, 3, MM),
                     fmt(r.leak_neighbours / 0.05, 4),
+                    fmt(r.leak_beyond_loss, 3, MM),
                 ]
             )
             if (
@@ -439,7 +469,8 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 out["behind"].append(
                     f"spike leakage of {r.method} (a): "
                     f"{r.leak_neighbours * MM:.3f} mm at the neighbours "
-                    f"(target < {LEAK_LIMIT * MM:g} mm)"
+                    f"(target < {LEAK_LIMIT * MM:g} mm), of which "
+                    f"{r.leak_beyond_loss * MM:.3f} mm beyond the loss of the sample"
                 )
     out["tables"].append(
         (
@@ -453,8 +484,16 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 "max shift mm (incl. spiked sample)",
                 "max shift at neighbours mm",
                 "neighbours / amplitude",
+                "shift at neighbours beyond losing the sample mm",
             ],
             rows,
+            (
+                "The last column compares the spiked run with a run in which the spiked "
+                "sample is missing instead. A filter that rejects the spike completely "
+                "scores 0 there; the shift it still has at the neighbours is the loss of "
+                "one sample's measurement (its noise), the weight the filter gives a "
+                "neighbour times that noise, which no spike test can remove."
+            ),
         )
     )
 
@@ -830,8 +869,9 @@ def render(
     tgt = targets(result)
     lines += ["## Targets (issue 5) and other figures", ""]
     lines += [f"- {line}" for line in tgt["lines"]] + [""]
-    for title, header, rows in tgt["tables"]:
+    for title, header, rows, *note in tgt["tables"]:
         lines += [f"### {title}", "", table(header, rows) if rows else "(no rows in this run)", ""]
+        lines += [*note, ""] if note else []
     lines += ["## Where mlsstream is behind a peer", ""]
     if not has_mls(result):
         lines += ["Not evaluated: no mlsstream entries in this run.", ""]
@@ -868,17 +908,19 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
-def _json_rows(rows: Sequence[Row]) -> list[dict[str, Any]]:
-    def clean(v: Any) -> Any:
-        if isinstance(v, float | np.floating):
-            return float(v) if math.isfinite(v) else None
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, list | tuple):
-            return [clean(x) for x in v]
-        return v
+def _clean(v: Any) -> Any:
+    """``v`` for JSON: non-finite floats as None, containers cleaned through."""
+    if isinstance(v, float | np.floating):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    return v
 
-    return [clean(dict(r.__dict__)) for r in rows]
+
+def _json_rows(rows: Sequence[Row]) -> list[dict[str, Any]]:
+    return [_clean(dict(r.__dict__)) for r in rows]
 
 
 def write_report(
@@ -903,6 +945,7 @@ def write_report(
                 "machine": machine_info(),
                 "rows": _json_rows(result.rows),
                 "corner_rows": _json_rows(result.corner_rows),
+                "cases": {name: _clean(info) for name, info in result.residuals.items()},
                 "errors": result.errors,
             },
             indent=1,

@@ -12,8 +12,11 @@ Savitzky-Golay fit can be near zero while its RMSE is five times worse
 (overshoot), so lag alone picks degenerate settings.
 
 Besides the per-case metrics, two probes run per method: one 5 cm spike on
-the spike-probe case (leakage, at (a) and (b) parameters) and the cost per
-sample of a single run.  The corner cases also run again at other seeds
+the spike-probe case (leakage, at (a) and (b) parameters, against the clean
+input and against the input with that sample missing) and the cost per
+sample of a single run.  Per case, the linear floors of
+:mod:`mlsstream.bench.bounds` (fixed lag and centred) go into
+:attr:`BenchResult.residuals`.  The corner cases also run again at other seeds
 (:func:`mlsstream.bench.cases.corner_seed_cases`), every method at its protocol (a)
 parameters only (an oracle search per seed would multiply the run's time), so that
 the corner error is judged on more than one draw of a few corners.
@@ -31,8 +34,9 @@ from typing import Any
 import numpy as np
 
 from mlsstream import metrics
+from mlsstream.bench.bounds import SUPPORT, linear_floor
 from mlsstream.bench.cases import Case, build_cases, corner_seed_cases, spike_probe
-from mlsstream.bench.methods import Method, Params, Signal, lag_samples, registry
+from mlsstream.bench.methods import FIXED_LAG, Method, Params, Signal, lag_samples, registry
 
 #: Target jitter of protocol (c), as a fraction of the input's jitter (peers.md 3.1).
 JITTER_RATIO = 0.3
@@ -71,6 +75,9 @@ class Row:
     matched: bool | None = None
     leak: float = math.nan
     leak_neighbours: float = math.nan
+    #: The spike probe's shift at the neighbours against the same input with the
+    #: spiked sample missing instead: what the spike moves beyond the loss of one sample.
+    leak_beyond_loss: float = math.nan
     finite: bool = True
     nan_fraction: float = 0.0
     nan_in_input_rows: float = 0.0
@@ -379,7 +386,14 @@ def _run_case(
     errors: list[str] = []
     outputs: dict[tuple[str, str], np.ndarray] = {}
     signal = Signal.from_input(case.times, case.noisy)
-    info = {"sigma_estimated": signal.sigma, "rate": signal.rate}
+    info = {
+        "sigma_estimated": signal.sigma,
+        "rate": signal.rate,
+        "linear_floor": {
+            mode: linear_floor(case, ahead)
+            for mode, ahead in (("fixed-lag", FIXED_LAG), ("offline", SUPPORT))
+        },
+    }
     first = case.still_first
     # Protocol (c) needs a truly stationary input: only the synthetic holds are; the
     # "still" runs found in recordings are slow drift (under 1 cm/s), not stillness.
@@ -559,5 +573,9 @@ def _run_method(
             srun = method.run(Signal(case.times, spiked, signal.rate, signal.sigma), params)
             row.leak = metrics.leakage(srun.points, run.points)
             row.leak_neighbours = metrics.leakage(srun.points, run.points, exclude=idx)
+            lost = case.noisy.copy()
+            lost[idx] = np.nan
+            lrun = method.run(Signal(case.times, lost, signal.rate, signal.sigma), params)
+            row.leak_beyond_loss = metrics.leakage(srun.points, lrun.points, exclude=idx)
         out.append(row)
     return out

@@ -1,0 +1,71 @@
+"""What the best time-invariant linear filter could reach on a case: a floor for the targets.
+
+A linear filter of fixed taps ``w`` (the same on every axis) estimates the
+position at sample ``i`` as ``sum_k w_k x[i + k]``, for ``k`` from ``-back`` to
+``+ahead`` samples: ``ahead = 0`` is a causal filter, ``ahead = L`` a fixed lag
+of ``L`` samples, ``ahead = back`` a centred offline filter.  Savitzky-Golay
+filters, moving averages and steady-state Kalman filters and smoothers are such
+filters (the Butterworth filter and the Kalman filter are so up to the tail of
+their response beyond ``back``).
+
+:func:`linear_floor` chooses the taps by least squares against the *truth* on
+the case's own moving samples, and returns the RMSE those taps reach on the
+same samples.  No filter of that shape, however tuned, has a lower RMSE on
+those samples: it is a floor, not a method.  It says how far a target such as
+"fixed lag 50 ms within 15 % of the best offline filter" is from what any
+fixed linear filter with 50 ms of look-ahead can do on the record; an adaptive
+smoother (mlsstream) may pass below it, by changing its window with the motion.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from mlsstream.bench.cases import Case
+
+#: Time the taps reach into the past (and offline, into the future), seconds.
+SUPPORT = 0.4
+
+
+def linear_floor(case: Case, ahead: float, *, support: float = SUPPORT) -> float:
+    """RMSE of the least-squares linear filter fitted to the truth, in metres.
+
+    Parameters
+    ----------
+    case : Case
+        Its noisy input, truth and sampling rate (taps are in samples at ``case.rate``).
+    ahead : float
+        Look-ahead in seconds: 0 causal, the lag for fixed-lag, ``support`` for offline.
+    support : float, optional
+        Seconds of input the taps reach into the past.
+
+    Returns
+    -------
+    float
+        ``sqrt(mean ||y_i - p_i||^2)`` over the samples of the bench's RMSE (moving,
+        input present, no spike); nan when one of them lacks a whole window of
+        present input (near a dropout or the record's ends), so that the floor and
+        the bench's figures are always over the same samples.
+    """
+    back = round(support * case.rate)
+    fwd = round(ahead * case.rate)
+    taps = back + fwd + 1
+    rows = case.moving & case.valid & ~case.spike_mask
+    present = np.all(np.isfinite(case.noisy), axis=1)
+    whole = np.zeros(case.n, dtype=bool)
+    if case.n >= taps:
+        whole[back : case.n - fwd] = sliding_window_view(present, taps).all(axis=1)
+    idx = np.nonzero(rows)[0]
+    if (rows & ~whole).any() or len(idx) < taps:
+        return math.nan
+    x = np.nan_to_num(case.noisy)  # absent rows never enter a window of ``idx``
+    # design[a, j, k] = x[idx[j] - back + k, a]; one least-squares problem over all axes
+    windows = sliding_window_view(x, taps, axis=0)  # (n - taps + 1, 3, taps)
+    design = windows[idx - back].transpose(1, 0, 2).reshape(-1, taps)
+    target = case.truth[idx].T.reshape(-1)
+    w, *_ = np.linalg.lstsq(design, target, rcond=None)
+    err = (design @ w - target).reshape(3, -1)
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=0))))

@@ -1,0 +1,76 @@
+"""The linear floor of the benchmark: the best fixed linear filter, fitted to the truth."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from scipy.signal import savgol_coeffs
+
+from mlsstream import metrics
+from mlsstream.bench import bounds, cases
+
+
+@pytest.fixture(scope="module")
+def reach() -> cases.Case:
+    return cases.make_synthetic(cases.SyntheticSpec("reach", 120, 0.002, duration=5.0))
+
+
+def slow_floor(case: cases.Case, back: int, ahead: int) -> float:
+    """One equation per moving sample and axis, written out; numpy's least squares."""
+    design, target = [], []
+    for i in range(case.n):
+        if case.moving[i] and case.valid[i] and not case.spike_mask[i]:
+            for axis in range(3):
+                design.append([case.noisy[i + k, axis] for k in range(-back, ahead + 1)])
+                target.append(case.truth[i, axis])
+    a, b = np.array(design), np.array(target)
+    w = np.linalg.lstsq(a, b, rcond=None)[0]
+    err = (a @ w - b).reshape(-1, 3)  # rows of one sample are consecutive here
+    return math.sqrt(np.mean(np.sum(err**2, axis=1)))
+
+
+@pytest.mark.parametrize("ahead", [0.0, 0.05, bounds.SUPPORT])
+def test_the_floor_is_the_least_squares_filter_written_out(reach, ahead):
+    back, fwd = round(bounds.SUPPORT * reach.rate), round(ahead * reach.rate)
+    assert bounds.linear_floor(reach, ahead) == pytest.approx(
+        slow_floor(reach, back, fwd), rel=1e-9
+    )
+
+
+def apply_taps(case: cases.Case, taps: np.ndarray, back: int) -> np.ndarray:
+    """``y_i = sum_k taps[k] x[i - back + k]`` where the window fits, NaN elsewhere."""
+    out = np.full_like(case.noisy, np.nan)
+    for i in range(back, case.n - (len(taps) - back - 1)):
+        out[i] = taps @ case.noisy[i - back : i - back + len(taps)]
+    return out
+
+
+@pytest.mark.parametrize(("ahead", "window"), [(0, 25), (6, 13), (6, 31), (12, 25), (20, 41)])
+def test_no_savitzky_golay_filter_of_that_reach_scores_below_the_floor(reach, ahead, window):
+    # the quadratic fit over `window` samples, evaluated `ahead` samples before its end
+    back = window - 1 - ahead
+    taps = savgol_coeffs(window, 2, pos=back, use="dot")
+    sg = metrics.rmse(apply_taps(reach, taps, back), reach.truth, reach.moving)
+    floor = bounds.linear_floor(reach, ahead / reach.rate)
+    assert back <= round(bounds.SUPPORT * reach.rate)
+    assert floor < sg
+    # and the floor is near what a good one does: within 40 % (the fit knows the truth)
+    if ahead == 12 and window == 25:
+        assert sg < 1.4 * floor
+
+
+def test_more_look_ahead_never_raises_the_floor(reach):
+    floors = [bounds.linear_floor(reach, a) for a in (0.0, 0.025, 0.05, 0.1, bounds.SUPPORT)]
+    assert all(b <= a for a, b in itertools.pairwise(floors))
+    # a causal filter is far from a centred one at 2 mm noise: the truth moves meanwhile
+    assert floors[0] > 1.5 * floors[-1]
+
+
+def test_no_floor_where_a_moving_sample_has_no_whole_window():
+    c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, dropouts=2))
+    assert math.isnan(bounds.linear_floor(c, 0.05))
+    shifted = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002))
+    assert math.isfinite(bounds.linear_floor(shifted, 0.05))
