@@ -408,14 +408,34 @@ def test_the_report_gives_the_spike_beyond_its_lost_sample_and_the_linear_floors
     # the floors: per case and mode, in the fixed-lag and offline tables and results.json
     fixed = next(t for t in tgt["tables"] if t[0].startswith("Fixed lag 50 ms"))
     offline = next(t for t in tgt["tables"] if t[0].startswith("Offline at automatic"))
+    assert fixed[1][-3:] == offline[1][-3:] == list(report.FLOOR_HEADER)
     for c, fl, off in zip(cs, fixed[2], offline[2], strict=True):
         assert fl[0] == off[0] == c.name
-        assert fl[-2] == report.fmt(bounds.linear_floor(c, methods.FIXED_LAG), 3, 1e3)
-        assert off[-1] == report.fmt(bounds.linear_floor(c, bounds.SUPPORT), 3, 1e3)
-    assert fixed[2][0][-2] != report.DASH
-    assert fixed[2][1][-2] == report.DASH  # a dropout: no whole window for every sample
+        assert fl[-3].rstrip("*") == report.fmt(bounds.linear_floor(c, methods.FIXED_LAG), 3, 1e3)
+        assert off[-3].rstrip("*") == report.fmt(bounds.linear_floor(c, bounds.SUPPORT), 3, 1e3)
+        assert fl[-2] == report.DASH  # no mlsstream entry in this run
+    peer = report.best_peer(result, probe.name, modes=("offline",))
+    floor = bounds.linear_floor(probe, methods.FIXED_LAG)
+    assert fixed[2][0][-1] == report.fmt(floor / peer.rmse, 3)  # every moving sample
+    assert fixed[2][1][-3].endswith("*")  # a dropout: some samples have no whole window
+    assert fixed[2][1][-1] == report.DASH
     report.write_report(result, tmp_path, command="test", plots=False)
     data = json.loads((tmp_path / "results.json").read_text())
     floors = data["cases"][probe.name]["linear_floor"]
-    assert floors["offline"] == pytest.approx(bounds.linear_floor(probe, bounds.SUPPORT), rel=1e-12)
-    assert data["cases"][cs[1].name]["linear_floor"]["fixed-lag"] is None
+    assert floors["offline"]["rmse"] == pytest.approx(bounds.linear_floor(probe, bounds.SUPPORT), rel=1e-12)
+    assert floors["offline"]["share"] == 1.0
+    assert 0.0 < data["cases"][cs[1].name]["linear_floor"]["fixed-lag"]["share"] < 1.0
+
+
+def test_the_floors_compare_mlsstream_on_the_floors_own_samples():
+    c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, duration=4.0, dropouts=2))
+    y = c.truth + np.array([0.001, 0.0, 0.0])  # 1 mm off everywhere ...
+    rows = bounds.floor_rows(c, methods.FIXED_LAG)
+    y[~rows] += 0.05  # ... and 5 cm where the floor is not measured: must not count
+    y[np.flatnonzero(~rows)[0]] = np.nan
+    got = runner.floors(c, {(c.name, "mls-fixed-lag-50ms"): y})
+    assert got["fixed-lag"]["mls"] == pytest.approx(0.001, rel=1e-12)
+    assert got["fixed-lag"]["rmse"] == bounds.linear_floor(c, methods.FIXED_LAG)
+    bench = c.moving & c.valid & ~c.spike_mask
+    assert got["fixed-lag"]["share"] == pytest.approx(rows.sum() / bench.sum())
+    assert math.isnan(got["offline"]["mls"])  # no mls-offline output given

@@ -19,10 +19,11 @@ def reach() -> cases.Case:
 
 
 def slow_floor(case: cases.Case, back: int, ahead: int) -> float:
-    """One equation per moving sample and axis, written out; numpy's least squares."""
+    """One equation per moving sample with a whole window and axis, written out."""
     design, target = [], []
-    for i in range(case.n):
-        if case.moving[i] and case.valid[i] and not case.spike_mask[i]:
+    for i in range(back, case.n - ahead):
+        window = case.noisy[i - back : i + ahead + 1]
+        if case.moving[i] and case.valid[i] and not case.spike_mask[i] and np.isfinite(window).all():
             for axis in range(3):
                 design.append([case.noisy[i + k, axis] for k in range(-back, ahead + 1)])
                 target.append(case.truth[i, axis])
@@ -69,8 +70,20 @@ def test_more_look_ahead_never_raises_the_floor(reach):
     assert floors[0] > 1.5 * floors[-1]
 
 
-def test_no_floor_where_a_moving_sample_has_no_whole_window():
-    c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, dropouts=2))
-    assert math.isnan(bounds.linear_floor(c, 0.05))
-    shifted = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002))
-    assert math.isfinite(bounds.linear_floor(shifted, 0.05))
+def test_samples_near_a_dropout_or_the_ends_are_left_out_of_the_floor():
+    c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, duration=4.0, dropouts=2))
+    back, fwd = round(bounds.SUPPORT * c.rate), 6
+    rows = bounds.floor_rows(c, 0.05)
+    bench = c.moving & c.valid & ~c.spike_mask
+    assert not (rows & ~bench).any()
+    for i in np.flatnonzero(bench):
+        whole = i >= back and i + fwd < c.n and np.isfinite(c.noisy[i - back : i + fwd + 1]).all()
+        assert rows[i] == whole
+    assert 0.5 < rows.sum() / bench.sum() < 1.0  # the dropouts cost some, not all
+    assert bounds.linear_floor(c, 0.05) == pytest.approx(slow_floor(c, back, fwd), rel=1e-9)
+
+
+def test_no_floor_with_fewer_samples_than_taps():
+    c = cases.make_synthetic(cases.SyntheticSpec("reach", 120, 0.002, duration=5.0))
+    assert math.isfinite(bounds.linear_floor(c, 0.05))
+    assert math.isnan(bounds.linear_floor(c, 0.05, support=2.0))  # 241 taps, 5 s of 120 Hz

@@ -9,8 +9,9 @@ filters (the Butterworth filter and the Kalman filter are so up to the tail of
 their response beyond ``back``).
 
 :func:`linear_floor` chooses the taps by least squares against the *truth* on
-the case's own moving samples, and returns the RMSE those taps reach on the
-same samples.  No filter of that shape, however tuned, has a lower RMSE on
+the case's own moving samples that have a whole window of input
+(:func:`floor_rows`: not near a dropout or the record's ends), and returns the
+RMSE those taps reach on the same samples.  No filter of that shape, however tuned, has a lower RMSE on
 those samples: it is a floor, not a method.  It says how far a target such as
 "fixed lag 50 ms within 15 % of the best offline filter" is from what any
 fixed linear filter with 50 ms of look-ahead can do on the record; an adaptive
@@ -30,6 +31,31 @@ from mlsstream.bench.cases import Case
 SUPPORT = 0.4
 
 
+def floor_rows(case: Case, ahead: float, *, support: float = SUPPORT) -> np.ndarray:
+    """The samples a floor is measured on: the bench's RMSE samples with a whole window.
+
+    Parameters
+    ----------
+    case : Case
+    ahead, support : float
+        Seconds, as in :func:`linear_floor`.
+
+    Returns
+    -------
+    (n,) bool ndarray
+        Moving, input present, no spike (the samples of the bench's RMSE), and every
+        input row from ``support`` before to ``ahead`` after present (not near a
+        dropout or the record's ends).
+    """
+    back, fwd = round(support * case.rate), round(ahead * case.rate)
+    taps = back + fwd + 1
+    present = np.all(np.isfinite(case.noisy), axis=1)
+    whole = np.zeros(case.n, dtype=bool)
+    if case.n >= taps:
+        whole[back : case.n - fwd] = sliding_window_view(present, taps).all(axis=1)
+    return case.moving & case.valid & ~case.spike_mask & whole
+
+
 def linear_floor(case: Case, ahead: float, *, support: float = SUPPORT) -> float:
     """RMSE of the least-squares linear filter fitted to the truth, in metres.
 
@@ -45,21 +71,13 @@ def linear_floor(case: Case, ahead: float, *, support: float = SUPPORT) -> float
     Returns
     -------
     float
-        ``sqrt(mean ||y_i - p_i||^2)`` over the samples of the bench's RMSE (moving,
-        input present, no spike); nan when one of them lacks a whole window of
-        present input (near a dropout or the record's ends), so that the floor and
-        the bench's figures are always over the same samples.
+        ``sqrt(mean ||y_i - p_i||^2)`` over :func:`floor_rows`; nan when there are
+        fewer of them than taps.
     """
-    back = round(support * case.rate)
-    fwd = round(ahead * case.rate)
+    back, fwd = round(support * case.rate), round(ahead * case.rate)
     taps = back + fwd + 1
-    rows = case.moving & case.valid & ~case.spike_mask
-    present = np.all(np.isfinite(case.noisy), axis=1)
-    whole = np.zeros(case.n, dtype=bool)
-    if case.n >= taps:
-        whole[back : case.n - fwd] = sliding_window_view(present, taps).all(axis=1)
-    idx = np.nonzero(rows)[0]
-    if (rows & ~whole).any() or len(idx) < taps:
+    idx = np.nonzero(floor_rows(case, ahead, support=support))[0]
+    if len(idx) < taps:
         return math.nan
     x = np.nan_to_num(case.noisy)  # absent rows never enter a window of ``idx``
     # design[a, j, k] = x[idx[j] - back + k, a]; one least-squares problem over all axes

@@ -169,20 +169,36 @@ def best_peer(
     return min(cands, key=lambda r: r.rmse) if cands else None
 
 
+FLOOR_HEADER = ("linear floor mm", "mlsstream / floor", "floor / peer")
 FLOOR_NOTE = (
     "Linear floor (mlsstream.bench.bounds): the RMSE of the time-invariant linear filter "
-    f"over {SUPPORT:g} s of past input (and the look-ahead named) whose taps are fitted to the "
-    "truth by least squares on the case's own moving samples. No Savitzky-Golay, moving-average, "
-    "Butterworth or steady-state Kalman filter of that reach can score below it; an adaptive "
-    "smoother can. A dash: some moving sample has no whole window of input (dropouts, or "
-    "motion at the record's ends)."
+    f"over {SUPPORT:g} s of past input and the mode's look-ahead (fixed lag: 50 ms; offline: "
+    f"{SUPPORT:g} s) whose taps are fitted to the truth by least squares on the case's own "
+    "moving samples. No Savitzky-Golay, moving-average, Butterworth or steady-state Kalman "
+    "filter of that reach can score below it there; an adaptive smoother can. 'mlsstream / "
+    "floor' is the mlsstream entry's RMSE on the floor's samples over the floor. A star: "
+    "some moving samples have no whole window of input (near dropouts, or motion at the "
+    "record's ends) and are left out of both; 'floor / peer' is then not given, the peer's "
+    "RMSE being over all of them."
 )
 
 
-def _floor(result: BenchResult, case: str, mode: str) -> float | None:
-    """The case's linear floor (:func:`mlsstream.bench.bounds.linear_floor`) in ``mode``."""
-    value = result.residuals.get(case, {}).get("linear_floor", {}).get(mode)
-    return value if value is not None and math.isfinite(value) else None
+def _floor(result: BenchResult, case: str, mode: str) -> dict[str, float]:
+    """The case's linear floor in ``mode`` (:func:`mlsstream.bench.runner.floors`):
+    ``rmse``, ``share`` and ``mls``, nan where missing."""
+    got = result.residuals.get(case, {}).get("linear_floor", {}).get(mode, {})
+    return {k: float(got.get(k, math.nan)) for k in ("rmse", "share", "mls")}
+
+
+def _floor_cells(floor: dict[str, float], peer: Row | None) -> list[str]:
+    """Table cells: the floor, mlsstream's RMSE over the floor's own, and (only when the
+    floor covers every sample of the bench's RMSE) the floor over the peer's RMSE."""
+    whole = floor["share"] == 1.0
+    return [
+        fmt(floor["rmse"], 3, MM) + ("" if whole or not math.isfinite(floor["rmse"]) else "*"),
+        fmt(floor["mls"] / floor["rmse"], 3),
+        fmt(floor["rmse"] / peer.rmse if whole and peer else None, 3),
+    ]
 
 
 def has_mls(result: BenchResult) -> bool:
@@ -298,7 +314,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 fmt(peer.rmse if peer else None, 3, MM),
                 fmt(ratio, 3),
                 ("yes" if met else "NO") if mine else DASH,
-                fmt(_floor(result, c.name, "offline"), 3, MM),
+                *_floor_cells(_floor(result, c.name, "offline"), peer),
             ]
         )
         if mine and peer and not met and c.kind == "synthetic":
@@ -322,15 +338,15 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 "peer RMSE mm",
                 "ratio",
                 "met",
-                "linear floor, centred, mm",
+                *FLOOR_HEADER,
             ],
             rows,
             FLOOR_NOTE,
         )
     )
     if mls:
-        done = [r for r in rows if r[0] in {c.name for c in synthetic} and r[-2] != DASH]
-        n_met = sum(r[-2] == "yes" for r in done)
+        done = [r for r in rows if r[0] in {c.name for c in synthetic} and r[6] != DASH]
+        n_met = sum(r[6] == "yes" for r in done)
         out["lines"].append(
             f"offline (a) vs best oracle peer: met on {n_met}/{len(done)} synthetic cases"
         )
@@ -342,7 +358,6 @@ def targets(result: BenchResult) -> dict[str, Any]:
         mine = _rows(result, "a", c.name).get("mls-fixed-lag-50ms")
         ratio = mine.rmse / peer.rmse if mine and peer else math.nan
         met = ratio <= FIXED_LAG_MARGIN
-        floor = _floor(result, c.name, "fixed-lag")
         rows.append(
             [
                 c.name,
@@ -351,8 +366,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 fmt(peer.rmse if peer else None, 3, MM),
                 fmt(ratio, 3),
                 ("yes" if met else "NO") if mine else DASH,
-                fmt(floor, 3, MM),
-                fmt(floor / peer.rmse if peer and floor else None, 3),
+                *_floor_cells(_floor(result, c.name, "fixed-lag"), peer),
             ]
         )
         if mine and peer and not met:
@@ -374,8 +388,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 "peer RMSE mm",
                 "ratio",
                 "met",
-                "linear floor at 50 ms mm",
-                "floor / peer",
+                *FLOOR_HEADER,
             ],
             rows,
             FLOOR_NOTE,
@@ -383,12 +396,12 @@ def targets(result: BenchResult) -> dict[str, Any]:
     )
     if mls:
         n_met = sum(r[5] == "yes" for r in rows)
-        floors = [float(r[-1]) for r in rows if r[-1] != DASH]
+        floors = [float(r[-1]) for r in rows if r[-1] != DASH]  # the whole floors only
         out["lines"].append(
             f"fixed-lag 50 ms vs best offline peer: within "
             f"{FIXED_LAG_MARGIN:g}x on {n_met}/{len(rows)} cases; the linear floor at 50 ms "
             f"is within it on {sum(f <= FIXED_LAG_MARGIN for f in floors)}/{len(floors)} "
-            "cases with a floor"
+            "cases with a floor on every moving sample"
         )
 
     # 3. causal at matched jitter

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from mlsstream import metrics
-from mlsstream.bench.bounds import SUPPORT, linear_floor
+from mlsstream.bench.bounds import SUPPORT, floor_rows, linear_floor
 from mlsstream.bench.cases import Case, build_cases, corner_seed_cases, spike_probe
 from mlsstream.bench.methods import FIXED_LAG, Method, Params, Signal, lag_samples, registry
 
@@ -386,14 +386,7 @@ def _run_case(
     errors: list[str] = []
     outputs: dict[tuple[str, str], np.ndarray] = {}
     signal = Signal.from_input(case.times, case.noisy)
-    info = {
-        "sigma_estimated": signal.sigma,
-        "rate": signal.rate,
-        "linear_floor": {
-            mode: linear_floor(case, ahead)
-            for mode, ahead in (("fixed-lag", FIXED_LAG), ("offline", SUPPORT))
-        },
-    }
+    info: dict[str, Any] = {"sigma_estimated": signal.sigma, "rate": signal.rate}
     first = case.still_first
     # Protocol (c) needs a truly stationary input: only the synthetic holds are; the
     # "still" runs found in recordings are slow drift (under 1 cm/s), not stillness.
@@ -409,7 +402,32 @@ def _run_case(
             )
         except Exception as err:  # noqa: BLE001 - one failing method must not stop the run
             errors.append(f"{method.name} on {case.name}: {type(err).__name__}: {err}")
+    info["linear_floor"] = floors(case, outputs)
     return rows, outputs, info, errors
+
+
+#: The mlsstream entry each linear floor is compared with, and the floor's look-ahead, s.
+FLOOR_MODES = {"fixed-lag": ("mls-fixed-lag-50ms", FIXED_LAG), "offline": ("mls-offline", SUPPORT)}
+
+
+def floors(case: Case, outputs: dict[tuple[str, str], np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per mode of :data:`FLOOR_MODES`: the case's linear floor (``"rmse"``, metres),
+    the share of the bench's RMSE samples it is measured on (``"share"``), and the
+    mlsstream entry's protocol (a) RMSE on those same samples (``"mls"``, metres)."""
+    everything = int(np.count_nonzero(case.moving & case.valid & ~case.spike_mask))
+    out = {}
+    for mode, (name, ahead) in FLOOR_MODES.items():
+        rows = floor_rows(case, ahead)
+        y = outputs.get((case.name, name))
+        mine = math.nan
+        if y is not None:
+            mine = metrics.rmse(y, case.truth, rows & np.all(np.isfinite(y), axis=1))
+        out[mode] = {
+            "rmse": linear_floor(case, ahead),
+            "share": np.count_nonzero(rows) / everything if everything else math.nan,
+            "mls": mine,
+        }
+    return out
 
 
 def _worker(case: Case, quick: bool, jitter_ratio: float, probe: bool):
