@@ -8,7 +8,11 @@
   out) and in blocks of a source read (``update_block``, arrays in and out);
 * offline throughput of ``smooth_timed`` in samples per second (target >= 200,000);
 * 32 trackers at 1 kHz through one causal streaming smoother: per-frame
-  latency (32 updates), median and p99 (target p99 < 1 ms).
+  latency (32 updates), median and p99 (target p99 < 1 ms);
+* the same costs at automatic parameters (what a user gets by default: the
+  time-scale ladders, a 256-sample ring, offline the second pass and the
+  corner test) on a 120 Hz helix, outside the issue's targets, which are for
+  32-sample windows at one time scale.
 
 Wall-clock figures for a report, never assertions.  The clock is injectable.
 """
@@ -49,6 +53,11 @@ class SpeedResult:
     arithmetic_rate: float = float("nan")
     #: Seconds per compiled exp call, measured in the same run.
     exp_cost: float = float("nan")
+    #: Per mode (causal, fixed-lag: through ``update``; offline: ``smooth_timed``): seconds
+    #: per sample at automatic parameters, on ``automatic_samples`` at ``automatic_rate``.
+    automatic: dict[str, float] = field(default_factory=dict)
+    automatic_rate: float = float("nan")
+    automatic_samples: int = 0
     notes: list[str] = field(default_factory=list)
 
 
@@ -67,6 +76,8 @@ def run_speed(
     window: int = 32,
     block: int = 100,
     repeats: int = 3,
+    automatic_samples: int = 1200,
+    automatic_rate: float = 120.0,
     clock: Callable[[], float] = time.perf_counter,
 ) -> SpeedResult:
     """Measure the figures above; smaller arguments give a quick (noisier) run.
@@ -159,7 +170,32 @@ def run_speed(
     )
     res.arithmetic_rate = covariance_rate(window, repeats=repeats, clock=clock)
     res.exp_cost = exp_time(repeats=repeats, clock=clock)
+    _automatic(res, automatic_samples, automatic_rate, repeats, clock)
     return res
+
+
+def _automatic(res: SpeedResult, samples: int, rate: float, repeats: int, clock) -> None:
+    """Fill ``res.automatic``: each mode at its default parameters (fixed lag 50 ms)."""
+    from mlsstream.offline import smooth_timed
+    from mlsstream.smoother import StreamingSmoother
+
+    t, p = _path(samples, rate)
+    stream = [Sample(ti, tuple(map(float, r))) for ti, r in zip(t.tolist(), p, strict=True)]
+    for kw in ({"mode": "causal"}, {"mode": "fixed-lag", "lag": 0.05}):
+
+        def streaming(kw=kw) -> None:
+            sm = StreamingSmoother(**kw)
+            for s in stream:
+                sm.update(s)
+            sm.flush()
+
+        res.automatic[kw["mode"]] = fastest(streaming, repeats, clock) / samples
+
+    def offline() -> None:
+        smooth_timed(t, p, mode="offline")
+
+    res.automatic["offline"] = fastest(offline, repeats, clock) / samples
+    res.automatic_rate, res.automatic_samples = rate, samples
 
 
 def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, date: str) -> str:
@@ -238,6 +274,25 @@ def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, dat
                 f"| {name} | {fc.window:.1f} | {fc.projections:.2f} | {fc.iterations:.1f} | "
                 f"{fc.flops:,.0f} | {fc.exps:.0f} | {limit * us:.2f} us | {cost * us:.2f} us | "
                 f"{cost / limit:.2f} | {blocked * us:.2f} us | {blocked / limit:.2f} |"
+            )
+    if res.automatic:
+        lines += [
+            "",
+            "## At automatic parameters",
+            "",
+            (
+                f"What a user gets by default (time-scale ladders, a 256-sample ring; offline "
+                f"also the second pass and the corner test): helix at {res.automatic_rate:g} Hz, "
+                f"{res.automatic_samples} samples, fixed lag 50 ms; outside the targets above, "
+                "which are for 32-sample windows at one time scale."
+            ),
+            "",
+            "| mode | per sample | samples/s | ratio to 1 euro |",
+            "|---|---|---|---|",
+        ]
+        for name, v in res.automatic.items():
+            lines.append(
+                f"| {name} | {v * us:.1f} us | {1.0 / v:,.0f} | {v / res.one_euro:.1f} |"
             )
     lines += [""] + [f"- {n}" for n in res.notes] + [""]
     return "\n".join(lines)
