@@ -294,7 +294,7 @@ def test_speed_benchmark_wiring_with_an_injected_clock():
 
     ticks = iter(range(10**6))
     res = speed.run_speed(
-        samples=60, trackers=4, frames=5, automatic_samples=90, clock=lambda: float(next(ticks))
+        samples=60, trackers=4, frames=5, automatic_samples=300, clock=lambda: float(next(ticks))
     )
     # each timed section is one clock step of 1 "second" under this clock
     assert res.one_euro == pytest.approx(1 / 60)
@@ -302,10 +302,14 @@ def test_speed_benchmark_wiring_with_an_injected_clock():
         assert set(res.streaming) == {"causal", "fixed-lag"}
         assert res.offline_rate == pytest.approx(60.0)
         assert res.frame_p99 == pytest.approx(1.0)
-        assert res.automatic == pytest.approx({"causal": 1 / 90, "fixed-lag": 1 / 90, "offline": 1 / 90})
+        assert res.automatic == pytest.approx({"causal": 1 / 300, "fixed-lag": 1 / 300, "offline": 1 / 300})
     text = speed.render_speed(res, machine=report.machine_info(), command="t", date="d")
     assert "1 euro, pure Python" in text
-    assert "| offline | 11111.1 us | 90 | 0.7 |" in text  # 1/90 s a sample, 1 euro 1/60 s
+    assert "| offline | 3333.3 us | 300 | 0.2 | " in text  # 1/300 s a sample, 1 euro 1/60 s
+    if res.streaming:  # the automatic runs' work: more projections than one time scale's
+        assert set(res.automatic_flops) == {"causal", "fixed-lag", "offline"}
+        for name, fc in res.automatic_flops.items():
+            assert fc.projections > res.flops[name].projections
 
 
 def test_flop_model_counts_the_reference_work_of_each_mode():

@@ -22,6 +22,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -56,6 +57,8 @@ class SpeedResult:
     #: Per mode (causal, fixed-lag: through ``update``; offline: ``smooth_timed``): seconds
     #: per sample at automatic parameters, on ``automatic_samples`` at ``automatic_rate``.
     automatic: dict[str, float] = field(default_factory=dict)
+    #: Per mode: the flop count of those runs (see mlsstream.bench.flops).
+    automatic_flops: dict[str, FlopCount] = field(default_factory=dict)
     automatic_rate: float = float("nan")
     automatic_samples: int = 0
     notes: list[str] = field(default_factory=list)
@@ -181,7 +184,11 @@ def _automatic(res: SpeedResult, samples: int, rate: float, repeats: int, clock)
 
     t, p = _path(samples, rate)
     stream = [Sample(ti, tuple(map(float, r))) for ti, r in zip(t.tolist(), p, strict=True)]
-    for kw in ({"mode": "causal"}, {"mode": "fixed-lag", "lag": 0.05}):
+    modes: dict[str, dict[str, Any]] = {
+        "causal": {"mode": "causal"},
+        "fixed-lag": {"mode": "fixed-lag", "lag": 0.05},
+    }
+    for name, kw in modes.items():
 
         def streaming(kw=kw) -> None:
             sm = StreamingSmoother(**kw)
@@ -189,13 +196,18 @@ def _automatic(res: SpeedResult, samples: int, rate: float, repeats: int, clock)
                 sm.update(s)
             sm.flush()
 
-        res.automatic[kw["mode"]] = fastest(streaming, repeats, clock) / samples
+        res.automatic[name] = fastest(streaming, repeats, clock) / samples
 
     def offline() -> None:
         smooth_timed(t, p, mode="offline")
 
     res.automatic["offline"] = fastest(offline, repeats, clock) / samples
     res.automatic_rate, res.automatic_samples = rate, samples
+    interval = float(np.median(np.diff(t)))  # the automatic limits, as the drivers set them
+    for name, kw in {**modes, "offline": {"mode": "offline"}}.items():
+        cfg = SmootherConfig(**kw).for_interval(interval)
+        if t[-1] - t[0] > 2.0 * cfg.past_span + cfg.lag:  # whole windows to count
+            res.automatic_flops[name] = count_flops(t, p, cfg, queries=40)
 
 
 def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, date: str) -> str:
@@ -287,12 +299,25 @@ def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, dat
                 "which are for 32-sample windows at one time scale."
             ),
             "",
-            "| mode | per sample | samples/s | ratio to 1 euro |",
-            "|---|---|---|---|",
+            (
+                "| mode | per sample | samples/s | ratio to 1 euro | window samples | "
+                "projections | flops | exp | limit | measured / limit |"
+            ),
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, v in res.automatic.items():
+            fc = res.automatic_flops.get(name)
+            cells = ["—"] * 6
+            if fc is not None and np.isfinite(res.arithmetic_rate):
+                limit = fc.flops / res.arithmetic_rate + fc.exps * res.exp_cost
+                cells = [
+                    f"{fc.window:.1f}", f"{fc.projections:.1f}", f"{fc.flops:,.0f}",
+                    f"{fc.exps:.0f}", f"{limit * us:.1f} us", f"{v / limit:.2f}",
+                ]  # fmt: skip
             lines.append(
-                f"| {name} | {v * us:.1f} us | {1.0 / v:,.0f} | {v / res.one_euro:.1f} |"
+                f"| {name} | {v * us:.1f} us | {1.0 / v:,.0f} | {v / res.one_euro:.1f} | "
+                + " | ".join(cells)
+                + " |"
             )
     lines += [""] + [f"- {n}" for n in res.notes] + [""]
     return "\n".join(lines)
