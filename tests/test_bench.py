@@ -447,3 +447,23 @@ def test_the_floors_compare_mlsstream_on_the_floors_own_samples():
     bench = c.moving & c.valid & ~c.spike_mask
     assert got["fixed-lag"]["share"] == pytest.approx(rows.sum() / bench.sum())
     assert math.isnan(got["offline"]["mls"])  # no mls-offline output given
+
+
+@pytest.mark.parametrize(
+    ("floor", "share", "says"),
+    [(1.10, 1.0, "is within a fixed"), (1.20, 1.0, "is beyond a fixed"), (1.10, 0.9, None)],
+)
+def test_a_fixed_lag_shortfall_says_whether_a_fixed_linear_filter_could_meet_it(floor, share, says):
+    c = cases.make_synthetic(cases.SyntheticSpec("reach", 120, 0.002, duration=5.0))
+    rows = [
+        runner.Row(c.name, "mls-fixed-lag-50ms", "fixed-lag", "a", {}, rmse=1.3e-3),
+        runner.Row(c.name, "sg-centred", "offline", "b", {}, rmse=1.0e-3),
+    ]
+    residuals = {c.name: {"linear_floor": {"fixed-lag": {"rmse": floor * 1e-3, "share": share, "mls": 1.3e-3}}}}
+    result = runner.BenchResult([c], methods.registry(quick=True), rows, {}, residuals)
+    behind = [b for b in report.targets(result)["behind"] if b.startswith("fixed-lag 50 ms (a)")]
+    assert len(behind) == 1  # 1.3 against 1.0: missed
+    if says is None:  # the floor leaves samples out: no verdict against the peer's RMSE
+        assert "linear floor" not in behind[0]
+    else:
+        assert f"the linear floor at 50 ms is {floor:.3f} mm, the target {says}" in behind[0]

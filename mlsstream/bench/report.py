@@ -370,10 +370,18 @@ def targets(result: BenchResult) -> dict[str, Any]:
             ]
         )
         if mine and peer and not met:
+            floor = _floor(result, c.name, "fixed-lag")
+            reach = ""
+            if floor["share"] == 1.0:  # what any fixed linear filter with this lag could do
+                verdict = "within" if floor["rmse"] <= FIXED_LAG_MARGIN * peer.rmse else "beyond"
+                reach = (
+                    f"; the linear floor at 50 ms is {floor['rmse'] * MM:.3f} mm, the target "
+                    f"is {verdict} a fixed linear filter's reach"
+                )
             out["behind"].append(
                 f"fixed-lag 50 ms (a) on {c.name}: {mine.rmse * MM:.3f} mm vs "
                 f"best offline {peer.method} {peer.rmse * MM:.3f} mm "
-                f"(x{ratio:.2f}, target x{FIXED_LAG_MARGIN})"
+                f"(x{ratio:.2f}, target x{FIXED_LAG_MARGIN}){reach}"
             )
     out["tables"].append(
         (
