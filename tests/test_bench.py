@@ -433,6 +433,14 @@ def test_the_report_gives_the_spike_beyond_its_lost_sample_and_the_linear_floors
     assert floors["offline"]["rmse"] == pytest.approx(bounds.linear_floor(probe, bounds.SUPPORT), rel=1e-12)
     assert floors["offline"]["share"] == 1.0
     assert 0.0 < data["cases"][cs[1].name]["linear_floor"]["fixed-lag"]["share"] < 1.0
+    # the dropouts' references: the noise-free truth extrapolated over them
+    gaps = next(t for t in tgt["tables"] if t[0].startswith("Error over dropouts"))
+    refs = {r[1]: r for r in gaps[2] if r[2] == "ref"}
+    assert set(refs) == {"truth at constant velocity", "truth at constant acceleration"}
+    for name, order in bounds.EXTRAPOLATIONS:
+        value = metrics.gap_rmse(bounds.extrapolated_truth(cs[1], order), cs[1].truth, cs[1].gap)
+        assert refs[f"truth at {name}"][4] == report.fmt(value, 2, 1e3)
+    assert "extrapolated_truth" not in data["cases"][probe.name]  # no dropouts there
 
 
 def test_the_floors_compare_mlsstream_on_the_floors_own_samples():

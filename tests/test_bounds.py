@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -87,3 +88,33 @@ def test_no_floor_with_fewer_samples_than_taps():
     c = cases.make_synthetic(cases.SyntheticSpec("reach", 120, 0.002, duration=5.0))
     assert math.isfinite(bounds.linear_floor(c, 0.05))
     assert math.isnan(bounds.linear_floor(c, 0.05, support=2.0))  # 241 taps, 5 s of 120 Hz
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_the_extrapolated_truth_is_exact_on_a_path_of_its_order(order):
+    c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, duration=4.0, dropouts=2))
+    t = c.times[:, None]
+    exact = np.array([0.1, -0.2, 1.0]) + np.array([0.3, 0.1, -0.2]) * t
+    if order == 2:
+        exact = exact + np.array([-0.4, 0.2, 0.1]) * t**2
+    path = replace(c, truth=exact)
+    out = bounds.extrapolated_truth(path, order)
+    assert c.gap.sum() == 24  # two dropouts of 100 ms
+    np.testing.assert_allclose(out, exact, rtol=0, atol=1e-12)
+    if order == 2:  # constant velocity misses the curvature, more the further it goes
+        lower = bounds.extrapolated_truth(path, 1)
+        miss = np.linalg.norm(lower - exact, axis=1)
+        assert np.all(miss[~c.gap] == 0.0)
+        assert miss[c.gap].min() > 0.0
+
+
+def test_the_extrapolated_truth_starts_from_the_last_sample_before_each_dropout():
+    c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, duration=4.0, dropouts=2))
+    out = bounds.extrapolated_truth(c, 1)
+    np.testing.assert_array_equal(out[~c.gap], c.truth[~c.gap])
+    first = np.flatnonzero(c.gap & ~np.roll(c.gap, 1))
+    for a in first:  # one step of the parabola's slope at the last sample before it
+        k = a - 1
+        tau = c.times[k - 2 : k + 1] - c.times[k]
+        slope = np.polyfit(tau, c.truth[k - 2 : k + 1], 2)[1]
+        np.testing.assert_allclose(out[a], c.truth[k] + slope * (c.times[a] - c.times[k]), atol=1e-12)

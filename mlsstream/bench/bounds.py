@@ -87,3 +87,45 @@ def linear_floor(case: Case, ahead: float, *, support: float = SUPPORT) -> float
     w, *_ = np.linalg.lstsq(design, target, rcond=None)
     err = (design @ w - target).reshape(3, -1)
     return float(np.sqrt(np.mean(np.sum(err**2, axis=0))))
+
+
+#: The references of :func:`extrapolated_truth`: name, and the order of the Taylor polynomial.
+EXTRAPOLATIONS = (("constant velocity", 1), ("constant acceleration", 2))
+
+
+def extrapolated_truth(case: Case, order: int) -> np.ndarray:
+    """The truth with each dropout filled by extrapolating the truth from before it.
+
+    What a causal bridge could reach with a perfect estimate of the motion up to the
+    dropout and no noise: at every missing sample, the Taylor polynomial of ``order``
+    (1: constant velocity, 2: constant acceleration) of the true path at the last
+    present sample, its derivatives from the parabola through that sample and the two
+    before it (exact for a path of degree 2 there).
+
+    Parameters
+    ----------
+    case : Case
+        Synthetic (its truth noise-free), with dropouts (``case.gap``).
+    order : {1, 2}
+
+    Returns
+    -------
+    (n, 3) ndarray
+        Metres; the truth where input is present.
+    """
+    out = case.truth.copy()
+    gap = np.flatnonzero(case.gap)
+    if gap.size == 0:
+        return out
+    starts = gap[np.r_[True, np.diff(gap) > 1]]
+    ends = gap[np.r_[np.diff(gap) > 1, True]] + 1
+    for a, b in zip(starts, ends, strict=True):
+        k = a - 1
+        if k < 2:
+            continue  # no three samples before it
+        tau = case.times[k - 2 : k + 1] - case.times[k]
+        # columns: value, velocity, half the acceleration, per axis
+        coef = np.linalg.solve(np.vander(tau, 3, increasing=True), case.truth[k - 2 : k + 1])
+        dt = case.times[a:b] - case.times[k]
+        out[a:b] = coef[0] + np.outer(dt, coef[1]) + (order >= 2) * np.outer(dt**2, coef[2])
+    return out

@@ -607,6 +607,12 @@ def targets(result: BenchResult) -> dict[str, Any]:
                     f"gap bridging on {c.name}: {r.method} (a) leaves the "
                     "dropouts without output, so nothing is bridged"
                 )
+        refs = result.residuals.get(c.name, {}).get("extrapolated_truth", {})
+        for name, value in refs.items():
+            rows.append(
+                [c.name, f"truth at {name}", "ref", "100.0", fmt(value, 2, MM),
+                 fmt(value / c.sigma, 2), DASH]
+            )  # fmt: skip
     out["tables"].append(
         (
             (
@@ -623,6 +629,12 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 "recovery ms",
             ],
             rows,
+            (
+                "Protocol 'ref' (synthetic cases): the noise-free truth itself, extrapolated "
+                "over each dropout from its last sample before it at constant velocity or "
+                "constant acceleration (mlsstream.bench.bounds.extrapolated_truth): what a "
+                "causal bridge of that order reaches with a perfect estimate of the motion."
+            ),
         )
     )
 

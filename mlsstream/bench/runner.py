@@ -15,7 +15,8 @@ Besides the per-case metrics, two probes run per method: one 5 cm spike on
 the spike-probe case (leakage, at (a) and (b) parameters, against the clean
 input and against the input with that sample missing) and the cost per
 sample of a single run.  Per case, the linear floors of
-:mod:`mlsstream.bench.bounds` (fixed lag and centred) go into
+:mod:`mlsstream.bench.bounds` (fixed lag and centred) and, on synthetic cases with
+dropouts, the error of the noise-free truth extrapolated over them go into
 :attr:`BenchResult.residuals`.  The corner cases also run again at other seeds
 (:func:`mlsstream.bench.cases.corner_seed_cases`), every method at its protocol (a)
 parameters only (an oracle search per seed would multiply the run's time), so that
@@ -34,7 +35,13 @@ from typing import Any
 import numpy as np
 
 from mlsstream import metrics
-from mlsstream.bench.bounds import SUPPORT, floor_rows, linear_floor
+from mlsstream.bench.bounds import (
+    EXTRAPOLATIONS,
+    SUPPORT,
+    extrapolated_truth,
+    floor_rows,
+    linear_floor,
+)
 from mlsstream.bench.cases import Case, build_cases, corner_seed_cases, spike_probe
 from mlsstream.bench.methods import FIXED_LAG, Method, Params, Signal, lag_samples, registry
 
@@ -403,6 +410,11 @@ def _run_case(
         except Exception as err:  # noqa: BLE001 - one failing method must not stop the run
             errors.append(f"{method.name} on {case.name}: {type(err).__name__}: {err}")
     info["linear_floor"] = floors(case, outputs)
+    if case.kind == "synthetic" and case.gap.any():  # a noise-free truth to extrapolate
+        info["extrapolated_truth"] = {
+            name: metrics.gap_rmse(extrapolated_truth(case, order), case.truth, case.gap)
+            for name, order in EXTRAPOLATIONS
+        }
     return rows, outputs, info, errors
 
 
