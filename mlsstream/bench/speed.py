@@ -296,7 +296,10 @@ def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, dat
                 f"What a user gets by default (time-scale ladders, a 256-sample ring; offline "
                 f"also the second pass and the corner test): helix at {res.automatic_rate:g} Hz, "
                 f"{res.automatic_samples} samples, fixed lag 50 ms; outside the targets above, "
-                "which are for 32-sample windows at one time scale."
+                "which are for 32-sample windows at one time scale. The limit is approximate "
+                "here: the flop count (mlsstream.bench.flops.count_flops) leaves out the offline "
+                "second pass (about a seventh of an offline sample's time) and counts the line "
+                "fits of the streaming modes' second ladder, which the kernel takes from the first."
             ),
             "",
             (
