@@ -25,6 +25,7 @@ import math
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from mlsstream import metrics
 from mlsstream.bench.cases import Case
 
 #: Time the taps reach into the past (and offline, into the future), seconds.
@@ -47,13 +48,18 @@ def floor_rows(case: Case, ahead: float, *, support: float = SUPPORT) -> np.ndar
         input row from ``support`` before to ``ahead`` after present (not near a
         dropout or the record's ends).
     """
-    back, fwd = round(support * case.rate), round(ahead * case.rate)
+    back, fwd = _reach(case, ahead, support)
     taps = back + fwd + 1
     present = np.all(np.isfinite(case.noisy), axis=1)
     whole = np.zeros(case.n, dtype=bool)
     if case.n >= taps:
         whole[back : case.n - fwd] = sliding_window_view(present, taps).all(axis=1)
-    return case.moving & case.valid & ~case.spike_mask & whole
+    return case.scored & whole
+
+
+def _reach(case: Case, ahead: float, support: float) -> tuple[int, int]:
+    """Taps before and after the estimated sample, at the case's rate."""
+    return round(support * case.rate), round(ahead * case.rate)
 
 
 def linear_floor(case: Case, ahead: float, *, support: float = SUPPORT) -> float:
@@ -74,7 +80,7 @@ def linear_floor(case: Case, ahead: float, *, support: float = SUPPORT) -> float
         ``sqrt(mean ||y_i - p_i||^2)`` over :func:`floor_rows`; nan when there are
         fewer of them than taps.
     """
-    back, fwd = round(support * case.rate), round(ahead * case.rate)
+    back, fwd = _reach(case, ahead, support)
     taps = back + fwd + 1
     idx = np.nonzero(floor_rows(case, ahead, support=support))[0]
     if len(idx) < taps:
@@ -114,12 +120,7 @@ def extrapolated_truth(case: Case, order: int) -> np.ndarray:
         Metres; the truth where input is present.
     """
     out = case.truth.copy()
-    gap = np.flatnonzero(case.gap)
-    if gap.size == 0:
-        return out
-    starts = gap[np.r_[True, np.diff(gap) > 1]]
-    ends = gap[np.r_[np.diff(gap) > 1, True]] + 1
-    for a, b in zip(starts, ends, strict=True):
+    for a, b in metrics._runs(case.gap):
         k = a - 1
         if k < 2:
             continue  # no three samples before it

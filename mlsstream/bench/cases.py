@@ -97,6 +97,11 @@ class Case:
         return ~self.gap
 
     @property
+    def scored(self) -> BoolArray:
+        """The samples the bench's RMSE is over: moving, input present, no injected spike."""
+        return self.moving & self.valid & ~self.spike_mask
+
+    @property
     def still_first(self) -> BoolArray:
         """The first stationary run only: a purely stationary input, before any motion.
 

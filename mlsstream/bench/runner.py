@@ -123,7 +123,7 @@ class BenchResult:
 
 def _moving(case: Case, output: np.ndarray) -> np.ndarray:
     """Moving samples with input present, no spike, and a finite output."""
-    return case.moving & case.valid & ~case.spike_mask & np.all(np.isfinite(output), axis=1)
+    return case.scored & np.all(np.isfinite(output), axis=1)
 
 
 def evaluate(case: Case, output: np.ndarray, row: Row) -> Row:
@@ -426,14 +426,12 @@ def floors(case: Case, outputs: dict[tuple[str, str], np.ndarray]) -> dict[str, 
     """Per mode of :data:`FLOOR_MODES`: the case's linear floor (``"rmse"``, metres),
     the share of the bench's RMSE samples it is measured on (``"share"``), and the
     mlsstream entry's protocol (a) RMSE on those same samples (``"mls"``, metres)."""
-    everything = int(np.count_nonzero(case.moving & case.valid & ~case.spike_mask))
+    everything = int(np.count_nonzero(case.scored))
     out = {}
     for mode, (name, ahead) in FLOOR_MODES.items():
         rows = floor_rows(case, ahead)
         y = outputs.get((case.name, name))
-        mine = math.nan
-        if y is not None:
-            mine = metrics.rmse(y, case.truth, rows & np.all(np.isfinite(y), axis=1))
+        mine = math.nan if y is None else metrics.rmse(y, case.truth, rows & _moving(case, y))
         out[mode] = {
             "rmse": linear_floor(case, ahead),
             "share": np.count_nonzero(rows) / everything if everything else math.nan,
