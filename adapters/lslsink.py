@@ -15,10 +15,13 @@ Wire format
     ``desc/channels/channel`` with ``label`` (``T_X`` ...), ``marker`` (the
     tracker id), ``type`` (``PositionX``/``Y``/``Z``) and ``unit``.  Gaps are
     pushed as NaN.  Each sample is pushed with a timestamp in ``local_clock()``
-    terms: the source time plus the offset between ``local_clock()`` and the
-    source time of the first sample the sink sees, so intervals between
-    samples are the source's (the offset includes the pipeline's delay and
-    any smoother lag, constant over the run).
+    terms: the source time plus its tracker's offset, the difference between
+    ``local_clock()`` and the source time of that tracker's first sample.
+    Each tracker gets its own offset because trackers may run on unrelated
+    clocks (MAVLink's ``local`` tracker counts milliseconds since boot, its
+    ``mocap`` tracker Unix microseconds).  Intervals between a tracker's
+    samples are the source's; the offset includes the pipeline's delay and
+    any smoother lag, constant over the run.
 
 Required extra
     ``lsl`` (pylsl with its bundled liblsl).  Discovery is multicast at site
@@ -83,7 +86,8 @@ class LslSink:
         self.unit = unit
         self.scale = UNITS[unit]
         self.outlets: dict[str, object] = {}
-        self.offset: float | None = None
+        #: Tracker -> ``local_clock()`` minus source time, set by its first sample.
+        self.offsets: dict[str, float] = {}
 
     def stream_info(self, tracker: str):
         """The ``StreamInfo`` (with channel metadata) of one tracker's stream."""
@@ -109,11 +113,16 @@ class LslSink:
         return outlet
 
     def write(self, sample: Sample) -> None:
-        """Push one sample to its tracker's outlet."""
-        if self.offset is None:
-            self.offset = self.pylsl.local_clock() - sample.t
+        """Push one sample to its tracker's outlet, stamped on the LSL clock.
+
+        The tracker's first sample sets its offset to ``local_clock()`` (see
+        the module docstring); later samples keep their source intervals.
+        """
+        offset = self.offsets.get(sample.tracker)
+        if offset is None:
+            offset = self.offsets[sample.tracker] = self.pylsl.local_clock() - sample.t
         values = [c * self.scale for c in sample.position]
-        self._outlet(sample.tracker).push_sample(values, sample.t + self.offset)
+        self._outlet(sample.tracker).push_sample(values, sample.t + offset)
 
     def write_many(self, samples: Sequence[Sample]) -> None:
         """Push a batch (one ``push_sample`` each; outlets buffer internally)."""

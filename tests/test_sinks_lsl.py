@@ -8,6 +8,7 @@ private network namespace (``unshare --net``) when one can be made.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import shutil
@@ -57,18 +58,52 @@ CHILD = textwrap.dedent(
 )
 
 
-def test_lsl_stream_has_mocap_metadata_and_delivers_samples(tmp_path):
+TWO_CLOCKS = textwrap.dedent(
+    """
+    import json
+    import pylsl
+    from adapters.lslsink import open_url
+    from mlsstream.sample import Sample
+
+    # MAVLink's two trackers: seconds since boot and Unix time, 1.7e9 s apart
+    clocks = {"local": 60.0, "mocap": 1_700_000_000.0}
+    sink = open_url("two-clocks")
+    inlets, before = {}, {}
+    for tracker, t0 in clocks.items():
+        before[tracker] = pylsl.local_clock()
+        sink.write(Sample(t0, (1.0, 0.0, 0.0), tracker))  # sets the offset, creates the outlet
+        found = pylsl.resolve_byprop("source_id", f"mlsstream:two-clocks:{tracker}", 1, 10.0)
+        inlets[tracker] = pylsl.StreamInlet(found[0])
+        inlets[tracker].open_stream(10.0)
+    for i in range(1, 11):
+        for tracker, t0 in clocks.items():
+            sink.write(Sample(t0 + 0.01 * i, (1.0, 0.0, 0.0), tracker))
+    stamps = {tracker: [inlet.pull_sample(10.0)[1] for _ in range(10)]
+              for tracker, inlet in inlets.items()}
+    print(json.dumps({"before": before, "after": pylsl.local_clock(), "stamps": stamps}))
+    sink.close()
+    """
+)
+
+
+def _run_child(tmp_path, code):
+    """Run ``code`` in a child restricted to the machine (and its own network namespace if
+    one can be made); return the JSON of its last output line."""
     config = tmp_path / "lsl_api.cfg"
     config.write_text("[multicast]\nResolveScope = machine\n\n[ports]\nIPv6 = disable\n")
     env = dict(os.environ, LSL_APICFG=str(config), PYTHONPATH=str(ROOT))
-    command = [sys.executable, "-c", CHILD]
+    command = [sys.executable, "-c", code]
     if shutil.which("unshare") and subprocess.run(["unshare", "--net", "true"], check=False,
                                                   capture_output=True).returncode == 0:
         script = "ip link set lo up 2>/dev/null; exec \"$@\""
         command = ["unshare", "--net", "sh", "-c", script, "sh", *command]
     done = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert done.returncode == 0, done.stderr
-    result = json.loads(done.stdout.strip().splitlines()[-1])
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_lsl_stream_has_mocap_metadata_and_delivers_samples(tmp_path):
+    result = _run_child(tmp_path, CHILD)
     assert result["type"] == "MoCap"
     assert result["name"] == "test-rig wand"
     assert result["rate"] == 120
@@ -80,3 +115,16 @@ def test_lsl_stream_has_mocap_metadata_and_delivers_samples(tmp_path):
     assert result["values"][0] == pytest.approx([1.0, -500.0, 1250.0])  # metres -> millimetres
     steps = [b - a for a, b in zip(result["stamps"], result["stamps"][1:], strict=False)]
     assert steps == pytest.approx([1 / 120] * 238, abs=1e-6)  # source intervals are kept
+
+
+def test_lsl_trackers_on_unrelated_clocks_each_get_their_own_offset(tmp_path):
+    result = _run_child(tmp_path, TWO_CLOCKS)
+    for tracker in ("local", "mocap"):
+        stamps = result["stamps"][tracker]
+        assert len(stamps) == 10
+        # sample i is 0.01 * i s after the tracker's first, which was written on the LSL
+        # clock between `before` and `after` (not 1.7e9 s away from it)
+        first = stamps[0] - 0.01
+        assert result["before"][tracker] - 1e-6 <= first <= result["after"] + 1e-6, (tracker, stamps)
+        steps = [b - a for a, b in itertools.pairwise(stamps)]
+        assert steps == pytest.approx([0.01] * 9, abs=1e-6)  # each keeps its source intervals
