@@ -8,10 +8,11 @@ URL format
                  signed permutation such as ``x,z,y`` (the default: a z-up
                  right-handed frame such as ENU to Unity's y-up left-handed
                  world) or ``x,y,-z`` (a y-up right-handed mocap frame to Unity).
-    ``trackers`` tracker id -> slot (``1`` .. ``8`` or ``head``).  Without it,
-                 ids ``1`` .. ``8`` and ``head`` keep their own slot and other
-                 ids take the free slots in order of appearance; samples of
-                 trackers beyond the eighth are counted in ``unmapped``.
+    ``trackers`` tracker id -> slot (``1`` .. ``8`` or ``head``), each tracker
+                 id and each slot named at most once.  Without it, ids ``1`` ..
+                 ``8`` and ``head`` keep their own slot and other ids take the
+                 free slots in order of appearance; samples of trackers beyond
+                 the eighth are counted in ``unmapped``.
     ``double``   send 64-bit floats (``d``) instead of OSC's usual 32-bit ``f``.
 
 Wire format
@@ -83,15 +84,62 @@ def format_osc(sample: Sample, slot: str, axes: Sequence[tuple[int, float]]) -> 
     return ADDRESS.format(slot=slot), map_axes(sample.position, axes)
 
 
+def check_tracker_slots(mapping: Mapping[str, str]) -> dict[str, str]:
+    """Check a tracker -> slot mapping: every slot ``1`` .. ``8`` or ``head``, each used once.
+
+    Parameters
+    ----------
+    mapping : mapping of str to str
+        Tracker id -> slot.
+
+    Returns
+    -------
+    dict
+        A copy of ``mapping``.
+
+    Raises
+    ------
+    ConfigError
+        A slot is not ``1`` .. ``8`` or ``head``, or two trackers share a slot.
+
+    Examples
+    --------
+    >>> check_tracker_slots({"left": "1", "hmd": "head"})
+    {'left': '1', 'hmd': 'head'}
+    """
+    owner: dict[str, str] = {}
+    for tracker, slot in mapping.items():
+        if slot not in (*SLOTS, "head"):
+            raise ConfigError(f"osc sink trackers must map each id to a slot 1..8 or head, "
+                              f"got {tracker!r} -> {slot!r}")
+        if slot in owner:
+            raise ConfigError(f"osc sink trackers must use each slot once, got slot {slot} for "
+                              f"{owner[slot]!r} and {tracker!r}")
+        owner[slot] = tracker
+    return dict(mapping)
+
+
 def parse_tracker_slots(text: str) -> dict[str, str]:
-    """Parse ``left:1,right:2,hmd:head`` into a tracker -> slot mapping."""
+    """Parse ``left:1,right:2,hmd:head`` into a tracker -> slot mapping.
+
+    Each tracker id may appear once and each slot may be used once (see
+    :func:`check_tracker_slots`).
+
+    Raises
+    ------
+    ConfigError
+        An item is not ``id:slot``, a tracker id is repeated, or a slot is bad or repeated.
+    """
     mapping: dict[str, str] = {}
     for item in filter(None, (p.strip() for p in text.split(","))):
         tracker, sep, slot = item.rpartition(":")
-        if not sep or slot not in (*SLOTS, "head"):
+        if not sep or not tracker or slot not in (*SLOTS, "head"):
             raise ConfigError(f"osc sink trackers must look like id:1..8 or id:head, got {item!r}")
+        if tracker in mapping:
+            raise ConfigError(f"osc sink trackers must name each tracker once, got {tracker!r} "
+                              f"twice ({tracker}:{mapping[tracker]} and {item})")
         mapping[tracker] = slot
-    return mapping
+    return check_tracker_slots(mapping)
 
 
 class OscSink:
@@ -104,7 +152,7 @@ class OscSink:
     axes : str
         Signed axis permutation (see the module docstring), default ``x,z,y``.
     trackers : mapping, optional
-        Tracker id -> slot (``"1"`` .. ``"8"``, ``"head"``).
+        Tracker id -> slot (``"1"`` .. ``"8"``, ``"head"``), each slot used once.
     double : bool
         Send 64-bit floats.
     """
@@ -121,7 +169,7 @@ class OscSink:
         self._immediately = IMMEDIATELY
         self._message = OscMessageBuilder
         self.axes = parse_axes(axes)
-        self.slots: dict[str, str] = dict(trackers or {})
+        self.slots: dict[str, str] = check_tracker_slots(trackers or {})
         self.type_tag = "d" if double else "f"
         self.client = UDPClient(host, port)
         self.sent = 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import threading
 
 import pytest
@@ -11,7 +12,7 @@ pytest.importorskip("pythonosc")
 from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_server import ThreadingOSCUDPServer
 
-from adapters.oscsink import format_osc, open_url, parse_axes, parse_tracker_slots
+from adapters.oscsink import OscSink, format_osc, open_url, parse_axes, parse_tracker_slots
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, Sample
 
@@ -51,6 +52,24 @@ def test_format_and_axes():
     assert parse_tracker_slots("left:1,hmd:head") == {"left": "1", "hmd": "head"}
     with pytest.raises(ConfigError, match="trackers"):
         parse_tracker_slots("left:9")
+
+
+@pytest.mark.parametrize(("text", "rule"), [
+    ("left:1,right:1", "each slot once, got slot 1 for 'left' and 'right'"),
+    ("left:head,hmd:head", "each slot once, got slot head for 'left' and 'hmd'"),
+    ("left:1,left:2", "each tracker once, got 'left' twice"),
+    (":1", "id:1..8 or id:head, got ':1'"),
+])
+def test_tracker_slots_are_refused_unless_each_id_and_slot_is_named_once(text, rule):
+    with pytest.raises(ConfigError, match=f"^osc sink trackers must .*{re.escape(rule)}"):
+        open_url(f"//127.0.0.1:9?trackers={text}")
+
+
+def test_a_tracker_mapping_given_directly_is_checked_too():
+    with pytest.raises(ConfigError, match="trackers must use each slot once"):
+        OscSink(trackers={"left": "2", "right": "2"})
+    with pytest.raises(ConfigError, match=re.escape("trackers must map each id to a slot 1..8 or head")):
+        OscSink(trackers={"left": "9"})
 
 
 def test_messages_and_bundles_reach_a_real_server(osc_server):
