@@ -37,9 +37,11 @@ Formats (picked by ``format=`` or by the file name's ending):
     samples with :func:`adapters.canmap.encode_sample`.
 
 Readers never raise on a bad row: each is counted under a reason in the
-:class:`mlsstream.sources.SourceStats` passed in and skipped (``field_count``,
-``not_a_number``, ``not_finite``, ``time_not_increasing``).  A file that
-cannot be used at all (missing columns, unreadable) raises
+:class:`mlsstream.sources.SourceStats` passed in and skipped (``not_utf8``,
+``field_count``, ``not_a_number``, ``not_finite``, ``time_not_increasing``).
+A text row holding bytes that are not UTF-8 is ``not_utf8``; the rows around
+it are read as usual.  A file that cannot be used at all (missing columns, a
+header row that is not UTF-8, unreadable) raises
 :class:`mlsstream.errors.InputError`.  Writers are atomic: they write a
 temporary file beside the target and ``os.replace`` it at the end.
 """
@@ -55,7 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from mlsstream.atomic import atomic_path
-from mlsstream.csvio import csv_rows, header_names
+from mlsstream.csvio import DECODE_ERRORS, csv_rows, header_names, undecodable
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Flag, FloatArray, Sample
 from mlsstream.sinks import csv_header, format_csv_row, format_float
@@ -147,15 +149,19 @@ def iter_csv(
     Raises
     ------
     InputError
-        The file has no header, no time column or no position column.
+        The file has no header, a header that is not UTF-8, no time column or
+        no position column.
     """
     stats = stats if stats is not None else SourceStats()
     source = str(path)
-    with open(path, newline="", encoding="utf-8") as handle:
-        rows = (fields for _, fields in csv_rows(handle))
-        header = next(rows, None)
+    with open(path, newline="", encoding="utf-8", errors=DECODE_ERRORS) as handle:
+        numbered = csv_rows(handle)
+        line, header = next(numbered, (None, None))
         if header is None:
             raise InputError("empty file, expected a header row such as t,x,y,z", source=source)
+        if undecodable(header):
+            raise InputError("the header row is not UTF-8 text", source=source, line=line)
+        rows = (fields for _, fields in numbered)
         names = header_names(header)
         it = _pick(names, [time_column.lower()] if time_column else TIME_NAMES)
         if it is None:
@@ -171,6 +177,9 @@ def iter_csv(
         width = len(names)
         monotonic = _Monotonic()
         for row in rows:
+            if undecodable(row):
+                stats.reject("not_utf8")
+                continue
             if len(row) != width:
                 stats.reject("field_count")
                 continue
@@ -199,10 +208,13 @@ def iter_tum(
     """Yield the positions of a TUM trajectory file (``timestamp tx ty tz qx qy qz qw``)."""
     stats = stats if stats is not None else SourceStats()
     monotonic = _Monotonic()
-    with open(path, encoding="utf-8") as handle:
+    with open(path, encoding="utf-8", errors=DECODE_ERRORS) as handle:
         for line in handle:
             fields = line.split()
             if not fields or fields[0].startswith("#"):
+                continue
+            if undecodable(fields):
+                stats.reject("not_utf8")
                 continue
             if len(fields) not in (4, 8):
                 stats.reject("field_count")

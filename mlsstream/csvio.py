@@ -9,8 +9,8 @@ Contract
   sample (an occluded marker): it is carried through, never smoothed, never a
   neighbour, and counted.
 * Anything else that is not a finite number (text, ``inf``, a NaN in only
-  some coordinates, a NaN or empty ``t``) is bad input: :class:`InputError`
-  naming the file, the line and the problem.
+  some coordinates, a NaN or empty ``t``), and a row that is not UTF-8 text,
+  is bad input: :class:`InputError` naming the file, the line and the problem.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import csv
 import io
 import math
 import os
+import re
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,12 @@ from mlsstream.errors import InputError
 from mlsstream.sample import FloatArray
 
 _COORDS = ("x", "y", "z")
+
+#: The ``errors=`` text files are read with: each byte that is not UTF-8 becomes a lone
+#: surrogate (U+DC80 .. U+DCFF), which valid UTF-8 never decodes to, so one bad row can
+#: be found (:func:`undecodable`) while every other row decodes exactly as with "strict".
+DECODE_ERRORS = "surrogateescape"
+_ESCAPED = re.compile("[\udc80-\udcff]")
 
 
 @dataclass(frozen=True)
@@ -100,6 +107,24 @@ def csv_rows(lines: Iterable[str]) -> Iterator[tuple[int, list[str]]]:
         yield number, fields
 
 
+def undecodable(texts: Iterable[str]) -> bool:
+    """Whether text read with ``errors=DECODE_ERRORS`` held bytes that are not UTF-8.
+
+    Parameters
+    ----------
+    texts : iterable of str
+        A line, or a row's fields.
+
+    Examples
+    --------
+    >>> undecodable(["0.1", b"1\\xb5".decode("utf-8", DECODE_ERRORS)])
+    True
+    >>> undecodable(["0.1", "1\u00b5"])
+    False
+    """
+    return any(_ESCAPED.search(text) for text in texts)
+
+
 def header_names(fields: Sequence[str]) -> list[str]:
     """Column names of a header row as matched: white space stripped, lower case."""
     return [f.strip().lower() for f in fields]
@@ -124,17 +149,17 @@ def read_path_csv(path: str | os.PathLike[str]) -> PathTable:
     """
     source = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = Path(path).read_text(encoding="utf-8", errors=DECODE_ERRORS)
     except OSError as err:
         raise InputError(f"cannot read: {err.strerror}", source=source) from None
-    except UnicodeDecodeError:
-        raise InputError("not a UTF-8 text file", source=source) from None
     header: list[str] | None = None
     pts: list[tuple[float, float, float]] = []
     times: list[float] = []
     ids: list[str] = []
     lines: list[int] = []
     for line, fields in csv_rows(io.StringIO(text, newline="")):
+        if undecodable(fields):
+            raise InputError("not UTF-8 text", source=source, line=line)
         if header is None:
             header = header_names(fields)
             missing = [c for c in _COORDS if c not in header]

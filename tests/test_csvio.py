@@ -57,6 +57,15 @@ def test_strict_errors_name_the_file_line(tmp_path):
         read_path_csv(path)
 
 
+def test_strict_reader_names_the_line_that_is_not_utf8(tmp_path):
+    path = tmp_path / "latin1.csv"
+    path.write_bytes(b"# caf\xe9\nt,x,y,z,id\n0,1,2,3,a\n0.1,1,2,3,\xb5\n")
+    with pytest.raises(InputError, match=r"latin1\.csv:4: not UTF-8 text"):
+        read_path_csv(path)
+    path.write_bytes(b"# caf\xe9 (a comment is never parsed)\nt,x,y,z,id\n0,1,2,3,\xc2\xb5\n")
+    assert read_path_csv(path).ids == ["\u00b5"]
+
+
 def test_round_trip_keeps_every_float(tmp_path, rng):
     points = rng.normal(size=(50, 3))
     points[7] = math.nan

@@ -80,6 +80,44 @@ def test_csv_bad_rows_are_counted_by_reason_and_skipped(tmp_path):
     assert stats.received == stats.good + sum(stats.rejected.values()) == 7
 
 
+def test_csv_rows_that_are_not_utf8_are_counted_and_the_others_read_exactly(tmp_path):
+    path = tmp_path / "latin1.csv"
+    path.write_bytes(
+        b"# caf\xe9: a comment in Latin-1 is still a comment\n"
+        b"t,x,y,z,id\n"
+        b"0.0,1,2,3,\xc2\xb5\n"       # valid UTF-8 id (micro sign): read as such
+        b"0.1,1\xb5,2,3,a\n"           # a Latin-1 byte in a coordinate
+        b"0.2,1,2,3,\xb5\n"             # a Latin-1 id
+        b"0.3,1,2,3,\xed\xb2\x80\n"    # an encoded surrogate is not UTF-8 either
+        b'0.4,1.5,2,3,"a\r\nb"\r\n'      # a quoted line break, CRLF endings
+        b"0.5,4,5,6,a\n"
+    )
+    stats = SourceStats()
+    samples = read_recording(path, stats=stats)
+    assert [(s.t, s.position, s.tracker) for s in samples] == [
+        (0.0, (1.0, 2.0, 3.0), "\u00b5"), (0.4, (1.5, 2.0, 3.0), "a\r\nb"),
+        (0.5, (4.0, 5.0, 6.0), "a")]
+    assert stats.rejected == {"not_utf8": 3}
+    assert stats.received == stats.good + sum(stats.rejected.values()) == 6
+
+
+def test_csv_header_that_is_not_utf8_is_an_input_error_naming_the_file(tmp_path):
+    path = tmp_path / "latin1_header.csv"
+    path.write_bytes(b"# made by hand\nt,x,y,z,caf\xe9\n0.0,1,2,3,a\n")
+    with pytest.raises(InputError, match=r"latin1_header\.csv:2: the header row is not UTF-8"):
+        read_recording(path)
+
+
+def test_tum_rows_that_are_not_utf8_are_counted_and_the_others_read(tmp_path):
+    path = tmp_path / "latin1.tum"
+    path.write_bytes(b"# caf\xe9\n0.0 1 2 3 0 0 0 1\n0.1 1\xb5 2 3 0 0 0 1\n0.2 1 2 4 0 0 0 1\n")
+    stats = SourceStats()
+    samples = read_recording(path, stats=stats)
+    assert [(s.t, s.position) for s in samples] == [(0.0, (1.0, 2.0, 3.0)), (0.2, (1.0, 2.0, 4.0))]
+    assert stats.rejected == {"not_utf8": 1}
+    assert stats.received == 3
+
+
 def test_csv_one_dimensional_columns(shared_data):
     path = shared_data("oneeuro") / "groundTruth.csv"
     if not path.exists():
