@@ -135,10 +135,10 @@ def parse_gga(sentence: str) -> GgaFix:
         raise RecordError("bad_field", sentence) from None
     if not isinstance(msg, pynmea2.GGA):
         raise RecordError("unused_sentence", sentence[:6])
-    try:
-        quality = msg.gps_qual
-    except (ValueError, TypeError):
-        raise RecordError("bad_field", "quality") from None
+    # pynmea2's typed fields give None when empty and the text as received when unconvertible
+    quality = msg.gps_qual
+    if quality is not None and (not isinstance(quality, int) or quality < 0):
+        raise RecordError("bad_field", f"quality {quality!r}")
     if not quality or not msg.lat or not msg.lon:
         raise RecordError("no_fix")
     if msg.lat_dir not in ("N", "S") or msg.lon_dir not in ("E", "W"):
@@ -155,17 +155,18 @@ def parse_gga(sentence: str) -> GgaFix:
         raise RecordError("bad_field", sentence) from None
     if stamp is None:
         raise RecordError("no_time")
-    if not isinstance(stamp, datetime.time):  # pynmea2 hands back unparsable text as is
+    if not isinstance(stamp, datetime.time):
         raise RecordError("bad_field", f"time {stamp!r}")
     if altitude is None:
         raise RecordError("no_altitude")
-    altitude = float(altitude)
+    if not isinstance(altitude, float):
+        raise RecordError("bad_field", f"altitude {altitude!r}")
     if not math.isfinite(altitude) or (sep is not None and not math.isfinite(sep)):
         raise RecordError("non_finite", "altitude or separation")
     if not -2000.0 <= altitude <= 1e5 or (sep is not None and abs(sep) > 200.0):
         raise RecordError("out_of_range", f"altitude {altitude}, separation {sep}")
     tod = stamp.hour * 3600 + stamp.minute * 60 + stamp.second + stamp.microsecond * 1e-6
-    return GgaFix(tod, lat, lon, altitude, sep, int(quality), msg.talker)
+    return GgaFix(tod, lat, lon, altitude, sep, quality, msg.talker)
 
 
 def _dm_text(value_deg: float, deg_digits: int, decimals: int) -> str:

@@ -15,6 +15,7 @@ pytest.importorskip("pynmea2")
 pymap3d = pytest.importorskip("pymap3d")
 
 import itertools
+import random
 
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
@@ -23,7 +24,7 @@ from adapters.csvlines import xor_checksum
 from adapters.framing import RecordError, decode_all
 from adapters.nmea import NmeaDecoder, format_gga, parse_gga
 from adapters.serialcapture import PtyPlayer, chunks_from_bytes
-from adapters.serialport import SerialSource
+from adapters.serialport import SerialSource, open_url
 from tests.fakes import (
     Collector,
     feed_checking_finite,
@@ -88,6 +89,18 @@ def test_worked_example_from_protocols_md():
         (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,,M,46.9,M,,"), "no_altitude"),
         (sentence("GPGGA,,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"), "no_time"),
         (sentence("GPGGA,12xx00.00,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"), "bad_field"),
+        # pynmea2 hands back a field it cannot convert as text: counted, never a ValueError
+        (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,X,08,0.9,545.4,M,46.9,M,,"), "bad_field"),
+        (
+            sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1.5,08,0.9,545.4,M,46.9,M,,"),
+            "bad_field",
+        ),
+        (
+            sentence("GPGGA,120000.00,4807.038,N,01131.000,E,-1,08,0.9,545.4,M,46.9,M,,"),
+            "bad_field",
+        ),
+        (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,-,M,46.9,M,,"), "bad_field"),
+        (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,5e,M,46.9,M,,"), "bad_field"),
     ],
 )
 def test_bad_sentences_name_their_reason(text, reason):
@@ -208,6 +221,67 @@ def test_decoder_counts_every_fault_in_any_split(rng):
 
 
 # --------------------------------------------------------------------------- fuzzing
+
+
+def test_unparsable_quality_is_counted_and_the_live_stream_goes_on():
+    src = open_url("loop://?protocol=nmea")
+    try:
+        src.write(format_gga(3600.0, 48.0, 11.0, 500.0))
+        src.write(
+            sentence("GPGGA,010001.00,4800.0000,N,01100.0000,E,X,08,0.9,500.0,M,47.0,M,,").encode()
+            + b"\r\n"
+        )
+        src.write(format_gga(3602.0, 48.0, 11.0, 500.0))
+        stream = iter(src)
+        assert [next(stream).t, next(stream).t] == [3600.0, 3602.0]
+        assert src.stats.good == 2
+        assert src.stats.rejected == Counter(bad_field=1)
+    finally:
+        src.close()
+
+
+#: What a corrupted field may turn into: digits, signs, letters pynmea2 and NMEA use, blanks,
+#: and commas (which shift the fields behind them).
+FUZZ_ALPHABET = "0123456789.-+eENSWMFXxnaif ,"
+
+
+def mutated_gga(rnd: random.Random, i: int) -> bytes:
+    """A GGA sentence with 1 to 3 fields replaced by random text, with a correct checksum."""
+    good = format_gga(1000.0 + i, 48.0 + 1e-6 * i, 11.0, 500.0, geoid_sep_m=47.0, quality=4)
+    fields = good[1 : good.index(b"*")].decode().split(",")
+    for _ in range(rnd.randint(1, 3)):
+        k = rnd.randrange(1, len(fields))
+        fields[k] = "".join(rnd.choice(FUZZ_ALPHABET) for _ in range(rnd.randint(0, 6)))
+    return (sentence(",".join(fields)) + "\r\n").encode()
+
+
+def test_fuzz_checksummed_mutations_through_loop_are_each_a_fix_or_a_counted_rejection():
+    """Every sentence that passes the checksum either yields a fix or is counted once by
+    reason: a field pynmea2 could not convert used to raise ValueError out of the source."""
+    rnd = random.Random(2024)
+    n = 3000
+    data = b"".join(
+        format_gga(1000.0 + i, 48.0, 11.0, 500.0, geoid_sep_m=47.0)
+        if i % 4 == 0
+        else mutated_gga(rnd, i)
+        for i in range(n)
+    )
+    src = open_url("loop://?protocol=nmea")
+    got = Collector(src)
+    try:
+        for k in range(0, len(data), 1024):  # loop:// holds 4096 bytes
+            if got.done.is_set():
+                break
+            src.write(data[k : k + 1024])
+        got.wait_for(lambda _: src.bytes_read >= len(data))
+    finally:
+        samples = got.stop()
+    assert src.bytes_read == len(data)
+    assert all(s.is_finite for s in samples)
+    assert src.stats.received == n  # one fix or one rejection per sentence
+    assert src.stats.good == len(samples) >= n // 4
+    assert src.stats.received == src.stats.good + sum(src.stats.rejected.values())
+    assert src.stats.rejected["bad_field"] > 100
 
 
 @settings(max_examples=300, deadline=None)
