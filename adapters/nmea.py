@@ -11,17 +11,20 @@ reader resynchronises on the next ``$``.  Other sentence types are counted as
 * The checksum is enforced (pynmea2, ``check=True``): ``bad_checksum``, ``missing_checksum``.
 * Fix-quality gate: quality 0 or an empty position is ``no_fix``; with
   ``quality=...`` only the listed qualities pass (others: ``quality_excluded``).
-* Height: ellipsoidal (WGS-84) = altitude + geoid separation.  A stream that
-  switches between sentences with and without a separation is refused
-  (``inconsistent_geoid_separation``), since the two heights differ by tens of metres.
+* Height: ellipsoidal (WGS-84) = altitude + geoid separation, in metres.  GGA defines
+  both unit fields as ``M``; a height in any other unit (``F``) is refused as
+  ``bad_units`` rather than guessed at.  A stream that switches between sentences
+  with and without a separation is refused (``inconsistent_geoid_separation``),
+  since the two heights differ by tens of metres.
 * Position: east, north, up in metres about the first good fix (or ``origin=lat,lon,h``),
   through :class:`adapters.geodesy.LocalENU` (pymap3d).
 * Time: the sentence's UTC time of day in seconds, unwrapped across midnight
   (the first day is day 0).
 
 Other rejections: ``line_too_long``, ``truncated`` (a ``$`` inside a sentence),
-``not_ascii``, ``bad_field``, ``non_finite``, ``out_of_range``, ``no_time``,
-``no_altitude``, ``non_increasing_time``, ``garbage`` (bytes outside sentences).
+``not_ascii``, ``bad_field`` (a field that is not a number, hemisphere or time as
+required), ``non_finite``, ``out_of_range``, ``no_time``, ``no_altitude``, ``bad_units``,
+``non_increasing_time``, ``garbage`` (bytes outside sentences).
 
 Extra: ``nmea`` (pynmea2, pymap3d).
 """
@@ -114,7 +117,8 @@ def parse_gga(sentence: str) -> GgaFix:
     ------
     RecordError
         ``bad_checksum``, ``missing_checksum``, ``unused_sentence``, ``no_fix``,
-        ``bad_field``, ``non_finite``, ``out_of_range``, ``no_time``, ``no_altitude``.
+        ``bad_field``, ``non_finite``, ``out_of_range``, ``no_time``, ``no_altitude``,
+        ``bad_units``.
 
     Examples
     --------
@@ -161,6 +165,12 @@ def parse_gga(sentence: str) -> GgaFix:
         raise RecordError("no_altitude")
     if not isinstance(altitude, float):
         raise RecordError("bad_field", f"altitude {altitude!r}")
+    # GGA fixes both unit fields to M; another letter is a non-conforming receiver or a
+    # corrupted field, so it is refused rather than guessed (feet? survey feet?)
+    if msg.altitude_units != "M":
+        raise RecordError("bad_units", f"altitude unit {msg.altitude_units!r}, not M")
+    if sep is not None and msg.geo_sep_units != "M":
+        raise RecordError("bad_units", f"separation unit {msg.geo_sep_units!r}, not M")
     if not math.isfinite(altitude) or (sep is not None and not math.isfinite(sep)):
         raise RecordError("non_finite", "altitude or separation")
     if not -2000.0 <= altitude <= 1e5 or (sep is not None and abs(sep) > 200.0):

@@ -101,6 +101,16 @@ def test_worked_example_from_protocols_md():
         ),
         (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,-,M,46.9,M,,"), "bad_field"),
         (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,5e,M,46.9,M,,"), "bad_field"),
+        # GGA defines both unit fields as M (metres): anything else would be taken for metres
+        (
+            sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,1789.4,F,46.9,M,,"),
+            "bad_units",
+        ),
+        (sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,545.4,,46.9,M,,"), "bad_units"),
+        (
+            sentence("GPGGA,120000.00,4807.038,N,01131.000,E,1,08,0.9,545.4,M,153.9,F,,"),
+            "bad_units",
+        ),
     ],
 )
 def test_bad_sentences_name_their_reason(text, reason):
@@ -146,6 +156,20 @@ def test_enu_check_values_and_origin_at_first_fix():
     assert n == pytest.approx(1.113, abs=1e-3)
     assert abs(e) < 1e-6
     assert out.samples[2].position == pytest.approx((0.0, 0.0, 1.0), abs=1e-6)
+
+
+def test_heights_in_feet_are_counted_not_taken_for_metres():
+    feet = sentence("GPGGA,000002.00,0100.000,N,00200.000,E,1,08,0.9,1640.4,F,,,,")
+    no_sep_unit = sentence("GPGGA,000003.00,0100.000,N,00200.000,E,1,08,0.9,503.0,M,,,,")
+    dec = NmeaDecoder()
+    out = dec.feed(
+        format_gga(1.0, 1.0, 2.0, 500.0, geoid_sep_m=None)
+        + f"{feet}\r\n{no_sep_unit}\r\n".encode(),
+        0.0,
+    )
+    assert [s.t for s in out.samples] == [1.0, 3.0]  # no separation: its unit field is moot
+    assert out.samples[1].z == pytest.approx(3.0, abs=1e-6)
+    assert out.rejects == ["bad_units"]
 
 
 def test_ellipsoidal_height_uses_the_geoid_separation():
