@@ -246,6 +246,20 @@ def format_gga(
     return (str(pynmea2.GGA(talker, "GGA", fields)) + "\r\n").encode("ascii")
 
 
+def _check_origin(origin: tuple[float, float, float]) -> tuple[float, float, float]:
+    try:
+        lat, lon, height = (float(v) for v in origin)
+    except (TypeError, ValueError):
+        raise ConfigError(f"origin must be (lat_deg, lon_deg, height_m), got {origin!r}") from None
+    if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(height)):
+        raise ConfigError(f"origin must be three finite numbers, got {origin!r}")
+    if not -90.0 <= lat <= 90.0:
+        raise ConfigError(f"origin latitude must be within -90 to 90 degrees, got {lat}")
+    if not -180.0 <= lon <= 180.0:
+        raise ConfigError(f"origin longitude must be within -180 to 180 degrees, got {lon}")
+    return lat, lon, height
+
+
 class NmeaDecoder:
     """Stateful decoder of an NMEA byte stream into local ENU samples.
 
@@ -254,11 +268,17 @@ class NmeaDecoder:
     qualities : collection of int, optional
         Accepted fix qualities; default any quality above 0.
     origin : (lat_deg, lon_deg, height_m), optional
-        Fixed ENU origin; default the first good fix.
+        Fixed ENU origin (WGS-84 degrees within ±90 and ±180, ellipsoidal height in
+        metres); default the first good fix.
     tracker : str
         Tracker id of the samples.
     max_line : int
         Longest accepted sentence in bytes.
+
+    Raises
+    ------
+    ConfigError
+        ``origin`` not three finite numbers or off the globe, ``max_line`` below 16.
     """
 
     OPTIONS = ("quality", "origin", "tracker", "max_line")
@@ -278,7 +298,7 @@ class NmeaDecoder:
         self.qualities = None if qualities is None else frozenset(qualities)
         self.tracker = tracker
         self.max_line = max_line
-        self.enu = LocalENU(origin)
+        self.enu = LocalENU(None if origin is None else _check_origin(origin))
         self._times = TimeGate()
         self._buf = bytearray()
         self._in_sentence = False

@@ -25,6 +25,7 @@ from adapters.framing import RecordError, decode_all
 from adapters.nmea import NmeaDecoder, format_gga, parse_gga
 from adapters.serialcapture import PtyPlayer, chunks_from_bytes
 from adapters.serialport import SerialSource, open_url
+from mlsstream.errors import ConfigError
 from tests.fakes import (
     Collector,
     feed_checking_finite,
@@ -176,6 +177,27 @@ def test_ellipsoidal_height_uses_the_geoid_separation():
     dec = NmeaDecoder(origin=(41.0, -93.0, 0.0))
     s = dec.feed(format_gga(1.0, 41.0, -93.0, 278.161, geoid_sep_m=-31.442), 0.0).samples[0]
     assert s.z == pytest.approx(246.719, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("origin", "words"),
+    [
+        ("95,0,0", ["origin", "latitude", "-90 to 90"]),
+        ("-90.5,0,0", ["origin", "latitude", "-90 to 90"]),
+        ("48,181,0", ["origin", "longitude", "-180 to 180"]),
+        ("48,-540,0", ["origin", "longitude", "-180 to 180"]),
+        ("nan,11,0", ["origin", "finite"]),
+        ("48,11,inf", ["origin", "finite"]),
+    ],
+)
+def test_origin_off_the_globe_is_refused_by_url_and_by_constructor(origin, words):
+    with pytest.raises(ConfigError) as info:
+        open_url(f"loop://?protocol=nmea&origin={origin}")
+    assert all(w in str(info.value) for w in words), str(info.value)
+    with pytest.raises(ConfigError) as info:
+        NmeaDecoder(origin=tuple(float(v) for v in origin.split(",")))
+    assert all(w in str(info.value) for w in words), str(info.value)
+    assert NmeaDecoder(origin=(-90.0, 180.0, -50.0)).enu.origin == (-90.0, 180.0, -50.0)
 
 
 def test_time_unwraps_across_midnight_and_quality_gate():
