@@ -11,13 +11,17 @@ Wire format, one ASCII line per sample, ``\\n`` or ``\\r\\n`` terminated::
 * ``x, y, z``: floats in ``units`` (``m`` default, ``mm``, ``cm``, ``in``).
 * ``id``: optional tracker id (letters, digits, ``_.:-``, up to 32 characters).
 * ``*HH``: optional checksum, XOR of every byte before the ``*`` as two hex digits.
-* Lines starting with ``#``, blank lines and header lines (``t,x,y,z``) are skipped
-  without being counted.
+* Lines starting with ``#`` and blank lines are skipped without being counted, and so
+  is one header line (``t,x,y,z``: 3 to 5 names, none of them a number) before the
+  first data line of each connection: at the start and after each reconnection,
+  when the device may have rebooted.  Any other line of names (a repeated header, a
+  status text such as ``ERR,NO,FIX``) is counted as ``unexpected_header``.  ``nan``
+  and ``inf`` are numbers: a line of them is data, rejected as ``non_finite``.
 
 Rejected (and counted) lines: ``line_too_long``, ``not_ascii``, ``bad_field_count``,
 ``not_numeric``, ``non_finite``, ``out_of_range``, ``bad_id``, ``bad_checksum``,
-``missing_checksum`` (with ``checksum=required``), ``non_increasing_time``
-(per tracker, device times only).
+``missing_checksum`` (with ``checksum=required``), ``unexpected_header``,
+``non_increasing_time`` (per tracker, device times only).
 
 Extra: none beyond ``serial`` for the port; the decoder itself is pure Python.
 """
@@ -122,6 +126,18 @@ def format_line(
     return body + b"\r\n"
 
 
+def _is_name(field: str) -> bool:
+    """A header field: a name that is not a number (``nan``, ``inf`` are numbers)."""
+    name = field.strip()
+    if not _HEADER_FIELD.fullmatch(name):
+        return False
+    try:
+        float(name)
+    except ValueError:
+        return True
+    return False
+
+
 def _split_checksum(line: bytes, mode: str) -> bytes:
     star = line.rfind(b"*")
     if star < 0:
@@ -139,7 +155,12 @@ def _split_checksum(line: bytes, mode: str) -> bytes:
 
 
 def parse_csv_line(
-    line: bytes, *, scale: float = 1.0, checksum: str = "auto", max_abs_m: float = 1e5
+    line: bytes,
+    *,
+    scale: float = 1.0,
+    checksum: str = "auto",
+    max_abs_m: float = 1e5,
+    skip_header: bool = True,
 ) -> CsvRecord | None:
     """Parse one line (without its terminator).
 
@@ -153,11 +174,14 @@ def parse_csv_line(
         ``auto`` verifies a ``*HH`` suffix when present.
     max_abs_m : float
         Largest plausible absolute coordinate, metres.
+    skip_header : bool
+        Whether a header line (3 to 5 names, none a number) is skipped; when False it is
+        rejected as ``unexpected_header``.
 
     Returns
     -------
     CsvRecord or None
-        None for comments, blank and header lines.
+        None for comments, blank lines and (with ``skip_header``) header lines.
 
     Raises
     ------
@@ -179,8 +203,10 @@ def parse_csv_line(
     n = len(fields)
     if n not in (3, 4, 5):
         raise RecordError("bad_field_count", f"{n} fields")
-    if all(_HEADER_FIELD.fullmatch(f.strip()) for f in fields):
-        return None
+    if all(_is_name(f) for f in fields):
+        if skip_header:
+            return None
+        raise RecordError("unexpected_header", body.decode("ascii"))
     off = 0 if n == 3 else 1
     numeric = fields[: off + 3]
     if any("_" in f for f in numeric):  # float() accepts 1_000; our contract does not
@@ -239,6 +265,7 @@ class CsvDecoder:
         self.max_abs_m = max_abs_m
         self._framer = LineFramer(max_line)
         self._times = TimeGate()
+        self._header_expected = True  # until the header or the first data line of a connection
 
     OPTIONS = ("units", "checksum", "tracker", "max_line", "max_abs_m")
 
@@ -262,23 +289,32 @@ class CsvDecoder:
         for line in lines:
             try:
                 rec = parse_csv_line(
-                    line, scale=self.scale, checksum=self.checksum, max_abs_m=self.max_abs_m
+                    line,
+                    scale=self.scale,
+                    checksum=self.checksum,
+                    max_abs_m=self.max_abs_m,
+                    skip_header=False,
                 )
                 if rec is None:
                     continue
+                self._header_expected = False
                 tracker = rec.tracker or self.tracker
                 if rec.t is None:
                     t = self._times.host(tracker, t_read)
                 else:
                     t = self._times.device(tracker, rec.t)
             except RecordError as rej:
-                out.rejects.append(rej.reason)
+                if rej.reason == "unexpected_header" and self._header_expected:
+                    self._header_expected = False  # the one header line of this connection
+                else:
+                    out.rejects.append(rej.reason)
                 continue
             out.samples.append(Sample(t, rec.position, tracker))
         return out
 
     def flush(self, t_read: float) -> Decoded:
-        """Drop a partial line (after a disconnect): nothing else is pending."""
+        """Drop a partial line (after a disconnect) and expect a header line again."""
+        self._header_expected = True
         return Decoded(rejects=self._framer.reset())
 
     def setup_commands(self) -> list[bytes]:

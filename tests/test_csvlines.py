@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from adapters.csvlines import CsvDecoder, format_line, parse_csv_line, xor_checksum
 from adapters.framing import RecordError, decode_all
+from adapters.serialport import open_url
 from tests.fakes import (
     feed_checking_finite,
     pieces,
@@ -57,6 +58,10 @@ def test_units_round_trip(units, scale):
         (b"0.1,1,2,3*00", "bad_checksum"),
         (b"0.1,1,2,3*zz", "bad_checksum"),
         (b"0.1,\xff,2,3", "not_ascii"),
+        # numbers, never a header, however much they look like names
+        (b"nan,nan,nan", "non_finite"),
+        (b"NaN,NaN,NaN,NaN", "non_finite"),
+        (b"inf,INF,Infinity", "non_finite"),
     ],
 )
 def test_malformed_lines_name_their_reason(line, reason):
@@ -82,6 +87,37 @@ def test_tracker_ids_may_hold_underscores_and_dots():
 @pytest.mark.parametrize("line", [b"", b"   ", b"# comment", b"t,x,y,z", b"time, x, y, z, id"])
 def test_comments_blank_and_header_lines_are_skipped(line):
     assert parse_csv_line(line) is None
+
+
+def test_a_line_of_names_is_rejected_where_no_header_is_expected():
+    with pytest.raises(RecordError) as info:
+        parse_csv_line(b"ERR,NO,FIX", skip_header=False)
+    assert info.value.reason == "unexpected_header"
+
+
+def test_nan_lines_over_loop_are_counted_not_taken_for_headers():
+    src = open_url("loop://?protocol=csv")
+    try:
+        src.write(b"nan,nan,nan\nNaN,NaN,NaN,wand\n0.1,0.2,0.3\n")
+        assert next(iter(src)).position == (0.1, 0.2, 0.3)
+        # four fields are t,x,y,z: "wand" is a z that is not a number
+        assert src.stats.rejected == Counter(non_finite=1, not_numeric=1)
+        assert (src.stats.received, src.stats.good) == (3, 1)
+    finally:
+        src.close()
+
+
+def test_one_header_before_the_data_then_a_line_of_names_is_counted():
+    dec = CsvDecoder()
+    out = dec.feed(b"# boot\n\x8fnoise\nt,x,y,z\n0.1,1,2,3\nERR,NO,FIX\nt,x,y,z\n0.2,1,2,3\n", 0.0)
+    assert [s.t for s in out.samples] == [0.1, 0.2]
+    assert out.rejects == ["not_ascii", "unexpected_header", "unexpected_header"]
+    assert dec.feed(b"x,y,z\nERR,NO,FIX\n", 0.0).rejects == ["unexpected_header"] * 2
+    # a reconnection (the device may have rebooted): one header is expected again
+    dec.flush(0.0)
+    out = dec.feed(b"t,x,y,z\nt,x,y,z\n0.3,1,2,3\n", 0.0)
+    assert [s.t for s in out.samples] == [0.3]
+    assert out.rejects == ["unexpected_header"]
 
 
 def test_host_time_when_the_line_has_none_and_times_stay_increasing():
@@ -199,3 +235,16 @@ def test_pty_reconnects_after_the_device_disappears(tmp_path):
     assert src.stats.rejected == Counter(truncated=1)
     assert waits[:3] == [0.01, 0.02, 0.04]
     assert max(waits) == 0.04
+
+
+def test_pty_header_after_each_reconnect_is_skipped_a_mid_stream_one_counted(tmp_path):
+    first = [format_line(0.1 * k, (k, 0, 0)) for k in range(1, 11)]
+    second = b"".join(format_line(0.1 * k, (k, 0, 0)) for k in range(11, 21))
+    first[5:5] = [b"ERR,NO,FIX\r\n", b"nan,nan,nan,nan\r\n"]  # the marker is occluded
+    before = b"t,x,y,z\r\n" + b"".join(first)
+    after = b"# rebooted\r\nt,x,y,z\r\n" + second
+    samples, src, _ = reconnect_over_pty(tmp_path, "csv", before, after, 10, 20)
+    assert [s.position[0] for s in samples] == list(range(1, 21))
+    assert src.stats.reconnects == 1
+    assert src.stats.rejected == Counter(unexpected_header=1, non_finite=1)
+    assert src.stats.received == 22
