@@ -13,6 +13,8 @@ message (by name, or by frame id when names repeat) and a signal::
     x = { message = "TRK_POS_XY", signal = "PosX" }
     y = { message = "TRK_POS_XY", signal = "PosY", scale = 1.0 }   # per-axis scale
     z = { message = 785, signal = "PosZ" }                         # frame id also works
+    # an extended-id message by id: the DBC notation 0x80000000 | id (e.g. 2147484433 for
+    # extended 0x311), or the plain id when no standard message has the same number
     counter = { message = "TRK_POS_Z", signal = "Counter" }        # or a list, one per message
     scale_to_m = 1.0      # DBC physical unit -> metres, for every axis (e.g. 0.001 for mm)
     window = 0.05         # s; pairing window for split samples without a counter in every part
@@ -164,6 +166,7 @@ class Part:
     mux: int | None
     mux_signal: str | None
     axes: tuple[AxisSignal, ...]
+    extended: bool = False
     counter: str | None = None
     counter_modulo: int = 256
     valid: tuple[str, ...] = ()
@@ -197,23 +200,38 @@ class CanMapping:
 
     @property
     def frame_ids(self) -> frozenset[int]:
-        """The arbitration ids that carry mapped signals."""
+        """The arbitration ids that carry mapped signals (standard and extended alike)."""
         return frozenset(p.frame_id for p in self.parts)
+
+    @property
+    def frame_keys(self) -> frozenset[tuple[int, bool]]:
+        """The (arbitration id, is extended) pairs that carry mapped signals."""
+        return frozenset((p.frame_id, p.extended) for p in self.parts)
 
     @property
     def counted(self) -> bool:
         """True when every part carries a counter, so parts are matched by counter value."""
         return all(p.counter is not None for p in self.parts)
 
-    def message(self, frame_id: int) -> Message:
-        """The DBC message of a mapped frame id."""
-        return self.db.get_message_by_frame_id(frame_id)
+    def message(self, frame_id: int, extended: bool | None = None) -> Message:
+        """The DBC message of a mapped frame id.
+
+        Parameters
+        ----------
+        frame_id : int
+            Arbitration id, without the DBC's extended flag.
+        extended : bool, optional
+            Extended (29-bit) id; by default, the message of the mapped part with this id
+            (ids above 0x7FF are always extended).
+        """
+        if extended is None:
+            extended = any(p.extended for p in self.parts if p.frame_id == frame_id)
+        return self.db.get_message_by_frame_id(frame_id, force_extended_id=extended)
 
     def can_filters(self) -> list[dict[str, Any]]:
         """python-can receive filters that pass only the mapped ids."""
         filters = []
-        for frame_id in sorted(self.frame_ids):
-            extended = bool(self.message(frame_id).is_extended_frame)
+        for frame_id, extended in sorted(self.frame_keys):
             mask = 0x1FFFFFFF if extended else 0x7FF
             filters.append({"can_id": frame_id, "can_mask": mask, "extended": extended})
         return filters
@@ -225,20 +243,51 @@ def _find_message(db: Database, ref: object, where: str) -> Message:
     if isinstance(ref, str) and re.fullmatch(r"0[xX][0-9a-fA-F]+|\d+", ref):
         ref = int(ref, 0)
     if isinstance(ref, int):
-        try:
-            return db.get_message_by_frame_id(ref)
-        except KeyError:
-            raise ConfigError(
-                f"{where}.message: no message with frame id {ref} (0x{ref:X}) in the DBC"
-            ) from None
+        return _find_message_by_id(db, ref, where)
     same = [m for m in db.messages if m.name == ref]
     if not same:
         raise ConfigError(f"{where}.message: no message named {ref!r} in the DBC")
     if len(same) > 1:
-        ids = ", ".join(str(m.frame_id) for m in same)
+        ids = ", ".join(_id_text(m) for m in same)
         raise ConfigError(
             f"{where}.message: {ref!r} names several messages (frame ids {ids}); "
             "give the frame id instead"
+        )
+    return same[0]
+
+
+_EXTENDED_FLAG = 0x80000000  # the DBC marks an extended id by setting bit 31 of BO_'s id
+
+
+def _id_text(message: Message) -> str:
+    """A message's id as the DBC writes it: ``785``, or ``2147484433`` for extended 0x311."""
+    if message.is_extended_frame:
+        return str(message.frame_id | _EXTENDED_FLAG)
+    return str(message.frame_id)
+
+
+def _find_message_by_id(db: Database, ref: int, where: str) -> Message:
+    """The message of a frame id: ``ref`` with bit 31 set (DBC notation) is extended only;
+    a plain id matches a standard or an extended message, and must not match both."""
+    extended_only = bool(ref & _EXTENDED_FLAG)
+    frame_id = ref & ~_EXTENDED_FLAG
+    if not 0 <= frame_id <= 0x1FFFFFFF:
+        raise ConfigError(f"{where}.message: {ref} is not a CAN frame id (0..0x1FFFFFFF)")
+    same = [
+        m
+        for m in db.messages
+        if m.frame_id == frame_id and (m.is_extended_frame or not extended_only)
+    ]
+    if not same:
+        kind = "extended frame id" if extended_only else "frame id"
+        raise ConfigError(
+            f"{where}.message: no message with {kind} {frame_id} (0x{frame_id:X}) in the DBC"
+        )
+    if len(same) > 1:
+        names = ", ".join(f"{m.name!r} ({_id_text(m)})" for m in same)
+        raise ConfigError(
+            f"{where}.message: frame id {ref} names a standard and an extended message "
+            f"({names}); give the DBC id (0x80000000 | id for the extended one) or the name"
         )
     return same[0]
 
@@ -262,7 +311,7 @@ def _ref(db: Database, table: object, where: str) -> tuple[Message, Any, dict[st
     if signal is None:
         raise ConfigError(
             f"{where}.signal: signal {name!r} not found in message "
-            f"{message.name!r} (frame id {message.frame_id}) of the DBC"
+            f"{message.name!r} (frame id {_id_text(message)}) of the DBC"
         )
     return message, signal, dict(table)
 
@@ -305,7 +354,7 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
         raise ConfigError(f"can.map: missing axis {missing[0]!r} (need {', '.join(required)})")
     scale_to_m = _number(cfg.get("scale_to_m", 1.0), "can.map.scale_to_m", positive=True)
 
-    parts: dict[tuple[int, int | None], dict[str, Any]] = {}
+    parts: dict[tuple[int, bool, int | None], dict[str, Any]] = {}
     for axis in names:
         if axis not in cfg:
             continue
@@ -339,7 +388,7 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
         elif mux is not None:
             raise ConfigError(f"{where}.mux: signal {signal.name!r} is not multiplexed")
         part = parts.setdefault(
-            (message.frame_id, mux),
+            (message.frame_id, bool(message.is_extended_frame), mux),
             {
                 "message": message,
                 "mux": mux,
@@ -356,8 +405,8 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
     def parts_of(message: Message, signal: Any, where: str) -> list[dict[str, Any]]:
         hits = [
             p
-            for (fid, mux), p in parts.items()
-            if fid == message.frame_id
+            for (fid, extended, mux), p in parts.items()
+            if (fid, extended) == (message.frame_id, bool(message.is_extended_frame))
             and (not signal.multiplexer_ids or mux in signal.multiplexer_ids)
         ]
         if not hits:
@@ -398,6 +447,7 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
     built = tuple(
         Part(
             frame_id=p["message"].frame_id,
+            extended=bool(p["message"].is_extended_frame),
             message=p["message"].name,
             mux=p["mux"],
             mux_signal=p["mux_signal"],
@@ -574,10 +624,11 @@ class SampleAssembler:
         self.mapping = mapping
         self.frames = SourceStats()
         self.samples = SampleCounts()
-        self._by_id: dict[int, tuple[Message, list[tuple[int, Part]]]] = {}
+        self._by_id: dict[tuple[int, bool], tuple[Message, list[tuple[int, Part]]]] = {}
         for i, part in enumerate(mapping.parts):
-            msg = mapping.message(part.frame_id)
-            self._by_id.setdefault(part.frame_id, (msg, []))[1].append((i, part))
+            key = (part.frame_id, part.extended)
+            msg = mapping.message(*key)
+            self._by_id.setdefault(key, (msg, []))[1].append((i, part))
         self._counted = mapping.counted
         self._n_parts = len(mapping.parts)
         self._pending: _Pending | None = None
@@ -605,8 +656,8 @@ class SampleAssembler:
         if msg.is_remote_frame:
             self.frames.reject("remote_frame")
             return None
-        entry = self._by_id.get(msg.arbitration_id)
-        if entry is None or msg.is_extended_id != entry[0].is_extended_frame:
+        entry = self._by_id.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        if entry is None:
             self.frames.reject("unknown_id")
             return None
         message, parts = entry
@@ -771,7 +822,7 @@ def encode_sample(
         coords = dict(zip(CARTESIAN_AXES, sample.position, strict=True))
     frames = []
     for part in mapping.parts:
-        message = mapping.message(part.frame_id)
+        message = mapping.message(part.frame_id, part.extended)
         data: dict[str, float] = {}
         for sig in message.signals:
             if sig.multiplexer_ids and part.mux not in sig.multiplexer_ids:

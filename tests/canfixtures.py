@@ -50,6 +50,26 @@ SIG_VALTYPE_ 787 Y : 1;
 SIG_VALTYPE_ 787 Z : 1;
 """
 
+#: The tracker DBC plus TRK_POS_Z_EXT: a Z message on the *extended* id 0x311, the same number
+#: as the standard TRK_POS_Z (the DBC writes extended ids with bit 31 set: 0x80000311).
+EXTENDED_Z_DBC = TRACKER_DBC.replace(
+    "BA_DEF_ BO_",
+    """BO_ 2147484433 TRK_POS_Z_EXT: 8 TRK
+ SG_ PosZ : 0|32@1- (0.0001,0) [-214748.3648|214748.3647] "m" HOST
+ SG_ Counter : 32|8@1+ (1,0) [0|255] "" HOST
+BA_DEF_ BO_""",
+    1,
+)
+
+#: Split XY (standard 0x310) / Z (extended 0x311) mapping for EXTENDED_Z_DBC.
+EXTENDED_Z_MAP = """[can.map]
+x = { message = "TRK_POS_XY", signal = "PosX" }
+y = { message = "TRK_POS_XY", signal = "PosY" }
+z = { message = "TRK_POS_Z_EXT", signal = "PosZ" }
+counter = { message = "TRK_POS_Z_EXT", signal = "Counter" }
+window = 0.005
+"""
+
 #: Lines that make cantools 45 refuse the file (undefined frame id / undefined signal).
 ORPHAN_LINES = """VAL_ 999 Ghost 0 "off" 1 "on" ;
 VAL_ 785 NoSuchSignal 0 "a" 1 "b" ;

@@ -23,7 +23,14 @@ from adapters.canmap import encode_sample, load_mapping, raw_mapping
 from mlsstream.errors import ConfigError, SourceError
 from mlsstream.sample import Sample
 from mlsstream.sources import open_source
-from tests.canfixtures import MAPS, helix, write_tracker_files
+from tests.canfixtures import (
+    EXTENDED_Z_DBC,
+    EXTENDED_Z_MAP,
+    MAPS,
+    helix,
+    write_mapping_files,
+    write_tracker_files,
+)
 from tests.fakes_slcan import FakeSlcan
 
 QUANTUM = {
@@ -117,6 +124,28 @@ def test_receive_filters_pass_only_mapped_ids(tmp_path, vchannel):
             assert len(list(src)) == 5
         assert src.stats.rejected == expected
         assert src.bus is None
+
+
+def test_extended_id_below_0x7ff_opens_and_filters(tmp_path, vchannel):
+    """An extended-id message numbered <= 0x7FF: the source opens, its receive filter passes
+    the extended frames and not the standard ones of the same number."""
+    dbc, toml = write_mapping_files(tmp_path, EXTENDED_Z_DBC, EXTENDED_Z_MAP)
+    mapping = load_mapping(toml, dbc)
+    points = helix(5)
+    frames = encoded(mapping, points, spacing=0.001)
+    standard_z = [
+        can.Message(timestamp=f.timestamp, arbitration_id=0x311, is_extended_id=False, data=f.data)
+        for f in frames[1::2]
+    ]
+    with (
+        open_url(f"virtual/{vchannel}?map={toml}&dbc={dbc}&idle_timeout=0.3") as source,
+        sender(vchannel) as tx,
+    ):
+        for f in standard_z + frames:
+            tx.send(f)
+        samples = list(source)
+    check_round_trip(samples, points, "split")
+    assert source.stats.rejected == {}
 
 
 def test_fault_counts_on_the_virtual_bus(tmp_path, vchannel):

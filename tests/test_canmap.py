@@ -22,7 +22,15 @@ from adapters.canmap import (
 )
 from mlsstream.errors import ConfigError, InputError
 from mlsstream.sample import Sample
-from tests.canfixtures import MAPS, TRACKER_DBC, helix, write_tracker_files
+from tests.canfixtures import (
+    EXTENDED_Z_DBC,
+    EXTENDED_Z_MAP,
+    MAPS,
+    TRACKER_DBC,
+    helix,
+    write_mapping_files,
+    write_tracker_files,
+)
 
 
 def frames_for(mapping, points, *, spacing=0.0002, first_counter=0):
@@ -161,6 +169,55 @@ def test_duplicate_message_names_need_a_frame_id(tmp_path):
         mapping_from_dict(cfg, db)
     cfg["z"]["message"] = "0x311"
     assert mapping_from_dict(cfg, db).frame_ids == {784, 785}
+
+
+def test_extended_id_at_or_below_0x7ff_is_kept_apart_from_the_standard_id(tmp_path):
+    """Extended 0x311 next to standard 0x311: mapped by name it decodes, and only from
+    extended frames (cantools' lookup needs force_extended_id for ids <= 0x7FF)."""
+    dbc, toml = write_mapping_files(tmp_path, EXTENDED_Z_DBC, EXTENDED_Z_MAP)
+    mapping = load_mapping(toml, dbc)
+    asm = SampleAssembler(mapping)
+    points = helix(5)
+    frames = frames_for(mapping, points, spacing=0.001)
+    assert [f.is_extended_id for f in frames[:2]] == [False, True]
+    standard_z = can.Message(
+        timestamp=frames[1].timestamp,
+        arbitration_id=0x311,
+        is_extended_id=False,
+        data=bytes(frames[1].data),
+    )  # the standard TRK_POS_Z: not mapped here
+    samples = asm.feed_all([*frames[:1], standard_z, *frames[1:]])
+    assert len(samples) == len(points)
+    for s, (_, p) in zip(samples, points, strict=True):
+        assert s.position == pytest.approx(p, abs=1e-4)
+    assert asm.frames.rejected == {"unknown_id": 1}
+    assert mapping.frame_keys == {(0x310, False), (0x311, True)}
+    assert mapping.can_filters() == [
+        {"can_id": 0x310, "can_mask": 0x7FF, "extended": False},
+        {"can_id": 0x311, "can_mask": 0x1FFFFFFF, "extended": True},
+    ]
+
+
+def test_extended_message_by_frame_id(tmp_path):
+    db = load_dbc(write_mapping_files(tmp_path, EXTENDED_Z_DBC, EXTENDED_Z_MAP)[0])
+    xy = {
+        "x": {"message": "TRK_POS_XY", "signal": "PosX"},
+        "y": {"message": "TRK_POS_XY", "signal": "PosY"},
+    }
+    # the plain number names both: one line saying how to choose
+    with pytest.raises(ConfigError, match="names a standard and an extended message"):
+        mapping_from_dict({**xy, "z": {"message": 785, "signal": "PosZ"}}, db)
+    # the DBC notation (bit 31 set) names the extended message
+    for ref in (2147484433, "0x80000311"):
+        mapping = mapping_from_dict({**xy, "z": {"message": ref, "signal": "PosZ"}}, db)
+        assert mapping.frame_keys == {(0x310, False), (0x311, True)}
+    # ... and with only the extended message in the DBC, the plain number finds it
+    only_ext = TRACKER_DBC.replace("BO_ 785 TRK_POS_Z:", "BO_ 2147484433 TRK_POS_Z:")
+    db = load_dbc(write_mapping_files(tmp_path, only_ext, "")[0])
+    mapping = mapping_from_dict({**xy, "z": {"message": 785, "signal": "PosZ"}}, db)
+    assert mapping.frame_keys == {(0x310, False), (0x311, True)}
+    with pytest.raises(ConfigError, match="no message with extended frame id 784"):
+        mapping_from_dict({**xy, "z": {"message": 0x80000310, "signal": "PosZ"}}, db)
 
 
 # ------------------------------------------------------------------ raw layouts
