@@ -42,13 +42,19 @@ log options        ``speed`` (1 = original timing, 0 = as fast as possible),
 =================  ====================================================================
 
 Wire format: as described by the DBC and mapping, or the raw layouts of :mod:`adapters.canmap`.
-Frame accounting: :attr:`CanSource.stats` counts every frame: accepted (it decoded into a part of a
-sample), or rejected by reason: those of :class:`adapters.canmap.SampleAssembler`
-(``unknown_id``, ``truncated``, ``wrong_dlc``, ``error_frame``, ``counter_repeat``, ...) plus
-``malformed_frame`` (the interface could not parse what the device sent) and
-``other_channel`` (log frames of another bus); ``stats.reconnects`` counts reopened buses.
-:attr:`CanSource.samples` counts assembled samples: emitted, incomplete, counter gaps and
-the samples they imply were lost.
+Accounting, in two units kept apart:
+
+* :attr:`CanSource.frames` counts every frame: accepted (it decoded into a part of a
+  sample), or rejected by reason: those of :class:`adapters.canmap.SampleAssembler`
+  (``unknown_id``, ``truncated``, ``wrong_dlc``, ``error_frame``, ``counter_repeat``, ...) plus
+  ``malformed_frame`` (the interface could not parse what the device sent) and
+  ``other_channel`` (log frames of another bus); ``frames.reconnects`` counts reopened buses.
+* :attr:`CanSource.samples` counts assembled samples: ``received == emitted +
+  sum(rejected.values())``, rejected as ``incomplete`` or ``non_increasing_time``; apart
+  from that identity, counter gaps and the samples they imply were never assembled.
+* :attr:`CanSource.stats`, what the pipeline reports, counts records: every assembled
+  sample and every frame rejected before it joined one, so ``stats.good`` is the samples
+  yielded and ``stats.rejected`` holds the frame and the sample reasons.
 
 Requires the ``can`` extra (python-can, cantools, pymap3d); ``.mf4`` logs need ``mf4``.
 """
@@ -202,12 +208,18 @@ class CanSource:
 
     @property
     def stats(self) -> SourceStats:
+        """Record counters, a snapshot: samples emitted (``good``), frame and sample
+        rejections by reason, ``reconnects`` (see :attr:`SampleAssembler.stats`)."""
+        return self.assembler.stats
+
+    @property
+    def frames(self) -> SourceStats:
         """Frame counters (``received == good + sum(rejected)``) and ``reconnects``."""
         return self.assembler.frames
 
     @property
     def samples(self) -> SampleCounts:
-        """Sample counters: emitted, incomplete, counter gaps and implied losses."""
+        """Sample counters (``received == emitted + sum(rejected)``), counter gaps, losses."""
         return self.assembler.samples
 
     @property
@@ -243,7 +255,7 @@ class CanSource:
             closed=self._closed,
             sleep=self._sleep,
             errors=(can.CanError, OSError, ValueError),
-            stats=self.stats,
+            stats=self.frames,
             wait_first=True,
             on_failure=lambda err, delay: log.info(
                 "CAN bus still unavailable (%s); retrying in %.1f s", err, delay
@@ -274,7 +286,7 @@ class CanSource:
                     raise SourceError(f"CAN bus lost: {err}") from err
                 continue
             except (ValueError, IndexError):  # e.g. python-can's slcan parser on a garbled line
-                self.stats.reject("malformed_frame")
+                self.frames.reject("malformed_frame")
                 continue
             if msg is None:
                 if self.idle_timeout is not None and self._clock() - last > self.idle_timeout:
@@ -289,7 +301,7 @@ class CanSource:
         try:
             for msg in frames:
                 if self.channel is not None and str(msg.channel) != self.channel:
-                    self.stats.reject("other_channel")
+                    self.frames.reject("other_channel")
                     continue
                 sample = feed(msg, self._clock() if host else None)
                 if sample is not None:

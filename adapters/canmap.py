@@ -53,10 +53,11 @@ import math
 import re
 import struct
 import tomllib
+from collections import Counter
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Sample
@@ -571,7 +572,12 @@ def raw_mapping(layout: str, frame_id: int | None = None, *, tracker: str = "0")
 
 @dataclass
 class SampleCounts:
-    """What happened to assembled samples (frames are counted in :class:`SourceStats`).
+    """What happened to assembled samples (frames are counted separately, in a :class:`SourceStats`).
+
+    A sample is *assembled* once a frame starts it; it then ends emitted, or rejected under one
+    of :attr:`REASONS`, so ``received == emitted + sum(rejected.values())`` at all times (a
+    sample still waiting for its parts is in neither).  Without a counter in every part, the
+    pieces of one device sample that were not paired in time are separate incomplete samples.
 
     Attributes
     ----------
@@ -580,11 +586,17 @@ class SampleCounts:
     incomplete : int
         Samples abandoned because a part never arrived (counter changed, window expired,
         a part repeated before completion, or the stream ended).
-    counter_gaps, lost : int
-        Times the counter skipped, and the number of samples the skips imply were lost.
     non_increasing_time : int
         Complete samples dropped because their time did not increase.
+    counter_gaps, lost : int
+        Not part of the identity above: times the counter skipped values that no assembled
+        sample carried, and the number of such values, i.e. device samples never assembled
+        at all (their frames lost, or rejected and counted as frames).  Incomplete samples
+        without a counter value are taken to fill a gap before it counts as lost.
     """
+
+    #: The reasons a sample is rejected, each an attribute.
+    REASONS: ClassVar[tuple[str, ...]] = ("incomplete", "non_increasing_time")
 
     emitted: int = 0
     incomplete: int = 0
@@ -592,11 +604,28 @@ class SampleCounts:
     lost: int = 0
     non_increasing_time: int = 0
 
+    @property
+    def rejected(self) -> Counter[str]:
+        """Rejected samples by reason (reasons with a zero count left out)."""
+        return Counter({r: getattr(self, r) for r in self.REASONS if getattr(self, r)})
+
+    @property
+    def received(self) -> int:
+        """Samples assembled: ``emitted + sum(rejected.values())``."""
+        return self.emitted + sum(getattr(self, r) for r in self.REASONS)
+
+    def reject(self, reason: str) -> None:
+        """Count one rejected sample under ``reason``, one of :attr:`REASONS`."""
+        if reason not in self.REASONS:
+            raise ValueError(f"unknown sample rejection reason {reason!r}")
+        setattr(self, reason, getattr(self, reason) + 1)
+
 
 @dataclass
 class _Pending:
     t: float
     counter: int | None
+    counter_modulo: int = 256
     values: dict[str, float] = field(default_factory=dict)
     parts: set[int] = field(default_factory=set)
     device_t: float | None = None
@@ -609,7 +638,8 @@ class SampleAssembler:
     under one of ``error_frame``, ``remote_frame``, ``unknown_id``, ``truncated`` (shorter than
     the DBC length), ``wrong_dlc`` (longer), ``decode_error``, ``unmapped_mux``,
     ``non_finite``, ``invalid`` (a mapped validity signal is 0) or ``counter_repeat``.
-    ``samples`` counts the outcome of assembled samples.
+    ``samples`` (:class:`SampleCounts`) counts the outcome of assembled samples, and
+    :attr:`stats` combines both the way a source reports its records.
 
     Examples
     --------
@@ -633,12 +663,33 @@ class SampleAssembler:
         self._n_parts = len(mapping.parts)
         self._pending: _Pending | None = None
         self._last_counter: int | None = None
+        self._uncounted = 0  # samples without a counter value since the last one with
         self._last_t = -math.inf
         self._enu = None
         if mapping.geodetic:
             from adapters.geodesy import LocalENU
 
             self._enu = LocalENU(mapping.origin)
+
+    @property
+    def stats(self) -> SourceStats:
+        """A snapshot of the records in the sense of :class:`mlsstream.sources.SourceStats`.
+
+        A record is an assembled sample or a frame rejected before it joined one:
+        ``good`` is the samples emitted, ``rejected`` the frame rejections plus the sample
+        rejections by reason (``incomplete``, ``non_increasing_time``, ...), so ``received ==
+        good + sum(rejected.values())`` and ``good`` equals the samples returned.  Frames
+        accepted into a sample are not records of their own (see :attr:`frames`).
+        """
+        rejected = Counter(dict(self.frames.rejected))  # dict(): one atomic copy
+        rejected.update(self.samples.rejected)
+        good = self.samples.emitted
+        return SourceStats(
+            received=good + sum(rejected.values()),
+            good=good,
+            rejected=rejected,
+            reconnects=self.frames.reconnects,
+        )
 
     def feed(self, msg: can.Message, t: float | None = None) -> Sample | None:
         """Account for one frame; return a sample when it completes one.
@@ -725,26 +776,20 @@ class SampleAssembler:
         pend.parts.add(index)
         pend.values.update(coords)
         if counter is not None:
-            pend.counter = counter
+            pend.counter, pend.counter_modulo = counter, part.counter_modulo
         if part.timestamp is not None:
             pend.device_t = float(values[part.timestamp]) * part.timestamp_scale
         if len(pend.parts) < self._n_parts:
             return None
         self._pending = None
-        return self._emit(pend, part)
+        return self._emit(pend)
 
-    def _emit(self, pend: _Pending, part: Part) -> Sample | None:
+    def _emit(self, pend: _Pending) -> Sample | None:
         t = pend.t if pend.device_t is None else pend.device_t
+        self._sequence(pend)
         if t <= self._last_t:
-            self.samples.non_increasing_time += 1
+            self.samples.reject("non_increasing_time")
             return None
-        if pend.counter is not None:
-            if self._last_counter is not None:
-                gap = (pend.counter - self._last_counter) % part.counter_modulo
-                if gap > 1:
-                    self.samples.counter_gaps += 1
-                    self.samples.lost += gap - 1
-            self._last_counter = pend.counter
         self._last_t = t
         v = pend.values
         if self._enu is not None:
@@ -754,9 +799,26 @@ class SampleAssembler:
         self.samples.emitted += 1
         return Sample(t, position, tracker=self.mapping.tracker)
 
+    def _sequence(self, pend: _Pending) -> None:
+        """Follow the counter through every assembled sample (emitted or not), so that only
+        values no sample carried count as lost."""
+        if pend.counter is None:
+            self._uncounted += 1
+            return
+        if self._last_counter is not None:
+            gap = (pend.counter - self._last_counter) % pend.counter_modulo
+            missing = gap - 1 - self._uncounted
+            if missing > 0:
+                self.samples.counter_gaps += 1
+                self.samples.lost += missing
+        self._last_counter = pend.counter
+        self._uncounted = 0
+
     def _abandon(self) -> None:
-        self._pending = None
-        self.samples.incomplete += 1
+        pend, self._pending = self._pending, None
+        self.samples.reject("incomplete")
+        if pend is not None:
+            self._sequence(pend)
 
     def flush(self) -> None:
         """End of stream: count a pending partial sample as incomplete."""

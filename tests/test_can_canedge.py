@@ -52,7 +52,7 @@ def test_canedge_positions_form_the_described_drive(capture):
     samples = list(source)
 
     # SOURCE.md: 7611 data frames, 346 position fixes at about 1 Hz over 359 s
-    assert source.stats.received == 7611
+    assert source.frames.received == 7611
     assert len(samples) == 346
     assert source.samples.incomplete == 0
     t = np.array([s.t for s in samples])

@@ -102,7 +102,8 @@ def test_virtual_bus_round_trip(tmp_path, vchannel, layout):
         samples = list(source)
     # preserved frame timestamps stand in for hardware receive stamps: they become sample times
     check_round_trip(samples, points, layout)
-    assert source.stats.good == source.stats.received == len(points) * len(mapping.parts)
+    assert source.frames.good == source.frames.received == len(points) * len(mapping.parts)
+    assert source.stats.good == source.stats.received == source.samples.emitted == len(points)
 
 
 def test_receive_filters_pass_only_mapped_ids(tmp_path, vchannel):
@@ -198,7 +199,7 @@ def test_fault_counts_on_the_virtual_bus(tmp_path, vchannel):
     }
     assert source.samples.counter_gaps == 1
     assert source.samples.lost == 2
-    assert source.stats.received == len(frames)
+    assert source.frames.received == len(frames)
 
 
 def test_host_time_uses_the_injected_monotonic_clock(vchannel):

@@ -126,6 +126,33 @@ def test_speed_zero_never_sleeps_and_max_gap_caps_pauses(tmp_path, rng):
     assert samples[10].t - samples[9].t > 3600  # sample times keep the recorded clock
 
 
+def test_pipeline_accounts_for_samples_the_assembler_drops(tmp_path):
+    """can_run.py: 10 split samples (19 frames: one Z lost, one sample stamped in the past)
+    through ``mlsstream.pipeline.run``: the two dropped samples are in its rejected counts."""
+    from mlsstream.pipeline import PassThroughSmoother, run
+    from mlsstream.sinks import CallbackSink
+
+    dbc, toml = write_tracker_files(tmp_path, "split")
+    mapping = load_mapping(toml, dbc)
+    frames = []
+    for k, (t, p) in enumerate(helix(10)):
+        part = encode_sample(mapping, Sample(t, p), counter=k)
+        for f in part:
+            f.timestamp = 999.0 if k == 7 else t  # sample 7 stamped in the past
+        frames += part[:1] if k == 4 else part  # the Z frame of sample 4 lost on the bus
+    path = write_log(tmp_path / "faults.log", frames)
+    source = open_url(f"log:{path}?map={toml}&dbc={dbc}&speed=0")
+    got = []
+    stats = run(source, PassThroughSmoother(), [CallbackSink(got.append)])
+    assert len(got) == stats.emitted == 8
+    assert stats.rejected == {"incomplete": 1, "non_increasing_time": 1}
+    assert stats.received == 10
+    assert stats.balanced
+    assert "received 10 = emitted 8 + rejected 2" in stats.summary()
+    assert source.frames.received == source.frames.good == 19
+    assert source.samples.received == 10
+
+
 def test_paced_rejects_bad_arguments():
     with pytest.raises(ConfigError, match="speed must be >= 0"):
         paced([], -1.0)

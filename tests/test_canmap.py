@@ -366,8 +366,10 @@ def test_window_pairing_without_counter_in_every_part(tmp_path):
     ]
     # XY2 expired, Z2 replaced by Z3, Z3 expired before XY4, first XY6 replaced by the second
     assert asm.samples.incomplete == 4
-    assert asm.samples.counter_gaps == 1
-    assert asm.samples.lost == 2
+    # counters 2 and 3 arrived (in incomplete samples): no counter value went missing
+    assert asm.samples.counter_gaps == 0
+    assert asm.samples.lost == 0
+    assert asm.samples.received == asm.samples.emitted + asm.samples.incomplete == 12
     assert asm.frames.rejected == {}
 
 
@@ -393,6 +395,68 @@ def test_time_must_increase():
     asm = SampleAssembler(mapping)
     assert len(asm.feed_all(frames)) == 4
     assert asm.samples.non_increasing_time == 1
+
+
+def assert_accounted(asm, yielded):
+    """Both identities, and the records view matches what was yielded."""
+    frames, samples, stats = asm.frames, asm.samples, asm.stats
+    assert frames.received == frames.good + sum(frames.rejected.values())
+    assert samples.received == samples.emitted + sum(samples.rejected.values())
+    assert stats.good == samples.emitted == len(yielded)
+    assert stats.received == stats.good + sum(stats.rejected.values())
+    assert stats.rejected == frames.rejected + samples.rejected
+
+
+def test_dropped_samples_are_counted_as_samples_and_records(tmp_path):
+    """can_run.py: 10 split samples, one Z frame lost, one sample stamped in the past."""
+    dbc, toml = write_tracker_files(tmp_path, "split")
+    mapping = load_mapping(toml, dbc)
+    by_sample = [frames_for(mapping, [p], first_counter=i) for i, p in enumerate(helix(10))]
+    del by_sample[4][1]  # the Z frame of sample 4 never arrives
+    for f in by_sample[7]:
+        f.timestamp -= 1.0  # sample 7 stamped in the past
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all([f for fs in by_sample for f in fs])
+    assert len(samples) == 8
+    assert asm.samples.lost == 0  # sample 4 was assembled (incomplete): not lost as well
+    assert asm.samples.rejected == {"incomplete": 1, "non_increasing_time": 1}
+    assert asm.samples.received == 10
+    assert asm.frames.received == asm.frames.good == 19
+    assert asm.stats.rejected == {"incomplete": 1, "non_increasing_time": 1}
+    assert asm.stats.received == 10
+    assert_accounted(asm, samples)
+
+
+def test_a_dropped_sample_is_not_also_counted_lost():
+    """can_cnt.py: counters 1..5, sample 3 stamped backwards: 4 emitted + 1 rejected = 5."""
+    mapping = raw_mapping("int16mm")
+    sent = [(1, 1.0), (2, 2.0), (3, 1.5), (4, 4.0), (5, 5.0)]
+    frames = [encode_sample(mapping, Sample(t, (0.1, 0.2, 0.3)), counter=c)[0] for c, t in sent]
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all(frames)
+    assert asm.samples.emitted == 4
+    assert asm.samples.non_increasing_time == 1
+    assert (asm.samples.counter_gaps, asm.samples.lost) == (0, 0)
+    assert asm.samples.received == len(sent)
+    assert_accounted(asm, samples)
+
+
+def test_counter_gaps_count_only_samples_never_assembled(tmp_path):
+    dbc, toml = write_tracker_files(tmp_path, "split")  # counter in the Z part only
+    mapping = load_mapping(toml, dbc)
+    by_sample = [
+        frames_for(mapping, [p], spacing=0.001, first_counter=i) for i, p in enumerate(helix(12))
+    ]
+    by_sample[3][1].data = by_sample[3][1].data[:4]  # Z3 truncated: XY3 becomes incomplete
+    del by_sample[6:8]  # samples 6 and 7 lost entirely
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all([f for fs in by_sample for f in fs])
+    assert len(samples) == 9
+    # the gap 2 -> 4 is XY3, counted incomplete; only the gap 5 -> 8 is lost
+    assert (asm.samples.counter_gaps, asm.samples.lost) == (1, 2)
+    assert asm.frames.rejected == {"truncated": 1}
+    assert asm.samples.rejected == {"incomplete": 1}
+    assert_accounted(asm, samples)
 
 
 # ------------------------------------------------------------------ geodetic

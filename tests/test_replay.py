@@ -97,6 +97,24 @@ def test_loop_shifts_later_passes_so_time_keeps_increasing():
     assert source.stats.good == 9
 
 
+def test_looped_can_log_counts_samples_not_frames(tmp_path):
+    """replay_can.py: a CAN log of 10 samples in 2 frames each, replayed twice, counts 20
+    records, the samples yielded (the first pass used to count its 20 frames)."""
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    from adapters.recordings import write_recording
+    from tests.canfixtures import write_tracker_files
+
+    dbc, toml = write_tracker_files(tmp_path, "split")
+    path = tmp_path / "r.log"
+    write_recording(path, [Sample(0.01 * k, (0.1 * k, 0, 0)) for k in range(10)],
+                    map=str(toml), dbc=str(dbc))
+    source = open_url(f"{path}?speed=0&loop=2&map={toml}&dbc={dbc}")
+    assert source.stats.good == source.stats.received == 10
+    assert len(list(source)) == 20
+    assert source.stats.good == source.stats.received == 20
+
+
 def test_close_wakes_a_long_sleep():
     source = RecordingSource(_rows([0.0, 1000.0]), speed=1.0)
     got = []
