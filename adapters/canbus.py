@@ -50,7 +50,8 @@ Accounting, in two units kept apart:
   ``malformed_frame`` (the interface could not parse what the device sent) and
   ``other_channel`` (log frames of another bus); ``frames.reconnects`` counts reopened buses.
 * :attr:`CanSource.samples` counts assembled samples: ``received == emitted +
-  sum(rejected.values())``, rejected as ``incomplete`` or ``non_increasing_time``; apart
+  sum(rejected.values())``, rejected as ``incomplete``, ``non_increasing_time`` or
+  ``non_finite`` (a NaN or infinite sample time); apart
   from that identity, counter gaps and the samples they imply were never assembled.
 * :attr:`CanSource.stats`, what the pipeline reports, counts records: every assembled
   sample and every frame rejected before it joined one, so ``stats.good`` is the samples

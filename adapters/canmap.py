@@ -59,6 +59,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from adapters.framing import RecordError, TimeGate
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Sample
 from mlsstream.sources import SourceStats
@@ -588,6 +589,9 @@ class SampleCounts:
         a part repeated before completion, or the stream ended).
     non_increasing_time : int
         Complete samples dropped because their time did not increase.
+    non_finite : int
+        Complete samples dropped because their time (device timestamp signal, or frame
+        time) is NaN or infinite; they leave the ordering check untouched.
     counter_gaps, lost : int
         Not part of the identity above: times the counter skipped values that no assembled
         sample carried, and the number of such values, i.e. device samples never assembled
@@ -596,13 +600,14 @@ class SampleCounts:
     """
 
     #: The reasons a sample is rejected, each an attribute.
-    REASONS: ClassVar[tuple[str, ...]] = ("incomplete", "non_increasing_time")
+    REASONS: ClassVar[tuple[str, ...]] = ("incomplete", "non_increasing_time", "non_finite")
 
     emitted: int = 0
     incomplete: int = 0
     counter_gaps: int = 0
     lost: int = 0
     non_increasing_time: int = 0
+    non_finite: int = 0
 
     @property
     def rejected(self) -> Counter[str]:
@@ -664,7 +669,7 @@ class SampleAssembler:
         self._pending: _Pending | None = None
         self._last_counter: int | None = None
         self._uncounted = 0  # samples without a counter value since the last one with
-        self._last_t = -math.inf
+        self._times = TimeGate()
         self._enu = None
         if mapping.geodetic:
             from adapters.geodesy import LocalENU
@@ -787,10 +792,11 @@ class SampleAssembler:
     def _emit(self, pend: _Pending) -> Sample | None:
         t = pend.t if pend.device_t is None else pend.device_t
         self._sequence(pend)
-        if t <= self._last_t:
-            self.samples.reject("non_increasing_time")
+        try:
+            t = self._times.device(self.mapping.tracker, t)
+        except RecordError as rej:  # non_finite or non_increasing_time
+            self.samples.reject(rej.reason)
             return None
-        self._last_t = t
         v = pend.values
         if self._enu is not None:
             position = self._enu.to_enu(v["lat"], v["lon"], v.get("alt", 0.0))

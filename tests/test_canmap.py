@@ -397,6 +397,53 @@ def test_time_must_increase():
     assert asm.samples.non_increasing_time == 1
 
 
+#: CAN FD x, y, z and a device time T, all float32 (the reviewer's flt.toml).
+FLOAT_TIME_DBC = """VERSION ""
+NS_ :
+    SIG_VALTYPE_
+BS_:
+BU_: TRK HOST
+BO_ 787 TRK_FLT: 16 TRK
+ SG_ X : 0|32@1- (1,0) [0|0] "m" HOST
+ SG_ Y : 32|32@1- (1,0) [0|0] "m" HOST
+ SG_ Z : 64|32@1- (1,0) [0|0] "m" HOST
+ SG_ T : 96|32@1- (1,0) [0|0] "s" HOST
+BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";
+BA_DEF_DEF_ "VFrameFormat" "StandardCAN";
+BA_ "VFrameFormat" BO_ 787 14;
+SIG_VALTYPE_ 787 X : 1;
+SIG_VALTYPE_ 787 Y : 1;
+SIG_VALTYPE_ 787 Z : 1;
+SIG_VALTYPE_ 787 T : 1;
+"""
+
+FLOAT_TIME_MAP = """[can.map]
+x = { message = "TRK_FLT", signal = "X" }
+y = { message = "TRK_FLT", signal = "Y" }
+z = { message = "TRK_FLT", signal = "Z" }
+timestamp = { message = "TRK_FLT", signal = "T" }
+"""
+
+
+def float_time_frame(mapping, t, x=0.1):
+    message = mapping.message(787)
+    data = message.encode({"X": x, "Y": 0.0, "Z": 0.0, "T": t})
+    return can.Message(
+        timestamp=0.0, arbitration_id=787, is_extended_id=False, is_fd=True, data=data
+    )
+
+
+def test_non_finite_device_time_is_rejected_and_leaves_the_order_check_alone(tmp_path):
+    dbc, toml = write_mapping_files(tmp_path, FLOAT_TIME_DBC, FLOAT_TIME_MAP)
+    mapping = load_mapping(toml, dbc)
+    asm = SampleAssembler(mapping)
+    times = (1.0, 2.0, math.nan, 1.5, 0.5, math.inf, 3.0, -math.inf, 4.0)
+    out = [asm.feed(float_time_frame(mapping, t)) for t in times]
+    assert [s and s.t for s in out] == [1.0, 2.0, None, None, None, None, 3.0, None, 4.0]
+    assert asm.samples.rejected == {"non_finite": 3, "non_increasing_time": 2}
+    assert_accounted(asm, [s for s in out if s])
+
+
 def assert_accounted(asm, yielded):
     """Both identities, and the records view matches what was yielded."""
     frames, samples, stats = asm.frames, asm.samples, asm.stats
