@@ -22,6 +22,8 @@ CHANNEL is everything after the first ``/`` (so ``slcan//dev/ttyACM0`` is the de
 ``id``             raw layout frame id, e.g. ``0x310`` (defaults: 0x310 / 0x313)
 ``tracker``        tracker id of the samples (default: the mapping's, else ``0``)
 ``window``         s, pairing window for split samples without counters (overrides map)
+``max_abs_m``      m, largest plausible coordinate (overrides map; default 1e5): samples
+                   beyond it are rejected as ``out_of_range``
 ``time``           ``auto`` (default): ``host`` for interfaces that python-can stamps in
                    software with ``time.time()`` (slcan, iscan, robotell, cantact,
                    udp_multicast), else ``frame``; ``frame``: the frame's timestamp, i.e. the
@@ -50,8 +52,9 @@ Accounting, in two units kept apart:
   ``malformed_frame`` (the interface could not parse what the device sent) and
   ``other_channel`` (log frames of another bus); ``frames.reconnects`` counts reopened buses.
 * :attr:`CanSource.samples` counts assembled samples: ``received == emitted +
-  sum(rejected.values())``, rejected as ``incomplete``, ``non_increasing_time`` or
-  ``non_finite`` (a NaN or infinite sample time); apart
+  sum(rejected.values())``, rejected as ``incomplete``, ``out_of_range`` (beyond
+  ``max_abs_m``, or an impossible latitude/longitude), ``non_finite`` (a NaN or infinite
+  sample time) or ``non_increasing_time``; apart
   from that identity, counter gaps and the samples they imply were never assembled.
 * :attr:`CanSource.stats`, what the pipeline reports, counts records: every assembled
   sample and every frame rejected before it joined one, so ``stats.good`` is the samples
@@ -63,6 +66,7 @@ Requires the ``can`` extra (python-can, cantools, pymap3d); ``.mf4`` logs need `
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -126,6 +130,7 @@ OUR_OPTIONS = (
     "id",
     "tracker",
     "window",
+    "max_abs_m",
     "time",
     "filters",
     "reconnect",
@@ -374,12 +379,13 @@ def _float(options: dict[str, str], name: str) -> float | None:
 def mapping_from_options(options: Mapping[str, str]) -> CanMapping:
     """The mapping that URL options name: ``map`` (and ``dbc``), or ``raw`` (and ``id``).
 
-    ``tracker`` and ``window`` (seconds) override the mapping's own values.
+    ``tracker``, ``window`` (seconds) and ``max_abs_m`` (metres) override the mapping's own
+    values.
 
     Raises
     ------
     ConfigError
-        Neither or both of ``map`` and ``raw``, or a bad ``id`` or ``window``.
+        Neither or both of ``map`` and ``raw``, or a bad ``id``, ``window`` or ``max_abs_m``.
     InputError
         The mapping or DBC file is missing or unreadable.
     """
@@ -400,11 +406,17 @@ def mapping_from_options(options: Mapping[str, str]) -> CanMapping:
     else:
         raise ConfigError("CAN source needs map=MAP.toml (with a DBC) or raw=int16mm|float32")
     window = _float(options, "window")
-    if tracker is not None or window is not None:
-        if window is not None and not window > 0:
-            raise ConfigError(f"window must be positive seconds, got {window}")
+    max_abs_m = _float(options, "max_abs_m")
+    if window is not None and not window > 0:
+        raise ConfigError(f"window must be positive seconds, got {window}")
+    if max_abs_m is not None and not 0 < max_abs_m < math.inf:
+        raise ConfigError(f"max_abs_m must be positive finite metres, got {max_abs_m}")
+    if tracker is not None or window is not None or max_abs_m is not None:
         mapping = replace(
-            mapping, tracker=tracker or mapping.tracker, window=window or mapping.window
+            mapping,
+            tracker=tracker or mapping.tracker,
+            window=window or mapping.window,
+            max_abs_m=max_abs_m or mapping.max_abs_m,
         )
     return mapping
 

@@ -19,6 +19,7 @@ message (by name, or by frame id when names repeat) and a signal::
     scale_to_m = 1.0      # DBC physical unit -> metres, for every axis (e.g. 0.001 for mm)
     window = 0.05         # s; pairing window for split samples without a counter in every part
     tracker = "0"
+    max_abs_m = 1e5       # m; samples with a larger coordinate are rejected as out_of_range
     # optional:
     # timestamp = { message = "TRK_POS_FD", signal = "TimeUs", scale = 1e-6 }  # device time, s
     # valid = { message = "gnss_pos", signal = "PositionValid" }  # frames with 0 are rejected
@@ -28,7 +29,9 @@ message (by name, or by frame id when names repeat) and a signal::
 Geodetic sources use ``lat``, ``lon`` and optionally ``alt`` instead of ``x``, ``y``, ``z``
 (physical values in degrees and metres after ``scale``), plus an optional fixed
 ``origin = [lat_deg, lon_deg, height_m]``; they are converted to local east-north-up metres
-about the first fix by :class:`adapters.geodesy.LocalENU`.
+about the first fix by :class:`adapters.geodesy.LocalENU`.  A fix with ``|lat| > 90`` or
+``|lon| > 180`` (such as the "not available" raw value 0x7FFFFFFF at 1e-7 deg) is rejected
+as ``out_of_range`` and never becomes the origin.
 
 Assembly
 --------
@@ -36,6 +39,9 @@ Each mapped (message, multiplexer value) is a *part*.  A sample is emitted once 
 arrived: matched by counter value when every part carries a counter, otherwise within
 ``window`` seconds of the first part.  A sample that never completes is counted ``incomplete``.
 Its time is the device ``timestamp`` signal when mapped, else the timestamp of its first frame.
+A complete sample is then rejected as ``out_of_range`` (a coordinate beyond ``max_abs_m``
+metres, as in the serial adapters, or a latitude/longitude beyond +-90/+-180 degrees),
+``non_finite`` (a NaN or infinite time) or ``non_increasing_time``.
 
 Raw layouts (no DBC), see :func:`raw_mapping`
 ---------------------------------------------
@@ -59,7 +65,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from adapters.framing import RecordError, TimeGate
+from adapters.framing import RecordError, TimeGate, check_position
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Sample
 from mlsstream.sources import SourceStats
@@ -76,12 +82,15 @@ log = logging.getLogger(__name__)
 CARTESIAN_AXES = ("x", "y", "z")
 GEODETIC_AXES = ("lat", "lon", "alt")
 
+#: Default largest plausible coordinate in metres (the ``max_abs_m`` of the serial adapters).
+MAX_ABS_M = 1e5
+
 #: Raw layout names accepted by :func:`raw_mapping`, with their default frame ids.
 RAW_LAYOUTS = {"int16mm": 0x310, "float32": 0x313}
 
 _MAP_KEYS = {
     "dbc", "x", "y", "z", "lat", "lon", "alt", "counter", "scale_to_m", "window", "tracker",
-    "timestamp", "valid", "origin",
+    "timestamp", "valid", "origin", "max_abs_m",
 }  # fmt: skip
 _REF_KEYS = {"message", "signal", "scale", "mux"}
 
@@ -190,6 +199,9 @@ class CanMapping:
         Axes are ``lat``/``lon``/``alt`` (degrees, degrees, metres), converted to ENU.
     window : float
         Seconds within which the parts of a sample without a counter must arrive.
+    max_abs_m : float
+        Largest plausible coordinate in metres (altitude for geodetic mappings); samples
+        beyond it are rejected as ``out_of_range``.
     """
 
     db: Database
@@ -199,6 +211,7 @@ class CanMapping:
     window: float = 0.05
     tracker: str = "0"
     description: str = ""
+    max_abs_m: float = MAX_ABS_M
 
     @property
     def frame_ids(self) -> frozenset[int]:
@@ -444,7 +457,12 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
                 f"can.map.origin must be [lat_deg, lon_deg, height_m], got {origin!r}"
             )
         origin = tuple(_number(v, "can.map.origin") for v in origin)
+        if abs(origin[0]) > 90 or abs(origin[1]) > 180:
+            raise ConfigError(
+                f"can.map.origin needs |lat| <= 90 and |lon| <= 180 degrees, got {list(origin)}"
+            )
     window = _number(cfg.get("window", 0.05), "can.map.window", positive=True)
+    max_abs_m = _number(cfg.get("max_abs_m", MAX_ABS_M), "can.map.max_abs_m", positive=True)
     tracker = str(cfg.get("tracker", "0"))
     built = tuple(
         Part(
@@ -470,6 +488,7 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
         window=window,
         tracker=tracker,
         description=description,
+        max_abs_m=max_abs_m,
     )
 
 
@@ -592,6 +611,10 @@ class SampleCounts:
     non_finite : int
         Complete samples dropped because their time (device timestamp signal, or frame
         time) is NaN or infinite; they leave the ordering check untouched.
+    out_of_range : int
+        Complete samples dropped because a coordinate is beyond ``max_abs_m`` metres, or a
+        latitude/longitude beyond +-90/+-180 degrees; they leave the ordering check and
+        the ENU origin untouched.
     counter_gaps, lost : int
         Not part of the identity above: times the counter skipped values that no assembled
         sample carried, and the number of such values, i.e. device samples never assembled
@@ -600,7 +623,9 @@ class SampleCounts:
     """
 
     #: The reasons a sample is rejected, each an attribute.
-    REASONS: ClassVar[tuple[str, ...]] = ("incomplete", "non_increasing_time", "non_finite")
+    REASONS: ClassVar[tuple[str, ...]] = (
+        "incomplete", "non_increasing_time", "non_finite", "out_of_range",
+    )  # fmt: skip
 
     emitted: int = 0
     incomplete: int = 0
@@ -608,6 +633,7 @@ class SampleCounts:
     lost: int = 0
     non_increasing_time: int = 0
     non_finite: int = 0
+    out_of_range: int = 0
 
     @property
     def rejected(self) -> Counter[str]:
@@ -792,18 +818,30 @@ class SampleAssembler:
     def _emit(self, pend: _Pending) -> Sample | None:
         t = pend.t if pend.device_t is None else pend.device_t
         self._sequence(pend)
+        v = pend.values
         try:
+            self._check_range(v)
             t = self._times.device(self.mapping.tracker, t)
-        except RecordError as rej:  # non_finite or non_increasing_time
+        except RecordError as rej:  # out_of_range, non_finite or non_increasing_time
             self.samples.reject(rej.reason)
             return None
-        v = pend.values
         if self._enu is not None:
             position = self._enu.to_enu(v["lat"], v["lon"], v.get("alt", 0.0))
         else:
             position = (v["x"], v["y"], v["z"])
         self.samples.emitted += 1
         return Sample(t, position, tracker=self.mapping.tracker)
+
+    def _check_range(self, v: dict[str, float]) -> None:
+        """Raise ``RecordError("out_of_range")`` for an implausible sample (before the ENU
+        conversion, so that a bad fix never becomes the origin)."""
+        limit = self.mapping.max_abs_m
+        if self._enu is None:
+            check_position((v["x"], v["y"], v["z"]), limit)
+            return
+        lat, lon, alt = v["lat"], v["lon"], v.get("alt", 0.0)
+        if abs(lat) > 90.0 or abs(lon) > 180.0 or abs(alt) > limit:
+            raise RecordError("out_of_range", f"lat {lat}, lon {lon}, alt {alt}")
 
     def _sequence(self, pend: _Pending) -> None:
         """Follow the counter through every assembled sample (emitted or not), so that only

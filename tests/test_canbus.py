@@ -244,6 +244,8 @@ def test_registry_opens_can_urls(vchannel):
         ("virtual/x?raw=int16mm&time=gps", "time must be 'auto', 'frame' or 'host'"),
         ("virtual/x?raw=int16mm&filters=maybe", "filters must be 0 or 1"),
         ("virtual/x?raw=int16mm&window=-2", "window must be positive"),
+        ("virtual/x?raw=int16mm&max_abs_m=0", "max_abs_m must be positive"),
+        ("virtual/x?raw=int16mm&max_abs_m=inf", "max_abs_m must be positive"),
         ("virtual?raw=int16mm", "INTERFACE/CHANNEL"),
         ("nosuchiface/0?raw=int16mm", "CAN interface 'nosuchiface'"),
         ("log:x.log?raw=int16mm&bitrate=5", "unknown CAN option 'bitrate'"),
@@ -255,6 +257,19 @@ def test_bad_urls_name_the_option(spec, fragment):
     with pytest.raises(ConfigError) as err:
         open_url(spec).close()
     assert fragment in str(err.value)
+
+
+def test_max_abs_m_option_rejects_far_positions(tmp_path):
+    path = tmp_path / "far.log"
+    mapping = raw_mapping("float32")
+    with can.Logger(str(path)) as log:
+        for t, x in enumerate([1.0, 25.0, 3e38, 2.0]):
+            log.on_message_received(encode_sample(mapping, Sample(float(t), (x, 0.0, 0.0)))[0])
+    for option, kept in (("", [1.0, 25.0, 2.0]), ("&max_abs_m=20", [1.0, 2.0])):
+        with open_url(f"log:{path}?raw=float32&speed=0{option}") as source:
+            assert [s.position[0] for s in source] == kept
+        assert source.stats.rejected == {"out_of_range": 4 - len(kept)}
+        assert source.stats.received == 4
 
 
 def test_missing_signal_is_a_config_error_at_start(tmp_path):

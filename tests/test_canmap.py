@@ -444,6 +444,85 @@ def test_non_finite_device_time_is_rejected_and_leaves_the_order_check_alone(tmp
     assert_accounted(asm, [s for s in out if s])
 
 
+def test_positions_beyond_max_abs_m_are_out_of_range(tmp_path):
+    mapping = raw_mapping("float32")
+
+    def frame(t, x):
+        return can.Message(
+            timestamp=t,
+            arbitration_id=0x313,
+            is_extended_id=False,
+            is_fd=True,
+            data=struct.pack("<fff", x, 0.0, 0.0),
+        )
+
+    asm = SampleAssembler(mapping)
+    xs = [1.0, 3e38, 99_999.0, -1.5e5, 2.0]
+    out = [asm.feed(frame(t, x)) for t, x in enumerate(xs)]
+    assert [s and s.position[0] for s in out] == [1.0, None, 99_999.0, None, 2.0]
+    assert asm.samples.rejected == {"out_of_range": 2}
+    assert_accounted(asm, [s for s in out if s])
+    assert mapping.max_abs_m == 1e5  # the serial adapters' default
+    db = load_dbc(write_mapping_files(tmp_path, FLOAT_TIME_DBC, FLOAT_TIME_MAP)[0])
+    axes = {a: {"message": "TRK_FLT", "signal": a.upper()} for a in "xyz"}
+    assert mapping_from_dict({**axes, "max_abs_m": 20}, db).max_abs_m == 20.0
+    with pytest.raises(ConfigError, match=r"can\.map\.max_abs_m must be positive"):
+        mapping_from_dict({**axes, "max_abs_m": -1}, db)
+
+
+#: One classic frame with int32 latitude and longitude at 1e-7 deg (the reviewer's geo.toml).
+GNSS_1E7_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: GNSS HOST
+BO_ 788 GNSS: 8 GNSS
+ SG_ Lat : 0|32@1- (1e-07,0) [-90|90] "deg" HOST
+ SG_ Lon : 32|32@1- (1e-07,0) [-180|180] "deg" HOST
+"""
+
+
+def test_impossible_fixes_are_out_of_range_and_never_the_origin(tmp_path):
+    dbc, toml = write_mapping_files(
+        tmp_path,
+        GNSS_1E7_DBC,
+        '[can.map]\nlat = { message = "GNSS", signal = "Lat" }\n'
+        'lon = { message = "GNSS", signal = "Lon" }\n',
+    )
+    mapping = load_mapping(toml, dbc)
+    message = mapping.message(788)
+    not_available = 0x7FFFFFFF * 1e-7  # 214.7483647 deg
+
+    def fix(t, lat, lon):
+        data = message.encode({"Lat": lat, "Lon": lon}, strict=False)
+        return can.Message(timestamp=t, arbitration_id=788, is_extended_id=False, data=data)
+
+    fixes = [
+        (1, not_available, not_available),  # first: must not become the origin
+        (2, 48.0, 11.0),
+        (3, 48.00001, 11.0),
+        (4, not_available, 11.0),
+        (5, 48.0, not_available),
+        (6, 48.00002, 11.0),
+    ]
+    asm = SampleAssembler(mapping)
+    out = [asm.feed(fix(*f)) for f in fixes]
+    samples = [s for s in out if s]
+    assert [s.t for s in samples] == [2, 3, 6]
+    assert samples[0].position == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+    assert samples[2].position[1] == pytest.approx(2.224, abs=0.01)  # metres north, not Mm
+    assert asm.samples.rejected == {"out_of_range": 3}
+    assert_accounted(asm, samples)
+    with pytest.raises(ConfigError, match=r"can\.map\.origin needs"):
+        mapping_from_dict(
+            {
+                "lat": {"message": "GNSS", "signal": "Lat"},
+                "lon": {"message": "GNSS", "signal": "Lon"},
+                "origin": [214.7, 11.0, 0.0],
+            },
+            mapping.db,
+        )
+
+
 def assert_accounted(asm, yielded):
     """Both identities, and the records view matches what was yielded."""
     frames, samples, stats = asm.frames, asm.samples, asm.stats
