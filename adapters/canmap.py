@@ -11,12 +11,12 @@ message (by name, or by frame id when names repeat) and a signal::
     dbc = "tracker.dbc"                 # optional; relative to this file; ?dbc= overrides
     [can.map]
     x = { message = "TRK_POS_XY", signal = "PosX" }
-    y = { message = "TRK_POS_XY", signal = "PosY", scale = 1.0 }   # per-axis scale
+    y = { message = "TRK_POS_XY", signal = "PosY", scale = -1.0 }  # per-axis scale (see Units)
     z = { message = 785, signal = "PosZ" }                         # frame id also works
     # an extended-id message by id: the DBC notation 0x80000000 | id (e.g. 2147484433 for
     # extended 0x311), or the plain id when no standard message has the same number
     counter = { message = "TRK_POS_Z", signal = "Counter" }        # or a list, one per message
-    scale_to_m = 1.0      # DBC physical unit -> metres, for every axis (e.g. 0.001 for mm)
+    # scale_to_m = 0.001   # metres per DBC unit, every axis; see Units (default: the DBC unit)
     window = 0.05         # s; pairing window for split samples without a counter in every part
     tracker = "0"
     max_abs_m = 1e5       # m; samples with a larger coordinate are rejected as out_of_range
@@ -32,6 +32,23 @@ Geodetic sources use ``lat``, ``lon`` and optionally ``alt`` instead of ``x``, `
 about the first fix by :class:`adapters.geodesy.LocalENU`.  A fix with ``|lat| > 90`` or
 ``|lon| > 180`` (such as the "not available" raw value 0x7FFFFFFF at 1e-7 deg) is rejected
 as ``out_of_range`` and never becomes the origin.
+
+Units
+-----
+A length axis (``x``, ``y``, ``z``, ``alt``) is converted to metres by the metres per unit of
+its DBC signal: ``axis value = physical DBC value * scale * scale_to_m``, where
+
+* the signal's unit is ``m``, ``cm``, ``mm``, ``in`` or ``ft`` (case-insensitive; the table of
+  :data:`adapters.framing.UNITS_TO_M` plus ``ft``): ``scale`` and ``scale_to_m`` may be left
+  out and the unit gives the factor (``mm`` -> 0.001).  When either is given, their product
+  must equal that factor with either sign (``scale = -0.001`` flips a ``mm`` axis); any other
+  product is a :class:`~mlsstream.errors.ConfigError` naming the key, the signal and its unit;
+* the signal has no unit: ``scale`` and ``scale_to_m`` (both default 1) give the factor, so
+  the values are taken as metres unless told otherwise;
+* the unit is anything else (``um``, ``counts``...): ``scale`` or ``scale_to_m`` must be given
+  (metres per DBC unit), else ConfigError.
+
+``lat`` and ``lon`` are degrees times ``scale``; their unit is not checked.
 
 Assembly
 --------
@@ -65,7 +82,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from adapters.framing import RecordError, TimeGate, check_position
+from adapters.framing import UNITS_TO_M, RecordError, TimeGate, check_position
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Sample
 from mlsstream.sources import SourceStats
@@ -87,6 +104,9 @@ MAX_ABS_M = 1e5
 
 #: Raw layout names accepted by :func:`raw_mapping`, with their default frame ids.
 RAW_LAYOUTS = {"int16mm": 0x310, "float32": 0x313}
+
+#: Metres per DBC signal unit (lower case): the units the serial adapters know, plus feet.
+LENGTH_UNITS: dict[str, float] = {**UNITS_TO_M, "ft": 0.3048}
 
 _MAP_KEYS = {
     "dbc", "x", "y", "z", "lat", "lon", "alt", "counter", "scale_to_m", "window", "tracker",
@@ -161,7 +181,8 @@ def load_dbc(path: str | Path) -> Database:
 
 @dataclass(frozen=True, slots=True)
 class AxisSignal:
-    """One coordinate: ``value = physical DBC value * scale`` (metres, or degrees for lat/lon)."""
+    """One coordinate: ``value = physical DBC value * scale`` (metres, or degrees for lat/lon);
+    ``scale`` includes the DBC unit's conversion (see the module docstring, Units)."""
 
     axis: str
     signal: str
@@ -339,6 +360,35 @@ def _number(value: object, where: str, *, positive: bool = False) -> float:
     return float(value)
 
 
+def _metres_per_unit(
+    signal: Any, scale: float | None, scale_to_m: float | None, where: str
+) -> float:
+    """The factor from a length signal's physical value to metres (the Units rule above).
+
+    ``scale`` and ``scale_to_m`` are None when the mapping leaves them out.
+    """
+    unit = (signal.unit or "").strip()
+    keys = ((f"{where}.scale", scale), ("can.map.scale_to_m", scale_to_m))
+    given = [key for key, value in keys if value is not None]
+    factor = (1.0 if scale is None else scale) * (1.0 if scale_to_m is None else scale_to_m)
+    per_unit = LENGTH_UNITS.get(unit.lower())
+    if per_unit is not None:
+        if given and not math.isclose(abs(factor), per_unit, rel_tol=1e-9):
+            raise ConfigError(
+                f"{' * '.join(given)} = {factor:g} m per unit contradicts the DBC unit "
+                f"{unit!r} of signal {signal.name!r} ({per_unit:g} m); leave it out to use "
+                f"the DBC unit, or make it +-{per_unit:g}"
+            )
+        return math.copysign(per_unit, factor)
+    if unit and not given:
+        raise ConfigError(
+            f"{where}: signal {signal.name!r} has the DBC unit {unit!r}, not a length unit "
+            f"({', '.join(LENGTH_UNITS)}); set can.map.scale_to_m or {where}.scale to its "
+            "metres per unit (1.0 if the values are metres)"
+        )
+    return factor
+
+
 def _ref_list(value: object) -> list[object]:
     return list(value) if isinstance(value, list) else [value]
 
@@ -350,7 +400,8 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
     ------
     ConfigError
         A key is unknown, a message or signal is missing from the DBC (the message names it),
-        a multiplexer value does not select the signal, or a number breaks its rule.
+        a multiplexer value does not select the signal, a number breaks its rule, or a
+        length axis's scale contradicts its DBC unit (or is missing for an unknown unit).
     """
     unknown = set(cfg) - _MAP_KEYS
     if unknown:
@@ -367,7 +418,9 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
     missing = [a for a in required if a not in cfg]
     if missing:
         raise ConfigError(f"can.map: missing axis {missing[0]!r} (need {', '.join(required)})")
-    scale_to_m = _number(cfg.get("scale_to_m", 1.0), "can.map.scale_to_m", positive=True)
+    scale_to_m = None
+    if "scale_to_m" in cfg:
+        scale_to_m = _number(cfg["scale_to_m"], "can.map.scale_to_m", positive=True)
 
     parts: dict[tuple[int, bool, int | None], dict[str, Any]] = {}
     for axis in names:
@@ -375,11 +428,13 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
             continue
         where = f"can.map.{axis}"
         message, signal, table = _ref(db, cfg[axis], where)
-        scale = _number(table.get("scale", 1.0), f"{where}.scale")
+        scale = _number(table["scale"], f"{where}.scale") if "scale" in table else None
         if scale == 0:
             raise ConfigError(f"{where}.scale must be non-zero, got 0")
-        if not geodetic or axis == "alt":
-            scale *= scale_to_m
+        if axis in ("lat", "lon"):
+            scale = 1.0 if scale is None else scale
+        else:
+            scale = _metres_per_unit(signal, scale, scale_to_m, where)
         mux = table.get("mux")
         mux_signal = None
         if signal.multiplexer_ids:

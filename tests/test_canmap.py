@@ -220,6 +220,86 @@ def test_extended_message_by_frame_id(tmp_path):
         mapping_from_dict({**xy, "z": {"message": 0x80000310, "signal": "PosZ"}}, db)
 
 
+#: x, y in millimetres, z in feet, w with a unit that is not a length.
+UNITS_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: TRK HOST
+BO_ 784 TRK_POS_XY: 8 TRK
+ SG_ PosX : 0|32@1- (0.1,0) [-214748364.8|214748364.7] "mm" HOST
+ SG_ PosY : 32|32@1- (0.1,0) [-214748364.8|214748364.7] "MM" HOST
+BO_ 785 TRK_POS_ZW: 8 TRK
+ SG_ PosZ : 0|32@1- (0.001,0) [-2147483.648|2147483.647] "ft" HOST
+ SG_ PosW : 32|32@1- (1,0) [-2147483648|2147483647] "counts" HOST
+"""
+
+
+def units_mapping(tmp_path, **extra):
+    db = load_dbc(write_mapping_files(tmp_path, UNITS_DBC, "")[0])
+    cfg = {
+        "x": {"message": "TRK_POS_XY", "signal": "PosX"},
+        "y": {"message": "TRK_POS_XY", "signal": "PosY"},
+        "z": {"message": "TRK_POS_ZW", "signal": "PosZ"},
+        **extra,
+    }
+    return mapping_from_dict(cfg, db)
+
+
+def test_dbc_length_units_give_the_scale_to_metres(tmp_path):
+    mapping = units_mapping(tmp_path)
+    frames = mapping.db.get_message_by_name("TRK_POS_XY"), mapping.db.get_message_by_name(
+        "TRK_POS_ZW"
+    )
+    data = [
+        frames[0].encode({"PosX": 1000.0, "PosY": -250.0}),
+        frames[1].encode({"PosZ": 10.0, "PosW": 0}),
+    ]
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all(
+        can.Message(timestamp=1.0 + k * 1e-3, arbitration_id=fid, is_extended_id=False, data=d)
+        for k, (fid, d) in enumerate(zip((784, 785), data, strict=True))
+    )
+    assert [s.position for s in samples] == [pytest.approx((1.0, -0.25, 3.048))]
+    # the encoder uses the same factors: metres in, the DBC's units on the wire
+    back = encode_sample(mapping, Sample(2.0, (1.0, -0.25, 3.048)))
+    assert frames[0].decode(back[0].data) == pytest.approx({"PosX": 1000.0, "PosY": -250.0})
+    # a scale that agrees with the unit (either sign) is accepted
+    flipped = units_mapping(
+        tmp_path, x={"message": "TRK_POS_XY", "signal": "PosX", "scale": -0.001}
+    )
+    assert [a.scale for p in flipped.parts for a in p.axes] == pytest.approx(
+        [-0.001, 0.001, 0.3048]
+    )
+    # an explicit scale is needed, and used, for a unit that is not a length
+    counts = units_mapping(tmp_path, z={"message": "TRK_POS_ZW", "signal": "PosW", "scale": 1e-6})
+    assert [a.scale for p in counts.parts for a in p.axes] == pytest.approx([0.001, 0.001, 1e-6])
+    # a signal without a unit keeps the old rule: scale * scale_to_m, default metres
+    db = load_dbc(write_tracker_files(tmp_path, "mux")[0])
+    cfg = {a: {"message": "TRK_POS_Z", "signal": "Counter"} for a in "xyz"}
+    assert {a.scale for p in mapping_from_dict(cfg, db).parts for a in p.axes} == {1.0}
+    cfg["scale_to_m"] = 0.01
+    assert {a.scale for p in mapping_from_dict(cfg, db).parts for a in p.axes} == {0.01}
+
+
+@pytest.mark.parametrize(
+    ("extra", "fragment"),
+    [
+        ({"scale_to_m": 1.0}, "can.map.scale_to_m = 1 m per unit contradicts the DBC unit 'mm'"),
+        (
+            {"y": {"message": "TRK_POS_XY", "signal": "PosY", "scale": 2.0}},
+            "can.map.y.scale = 2 m per unit contradicts the DBC unit 'MM' of signal 'PosY'",
+        ),
+        ({"z": {"message": "TRK_POS_ZW", "signal": "PosW"}}, "has the DBC unit 'counts'"),
+    ],
+)
+def test_scale_contradicting_or_missing_for_the_dbc_unit_is_a_config_error(
+    tmp_path, extra, fragment
+):
+    with pytest.raises(ConfigError) as err:
+        units_mapping(tmp_path, **extra)
+    assert fragment in str(err.value)
+
+
 # ------------------------------------------------------------------ raw layouts
 
 
