@@ -74,7 +74,7 @@ def main(argv=None) -> int:
                     writer.on_message_received(f)
             source = open_url(f"log:{path}?{options}&speed=0")
             samples, dt = timed(lambda source=source: list(source))
-            rows.append(("log", source.stats.received, len(samples), dt))
+            rows.append(("log", source.frames.received, len(samples), dt))
 
             channel = f"bench-{uuid.uuid4().hex[:6]}"
             source = open_url(f"virtual/{channel}?{options}&idle_timeout=0.05&fd=1")
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
                     tx.send(f)
             samples, dt = timed(lambda source=source: list(source))
             source.close()
-            rows.append(("virtual", source.stats.received, len(samples), dt - 0.05))
+            rows.append(("virtual", source.frames.received, len(samples), dt - 0.05))
 
             for stage, n_frames, n_samples, seconds in rows:
                 if n_samples != args.samples:
