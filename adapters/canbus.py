@@ -54,11 +54,13 @@ Accounting, in two units kept apart:
 * :attr:`CanSource.samples` counts assembled samples: ``received == emitted +
   sum(rejected.values())``, rejected as ``incomplete``, ``out_of_range`` (beyond
   ``max_abs_m``, or an impossible latitude/longitude), ``non_finite`` (a NaN or infinite
-  sample time) or ``non_increasing_time``; apart
-  from that identity, counter gaps and the samples they imply were never assembled.
+  sample time) or ``non_increasing_time``.  Outside that identity: counter gaps and the
+  samples they imply were never assembled (``lost``).
 * :attr:`CanSource.stats`, what the pipeline reports, counts records: every assembled
   sample and every frame rejected before it joined one, so ``stats.good`` is the samples
-  yielded and ``stats.rejected`` holds the frame and the sample reasons.
+  yielded and ``stats.rejected`` holds the frame and the sample reasons (``reconnects``
+  too).  A split sample whose part was rejected shows as that frame plus an incomplete
+  sample.
 
 Requires the ``can`` extra (python-can, cantools, pymap3d); ``.mf4`` logs need ``mf4``.
 """
