@@ -541,14 +541,16 @@ def open_url(spec: str, **inject: Any) -> CanSource:
         max_gap = _float(options, "max_gap")
         if speed is not None and not speed >= 0:
             raise ConfigError(f"speed must be >= 0 (0 = as fast as possible), got {speed}")
+        source: CanSource | None = None  # bound below, before the first frame is read
         frames = paced(
-            read_log(Path(path)),
+            read_log(Path(path), reject=lambda reason: source.frames.reject(reason)),
             1.0 if speed is None else speed,
             clock=pace_clock,
             sleep=pace_sleep,
             max_gap=max_gap,
         )
-        return CanSource(mapping, frames=frames, channel=options.get("channel"), **common)
+        source = CanSource(mapping, frames=frames, channel=options.get("channel"), **common)
+        return source
     interface, channel, kwargs = _bus_target(target, options)
     if time_source == "auto":
         common["time_source"] = "host" if interface in SOFTWARE_STAMPED else "frame"

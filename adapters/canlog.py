@@ -10,6 +10,11 @@ Formats are python-can's ``LogReader``: candump ``.log``, Vector ``.asc`` and ``
 gzip-compressed (``.log.gz``).  Frames keep their recorded timestamps, so replaying at any speed
 yields the same samples at the same sample times as the live bus did.
 
+A candump ``.log`` (one frame a line, no header) is read line by line: a line that is not
+UTF-8 (``not_utf8``) or not a frame python-can parses (``malformed_frame``) is counted and
+skipped, and the replay goes on.  The other formats are read by python-can whole: a fault
+inside one of them is an :class:`~mlsstream.errors.InputError` naming the file.
+
 Pacing (:func:`paced`) uses absolute deadlines, ``start + (t_i - t_0) / speed``, so a late
 wake-up never accumulates drift; the clock and the sleep function are injectable for tests.
 
@@ -18,6 +23,7 @@ Requires the ``can`` extra (``mf4`` for ``.mf4`` files).
 
 from __future__ import annotations
 
+import gzip
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -30,19 +36,37 @@ except ImportError as _err:  # pragma: no cover - depends on the environment
     raise AdapterUnavailableError("CAN log replay", "can") from _err
 
 
-def read_log(path: str | Path) -> Iterator[can.Message]:
+#: Endings of the candump text format, read line by line (see the module notes).
+CANDUMP_ENDINGS = (".log", ".log.gz")
+
+
+def read_log(
+    path: str | Path, *, reject: Callable[[str], None] | None = None
+) -> Iterator[can.Message]:
     """Yield the frames of a python-can log file, in file order.
+
+    Parameters
+    ----------
+    path : str or Path
+        The log; its ending names the format.
+    reject : callable, optional
+        ``reject(reason)`` counts a candump line that is skipped (``not_utf8``,
+        ``malformed_frame``).  Without it such a line is an :class:`InputError`.
 
     Raises
     ------
     InputError
-        The file is missing or its format is not one python-can reads.
+        The file is missing, its format is not one python-can reads, or (without
+        ``reject``) a candump line is malformed; raised by the iteration where the
+        fault is only found there.
     AdapterUnavailableError
         An ``.mf4`` file without the ``mf4`` extra.
     """
     path = Path(path)
     if not path.is_file():
         raise InputError("CAN log not found", source=str(path))
+    if path.name.lower().endswith(CANDUMP_ENDINGS):
+        return _candump(path, reject)
     try:
         reader = can.LogReader(path)
     except ImportError as err:
@@ -54,7 +78,56 @@ def read_log(path: str | Path) -> Iterator[can.Message]:
 
 def _drain(reader: can.MessageReader) -> Iterator[can.Message]:
     with reader:
-        yield from reader
+        try:
+            yield from reader
+        except (ValueError, IndexError, UnicodeDecodeError) as err:  # python-can's parsers
+            raise InputError(f"malformed CAN log: {err}", source=str(reader.file)) from err
+
+
+class _Lines:
+    """The text lines of a candump log, each line that is not UTF-8 counted and skipped."""
+
+    def __init__(self, raw: Iterable[bytes], path: Path, reject: Callable[[str], None] | None):
+        self._raw = iter(raw)
+        self.path = path
+        self.reject = reject
+        self.number = 0  # of the line read last
+
+    def __iter__(self) -> _Lines:
+        return self
+
+    def __next__(self) -> str:
+        while True:
+            line = next(self._raw)
+            self.number += 1
+            try:
+                return line.decode("utf-8")
+            except UnicodeDecodeError:
+                self.bad("not_utf8", "not UTF-8 text")
+
+    def close(self) -> None:
+        """Nothing: python-can's reader closes its file at its end; the file is ours."""
+
+    def bad(self, reason: str, detail: str) -> None:
+        if self.reject is None:
+            raise InputError(detail, source=str(self.path), line=self.number)
+        self.reject(reason)
+
+
+def _candump(path: Path, reject: Callable[[str], None] | None) -> Iterator[can.Message]:
+    """The frames of a candump log; python-can's reader ends at its first malformed line,
+    so a new one takes up the lines after it (the format has no header or state)."""
+    opener = gzip.open if path.name.lower().endswith(".gz") else open
+    with opener(path, "rb") as raw:
+        lines = _Lines(raw, path, reject)
+        while True:
+            try:
+                yield from can.io.canutils.CanutilsLogReader(lines)  # type: ignore[arg-type]
+                return
+            except InputError:  # a line that is not UTF-8, without ``reject``
+                raise
+            except (ValueError, IndexError) as err:
+                lines.bad("malformed_frame", f"not a candump frame: {err}")
 
 
 def paced(

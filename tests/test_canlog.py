@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gzip
+
 import pytest
 
 pytest.importorskip("can")
@@ -187,6 +189,32 @@ def test_channel_filter_counts_other_buses(tmp_path, rng):
     samples = list(source)
     assert [s.t for s in samples] == pytest.approx([f.timestamp for f in bus2], abs=1e-6)
     assert source.stats.rejected == {"other_channel": 10}
+
+
+@pytest.mark.parametrize("gz", [False, True])
+def test_a_malformed_candump_line_is_counted_and_the_replay_goes_on(tmp_path, rng, gz):
+    """A byte that is not UTF-8 and a line that is not a frame, written into a candump log
+    by python-can's own writer, are counted as frame rejections; every other frame of the
+    log is decoded, the record counts add up, and without a counter each is an InputError
+    naming the line."""
+    frames = irregular_frames(rng, 12)
+    lines = write_log(tmp_path / "clean.log", frames).read_bytes().splitlines(keepends=True)
+    assert len(lines) == 12
+    lines[3] = lines[3].replace(b"#", b"#\xb5", 1)  # sample 3: a byte that is not UTF-8
+    lines[7] = b"(1700000000.5) can0 31#zz\n"  # sample 7: not a frame
+    data = b"".join(lines)
+    path = tmp_path / ("bad.log.gz" if gz else "bad.log")
+    path.write_bytes(gzip.compress(data) if gz else data)
+    source = open_url(f"log:{path}?raw=int16mm&speed=0")
+    samples = list(source)
+    kept = [f for i, f in enumerate(frames) if i not in (3, 7)]
+    assert [s.t for s in samples] == pytest.approx([f.timestamp for f in kept], abs=1e-6)
+    assert source.frames.rejected == {"not_utf8": 1, "malformed_frame": 1}
+    assert source.frames.received == 12 == source.frames.good + 2
+    stats = source.stats
+    assert stats.received == stats.good + sum(stats.rejected.values())
+    with pytest.raises(InputError, match=r"bad\.log(\.gz)?:4: not UTF-8"):
+        list(read_log(path))
 
 
 def test_missing_or_unknown_log_is_input_error(tmp_path):
