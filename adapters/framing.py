@@ -387,6 +387,36 @@ def parse_bool(name: str, value: str | bool) -> bool:
     raise ConfigError(f"{name} must be a boolean (true/false, 1/0), got {value!r}")
 
 
+def record_float(text: str | bytes) -> float:
+    """A number field of a record: Python float syntax without ``_`` digit separators.
+
+    ``float()`` accepts ``"12_4"`` as 124; no device means that, so such a field is
+    ``not_numeric``, as in the CSV contract.  ``nan``/``inf`` are returned (the value
+    checks reject them as ``non_finite``).
+
+    Raises
+    ------
+    RecordError
+        ``not_numeric``.
+
+    Examples
+    --------
+    >>> record_float(b"  12.34")
+    12.34
+    >>> record_float(b"   12_4")
+    Traceback (most recent call last):
+    ...
+    adapters.framing.RecordError: not_numeric: b'   12_4'
+    """
+    underscore = b"_" if isinstance(text, bytes) else "_"
+    try:
+        if underscore in text:
+            raise ValueError(text)
+        return float(text)
+    except ValueError:
+        raise RecordError("not_numeric", repr(text)) from None
+
+
 def parse_float(name: str, value: str | float, *, positive: bool = False) -> float:
     """Parse a URL option as a finite float (positive when asked)."""
     try:

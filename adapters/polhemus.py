@@ -56,6 +56,7 @@ from adapters.framing import (
     parse_bool,
     parse_float,
     parse_int,
+    record_float,
     scan_frames,
     unit_scale,
 )
@@ -400,6 +401,9 @@ def parse_fastrak_ascii(
 ) -> PolhemusRecord:
     """Decode one Fastrak ASCII record (the line without its CRLF).
 
+    Each field is read by :func:`adapters.framing.record_float` (``12_4`` is
+    ``not_numeric``, not 124).
+
     Examples
     --------
     >>> r = parse_fastrak_ascii(b"01   12.34  -5.60   7.00  90.00  -1.50   0.25")
@@ -416,8 +420,8 @@ def parse_fastrak_ascii(
     for item in items:
         if item in (2, 4):
             try:
-                values = tuple(float(line[off + 7 * k : off + 7 * k + 7]) for k in range(3))
-            except ValueError:
+                values = tuple(record_float(line[off + 7 * k : off + 7 * k + 7]) for k in range(3))
+            except RecordError:
                 raise RecordError("not_numeric", repr(line[off : off + 21])) from None
             if item == 2:
                 position = (values[0] * scale, values[1] * scale, values[2] * scale)

@@ -95,6 +95,18 @@ def test_bad_liberty_frames(frame, reason):
     assert info.value.reason == reason
 
 
+@pytest.mark.parametrize("field", [b"   12_4", b"  1_0.0", b"   -1_2"])
+def test_fastrak_ascii_refuses_underscores_in_numbers(field):
+    """float() reads 12_4 as 124 (3.15 m); the CSV contract and this one refuse it."""
+    line = format_fastrak_ascii(1, (0.1, 0.2, 0.3))[:-2]
+    bad = line[:3] + field + line[10:]
+    with pytest.raises(RecordError) as info:
+        parse_fastrak_ascii(bad)
+    assert info.value.reason == "not_numeric"
+    out = decode_all(PolhemusDecoder(variant="fastrak-ascii"), [bad + b"\r\n"])
+    assert (out.samples, out.rejects) == ([], ["not_numeric"])
+
+
 def liberty_faults(n_good: int = 60, preamble: bytes = b"LY"):
     """A Liberty stream with every injected fault; returns (bytes, good samples, expected)."""
     parts, good, expected = [], [], Counter()
