@@ -17,7 +17,9 @@ Accounting rules, the same for every protocol:
   found there);
 * :meth:`Decoder.flush` (called on a disconnect or at the end of a capture)
   decodes what can still be decoded, drops a half-received record and reports
-  it as ``"truncated"``, and leaves the decoder ready for a fresh stream.
+  it as ``"truncated"``, and leaves the decoder ready for a fresh stream,
+  :class:`TimeGate` included (the device may have been reset meanwhile: see
+  :meth:`TimeGate.restart`).
 
 Only this module's standard-library imports are needed: no extra.
 """
@@ -173,26 +175,138 @@ class LineFramer:
         return ["truncated"] if had else []
 
 
-class TimeGate:
-    """Keep each tracker's timestamps strictly increasing.
+#: Seconds a device clock must jump back, confirmed by the next sample, to count as restarted
+#: within one connection (see :class:`TimeGate`).
+CLOCK_RESTART_S = 1.0
 
-    Device timestamps that do not increase are rejected (``"non_increasing_time"``).
-    Host timestamps (several samples stamped by one read) are nudged forward
-    by the smallest float step instead, since the order is known to be right.
+
+class TimeGate:
+    """Keep each tracker's output times strictly increasing, across device-clock restarts.
+
+    Device times map to output times through a per-tracker offset, zero until the
+    device's clock restarts (so normally the output time *is* the device time).  A
+    device time that does not increase is rejected (``"non_increasing_time"``) unless
+    the clock restarted:
+
+    * after :meth:`restart` (a new connection: the device may have been reset, as
+      Arduino-class boards are when the port opens), the first non-increasing time of
+      each tracker starts a new clock segment at once;
+    * within a connection (``restart_after`` set), a time more than ``restart_after``
+      seconds behind the last one is a candidate restart: it is rejected, and when the
+      tracker's next time is again that far behind but later than the candidate (the
+      new clock runs on), that next sample starts the new segment.  A single stray
+      time never re-bases the stream; a reboot costs one sample.
+
+    A new segment is re-based so that its first sample follows the last output time
+    by the elapsed *host* time between the two samples (``t_host``, the host clock
+    being the one clock spanning both segments), or, when host times are not given,
+    by the new device time itself (a restarted clock counts from its restart, which
+    came after the last sample); at least by the smallest float step.  The output
+    therefore stays strictly increasing, and a reboot shows up as a gap of about its
+    real length (a smoother starts a new segment there).  Each re-basing counts one
+    in :attr:`restarts`.
+
+    Host timestamps (several samples stamped by one read) are nudged forward by the
+    smallest float step instead, since the order is known to be right.
+
+    Parameters
+    ----------
+    restart_after : float or None
+        Seconds; None (default): within a connection, time going back is always rejected.
+
+    Attributes
+    ----------
+    restarts : int
+        Device-clock restarts re-based so far (all trackers).
+
+    Examples
+    --------
+    >>> gate = TimeGate(restart_after=1.0)
+    >>> [gate.device("1", t, t_host=h) for t, h in [(599.9, 10.0), (600.0, 10.1)]]
+    [599.9, 600.0]
+    >>> gate.device("1", 2.0, t_host=15.0)  # the autopilot rebooted: a candidate
+    Traceback (most recent call last):
+    ...
+    adapters.framing.RecordError: non_increasing_time: 2.0 after 600.0
+    >>> round(gate.device("1", 2.1, t_host=15.1), 6), gate.restarts  # 5 s after 600.0
+    (605.0, 1)
     """
 
-    def __init__(self) -> None:
-        self._last: dict[str, float] = {}
+    def __init__(self, restart_after: float | None = None) -> None:
+        if restart_after is not None and not restart_after > 0:
+            raise ConfigError(
+                f"restart_after must be a positive number of seconds or None, got {restart_after}"
+            )
+        self.restart_after = restart_after
+        self.restarts = 0
+        self._last: dict[str, float] = {}  # output time of the last sample
+        self._device: dict[str, float] = {}  # device time of the last accepted sample
+        self._host: dict[str, float] = {}  # host time of the last accepted device sample
+        self._offset: dict[str, float] = {}  # output time - device time
+        self._candidate: dict[str, float] = {}  # device time of a rejected candidate restart
+        self._fresh: set[str] = set()  # trackers not seen yet on this connection
 
-    def device(self, tracker: str, t: float) -> float:
-        """Return ``t`` if it increases for ``tracker``; raise :class:`RecordError` otherwise."""
+    def restart(self) -> None:
+        """A new connection begins: the next non-increasing device time of each tracker starts a new segment.
+
+        A clock that simply ran on across the reconnection is not re-based.
+        """
+        self._fresh = set(self._last)
+        self._candidate.clear()
+
+    def device(self, tracker: str, t: float, t_host: float | None = None) -> float:
+        """Return the output time of device time ``t``; raise :class:`RecordError` when rejected.
+
+        Parameters
+        ----------
+        tracker : str
+            Tracker id (each has its own clock).
+        t : float
+            Device time, seconds.
+        t_host : float, optional
+            Host time the sample was read at, seconds (used only to re-base a restart).
+        """
         if not math.isfinite(t):
             raise RecordError("non_finite", f"time {t}")
         last = self._last.get(tracker)
-        if last is not None and t <= last:
-            raise RecordError("non_increasing_time", f"{t} after {last}")
-        self._last[tracker] = t
-        return t
+        out = t + self._offset.get(tracker, 0.0)
+        if last is not None and out <= last:
+            if not self._restarted(tracker, t):
+                raise RecordError(
+                    "non_increasing_time", f"{t} after {self._device.get(tracker, last)}"
+                )
+            out = self._rebase(tracker, t, t_host, last)
+        self._fresh.discard(tracker)
+        self._candidate.pop(tracker, None)
+        self._last[tracker] = out
+        self._device[tracker] = t
+        if t_host is None:
+            self._host.pop(tracker, None)
+        else:
+            self._host[tracker] = t_host
+        return out
+
+    def _restarted(self, tracker: str, t: float) -> bool:
+        """Whether the non-increasing device time ``t`` starts a new clock segment."""
+        if tracker in self._fresh:
+            return True
+        last = self._device.get(tracker)
+        if self.restart_after is None or last is None or last - t <= self.restart_after:
+            self._candidate.pop(tracker, None)  # the old clock is still running
+            return False
+        candidate = self._candidate.get(tracker)
+        if candidate is not None and candidate < t:
+            return True
+        self._candidate[tracker] = t
+        return False
+
+    def _rebase(self, tracker: str, t: float, t_host: float | None, last: float) -> float:
+        host = self._host.get(tracker)
+        gap = t_host - host if t_host is not None and host is not None else t
+        out = last + max(gap, 0.0)
+        self._offset[tracker] = out - t
+        self.restarts += 1
+        return out if out > last else math.nextafter(last, math.inf)
 
     def host(self, tracker: str, t: float) -> float:
         """Return ``t``, or the next float after the tracker's last time when not larger."""
@@ -201,6 +315,16 @@ class TimeGate:
             t = math.nextafter(last, math.inf)
         self._last[tracker] = t
         return t
+
+
+def time_gates(decoder: object) -> list[TimeGate]:
+    """The :class:`TimeGate` objects a decoder holds as attributes.
+
+    Lets a source restart and count the gates of any decoder (see
+    :class:`adapters.serialport.SerialSource`), including one whose :meth:`Decoder.flush`
+    does not restart its gate itself.
+    """
+    return [v for v in getattr(decoder, "__dict__", {}).values() if isinstance(v, TimeGate)]
 
 
 def check_position(position: tuple[float, float, float], max_abs_m: float) -> None:

@@ -20,6 +20,13 @@ byte later.
 * ATT_POS_MOCAP (id 138): time = ``time_usec`` / 1e6 s; position x, y, z (m, NED).
 * Tracker id: ``"<system>.<component>:local"`` or ``"<system>.<component>:mocap"``
   (the two messages run on different clocks).
+* Reboots: MAVLink has no reboot signal in these messages (``time_boot_ms`` simply
+  starts again), so a time that jumps back by more than ``framing.CLOCK_RESTART_S``
+  (1 s) and is confirmed by the tracker's next frame is a reboot: that next frame
+  starts a new clock segment, re-based onto the host clock, and
+  ``stats.clock_restarts`` counts it; the first frame after the reboot is rejected
+  (``non_increasing_time``).  After a reconnection the first frame that goes back
+  starts a new segment at once.  See :class:`adapters.framing.TimeGate`.
 
 Telemetry logs (``.tlog``, as QGroundControl and MAVProxy write them: each
 record an 8-byte big-endian microsecond Unix timestamp, then one raw frame):
@@ -43,6 +50,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 from adapters.framing import (
+    CLOCK_RESTART_S,
     Decoded,
     RecordError,
     RegionCounter,
@@ -172,7 +180,7 @@ class MavlinkDecoder:
         self.max_abs_m = max_abs_m
         self._buf = bytearray()
         self._region = RegionCounter()
-        self._times = TimeGate()
+        self._times = TimeGate(restart_after=CLOCK_RESTART_S)
 
     @classmethod
     def from_options(cls, options: Mapping[str, str]) -> MavlinkDecoder:
@@ -226,7 +234,7 @@ class MavlinkDecoder:
             _START,
             self._frame_length,
             self._decode,
-            lambda msg: self._emit(msg, out),
+            lambda msg: self._emit(msg, t_read, out),
             out.rejects,
             final=final,
         )
@@ -239,7 +247,7 @@ class MavlinkDecoder:
         except self._v2.MAVError as err:
             raise RecordError(_reason(err.message)) from None
 
-    def _emit(self, msg, out: Decoded) -> None:
+    def _emit(self, msg, t_read: float, out: Decoded) -> None:
         kind = self._ids.get(msg.get_msgId())
         if kind is None or kind not in self._wanted:
             out.rejects.append("unused_message")
@@ -250,7 +258,7 @@ class MavlinkDecoder:
         tracker = f"{msg.get_srcSystem()}.{msg.get_srcComponent()}:{kind}"
         try:
             check_position(position, self.max_abs_m)
-            t = self._times.device(tracker, t)
+            t = self._times.device(tracker, t, t_host=t_read)
         except RecordError as rej:
             out.rejects.append(rej.reason)
             return
@@ -259,10 +267,15 @@ class MavlinkDecoder:
         )
 
     def flush(self, t_read: float) -> Decoded:
-        """End of stream: decode what is complete behind any false start, drop the rest."""
+        """End of stream: decode what is complete behind any false start, drop the rest.
+
+        The time gate restarts: the autopilot may have rebooted before the next stream
+        (:meth:`adapters.framing.TimeGate.restart`).
+        """
         out = self.feed(b"", t_read, final=True)
         out.rejects += self._region.flush(False)
         self._buf.clear()
+        self._times.restart()
         return out
 
 

@@ -34,7 +34,10 @@ record's error/status byte was set), ``non_increasing_time``, ``garbage``,
 ``truncated``, ``line_too_long``.
 
 Time: the Liberty timestamp item (ms, unwrapped past 2**32) when in the list,
-otherwise the host read time.  Tracker id: the station number.
+otherwise the host read time.  A restarted timestamp (the device was reset: after
+a reconnection, or a jump back of more than ``framing.CLOCK_RESTART_S`` = 1 s
+confirmed by the next record) is re-based instead of being rejected for ever; see
+:class:`adapters.framing.TimeGate`.  Tracker id: the station number.
 
 Extra: ``serial`` (pyserial) for the port; the decoders are pure Python.
 """
@@ -47,6 +50,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from adapters.framing import (
+    CLOCK_RESTART_S,
     Decoded,
     LineFramer,
     RecordError,
@@ -492,7 +496,7 @@ class PolhemusDecoder:
         self._payload = _payload_size(self.items, sizes)
         self._buf = bytearray()
         self._region = RegionCounter()
-        self._times = TimeGate()
+        self._times = TimeGate(restart_after=CLOCK_RESTART_S)
         self._stamp_wrap: dict[int, tuple[int, int]] = {}  # station -> (last raw, wraps)
         if variant == "liberty":
             self._start = re.compile(b"|".join(PREAMBLES))
@@ -560,7 +564,8 @@ class PolhemusDecoder:
                 if rec.timestamp_ms < last and last - rec.timestamp_ms > 2**31:
                     wraps += 1
                 self._stamp_wrap[rec.station] = (rec.timestamp_ms, wraps)
-                t = self._times.device(tracker, (rec.timestamp_ms + wraps * 2**32) / 1000.0)
+                stamp = (rec.timestamp_ms + wraps * 2**32) / 1000.0
+                t = self._times.device(tracker, stamp, t_host=t_read)
         except RecordError as rej:
             out.rejects.append(rej.reason)
             return
@@ -613,11 +618,13 @@ class PolhemusDecoder:
         return out
 
     def flush(self, t_read: float) -> Decoded:
-        """Drop a half-received record (after a disconnect).
+        """Drop a half-received record (after a disconnect) and restart the time gate.
 
         Records have a fixed length, so a complete record is never stuck behind
-        a false start: nothing decodable can be pending here.
+        a false start: nothing decodable can be pending here.  The device may be
+        reset before the next stream (:meth:`adapters.framing.TimeGate.restart`).
         """
+        self._times.restart()
         if self.variant == "fastrak-ascii":
             return Decoded(rejects=self._lines.reset())
         partial = bool(self._buf) and self._start.match(self._buf) is not None

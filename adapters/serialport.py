@@ -51,8 +51,12 @@ timestamp get), and hands them to the decoder.  When the device disappears
 (``SerialException``/``OSError``: a closed pty, an unplugged adapter), the
 samples already decoded have been yielded, the half record is counted
 ``truncated``, and the port is reopened with exponential back-off (set-up
-commands are sent again).  ``stats`` counts good and rejected records by
-reason and the reconnections.
+commands are sent again).  Each connection is a fresh stream: the decoder's
+time gates restart (:meth:`adapters.framing.TimeGate.restart`), so a device
+whose clock restarted meanwhile (a board reset by the reopening, a rebooted
+autopilot) is re-based onto the host clock instead of being rejected for
+ever.  ``stats`` counts good and rejected records by reason, the
+reconnections and the device-clock restarts (``clock_restarts``).
 
 Extra: ``serial`` (pyserial), plus the protocol's (``nmea``, ``mavlink``).
 """
@@ -68,7 +72,14 @@ from collections.abc import Callable, Iterator, Mapping
 from typing import Any, Self
 from urllib.parse import parse_qsl, urlencode
 
-from adapters.framing import Decoded, Decoder, parse_bool, parse_float, parse_int
+from adapters.framing import (
+    Decoded,
+    Decoder,
+    parse_bool,
+    parse_float,
+    parse_int,
+    time_gates,
+)
 from adapters.reconnect import Backoff, reopen
 from mlsstream.errors import AdapterUnavailableError, ConfigError, FrameError, SourceError
 from mlsstream.sample import Sample
@@ -217,6 +228,8 @@ class SerialSource:
         self.clock = clock
         self.strict = strict
         self.stats = SourceStats()
+        self._gates = time_gates(self.decoder)
+        self._restarts_before = sum(g.restarts for g in self._gates)
         self.bytes_read = 0
         self._closed = threading.Event()
         self._sleep = sleep if sleep is not None else self._closed.wait
@@ -264,7 +277,10 @@ class SerialSource:
         if port is not None:
             with contextlib.suppress(serial.SerialException, OSError):
                 port.close()
-        return self.decoder.flush(self.clock())
+        decoded = self.decoder.flush(self.clock())
+        for gate in self._gates:  # also for a decoder whose flush does not restart its gate
+            gate.restart()
+        return decoded
 
     def write(self, data: bytes) -> None:
         """Send bytes to the device (commands; or test data on ``loop://``)."""
@@ -287,6 +303,8 @@ class SerialSource:
             self.stats.reject(reason)
         for _ in decoded.samples:
             self.stats.accept()
+        restarts = sum(g.restarts for g in self._gates) - self._restarts_before
+        self.stats.clock_restarts = restarts
         return decoded
 
     def _deliver(self, decoded: Decoded) -> Iterator[Sample]:

@@ -27,12 +27,15 @@ class SourceStats:
     """Counters every source keeps, so that every record is accounted for.
 
     ``received == good + sum(rejected.values())`` holds at all times.
+    ``reconnects`` counts reopened devices, ``clock_restarts`` device clocks that
+    restarted and were re-based (see :class:`adapters.framing.TimeGate`).
     """
 
     received: int = 0
     good: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
     reconnects: int = 0
+    clock_restarts: int = 0
 
     def accept(self) -> None:
         """Count one good record."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import struct
 from collections import Counter
 
@@ -79,6 +80,38 @@ def test_signed_frames_are_read():
     out = decode_all(MavlinkDecoder(), [frame + frame[:5]])
     assert [s.t for s in out.samples] == [0.01]
     assert out.rejects == ["truncated"]
+
+
+def test_autopilot_reboot_re_bases_onto_the_host_clock():
+    """time_boot_ms drops from 600 s to 2 s: one frame rejected, then the stream goes on."""
+    enc = MavlinkEncoder()
+    dec = MavlinkDecoder()
+    got, rejects = [], []
+    # before: 599.0 to 600.0 s on the autopilot's clock, read at host times 50.0 to 51.0;
+    # then a reboot: 2.0 s, 2.1 s, ... read from host time 70.0 on
+    stream = [(599_000 + 100 * k, 50.0 + 0.1 * k) for k in range(11)]
+    stream += [(2_000 + 100 * k, 70.0 + 0.1 * k) for k in range(50)]
+    for i, (ms, host) in enumerate(stream):
+        out = dec.feed(enc.local_position_ned(ms, (i, 0, 0)), host)
+        got += out.samples
+        rejects += out.rejects
+    assert rejects == ["non_increasing_time"]  # the first frame after the reboot
+    assert [s.x for s in got] == [i for i in range(len(stream)) if i != 11]
+    times = [s.t for s in got]
+    assert times[:11] == pytest.approx([599.0 + 0.1 * k for k in range(11)])
+    # the first re-based frame (read at 70.1) follows the last one (51.0) by the host
+    # time between them; the device clock runs on from there
+    assert times[11:] == pytest.approx([600.0 + 19.1 + 0.1 * k for k in range(49)])
+    from adapters.framing import time_gates
+
+    assert [g.restarts for g in time_gates(dec)] == [1]
+    # a single stray old time is rejected and does not re-base the stream
+    out = decode_all(
+        MavlinkDecoder(),
+        [enc.local_position_ned(ms, (0, 0, 0)) for ms in (600_000, 600_100, 2_000, 600_200)],
+    )
+    assert [s.t for s in out.samples] == [600.0, 600.1, 600.2]
+    assert out.rejects == ["non_increasing_time"]
 
 
 def fault_stream(n_good: int = 60):
@@ -205,6 +238,19 @@ def test_pty_reconnection(tmp_path):
     assert [s.x for s in samples] == list(range(1, 21))
     assert src.stats.reconnects == 1
     assert src.stats.rejected == Counter(truncated=1)
+
+
+def test_pty_reconnection_after_a_reboot_keeps_the_stream(tmp_path):
+    """The autopilot rebooted while unplugged: time_boot_ms starts again, nothing is lost."""
+    enc = MavlinkEncoder()
+    first = b"".join(enc.local_position_ned(600_000 + k, (k, 0, 0)) for k in range(1, 11))
+    second = b"".join(enc.local_position_ned(100 + k, (k, 0, 0)) for k in range(11, 21))
+    samples, src, _ = reconnect_over_pty(tmp_path, "mavlink", first, second, 10, 20)
+    assert [s.x for s in samples] == list(range(1, 21))
+    times = [s.t for s in samples]
+    assert all(b > a for a, b in itertools.pairwise(times))
+    assert src.stats.rejected == {}
+    assert (src.stats.reconnects, src.stats.clock_restarts) == (1, 1)
 
 
 def test_tlog_round_trip_read_by_pymavlink_and_replayed(tmp_path):

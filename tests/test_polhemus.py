@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import struct
 import threading
 from collections import Counter
@@ -326,6 +327,22 @@ def test_pty_reconnection_resends_setup(tmp_path):
     assert [round(s.t * 1000) for s in samples] == list(range(1, 21))
     assert src.stats.reconnects == 1
     assert src.stats.rejected == Counter(truncated=1)
+
+
+def test_pty_reconnection_to_a_reset_device_re_bases_its_timestamps(tmp_path):
+    """The Liberty's timestamp restarts when it is reset: the stream goes on, times increase."""
+    first = b"".join(encode_liberty(1, (0.1, 0, 0), timestamp_ms=10 * k) for k in range(1, 11))
+    second = b"".join(encode_liberty(1, (0.2, 0, 0), timestamp_ms=10 * k) for k in range(1, 11))
+    samples, src, waits = reconnect_over_pty(tmp_path, PolhemusDecoder(), first, second, 10, 20)
+    times = [s.t for s in samples]
+    assert [s.x for s in samples] == pytest.approx([0.1] * 10 + [0.2] * 10, abs=F32)
+    assert times[:10] == [k / 100 for k in range(1, 11)]
+    assert all(b > a for a, b in itertools.pairwise(times))
+    # re-based on the host clock: the gap spans the time the device was away
+    assert times[10] - times[9] >= sum(waits[:3])
+    assert [round(b - a, 6) for a, b in itertools.pairwise(times[10:])] == [0.01] * 9
+    assert src.stats.rejected == {}
+    assert (src.stats.reconnects, src.stats.clock_restarts) == (1, 1)
 
 
 def test_device_receives_setup_commands_then_streams(tmp_path):

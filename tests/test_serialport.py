@@ -15,7 +15,7 @@ from adapters.csvlines import CsvDecoder, format_line
 from adapters.serialport import SerialSource, open_url, split_spec
 from mlsstream.errors import ConfigError, FrameError, SourceError
 from mlsstream.sources import Source, open_source
-from tests.fakes import Collector, PtyDevice
+from tests.fakes import Collector, PtyDevice, reconnect_over_pty
 
 
 def test_split_rule_ours_out_pyserials_stay():
@@ -252,3 +252,21 @@ def test_close_delivers_what_the_decoder_still_holds():
     assert [s.x for s in samples] == [1.0, 2.0]
     assert src.stats.rejected == {"truncated": 1}
     assert src.stats.good == 2
+
+
+def test_a_reconnection_restarts_the_time_gate_of_any_decoder(tmp_path):
+    """A board reset by the replug restarts its clock at 0.1 s: the 50 lines after it are kept.
+
+    CsvDecoder.flush does not restart its own gate; the source restarts it.
+    """
+    before = b"".join(format_line(0.1 * k, (0.001 * k, 0, 0)) for k in range(1, 101))
+    after = b"".join(format_line(0.1 * k, (0.001 * k, 0, 0)) for k in range(1, 51))
+    samples, src, _ = reconnect_over_pty(tmp_path, "csv", before, after, 100, 150)
+    assert len(samples) == 150
+    times = [s.t for s in samples]
+    assert times[:100] == [round(0.1 * k, 6) for k in range(1, 101)]
+    # no host time with CSV lines: the restarted clock is taken to start at the last time
+    assert times[100:] == pytest.approx([10.0 + 0.1 * k for k in range(1, 51)])
+    assert [s.x for s in samples[100:]] == pytest.approx([0.001 * k for k in range(1, 51)])
+    assert src.stats.rejected == {}
+    assert (src.stats.good, src.stats.reconnects, src.stats.clock_restarts) == (150, 1, 1)
