@@ -11,10 +11,15 @@ Accounting rules, the same for every protocol:
 * a line protocol (CSV, NMEA, Fastrak ASCII) rejects each bad line once,
   under the reason of its first failed check;
 * a binary protocol (Liberty/Patriot, Fastrak binary, MAVLink) resynchronises
-  byte by byte after a failed candidate record; each run of unusable bytes
-  between two good records counts as *one* rejected record, under the reason
-  of the first failed check in it (``"garbage"`` when nothing record-like was
-  found there);
+  byte by byte after a candidate record fails a *framing* check (start marker,
+  header, length, terminators, checksum/CRC); each run of such unusable bytes
+  between two well-framed records counts as *one* rejected record, under the
+  reason of the first failed check in it (``"garbage"`` when nothing
+  record-like was found there);
+* a well-framed record is a record: it is consumed whole, and when its values
+  fail a check (``non_finite``, ``out_of_range``, ``device_error``, a time
+  check, ...) it is rejected on its own, so that ``n`` bad records in a row
+  count ``n`` times;
 * :meth:`Decoder.flush` (called on a disconnect or at the end of a capture)
   decodes what can still be decoded, drops a half-received record and reports
   it as ``"truncated"``, and leaves the decoder ready for a fresh stream,
@@ -348,8 +353,9 @@ class RegionCounter:
     """Bookkeeping of the binary-framer accounting rule (see the module docstring).
 
     Call :meth:`skipped` when bytes are thrown away, :meth:`failed` when a
-    candidate record fails a check, and :meth:`good` before a good record;
-    each returns the rejection reasons to report at that point.
+    candidate record fails a framing check, and :meth:`good` before a well-framed
+    record (whatever its values); each returns the rejection reasons to report at
+    that point.
     """
 
     def __init__(self) -> None:
@@ -370,7 +376,7 @@ class RegionCounter:
         return [reason]
 
     def good(self) -> list[str]:
-        """A good record starts here: close the bad region, if any."""
+        """A well-framed record starts here: close the bad region, if any."""
         out = ["garbage"] if self._garbage else []
         self._garbage = False
         self._reason = None
@@ -406,8 +412,9 @@ def scan_frames(
     """Cut the binary frames out of ``buf``, resynchronising byte by byte (the accounting rule).
 
     The scan every binary decoder shares: find a start marker, ask ``frame_length`` about
-    the candidate there, ``decode`` it once complete, and after any failed check resume one
-    byte later; :class:`RegionCounter` turns the failures into rejections.  Consumed bytes
+    the candidate there, ``decode`` it once complete, and after any failed framing check
+    resume one byte later; :class:`RegionCounter` turns the failures into rejections (one
+    per run of unusable bytes).  Consumed bytes
     are removed from ``buf``; an incomplete candidate (and a start marker that may be cut
     off at the end) stays for the next call.
 
@@ -425,9 +432,12 @@ def scan_frames(
         when more bytes are needed to tell.
     decode : callable
         Turns a complete frame (``buf[pos:pos + length]``) into a record; raises
-        :class:`RecordError` when the frame fails a check.
+        :class:`RecordError` when the frame fails a *framing* check (the scan then
+        resumes one byte later).  Value checks do not belong here: a record whose
+        framing is valid is consumed whole, and ``emit`` rejects it on its own.
     emit : callable
-        Called with each decoded record, in stream order.
+        Called with each decoded record, in stream order; appends its rejection
+        reason to ``rejects`` when the record's values fail a check.
     rejects : list of str
         Where the rejection reasons go (usually ``Decoded.rejects``; ``emit`` may add its
         own in between).

@@ -9,12 +9,17 @@ Options: ``enu=1`` converts NED to ENU, (east, north, up) = (y, x, -z);
 Wire format: MAVLink 1 (``0xFE``, 6-byte header) and MAVLink 2 (``0xFD``, 10-byte
 header, optional 13-byte signature) frames with a CRC-16/MCRF4XX over the
 frame and the message's CRC_EXTRA (../shared/docs/protocols.md section 2.5).
-Decoding and CRC checking are pymavlink's (``MAVLink.decode``, ``common``
-dialect).  Framing is ours: pymavlink's own stream parser consumes a whole
-claimed frame length after a stray start byte in line noise, swallowing the
-good frames behind it (a verified pitfall), whereas this framer checks the
-header against the message table and, after any failed candidate, resumes one
-byte later.
+Decoding and CRC checking are pymavlink's (``MAVLink.decode``, ``all``
+dialect: ``common`` plus ArduPilot's, PX4's and the other published dialects,
+so that a CRC-valid AHRS or other dialect frame is a frame, counted
+``unused_message`` once each).  Framing is ours: pymavlink's own stream parser
+consumes a whole claimed frame length after a stray start byte in line noise,
+swallowing the good frames behind it (a verified pitfall), whereas this framer
+checks the header against the message table and, after any failed candidate,
+resumes one byte later.  A message id that no dialect defines cannot be
+CRC-checked (its CRC_EXTRA is unknown), so it is not taken as a frame: its bytes
+are resynchronised over like line noise, and a run of them between two frames
+counts once (``unknown_message``, see :mod:`adapters.framing`).
 
 * LOCAL_POSITION_NED (id 32): time = ``time_boot_ms`` / 1000 s; position x, y, z (m, NED).
 * ATT_POS_MOCAP (id 138): time = ``time_usec`` / 1e6 s; position x, y, z (m, NED).
@@ -44,6 +49,7 @@ Extra: ``mavlink`` (pymavlink).
 
 from __future__ import annotations
 
+import importlib
 import re
 import struct
 from collections.abc import Iterable, Mapping, Sequence
@@ -70,10 +76,11 @@ _START = re.compile(b"[\xfd\xfe]")
 _SIGNATURE_LEN = 13
 
 
-def _dialects():
+def _dialects(name: str = "common"):
+    """pymavlink's MAVLink 1 and 2 modules of dialect ``name``."""
     try:
-        from pymavlink.dialects.v10 import common as v1
-        from pymavlink.dialects.v20 import common as v2
+        v1 = importlib.import_module(f"pymavlink.dialects.v10.{name}")
+        v2 = importlib.import_module(f"pymavlink.dialects.v20.{name}")
     except ImportError as err:  # pragma: no cover - depends on the environment
         raise AdapterUnavailableError("the MAVLink decoder (pymavlink)", "mavlink") from err
     return v1, v2
@@ -165,7 +172,7 @@ class MavlinkDecoder:
             raise ConfigError(
                 f"messages must be drawn from {', '.join(MESSAGES)}, got {list(messages)}"
             )
-        _v1, v2 = _dialects()
+        _v1, v2 = _dialects("all")
         self._v2 = v2
         self._mav = v2.MAVLink(None)
         self._map = v2.mavlink_map

@@ -26,8 +26,11 @@ Wire formats (little-endian; ../shared/docs/protocols.md sections 2.3 and 2.4):
   Default list ``2,4,1``: 47-byte records.
 
 There is no checksum: the framers resynchronise on the preamble (or the
-record-type/station pair), check station, payload count, terminator bytes and
-the values, and advance one byte after a failed candidate.  Rejections:
+record-type/station pair), check station, payload count and terminator bytes,
+and advance one byte after a failed candidate (a run of such bytes counts
+once; see :mod:`adapters.framing`).  A record that passes these framing checks
+is consumed whole and its values are checked on their own: each record with a
+non-finite or implausible position counts once.  Rejections:
 ``bad_station``, ``bad_length``, ``bad_status``, ``bad_terminator``,
 ``non_finite``, ``out_of_range``, ``not_numeric``, ``device_error`` (the
 record's error/status byte was set), ``non_increasing_time``, ``garbage``,
@@ -342,6 +345,15 @@ def parse_liberty(
         ``bad_length``, ``bad_station``, ``bad_terminator``, ``non_finite``, ``out_of_range``.
         A record with its error byte set decodes normally (``error`` is non-zero).
     """
+    rec = _liberty_record(frame, items, units, stations)
+    check_position(rec.position_m, max_abs_m)
+    return rec
+
+
+def _liberty_record(
+    frame: bytes | bytearray, items: Sequence[int], units: str, stations: int
+) -> PolhemusRecord:
+    """:func:`parse_liberty` without the value checks: the framing checks only."""
     size = _payload_size(items, LIBERTY_ITEMS)
     if len(frame) < 8:
         raise RecordError("bad_length", f"{len(frame)} bytes")
@@ -355,7 +367,6 @@ def parse_liberty(
     position, orientation, stamp = _binary_values(
         frame, 8, items, LIBERTY_ITEMS, _check_units(units)
     )
-    check_position(position, max_abs_m)
     return PolhemusRecord(station, position, orientation, stamp, 0 if error == 0x20 else error)
 
 
@@ -382,6 +393,15 @@ def parse_fastrak_binary(
     max_abs_m: float = 20.0,
 ) -> PolhemusRecord:
     """Decode one complete Fastrak binary record (see :func:`parse_liberty` for the checks)."""
+    rec = _fastrak_binary_record(frame, items, units, stations)
+    check_position(rec.position_m, max_abs_m)
+    return rec
+
+
+def _fastrak_binary_record(
+    frame: bytes | bytearray, items: Sequence[int], units: str, stations: int
+) -> PolhemusRecord:
+    """:func:`parse_fastrak_binary` without the value checks: the framing checks only."""
     size = 3 + _payload_size(items, FASTRAK_BINARY_ITEMS)
     if len(frame) != size:
         raise RecordError("bad_length", f"{len(frame)} bytes, expected {size}")
@@ -391,7 +411,6 @@ def parse_fastrak_binary(
     position, orientation, _ = _binary_values(
         frame, 3, items, FASTRAK_BINARY_ITEMS, _check_units(units)
     )
-    check_position(position, max_abs_m)
     return PolhemusRecord(station, position, orientation, None, status)
 
 
@@ -539,24 +558,26 @@ class PolhemusDecoder:
     # -- decoding
 
     def _parse(self, frame) -> PolhemusRecord:
-        kw = {
-            "items": self.items,
-            "units": self.units,
-            "stations": self.stations,
-            "max_abs_m": self.max_abs_m,
-        }
+        """The framing checks of one record (the values are checked in :meth:`_emit`)."""
         if self.variant == "liberty":
-            return parse_liberty(frame, **kw)
+            return _liberty_record(frame, self.items, self.units, self.stations)
         if self.variant == "fastrak":
-            return parse_fastrak_binary(frame, **kw)
-        return parse_fastrak_ascii(frame, **kw)
+            return _fastrak_binary_record(frame, self.items, self.units, self.stations)
+        return parse_fastrak_ascii(
+            frame,
+            items=self.items,
+            units=self.units,
+            stations=self.stations,
+            max_abs_m=self.max_abs_m,
+        )
 
     def _emit(self, rec: PolhemusRecord, t_read: float, out: Decoded) -> None:
-        if rec.error:
-            out.rejects.append("device_error")
-            return
+        """Check one well-framed record's values and time; a sample, or one rejection."""
         tracker = str(rec.station)
         try:
+            check_position(rec.position_m, self.max_abs_m)
+            if rec.error:
+                raise RecordError("device_error", repr(rec.error))
             if rec.timestamp_ms is None:
                 t = self._times.host(tracker, t_read)
             else:

@@ -82,6 +82,25 @@ def test_signed_frames_are_read():
     assert out.rejects == ["truncated"]
 
 
+def test_dialect_frames_count_once_each():
+    """CRC-valid ArduPilot AHRS frames are frames (unused), not one run of unknown bytes."""
+    from pymavlink.dialects.v20 import ardupilotmega
+
+    apm = ardupilotmega.MAVLink(None, srcSystem=1, srcComponent=1)
+    ahrs = [bytes(apm.ahrs_encode(0.01 * k, 0, 0, 1.0, 0, 0, 0).pack(apm)) for k in range(20)]
+    assert ahrs[0][7] == 163  # AHRS: in ardupilotmega, not in common
+    enc = MavlinkEncoder()
+    first, last = enc.local_position_ned(1000, (1, 0, 0)), enc.local_position_ned(2000, (2, 0, 0))
+    out = decode_all(MavlinkDecoder(), [first + b"".join(ahrs) + last])
+    assert [s.x for s in out.samples] == [1.0, 2.0]
+    assert out.rejects == ["unused_message"] * 20
+    # a message id no dialect defines cannot be CRC-checked: still one run of unusable bytes
+    undefined = bytes([0xFD, 5, 0, 0, 0, 1, 1, 0x99, 0x99, 0x09]) + bytes(7)
+    out = decode_all(MavlinkDecoder(), [first + undefined * 20 + last])
+    assert [s.x for s in out.samples] == [1.0, 2.0]
+    assert out.rejects == ["unknown_message"]
+
+
 def test_autopilot_reboot_re_bases_onto_the_host_clock():
     """time_boot_ms drops from 600 s to 2 s: one frame rejected, then the stream goes on."""
     enc = MavlinkEncoder()

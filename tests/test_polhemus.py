@@ -96,6 +96,30 @@ def test_bad_liberty_frames(frame, reason):
     assert info.value.reason == reason
 
 
+@pytest.mark.parametrize(
+    ("variant", "encode", "bad", "reason"),
+    [
+        ("liberty", encode_liberty, (25.0, 0, 0), "out_of_range"),  # beyond max_abs_m = 20
+        ("liberty", encode_liberty, (float("nan"), 0, 0), "non_finite"),
+        ("fastrak", encode_fastrak_binary, (float("nan"), 0, 0), "non_finite"),
+        ("fastrak", encode_fastrak_binary, (0, 25.0, 0), "out_of_range"),
+    ],
+)
+def test_each_well_framed_record_with_bad_values_counts_once(variant, encode, bad, reason):
+    """A run of complete, well-framed records is not a run of garbage: one rejection each."""
+    stamp = {"timestamp_ms": 1} if variant == "liberty" else {}
+    recs = [encode(1, (0.1, 0, 0), **stamp)]
+    for k in range(100):
+        recs.append(encode(1, bad, **({"timestamp_ms": 2 + k} if stamp else {})))
+    recs.append(encode(1, (0.2, 0, 0), **({"timestamp_ms": 200} if stamp else {})))
+    out = decode_all(PolhemusDecoder(variant=variant), [b"".join(recs)])
+    assert [s.x for s in out.samples] == pytest.approx([0.1, 0.2], abs=F32)
+    assert out.rejects == [reason] * 100
+    # line noise while hunting for a record still counts once per run
+    noisy = b"".join(recs[:1]) + b"\x13\x88noise\xff" * 10 + b"".join(recs[-1:])
+    assert decode_all(PolhemusDecoder(variant=variant), [noisy]).rejects == ["garbage"]
+
+
 @pytest.mark.parametrize("field", [b"   12_4", b"  1_0.0", b"   -1_2"])
 def test_fastrak_ascii_refuses_underscores_in_numbers(field):
     """float() reads 12_4 as 124 (3.15 m); the CSV contract and this one refuse it."""
