@@ -40,6 +40,7 @@ from adapters.framing import (
     check_position,
     parse_float,
     parse_int,
+    record_float,
     unit_scale,
 )
 from mlsstream.errors import ConfigError
@@ -208,18 +209,12 @@ def parse_csv_line(
             return None
         raise RecordError("unexpected_header", body.decode("ascii"))
     off = 0 if n == 3 else 1
-    numeric = fields[: off + 3]
-    if any("_" in f for f in numeric):  # float() accepts 1_000; our contract does not
-        raise RecordError("not_numeric", "underscore in number")
-    try:
-        t = None if n == 3 or not fields[0].strip() else float(fields[0])
-        position = (
-            float(fields[off]) * scale,
-            float(fields[off + 1]) * scale,
-            float(fields[off + 2]) * scale,
-        )
-    except ValueError:
-        raise RecordError("not_numeric", body.decode("ascii")) from None
+    t = None if n == 3 or not fields[0].strip() else record_float(fields[0])
+    position = (
+        record_float(fields[off]) * scale,
+        record_float(fields[off + 1]) * scale,
+        record_float(fields[off + 2]) * scale,
+    )
     check_position(position, max_abs_m)
     tracker = None
     if n == 5:
