@@ -33,7 +33,8 @@ CHANNEL is everything after the first ``/`` (so ``slcan//dev/ttyACM0`` is the de
                    mapped device ``timestamp`` signal overrides all three
 ``filters``        1 (default): receive filters for the mapped ids only; 0: receive all
 ``reconnect``      1 (default): reopen a lost bus with exponential back-off (0.1 s to 5 s)
-``idle_timeout``   s: end the stream after this long without a frame (default: never)
+``idle_timeout``   s: end the stream after this long without a frame, the bus open or
+                   being reopened (default: never)
 bus options        ``bitrate``, ``data_bitrate``, ``fd``, ``tty_baudrate``,
                    ``sleep_after_open``, ``listen_only``, ``receive_own_messages``,
                    ``preserve_timestamps``, ``serial``, ``app_name`` go to ``can.Bus``;
@@ -164,7 +165,8 @@ class CanSource:
         Seconds before the first reopen attempt, doubled after each failure up to
         ``max_backoff``; each successful reopen counts in ``stats.reconnects``.
     idle_timeout : float, optional
-        End iteration after this many seconds without any frame.
+        End iteration after this many seconds without any frame, whether the bus is open
+        or being reopened: a back-off wait is cut short to end there.
     recv_timeout : float
         Seconds per ``bus.recv`` call; bounds how quickly :meth:`close` takes effect.
     sleep, clock : callables
@@ -255,8 +257,8 @@ class CanSource:
         with self._lock:
             self._bus = bus
 
-    def _reopen(self) -> bool:
-        """Reopen the bus with back-off; False when closed meanwhile."""
+    def _reopen(self, deadline: float | None) -> bool:
+        """Reopen the bus with back-off; False when closed or past ``deadline`` meanwhile."""
         reopened = reopen(
             self._install_bus,
             self._backoff,
@@ -268,20 +270,28 @@ class CanSource:
             on_failure=lambda err, delay: log.info(
                 "CAN bus still unavailable (%s); retrying in %.1f s", err, delay
             ),
+            deadline=deadline,
+            clock=self._clock,
         )
         if reopened and self._closed.is_set():
             self._drop_bus()
             return False
+        if not reopened and not self._closed.is_set():
+            log.warning(
+                "CAN bus not back within idle_timeout (%g s after the last frame): "
+                "ending the stream",
+                self.idle_timeout,
+            )
         return reopened
 
     def _bus_frames(self) -> Iterator[can.Message]:
-        last = self._clock()
+        last = self._clock()  # of the last frame: idle_timeout counts from it, reopening or not
         while not self._closed.is_set():
             bus = self._bus
             if bus is None:
-                if not self.reconnect or not self._reopen():
+                deadline = None if self.idle_timeout is None else last + self.idle_timeout
+                if not self.reconnect or not self._reopen(deadline):
                     return
-                last = self._clock()
                 continue
             try:
                 msg = bus.recv(self.recv_timeout)

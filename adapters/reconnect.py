@@ -5,7 +5,8 @@ reopen a port or bus that disappeared (an unplugged adapter, a closed pty) with 
 policy: wait ``first`` seconds, double the wait after each failed attempt up to
 ``longest``, stop as soon as the source is closed, and count each successful reopen in
 ``stats.reconnects``.  This module holds that policy once; the sources supply how to
-open their device and which errors mean "not there yet".
+open their device and which errors mean "not there yet", and may set a deadline after
+which reopening is given up (CAN's ``idle_timeout``).
 
 Only the standard library is needed: no extra.
 """
@@ -13,6 +14,7 @@ Only the standard library is needed: no extra.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 
 from mlsstream.errors import ConfigError
@@ -76,8 +78,11 @@ def reopen(
     stats: SourceStats,
     wait_first: bool = False,
     on_failure: Callable[[BaseException, float], object] | None = None,
+    deadline: float | None = None,
+    clock: Callable[[], float] = time.monotonic,
 ) -> bool:
-    """Call ``attempt`` until it succeeds or ``closed`` is set, waiting ``backoff`` between tries.
+    """Call ``attempt`` until it succeeds, ``closed`` is set or ``deadline`` passes, waiting
+    ``backoff`` between tries.
 
     Parameters
     ----------
@@ -100,17 +105,49 @@ def reopen(
         at once); otherwise the first attempt is immediate.
     on_failure : callable, optional
         Called with the error and the coming wait (seconds) after each failed attempt.
+    deadline : float, optional
+        Time on ``clock`` (seconds) after which no attempt is made: a wait that would pass
+        it is cut to end there, and reopening is then given up.
+    clock : callable
+        The monotonic clock of ``deadline``; injectable for tests.
 
     Returns
     -------
     bool
-        True once ``attempt`` succeeded, False when ``closed`` was set first.
+        True once ``attempt`` succeeded, False when ``closed`` was set or ``deadline``
+        passed first.
+
+    Examples
+    --------
+    A device that never comes back, given up 1 s from now (a fake clock that the waits
+    advance):
+
+    >>> now = [0.0]
+    >>> waits = []
+    >>> def sleep(seconds):
+    ...     waits.append(seconds)
+    ...     now[0] += seconds
+    >>> def attempt():
+    ...     raise OSError("no such device")
+    >>> reopen(attempt, Backoff(0.1, 5.0), closed=threading.Event(), sleep=sleep,
+    ...        errors=(OSError,), stats=SourceStats(), wait_first=True,
+    ...        deadline=1.0, clock=lambda: now[0])
+    False
+    >>> [round(w, 6) for w in waits]
+    [0.1, 0.2, 0.4, 0.3]
     """
+
+    def past_deadline() -> bool:
+        return deadline is not None and clock() >= deadline
+
     pending_wait = wait_first
-    while not closed.is_set():
+    while not closed.is_set() and not past_deadline():
         if pending_wait:
-            sleep(backoff.next())
-            if closed.is_set():
+            delay = backoff.next()
+            if deadline is not None:
+                delay = min(delay, deadline - clock())
+            sleep(delay)
+            if closed.is_set() or past_deadline():
                 break
         pending_wait = True
         try:

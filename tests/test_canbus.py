@@ -379,6 +379,85 @@ def test_reconnect_disabled_raises_source_error(device):
     source.close()
 
 
+class SkippingClock:
+    """``time.monotonic()`` plus the back-off waits, which are skipped, not slept."""
+
+    def __init__(self, on_wait=None):
+        self.skipped = 0.0
+        self.waits = []
+        self.on_wait = on_wait
+
+    def __call__(self):
+        return time.monotonic() + self.skipped
+
+    def sleep(self, seconds):
+        self.waits.append(seconds)
+        self.skipped += seconds
+        if self.on_wait is not None:
+            self.on_wait(len(self.waits))
+
+
+def test_idle_timeout_ends_the_stream_while_the_bus_is_gone(device, caplog):
+    """The device never comes back: the stream ends idle_timeout after the last frame, the
+    last back-off wait cut to end there."""
+    now = [100.0]  # frozen while frames arrive; only the waits advance it
+    waits = []
+    source = None
+
+    def sleep(delay):
+        waits.append(delay)
+        now[0] += delay
+        if len(waits) == 20:  # still reconnecting: the idle timeout did not work
+            source.close()
+
+    source = open_url(
+        f"slcan/{device.path}?bitrate=500000&sleep_after_open=0&time=frame&raw=int16mm"
+        "&idle_timeout=2",
+        sleep=sleep,
+        clock=lambda: now[0],
+    )
+    device.send(encoded(raw_mapping("int16mm"), helix(5)))
+    samples = []
+    with caplog.at_level("WARNING", logger="adapters.canbus"), source:
+        for s in source:
+            samples.append(s)
+            if len(samples) == 5:
+                device.unplug()
+    assert len(samples) == 5
+    assert waits == pytest.approx([0.1, 0.2, 0.4, 0.8, 0.5])
+    assert now[0] == pytest.approx(102.0)
+    assert source.stats.reconnects == 0
+    assert any("idle_timeout" in r.getMessage() for r in caplog.records)
+
+
+def test_idle_timeout_counts_from_the_last_frame_not_from_the_reopen(device):
+    """The bus comes back but sends nothing: the stream still ends idle_timeout after the
+    last frame, not idle_timeout after the reopening."""
+
+    def replug_silently(n_waits):
+        if n_waits == 3:
+            device.replug()
+
+    clock = SkippingClock(replug_silently)
+    device.send(encoded(raw_mapping("int16mm"), helix(5)))
+    source = open_url(
+        f"slcan/{device.path}?bitrate=500000&sleep_after_open=0&raw=int16mm&idle_timeout=2",
+        sleep=clock.sleep,
+        clock=clock,
+    )
+    last_frame = None
+    with source:
+        for n, _ in enumerate(source, 1):
+            last_frame = clock()
+            if n == 5:
+                device.unplug()
+        ended = clock()
+    assert clock.waits == pytest.approx([0.1, 0.2, 0.4])
+    assert source.stats.reconnects == 1
+    assert (source.stats.good, source.stats.rejected) == (5, {})
+    assert 2.0 <= ended - last_frame < 2.5  # the 0.7 s of reopening count
+
+
 def test_open_sender_emulates_the_device_for_open_url(tmp_path, vchannel):
     options, _ = layout_spec(tmp_path, "mux")
     points = helix(25)

@@ -109,3 +109,80 @@ def test_other_errors_propagate():
             errors=(OSError,),
             stats=SourceStats(),
         )
+
+
+class FakeClock:
+    """A monotonic clock that only the waits advance; records them."""
+
+    def __init__(self, start: float = 100.0) -> None:
+        self.now = start
+        self.waits: list[float] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.waits.append(seconds)
+        self.now += seconds
+
+
+def test_a_deadline_cuts_the_last_wait_and_gives_up():
+    """No attempt after the deadline, and no wait beyond it (CAN's idle_timeout)."""
+    clock = FakeClock()
+    events: list[object] = []
+    stats = SourceStats()
+    ok = reopen(
+        FlakyDevice(100, events).open,
+        Backoff(0.1, 5.0),
+        closed=threading.Event(),
+        sleep=clock.sleep,
+        errors=(OSError,),
+        stats=stats,
+        wait_first=True,
+        deadline=102.0,
+        clock=clock,
+    )
+    assert not ok
+    assert clock.waits == pytest.approx([0.1, 0.2, 0.4, 0.8, 0.5])
+    assert clock.now == pytest.approx(102.0)
+    assert events.count("fail") == 4  # none at the deadline itself
+    assert stats.reconnects == 0
+
+
+def test_a_deadline_already_passed_makes_no_attempt():
+    clock = FakeClock()
+    events: list[object] = []
+    ok = reopen(
+        FlakyDevice(0, events).open,
+        Backoff(0.1, 5.0),
+        closed=threading.Event(),
+        sleep=clock.sleep,
+        errors=(OSError,),
+        stats=SourceStats(),
+        deadline=99.0,
+        clock=clock,
+    )
+    assert not ok
+    assert events == []
+    assert clock.waits == []
+
+
+def test_a_device_back_before_the_deadline_is_reopened():
+    clock = FakeClock()
+    events: list[object] = []
+    stats = SourceStats()
+    ok = reopen(
+        FlakyDevice(2, events).open,
+        Backoff(0.1, 5.0),
+        closed=threading.Event(),
+        sleep=clock.sleep,
+        errors=(OSError,),
+        stats=stats,
+        wait_first=True,
+        deadline=102.0,
+        clock=clock,
+    )
+    assert ok
+    assert events == ["fail", "fail", "open"]
+    assert clock.waits == pytest.approx([0.1, 0.2, 0.4])
+    assert stats.reconnects == 1
