@@ -32,7 +32,8 @@ CHANNEL is everything after the first ``/`` (so ``slcan//dev/ttyACM0`` is the de
                    ``virtual``; ``host``: ``time.monotonic()`` when the frame is read.  A
                    mapped device ``timestamp`` signal overrides all three
 ``filters``        1 (default): receive filters for the mapped ids only; 0: receive all
-``reconnect``      1 (default): reopen a lost bus with exponential back-off (0.1 s to 5 s)
+``reconnect``      1 (default): reopen a lost bus with exponential back-off (0.1 s to 5 s);
+                   0: a bus lost while running ends the stream (a warning, counts kept)
 ``idle_timeout``   s: end the stream after this long without a frame, the bus open or
                    being reopened (default: never)
 bus options        ``bitrate``, ``data_bitrate``, ``fd``, ``tty_baudrate``,
@@ -160,7 +161,9 @@ class CanSource:
         Sample time from the frame timestamp, or ``time.monotonic()`` at receipt.
     reconnect : bool
         Reopen a lost bus (``CanError`` or ``OSError`` while receiving); otherwise the loss
-        raises :class:`SourceError`.
+        is logged as a warning and iteration ends there, the counts kept (as a serial port
+        with ``reconnect=0``).  A bus that cannot be opened at start raises
+        :class:`SourceError` either way.
     backoff, max_backoff : float
         Seconds before the first reopen attempt, doubled after each failure up to
         ``max_backoff``; each successful reopen counts in ``stats.reconnects``.
@@ -290,7 +293,7 @@ class CanSource:
             bus = self._bus
             if bus is None:
                 deadline = None if self.idle_timeout is None else last + self.idle_timeout
-                if not self.reconnect or not self._reopen(deadline):
+                if not self._reopen(deadline):
                     return
                 continue
             try:
@@ -298,10 +301,11 @@ class CanSource:
             except (can.CanError, OSError) as err:
                 if self._closed.is_set():
                     return
-                log.warning("CAN bus lost: %s", err)
                 self._drop_bus()
                 if not self.reconnect:
-                    raise SourceError(f"CAN bus lost: {err}") from err
+                    log.warning("CAN bus lost: %s; reconnect=0: ending the stream", err)
+                    return
+                log.warning("CAN bus lost: %s", err)
                 continue
             except (ValueError, IndexError):  # e.g. python-can's slcan parser on a garbled line
                 self.frames.reject("malformed_frame")

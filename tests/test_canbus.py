@@ -367,16 +367,22 @@ def test_bus_that_cannot_open_at_start_is_a_source_error(tmp_path):
         open_url(f"slcan/{tmp_path / 'ttyNONE'}?raw=int16mm&sleep_after_open=0")
 
 
-def test_reconnect_disabled_raises_source_error(device):
-    device.send(encoded(raw_mapping("int16mm"), helix(2)))
-    source = open_url(slcan_url(device, "raw=int16mm&reconnect=0"))
-    it = iter(source)
-    next(it)
-    next(it)
-    device.unplug()
-    with pytest.raises(SourceError, match="CAN bus lost"):
-        next(it)
-    source.close()
+def test_reconnect_disabled_ends_the_stream_with_counts_kept(device, caplog):
+    """reconnect=0: the loss is a warning and the end of the stream, as for a serial port."""
+    device.send(encoded(raw_mapping("int16mm"), helix(3)))
+    samples = []
+    with (
+        caplog.at_level("WARNING", logger="adapters.canbus"),
+        open_url(slcan_url(device, "raw=int16mm&reconnect=0")) as source,
+    ):
+        for s in source:
+            samples.append(s)
+            if len(samples) == 3:
+                device.unplug()
+    assert len(samples) == 3
+    assert (source.stats.good, source.stats.received, source.frames.received) == (3, 3, 3)
+    assert source.stats.reconnects == 0
+    assert any("CAN bus lost" in r.getMessage() for r in caplog.records)
 
 
 class SkippingClock:
