@@ -16,9 +16,12 @@ all work.  The query is split by one rule: **options whose names are ours (the
 table below, plus the chosen protocol's options) are taken out; every other
 option is left on the URL for pyserial's own URL handler** (``logging``,
 ``timeout`` and ``ign_set_control`` of ``rfc2217://``, ``file`` of ``spy://``,
-...).  pyserial rejects options it does not know either, so a misspelt
-option always fails with a message naming it.  A plain device path has no
-pyserial options, so an unknown option on one is reported directly.
+...).  An option that neither we nor the URL's pyserial handler take is
+refused before pyserial sees the URL, by a one-line :class:`ConfigError`
+naming it and the options there are (:data:`PYSERIAL_URL_OPTIONS` lists
+those of pyserial's ``loop://``, ``socket://``, ``rfc2217://``, ``spy://``,
+``alt://`` and ``cp2110://``; a plain device path has none).  Other schemes
+(``hwgrep://``, handlers registered by the application) are left to pyserial.
 
 Ours (all layers):
 
@@ -68,7 +71,7 @@ import importlib
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, Self
 from urllib.parse import parse_qsl, urlencode
 
@@ -114,6 +117,21 @@ SOURCE_OPTIONS = (
     "strict",
 )
 
+#: The ``?options`` of pyserial's URL handlers, by scheme (pyserial 3.5,
+#: ``serial/urlhandler/protocol_*.py`` and ``serial/rfc2217.py``).  Checked before a URL is
+#: handed to pyserial, whose own messages lose the option's name on ``loop://`` and
+#: ``socket://``.  ``hwgrep://`` is not here: its options follow ``&`` inside the port.
+PYSERIAL_URL_OPTIONS: dict[str, tuple[str, ...]] = {
+    "loop": ("logging",),
+    "socket": ("logging",),
+    "rfc2217": ("ign_set_control", "logging", "poll_modem", "timeout"),
+    "spy": ("all", "color", "file", "raw"),
+    "alt": ("class",),
+    "cp2110": (),
+}
+#: Values of pyserial's ``logging`` URL option.
+PYSERIAL_LOGGING_LEVELS = ("debug", "info", "warning", "error")
+
 
 def decoder_class(protocol: str) -> Any:
     """The decoder class registered for ``protocol`` (ConfigError when unknown)."""
@@ -132,6 +150,69 @@ def make_decoder(protocol: str, options: Mapping[str, str] | None = None) -> Dec
     0.001
     """
     return decoder_class(protocol).from_options(dict(options or {}))
+
+
+def pyserial_options(port: str) -> tuple[str, ...] | None:
+    """The ``?options`` pyserial accepts on ``port`` (a URL without its query, or a path).
+
+    ``()`` for a plain device path, None for a scheme not in :data:`PYSERIAL_URL_OPTIONS`
+    (pyserial checks those itself).
+
+    Examples
+    --------
+    >>> pyserial_options("socket://127.0.0.1:7000"), pyserial_options("/dev/ttyUSB0")
+    (('logging',), ())
+    """
+    scheme, sep, _ = port.partition("://")
+    if not sep:
+        return ()
+    return PYSERIAL_URL_OPTIONS.get(scheme.lower())
+
+
+def _theirs(port: str, accepted: Sequence[str]) -> str:
+    """The end of an unknown-option message: what pyserial's handler of ``port`` takes."""
+    scheme, sep, _ = port.partition("://")
+    if not sep:
+        return ""
+    return f"; pyserial's {scheme.lower()}:// takes: {', '.join(accepted) or 'none'}"
+
+
+def check_url_options(port: str) -> None:
+    """Check the ``?options`` of a pyserial URL before pyserial sees it.
+
+    For the schemes of :data:`PYSERIAL_URL_OPTIONS`: every option must be one the handler
+    takes, ``logging`` one of :data:`PYSERIAL_LOGGING_LEVELS` and ``timeout``
+    (``rfc2217://``) positive seconds.  Device paths and other schemes are not checked.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the option, and the options the scheme takes or the rule.
+
+    Examples
+    --------
+    >>> check_url_options("loop://?logging=debug")
+    >>> try:
+    ...     check_url_options("loop://?protocl=csv")
+    ... except ConfigError as err:
+    ...     print(err)
+    unknown serial option 'protocl' for port 'loop://'; pyserial's loop:// takes: logging
+    """
+    base, _, query = port.partition("?")
+    accepted = pyserial_options(base)
+    if "://" not in base or accepted is None or not query:
+        return
+    for name, value in parse_qsl(query, keep_blank_values=True):
+        if name not in accepted:
+            raise ConfigError(
+                f"unknown serial option {name!r} for port {base!r}{_theirs(base, accepted)}"
+            )
+        if name == "logging" and value not in PYSERIAL_LOGGING_LEVELS:
+            raise ConfigError(
+                f"logging must be one of {', '.join(PYSERIAL_LOGGING_LEVELS)}, got {value!r}"
+            )
+        if name == "timeout":
+            parse_float("timeout", value, positive=True)
 
 
 def _require_serial() -> None:
@@ -181,7 +262,8 @@ class SerialSource:
     SourceError
         The port cannot be opened the first time.
     ConfigError
-        pyserial refused a setting or URL option.
+        An option the URL's scheme does not take (:func:`check_url_options`), or pyserial
+        refused a setting or URL option.
 
     Examples
     --------
@@ -211,6 +293,7 @@ class SerialSource:
         strict: bool = False,
     ) -> None:
         _require_serial()
+        check_url_options(port)
         self._backoff = Backoff(backoff, backoff_max, names=("backoff", "backoff_max"))
         if command_gap < 0:
             raise ConfigError(f"command_gap must be non-negative, got {command_gap}")
@@ -369,7 +452,9 @@ def split_spec(
 ) -> tuple[str, dict[str, str], dict[str, str]]:
     """Split ``PORT?query`` into (pyserial URL, our source options, protocol options).
 
-    Options not ours stay on the URL for pyserial (see the module docstring).
+    Options not ours stay on the URL for pyserial (see the module docstring); one that the
+    port's pyserial handler does not take either (:data:`PYSERIAL_URL_OPTIONS`; none on a
+    device path) is a :class:`ConfigError` naming it and the options there are.
 
     Examples
     --------
@@ -391,11 +476,13 @@ def split_spec(
     ours = {k: v for k, v in pairs if k in SOURCE_OPTIONS}
     proto = {k: v for k, v in pairs if k in protocol_options and k not in SOURCE_OPTIONS}
     rest = [(k, v) for k, v in pairs if k not in ours and k not in proto]
-    if rest and "://" not in port:
+    accepted = pyserial_options(port)
+    unknown = [k for k, _ in rest if accepted is not None and k not in accepted]
+    if unknown:
         known = ", ".join(SOURCE_OPTIONS + tuple(protocol_options))
         raise ConfigError(
-            f"unknown serial option {rest[0][0]!r} for port {port!r} (protocol {protocol}); "
-            f"options are: {known}"
+            f"unknown serial option {unknown[0]!r} for port {port!r} (protocol {protocol}); "
+            f"options are: {known}{_theirs(port, accepted)}"
         )
     if rest:
         # pyserial URL flags such as ``ign_set_control`` take no value

@@ -12,7 +12,7 @@ import pytest
 serial = pytest.importorskip("serial")
 
 from adapters.csvlines import CsvDecoder, format_line
-from adapters.serialport import SerialSource, open_url, split_spec
+from adapters.serialport import SerialSource, check_url_options, open_url, split_spec
 from mlsstream.errors import ConfigError, FrameError, SourceError
 from mlsstream.sources import Source, open_source
 from tests.fakes import Collector, PtyDevice, reconnect_over_pty
@@ -50,7 +50,22 @@ def test_split_rule_ours_out_pyserials_stay():
         ("loop://?backoff=-1", ["backoff", "positive"]),
         ("loop://?reconnect=perhaps", ["reconnect", "boolean"]),
         ("loop://?units=mm&units=m", ["units", "more than once"]),
-        ("loop://?bogus=1", ["loop://?bogus=1", "pyserial"]),  # left for pyserial, refused
+        # neither ours nor pyserial's: refused before pyserial (whose loop:// and socket://
+        # messages lose the name), listing ours and the scheme's
+        ("loop://?bogus=1", ["'bogus'", "options are: protocol", "loop:// takes: logging"]),
+        ("loop://?protocl=csv", ["'protocl'", "options are: protocol", "loop:// takes: logging"]),
+        ("socket://127.0.0.1:9?protocl=csv", ["'protocl'", "socket:// takes: logging"]),
+        ("SOCKET://127.0.0.1:9?protocl=csv", ["'protocl'", "socket:// takes: logging"]),
+        (
+            "rfc2217://127.0.0.1:9?timeot=3",
+            ["'timeot'", "rfc2217:// takes: ign_set_control, logging, poll_modem, timeout"],
+        ),
+        ("spy:///dev/ttyUSB0?fil=x.txt", ["'fil'", "spy:// takes: all, color, file, raw"]),
+        ("alt:///dev/ttyUSB0?klass=PosixPollSerial", ["'klass'", "alt:// takes: class"]),
+        ("cp2110:///dev/hidraw0?units=mm&baud=9600", ["'baud'", "cp2110:// takes: none"]),
+        ("loop://?logging=verbose", ["logging", "debug, info, warning, error", "'verbose'"]),
+        ("socket://127.0.0.1:9?logging", ["logging", "debug, info, warning, error"]),
+        ("rfc2217://127.0.0.1:9?timeout=soon", ["timeout", "number", "'soon'"]),
     ],
 )
 def test_bad_options_name_the_parameter(spec, words):
@@ -59,6 +74,37 @@ def test_bad_options_name_the_parameter(spec, words):
     message = str(info.value)
     assert all(w in message for w in words), message
     assert "\n" not in message
+
+
+@pytest.mark.parametrize(
+    ("port", "words"),
+    [
+        ("loop://?protocol=csv", ["'protocol'", "loop:// takes: logging"]),
+        ("socket://127.0.0.1:9?logging=loud", ["logging", "'loud'"]),
+    ],
+)
+def test_serial_source_checks_pyserial_options_itself(port, words):
+    """The same check for a SerialSource made directly (no URL split first)."""
+    with pytest.raises(ConfigError) as info:
+        SerialSource(port, "csv")
+    message = str(info.value)
+    assert all(w in message for w in words), message
+
+
+@pytest.mark.parametrize(
+    "port",
+    [
+        "loop://?logging=debug",
+        "socket://127.0.0.1:7000?logging=warning",
+        "rfc2217://127.0.0.1:2217?ign_set_control&poll_modem&timeout=3&logging=info",
+        "spy:///dev/ttyUSB0?file=spy.txt&color&raw&all",
+        "alt:///dev/ttyUSB0?class=PosixPollSerial",
+        "hwgrep://USB.?Serial",  # not enumerable (options follow '&'): left to pyserial
+        "/dev/ttyUSB0",
+    ],
+)
+def test_options_pyserial_takes_pass_the_check(port):
+    check_url_options(port)
 
 
 def test_registry_opens_a_loop_url():
