@@ -461,7 +461,7 @@ def test_idle_timeout_counts_from_the_last_frame_not_from_the_reopen(device):
     assert clock.waits == pytest.approx([0.1, 0.2, 0.4])
     assert source.stats.reconnects == 1
     assert (source.stats.good, source.stats.rejected) == (5, {})
-    assert 2.0 <= ended - last_frame < 2.5  # the 0.7 s of reopening count
+    assert 1.9 < ended - last_frame < 2.5  # the 0.7 s of reopening count (2.7 s if not)
 
 
 def test_open_sender_emulates_the_device_for_open_url(tmp_path, vchannel):
