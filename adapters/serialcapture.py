@@ -348,6 +348,9 @@ def record(
         import serial
     except ImportError as err:  # pragma: no cover - depends on the environment
         raise AdapterUnavailableError("the serial recorder (pyserial)", "serial") from err
+    from adapters.serialport import check_url_options  # imports pyserial too
+
+    check_url_options(port)  # pyserial's own message loses a misspelt option's name
     try:
         ser = serial.serial_for_url(port, baudrate=baudrate, timeout=read_timeout)
     except (serial.SerialException, OSError) as err:

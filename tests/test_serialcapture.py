@@ -26,7 +26,7 @@ from adapters.serialcapture import (
     write_capture,
 )
 from adapters.serialport import SerialSource
-from mlsstream.errors import InputError
+from mlsstream.errors import ConfigError, InputError
 from tests.fakes import Collector, PtyDevice
 
 
@@ -208,3 +208,10 @@ def test_capture_source_decodes_offline_with_capture_times(tmp_path):
     assert [s.t for s in got] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
     assert src.stats.good == 5
     assert src.stats.rejected == {"not_ascii": 1}
+
+
+def test_record_names_a_misspelt_pyserial_url_option(tmp_path):
+    """pyserial's own message for an unknown loop:// option loses the option's name."""
+    with pytest.raises(ConfigError, match=r"unknown serial option 'protocl'.*loop:// takes: logging"):
+        record("loop://?protocl=csv", tmp_path / "x.mlscap", duration=0.1)
+    assert not (tmp_path / "x.mlscap").exists()
