@@ -5,6 +5,10 @@ written with ``mlsstream record SOURCE PATH`` or the ``csv:PATH`` sink.  Require
 extras: none for CSV and TUM; ``c3d``, ``serial`` or ``can`` for the formats below
 that say so.
 
+Every format takes ``tracker=NAME`` (:func:`iter_recording`): the tracker id of a
+recording that names none, else the prefix of its ids (``NAME:ID``), so that
+recordings replayed together in one run keep their trackers apart.
+
 Formats (picked by ``format=`` or by the file name's ending):
 
 ``csv`` (``.csv``), the project's own
@@ -61,7 +65,7 @@ from mlsstream.csvio import DECODE_ERRORS, csv_rows, header_names, undecodable
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Flag, FloatArray, Sample
 from mlsstream.sinks import csv_header, format_csv_row, format_float
-from mlsstream.sources import SourceStats
+from mlsstream.sources import SourceStats, check_tracker_name
 
 #: File endings -> format names.
 FORMATS: dict[str, str] = {
@@ -132,6 +136,7 @@ def iter_csv(
     time_column: str | None = None,
     position_columns: Sequence[str] | None = None,
     id_column: str | None = None,
+    tracker: str | None = None,
 ) -> Iterator[Sample]:
     """Yield the samples of a project CSV recording, file order.
 
@@ -145,14 +150,22 @@ def iter_csv(
         Column names to use instead of the defaults (``t``/``time``/``timestamp``;
         ``x, y, z``; ``id``/``tracker``/``marker``).  One to three position
         columns; missing axes read as 0 m.
+    tracker : str, optional
+        The tracker id of every row of a file without an id column; with an id
+        column, the prefix of each row's id (``NAME:ID``), so that two files
+        replayed together keep their trackers apart.
 
     Raises
     ------
+    ConfigError
+        ``tracker`` is not a valid id (see :func:`mlsstream.sources.check_tracker_name`).
     InputError
         The file has no header, a header that is not UTF-8, no time column or
         no position column.
     """
     stats = stats if stats is not None else SourceStats()
+    if tracker is not None:
+        check_tracker_name(tracker)
     source = str(path)
     with open(path, newline="", encoding="utf-8", errors=DECODE_ERRORS) as handle:
         numbered = csv_rows(handle)
@@ -194,19 +207,26 @@ def iter_csv(
             if not math.isfinite(t) or any(math.isinf(c) for c in coords):
                 stats.reject("not_finite")
                 continue
-            tracker = row[iid].strip() if iid is not None else "0"
-            if not monotonic.ok(tracker, t):
+            if iid is None:
+                row_id = tracker if tracker is not None else "0"
+            else:
+                row_id = row[iid].strip() if tracker is None else f"{tracker}:{row[iid].strip()}"
+            if not monotonic.ok(row_id, t):
                 stats.reject("time_not_increasing")
                 continue
             stats.accept()
-            yield _make_sample(t, (coords[0], coords[1], coords[2]), tracker, flags)
+            yield _make_sample(t, (coords[0], coords[1], coords[2]), row_id, flags)
 
 
 def iter_tum(
     path: str | os.PathLike[str], *, stats: SourceStats | None = None, tracker: str = "0"
 ) -> Iterator[Sample]:
-    """Yield the positions of a TUM trajectory file (``timestamp tx ty tz qx qy qz qw``)."""
+    """Yield the positions of a TUM trajectory file (``timestamp tx ty tz qx qy qz qw``).
+
+    ``tracker`` is the id of every sample (the format holds one tracker).
+    """
     stats = stats if stats is not None else SourceStats()
+    check_tracker_name(tracker)
     monotonic = _Monotonic()
     with open(path, encoding="utf-8", errors=DECODE_ERRORS) as handle:
         for line in handle:
@@ -242,13 +262,19 @@ def _ezc3d():
     return ezc3d
 
 
-def iter_c3d(path: str | os.PathLike[str], *, stats: SourceStats | None = None) -> Iterator[Sample]:
+def iter_c3d(
+    path: str | os.PathLike[str], *, stats: SourceStats | None = None, tracker: str | None = None
+) -> Iterator[Sample]:
     """Yield the marker samples of a C3D file, frame by frame, markers in file order.
 
     Occluded points (residual < 0, which ezc3d reads as NaN) are yielded as
     gaps with ``Flag.MISSING`` so that replay keeps the timing of each marker.
+    Each marker label is the tracker id, prefixed ``NAME:LABEL`` when
+    ``tracker`` is given.
     """
     stats = stats if stats is not None else SourceStats()
+    if tracker is not None:
+        check_tracker_name(tracker)
     c3d = _ezc3d().c3d(str(path))
     point = c3d["parameters"]["POINT"]
     rate = float(point["RATE"]["value"][0])
@@ -258,6 +284,8 @@ def iter_c3d(path: str | os.PathLike[str], *, stats: SourceStats | None = None) 
                          source=str(path))
     scale = _UNIT_TO_M[unit]
     labels = [str(label).strip() for label in point["LABELS"]["value"]]
+    if tracker is not None:
+        labels = [f"{tracker}:{label}" for label in labels]
     points = np.asarray(c3d["data"]["points"][:3], dtype=np.float64) * scale  # (3, markers, frames)
     residuals = np.asarray(c3d["data"]["meta_points"]["residuals"][0])
     first = int(c3d["header"]["points"]["first_frame"])
@@ -286,12 +314,18 @@ def iter_serial_capture(
     decoder of ``protocol`` (the same one ``serial:...?protocol=`` uses), so
     host-stamped protocols get the capture's times and device-stamped ones
     their own.  ``options`` are the protocol's options (``units``, ...).
+    ``tracker`` goes to protocols that take it (``csv``, ``nmea``: as for the
+    ``serial:`` source); for the others (``polhemus``, ``mavlink``, which name
+    their own trackers) it prefixes each id, ``NAME:ID``.
     """
     from adapters.serialcapture import read_capture
     from adapters.serialport import decoder_class
 
     stats = stats if stats is not None else SourceStats()
     cls = decoder_class(protocol)
+    prefix = None
+    if "tracker" in options and "tracker" not in cls.OPTIONS:
+        prefix = check_tracker_name(str(options.pop("tracker")))
     unknown = sorted(set(options) - set(cls.OPTIONS))
     if unknown:
         raise ConfigError(f"serial capture option {unknown[0]!r} is unknown for protocol "
@@ -305,7 +339,10 @@ def iter_serial_capture(
             stats.reject(reason)
         for _ in decoded.samples:
             stats.accept()
-        return decoded.samples
+        if prefix is None:
+            return decoded.samples
+        return [Sample(s.t, s.position, f"{prefix}:{s.tracker}", s.flags)
+                for s in decoded.samples]
 
     for chunk in capture.chunks:
         last = chunk.t
@@ -355,7 +392,11 @@ def iter_recording(
     """Yield the samples of any supported recording (format from ``format`` or the ending).
 
     ``options`` go to the format's reader (for CSV: ``time_column``,
-    ``position_columns``, ``id_column``; for TUM: ``tracker``).
+    ``position_columns``, ``id_column``).  Every format takes ``tracker=NAME``:
+    the id of a recording that names no trackers (CSV without an id column,
+    TUM, a CAN log, a ``csv`` or ``nmea`` serial capture as the ``serial:``
+    source does), else the prefix of each recorded id, ``NAME:ID`` (CSV with
+    an id column, C3D markers, ``polhemus`` and ``mavlink`` captures).
     """
     kind = detect_format(path, format)
     if not Path(path).is_file():

@@ -1,7 +1,7 @@
 """Replay a recording as a live source, at its recorded pacing.
 
 URL format
-    ``replay:PATH?speed=1&format=csv&loop=0``
+    ``replay:PATH?speed=1&format=csv&loop=1&tracker=NAME``
 
     ``PATH``   a recording (``.csv``, ``.tum``/``.txt``, ``.c3d``; see
                :mod:`adapters.recordings`).
@@ -11,6 +11,13 @@ URL format
     ``loop``   replay this many times in total (default 1); later passes are
                shifted in time by whole recording durations, so timestamps
                keep increasing.
+    ``tracker`` the tracker id of a recording that names none (CSV without
+               an id column, TUM, CAN log, ``csv``/``nmea`` serial capture),
+               else the prefix of its ids, ``NAME:ID`` (CSV id column, C3D
+               markers, ``polhemus``/``mavlink`` captures); 1 to 32 letters,
+               digits or ``_.:-``.  Give each recording its own when several
+               are replayed in one run: :func:`mlsstream.pipeline.run` refuses
+               two sources with the same tracker id.
     others     go to the format's reader: ``protocol`` and the protocol's
                options for serial captures (``replay:walk.mlscap?protocol=nmea``),
                ``map``/``dbc``/``raw``... for CAN logs
@@ -41,7 +48,7 @@ from urllib.parse import parse_qsl
 from adapters.recordings import iter_recording
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
-from mlsstream.sources import SourceStats, parse_options
+from mlsstream.sources import SourceStats, check_tracker_name, parse_options
 
 
 def parse_speed(value: str | float) -> float:
@@ -158,6 +165,8 @@ class RecordingSource:
             self.samples = list(recording)
             for _ in self.samples:
                 self.stats.accept()
+        #: The tracker ids this source yields (known before it is read).
+        self.trackers = frozenset(s.tracker for s in self.samples)
         self.speed = speed
         self.loop = loop
         self.clock = clock
@@ -202,13 +211,15 @@ class RecordingSource:
 
 
 def open_url(spec: str) -> RecordingSource:
-    """Open ``replay:PATH?speed=1&format=csv&loop=1`` (``spec`` is the part after ``replay:``)."""
+    """Open ``replay:PATH?speed=1&format=csv&loop=1&tracker=NAME`` (``spec``: after ``replay:``)."""
     path, _, query = spec.partition("?")
     ours = {"speed": str, "format": str, "loop": int}
     extra = [key for key, _ in parse_qsl(query, keep_blank_values=True) if key not in ours]
     _, options = parse_options(spec, ours | dict.fromkeys(extra, str), what="replay source")
     if not path:
         raise ConfigError("replay source needs a path: replay:PATH?speed=1")
+    if "tracker" in options:
+        check_tracker_name(options["tracker"], what="replay source option tracker")
     return RecordingSource(
         path,
         speed=parse_speed(options.pop("speed", "1")),

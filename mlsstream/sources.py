@@ -11,6 +11,7 @@ Third-party packages add schemes through the entry-point group
 from __future__ import annotations
 
 import importlib
+import re
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -50,7 +51,13 @@ class SourceStats:
 
 @runtime_checkable
 class Source(Protocol):
-    """An iterable of samples with counters and a ``close()``."""
+    """An iterable of samples with counters and a ``close()``.
+
+    Optional: ``trackers``, the set of tracker ids the source will yield when
+    it knows them before it is read (a recording does; a live device usually
+    does not), so that :func:`mlsstream.pipeline.run` can refuse sources whose
+    ids clash before it reads anything.
+    """
 
     stats: SourceStats
 
@@ -131,6 +138,36 @@ def open_source(url: str) -> Source:
     if not sep:
         raise ConfigError(f"source must look like SCHEME:SPEC (e.g. replay:walk.csv), got {url!r}")
     return resolve(scheme)(spec)
+
+
+#: The rule for a tracker id given by a user (a ``tracker=`` option): it must survive
+#: every sink (CSV ids, OSC ``trackers=ID:SLOT`` maps, LSL stream names).
+TRACKER_ID = re.compile(r"[A-Za-z0-9_.:\-]{1,32}")
+
+
+def check_tracker_name(name: str, *, what: str = "tracker") -> str:
+    """Return ``name`` if it is a valid user-given tracker id, else raise.
+
+    Parameters
+    ----------
+    name : str
+        The value of a ``tracker=`` option.
+    what : str
+        Named in the error message.
+
+    Raises
+    ------
+    ConfigError
+        ``name`` is not 1 to 32 letters, digits or ``_.:-``.
+
+    Examples
+    --------
+    >>> check_tracker_name("left_hand")
+    'left_hand'
+    """
+    if not TRACKER_ID.fullmatch(name):
+        raise ConfigError(f"{what} must be 1 to 32 letters, digits or _.:- (e.g. left), got {name!r}")
+    return name
 
 
 _KIND_WORDS: dict[object, str] = {

@@ -229,3 +229,43 @@ def test_demo_helix_matches_its_description():
     assert np.median(np.diff(noisy.times)) == pytest.approx(1 / 120, abs=2e-6)
     rms = np.sqrt(np.mean((noisy.points - truth.points) ** 2))
     assert 0.0018 < rms < 0.0022  # 2 mm noise per axis
+
+
+def test_csv_tracker_option_names_an_unnamed_file_and_prefixes_an_id_column(tmp_path):
+    """Two CSV files replayed together must not both be tracker "0": ``tracker=`` names them."""
+    plain = tmp_path / "plain.csv"
+    plain.write_text("t,x,y,z\n0.0,1,2,3\n0.1,1,2,3\n")
+    assert [s.tracker for s in read_recording(plain, tracker="wand")] == ["wand", "wand"]
+    assert read_recording(ROOT / "recordings" / "two_hands.csv", tracker="p")[0].tracker == "p:left"
+    ids = {s.tracker for s in read_recording(ROOT / "recordings" / "two_hands.csv", tracker="p")}
+    assert ids == {"p:left", "p:right"}
+    for bad in ("", "a,b", 'q"', "x" * 33, "left hand"):
+        with pytest.raises(ConfigError, match="tracker must be 1 to 32 letters"):
+            read_recording(plain, tracker=bad)
+
+
+def test_tum_and_c3d_take_the_tracker_option(tmp_path, rng):
+    pytest.importorskip("ezc3d")
+    samples = _random_samples(rng, 10, trackers=("m1", "m2"))
+    samples = [Sample(round(s.t, 2), s.position, s.tracker) for s in samples]  # on a 100 Hz grid
+    write_c3d(tmp_path / "m.c3d", samples, rate=100.0)
+    back = read_recording(tmp_path / "m.c3d", tracker="cam")
+    assert [s.tracker for s in back] == [f"cam:{s.tracker}" for s in samples]
+    write_tum(tmp_path / "one.tum", [s for s in samples if s.tracker == "m1"])
+    assert {s.tracker for s in read_recording(tmp_path / "one.tum", tracker="imu")} == {"imu"}
+    with pytest.raises(ConfigError, match="tracker must be"):
+        read_recording(tmp_path / "one.tum", tracker="a b")
+
+
+def test_serial_capture_tracker_option_prefixes_the_ids_a_protocol_names_itself(tmp_path):
+    """Polhemus stations are ids of their own: ``tracker=dev`` makes them ``dev:1``, ``dev:2``;
+    a csv capture hands ``tracker`` to its decoder as the ``serial:`` source does."""
+    pytest.importorskip("serial")
+    samples = [Sample(0.01 * k, (0.01 * k, 0.0, 0.1), tr) for k in range(1, 11) for tr in "12"]
+    write_recording(tmp_path / "lib.mlscap", samples, protocol="polhemus")
+    stats = SourceStats()
+    back = read_recording(tmp_path / "lib.mlscap", protocol="polhemus", tracker="dev", stats=stats)
+    assert [s.tracker for s in back] == [f"dev:{s.tracker}" for s in samples]
+    assert stats.good == stats.received == 20
+    write_recording(tmp_path / "c.mlscap", [Sample(0.1, (1.0, 2.0, 3.0))], protocol="csv")
+    assert {s.tracker for s in read_recording(tmp_path / "c.mlscap", tracker="wand")} == {"wand"}
