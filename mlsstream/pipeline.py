@@ -13,6 +13,10 @@ Layout::
 * Every queue is bounded and drops its **oldest** entry when full; each drop
   is counted (input drops in :attr:`RunStats.dropped`, per-sink drops in
   :attr:`SinkStats.dropped`).
+* Several sources never share a tracker id silently: the smoother keeps one
+  track per id, so two devices both calling their tracker ``0`` would be
+  smoothed as one jumping track.  :func:`run` refuses such sources (see its
+  ``Raises``); each source's ``tracker=NAME`` option gives its ids a name.
 * Setting ``stop`` (for example from SIGINT/SIGTERM via
   :func:`stop_on_signals`) ends reading; what was already read is smoothed
   (for at most ``drain_timeout`` seconds, the rest counted as dropped), the
@@ -35,10 +39,11 @@ import signal
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from mlsstream.errors import ConfigError
 from mlsstream.sample import FALLBACK_FLAGS, Sample
 
 
@@ -271,6 +276,53 @@ class RunStats:
         return "\n".join(lines)
 
 
+# --------------------------------------------------------------------------- tracker ids
+
+
+class TrackerClashError(ConfigError):
+    """Two sources of one run give the same tracker id (they would be smoothed as one track).
+
+    Attributes
+    ----------
+    tracker : str
+        The shared id.
+    sources : tuple of int
+        The 1-based positions of the two sources.
+    stats : RunStats or None
+        The accounting of the run, when it had started (the clash showed up
+        while reading); None when the clash was found before reading.
+    """
+
+    def __init__(self, tracker: str, first: tuple[int, Any], second: tuple[int, Any],
+                 stats: RunStats | None = None) -> None:
+        self.tracker = tracker
+        self.sources = (first[0] + 1, second[0] + 1)
+        self.stats = stats
+        when = "" if stats is None else " (seen while reading: the run was stopped)"
+        super().__init__(
+            f"sources {_source_label(*first)} and {_source_label(*second)} both give tracker "
+            f"{tracker!r}{when}; add tracker=NAME to one source URL (e.g. ?tracker=left) "
+            f"so that they are not smoothed as one tracker"
+        )
+
+
+def _source_label(index: int, source: Any) -> str:
+    name = getattr(source, "url", None) or getattr(source, "name", None)
+    return f"{index + 1} ({name})" if name else str(index + 1)
+
+
+def _declared_clash(
+    sources: Sequence[Any], owner: dict[str, int], shared: Collection[str]
+) -> tuple[str, int, int] | None:
+    """Fill ``owner`` (id -> source index) from the ids sources declare; the first clash."""
+    for index, source in enumerate(sources):
+        for tracker in sorted(getattr(source, "trackers", None) or ()):
+            first = owner.setdefault(tracker, index)
+            if first != index and tracker not in shared:
+                return tracker, first, index
+    return None
+
+
 # --------------------------------------------------------------------------- threads
 
 
@@ -279,6 +331,7 @@ _DONE = object()
 
 def _read(
     source: Iterable[Sample],
+    index: int,
     inbox: DropOldestQueue,
     stop: threading.Event,
     clock: Callable[[], float],
@@ -289,7 +342,7 @@ def _read(
     try:
         for sample in source:
             counts[0] += 1
-            inbox.put((sample, clock()))
+            inbox.put((sample, clock(), index))
             if stop.is_set():
                 break
     except BaseException as err:  # noqa: BLE001 - re-raised by run() after the shutdown
@@ -362,6 +415,7 @@ def run(
     clock: Callable[[], float] = time.monotonic,
     close_timeout: float = 5.0,
     drain_timeout: float = 2.0,
+    shared_trackers: Collection[str] = (),
 ) -> RunStats:
     """Run sources through a smoother into sinks until the sources end or ``stop`` is set.
 
@@ -395,12 +449,35 @@ def run(
         what is left then is dropped and counted (``unprocessed_at_stop``).
         Samples already smoothed are always written.  When the sources end
         by themselves, everything queued is smoothed.
+    shared_trackers : collection of str
+        Tracker ids that several sources may feed into one track, on purpose
+        (default none: see Raises).
 
     Returns
     -------
     RunStats
         The final accounting.  A source that failed (for example a device
         that disappeared) has its error re-raised after the clean shutdown.
+
+    Raises
+    ------
+    TrackerClashError
+        Two sources give the same tracker id (not in ``shared_trackers``).
+        Samples of different sources are never merged into one track, and
+        ids are never renamed behind the user's back (sinks address trackers
+        by id: CSV ids, OSC slots, LSL stream names).  Instead:
+
+        * When the sources declare their ids up front (a ``trackers``
+          attribute, as replayed recordings have), the clash is found before
+          anything is read: the sources and sinks are closed and nothing is
+          lost.
+        * Otherwise an id belongs to the first source that yields it; the
+          first sample of that id from another source stops the run as
+          ``stop`` does (what was read is smoothed and written, every sink is
+          closed) and the error is raised afterwards with the accounting in
+          its ``stats``.  That source's samples of the id are counted as
+          rejected, ``tracker_collision``; its other ids and the other
+          sources' samples are smoothed as usual.
     """
     if hasattr(sources, "__iter__") and not isinstance(sources, (list, tuple)):
         sources = [sources]
@@ -420,6 +497,20 @@ def run(
         raise ValueError(
             f"sink_queue_size needs one size per sink ({len(sinks)}), got {len(sizes)}"
         )
+    shared = frozenset(shared_trackers)
+    owner: dict[str, int] = {}  # tracker id -> index of the source that gives it
+    declared = _declared_clash(sources, owner, shared)
+    if declared is not None:
+        for closeable in (*sources, *sinks):
+            close = getattr(closeable, "close", None)
+            if close is not None:
+                with contextlib.suppress(Exception):
+                    close()
+        tracker, first, second = declared
+        raise TrackerClashError(tracker, (first, sources[first]), (second, sources[second]))
+    check_ids = len(sources) > 1
+    clash: tuple[str, int, int] | None = None
+    collisions = 0
     sink_queues = [DropOldestQueue(size) for size in sizes]
     stats.sinks = [SinkStats(_sink_name(s)) for s in sinks]
     writers = [
@@ -430,7 +521,10 @@ def run(
     ]
     readers = [
         threading.Thread(
-            target=_read, args=(src, inbox, stop, clock, n, errors), name=f"source-{i}", daemon=True
+            target=_read,
+            args=(src, i, inbox, stop, clock, n, errors),
+            name=f"source-{i}",
+            daemon=True,
         )
         for i, (src, n) in enumerate(zip(sources, counts, strict=True))
     ]
@@ -448,7 +542,7 @@ def run(
     unprocessed = 0
 
     def process(batch: list[Any], deadline: float = math.inf) -> int:
-        nonlocal unprocessed
+        nonlocal unprocessed, clash, collisions
         finished = 0
         for item in batch:
             if item is _DONE:
@@ -457,7 +551,15 @@ def run(
             if deadline < math.inf and clock() > deadline:
                 unprocessed += 1
                 continue
-            sample, arrived = item
+            sample, arrived, index = item
+            if check_ids:
+                first = owner.setdefault(sample.tracker, index)
+                if first != index and sample.tracker not in shared:
+                    collisions += 1
+                    if clash is None:
+                        clash = (sample.tracker, first, index)
+                        stop.set()
+                    continue
             out = smoother.update(sample)
             if out is None:
                 continue
@@ -480,6 +582,8 @@ def run(
         yielded = sum(n[0] for n in counts)
         stats.received = yielded + sum(source_rejected.values())
         stats.rejected = source_rejected + smoother_rejected
+        if collisions:
+            stats.rejected["tracker_collision"] = collisions
         stats.dropped = Counter(
             {
                 k: v
@@ -500,6 +604,7 @@ def run(
             - unprocessed
             - smoothed_out
             - sum(smoother_rejected.values())
+            - collisions
         )
         stats.seconds = clock() - started
         for q, st in zip(sink_queues, stats.sinks, strict=True):
@@ -557,6 +662,11 @@ def run(
             status(stats, progress())  # the final state, at least once
     if errors:
         raise errors[0]
+    if clash is not None:
+        tracker, first, second = clash
+        raise TrackerClashError(
+            tracker, (first, sources[first]), (second, sources[second]), stats
+        )
     return stats
 
 

@@ -9,6 +9,7 @@ and test_emulate*.py.
 
 from __future__ import annotations
 
+import itertools
 import threading
 from collections import Counter, deque
 from pathlib import Path
@@ -17,10 +18,17 @@ import pytest
 
 from adapters.replay import RecordingSource
 from mlsstream.errors import SourceError
-from mlsstream.pipeline import DropOldestQueue, LatencyHistogram, run, status_line, stop_after
+from mlsstream.pipeline import (
+    DropOldestQueue,
+    LatencyHistogram,
+    TrackerClashError,
+    run,
+    status_line,
+    stop_after,
+)
 from mlsstream.sample import Flag, Sample
 from mlsstream.sinks import CallbackSink
-from mlsstream.sources import SourceStats
+from mlsstream.sources import SourceStats, open_source
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -334,3 +342,105 @@ def test_stop_after_sets_the_event_unless_the_block_ends_first():
     with stop_after(early, 0.05):
         pass  # ends first: the timer is cancelled
     assert not early.wait(0.5)
+
+
+# --------------------------------------------------------------------------- tracker ids
+
+HELIX = ROOT / "recordings" / "demo_helix.csv"
+REACH = ROOT / "recordings" / "reach_hold.csv"
+
+
+def test_two_replays_with_the_same_tracker_id_are_refused_before_reading():
+    """Both recordings are tracker "0": merged they were one track with times going back."""
+    a = open_source(f"replay:{HELIX}?speed=0")
+    b = open_source(f"replay:{REACH}?speed=0")
+    got, closed = [], []
+    with pytest.raises(TrackerClashError) as caught:
+        run([a, b], PassThrough(), [CallbackSink(got.append, on_close=lambda: closed.append(1))])
+    message = str(caught.value)
+    assert "\n" not in message
+    assert message.startswith("sources 1 (")
+    assert "and 2 (" in message
+    assert "tracker '0'" in message
+    assert "tracker=NAME" in message
+    assert (caught.value.tracker, caught.value.sources, caught.value.stats) == ("0", (1, 2), None)
+    assert got == []
+    assert closed == [1]
+    assert a.position == b.position == 0  # nothing was read, so nothing is lost
+
+
+def test_two_replays_with_their_own_tracker_ids_are_smoothed_apart():
+    a = open_source(f"replay:{HELIX}?speed=0&tracker=helix")
+    b = open_source(f"replay:{REACH}?speed=0&tracker=reach")
+    got = []
+    stats = run([a, b], PassThrough(), [CallbackSink(got.append)])
+    assert Counter(s.tracker for s in got) == {"helix": 1200, "reach": 720}
+    for tracker, source in (("helix", a), ("reach", b)):
+        mine = [s for s in got if s.tracker == tracker]
+        assert [s.t for s in mine] == [s.t for s in source.samples]
+        assert all(q.t > p.t for p, q in itertools.pairwise(mine))
+    assert stats.received == stats.emitted == 1920
+    assert stats.rejected == {}
+    assert stats.balanced
+
+
+def test_a_clash_seen_while_reading_stops_the_run_and_every_sample_is_accounted():
+    """Live sources reveal their ids as they go: the second source to give an id stops the run."""
+    first_queued = threading.Event()
+
+    def device_a():
+        yield Sample(0.0, (0.0, 0.0, 1.0), "0")
+        first_queued.set()  # runs once the reader has queued the sample above
+        for i in range(1, 50):
+            yield Sample(i * 0.01, (0.0, 0.0, 1.0), "0")
+
+    def device_b():
+        assert first_queued.wait(10)
+        yield Sample(0.0, (1.0, 0.0, 1.0), "b")
+        for i in range(1, 1000):
+            yield Sample(i * 0.01, (1.0, 0.0, 1.0), "0")
+
+    got = []
+    with pytest.raises(TrackerClashError, match="while reading") as caught:
+        run([device_a(), device_b()], PassThrough(), [CallbackSink(got.append)])
+    err = caught.value
+    assert (err.tracker, err.sources) == ("0", (1, 2))
+    stats = err.stats
+    assert stats.balanced
+    assert stats.stopped
+    assert stats.rejected["tracker_collision"] >= 1
+    assert set(stats.rejected) == {"tracker_collision"}
+    mine = Counter(s.position[0] for s in got if s.tracker == "0")
+    assert set(mine) <= {0.0}  # no sample of source 2 joined source 1's track
+    assert Counter(s.tracker for s in got)["b"] == 1
+    assert stats.received == stats.emitted + stats.rejected["tracker_collision"] + sum(
+        stats.dropped.values()
+    )
+
+
+def test_shared_trackers_merge_sources_on_request():
+    a = RecordingSource(_samples(10), speed=float("inf"))
+    b = RecordingSource([Sample(1.0 + i, (0.0, 0.0, 0.0)) for i in range(5)], speed=float("inf"))
+    got = []
+    stats = run([a, b], PassThrough(), [CallbackSink(got.append)], shared_trackers={"0"})
+    assert len(got) == 15
+    assert {s.tracker for s in got} == {"0"}
+    assert stats.balanced
+
+
+def test_two_serial_devices_without_ids_are_not_merged():
+    """Two csv devices (pyserial ``loop://``) both send id-less lines: tracker "0" twice."""
+    pytest.importorskip("serial")
+    from adapters.csvlines import format_line
+
+    devices = [open_source("serial:loop://?protocol=csv") for _ in range(2)]
+    for k, device in enumerate(devices):
+        device.write(b"".join(format_line(0.01 * i, (float(k), 0.0, 1.0)) for i in range(1, 21)))
+    got, stop = [], threading.Event()
+    with stop_after(stop, 20), pytest.raises(TrackerClashError, match="both give tracker '0'") as caught:
+        run(devices, PassThrough(), [CallbackSink(got.append)], stop=stop)  # loop:// never ends
+    stats = caught.value.stats
+    assert stats.balanced
+    assert stats.rejected["tracker_collision"] >= 1
+    owner = caught.value.sources[0] - 1
+    assert {s.position[0] for s in got} == {float(owner)}  # one device's track, unmixed

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from adapters.recordings import read_recording
+from adapters.recordings import read_recording, split_tracks
 from mlsstream.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -198,3 +198,22 @@ def test_status_line_is_written_when_asked(capsys):
     err = capsys.readouterr().err
     assert "\r[" in err  # the progress bar of a replay, rewritten in place
     assert "samples/s" in err
+
+
+def test_run_two_replays_needs_a_tracker_name_each(tmp_path, capsys):
+    """Two id-less recordings are both tracker "0": refused in one line, not smoothed as one
+    track (which rejected the second's samples as non_increasing_time); tracker= separates them."""
+    reach = ROOT / "recordings" / "reach_hold.csv"
+    out = tmp_path / "out.csv"
+    assert main(["run", f"replay:{HELIX}?speed=0", f"replay:{reach}?speed=0", *SMOOTHING,
+                 "--sink", f"csv:{out}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "both give tracker '0'" in err
+    assert "tracker=NAME" in err
+    assert main(["run", f"replay:{HELIX}?speed=0&tracker=helix",
+                 f"replay:{reach}?speed=0&tracker=reach", *SMOOTHING, "--sink", f"csv:{out}"]) == 0
+    err = capsys.readouterr().err
+    assert "received 1920 = emitted 1920 + rejected 0 + dropped 0" in err
+    counts = {tracker: len(track.times) for tracker, track in split_tracks(read_recording(out)).items()}
+    assert counts == {"helix": 1200, "reach": 720}
