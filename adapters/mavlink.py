@@ -70,6 +70,7 @@ from adapters.serialcapture import Chunk
 from mlsstream.atomic import atomic_path
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Sample
+from mlsstream.sources import check_tracker_name
 
 MESSAGES = ("LOCAL_POSITION_NED", "ATT_POS_MOCAP")
 _START = re.compile(b"[\xfd\xfe]")
@@ -157,15 +158,19 @@ class MavlinkDecoder:
         Message types that become samples.
     max_abs_m : float
         Largest plausible absolute coordinate in metres.
+    tracker : str, optional
+        A name for this link: its trackers become ``NAME:<sys>.<comp>:<kind>``, so
+        two autopilots of the same system id in one run stay apart.
     """
 
-    OPTIONS = ("enu", "messages", "max_abs_m")
+    OPTIONS = ("enu", "messages", "max_abs_m", "tracker")
 
     def __init__(
         self,
         enu: bool = False,
         messages: Sequence[str] = MESSAGES,
         max_abs_m: float = 1e5,
+        tracker: str | None = None,
     ) -> None:
         unknown = [m for m in messages if m not in MESSAGES]
         if unknown or not messages:
@@ -185,6 +190,7 @@ class MavlinkDecoder:
         self.enu = enu
         self.messages = tuple(messages)
         self.max_abs_m = max_abs_m
+        self.prefix = "" if tracker is None else check_tracker_name(tracker) + ":"
         self._buf = bytearray()
         self._region = RegionCounter()
         self._times = TimeGate(restart_after=CLOCK_RESTART_S)
@@ -199,6 +205,8 @@ class MavlinkDecoder:
             kw["messages"] = tuple(m.strip().upper() for m in options["messages"].split(","))
         if "max_abs_m" in options:
             kw["max_abs_m"] = parse_float("max_abs_m", options["max_abs_m"], positive=True)
+        if "tracker" in options:
+            kw["tracker"] = options["tracker"]
         return cls(**kw)
 
     def setup_commands(self) -> list[bytes]:
@@ -262,7 +270,7 @@ class MavlinkDecoder:
         t = msg.time_boot_ms / 1000.0 if kind == "local" else msg.time_usec / 1000000.0
         x, y, z = msg.x, msg.y, msg.z
         position = (y, x, -z) if self.enu else (x, y, z)
-        tracker = f"{msg.get_srcSystem()}.{msg.get_srcComponent()}:{kind}"
+        tracker = f"{self.prefix}{msg.get_srcSystem()}.{msg.get_srcComponent()}:{kind}"
         try:
             check_position(position, self.max_abs_m)
             t = self._times.device(tracker, t, t_host=t_read)

@@ -69,6 +69,7 @@ from adapters.framing import (
 )
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
+from mlsstream.sources import check_tracker_name
 
 PREAMBLES = (b"LY", b"PA", b"LU", b"MM", b"LP")
 LIBERTY_ITEMS = {0: 1, 1: 2, 2: 12, 4: 12, 7: 16, 8: 4, 9: 4}
@@ -477,9 +478,12 @@ class PolhemusDecoder:
         Send :func:`setup_commands` after every (re)open.
     max_abs_m : float
         Largest plausible absolute coordinate in metres.
+    tracker : str, optional
+        A name for this device: its stations become trackers ``NAME:STATION``
+        (default: the station number alone), so two units in one run stay apart.
     """
 
-    OPTIONS = ("variant", "units", "items", "stations", "setup", "max_abs_m")
+    OPTIONS = ("variant", "units", "items", "stations", "setup", "max_abs_m", "tracker")
 
     def __init__(
         self,
@@ -489,6 +493,7 @@ class PolhemusDecoder:
         stations: int | None = None,
         setup: bool = False,
         max_abs_m: float = 20.0,
+        tracker: str | None = None,
     ) -> None:
         if variant not in VARIANTS:
             raise ConfigError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
@@ -511,6 +516,7 @@ class PolhemusDecoder:
             )
         self.setup = setup
         self.max_abs_m = max_abs_m
+        self.tracker = None if tracker is None else check_tracker_name(tracker)
         self._sizes = sizes
         self._payload = _payload_size(self.items, sizes)
         self._buf = bytearray()
@@ -547,6 +553,8 @@ class PolhemusDecoder:
             kw["setup"] = parse_bool("setup", options["setup"])
         if "max_abs_m" in options:
             kw["max_abs_m"] = parse_float("max_abs_m", options["max_abs_m"], positive=True)
+        if "tracker" in options:
+            kw["tracker"] = options["tracker"]
         return cls(**kw)
 
     def setup_commands(self) -> list[bytes]:
@@ -573,7 +581,7 @@ class PolhemusDecoder:
 
     def _emit(self, rec: PolhemusRecord, t_read: float, out: Decoded) -> None:
         """Check one well-framed record's values and time; a sample, or one rejection."""
-        tracker = str(rec.station)
+        tracker = str(rec.station) if self.tracker is None else f"{self.tracker}:{rec.station}"
         try:
             check_position(rec.position_m, self.max_abs_m)
             if rec.error:

@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from adapters.framing import decode_all
 from adapters.mavlink import MavlinkDecoder, MavlinkEncoder
+from mlsstream.errors import ConfigError
 from tests.fakes import (
     feed_checking_finite,
     pieces,
@@ -302,3 +303,15 @@ def test_tlog_round_trip_read_by_pymavlink_and_replayed(tmp_path):
     samples = list(src)
     assert [s.position for s in samples] == [(0.5, k, 1.0) for k in range(20)]
     assert src.stats.rejected == {"unused_message": 1}
+
+
+def test_a_tracker_name_keeps_two_links_of_one_system_apart():
+    """Two autopilots both system 1: ``tracker=NAME`` prefixes each link's ids."""
+    frame = MavlinkEncoder(system=1).att_pos_mocap(4_000_000, (4.0, 5.0, -6.0))
+    ids = [
+        decode_all(MavlinkDecoder.from_options(opts), [frame]).samples[0].tracker
+        for opts in ({}, {"tracker": "rover"})
+    ]
+    assert ids == ["1.1:mocap", "rover:1.1:mocap"]
+    with pytest.raises(ConfigError, match="tracker"):
+        MavlinkDecoder.from_options({"tracker": "a,b"})

@@ -25,6 +25,7 @@ from adapters.polhemus import (
     setup_commands,
 )
 from adapters.serialport import SerialSource
+from mlsstream.errors import ConfigError
 from tests.fakes import (
     Collector,
     PtyDevice,
@@ -395,3 +396,15 @@ def test_device_receives_setup_commands_then_streams(tmp_path):
     assert got_commands == [b"F1\rU1\rO*,2,7,8,0\rC\r"]
     assert [s.x for s in samples] == pytest.approx([0.01 * k for k in range(1, 31)], abs=F32)
     assert {s.tracker for s in samples} == {"2"}
+
+
+def test_a_tracker_name_keeps_the_stations_of_two_units_apart():
+    """Two Liberty units both report station 1: ``tracker=NAME`` prefixes each unit's ids."""
+    record = encode_liberty(1, (0.1, 0.0, 0.0), timestamp_ms=1)
+    ids = [
+        decode_all(PolhemusDecoder.from_options(opts), [record]).samples[0].tracker
+        for opts in ({}, {"tracker": "left_unit"})
+    ]
+    assert ids == ["1", "left_unit:1"]
+    with pytest.raises(ConfigError, match="tracker"):
+        PolhemusDecoder.from_options({"tracker": "a b"})
