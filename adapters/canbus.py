@@ -226,6 +226,12 @@ class CanSource:
         return self.assembler.stats
 
     @property
+    def trackers(self) -> frozenset[str]:
+        """The tracker id of every sample (the mapping's), known before reading, so a run
+        refuses a second source with the same id at start (see mlsstream.pipeline.run)."""
+        return frozenset({self.mapping.tracker})
+
+    @property
     def frames(self) -> SourceStats:
         """Frame counters (``received == good + sum(rejected)``) and ``reconnects``."""
         return self.assembler.frames

@@ -252,3 +252,21 @@ def test_a_recorded_rig_drives_a_live_bus_source(tmp_path, rng):
     assert sent == 60
     assert samples == direct
     assert clock.now - 100.0 == pytest.approx(frames[-1].timestamp - frames[0].timestamp)
+
+
+def test_two_can_logs_with_one_tracker_id_are_refused_before_reading(tmp_path, rng):
+    """CanSource declares its id (the mapping's), so a clash stops the run at start."""
+    from mlsstream.pipeline import PassThroughSmoother, TrackerClashError, run
+    from mlsstream.sinks import CallbackSink
+
+    path = write_log(tmp_path / "rig.log", irregular_frames(rng, 5))
+    same = [open_url(f"log:{path}?raw=int16mm&speed=0") for _ in range(2)]
+    got = []
+    with pytest.raises(TrackerClashError, match="both give tracker '0'"):
+        run(same, PassThroughSmoother(), [CallbackSink(got.append)])
+    assert got == []
+    named = [open_url(f"log:{path}?raw=int16mm&speed=0&tracker={n}") for n in ("a", "b")]
+    stats = run(named, PassThroughSmoother(), [CallbackSink(got.append)])
+    assert stats.emitted == 10
+    assert stats.balanced
+    assert sorted({s.tracker for s in got}) == ["a", "b"]
