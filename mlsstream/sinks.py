@@ -274,8 +274,13 @@ class CallbackSink:
 # --------------------------------------------------------------------------- URLs
 
 
-def split_host_port(spec: str, default_port: int, *, what: str) -> tuple[str, int]:
+def split_host_port(
+    spec: str, default_port: int, *, what: str, url: str | None = None
+) -> tuple[str, int]:
     """Parse ``[//]HOST[:PORT]``; HOST defaults to 127.0.0.1, ``[v6]`` brackets allowed.
+
+    ``url`` is the URL as the user typed it (``spec`` is its part after the
+    scheme), shown in error messages; default ``spec``.
 
     Examples
     --------
@@ -284,16 +289,17 @@ def split_host_port(spec: str, default_port: int, *, what: str) -> tuple[str, in
     >>> split_host_port("", 9000, what="osc sink")
     ('127.0.0.1', 9000)
     """
+    shown = spec if url is None else url
     parts = urlsplit("//" + spec.removeprefix("//"))
     try:
         port = parts.port
     except ValueError:
-        raise ConfigError(f"{what} port must be an integer in 1..65535, got {spec!r}") from None
+        raise ConfigError(f"{what} port must be an integer in 1..65535, got {shown!r}") from None
     if parts.path.strip("/"):
-        raise ConfigError(f"{what} must look like HOST:PORT, got {spec!r}")
+        raise ConfigError(f"{what} must look like HOST:PORT, got {shown!r}")
     port = default_port if port is None else port
     if not 0 < port < 65536:
-        raise ConfigError(f"{what} port must be an integer in 1..65535, got {port}")
+        raise ConfigError(f"{what} port must be an integer in 1..65535, got {port} in {shown!r}")
     return parts.hostname or "127.0.0.1", port
 
 
@@ -314,7 +320,7 @@ def open_csv(spec: str) -> CsvFileSink:
 def open_udp(spec: str) -> UdpJsonSink:
     """``udp://HOST:PORT`` (default 127.0.0.1:9870)."""
     where, _ = parse_options(spec, {}, what="udp sink")
-    return UdpJsonSink(*split_host_port(where, 9870, what="udp sink"))
+    return UdpJsonSink(*split_host_port(where, 9870, what="udp sink", url=f"udp:{spec}"))
 
 
 #: Built-in sink schemes: name -> "module:factory" taking the part after ``SCHEME:``.

@@ -120,6 +120,14 @@ def test_sink_urls():
         open_sink("csv:/nonexistent/folder/out.csv")
 
 
+@pytest.mark.parametrize("url", ["udp://127.0.0.1:notaport", "udp://127.0.0.1:0"])
+def test_a_bad_udp_port_is_reported_with_the_url_as_typed(url):
+    with pytest.raises(ConfigError) as exc:
+        open_sink(url)
+    assert "udp sink port must be an integer in 1..65535" in str(exc.value)
+    assert repr(url) in str(exc.value)
+
+
 def test_open_sinks_closes_the_opened_ones_when_a_later_one_fails(tmp_path):
     with pytest.raises(ConfigError):
         open_sinks([f"csv:{tmp_path / 'a.csv'}", "nope:"])
