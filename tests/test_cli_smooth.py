@@ -129,6 +129,9 @@ def test_bad_input_gets_one_line_naming_file_and_line_and_exit_2(
         (True, "--lag", "-1", "lag must be"),
         (True, "--time-scale", "0", "time_scale must be a positive"),
         (False, "--lag", "0.05", "--lag need a t column"),
+        (True, "--closed", None, "--closed applies to geometric smoothing (add --geometric)"),
+        (True, "--unordered", None, "--unordered applies to geometric smoothing"),
+        (True, "--solver", "powell", "--solver applies to geometric smoothing"),
     ],
 )
 def test_bad_arguments_get_one_line_naming_the_parameter_and_exit_2(
@@ -136,7 +139,9 @@ def test_bad_arguments_get_one_line_naming_the_parameter_and_exit_2(
 ):
     src = circle_csv(tmp_path / "in.csv", with_t=with_t)
     out = tmp_path / "out.csv"
-    code, _, err = run_cli(capsys, "smooth", src, "-o", str(out), f"{flag}={value}")
+    code, _, err = run_cli(
+        capsys, "smooth", src, "-o", str(out), flag if value is None else f"{flag}={value}"
+    )
     assert code == 2
     assert message in err
     assert len(err.strip().splitlines()) == 1

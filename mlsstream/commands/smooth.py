@@ -3,6 +3,8 @@
 With a ``t`` column the timed smoother runs in ``--mode offline`` (default),
 ``fixed-lag`` or ``causal``; without one (or with ``--geometric``) the
 paper's purely geometric MLS projection runs, with optional marked corners.
+Its flags (``--corners``, ``--unordered``, ``--closed``, ``--solver``) are an
+error with timed smoothing, which has no use for them.
 """
 
 from __future__ import annotations
@@ -71,8 +73,22 @@ def _run_geometric(args: argparse.Namespace, table: PathTable, params: dict) -> 
 
 
 def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
-    if args.corners:
-        raise ConfigError("--corners applies to geometric smoothing (add --geometric)")
+    geometric_only = [
+        flag
+        for flag, given in (
+            ("--corners", bool(args.corners)),
+            ("--unordered", args.unordered),
+            ("--closed", args.closed),
+            ("--solver", args.solver != "fast"),
+        )
+        if given
+    ]
+    if geometric_only:
+        verb = "applies" if len(geometric_only) == 1 else "apply"
+        raise ConfigError(
+            f"{', '.join(geometric_only)} {verb} to geometric smoothing (add --geometric); "
+            "this file has a t column"
+        )
     if args.bandwidth is not None:
         try:
             params["bandwidth"] = float(args.bandwidth)
