@@ -68,6 +68,13 @@ def test_run_bad_arguments_are_one_line_and_exit_2(argv, message, capsys):
     assert message in err
 
 
+def test_run_help_lists_only_the_modes_run_accepts(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--mode {causal,fixed-lag} causal or fixed-lag (default fixed-lag)" in text
+
+
 def test_run_help_documents_every_scheme(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--help"])

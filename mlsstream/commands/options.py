@@ -18,7 +18,7 @@ from mlsstream.errors import ConfigError
 
 #: Help for each SmootherConfig field.
 SMOOTHER_HELP: dict[str, str] = {
-    "mode": "causal, fixed-lag or offline",
+    "mode": "{modes} (default {default})",
     "lag": "fixed lag in seconds (the output delay in fixed-lag mode)",
     "bandwidth": "spatial Gaussian standard deviation in metres (default: automatic)",
     "time_scale": "temporal Gaussian standard deviation in seconds (default: automatic per sample)",
@@ -54,16 +54,34 @@ SMOOTHER_FLAGS = _field_types()
 
 
 def add_smoother_arguments(
-    parser: argparse.ArgumentParser, *, modes: tuple[str, ...], skip: tuple[str, ...] = ()
+    parser: argparse.ArgumentParser,
+    *,
+    modes: tuple[str, ...],
+    default_mode: str = SmootherConfig.mode,
+    skip: tuple[str, ...] = (),
 ) -> None:
-    """Add one flag per SmootherConfig field (and ``--config``) to ``parser``."""
+    """Add one flag per SmootherConfig field (and ``--config``) to ``parser``.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The command's parser.
+    modes : tuple of str
+        The ``--mode`` choices of this command (its help lists exactly these).
+    default_mode : str
+        The mode the command uses when ``--mode`` is not given (named in the help).
+    skip : tuple of str
+        SmootherConfig fields the command defines itself, or not at all.
+    """
     group = parser.add_argument_group("smoother (seconds, metres; unset = default or automatic)")
     for name, kind in SMOOTHER_FLAGS.items():
         if name in skip:
             continue
         flag = "--" + name.replace("_", "-")
         if name == "mode":
-            group.add_argument(flag, choices=modes, default=None, help=SMOOTHER_HELP[name])
+            listed = f"{', '.join(modes[:-1])} or {modes[-1]}" if len(modes) > 1 else modes[0]
+            text = SMOOTHER_HELP[name].format(modes=listed, default=default_mode)
+            group.add_argument(flag, choices=modes, default=None, help=text)
         else:
             group.add_argument(
                 flag,

@@ -210,5 +210,5 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="fast",
         help="geometric: reference-line solver (powell: the paper's, slow, reference)",
     )
-    add_smoother_arguments(p, modes=MODES, skip=("bandwidth",))
+    add_smoother_arguments(p, modes=MODES, default_mode="offline", skip=("bandwidth",))
     p.set_defaults(func=run)
