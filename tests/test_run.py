@@ -75,6 +75,18 @@ def test_run_help_lists_only_the_modes_run_accepts(capsys):
     assert "--mode {causal,fixed-lag} causal or fixed-lag (default fixed-lag)" in text
 
 
+@pytest.mark.skipif(not HAVE_SMOOTHER, reason="mlsstream.smoother is not in this build")
+def test_verbose_run_shows_the_effective_smoother_configuration(capsys):
+    # the source is missing: -v reports the smoother, then the run stops before smoothing
+    assert main(["-v", "run", "replay:/nonexistent.csv", "--mode", "causal"]) == 2
+    line = capsys.readouterr().err.splitlines()[0]
+    assert line == (
+        "mlsstream run: smoother (seconds, metres): mode=causal lag=0 bandwidth=auto "
+        "time_scale=auto smoothness=1 min_time_scale=0.004 max_time_scale=auto degree=2 "
+        "time_degree=2 max_gap=auto capacity=256 noise=auto"
+    )
+
+
 def test_run_help_documents_every_scheme(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--help"])

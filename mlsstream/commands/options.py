@@ -118,3 +118,29 @@ def smoother_params(args: argparse.Namespace, *, skip: tuple[str, ...] = ()) -> 
         if value is not None:
             params[name] = value
     return params
+
+
+def smoother_text(config: SmootherConfig) -> str:
+    """The effective smoother configuration in one line (seconds, metres), for ``-v``.
+
+    Values the mode decides are shown as they apply (no lag outside fixed-lag
+    mode, the mode's default degrees); values chosen while running are ``auto``.
+
+    Examples
+    --------
+    >>> smoother_text(SmootherConfig(mode="causal"))  # doctest: +NORMALIZE_WHITESPACE
+    'mode=causal lag=0 bandwidth=auto time_scale=auto smoothness=1 min_time_scale=0.004
+     max_time_scale=auto degree=2 time_degree=2 max_gap=auto capacity=256 noise=auto'
+    """
+    values: dict[str, Any] = dataclasses.asdict(config)
+    values["lag"] = config.effective_lag
+    values["degree"] = config.fit_degree
+    values["time_degree"] = config.fit_time_degree
+    parts = []
+    for name, value in values.items():
+        if value is None:
+            value = "auto"
+        elif isinstance(value, float):
+            value = f"{value:g}"
+        parts.append(f"{name}={value}")
+    return " ".join(parts)

@@ -9,7 +9,7 @@ import sys
 import threading
 from typing import Any
 
-from mlsstream.commands.options import add_smoother_arguments, smoother_params
+from mlsstream.commands.options import add_smoother_arguments, smoother_params, smoother_text
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import (
     PassThroughSmoother,
@@ -93,9 +93,8 @@ def main(args: argparse.Namespace) -> int:
     """Open everything from its URL, run, print the accounting."""
     smoother = build_smoother(args)
     if args.verbose and not args.raw:
-        config = getattr(smoother, "config", None)
         print(
-            f"mlsstream run: smoother {config if config is not None else smoother_params(args)}",
+            f"mlsstream run: smoother (seconds, metres): {smoother_text(smoother.config)}",
             file=sys.stderr,
         )
     sources = []
