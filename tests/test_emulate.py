@@ -243,6 +243,24 @@ def test_emulate_rejects_bad_targets(capsys):
         serial_encoder("csv", {"colour": "red"})
 
 
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--speed", "-1", "argument --speed: must be a positive number, or 0 or max"),
+        ("--wait", "-1", "argument --wait: must be a positive number of seconds, got '-1'"),
+        ("--linger", "-2", "argument --linger: must be a non-negative number of seconds"),
+        ("--loop", "0", "argument --loop: must be a whole number, at least 1, got '0'"),
+    ],
+)
+def test_bad_flag_values_are_usage_errors_that_state_the_rule(flag, value, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["emulate", str(HELIX), "--as", "serial:csv", flag, value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert message in err
+
+
 # --------------------------------------------------------------------------- CAN
 
 def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):

@@ -68,6 +68,28 @@ def test_run_bad_arguments_are_one_line_and_exit_2(argv, message, capsys):
     assert message in err
 
 
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["run", f"replay:{HELIX}", "--raw", "--duration", "-1"],
+         "argument --duration: must be a positive number of seconds, got '-1'"),
+        (["run", f"replay:{HELIX}", "--raw", "--duration", "inf"],
+         "argument --duration: must be a positive number of seconds, got 'inf'"),
+        (["record", f"replay:{HELIX}", "/nonexistent/out.csv", "--duration", "-3"],
+         "argument --duration: must be a positive number of seconds, got '-3'"),
+        (["run", f"replay:{HELIX}", "--raw", "--queue-size", "x"],
+         "argument --queue-size: must be a whole number, at least 1, got 'x'"),
+    ],
+)
+def test_bad_flag_values_are_usage_errors_that_state_the_rule(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert message in err
+
+
 def test_run_help_lists_only_the_modes_run_accepts(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--help"])

@@ -8,6 +8,7 @@ import signal
 import sys
 import threading
 
+from mlsstream.commands.options import non_negative_seconds, positive_int, positive_seconds
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import stop_on_signals
 
@@ -30,9 +31,15 @@ interface that both sides can open (socketcan, slcan, udp_multicast, ...).
 
 
 def _speed(text: str) -> float:
+    """argparse type of ``--speed``: the replay's rule, stated after the flag's name."""
     from adapters.replay import parse_speed
 
-    return parse_speed(text)
+    try:
+        return parse_speed(text)
+    except ConfigError:
+        raise argparse.ArgumentTypeError(
+            f"must be a positive number, or 0 or max for no pauses, got {text!r}"
+        ) from None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -159,7 +166,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--loop",
-        type=int,
+        type=positive_int,
         default=1,
         metavar="N",
         help="send the recording N times (times keep increasing)",
@@ -167,16 +174,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--tracker", metavar="ID", help="send only this tracker's samples")
     parser.add_argument(
         "--wait",
-        type=float,
+        type=positive_seconds,
         metavar="SECONDS",
-        help="give up when no reader opens the serial device in this time",
+        help="give up when no reader opens the serial device in this time "
+        "(a positive number; default: wait for ever)",
     )
     parser.add_argument(
         "--linger",
-        type=float,
+        type=non_negative_seconds,
         default=0.0,
         metavar="SECONDS",
-        help="keep the device open this long after the last sample (a reader "
+        help="keep the device open this long after the last sample (default 0; a reader "
         "with an idle timeout then ends by itself instead of losing the device)",
     )
     parser.add_argument("-q", "--quiet", action="store_true", help="no messages on stderr")

@@ -4,12 +4,19 @@ Every field of :class:`mlsstream.config.SmootherConfig` gets one flag of the
 same name (``time_scale`` -> ``--time-scale``); unset flags leave the
 config's default, and ``--config FILE`` reads a ``[smoother]`` TOML table
 first (precedence: defaults, file, flags).
+
+It also holds the argparse ``type=`` checks the commands share
+(:func:`positive_int`, :func:`positive_seconds`, :func:`non_negative_seconds`):
+each raises :class:`argparse.ArgumentTypeError` with the rule, which argparse
+prints after the flag's name (a plain ``ValueError`` would print only
+"invalid <function name> value").
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import tomllib
 from typing import Any
 
@@ -144,3 +151,39 @@ def smoother_text(config: SmootherConfig) -> str:
             value = f"{value:g}"
         parts.append(f"{name}={value}")
     return " ".join(parts)
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number, at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number, at least 1, got {text!r}")
+    return value
+
+
+def positive_seconds(text: str) -> float:
+    """argparse type: a positive, finite number of seconds."""
+    value = _number(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return value
+
+
+def non_negative_seconds(text: str) -> float:
+    """argparse type: a finite number of seconds, 0 or more."""
+    value = _number(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(
+            f"must be a non-negative number of seconds, got {text!r}"
+        )
+    return value
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan

@@ -8,6 +8,7 @@ import sys
 import threading
 from pathlib import Path
 
+from mlsstream.commands.options import positive_seconds
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import PassThroughSmoother, run, stop_after, stop_on_signals
 from mlsstream.sample import Sample
@@ -47,7 +48,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("source", metavar="SOURCE", help="source URL, e.g. serial:/dev/ttyACM0")
     parser.add_argument("out", metavar="OUT", help="recording file: .csv, .tum/.txt or .c3d")
     parser.add_argument(
-        "--duration", type=float, metavar="SECONDS", help="stop cleanly after this many seconds"
+        "--duration",
+        type=positive_seconds,
+        metavar="SECONDS",
+        help="stop cleanly after this many seconds (a positive number)",
     )
     parser.add_argument("-q", "--quiet", action="store_true", help="no accounting on stderr")
     parser.set_defaults(func=main)

@@ -9,7 +9,13 @@ import sys
 import threading
 from typing import Any
 
-from mlsstream.commands.options import add_smoother_arguments, smoother_params, smoother_text
+from mlsstream.commands.options import (
+    add_smoother_arguments,
+    positive_int,
+    positive_seconds,
+    smoother_params,
+    smoother_text,
+)
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import (
     PassThroughSmoother,
@@ -128,13 +134,6 @@ def main(args: argparse.Namespace) -> int:
     return 130 if signal.SIGINT in received else 0
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``run`` command."""
     parser = subparsers.add_parser(
@@ -158,20 +157,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run_group = parser.add_argument_group("running")
     run_group.add_argument(
         "--queue-size",
-        type=_positive_int,
+        type=positive_int,
         default=8192,
         metavar="N",
         help="input queue capacity in samples; the oldest is dropped when full",
     )
     run_group.add_argument(
         "--sink-queue-size",
-        type=_positive_int,
+        type=positive_int,
         default=8192,
         metavar="N",
         help="per-sink queue capacity; the oldest is dropped when full",
     )
     run_group.add_argument(
-        "--duration", type=float, metavar="SECONDS", help="stop cleanly after this many seconds"
+        "--duration",
+        type=positive_seconds,
+        metavar="SECONDS",
+        help="stop cleanly after this many seconds (a positive number)",
     )
     run_group.add_argument(
         "--status",
