@@ -59,6 +59,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from adapters.framing import parse_bool, unit_scale
 from adapters.ptys import open_raw_pty, open_raw_pty_pair, wait_drained
 from adapters.replay import paced
 from mlsstream.errors import ConfigError
@@ -96,15 +97,17 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
     Raises
     ------
     ConfigError
-        Unknown protocol or option.
+        Unknown protocol or option, or an option value that breaks its rule
+        (checked here, before any device is created).
     """
     options = dict(options or {})
     if protocol == "csv":
         from adapters.csvlines import format_line
 
         units = options.pop("units", "m")
-        checksum = options.pop("checksum", "0") in ("1", "true", "yes")
-        precision = int(options.pop("precision", "6"))
+        unit_scale(units)
+        checksum = parse_bool("csv emulation checksum", options.pop("checksum", "0"))
+        precision = _precision(options.pop("precision", "6"))
         _no_more(options, "csv")
 
         def encode_csv(sample: Sample, index: int) -> bytes:
@@ -132,9 +135,10 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
 
         return encode_gga
     if protocol == "polhemus":
-        from adapters.polhemus import encode_liberty
+        from adapters.polhemus import _check_units, encode_liberty
 
         units = options.pop("units", "in")
+        _check_units(units)
         _no_more(options, "polhemus")
         stations: dict[str, int] = {}
 
@@ -148,7 +152,7 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
         from adapters.mavlink import MavlinkEncoder
 
         message = options.pop("message", "mocap")
-        enu = options.pop("enu", "1") in ("1", "true", "yes")
+        enu = parse_bool("mavlink emulation enu", options.pop("enu", "1"))
         _no_more(options, "mavlink")
         if message not in ("mocap", "local"):
             raise ConfigError(f"mavlink emulation message must be mocap or local, got {message!r}")
@@ -173,6 +177,17 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
 def _no_more(options: dict[str, str], what: str) -> None:
     if options:
         raise ConfigError(f"{what} emulation option {min(options)!r} is unknown")
+
+
+def _precision(text: str) -> int:
+    try:
+        precision = int(text)
+    except ValueError:
+        precision = -1
+    if not 0 <= precision <= 15:
+        raise ConfigError(f"csv emulation precision must be a whole number of digits 0..15, "
+                          f"got {text!r}")
+    return precision
 
 
 def _origin(text: str) -> tuple[float, float, float]:

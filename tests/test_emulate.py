@@ -261,6 +261,27 @@ def test_bad_flag_values_are_usage_errors_that_state_the_rule(flag, value, messa
     assert message in err
 
 
+@pytest.mark.parametrize(
+    ("target", "message"),
+    [
+        ("serial:csv?units=ft", "units must be one of m, cm, mm, in, got 'ft'"),
+        ("serial:csv?precision=x", "precision must be a whole number of digits"),
+        ("serial:csv?checksum=maybe", "checksum must be a boolean"),
+        ("serial:polhemus?units=m", "units must be one of in, cm, got 'm'"),
+        ("serial:mavlink?enu=2", "enu must be a boolean"),
+        ("serial:nmea", "nmea emulation carries one tracker; choose one with --tracker"),
+    ],
+)
+def test_bad_target_options_fail_before_a_device_is_advertised(target, message, capsys):
+    recording = TWO_HANDS if "nmea" in target else HELIX
+    # --wait: before the fix the pty was advertised and the error came only with a reader
+    assert main(["emulate", str(recording), "--as", target, "--wait", "0.2"]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""  # no device path
+    assert len(err.strip().splitlines()) == 1
+    assert message in err
+
+
 # --------------------------------------------------------------------------- CAN
 
 def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):

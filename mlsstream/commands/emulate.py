@@ -80,12 +80,14 @@ def _say(args: argparse.Namespace, text: str) -> None:
 
 
 def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
-    from adapters.emulate import PtyDevice, serial_encoder, serve_serial
+    from adapters.emulate import PtyDevice, serial_encoder, serve_serial, trackers_of
     from mlsstream.sources import parse_options
 
     names = ("units", "checksum", "precision", "origin", "message", "enu")
     protocol, options = parse_options(spec, dict.fromkeys(names, str), what="serial emulation")
     encode = serial_encoder(protocol, options)
+    if protocol == "nmea" and len(trackers_of(samples)) > 1:
+        raise ConfigError("nmea emulation carries one tracker; choose one with --tracker ID")
     device = PtyDevice()
     try:
         print(device.path, flush=True)
