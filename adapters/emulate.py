@@ -8,8 +8,11 @@ Targets (``mlsstream emulate RECORDING --as TARGET``)
     ``serial:nmea?origin=LAT,LON,H``
         GGA sentences (:func:`adapters.nmea.format_gga`): positions are east-north-up
         metres about ``origin`` (degrees, degrees, metres; default 48,11,500), time
-        of day is ``t`` modulo 86400 s, in 10 ms steps (so recordings faster than
-        100 Hz repeat times, which a reader rejects).  One tracker only.
+        of day is ``t`` modulo 86400 s, in 10 ms steps.  So at most 100 fixes a
+        second are sent: of the samples that fall in one step, the first is sent and
+        the others are dropped (:func:`distinct_gga_times`; counted in
+        :attr:`EmulationStats.dropped_times`), since a reader would reject a repeated
+        time.  Dropping keeps each sent fix a recorded one.  One tracker only.
     ``serial:polhemus?units=in``
         Liberty ``F1`` binary records (:func:`adapters.polhemus.encode_liberty`);
         trackers become stations 1, 2, ... in order of first appearance.
@@ -70,10 +73,16 @@ SERIAL_PROTOCOLS = ("csv", "nmea", "polhemus", "mavlink")
 
 @dataclass
 class EmulationStats:
-    """What an emulator sent."""
+    """What an emulator sent.
+
+    Every sample of the recording is sent (``samples``), a gap not sent
+    (``skipped_gaps``), or dropped because the protocol's time resolution would
+    repeat the last sent time (``dropped_times``, see :func:`distinct_gga_times`).
+    """
 
     samples: int = 0
     skipped_gaps: int = 0
+    dropped_times: int = 0
     records: int = 0
     bytes: int = 0
     started: float | None = None
@@ -341,10 +350,46 @@ def serve_serial(
 
 def _present(samples: Iterable[Sample], stats: EmulationStats) -> Iterable[Sample]:
     for s in samples:
-        if s.flags & Flag.MISSING or not all(math.isfinite(c) for c in s.position):
+        if _is_gap(s):
             stats.skipped_gaps += 1
             continue
         yield s
+
+
+def _is_gap(sample: Sample) -> bool:
+    return bool(sample.flags & Flag.MISSING) or not all(math.isfinite(c) for c in sample.position)
+
+
+def distinct_gga_times(samples: Iterable[Sample]) -> tuple[list[Sample], int]:
+    """The samples to send as GGA: the first of each 10 ms step of time, and the count dropped.
+
+    A GGA sentence carries the time of day in hundredths of a second
+    (:func:`adapters.nmea.format_gga` rounds to them), so a second sample within
+    one step would reach a reader with the time of the first, and the reader
+    rejects it (``non_increasing_time``).  Those samples are dropped instead, so at
+    most 100 fixes are sent per second of recording.  Gaps are kept (they are not
+    sent, and :func:`serve_serial` counts them).
+
+    Examples
+    --------
+    >>> kept, dropped = distinct_gga_times([Sample(k / 120, (0.0, 0.0, 0.0)) for k in range(12)])
+    >>> [round(s.t * 120) for s in kept], dropped
+    ([0, 1, 2, 4, 5, 6, 7, 8, 9, 11], 2)
+    """
+    kept: list[Sample] = []
+    dropped = 0
+    last: int | None = None
+    for s in samples:
+        if not _is_gap(s):
+            # the hundredth the reader sees: format_gga rounds t modulo a day, the
+            # reader counts the days
+            step = int(s.t // 86400.0) * 8_640_000 + round(s.t % 86400.0 * 100)
+            if last is not None and step <= last:
+                dropped += 1
+                continue
+            last = step
+        kept.append(s)
+    return kept, dropped
 
 
 # --------------------------------------------------------------------------- CAN

@@ -282,6 +282,40 @@ def test_bad_target_options_fail_before_a_device_is_advertised(target, message, 
     assert message in err
 
 
+def test_nmea_emulation_sends_at_most_one_fix_per_gga_time_step(tmp_path):
+    """A 120 Hz recording as GGA (10 ms time steps): a reader rejects no repeated time."""
+    pytest.importorskip("pynmea2")
+    pytest.importorskip("pymap3d")
+    recording = first_seconds(HELIX, 2.0, tmp_path)  # 240 samples at 120 Hz
+    done = emulate_then_run(
+        recording, "serial:nmea", lambda path: f"serial:{path}?protocol=nmea&reconnect=0"
+    )
+    assert done.emulator_code == 0, done.emulator_err
+    assert done.run_code == 0, done.run_err
+    assert "dropping 40 of 240 samples that would repeat a GGA time" in done.emulator_err
+    assert "sent 200 samples" in done.emulator_err
+    assert "dropped 40 repeating a time" in done.emulator_err
+    assert "received 200 = emitted 200 + rejected 0 + dropped 0" in done.run_err
+    times = sorted(r["t"] for r in done.records)
+    assert len(times) == 200
+    assert np.diff(times).min() > 0.009  # at most 100 fixes a second
+
+
+def test_distinct_gga_times_keeps_the_first_sample_of_each_step_and_every_gap():
+    from adapters.emulate import distinct_gga_times
+    from mlsstream.sample import Sample
+
+    gap = Sample(0.004, (math.nan,) * 3, flags=Flag.MISSING)
+    samples = [Sample(0.0, (0.0, 0.0, 0.0)), Sample(0.003, (0.0, 0.0, 0.0)), gap,
+               Sample(0.012, (0.0, 0.0, 0.0)), Sample(0.014, (0.0, 0.0, 0.0)),
+               # across midnight: 86399.996 s is sent as 00:00:00.00 (of the next day)
+               Sample(86399.99, (0.0, 0.0, 0.0)), Sample(86399.996, (0.0, 0.0, 0.0)),
+               Sample(86400.001, (0.0, 0.0, 0.0)), Sample(86400.011, (0.0, 0.0, 0.0))]
+    kept, dropped = distinct_gga_times(samples)
+    assert [s.t for s in kept] == [0.0, 0.004, 0.012, 86399.99, 86399.996, 86400.011]
+    assert dropped == 3 == len(samples) - len(kept)  # 0.003, 0.014 and 86400.001
+
+
 # --------------------------------------------------------------------------- CAN
 
 def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):

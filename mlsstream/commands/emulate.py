@@ -66,7 +66,9 @@ def main(args: argparse.Namespace) -> int:
     _say(
         args,
         f"sent {stats.samples} samples ({stats.records} records, {stats.bytes} bytes), "
-        f"skipped {stats.skipped_gaps} gaps" + "".join(f"; {e}" for e in stats.errors),
+        f"skipped {stats.skipped_gaps} gaps"
+        + (f", dropped {stats.dropped_times} repeating a time" if stats.dropped_times else "")
+        + "".join(f"; {e}" for e in stats.errors),
     )
     if signal.SIGINT in received:
         return 130
@@ -80,14 +82,27 @@ def _say(args: argparse.Namespace, text: str) -> None:
 
 
 def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
-    from adapters.emulate import PtyDevice, serial_encoder, serve_serial, trackers_of
+    from adapters.emulate import (
+        PtyDevice,
+        distinct_gga_times,
+        serial_encoder,
+        serve_serial,
+        trackers_of,
+    )
     from mlsstream.sources import parse_options
 
     names = ("units", "checksum", "precision", "origin", "message", "enu")
     protocol, options = parse_options(spec, dict.fromkeys(names, str), what="serial emulation")
     encode = serial_encoder(protocol, options)
-    if protocol == "nmea" and len(trackers_of(samples)) > 1:
-        raise ConfigError("nmea emulation carries one tracker; choose one with --tracker ID")
+    dropped = 0
+    if protocol == "nmea":
+        if len(trackers_of(samples)) > 1:
+            raise ConfigError("nmea emulation carries one tracker; choose one with --tracker ID")
+        total = len(samples)
+        samples, dropped = distinct_gga_times(samples)
+        if dropped:
+            _say(args, f"nmea: dropping {dropped} of {total} samples that would repeat a GGA "
+                 "time (10 ms steps: at most 100 fixes per second)")
     device = PtyDevice()
     try:
         print(device.path, flush=True)
@@ -95,6 +110,7 @@ def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event)
         stats = serve_serial(
             samples, device, encode, speed=args.speed, stop=stop, reader_timeout=args.wait
         )
+        stats.dropped_times = dropped
         stop.wait(args.linger)
         return stats
     finally:
