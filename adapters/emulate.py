@@ -464,7 +464,7 @@ def serve_can(
 
 
 def slcan_line(message: Any) -> bytes:
-    """The SLCAN (Lawicel) text line, CR included, that an adapter sends for a received frame.
+    r"""The SLCAN (Lawicel) text line, CR included, that an adapter sends for a received frame.
 
     ``t``/``T`` classic (standard/extended id), ``d``/``D`` CAN FD, ``b``/``B``
     CAN FD with bit-rate switch, ``r``/``R`` remote frame (its DLC, no data);
