@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -258,3 +259,32 @@ def test_run_two_replays_needs_a_tracker_name_each(tmp_path, capsys):
     assert "received 1920 = emitted 1920 + rejected 0 + dropped 0" in err
     counts = {tracker: len(track.times) for tracker, track in split_tracks(read_recording(out)).items()}
     assert counts == {"helix": 1200, "reach": 720}
+
+
+def test_a_clash_seen_while_reading_prints_the_accounting_then_the_error(tmp_path, capsys):
+    """Two live CSV devices (real ptys) both send id-less lines: the run stops at the second
+    device's first sample of tracker "0", prints what it did, then the one-line error."""
+    from adapters.csvlines import format_line
+    from tests.fakes import PtyDevice
+
+    devices = [PtyDevice(tmp_path, f"ttyFAKE{k}") for k in range(2)]
+    lines = [b"".join(format_line(0.01 * i, (float(k), 0.0, 1.0)) for i in range(1, 41))
+             for k in range(2)]
+
+    def feed() -> None:
+        for device, data in zip(devices, lines, strict=True):  # device 0 first, read first
+            deadline = time.monotonic() + 10
+            while not device.host_has_open() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            device.write(data)
+            device.drain()
+
+    writer = threading.Thread(target=feed, daemon=True)
+    writer.start()
+    urls = [f"serial:{d.path}?protocol=csv&reconnect=0" for d in devices]
+    assert main(["run", *urls, "--raw", "--duration", "20", "--sink", f"csv:{tmp_path / 'o.csv'}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "both give tracker '0' (seen while reading: the run was stopped)" in err[-1]
+    summary = "\n".join(err[:-1])
+    assert "tracker_collision" in summary
+    assert re.search(r"received (\d+) = emitted (\d+) \+ rejected (\d+)", summary)

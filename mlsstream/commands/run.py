@@ -19,6 +19,7 @@ from mlsstream.commands.options import (
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import (
     PassThroughSmoother,
+    TrackerClashError,
     run,
     status_line,
     stop_after,
@@ -127,6 +128,11 @@ def main(args: argparse.Namespace) -> int:
                 sink_queue_size=args.sink_queue_size,
                 status=printer,
             )
+    except TrackerClashError as err:
+        printer.clear()
+        if err.stats is not None and not args.quiet:  # seen while reading: what was done
+            print(err.stats.summary(), file=sys.stderr)
+        raise
     finally:
         printer.clear()
     if not args.quiet:
