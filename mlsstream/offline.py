@@ -40,8 +40,11 @@ class TimedResult:
         ``limits`` per tracker: its sample interval, ``max_time_scale`` and
         ``max_gap`` in seconds; streaming: at the end of the recording).
     counts : dict
-        ``emitted``, ``missing``, ``rejected``, ``segments``, ``fallbacks``, ``corners``
-        (offline: samples estimated by an automatic corner fit, flagged ``CORNER``).
+        ``emitted`` (rows given a position: measured ones and bridged dropouts, in
+        every mode), ``missing`` (input rows without a position), ``interpolated``
+        (missing rows bridged), ``rejected``, ``segments``, ``fallbacks``,
+        ``corners`` (offline: samples estimated by an automatic corner fit,
+        flagged ``CORNER``).
     """
 
     points: FloatArray
@@ -194,6 +197,7 @@ def smooth_timed(
                 out[row] = bridged[0]
                 flags[row] |= bridged[1]
                 counts["interpolated"] += 1
+                counts["emitted"] += 1  # as the streaming modes count a bridged dropout
         if used_scales:
             scales = np.concatenate(used_scales)
             scale_stats[tid] = {

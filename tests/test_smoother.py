@@ -545,6 +545,8 @@ def test_a_100ms_dropout_is_bridged_and_flagged(mode, lag):
     assert all(res.flags[gap] & int(Flag.INTERPOLATED))
     assert all(res.flags[gap] & int(Flag.MISSING))
     assert res.counts["interpolated"] == len(gap)
+    assert res.counts["missing"] == len(gap)
+    assert res.counts["emitted"] == len(t)  # the bridged rows too, in every mode
     assert rms(res.points[gap] - clean[gap]) < 3 * SIGMA
 
 

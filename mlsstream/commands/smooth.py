@@ -131,7 +131,8 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
         parts.append(text + _limits_text(limits.get(tid)))
     print(
         f"smoothed {len(table.points)} rows of {table.source} in {config.mode} mode "
-        f"(lag {config.effective_lag:g} s): {c['emitted']} emitted, {c['missing']} missing, "
+        f"(lag {config.effective_lag:g} s): {c['emitted']} emitted, {c['missing']} missing "
+        f"({c['interpolated']} of them bridged), "
         f"{c['rejected']} rejected (non-increasing time), {c['segments']} segments, "
         f"{c['fallbacks']} fallbacks; {'; '.join(parts)} -> {args.output}",
         file=sys.stderr,
