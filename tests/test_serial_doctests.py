@@ -20,6 +20,7 @@ MODULES = [
     "adapters.serialport",
     "adapters.serialcapture",
     "adapters.reconnect",
+    "adapters.emulate",
 ]
 
 
