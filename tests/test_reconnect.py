@@ -126,22 +126,29 @@ class FakeClock:
         self.now += seconds
 
 
-def test_a_deadline_cuts_the_last_wait_and_gives_up():
-    """No attempt after the deadline, and no wait beyond it (CAN's idle_timeout)."""
-    clock = FakeClock()
+def reopen_by(deadline: float, fails: int, clock: FakeClock, *, wait_first: bool = True):
+    """``reopen`` of a device that fails ``fails`` times, with a deadline on ``clock``:
+    (reopened, the device's events, the stats)."""
     events: list[object] = []
     stats = SourceStats()
     ok = reopen(
-        FlakyDevice(100, events).open,
+        FlakyDevice(fails, events).open,
         Backoff(0.1, 5.0),
         closed=threading.Event(),
         sleep=clock.sleep,
         errors=(OSError,),
         stats=stats,
-        wait_first=True,
-        deadline=102.0,
+        wait_first=wait_first,
+        deadline=deadline,
         clock=clock,
     )
+    return ok, events, stats
+
+
+def test_a_deadline_cuts_the_last_wait_and_gives_up():
+    """No attempt after the deadline, and no wait beyond it (CAN's idle_timeout)."""
+    clock = FakeClock()
+    ok, events, stats = reopen_by(102.0, 100, clock)
     assert not ok
     assert clock.waits == pytest.approx([0.1, 0.2, 0.4, 0.8, 0.5])
     assert clock.now == pytest.approx(102.0)
@@ -151,17 +158,7 @@ def test_a_deadline_cuts_the_last_wait_and_gives_up():
 
 def test_a_deadline_already_passed_makes_no_attempt():
     clock = FakeClock()
-    events: list[object] = []
-    ok = reopen(
-        FlakyDevice(0, events).open,
-        Backoff(0.1, 5.0),
-        closed=threading.Event(),
-        sleep=clock.sleep,
-        errors=(OSError,),
-        stats=SourceStats(),
-        deadline=99.0,
-        clock=clock,
-    )
+    ok, events, _ = reopen_by(99.0, 0, clock, wait_first=False)
     assert not ok
     assert events == []
     assert clock.waits == []
@@ -169,19 +166,7 @@ def test_a_deadline_already_passed_makes_no_attempt():
 
 def test_a_device_back_before_the_deadline_is_reopened():
     clock = FakeClock()
-    events: list[object] = []
-    stats = SourceStats()
-    ok = reopen(
-        FlakyDevice(2, events).open,
-        Backoff(0.1, 5.0),
-        closed=threading.Event(),
-        sleep=clock.sleep,
-        errors=(OSError,),
-        stats=stats,
-        wait_first=True,
-        deadline=102.0,
-        clock=clock,
-    )
+    ok, events, stats = reopen_by(102.0, 2, clock)
     assert ok
     assert events == ["fail", "fail", "open"]
     assert clock.waits == pytest.approx([0.1, 0.2, 0.4])
