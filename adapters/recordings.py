@@ -42,7 +42,8 @@ Formats (picked by ``format=`` or by the file name's ending):
 
 Readers never raise on a bad row: each is counted under a reason in the
 :class:`mlsstream.sources.SourceStats` passed in and skipped (``not_utf8``,
-``field_count``, ``not_a_number``, ``not_finite``, ``time_not_increasing``).
+``not_csv`` (a row the CSV parser refuses, e.g. a field over 128 KiB), ``field_count``,
+``not_a_number``, ``not_finite``, ``time_not_increasing``).
 A text row holding bytes that are not UTF-8 is ``not_utf8``; the rows around
 it are read as usual.  A file that cannot be used at all (missing columns, a
 header row that is not UTF-8, unreadable) raises
@@ -168,7 +169,7 @@ def iter_csv(
         check_tracker_name(tracker)
     source = str(path)
     with open(path, newline="", encoding="utf-8", errors=DECODE_ERRORS) as handle:
-        numbered = csv_rows(handle)
+        numbered = csv_rows(handle, bad=lambda _line, _problem: stats.reject("not_csv"))
         line, header = next(numbered, (None, None))
         if header is None:
             raise InputError("empty file, expected a header row such as t,x,y,z", source=source)

@@ -20,7 +20,7 @@ import io
 import math
 import os
 import re
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,7 +70,9 @@ class PathTable:
         return int(np.count_nonzero(~np.isfinite(self.points).all(axis=1)))
 
 
-def csv_rows(lines: Iterable[str]) -> Iterator[tuple[int, list[str]]]:
+def csv_rows(
+    lines: Iterable[str], *, bad: Callable[[int, str], None] | None = None
+) -> Iterator[tuple[int, list[str]]]:
     """The rows of CSV text that hold something, with their line numbers.
 
     Lines starting with ``#`` (after white space) are comments and never reach the CSV
@@ -82,6 +84,10 @@ def csv_rows(lines: Iterable[str]) -> Iterator[tuple[int, list[str]]]:
     ----------
     lines : iterable of str
         The text, line by line (a file opened with ``newline=""``).
+    bad : callable, optional
+        ``bad(line, problem)`` for a row the CSV parser refuses (a field longer
+        than ``csv.field_size_limit()``), which is then skipped; without it the
+        ``csv.Error`` is raised.
 
     Yields
     ------
@@ -101,7 +107,17 @@ def csv_rows(lines: Iterable[str]) -> Iterator[tuple[int, list[str]]]:
             if not text.lstrip().startswith("#"):
                 yield text
 
-    for fields in csv.reader(content()):
+    reader = csv.reader(content())
+    while True:
+        try:
+            fields = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as err:  # the reader goes on with the next row
+            if bad is None:
+                raise
+            bad(number, str(err))
+            continue
         if not fields or (len(fields) == 1 and not fields[0].strip()):
             continue
         yield number, fields
@@ -157,7 +173,10 @@ def read_path_csv(path: str | os.PathLike[str]) -> PathTable:
     times: list[float] = []
     ids: list[str] = []
     lines: list[int] = []
-    for line, fields in csv_rows(io.StringIO(text, newline="")):
+    def refused(line: int, problem: str) -> None:
+        raise InputError(f"not a CSV row: {problem}", source=source, line=line)
+
+    for line, fields in csv_rows(io.StringIO(text, newline=""), bad=refused):
         if undecodable(fields):
             raise InputError("not UTF-8 text", source=source, line=line)
         if header is None:

@@ -75,3 +75,10 @@ def test_round_trip_keeps_every_float(tmp_path, rng):
     table = read_path_csv(path)
     np.testing.assert_array_equal(table.points, points)
     np.testing.assert_array_equal(table.times, times)
+
+
+def test_strict_reader_names_the_line_the_csv_parser_refuses(tmp_path):
+    path = tmp_path / "long.csv"
+    path.write_text("x,y,z\n1,2,3\n" + "9" * 200_000 + ",2,3\n")
+    with pytest.raises(InputError, match=r"long\.csv:3: not a CSV row: field larger"):
+        read_path_csv(path)

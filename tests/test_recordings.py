@@ -269,3 +269,14 @@ def test_serial_capture_tracker_option_prefixes_the_ids_a_protocol_names_itself(
     assert stats.good == stats.received == 20
     write_recording(tmp_path / "c.mlscap", [Sample(0.1, (1.0, 2.0, 3.0))], protocol="csv")
     assert {s.tracker for s in read_recording(tmp_path / "c.mlscap", tracker="wand")} == {"wand"}
+
+
+def test_a_row_the_csv_parser_refuses_is_counted_and_the_rows_after_it_read(tmp_path):
+    """A field over csv.field_size_limit() (128 KiB) made the csv module raise mid-file."""
+    path = tmp_path / "long.csv"
+    path.write_text("t,x,y,z\n0.0,1,2,3\n0.1," + "9" * 200_000 + ",2,3\n0.2,4,5,6\n")
+    stats = SourceStats()
+    samples = read_recording(path, stats=stats)
+    assert [(s.t, s.position) for s in samples] == [(0.0, (1.0, 2.0, 3.0)), (0.2, (4.0, 5.0, 6.0))]
+    assert stats.rejected == {"not_csv": 1}
+    assert stats.received == stats.good + 1
