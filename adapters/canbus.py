@@ -226,7 +226,7 @@ class CanSource:
         return self.assembler.stats
 
     @property
-    def trackers(self) -> frozenset[str]:
+    def tracker_ids(self) -> frozenset[str]:
         """The tracker id of every sample (the mapping's), known before reading, so a run
         refuses a second source with the same id at start (see mlsstream.pipeline.run)."""
         return frozenset({self.mapping.tracker})

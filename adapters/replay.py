@@ -166,7 +166,7 @@ class RecordingSource:
             for _ in self.samples:
                 self.stats.accept()
         #: The tracker ids this source yields (known before it is read).
-        self.trackers = frozenset(s.tracker for s in self.samples)
+        self.tracker_ids = frozenset(s.tracker for s in self.samples)
         self.speed = speed
         self.loop = loop
         self.clock = clock

@@ -316,7 +316,10 @@ def _declared_clash(
 ) -> tuple[str, int, int] | None:
     """Fill ``owner`` (id -> source index) from the ids sources declare; the first clash."""
     for index, source in enumerate(sources):
-        for tracker in sorted(getattr(source, "trackers", None) or ()):
+        declared = getattr(source, "tracker_ids", None)
+        if not isinstance(declared, frozenset | set):  # not known before reading
+            continue
+        for tracker in sorted(declared):
             first = owner.setdefault(tracker, index)
             if first != index and tracker not in shared:
                 return tracker, first, index
@@ -467,7 +470,7 @@ def run(
         ids are never renamed behind the user's back (sinks address trackers
         by id: CSV ids, OSC slots, LSL stream names).  Instead:
 
-        * When the sources declare their ids up front (a ``trackers``
+        * When the sources declare their ids up front (a ``tracker_ids``
           attribute, as replayed recordings have), the clash is found before
           anything is read: the sources and sinks are closed and nothing is
           lost.

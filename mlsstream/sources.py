@@ -53,7 +53,7 @@ class SourceStats:
 class Source(Protocol):
     """An iterable of samples with counters and a ``close()``.
 
-    Optional: ``trackers``, the set of tracker ids the source will yield when
+    Optional: ``tracker_ids``, the frozenset of tracker ids the source will yield when
     it knows them before it is read (a recording does; a live device usually
     does not), so that :func:`mlsstream.pipeline.run` can refuse sources whose
     ids clash before it reads anything.

@@ -146,10 +146,10 @@ def test_parse_options_converts_and_names_the_bad_option():
 
 def test_replay_tracker_option_names_or_prefixes_the_recorded_ids():
     helix = open_source(f"replay:{ROOT / 'recordings' / 'demo_helix.csv'}?speed=0&tracker=helix")
-    assert helix.trackers == {"helix"}
+    assert helix.tracker_ids == {"helix"}
     assert {s.tracker for s in helix} == {"helix"}
     hands = open_source(f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=0&tracker=p")
-    assert hands.trackers == {"p:left", "p:right"}
+    assert hands.tracker_ids == {"p:left", "p:right"}
     assert len(list(hands)) == 1440
     with pytest.raises(ConfigError, match="replay source option tracker must be 1 to 32"):
         open_source(f"replay:{ROOT / 'recordings' / 'demo_helix.csv'}?tracker=a%2Cb")
