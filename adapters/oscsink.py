@@ -234,7 +234,7 @@ def open_url(spec: str) -> OscSink:
     """Open ``osc://HOST:PORT?axes=x,z,y&trackers=a:1,b:2&double=0``."""
     where, options = parse_options(spec, {"axes": str, "trackers": str, "double": bool},
                                    what="osc sink")
-    host, port = split_host_port(where, 9000, what="osc sink")
+    host, port = split_host_port(where, 9000, what="osc sink", url=f"osc:{where}")
     return OscSink(host, port, axes=options.get("axes", "x,z,y"),
                    trackers=parse_tracker_slots(options.get("trackers", "")),
                    double=options.get("double", False))

@@ -101,3 +101,8 @@ def test_more_than_eight_trackers_are_counted_not_sent(osc_server):
     assert len(wait_for(8)) == 8
     sink.close()
     assert dict(sink.unmapped) == {"m8": 1, "m9": 1}
+
+
+def test_a_bad_port_is_reported_with_the_url_as_typed():
+    with pytest.raises(ConfigError, match=re.escape("got 'osc://127.0.0.1:notaport'")):
+        open_url("//127.0.0.1:notaport")
