@@ -297,7 +297,7 @@ class CsvDecoder:
                 if rec.t is None:
                     t = self._times.host(tracker, t_read)
                 else:
-                    t = self._times.device(tracker, rec.t)
+                    t = self._times.device(tracker, rec.t, t_host=t_read)
             except RecordError as rej:
                 if rej.reason == "unexpected_header" and self._header_expected:
                     self._header_expected = False  # the one header line of this connection

@@ -370,12 +370,12 @@ class NmeaDecoder:
                 out.rejects.append("line_too_long")
                 continue
             try:
-                out.samples.append(self._sample(line))
+                out.samples.append(self._sample(line, t_read))
             except RecordError as rej:
                 out.rejects.append(rej.reason)
         return out
 
-    def _sample(self, line: bytes) -> Sample:
+    def _sample(self, line: bytes, t_read: float) -> Sample:
         if not line.isascii():
             raise RecordError("not_ascii")
         fix = parse_gga(line.decode("ascii"))
@@ -387,7 +387,7 @@ class NmeaDecoder:
         day = self._day
         if self._last_tod is not None and fix.time_of_day < self._last_tod - 43_200.0:
             day += 1  # midnight passed
-        t = self._times.device(self.tracker, day * 86_400.0 + fix.time_of_day)
+        t = self._times.device(self.tracker, day * 86_400.0 + fix.time_of_day, t_host=t_read)
         self._day, self._last_tod = day, fix.time_of_day
         self._with_sep = has_sep
         position = self.enu.to_enu(fix.lat_deg, fix.lon_deg, fix.height_m)

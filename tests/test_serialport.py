@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import socket
 import threading
 import time
@@ -307,12 +308,28 @@ def test_a_reconnection_restarts_the_time_gate_of_any_decoder(tmp_path):
     """
     before = b"".join(format_line(0.1 * k, (0.001 * k, 0, 0)) for k in range(1, 101))
     after = b"".join(format_line(0.1 * k, (0.001 * k, 0, 0)) for k in range(1, 51))
-    samples, src, _ = reconnect_over_pty(tmp_path, "csv", before, after, 100, 150)
+    samples, src, waits = reconnect_over_pty(tmp_path, "csv", before, after, 100, 150)
     assert len(samples) == 150
     times = [s.t for s in samples]
     assert times[:100] == [round(0.1 * k, 6) for k in range(1, 101)]
-    # no host time with CSV lines: the restarted clock is taken to start at the last time
-    assert times[100:] == pytest.approx([10.0 + 0.1 * k for k in range(1, 51)])
+    # re-based on the host clock: the gap spans the time the device was away
+    assert times[100] - times[99] >= sum(waits[:3])
+    assert [round(b - a, 6) for a, b in itertools.pairwise(times[100:])] == [0.1] * 49
     assert [s.x for s in samples[100:]] == pytest.approx([0.001 * k for k in range(1, 51)])
     assert src.stats.rejected == {}
     assert (src.stats.good, src.stats.reconnects, src.stats.clock_restarts) == (150, 1, 1)
+
+
+def test_a_line_sent_again_after_a_reconnection_shifts_epoch_times_by_the_host_gap_only():
+    """Re-basing used the device time itself as the gap when no host time came with it:
+    a CSV line in Unix seconds sent again after a reconnection jumped to 3.4e9 s."""
+    from adapters.framing import time_gates
+
+    dec = CsvDecoder()
+    t0 = 1.7e9 + 10.0
+    first = dec.feed(format_line(t0, (0.0, 0.0, 1.0)), 100.0).samples
+    for gate in time_gates(dec):
+        gate.restart()  # what SerialSource does after a reconnection
+    again = dec.feed(format_line(t0, (0.0, 0.0, 1.0)) + format_line(t0 + 0.1, (0.0, 0.0, 1.0)), 102.0)
+    assert [s.t for s in first] == [t0]
+    assert [s.t for s in again.samples] == pytest.approx([t0 + 2.0, t0 + 2.1], abs=1e-6)
