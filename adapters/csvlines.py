@@ -308,8 +308,10 @@ class CsvDecoder:
         return out
 
     def flush(self, t_read: float) -> Decoded:
-        """Drop a partial line (after a disconnect) and expect a header line again."""
+        """Drop a partial line (after a disconnect), expect a header line again and restart
+        the time gate (the device may have been reset)."""
         self._header_expected = True
+        self._times.restart()
         return Decoded(rejects=self._framer.reset())
 
     def setup_commands(self) -> list[bytes]:

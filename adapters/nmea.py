@@ -394,7 +394,8 @@ class NmeaDecoder:
         return Sample(t, position, self.tracker)
 
     def flush(self, t_read: float) -> Decoded:
-        """Drop a half-received sentence (after a disconnect)."""
+        """Drop a half-received sentence (after a disconnect) and restart the time gate."""
+        self._times.restart()
         out: list[str] = []
         if self._in_sentence:
             out.append("truncated")

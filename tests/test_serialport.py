@@ -304,7 +304,7 @@ def test_close_delivers_what_the_decoder_still_holds():
 def test_a_reconnection_restarts_the_time_gate_of_any_decoder(tmp_path):
     """A board reset by the replug restarts its clock at 0.1 s: the 50 lines after it are kept.
 
-    CsvDecoder.flush does not restart its own gate; the source restarts it.
+    CsvDecoder.flush restarts its gate, and the source restarts every gate of any decoder.
     """
     before = b"".join(format_line(0.1 * k, (0.001 * k, 0, 0)) for k in range(1, 101))
     after = b"".join(format_line(0.1 * k, (0.001 * k, 0, 0)) for k in range(1, 51))
