@@ -315,18 +315,14 @@ def iter_serial_capture(
     decoder of ``protocol`` (the same one ``serial:...?protocol=`` uses), so
     host-stamped protocols get the capture's times and device-stamped ones
     their own.  ``options`` are the protocol's options (``units``, ...).
-    ``tracker`` goes to protocols that take it (``csv``, ``nmea``: as for the
-    ``serial:`` source); for the others (``polhemus``, ``mavlink``, which name
-    their own trackers) it prefixes each id, ``NAME:ID``.
+    ``tracker`` goes to the protocol's decoder, as for the ``serial:`` source
+    (``csv``, ``nmea``: the id; ``polhemus``, ``mavlink``: a prefix, ``NAME:ID``).
     """
     from adapters.serialcapture import read_capture
     from adapters.serialport import decoder_class
 
     stats = stats if stats is not None else SourceStats()
     cls = decoder_class(protocol)
-    prefix = None
-    if "tracker" in options and "tracker" not in cls.OPTIONS:
-        prefix = check_tracker_name(str(options.pop("tracker")))
     unknown = sorted(set(options) - set(cls.OPTIONS))
     if unknown:
         raise ConfigError(f"serial capture option {unknown[0]!r} is unknown for protocol "
@@ -340,10 +336,7 @@ def iter_serial_capture(
             stats.reject(reason)
         for _ in decoded.samples:
             stats.accept()
-        if prefix is None:
-            return decoded.samples
-        return [Sample(s.t, s.position, f"{prefix}:{s.tracker}", s.flags)
-                for s in decoded.samples]
+        return decoded.samples
 
     for chunk in capture.chunks:
         last = chunk.t
