@@ -311,6 +311,15 @@ def _source_label(index: int, source: Any) -> str:
     return f"{index + 1} ({name})" if name else str(index + 1)
 
 
+def _close_quietly(objects: Iterable[Any]) -> None:
+    """Call ``close()`` on each object that has one; an error there is not the run's."""
+    for obj in objects:
+        close = getattr(obj, "close", None)
+        if close is not None:
+            with contextlib.suppress(Exception):
+                close()
+
+
 def _declared_clash(
     sources: Sequence[Any], owner: dict[str, int], shared: Collection[str]
 ) -> tuple[str, int, int] | None:
@@ -504,11 +513,7 @@ def run(
     owner: dict[str, int] = {}  # tracker id -> index of the source that gives it
     declared = _declared_clash(sources, owner, shared)
     if declared is not None:
-        for closeable in (*sources, *sinks):
-            close = getattr(closeable, "close", None)
-            if close is not None:
-                with contextlib.suppress(Exception):
-                    close()
+        _close_quietly((*sources, *sinks))
         tracker, first, second = declared
         raise TrackerClashError(tracker, (first, sources[first]), (second, sources[second]))
     check_ids = len(sources) > 1
@@ -586,7 +591,7 @@ def run(
         stats.received = yielded + sum(source_rejected.values())
         stats.rejected = source_rejected + smoother_rejected
         if collisions:
-            stats.rejected["tracker_collision"] = collisions
+            stats.rejected["tracker_collision"] += collisions
         stats.dropped = Counter(
             {
                 k: v
@@ -640,11 +645,7 @@ def run(
     finally:
         stats.stopped = stop.is_set()
         stop.set()
-        for src in sources:
-            close = getattr(src, "close", None)
-            if close is not None:
-                with contextlib.suppress(Exception):
-                    close()
+        _close_quietly(sources)
         for r in readers:
             r.join(close_timeout)
         inbox.close()
