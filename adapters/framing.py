@@ -218,6 +218,10 @@ class TimeGate:
     ----------
     restart_after : float or None
         Seconds; None (default): within a connection, time going back is always rejected.
+    absolute : bool
+        The device clock is absolute (GNSS UTC): it never restarts, so :meth:`restart`
+        changes nothing and a time going back is always rejected (a fix sent again
+        after a reconnection must not shift the times after it).
 
     Attributes
     ----------
@@ -237,12 +241,15 @@ class TimeGate:
     (605.0, 1)
     """
 
-    def __init__(self, restart_after: float | None = None) -> None:
+    def __init__(self, restart_after: float | None = None, *, absolute: bool = False) -> None:
         if restart_after is not None and not restart_after > 0:
             raise ConfigError(
                 f"restart_after must be a positive number of seconds or None, got {restart_after}"
             )
+        if absolute and restart_after is not None:
+            raise ConfigError("an absolute clock never restarts: restart_after must be None")
         self.restart_after = restart_after
+        self.absolute = absolute
         self.restarts = 0
         self._last: dict[str, float] = {}  # output time of the last sample
         self._device: dict[str, float] = {}  # device time of the last accepted sample
@@ -254,8 +261,11 @@ class TimeGate:
     def restart(self) -> None:
         """A new connection begins: the next non-increasing device time of each tracker starts a new segment.
 
-        A clock that simply ran on across the reconnection is not re-based.
+        A clock that simply ran on across the reconnection is not re-based, and an
+        ``absolute`` one never is.
         """
+        if self.absolute:
+            return
         self._fresh = set(self._last)
         self._candidate.clear()
 

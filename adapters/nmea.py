@@ -299,7 +299,7 @@ class NmeaDecoder:
         self.tracker = tracker
         self.max_line = max_line
         self.enu = LocalENU(None if origin is None else _check_origin(origin))
-        self._times = TimeGate()
+        self._times = TimeGate(absolute=True)  # UTC: a receiver's clock never restarts
         self._buf = bytearray()
         self._in_sentence = False
         self._garbage = False

@@ -467,3 +467,14 @@ def test_1hz_receiver_logs_are_smoothed_not_cut_into_single_fixes(shared_data, n
 
     assert second_differences(res.points) < 0.9 * second_differences(p)
     assert np.linalg.norm(res.points - p, axis=1).max() < 0.5  # metres: follows the fixes
+
+
+def test_a_fix_sent_again_after_a_reconnection_is_rejected_not_a_clock_restart():
+    """GGA times are UTC: a receiver's clock never restarts, so an old fix after a
+    reconnection is non_increasing_time and the fixes after it keep their own times."""
+    dec = NmeaDecoder()
+    assert [s.t for s in dec.feed(format_gga(3600.0, 48.0, 11.0, 500.0), 10.0).samples] == [3600.0]
+    dec.flush(11.0)  # the port went away and came back
+    again = dec.feed(format_gga(3600.0, 48.0, 11.0, 500.0) + format_gga(3601.0, 48.0, 11.0, 500.0), 12.0)
+    assert again.rejects == ["non_increasing_time"]
+    assert [s.t for s in again.samples] == [3601.0]
