@@ -434,6 +434,15 @@ def parse_fastrak_ascii(
     >>> r.station, [round(c, 6) for c in r.position_m], r.orientation
     (1, [0.313436, -0.14224, 0.1778], (90.0, -1.5, 0.25))
     """
+    rec = _fastrak_ascii_record(line, items, units, stations)
+    check_position(rec.position_m, max_abs_m)
+    return rec
+
+
+def _fastrak_ascii_record(
+    line: bytes, items: Sequence[int], units: str, stations: int
+) -> PolhemusRecord:
+    """:func:`parse_fastrak_ascii` without the value checks: the framing checks only."""
     size = 3 + _payload_size(items, FASTRAK_ASCII_ITEMS) - 2  # CRLF stripped
     if len(line) != size:
         raise RecordError("bad_length", f"{len(line)} characters, expected {size}")
@@ -454,7 +463,6 @@ def parse_fastrak_ascii(
         elif item == 0 and line[off] != 0x20:
             raise RecordError("bad_terminator")
         off += FASTRAK_ASCII_ITEMS[item]
-    check_position(position, max_abs_m)
     return PolhemusRecord(station, position, orientation, None, status)
 
 
@@ -571,13 +579,7 @@ class PolhemusDecoder:
             return _liberty_record(frame, self.items, self.units, self.stations)
         if self.variant == "fastrak":
             return _fastrak_binary_record(frame, self.items, self.units, self.stations)
-        return parse_fastrak_ascii(
-            frame,
-            items=self.items,
-            units=self.units,
-            stations=self.stations,
-            max_abs_m=self.max_abs_m,
-        )
+        return _fastrak_ascii_record(frame, self.items, self.units, self.stations)
 
     def _emit(self, rec: PolhemusRecord, t_read: float, out: Decoded) -> None:
         """Check one well-framed record's values and time; a sample, or one rejection."""
