@@ -381,9 +381,9 @@ def distinct_gga_times(samples: Iterable[Sample]) -> tuple[list[Sample], int]:
     last: int | None = None
     for s in samples:
         if not _is_gap(s):
-            # the hundredth the reader sees: format_gga rounds t modulo a day, the
-            # reader counts the days
-            step = int(s.t // 86400.0) * 8_640_000 + round(s.t % 86400.0 * 100)
+            # the hundredth the reader sees: format_gga rounds the time of day to
+            # hundredths (a day's last ones carry into the next), the reader counts days
+            step = round(s.t * 100)
             if last is not None and step <= last:
                 dropped += 1
                 continue
