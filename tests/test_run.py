@@ -7,6 +7,7 @@ which exercises the same plumbing.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import re
@@ -268,21 +269,36 @@ def test_a_clash_seen_while_reading_prints_the_accounting_then_the_error(tmp_pat
     from tests.fakes import PtyDevice
 
     devices = [PtyDevice(tmp_path, f"ttyFAKE{k}") for k in range(2)]
-    lines = [b"".join(format_line(0.01 * i, (float(k), 0.0, 1.0)) for i in range(1, 41))
-             for k in range(2)]
+    stop = threading.Event()
 
     def feed() -> None:
-        for device, data in zip(devices, lines, strict=True):  # device 0 first, read first
-            deadline = time.monotonic() + 10
-            while not device.host_has_open() and time.monotonic() < deadline:
-                time.sleep(0.01)
-            device.write(data)
-            device.drain()
+        # pyserial flushes the input queue just after opening, so bytes written in that window
+        # are lost: each device streams until the run ends instead of sending one burst.
+        # Device 0 is read first (its lines are drained before device 1 starts).
+        with contextlib.suppress(OSError, TimeoutError):
+            for device in devices:
+                deadline = time.monotonic() + 10
+                while not device.host_has_open() and time.monotonic() < deadline:
+                    time.sleep(0.01)
+            for i in range(1, 100_000):
+                if stop.is_set():
+                    return
+                for k, device in enumerate(devices):
+                    if k == 0 or i > 20:
+                        device.write(format_line(0.01 * i, (float(k), 0.0, 1.0)), timeout=1.0)
+                if i == 20:
+                    devices[0].drain()
+                time.sleep(0.005)
 
     writer = threading.Thread(target=feed, daemon=True)
     writer.start()
     urls = [f"serial:{d.path}?protocol=csv&reconnect=0" for d in devices]
-    assert main(["run", *urls, "--raw", "--duration", "20", "--sink", f"csv:{tmp_path / 'o.csv'}"]) == 2
+    try:
+        code = main(["run", *urls, "--raw", "--duration", "20", "--sink", f"csv:{tmp_path / 'o.csv'}"])
+    finally:
+        stop.set()
+        writer.join(5)
+    assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "both give tracker '0' (seen while reading: the run was stopped)" in err[-1]
     summary = "\n".join(err[:-1])
