@@ -52,6 +52,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from itertools import pairwise
+from statistics import median
 from typing import NamedTuple
 
 import numpy as np
@@ -311,21 +313,31 @@ def outliers(
     if noise <= 0.0 or n < 3:
         return mask, medians
     base = HAMPEL_NOISES * math.sqrt(3.0) * noise
+    # Python floats and statistics.median (the same (a + b) / 2 as np.median for an
+    # even count): np.median's overhead on five numbers made this loop most of the
+    # reference engine's time.
+    tl, pl = times.tolist(), points.tolist()
     for i in range(n):
         a, b = max(0, i - HAMPEL_HALF), min(n, i + HAMPEL_HALF + 1)
         if b - a < 3:
             continue
         others = [j for j in range(a, b) if j != i]
-        nearest = min(abs(times[j] - times[i]) for j in others)
-        interval = float(np.median(np.diff(times[others])))
+        nearest = min(abs(tl[j] - tl[i]) for j in others)
+        interval = median([tl[k] - tl[j] for j, k in pairwise(others)])
         if nearest > HAMPEL_GAP * interval + TIME_EPS:
             continue
-        medians[i] = np.median(points[a:b], axis=0)
-        steps = np.linalg.norm(np.diff(points[others], axis=0), axis=1)
-        offset = abs(times[i] - float(np.median(times[a:b])))
-        allow = float(np.median(steps)) * max(1.0, offset / interval)
-        mask[i] = np.linalg.norm(points[i] - medians[i]) > base + allow
+        medians[i] = [median(axis) for axis in zip(*pl[a:b], strict=True)]
+        steps = [_length(pl[k], pl[j]) for j, k in pairwise(others)]
+        offset = abs(tl[i] - median(tl[a:b]))
+        allow = median(steps) * max(1.0, offset / interval)
+        mask[i] = _length(pl[i], medians[i].tolist()) > base + allow
     return mask, medians
+
+
+def _length(p: Sequence[float], q: Sequence[float]) -> float:
+    """The distance between two 3-vectors, metres (summed x, y, z in order, as np.linalg.norm)."""
+    dx, dy, dz = p[0] - q[0], p[1] - q[1], p[2] - q[2]
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
 def robust_noise(times: FloatArray, points: FloatArray) -> float:
