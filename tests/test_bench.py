@@ -294,7 +294,12 @@ def test_speed_benchmark_wiring_with_an_injected_clock():
 
     ticks = iter(range(10**6))
     res = speed.run_speed(
-        samples=60, trackers=4, frames=5, automatic_samples=300, clock=lambda: float(next(ticks))
+        samples=60,
+        trackers=4,
+        frames=5,
+        automatic_samples=300,
+        flop_queries=8,
+        clock=lambda: float(next(ticks)),
     )
     # each timed section is one clock step of 1 "second" under this clock
     assert res.one_euro == pytest.approx(1 / 60)

@@ -95,7 +95,7 @@ def test_streaming_one_by_one_and_in_random_chunks_equals_the_batch_call(mode, l
 
 
 def test_compiled_engine_equals_the_reference_implementation():
-    t, clean = reaches(count=2)
+    t, clean = reaches(count=1, seed=2)  # test_kernel adds spikes, dropouts and jitter
     pts = noisy(clean, SIGMA, 2)
     for mode, lag in (("offline", 0.0), ("fixed-lag", 0.05), ("causal", 0.0)):
         fast = smooth_timed(t, pts, mode=mode, lag=lag)

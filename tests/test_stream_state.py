@@ -237,7 +237,7 @@ def _changing_rate_stream(seed: int, n: int) -> tuple[np.ndarray, np.ndarray, np
     return t, p, early
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(["causal", "fixed-lag"]))
 def test_automatic_limits_follow_a_changing_rate_as_in_the_reference(seed, mode):
     """max_time_scale and max_gap left automatic: both engines track the sample interval

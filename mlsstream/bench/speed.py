@@ -81,9 +81,13 @@ def run_speed(
     repeats: int = 3,
     automatic_samples: int = 1200,
     automatic_rate: float = 120.0,
+    flop_queries: int = 40,
     clock: Callable[[], float] = time.perf_counter,
 ) -> SpeedResult:
     """Measure the figures above; smaller arguments give a quick (noisier) run.
+
+    ``flop_queries``: the samples per mode whose work the flop model counts (each
+    runs the slow reference estimate).
 
     Each whole-run figure (1 euro, streaming, offline) is the fastest of
     ``repeats`` runs, the usual guard against a shared machine's hiccups.
@@ -161,7 +165,7 @@ def run_speed(
     res.frame_p99 = float(np.percentile(lat, 99))
     for name, kw in {**settings, "offline": {"mode": "offline"}}.items():
         cfg = SmootherConfig(capacity=window, time_scale=time_scale, **kw)  # type: ignore[arg-type]
-        res.flops[name] = count_flops(t, p, cfg, queries=40)
+        res.flops[name] = count_flops(t, p, cfg, queries=flop_queries)
     res.notes.append(
         f"1 euro, streaming, offline, rate and exp figures: the fastest of {max(1, repeats)} "
         "runs each"
@@ -173,11 +177,13 @@ def run_speed(
     )
     res.arithmetic_rate = covariance_rate(window, repeats=repeats, clock=clock)
     res.exp_cost = exp_time(repeats=repeats, clock=clock)
-    _automatic(res, automatic_samples, automatic_rate, repeats, clock)
+    _automatic(res, automatic_samples, automatic_rate, repeats, flop_queries, clock)
     return res
 
 
-def _automatic(res: SpeedResult, samples: int, rate: float, repeats: int, clock) -> None:
+def _automatic(
+    res: SpeedResult, samples: int, rate: float, repeats: int, queries: int, clock
+) -> None:
     """Fill ``res.automatic``: each mode at its default parameters (fixed lag 50 ms)."""
     from mlsstream.offline import smooth_timed
     from mlsstream.smoother import StreamingSmoother
@@ -207,7 +213,7 @@ def _automatic(res: SpeedResult, samples: int, rate: float, repeats: int, clock)
     for name, kw in {**modes, "offline": {"mode": "offline"}}.items():
         cfg = SmootherConfig(**kw).for_interval(interval)
         if t[-1] - t[0] > 2.0 * cfg.past_span + cfg.lag:  # whole windows to count
-            res.automatic_flops[name] = count_flops(t, p, cfg, queries=40)
+            res.automatic_flops[name] = count_flops(t, p, cfg, queries=queries)
 
 
 def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, date: str) -> str:
