@@ -38,8 +38,9 @@ class Engine(Protocol):
         noise: float,
         config: SmootherConfig,
         virtual: bool = False,
-    ) -> tuple[FloatArray, int]:
-        """Smoothed position (3,) of sample ``k`` of a window, metres, and its flags."""
+    ) -> tuple[FloatArray, int, float, float]:
+        """Smoothed position (3,) of sample ``k`` of a window, metres, its flags, and the
+        time scale (seconds) and bandwidth (metres) used."""
         ...
 
     def segment(
@@ -62,7 +63,7 @@ class ReferenceEngine:
         from mlsstream.local import estimate
 
         est = estimate(times, points, k, noise=noise, config=config, virtual=virtual)
-        return est.point, int(est.flags)
+        return est.point, int(est.flags), est.time_scale, est.bandwidth
 
     def segment(self, times, points, *, noise, config):
         from mlsstream.local import GAMMA, estimate, segment_corner_statistics, smoothed_scales
@@ -115,7 +116,7 @@ class CompiledEngine:
     def estimate(self, times, points, k, *, noise, config, virtual=False):
         from mlsstream import kernel
 
-        point, flags, _h, _s, _g = kernel.estimate(
+        point, flags, h, s, _g = kernel.estimate(
             times,
             points,
             k,
@@ -124,7 +125,7 @@ class CompiledEngine:
             workspace=kernel.Workspace(times.size),
             virtual=virtual,
         )
-        return point.copy(), flags
+        return point.copy(), flags, h, s
 
     def segment(self, times, points, *, noise, config):
         from mlsstream import kernel

@@ -2357,7 +2357,7 @@ def _stream_step(track, flat, settings, t_query, virtual):
                 vpoints[k, j] = pw[nearest, j]
         tw = vtimes[: n + 1]
         pw = vpoints[: n + 1]
-    flags, _h, _s, _g, _two = _estimate(
+    flags, h, s, _g, _two = _estimate(
         tw,
         pw,
         k,
@@ -2376,7 +2376,25 @@ def _stream_step(track, flat, settings, t_query, virtual):
     )
     if virtual and not (np.isfinite(out[0]) and np.isfinite(out[1]) and np.isfinite(out[2])):
         return -1
+    _tally_scales(track, h, s)
     return flags
+
+
+@_jit_inline
+def _tally_scales(track, h, s):
+    """Count an output's time scale ``h`` (s) and bandwidth ``s`` (m) in the track's
+    header (smoother.ScaleTally.add, which skips the same non-positive or NaN ones)."""
+    if not (h > 0.0 and s > 0.0 and np.isfinite(h) and np.isfinite(s)):
+        return
+    if track[_T_SC_COUNT] == 0.0:
+        track[_T_SC_MIN_H] = h
+        track[_T_SC_MAX_H] = h
+    else:
+        track[_T_SC_MIN_H] = min(track[_T_SC_MIN_H], h)
+        track[_T_SC_MAX_H] = max(track[_T_SC_MAX_H], h)
+    track[_T_SC_COUNT] += 1.0
+    track[_T_SC_LOG_H] += math.log(h)
+    track[_T_SC_LOG_S] += math.log(s)
 
 
 # ---------------------------------------------------------------- streaming state machine
@@ -2412,7 +2430,14 @@ _T_IVALS = 22  # the history, INTERVAL_HISTORY slots, then as many for sorting a
 # fixed lag: the lag tolerance (config.lag_tolerance) for the history's median, kept as
 # each interval comes in (one median a sample: _drain_track and _stream_step read it)
 _T_TOL = _T_IVALS + 2 * INTERVAL_HISTORY
-_T_HEADER = _T_TOL + 1
+# the scales chosen for the outputs (StreamTracks.scales): how many, the sums of the
+# logarithms of the time scales and bandwidths, the smallest and largest time scale
+_T_SC_COUNT = _T_TOL + 1
+_T_SC_LOG_H = _T_TOL + 2
+_T_SC_LOG_S = _T_TOL + 3
+_T_SC_MIN_H = _T_TOL + 4
+_T_SC_MAX_H = _T_TOL + 5
+_T_HEADER = _T_TOL + 6
 #: Intervals up to this (seconds) leave the automatic limits at their seconds.
 _SHORT_INTERVAL = min(MAX_TIME_SCALE / AUTO_SCALE_INTERVALS, MAX_GAP / AUTO_GAP_INTERVALS)
 #: Columns of a streaming output row: t, x, y, z, flags, row.
@@ -2770,6 +2795,16 @@ class StreamTracks:
         if count == 0:
             return None
         return float(np.median(track[_T_IVALS : _T_IVALS + count]))
+
+    @staticmethod
+    def scales(track: FloatArray) -> tuple[int, float, float, float, float]:
+        """The tally of the scales chosen for the tracker's outputs: (count, sum of the
+        log time scales, sum of the log bandwidths, smallest and largest time scale), as
+        :class:`mlsstream.smoother.ScaleTally` keeps it."""
+        return (
+            int(track[_T_SC_COUNT]), float(track[_T_SC_LOG_H]), float(track[_T_SC_LOG_S]),
+            float(track[_T_SC_MIN_H]), float(track[_T_SC_MAX_H]),
+        )  # fmt: skip
 
     @staticmethod
     def counters(track: FloatArray) -> dict[str, int]:

@@ -38,7 +38,12 @@ class TimedResult:
         The effective parameters, with automatic choices filled in
         (``bandwidth`` per tracker in metres, ``noise`` per tracker in metres,
         ``limits`` per tracker: its sample interval, ``max_time_scale`` and
-        ``max_gap`` in seconds; streaming: at the end of the recording).
+        ``max_gap`` in seconds; streaming: at the end of the recording;
+        ``chosen`` per tracker: the time scales and bandwidths the outputs used,
+        offline ``time_scale_median``, ``_min``, ``_max`` and ``bandwidth_median``,
+        streaming the geometric means ``time_scale_geomean`` and
+        ``bandwidth_geomean`` with ``time_scale_min``, ``_max`` and ``outputs``,
+        see :class:`mlsstream.smoother.ScaleTally`).
     counts : dict
         ``emitted`` (rows given a position: measured ones and bridged dropouts, in
         every mode), ``missing`` (input rows without a position), ``interpolated``
@@ -154,7 +159,9 @@ def smooth_timed(
     effective: dict[str, object] = cfg.as_dict()
     impl = get_engine(engine)
     if cfg.mode != "offline":
-        effective["limits"] = _stream(cfg, t, p, ids, out, flags, counts, engine)
+        effective["limits"], effective["chosen"] = _stream(
+            cfg, t, p, ids, out, flags, counts, engine
+        )
         return TimedResult(out, flags, effective, counts)
 
     noises: dict[str, float] = {}
@@ -237,13 +244,14 @@ def _bridge(tg, pg, t_missing, noise, cfg, impl: Engine):
     if hi <= lo:  # no valid sample within the span (a fixed time scale shorter than the gap)
         return None
     t_w, p_w = with_guess(tg[lo:hi], pg[lo:hi], j - lo, t_missing)
-    point, flags = impl.estimate(t_w, p_w, j - lo, noise=noise, config=cfg, virtual=True)
+    point, flags, _h, _s = impl.estimate(t_w, p_w, j - lo, noise=noise, config=cfg, virtual=True)
     return (point, flags) if np.isfinite(point).all() else None
 
 
-def _stream(cfg, t, p, ids, out, flags, counts, engine) -> dict[str, dict]:
+def _stream(cfg, t, p, ids, out, flags, counts, engine) -> tuple[dict, dict]:
     """Causal and fixed-lag: each tracker's rows through the streaming smoother in one block;
-    returns each tracker's limits at the end (StreamingSmoother.limits).
+    returns each tracker's limits at the end (StreamingSmoother.limits) and the scales
+    chosen for its outputs (StreamingSmoother.chosen_scales).
 
     Trackers are independent, so feeding them one after the other gives each
     row the value the interleaved live stream would have emitted for it.
@@ -260,4 +268,4 @@ def _stream(cfg, t, p, ids, out, flags, counts, engine) -> dict[str, dict]:
     counts["segments"] = st.segments
     counts["fallbacks"] = st.fallbacks
     counts["interpolated"] = st.interpolated
-    return {tid: sm.limits(tid) for tid in by_tracker}
+    return {tid: sm.limits(tid) for tid in by_tracker}, sm.chosen_scales()

@@ -79,6 +79,61 @@ class SmootherStats:
 _REJECTIONS = ("non_finite_time", "non_increasing_time", "missing")
 
 
+@dataclass
+class ScaleTally:
+    """The automatic scales chosen for one tracker's outputs, summed as they are made.
+
+    A live stream cannot keep every output's scale for a median, so the typical
+    scale is the geometric mean (the scales climb a ladder of ratio 1.5) and the
+    spread its extremes.  An output whose estimate reports no positive, finite
+    scale is not counted.
+    """
+
+    count: int = 0
+    log_time_scale: float = 0.0  # sum of log(seconds)
+    log_bandwidth: float = 0.0  # sum of log(metres)
+    min_time_scale: float = 0.0
+    max_time_scale: float = 0.0
+
+    def add(self, time_scale: float, bandwidth: float) -> None:
+        """Count one output's time scale (seconds) and bandwidth (metres)."""
+        h, s = time_scale, bandwidth
+        if not (h > 0.0 and s > 0.0 and math.isfinite(h) and math.isfinite(s)):
+            return
+        if self.count == 0:
+            self.min_time_scale = self.max_time_scale = h
+        else:
+            self.min_time_scale = min(self.min_time_scale, h)
+            self.max_time_scale = max(self.max_time_scale, h)
+        self.count += 1
+        self.log_time_scale += math.log(h)
+        self.log_bandwidth += math.log(s)
+
+    def report(self) -> dict[str, float] | None:
+        """``outputs`` counted, ``time_scale_geomean``, ``time_scale_min``,
+        ``time_scale_max`` (seconds) and ``bandwidth_geomean`` (metres); None before
+        the first."""
+        if self.count == 0:
+            return None
+        return {
+            "outputs": self.count,
+            "time_scale_geomean": math.exp(self.log_time_scale / self.count),
+            "time_scale_min": self.min_time_scale,
+            "time_scale_max": self.max_time_scale,
+            "bandwidth_geomean": math.exp(self.log_bandwidth / self.count),
+        }
+
+
+def describe_scales(report: dict[str, float]) -> str:
+    """One tracker's :meth:`ScaleTally.report` for a person, in ms and mm."""
+    return (
+        f"time scale {1000 * report['time_scale_geomean']:.3g} ms "
+        f"({1000 * report['time_scale_min']:.3g}..{1000 * report['time_scale_max']:.3g} ms), "
+        f"bandwidth {1000 * report['bandwidth_geomean']:.3g} mm "
+        f"(geometric means of {report['outputs']} outputs)"
+    )
+
+
 @dataclass(frozen=True)
 class SmoothedBlock:
     """Outputs of :meth:`StreamingSmoother.update_block`, one tracker, in emission order.
@@ -141,7 +196,8 @@ class _Track:
     """Per-tracker state of the reference state machine: ring, samples awaiting output."""
 
     __slots__ = (
-        "intervals", "last_real_t", "last_t", "pending", "received", "ring", "segment_start",
+        "intervals", "last_real_t", "last_t", "pending", "received", "ring", "scales",
+        "segment_start",
     )  # fmt: skip
 
     def __init__(self, capacity: int) -> None:
@@ -154,6 +210,7 @@ class _Track:
         self.segment_start = True
         #: The last intervals between measured samples, seconds (kept across segments).
         self.intervals: deque[float] = deque(maxlen=INTERVAL_HISTORY)
+        self.scales = ScaleTally()
 
     @property
     def interval(self) -> float | None:
@@ -258,6 +315,20 @@ class StreamingSmoother:
             interval = self._stream.interval(track) if track is not None else None
         top, gap = self.config.limits(interval)
         return {"interval": interval, "max_time_scale": top, "max_gap": gap}
+
+    def chosen_scales(self) -> dict[str, dict[str, float]]:
+        """The scales chosen so far, by tracker (see :meth:`ScaleTally.report`): with
+        automatic parameters, what the data made of them; trackers with no output yet
+        are left out."""
+        if self._stream is None:
+            tallies = {tid: tr.scales for tid, tr in self._tracks.items()}
+        else:
+            tallies = {
+                tid: ScaleTally(*self._stream.scales(track))
+                for tid, track in self._compiled.items()
+            }
+        reports = {tid: tally.report() for tid, tally in tallies.items()}
+        return {tid: rep for tid, rep in reports.items() if rep is not None}
 
     def update(self, sample: Sample) -> list[Sample]:
         """Add one sample; return the smoothed samples that became ready."""
@@ -466,9 +537,12 @@ class StreamingSmoother:
         noise = cfg.noise if cfg.noise is not None else self._impl.noise(t_w, p_w)
         if virtual:
             t_w, p_w = with_guess(t_w, p_w, k, s.t)
-        point, flags = self._impl.estimate(t_w, p_w, k, noise=noise, config=cfg, virtual=virtual)
+        point, flags, time_scale, bandwidth = self._impl.estimate(
+            t_w, p_w, k, noise=noise, config=cfg, virtual=virtual
+        )
         if virtual and not np.isfinite(point).all():
             return -1, point
+        tr.scales.add(time_scale, bandwidth)
         return flags, point
 
 

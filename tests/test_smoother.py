@@ -25,7 +25,7 @@ from mlsstream.offline import smooth_timed
 from mlsstream.peers import kalman_cv
 from mlsstream.ring import RingBuffer
 from mlsstream.sample import Flag, Sample
-from mlsstream.smoother import StreamingSmoother
+from mlsstream.smoother import ScaleTally, StreamingSmoother
 from tests.motions import along_cross, helix, jitter, noisy, reaches, rms, still
 
 SIGMA = 0.002
@@ -443,6 +443,65 @@ def test_automatic_parameters_are_reported():
     chosen = res.params["chosen"]["0"]
     assert 0.0 < chosen["time_scale_min"] <= chosen["time_scale_max"] <= 0.25
     assert chosen["bandwidth_median"] > 0.0
+
+
+@pytest.mark.parametrize(("mode", "lag"), [("causal", 0.0), ("fixed-lag", 0.05)])
+def test_streaming_reports_the_scales_the_data_chose_per_tracker(mode, lag):
+    """Issue 5, item 1, live: the automatic scales are reported.  A tracker held still
+    is given longer time scales than one on a fast helix, and twice the noise twice the
+    bandwidth; every output is counted."""
+    t, rest = still(600)
+    _t, moving = helix(duration=5.0, speed=1.5)
+    streams = {
+        "still": noisy(rest, SIGMA, 1),
+        "loud": noisy(rest, 2 * SIGMA, 1),
+        "fast": noisy(moving, SIGMA, 3),
+    }
+    sm = StreamingSmoother(mode=mode, lag=lag)
+    assert sm.chosen_scales() == {}
+    for name, pts in streams.items():
+        rows = zip(t.tolist(), pts.tolist(), strict=True)
+        sm.update_many(Sample(ti, tuple(pi), name) for ti, pi in rows)
+    sm.flush()
+    chosen = sm.chosen_scales()
+    assert chosen.keys() == streams.keys()
+    for name, rep in chosen.items():
+        assert rep["outputs"] == t.size, name
+        typical = rep["time_scale_geomean"]
+        assert 0.0 < rep["time_scale_min"] * (1 - 1e-12) <= typical, name
+        assert typical <= rep["time_scale_max"] * (1 + 1e-12), name
+        assert rep["time_scale_max"] <= sm.limits(name)["max_time_scale"], name
+    assert chosen["fast"]["time_scale_geomean"] < 0.5 * chosen["still"]["time_scale_geomean"]
+    ratio = chosen["loud"]["bandwidth_geomean"] / chosen["still"]["bandwidth_geomean"]
+    assert ratio == pytest.approx(2.0, rel=0.1)
+
+
+def test_fixed_scales_are_reported_as_given():
+    t, clean = helix(duration=2.0)
+    sm = StreamingSmoother(mode="causal", time_scale=0.02, bandwidth=0.01)
+    rows = zip(t.tolist(), noisy(clean, SIGMA, 2).tolist(), strict=True)
+    sm.update_many(Sample(ti, tuple(pi)) for ti, pi in rows)
+    rep = sm.chosen_scales()["0"]
+    assert rep["time_scale_min"] == rep["time_scale_max"] == 0.02
+    assert rep["time_scale_geomean"] == pytest.approx(0.02, rel=1e-12)
+    assert rep["bandwidth_geomean"] == pytest.approx(0.01, rel=1e-12)
+    assert rep["outputs"] == sm.stats.emitted == t.size
+
+
+def test_the_scale_tally_is_the_geometric_mean_of_the_counted_scales():
+    rng = np.random.default_rng(4)
+    h, s = rng.uniform(0.004, 0.25, 50), rng.uniform(1e-4, 0.05, 50)
+    tally = ScaleTally()
+    for hi, si in zip(h, s, strict=True):
+        tally.add(float(hi), float(si))
+    for bad in ((0.0, 0.01), (np.nan, 0.01), (0.02, np.inf), (0.02, -1.0)):
+        tally.add(*bad)  # no scale to count: skipped
+    rep = tally.report()
+    assert rep["outputs"] == 50
+    assert rep["time_scale_geomean"] == pytest.approx(float(np.exp(np.log(h).mean())), rel=1e-12)
+    assert rep["bandwidth_geomean"] == pytest.approx(float(np.exp(np.log(s).mean())), rel=1e-12)
+    assert (rep["time_scale_min"], rep["time_scale_max"]) == (h.min(), h.max())
+    assert ScaleTally().report() is None
 
 
 @pytest.mark.parametrize(

@@ -80,7 +80,7 @@ def test_hostile_streams_give_the_reference_outputs_flags_and_counters(seed, mod
         for i in range(t.size)
     ]
     lag = 0.06 if mode == "fixed-lag" else 0.0  # at 8 ms steps: more than a small ring holds
-    outs, stats, pending = [], [], []
+    outs, stats, pending, chosen = [], [], [], []
     for engine in ("compiled", "reference"):
         sm = StreamingSmoother(
             mode=mode, lag=lag, capacity=capacity, max_gap=0.25, engine=engine
@@ -90,11 +90,15 @@ def test_hostile_streams_give_the_reference_outputs_flags_and_counters(seed, mod
         out += sm.flush()
         outs.append(out)
         stats.append(sm.stats)
+        chosen.append(sm.chosen_scales())
         st_ = sm.stats
         assert st_.received == len(samples) == st_.emitted + sum(st_.rejected.values())
     _assert_same(*outs)
     assert stats[0] == stats[1]
     assert pending[0] == pending[1]
+    assert chosen[0].keys() == chosen[1].keys()
+    for tracker, fast in chosen[0].items():  # sums of logs: equal to rounding
+        assert fast == pytest.approx(chosen[1][tracker], rel=1e-9), tracker
 
 
 @pytest.mark.parametrize(("seed", "capacity"), [(1, 8), (3, 12), (13, 8), (28, 20)])
