@@ -45,6 +45,7 @@ from typing import Any, Protocol
 
 from mlsstream.errors import ConfigError
 from mlsstream.sample import FALLBACK_FLAGS, Sample
+from mlsstream.smoother import describe_scales
 
 
 class Smoother(Protocol):
@@ -211,6 +212,10 @@ class SinkStats:
         return self.written + self.dropped + sum(self.failed.values())
 
 
+#: Trackers whose chosen scales the summary lists (the rest are counted).
+SHOWN = 8
+
+
 @dataclass
 class RunStats:
     """Final (or running) accounting of a pipeline run.
@@ -224,6 +229,8 @@ class RunStats:
     dropped: Counter[str] = field(default_factory=Counter)
     pending: int = 0
     fallbacks: int = 0
+    #: The scales the smoother chose, by tracker (StreamingSmoother.chosen_scales).
+    chosen: dict[str, dict[str, float]] = field(default_factory=dict)
     sinks: list[SinkStats] = field(default_factory=list)
     seconds: float = 0.0
     stopped: bool = False
@@ -263,6 +270,10 @@ class RunStats:
             f"  dropped by reason: {reasons(self.dropped)}",
             f"  {self.rate:.1f} samples/s over {self.seconds:.2f} s; fallbacks {self.fallbacks}",
         ]
+        trackers = sorted(self.chosen.items())
+        lines += [f"  tracker {tid}: {describe_scales(rep)}" for tid, rep in trackers[:SHOWN]]
+        if len(trackers) > SHOWN:
+            lines.append(f"  ... and {len(trackers) - SHOWN} more trackers")
         if lat.count:
             lines.append(
                 f"  latency median {lat.quantile(0.5) * 1e3:.3f} ms, p99 "
@@ -604,6 +615,9 @@ def run(
             }
         )
         stats.emitted = smoothed_out
+        chosen = getattr(smoother, "chosen_scales", None)
+        if callable(chosen):
+            stats.chosen = chosen()
         # queued (not yet smoothed) samples count as pending too
         stats.pending = (
             yielded

@@ -75,6 +75,8 @@ def test_timed_modes_keep_each_rows_time(tmp_path, capsys, mode):
     assert err_out < err_in
     assert "noise" in err  # automatic parameters are reported
     assert "emitted" in err
+    chosen = "time scale median" if mode == "offline" else "(geometric means of 264 outputs)"
+    assert chosen in err
 
 
 @pytest.mark.parametrize("mode", ["offline", "causal"])

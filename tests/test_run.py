@@ -258,6 +258,9 @@ def test_run_two_replays_needs_a_tracker_name_each(tmp_path, capsys):
                  f"replay:{reach}?speed=0&tracker=reach", *SMOOTHING, "--sink", f"csv:{out}"]) == 0
     err = capsys.readouterr().err
     assert "received 1920 = emitted 1920 + rejected 0 + dropped 0" in err
+    for name, outputs in (("helix", 1200), ("reach", 720)):  # the scales each was given
+        assert re.search(rf"tracker {name}: time scale [\d.]+ ms \([\d.]+\.\.[\d.]+ ms\), "
+                         rf"bandwidth [\d.]+ mm \(geometric means of {outputs} outputs\)", err)
     counts = {tracker: len(track.times) for tracker, track in split_tracks(read_recording(out)).items()}
     assert counts == {"helix": 1200, "reach": 720}
 

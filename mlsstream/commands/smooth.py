@@ -20,6 +20,7 @@ from mlsstream.csvio import PathTable, read_path_csv, write_path_csv
 from mlsstream.errors import ConfigError, InputError
 from mlsstream.geometric import smooth
 from mlsstream.offline import smooth_timed
+from mlsstream.smoother import describe_scales
 
 
 def _corners(text: str | None, unordered: bool) -> list[int] | np.ndarray | None:
@@ -118,8 +119,11 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
             )
         )
         noise = {}
-        parts += [f"tracker {tid}: {_limits_text(lim)[2:]}" for tid, lim in limits.items()
-                  if _limits_text(lim)]  # fmt: skip
+        for tid in sorted(limits.keys() | chosen.keys()):
+            said = [describe_scales(chosen[tid])] if tid in chosen else []
+            said += [_limits_text(limits.get(tid))[2:]] if _limits_text(limits.get(tid)) else []
+            if said:
+                parts.append(f"tracker {tid}: {', '.join(said)}")
     for tid, sigma in noise.items():
         text = f"tracker {tid}: noise {1000 * sigma:.3g} mm"
         if tid in chosen:
