@@ -44,10 +44,17 @@ class Engine(Protocol):
         ...
 
     def segment(
-        self, times: FloatArray, points: FloatArray, *, noise: float, config: SmootherConfig
+        self,
+        times: FloatArray,
+        points: FloatArray,
+        *,
+        noise: float,
+        config: SmootherConfig,
+        workers: int | None = None,
     ) -> tuple[FloatArray, npt.NDArray[np.int64], FloatArray, FloatArray]:
         """Two-sided smoothing of a gap-free segment: points (n, 3), flags, time scales
-        (seconds) and bandwidths (metres) per sample."""
+        (seconds) and bandwidths (metres) per sample; ``workers`` threads where the
+        implementation can use them (None: its default)."""
         ...
 
 
@@ -65,7 +72,7 @@ class ReferenceEngine:
         est = estimate(times, points, k, noise=noise, config=config, virtual=virtual)
         return est.point, int(est.flags), est.time_scale, est.bandwidth
 
-    def segment(self, times, points, *, noise, config):
+    def segment(self, times, points, *, noise, config, workers=None):
         from mlsstream.local import GAMMA, estimate, segment_corner_statistics, smoothed_scales
 
         corners = (
@@ -127,10 +134,12 @@ class CompiledEngine:
         )
         return point.copy(), flags, h, s
 
-    def segment(self, times, points, *, noise, config):
+    def segment(self, times, points, *, noise, config, workers=None):
         from mlsstream import kernel
 
-        return kernel.smooth_segment(times, points, noise=noise, config=config)
+        return kernel.smooth_segment(
+            times, points, noise=noise, config=config, workers=workers
+        )
 
 
 def get_engine(name: str) -> Engine:

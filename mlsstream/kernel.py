@@ -7,7 +7,7 @@ every intermediate lives in a :class:`Workspace` made once (one flat array, so
 a call from Python unboxes little), and small matrices are solved by hand
 (Cholesky, cyclic Jacobi) instead of LAPACK calls.  Two drivers run whole
 loops in compiled code: :func:`smooth_segment` (offline, every window of a
-segment) and :class:`StreamTracks` (the streaming state machine: a sample, or a
+segment, in threads over ranges of its samples) and :class:`StreamTracks` (the streaming state machine: a sample, or a
 block of samples, in and the samples it releases out, in one call).  The tests
 compare both with the reference on random windows and streams.
 
@@ -23,6 +23,9 @@ from __future__ import annotations
 
 import math
 import os
+import queue
+from concurrent.futures import ThreadPoolExecutor
+from itertools import pairwise
 
 import numba as nb
 import numpy as np
@@ -2171,7 +2174,7 @@ def compiled_on_disk() -> bool:
     machine for all of them); the command line says so first.  True where numba's cache
     layout cannot be read (nothing to announce then).
     """
-    for entry in (_estimate, _offline_segment, _feed_block, _flush_track):
+    for entry in (_estimate, _offline_pass, _feed_block, _flush_track):
         cache_file = getattr(getattr(entry, "_cache", None), "_cache_file", None)
         index = getattr(cache_file, "_index_path", None)
         if isinstance(index, str) and not os.path.exists(index):
@@ -2853,95 +2856,149 @@ def _smoothed_scales(times, scales, pools, out, stats):
                     break
 
 
-@_jit_counted
-def _offline_segment(
-    times,
-    points,
-    noise,
-    past_span,
-    params,
-    smooth_scales,
-    out,
-    flags_out,
-    scale_out,
-    bw_out,
-    rows,
-    small,
-):
+@_jit
+def _offline_stats(times, points, noise, params, seg, small):
+    """The segment-wide Hampel statistics ``seg`` (a window's sample with its whole
+    neighbourhood inside the window has the segment's; only the two at each end differ)
+    and, when corners are detected, its outlier mask and the times from its start.
+    Returns whether corners are detected (offline only, corners_on, as local.estimate)."""
     n = times.shape[0]
-    cand = np.empty(3)
-    # Hampel statistics once for the segment: a window's sample with its whole
-    # neighbourhood inside the window has the segment's; only the two at each end differ.
-    seg = np.empty((_D2, n))  # the rows a segment's statistics use
     _hampel_stats(times, points, n, seg, small, 0, n)
-    # Corner statistics once per sample on the whole segment (local.segment_corner_statistics).
-    corners = np.zeros((3, n))
-    if noise > 0.0 and params[10]:  # offline only (corners_on), as local.estimate
-        _hampel_mask(n, noise, seg)
-        tau = seg[_TAU]
-        for i in range(n):
-            tau[i] = times[i] - times[0]
-        gamma = GAMMA * params[2]
-        for i in range(n):
-            st, le, ri = _corner_stat(tau, n, points, seg[_MASK], i, noise, gamma, small)
-            corners[0, i] = st
-            corners[1, i] = le
-            corners[2, i] = ri
-    two = np.empty(n)  # the two-sided family's time scale of the first pass
-    second = np.zeros(n)  # the second pass's (local.smoothed_scales); 0: the ladder
-    sides = np.zeros((n if smooth_scales else 1, 2, 8))  # the first pass's one-sided
-    for npass in range(2 if smooth_scales else 1):
-        if npass == 1:  # an outlier's choice does not pool (local.smoothed_scales)
-            _smoothed_scales(times, two, (flags_out & _F_OUTLIER) == 0, second, corners[0])
-        for j in range(n):
-            if npass == 1 and not second[j] > 0.0:  # no second pass (a corner fit)
-                continue
-            lo = np.searchsorted(times, times[j] - past_span, side="left")
-            hi = np.searchsorted(times, times[j] + past_span, side="right")
-            m = hi - lo
-            for r in (_MED, _MED + 1, _MED + 2, _DEV, _ALLOW):
-                for i in range(HAMPEL_HALF, m - HAMPEL_HALF):
-                    rows[r, i] = seg[r, lo + i]
-            window = points[lo:hi]
-            tw = times[lo:hi]
-            _hampel_stats(tw, window, m, rows, small, 0, min(HAMPEL_HALF, m))
-            _hampel_stats(tw, window, m, rows, small, max(HAMPEL_HALF, m - HAMPEL_HALF), m)
-            f, h, s, _g, h_two = _estimate(
-                times[lo:hi],
-                window,
-                j - lo,
-                _BOOL(False),
-                noise,
-                params,
-                cand,
-                rows,
-                small,
-                _BOOL(True),
-                corners,
-                lo,
-                second[j],
-                sides[j if smooth_scales else 0],
-                npass + 1 if smooth_scales else 0,
-            )
-            out[j] = cand
-            flags_out[j] = f
-            scale_out[j] = h
-            bw_out[j] = s
-            two[j] = h_two
+    if not (noise > 0.0 and params[10]):
+        return False
+    _hampel_mask(n, noise, seg)
+    tau = seg[_TAU]
+    for i in range(n):
+        tau[i] = times[i] - times[0]
+    return True
+
+
+@_jit
+def _offline_corners(points, noise, params, seg, small, corners, first, stop):
+    """The corner statistics (local.segment_corner_statistics) of samples ``first <= i <
+    stop`` of a segment: corners (3, n), the statistic and the samples before and after."""
+    n = points.shape[0]
+    gamma = GAMMA * params[2]
+    for i in range(first, stop):
+        st, le, ri = _corner_stat(seg[_TAU], n, points, seg[_MASK], i, noise, gamma, small)
+        corners[0, i] = st
+        corners[1, i] = le
+        corners[2, i] = ri
+
+
+@_jit
+def _offline_pass(
+    times, points, noise, past_span, params, smooth_scales, npass, seg, corners, second,
+    sides, out, flags_out, scale_out, bw_out, two, rows, small, cand, first, stop,
+):  # fmt: skip
+    """Pass ``npass`` (0, or 1: at the smoothed scales ``second``) of the two-sided
+    estimate over samples ``first <= j < stop`` of a segment.  Each sample's work reads
+    only the segment's statistics and writes only its own entries, so disjoint ranges
+    may run at once in threads, each with its own ``rows``, ``small`` and ``cand``."""
+    for j in range(first, stop):
+        if npass == 1 and not second[j] > 0.0:  # no second pass (a corner fit)
+            continue
+        lo = np.searchsorted(times, times[j] - past_span, side="left")
+        hi = np.searchsorted(times, times[j] + past_span, side="right")
+        m = hi - lo
+        for r in (_MED, _MED + 1, _MED + 2, _DEV, _ALLOW):
+            for i in range(HAMPEL_HALF, m - HAMPEL_HALF):
+                rows[r, i] = seg[r, lo + i]
+        window = points[lo:hi]
+        tw = times[lo:hi]
+        _hampel_stats(tw, window, m, rows, small, 0, min(HAMPEL_HALF, m))
+        _hampel_stats(tw, window, m, rows, small, max(HAMPEL_HALF, m - HAMPEL_HALF), m)
+        f, h, s, _g, h_two = _estimate(
+            times[lo:hi],
+            window,
+            j - lo,
+            _BOOL(False),
+            noise,
+            params,
+            cand,
+            rows,
+            small,
+            _BOOL(True),
+            corners,
+            lo,
+            second[j],
+            sides[j if smooth_scales else 0],
+            npass + 1 if smooth_scales else 0,
+        )
+        for d in range(3):
+            out[j, d] = cand[d]
+        flags_out[j] = f
+        scale_out[j] = h
+        bw_out[j] = s
+        two[j] = h_two
+
+
+#: Segments shorter than this (samples) are smoothed in one thread: below it, starting
+#: threads costs more than it saves.
+PARALLEL_MIN_SAMPLES = 400
+
+
+def default_workers() -> int:
+    """The threads offline smoothing uses by default: the cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+#: Ranges per thread: the work per sample varies (the corner test, the ladder's climb),
+#: so each thread takes the next range when done with one.
+_RANGES_PER_WORKER = 4
+
+
+def _in_threads(work, n: int, workers: int) -> None:
+    """Run ``work(first, stop, k)`` over ``range(n)`` cut into contiguous ranges, in
+    ``workers`` threads (the compiled calls release the GIL); ``k`` is the index of
+    the workspace the call may use, held by no other call meanwhile.  In this thread
+    alone when one worker is asked for or the range is short."""
+    if workers <= 1 or n < PARALLEL_MIN_SAMPLES:
+        work(0, n, 0)
+        return
+    free: queue.SimpleQueue[int] = queue.SimpleQueue()
+    for k in range(workers):
+        free.put(k)
+
+    def one(first: int, stop: int) -> None:
+        k = free.get()
+        try:
+            work(first, stop, k)
+        finally:
+            free.put(k)
+
+    cuts = np.linspace(0, n, workers * _RANGES_PER_WORKER + 1).astype(int).tolist()
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(one, a, b) for a, b in pairwise(cuts) if b > a]
+        for future in futures:
+            future.result()
 
 
 def smooth_segment(
-    times: FloatArray, points: FloatArray, *, noise: float, config: SmootherConfig
+    times: FloatArray,
+    points: FloatArray,
+    *,
+    noise: float,
+    config: SmootherConfig,
+    workers: int | None = None,
 ) -> tuple[FloatArray, np.ndarray, FloatArray, FloatArray]:
-    """Offline two-sided smoothing of one gap-free segment in one compiled loop (two
+    """Offline two-sided smoothing of one gap-free segment in compiled loops (two
     passes when ``config.smooths_scales``, as the reference engine's segment).
 
-    Returns the smoothed points (n, 3), flags (n,), and the time scale and
-    bandwidth used per sample.
+    ``workers``: threads sharing the corner statistics and each pass, by contiguous
+    ranges of samples (default: :func:`default_workers`); every sample's result is
+    the same whatever their number.  Returns the smoothed points (n, 3), flags (n,),
+    and the time scale (seconds) and bandwidth (metres) used per sample.
     """
     t = np.ascontiguousarray(times, dtype=np.float64)
     p = np.ascontiguousarray(points, dtype=np.float64)
     n = t.shape[0]
+    workers = default_workers() if workers is None else int(workers)
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
     span = config.past_span
     width = (
         int(
@@ -2953,15 +3010,37 @@ def smooth_segment(
         if n
         else 1
     )
-    ws = Workspace(width)
+    spaces = [Workspace(width) for _ in range(workers if n >= PARALLEL_MIN_SAMPLES else 1)]
+    cands = [np.empty(3) for _ in spaces]
+    params = _params(config)
+    smooth_scales = bool(config.smooths_scales)
     out = np.empty((n, 3))
     flags = np.zeros(n, dtype=np.int64)
     scales = np.empty(n)
     bws = np.empty(n)
-    _offline_segment(
-        t, p, noise, span, _params(config), config.smooths_scales, out, flags, scales, bws,
-        ws.rows, ws.small,
-    )  # fmt: skip
+    seg = np.empty((_D2, n))  # the rows a segment's statistics use
+    corners = np.zeros((3, n))  # per sample: statistic, samples before, after (0: none)
+    two = np.empty(n)  # the two-sided family's time scale of the first pass
+    second = np.zeros(n)  # the second pass's (local.smoothed_scales); 0: the ladder
+    sides = np.zeros((n if smooth_scales else 1, 2, 8))  # the first pass's one-sided
+    if _offline_stats(t, p, noise, params, seg, spaces[0].small):
+
+        def corner_range(first: int, stop: int, k: int) -> None:
+            _offline_corners(p, noise, params, seg, spaces[k].small, corners, first, stop)
+
+        _in_threads(corner_range, n, len(spaces))
+    for npass in range(2 if smooth_scales else 1):
+        if npass == 1:  # an outlier's choice does not pool (local.smoothed_scales)
+            _smoothed_scales(t, two, (flags & _F_OUTLIER) == 0, second, corners[0])
+
+        def pass_range(first: int, stop: int, k: int, npass: int = npass) -> None:
+            ws = spaces[k]
+            _offline_pass(
+                t, p, noise, span, params, smooth_scales, npass, seg, corners, second, sides,
+                out, flags, scales, bws, two, ws.rows, ws.small, cands[k], first, stop,
+            )  # fmt: skip
+
+        _in_threads(pass_range, n, len(spaces))
     return out, flags, scales, bws
 
 

@@ -110,6 +110,7 @@ def smooth_timed(
     trackers: Sequence[object] | None = None,
     config: SmootherConfig | None = None,
     engine: str = "compiled",
+    workers: int | None = None,
     **params: object,
 ) -> TimedResult:
     """Smooth a timed recording; one output row per input row.
@@ -127,6 +128,10 @@ def smooth_timed(
         by default here, ``lag``, ``bandwidth``, ``time_scale``, ...).
     engine : {"compiled", "reference"}
         The numba kernel (default) or the slow numpy reference it is tested against.
+    workers : int, optional
+        Offline, compiled engine: threads sharing each long segment (default: the
+        cores this process may use, :func:`mlsstream.kernel.default_workers`); the
+        result does not depend on it.
 
     Returns
     -------
@@ -140,6 +145,8 @@ def smooth_timed(
     >>> bool(np.allclose(res.points, line))
     True
     """
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"workers must be a whole number of threads >= 1, got {workers!r}")
     if config is None and "mode" not in params:
         params["mode"] = "offline"
     cfg = replace(config or SmootherConfig(mode="offline"), **params)  # type: ignore[arg-type]
@@ -189,7 +196,9 @@ def smooth_timed(
             counts["segments"] += 1
             flags[good[seg[0]]] |= int(Flag.SEGMENT_START)
             ts, ps = tg[seg], pg[seg]
-            seg_out, seg_flags, seg_scales, seg_bw = impl.segment(ts, ps, noise=noise, config=tcfg)
+            seg_out, seg_flags, seg_scales, seg_bw = impl.segment(
+                ts, ps, noise=noise, config=tcfg, workers=workers
+            )
             rows_out = good[seg]
             out[rows_out] = seg_out
             flags[rows_out] |= seg_flags

@@ -289,9 +289,11 @@ def test_quick_cli_run_writes_a_complete_finite_report(tmp_path, capsys):
     assert (out / "rmse_relative.png").stat().st_size > 1000
 
 
-def test_speed_benchmark_wiring_with_an_injected_clock():
+def test_speed_benchmark_wiring_with_an_injected_clock(monkeypatch):
+    from mlsstream import kernel
     from mlsstream.bench import speed
 
+    monkeypatch.setattr(kernel, "default_workers", lambda: 3)  # a 3-core machine's figures
     ticks = iter(range(10**6))
     res = speed.run_speed(
         samples=60,
@@ -305,12 +307,20 @@ def test_speed_benchmark_wiring_with_an_injected_clock():
     assert res.one_euro == pytest.approx(1 / 60)
     if res.streaming:
         assert set(res.streaming) == {"causal", "fixed-lag"}
-        assert res.offline_rate == pytest.approx(60.0)
+        assert res.offline_rate == res.offline_rate_threads == pytest.approx(60.0)
+        assert res.workers == 3
         assert res.frame_p99 == pytest.approx(1.0)
-        assert res.automatic == pytest.approx({"causal": 1 / 300, "fixed-lag": 1 / 300, "offline": 1 / 300})
+        assert res.automatic == pytest.approx(
+            {"causal": 1 / 300, "fixed-lag": 1 / 300, "offline": 1 / 300,
+             "offline, 3 threads": 1 / 300}
+        )  # fmt: skip
     text = speed.render_speed(res, machine=report.machine_info(), command="t", date="d")
     assert "1 euro, pure Python" in text
     assert "| offline | 3333.3 us | 300 | 0.2 | " in text  # 1/300 s a sample, 1 euro 1/60 s
+    if res.streaming:
+        assert "| mlsstream offline throughput, one thread | 60 samples/s |" in text
+        assert "| mlsstream offline throughput, 3 threads (the default: one a core) | 60 " in text
+        assert "| offline, 3 threads | 3333.3 us | 300 | 0.2 | — |" in text
     if res.streaming:  # the automatic runs' work: more projections than one time scale's
         assert set(res.automatic_flops) == {"causal", "fixed-lag", "offline"}
         for name, fc in res.automatic_flops.items():

@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 
 from mlsstream import kernel, local
 from mlsstream.config import SmootherConfig
+from mlsstream.errors import ConfigError
 from mlsstream.offline import smooth_timed
 from mlsstream.sample import Flag, Sample
 from mlsstream.smoother import StreamingSmoother, with_guess
@@ -135,6 +136,36 @@ def test_recordings_with_spikes_dropouts_and_jitter_equal_the_reference(mode):
     np.testing.assert_allclose(fast.points, ref.points, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(fast.flags, ref.flags)
     assert fast.counts == ref.counts
+
+
+def test_offline_results_do_not_depend_on_the_threads():
+    """Issue 9: threads share a long segment (kernel.smooth_segment's workers), each
+    sample's work its own, so one, two and three threads give the same bits: corners,
+    spikes, a bridged dropout and the second pass included."""
+    rng = np.random.default_rng(8)
+    t = np.arange(0.0, 6.0, 1 / 120) + rng.uniform(-0.001, 0.001, 720)
+    knots = np.array([[0, 0, 1], [0.6, 0, 1], [0.6, 0.5, 1], [0.1, 0.7, 1.2], [0.4, 0.9, 1]])
+    s = np.linspace(0.0, 4.0, t.size)  # four straight legs, three sharp corners
+    leg = np.minimum(s.astype(int), 3)
+    clean = knots[leg] + (s - leg)[:, None] * (knots[leg + 1] - knots[leg])
+    pts = noisy(clean, SIGMA, 5)
+    pts[rng.choice(t.size, 8, replace=False)] += 0.05
+    pts[400:410] = np.nan
+    assert t.size - 10 >= kernel.PARALLEL_MIN_SAMPLES  # one segment, long enough to share
+    runs = [smooth_timed(t, pts, mode="offline", workers=w) for w in (1, 2, 3)]
+    assert runs[0].counts["corners"] > 0
+    assert runs[0].counts["interpolated"] == 10
+    for other in runs[1:]:
+        np.testing.assert_array_equal(other.points, runs[0].points)
+        np.testing.assert_array_equal(other.flags, runs[0].flags)
+        assert other.params["chosen"] == runs[0].params["chosen"]
+        assert other.counts == runs[0].counts
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True])
+def test_a_bad_thread_count_names_the_parameter(workers):
+    with pytest.raises(ConfigError, match="workers must be a whole number of threads >= 1"):
+        smooth_timed(np.arange(3.0), np.zeros((3, 3)), workers=workers)
 
 
 @pytest.mark.parametrize("time_degree", [0, 1, 2, 3, 4])

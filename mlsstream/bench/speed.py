@@ -6,7 +6,8 @@
   windows of at most 32 samples (``capacity=32``), and the ratios to the
   1 euro cost (target <= 1): sample by sample (``update``, a ``Sample`` in and
   out) and in blocks of a source read (``update_block``, arrays in and out);
-* offline throughput of ``smooth_timed`` in samples per second (target >= 200,000);
+* offline throughput of ``smooth_timed`` in samples per second (target >= 200,000),
+  in one thread and in as many as the process has cores (``workers``);
 * 32 trackers at 1 kHz through one causal streaming smoother: per-frame
   latency (32 updates), median and p99 (target p99 < 1 ms);
 * the same costs at automatic parameters (what a user gets by default: the
@@ -43,7 +44,10 @@ class SpeedResult:
     #: Per mode: seconds per sample through update_block, blocks of ``block`` samples.
     blocks: dict[str, float] = field(default_factory=dict)
     block: int = 0
+    #: Offline samples per second in one thread, and in ``workers`` threads.
     offline_rate: float = float("nan")
+    offline_rate_threads: float = float("nan")
+    workers: int = 1
     frame_median: float = float("nan")
     frame_p99: float = float("nan")
     trackers: int = 0
@@ -142,10 +146,20 @@ def run_speed(
         res.blocks[name] = fastest(blocks, repeats, clock) / samples
     res.block = block
 
-    def offline() -> None:
-        smooth_timed(t, p, mode="offline", capacity=window, time_scale=time_scale)
+    from mlsstream.kernel import default_workers
 
-    res.offline_rate = samples / fastest(offline, repeats, clock)
+    res.workers = default_workers()
+    for workers in (1, res.workers):
+
+        def offline(workers: int = workers) -> None:
+            smooth_timed(
+                t, p, mode="offline", capacity=window, time_scale=time_scale, workers=workers
+            )
+
+        rate = samples / fastest(offline, repeats, clock)
+        if workers == 1:
+            res.offline_rate = rate
+        res.offline_rate_threads = rate
     sm = StreamingSmoother(mode="causal", capacity=window, time_scale=time_scale)
     ids = [str(k) for k in range(trackers)]
     offsets = np.random.default_rng(5).normal(0, 0.2, (trackers, 3))
@@ -204,10 +218,13 @@ def _automatic(
 
         res.automatic[name] = fastest(streaming, repeats, clock) / samples
 
-    def offline() -> None:
-        smooth_timed(t, p, mode="offline")
+    for workers in sorted({1, res.workers}):
 
-    res.automatic["offline"] = fastest(offline, repeats, clock) / samples
+        def offline(workers: int = workers) -> None:
+            smooth_timed(t, p, mode="offline", workers=workers)
+
+        name = "offline" if workers == 1 else f"offline, {workers} threads"
+        res.automatic[name] = fastest(offline, repeats, clock) / samples
     res.automatic_rate, res.automatic_samples = rate, samples
     interval = float(np.median(np.diff(t)))  # the automatic limits, as the drivers set them
     for name, kw in {**modes, "offline": {"mode": "offline"}}.items():
@@ -250,8 +267,13 @@ def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, dat
         )
     if np.isfinite(res.offline_rate):
         lines.append(
-            f"| mlsstream offline throughput | {res.offline_rate:,.0f} samples/s | "
+            f"| mlsstream offline throughput, one thread | {res.offline_rate:,.0f} samples/s | "
             ">= 200,000 samples/s |"
+        )
+    if res.workers > 1 and np.isfinite(res.offline_rate_threads):
+        lines.append(
+            f"| mlsstream offline throughput, {res.workers} threads (the default: one a core) | "
+            f"{res.offline_rate_threads:,.0f} samples/s | >= 200,000 samples/s |"
         )
     if res.frames:
         lines.append(

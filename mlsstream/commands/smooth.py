@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-from mlsstream.commands.options import add_smoother_arguments, smoother_params
+from mlsstream.commands.options import add_smoother_arguments, positive_int, smoother_params
 from mlsstream.config import MODES, SmootherConfig
 from mlsstream.csvio import PathTable, read_path_csv, write_path_csv
 from mlsstream.errors import ConfigError, InputError
@@ -100,7 +100,9 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
             ) from None
     params.setdefault("mode", "offline")
     config = SmootherConfig(**params)
-    res = smooth_timed(table.times, table.points, trackers=table.ids, config=config)
+    res = smooth_timed(
+        table.times, table.points, trackers=table.ids, config=config, workers=args.workers
+    )
     write_path_csv(
         args.output, res.points, times=table.times, ids=table.ids, extra=_flags_column(res.flags)
     )
@@ -214,6 +216,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=("fast", "powell"),
         default="fast",
         help="geometric: reference-line solver (powell: the paper's, slow, reference)",
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="offline: threads sharing each long segment (default: one per core this "
+        "process may use); the output does not depend on it",
     )
     add_smoother_arguments(p, modes=MODES, default_mode="offline", skip=("bandwidth",))
     p.set_defaults(func=run)
