@@ -2894,7 +2894,8 @@ def _offline_pass(
     """Pass ``npass`` (0, or 1: at the smoothed scales ``second``) of the two-sided
     estimate over samples ``first <= j < stop`` of a segment.  Each sample's work reads
     only the segment's statistics and writes only its own entries, so disjoint ranges
-    may run at once in threads, each with its own ``rows``, ``small`` and ``cand``."""
+    may run at once in threads, each with its own ``rows``, ``small`` and ``cand``
+    (a workspace's; separate small arrays would share cache lines between cores)."""
     for j in range(first, stop):
         if npass == 1 and not second[j] > 0.0:  # no second pass (a corner fit)
             continue
@@ -3011,7 +3012,6 @@ def smooth_segment(
         else 1
     )
     spaces = [Workspace(width) for _ in range(workers if n >= PARALLEL_MIN_SAMPLES else 1)]
-    cands = [np.empty(3) for _ in spaces]
     params = _params(config)
     smooth_scales = bool(config.smooths_scales)
     out = np.empty((n, 3))
@@ -3037,7 +3037,7 @@ def smooth_segment(
             ws = spaces[k]
             _offline_pass(
                 t, p, noise, span, params, smooth_scales, npass, seg, corners, second, sides,
-                out, flags, scales, bws, two, ws.rows, ws.small, cands[k], first, stop,
+                out, flags, scales, bws, two, ws.rows, ws.small, ws.out, first, stop,
             )  # fmt: skip
 
         _in_threads(pass_range, n, len(spaces))
