@@ -10,10 +10,15 @@ Formats are python-can's ``LogReader``: candump ``.log``, Vector ``.asc`` and ``
 gzip-compressed (``.log.gz``).  Frames keep their recorded timestamps, so replaying at any speed
 yields the same samples at the same sample times as the live bus did.
 
-A candump ``.log`` (one frame a line, no header) is read line by line: a line that is not
-UTF-8 (``not_utf8``) or not a frame python-can parses (``malformed_frame``) is counted and
-skipped, and the replay goes on.  The other formats are read by python-can whole: a fault
-inside one of them is an :class:`~mlsstream.errors.InputError` naming the file.
+The text formats (candump ``.log``, ``.asc``, ``.trc``, ``.csv``) are read line by line: a
+line that is not UTF-8 (``not_utf8``) or that python-can's parser fails on
+(``malformed_frame``) is counted and skipped, and the replay goes on with a new reader that is
+given the lines before the file's first frame again (its header: ASC base and time format,
+TRC version and columns, the CSV column line) and then the lines after the bad one.  Lines
+python-can's parsers skip themselves (ASC events and comments, a TRC line with too few
+columns, which it only logs) are not frames and not counted.  A fault python-can finds in a
+file's header (a TRC 2.x file without its column list), and any fault inside the binary formats
+(``.blf``, ``.db``, ``.mf4``), is an :class:`~mlsstream.errors.InputError` naming the file.
 
 Pacing (:func:`paced`) uses absolute deadlines, ``start + (t_i - t_0) / speed``, so a late
 wake-up never accumulates drift; the clock and the sleep function are injectable for tests.
@@ -36,8 +41,13 @@ except ImportError as _err:  # pragma: no cover - depends on the environment
     raise AdapterUnavailableError("CAN log replay", "can") from _err
 
 
-#: Endings of the candump text format, read line by line (see the module notes).
-CANDUMP_ENDINGS = (".log", ".log.gz")
+#: The text formats, read line by line (see the module notes): ending -> python-can reader.
+TEXT_READERS: dict[str, type[can.io.generic.TextIOMessageReader]] = {
+    ".log": can.CanutilsLogReader,
+    ".asc": can.ASCReader,
+    ".trc": can.TRCReader,
+    ".csv": can.CSVReader,
+}
 
 
 def read_log(
@@ -50,14 +60,14 @@ def read_log(
     path : str or Path
         The log; its ending names the format.
     reject : callable, optional
-        ``reject(reason)`` counts a candump line that is skipped (``not_utf8``,
+        ``reject(reason)`` counts a text log's line that is skipped (``not_utf8``,
         ``malformed_frame``).  Without it such a line is an :class:`InputError`.
 
     Raises
     ------
     InputError
         The file is missing, its format is not one python-can reads, or (without
-        ``reject``) a candump line is malformed; raised by the iteration where the
+        ``reject``) a text log's line is malformed; raised by the iteration where the
         fault is only found there.
     AdapterUnavailableError
         An ``.mf4`` file without the ``mf4`` extra.
@@ -65,8 +75,10 @@ def read_log(
     path = Path(path)
     if not path.is_file():
         raise InputError("CAN log not found", source=str(path))
-    if path.name.lower().endswith(CANDUMP_ENDINGS):
-        return _candump(path, reject)
+    name = path.name.lower().removesuffix(".gz")
+    reader_type = TEXT_READERS.get(Path(name).suffix)
+    if reader_type is not None:
+        return _text_log(path, reader_type, reject)
     try:
         reader = can.LogReader(path)
     except ImportError as err:
@@ -85,28 +97,52 @@ def _drain(reader: can.MessageReader) -> Iterator[can.Message]:
 
 
 class _Lines:
-    """The text lines of a candump log, each line that is not UTF-8 counted and skipped."""
+    """The text lines of a log, each line that is not UTF-8 counted and skipped; the
+    lines before the file's first frame (``preamble``) are given again first to each
+    reader after the first (see :func:`_text_log`)."""
 
     def __init__(self, raw: Iterable[bytes], path: Path, reject: Callable[[str], None] | None):
         self._raw = iter(raw)
         self.path = path
         self.reject = reject
-        self.number = 0  # of the line read last
+        self.number = 0  # of the file's line read last
+        self.preamble: list[str] | None = None  # known once a frame is read or a line fails
+        self.read: list[str] = []  # the file's lines read until then
+        self._again: Iterator[str] = iter(())
 
     def __iter__(self) -> _Lines:
         return self
 
     def __next__(self) -> str:
+        again = next(self._again, None)
+        if again is not None:
+            return again
         while True:
             line = next(self._raw)
             self.number += 1
             try:
-                return line.decode("utf-8")
+                text = line.decode("utf-8")
             except UnicodeDecodeError:
                 self.bad("not_utf8", "not UTF-8 text")
+                continue
+            if self.preamble is None:
+                self.read.append(text)
+            return text
 
     def close(self) -> None:
         """Nothing: python-can's reader closes its file at its end; the file is ours."""
+
+    def framed(self) -> None:
+        """A frame was read: the lines before its line are the preamble."""
+        if self.preamble is None:
+            self.preamble = self.read[:-1]
+            self.read = []
+
+    def restart(self) -> int:
+        """Give the preamble again before the file's next line; the file's line number."""
+        self.framed()  # a line failed: the lines before it are the preamble
+        self._again = iter(self.preamble or ())
+        return self.number
 
     def bad(self, reason: str, detail: str) -> None:
         if self.reject is None:
@@ -114,20 +150,32 @@ class _Lines:
         self.reject(reason)
 
 
-def _candump(path: Path, reject: Callable[[str], None] | None) -> Iterator[can.Message]:
-    """The frames of a candump log; python-can's reader ends at its first malformed line,
-    so a new one takes up the lines after it (the format has no header or state)."""
+def _text_log(
+    path: Path,
+    reader_type: type[can.io.generic.TextIOMessageReader],
+    reject: Callable[[str], None] | None,
+) -> Iterator[can.Message]:
+    """The frames of a text log; python-can's reader ends at its first malformed line,
+    so a new one, given the file's preamble again, takes up the lines after it."""
     opener = gzip.open if path.name.lower().endswith(".gz") else open
     with opener(path, "rb") as raw:
         lines = _Lines(raw, path, reject)
+        restarted_at = -1
         while True:
             try:
-                yield from can.io.canutils.CanutilsLogReader(lines)  # type: ignore[arg-type]
+                for message in reader_type(lines):  # type: ignore[arg-type]
+                    lines.framed()
+                    yield message
                 return
             except InputError:  # a line that is not UTF-8, without ``reject``
                 raise
             except (ValueError, IndexError) as err:
-                lines.bad("malformed_frame", f"not a candump frame: {err}")
+                if lines.number == restarted_at:  # the preamble alone fails: not a line's fault
+                    raise InputError(
+                        f"malformed CAN log: {err}", source=str(path)
+                    ) from err
+                lines.bad("malformed_frame", f"not a frame python-can reads: {err}")
+                restarted_at = lines.restart()
 
 
 def paced(

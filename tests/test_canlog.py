@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gzip
+import re
 
 import pytest
 
@@ -191,30 +192,63 @@ def test_channel_filter_counts_other_buses(tmp_path, rng):
     assert source.stats.rejected == {"other_channel": 10}
 
 
-@pytest.mark.parametrize("gz", [False, True])
-def test_a_malformed_candump_line_is_counted_and_the_replay_goes_on(tmp_path, rng, gz):
-    """A byte that is not UTF-8 and a line that is not a frame, written into a candump log
-    by python-can's own writer, are counted as frame rejections; every other frame of the
-    log is decoded, the record counts add up, and without a counter each is an InputError
-    naming the line."""
-    frames = irregular_frames(rng, 12)
-    lines = write_log(tmp_path / "clean.log", frames).read_bytes().splitlines(keepends=True)
-    assert len(lines) == 12
-    lines[3] = lines[3].replace(b"#", b"#\xb5", 1)  # sample 3: a byte that is not UTF-8
-    lines[7] = b"(1700000000.5) can0 31#zz\n"  # sample 7: not a frame
+#: Per text format: how to spoil one frame's line so that python-can's parser fails on it.
+SPOIL = {
+    ".log": lambda line: line.replace(b"#", b"#zz", 1),
+    ".asc": lambda line: re.sub(rb" [0-9A-F]{2}(\s*)$", rb" ZZ\1", line),  # the last data byte
+    ".trc": lambda line: re.sub(rb" [0-9A-F]{2}(\s*)$", rb" ZZ\1", line),
+    ".csv": lambda line: line.replace(b",8,", b",Q,", 1),
+}
+
+
+@pytest.mark.parametrize(
+    ("suffix", "gz"),
+    [(".log", False), (".log", True), (".asc", False), (".asc", True), (".trc", False), (".csv", False)],
+)
+def test_a_malformed_text_log_line_is_counted_and_the_replay_goes_on(tmp_path, rng, suffix, gz):
+    """A byte that is not UTF-8 and lines python-can's parser fails on (the first frame,
+    two in a row, one later), written into a log by python-can's own writer, are counted as
+    frame rejections; every other frame is read with the times python-can reads from the
+    clean file (so the header given again to each new reader is the file's), the record
+    counts add up, and without a counter each is an InputError naming the line."""
+    frames = irregular_frames(rng, 16)
+    clean = write_log(tmp_path / f"clean{suffix}", frames)
+    expected = [m.timestamp for m in can.LogReader(clean)]
+    assert len(expected) == 16
+    lines = clean.read_bytes().splitlines(keepends=True)
+    at = [i for i, line in enumerate(lines) if b"310" in line]  # the frames' lines
+    assert len(at) == 16
+    for k in (0, 6, 7, 12):
+        lines[at[k]] = SPOIL[suffix](lines[at[k]])
+    lines[at[3]] = lines[at[3]].replace(b"310", b"3\xb50", 1)  # not UTF-8
     data = b"".join(lines)
-    path = tmp_path / ("bad.log.gz" if gz else "bad.log")
+    path = tmp_path / (f"bad{suffix}.gz" if gz else f"bad{suffix}")
     path.write_bytes(gzip.compress(data) if gz else data)
     source = open_url(f"log:{path}?raw=int16mm&speed=0")
     samples = list(source)
-    kept = [f for i, f in enumerate(frames) if i not in (3, 7)]
-    assert [s.t for s in samples] == pytest.approx([f.timestamp for f in kept], abs=1e-6)
-    assert source.frames.rejected == {"not_utf8": 1, "malformed_frame": 1}
-    assert source.frames.received == 12 == source.frames.good + 2
+    kept = [t for i, t in enumerate(expected) if i not in (0, 3, 6, 7, 12)]
+    assert [s.t for s in samples] == pytest.approx(kept, abs=1e-6)
+    assert source.frames.rejected == {"not_utf8": 1, "malformed_frame": 4}
+    assert source.frames.received == 16 == source.frames.good + 5
     stats = source.stats
     assert stats.received == stats.good + sum(stats.rejected.values())
-    with pytest.raises(InputError, match=r"bad\.log(\.gz)?:4: not UTF-8"):
+    first = at[0] + 1
+    with pytest.raises(InputError, match=rf"bad{suffix}(\.gz)?:{first}: not a frame"):
         list(read_log(path))
+
+
+def test_a_fault_in_a_text_logs_header_is_an_input_error_naming_the_file(tmp_path, rng):
+    """A TRC 2.1 file without its column list: no line is to blame, so the replay stops with
+    the file named (after counting the lines no reader could take)."""
+    clean = write_log(tmp_path / "clean.trc", irregular_frames(rng, 5))
+    path = tmp_path / "headless.trc"
+    path.write_text(
+        "".join(x for x in clean.read_text().splitlines(keepends=True) if "COLUMNS" not in x)
+    )
+    rejected: list[str] = []
+    with pytest.raises(InputError, match=r"headless\.trc: malformed CAN log: .*no column information"):
+        list(read_log(path, reject=rejected.append))
+    assert rejected == ["malformed_frame"] * 5
 
 
 def test_missing_or_unknown_log_is_input_error(tmp_path):
