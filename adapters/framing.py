@@ -195,7 +195,12 @@ class TimeGate:
 
     * after :meth:`restart` (a new connection: the device may have been reset, as
       Arduino-class boards are when the port opens), the first non-increasing time of
-      each tracker starts a new clock segment at once;
+      each tracker starts a new clock segment at once if a clock started at the reset
+      could show it: no later than the host time since the tracker's last sample (1 %
+      and 10 ms allowed for the device's clock rate), or always when host times are not
+      given.  A later one (a Unix-time clock, or one that ran on for longer than the
+      device was away) is a line the device or its adapter sent again: rejected, since
+      a re-basing would shift every later time by the time the device was away;
     * within a connection (``restart_after`` set), a time more than ``restart_after``
       seconds behind the last one is a candidate restart: it is rejected, and when the
       tracker's next time is again that far behind but later than the candidate (the
@@ -286,7 +291,7 @@ class TimeGate:
         last = self._last.get(tracker)
         out = t + self._offset.get(tracker, 0.0)
         if last is not None and out <= last:
-            if not self._restarted(tracker, t):
+            if not self._restarted(tracker, t, t_host):
                 raise RecordError(
                     "non_increasing_time", f"{t} after {self._device.get(tracker, last)}"
                 )
@@ -301,11 +306,14 @@ class TimeGate:
             self._host[tracker] = t_host
         return out
 
-    def _restarted(self, tracker: str, t: float) -> bool:
+    def _restarted(self, tracker: str, t: float, t_host: float | None) -> bool:
         """Whether the non-increasing device time ``t`` starts a new clock segment."""
-        if tracker in self._fresh:
-            return True
         last = self._device.get(tracker)
+        if tracker in self._fresh:
+            host = self._host.get(tracker)
+            if t_host is None or host is None:
+                return True
+            return t <= 1.01 * (t_host - host) + 0.01  # a clock started since the last sample
         if self.restart_after is None or last is None or last - t <= self.restart_after:
             self._candidate.pop(tracker, None)  # the old clock is still running
             return False

@@ -320,16 +320,28 @@ def test_a_reconnection_restarts_the_time_gate_of_any_decoder(tmp_path):
     assert (src.stats.good, src.stats.reconnects, src.stats.clock_restarts) == (150, 1, 1)
 
 
-def test_a_line_sent_again_after_a_reconnection_shifts_epoch_times_by_the_host_gap_only():
-    """Re-basing used the device time itself as the gap when no host time came with it:
-    a CSV line in Unix seconds sent again after a reconnection jumped to 3.4e9 s."""
+def test_lines_sent_again_after_a_reconnection_are_rejected_and_shift_nothing():
+    """Lines the device (or its USB adapter's buffer) sends again after a reconnection have
+    times at or just behind the last, later than any clock started during the 2 s the device
+    was away could show: they are rejected, and the lines after them keep their device
+    times (re-basing them once shifted every later time by those 2 s; in Unix seconds, with
+    the device time as the gap, to 3.4e9 s).  A clock that could have started since is a
+    reset board's and is re-based at once by the host time."""
     from adapters.framing import time_gates
 
     dec = CsvDecoder()
     t0 = 1.7e9 + 10.0
-    first = dec.feed(format_line(t0, (0.0, 0.0, 1.0)), 100.0).samples
+    lines = [format_line(t0 + 0.1 * k, (0.0, 0.0, 1.0)) for k in range(4)]
+    first = dec.feed(b"".join(lines), 100.0).samples
     for gate in time_gates(dec):
         gate.restart()  # what SerialSource does after a reconnection
-    again = dec.feed(format_line(t0, (0.0, 0.0, 1.0)) + format_line(t0 + 0.1, (0.0, 0.0, 1.0)), 102.0)
-    assert [s.t for s in first] == [t0]
-    assert [s.t for s in again.samples] == pytest.approx([t0 + 2.0, t0 + 2.1], abs=1e-6)
+    again = dec.feed(lines[2] + lines[3] + format_line(t0 + 0.4, (0.0, 0.0, 1.0)), 102.0)
+    assert [s.t for s in first] == pytest.approx([t0 + 0.1 * k for k in range(4)], abs=1e-6)
+    assert [s.t for s in again.samples] == pytest.approx([t0 + 0.4], abs=1e-6)
+    assert again.rejects == ["non_increasing_time"] * 2
+    assert sum(g.restarts for g in time_gates(dec)) == 0
+    for gate in time_gates(dec):
+        gate.restart()
+    reset = dec.feed(format_line(2.9, (0.0, 0.0, 1.0)), 105.0).samples  # 3 s away, 2.9 s up
+    assert [s.t for s in reset] == pytest.approx([t0 + 0.4 + 3.0], abs=1e-6)  # host gap
+    assert sum(g.restarts for g in time_gates(dec)) == 1
