@@ -308,6 +308,7 @@ def test_speed_benchmark_wiring_with_an_injected_clock(monkeypatch):
     if res.streaming:
         assert set(res.streaming) == {"causal", "fixed-lag"}
         assert res.offline_rate == res.offline_rate_threads == pytest.approx(60.0)
+        assert res.offline_rate_half == pytest.approx(60.0)
         assert res.workers == 3
         assert res.frame_p99 == pytest.approx(1.0)
         assert res.automatic == pytest.approx(
@@ -320,6 +321,7 @@ def test_speed_benchmark_wiring_with_an_injected_clock(monkeypatch):
     if res.streaming:
         assert "| mlsstream offline throughput, one thread | 60 samples/s |" in text
         assert "| mlsstream offline throughput, 3 threads (the default: one a core) | 60 " in text
+        assert "one thread, two-sided windows of at most 33 samples (half the time scale) | 60 " in text
         assert "| offline, 3 threads | 3333.3 us | 300 | 0.2 | — |" in text
     if res.streaming:  # the automatic runs' work: more projections than one time scale's
         assert set(res.automatic_flops) == {"causal", "fixed-lag", "offline"}

@@ -7,7 +7,10 @@
   1 euro cost (target <= 1): sample by sample (``update``, a ``Sample`` in and
   out) and in blocks of a source read (``update_block``, arrays in and out);
 * offline throughput of ``smooth_timed`` in samples per second (target >= 200,000),
-  in one thread and in as many as the process has cores (``workers``);
+  in one thread and in as many as the process has cores (``workers``), at the
+  streaming runs' time scale (two-sided windows of up to twice ``capacity``) and, in
+  one thread, at half of it (windows of up to ``capacity`` + 1 samples, the target's
+  size);
 * 32 trackers at 1 kHz through one causal streaming smoother: per-frame
   latency (32 updates), median and p99 (target p99 < 1 ms);
 * the same costs at automatic parameters (what a user gets by default: the
@@ -48,6 +51,10 @@ class SpeedResult:
     offline_rate: float = float("nan")
     offline_rate_threads: float = float("nan")
     workers: int = 1
+    #: Offline samples per second in one thread at half the time scale: two-sided
+    #: windows of at most ``offline_window`` samples.
+    offline_rate_half: float = float("nan")
+    offline_window: int = 0
     frame_median: float = float("nan")
     frame_p99: float = float("nan")
     trackers: int = 0
@@ -160,6 +167,12 @@ def run_speed(
         if workers == 1:
             res.offline_rate = rate
         res.offline_rate_threads = rate
+
+    def offline_half() -> None:
+        smooth_timed(t, p, mode="offline", capacity=window, time_scale=time_scale / 2, workers=1)
+
+    res.offline_rate_half = samples / fastest(offline_half, repeats, clock)
+    res.offline_window = 2 * (window // 2) + 1  # a half span of window / 2 samples a side
     sm = StreamingSmoother(mode="causal", capacity=window, time_scale=time_scale)
     ids = [str(k) for k in range(trackers)]
     offsets = np.random.default_rng(5).normal(0, 0.2, (trackers, 3))
@@ -269,6 +282,12 @@ def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, dat
         lines.append(
             f"| mlsstream offline throughput, one thread | {res.offline_rate:,.0f} samples/s | "
             ">= 200,000 samples/s |"
+        )
+    if np.isfinite(res.offline_rate_half):
+        lines.append(
+            f"| mlsstream offline throughput, one thread, two-sided windows of at most "
+            f"{res.offline_window} samples (half the time scale) | "
+            f"{res.offline_rate_half:,.0f} samples/s | >= 200,000 samples/s |"
         )
     if res.workers > 1 and np.isfinite(res.offline_rate_threads):
         lines.append(
