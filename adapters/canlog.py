@@ -96,6 +96,12 @@ def _drain(reader: can.MessageReader) -> Iterator[can.Message]:
             raise InputError(f"malformed CAN log: {err}", source=str(reader.file)) from err
 
 
+#: Lines kept of a text log's start before its first frame, to give again to a new reader:
+#: headers are a few lines; a log whose first thousands of lines are events or comments
+#: (none of them a frame, so giving them again yields nothing) keeps only its first ones.
+PREAMBLE_LINES = 1000
+
+
 class _Lines:
     """The text lines of a log, each line that is not UTF-8 counted and skipped; the
     lines before the file's first frame (``preamble``) are given again first to each
@@ -107,7 +113,8 @@ class _Lines:
         self.reject = reject
         self.number = 0  # of the file's line read last
         self.preamble: list[str] | None = None  # known once a frame is read or a line fails
-        self.read: list[str] = []  # the file's lines read until then
+        self.read: list[str] = []  # the file's lines read until then (PREAMBLE_LINES at most)
+        self._capped = False  # a line was read and not kept in ``read``
         self._again: Iterator[str] = iter(())
 
     def __iter__(self) -> _Lines:
@@ -126,7 +133,10 @@ class _Lines:
                 self.bad("not_utf8", "not UTF-8 text")
                 continue
             if self.preamble is None:
-                self.read.append(text)
+                if len(self.read) < PREAMBLE_LINES:
+                    self.read.append(text)
+                else:
+                    self._capped = True
             return text
 
     def close(self) -> None:
@@ -134,8 +144,8 @@ class _Lines:
 
     def framed(self) -> None:
         """A frame was read: the lines before its line are the preamble."""
-        if self.preamble is None:
-            self.preamble = self.read[:-1]
+        if self.preamble is None:  # the frame's (or failed) line is the last read
+            self.preamble = self.read if self._capped else self.read[:-1]
             self.read = []
 
     def restart(self) -> int:

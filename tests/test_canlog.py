@@ -237,6 +237,30 @@ def test_a_malformed_text_log_line_is_counted_and_the_replay_goes_on(tmp_path, r
         list(read_log(path))
 
 
+def test_a_long_run_of_comments_before_the_first_frame_is_kept_only_in_part(
+    tmp_path, rng, monkeypatch
+):
+    """The lines before a text log's first frame are kept to give again to a new reader,
+    up to canlog.PREAMBLE_LINES: a TRC header followed by more comment lines than that
+    still replays the frames after a bad line with the header's times and columns."""
+    from adapters import canlog
+
+    monkeypatch.setattr(canlog, "PREAMBLE_LINES", 30)
+    frames = irregular_frames(rng, 10)
+    clean = write_log(tmp_path / "clean.trc", frames)
+    expected = [m.timestamp for m in can.LogReader(clean)]
+    lines = clean.read_bytes().splitlines(keepends=True)
+    at = [i for i, line in enumerate(lines) if b"310" in line]
+    assert at[0] < 30  # the header alone fits
+    lines[at[5]] = SPOIL[".trc"](lines[at[5]])
+    path = tmp_path / "chatty.trc"
+    path.write_bytes(b"".join(lines[: at[0]] + [b";   note\n"] * 50 + lines[at[0] :]))
+    rejected: list[str] = []
+    got = [m.timestamp for m in read_log(path, reject=rejected.append)]
+    assert got == pytest.approx(expected[:5] + expected[6:], abs=1e-6)
+    assert rejected == ["malformed_frame"]
+
+
 def test_a_fault_in_a_text_logs_header_is_an_input_error_naming_the_file(tmp_path, rng):
     """A TRC 2.1 file without its column list: no line is to blame, so the replay stops with
     the file named (after counting the lines no reader could take)."""
