@@ -189,6 +189,27 @@ def test_registry_is_extended_by_any_smooth_timed_like_function():
     assert names["mls-fixed-lag-50ms"].run(sig, {}).params["lag"] == methods.FIXED_LAG
 
 
+def test_mlsstream_entries_run_in_one_thread_as_the_peers_do():
+    """Costs per sample are wall time: the offline entry must not share its work between
+    threads when every peer runs in one."""
+    seen = []
+
+    def smooth_timed(times, points, *, mode="offline", lag=0.0, workers=None):
+        seen.append(workers)
+
+        class Result:
+            pass
+
+        res = Result()
+        res.points = np.asarray(points)
+        return res
+
+    sig = methods.Signal(np.arange(5.0), np.zeros((5, 3)), 1.0, 0.001)
+    for m in methods.mlsstream_methods(smooth_timed):
+        m.run(sig, {})
+    assert seen == [1, 1, 1]
+
+
 # ----------------------------------------------------------------- report
 
 

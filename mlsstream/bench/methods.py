@@ -495,12 +495,15 @@ def mlsstream_methods(
     tunable = [n for n in MLS_AXES if n in names]
     knob_names = [n for n in MLS_KNOBS if n in names]
     has_lag = "lag" in _keyword_names(smooth_timed, reserved=())
+    one_thread = "workers" in _keyword_names(smooth_timed, reserved=())
 
     def make(mode: str, lag_s: float | None) -> Method:
         def run(signal: Signal, p: Mapping[str, Any]) -> Run:
             kwargs = dict(p)
             if lag_s is not None and has_lag:
                 kwargs["lag"] = lag_s
+            if one_thread:  # the peers run in one thread: a cost per sample like theirs
+                kwargs.setdefault("workers", 1)
             res = smooth_timed(signal.times, signal.points, mode=mode, **kwargs)
             used = _json_safe(dict(getattr(res, "params", {}) or {}))
             return Run(np.asarray(res.points, dtype=np.float64)[:, :3], used or dict(p))
