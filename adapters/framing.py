@@ -308,12 +308,12 @@ class TimeGate:
 
     def _restarted(self, tracker: str, t: float, t_host: float | None) -> bool:
         """Whether the non-increasing device time ``t`` starts a new clock segment."""
-        last = self._device.get(tracker)
         if tracker in self._fresh:
             host = self._host.get(tracker)
             if t_host is None or host is None:
                 return True
             return t <= 1.01 * (t_host - host) + 0.01  # a clock started since the last sample
+        last = self._device.get(tracker)
         if self.restart_after is None or last is None or last - t <= self.restart_after:
             self._candidate.pop(tracker, None)  # the old clock is still running
             return False

@@ -123,7 +123,8 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
         noise = {}
         for tid in sorted(limits.keys() | chosen.keys()):
             said = [describe_scales(chosen[tid])] if tid in chosen else []
-            said += [_limits_text(limits.get(tid))[2:]] if _limits_text(limits.get(tid)) else []
+            limit_text = _limits_text(limits.get(tid))
+            said += [limit_text[2:]] if limit_text else []
             if said:
                 parts.append(f"tracker {tid}: {', '.join(said)}")
     for tid, sigma in noise.items():
