@@ -14,9 +14,10 @@ The text formats (candump ``.log``, ``.asc``, ``.trc``, ``.csv``) are read line 
 line that is not UTF-8 (``not_utf8``) or that python-can's parser fails on
 (``malformed_frame``) is counted and skipped, and the replay goes on with a new reader that is
 given the lines before the file's first frame again (its header: ASC base and time format,
-TRC version and columns, the CSV column line) and then the lines after the bad one.  Lines
-python-can's parsers skip themselves (ASC events and comments, a TRC line with too few
-columns, which it only logs) are not frames and not counted.  A fault python-can finds in a
+TRC version and columns, the CSV column line) and then the lines after the bad one.  A TRC
+frame line with too few columns, which python-can only logs, is counted the same way.  Lines
+python-can's parsers skip as not frames (comments, ASC events and lines that match none of its
+frame patterns) are not counted.  A fault python-can finds in a
 file's header (a TRC 2.x file without its column list), and any fault inside the binary formats
 (``.blf``, ``.db``, ``.mf4``), is an :class:`~mlsstream.errors.InputError` naming the file.
 
@@ -41,11 +42,29 @@ except ImportError as _err:  # pragma: no cover - depends on the environment
     raise AdapterUnavailableError("CAN log replay", "can") from _err
 
 
+class _TRCReader(can.TRCReader):
+    """python-can's TRC reader, except that a frame line with too few columns raises
+    ``ValueError`` (python-can logs it and skips it), so that it is counted as a malformed
+    line like the other text formats' are.  ``_parse_line`` is python-can 4.6's without its
+    ``except IndexError``; should a later python-can not have the attributes it reads,
+    python-can's own is used."""
+
+    def _parse_line(self, line: str) -> can.Message | None:
+        try:
+            parse, columns = self._parse_cols, self._num_columns
+        except AttributeError:  # pragma: no cover - another python-can
+            return super()._parse_line(line)
+        try:
+            return parse(tuple(line.split(maxsplit=columns)))
+        except IndexError as err:
+            raise ValueError(f"too few columns in {line!r}") from err
+
+
 #: The text formats, read line by line (see the module notes): ending -> python-can reader.
 TEXT_READERS: dict[str, type[can.io.generic.TextIOMessageReader]] = {
     ".log": can.CanutilsLogReader,
     ".asc": can.ASCReader,
-    ".trc": can.TRCReader,
+    ".trc": _TRCReader,
     ".csv": can.CSVReader,
 }
 

@@ -237,6 +237,27 @@ def test_a_malformed_text_log_line_is_counted_and_the_replay_goes_on(tmp_path, r
         list(read_log(path))
 
 
+def test_a_trc_frame_line_cut_short_is_counted_and_the_replay_goes_on(tmp_path, rng):
+    """A TRC frame line with too few columns (python-can's reader logs it and skips it) is
+    counted as a malformed frame like the other formats' bad lines; the frames after it are
+    read with the header's times, and without a counter it is an InputError naming it."""
+    frames = irregular_frames(rng, 8)
+    clean = write_log(tmp_path / "clean.trc", frames)
+    expected = [m.timestamp for m in can.LogReader(clean)]
+    lines = clean.read_bytes().splitlines(keepends=True)
+    at = [i for i, line in enumerate(lines) if b"310" in line]
+    assert len(at) == 8
+    lines[at[4]] = lines[at[4]].split(b"0310")[0] + b"0310\n"  # no direction, length or data
+    path = tmp_path / "cut.trc"
+    path.write_bytes(b"".join(lines))
+    source = open_url(f"log:{path}?raw=int16mm&speed=0")
+    assert [s.t for s in source] == pytest.approx(expected[:4] + expected[5:], abs=1e-6)
+    assert source.frames.rejected == {"malformed_frame": 1}
+    assert source.frames.received == 8 == source.frames.good + 1
+    with pytest.raises(InputError, match=rf"cut\.trc:{at[4] + 1}: not a frame .*too few columns"):
+        list(read_log(path))
+
+
 def test_a_long_run_of_comments_before_the_first_frame_is_kept_only_in_part(
     tmp_path, rng, monkeypatch
 ):
