@@ -143,6 +143,23 @@ OUR_OPTIONS = (
 LOG_OPTIONS = ("speed", "channel", "max_gap")
 
 
+def _undecodable_line(bus: can.BusABC, err: Exception) -> bool:
+    """Whether ``err`` is python-can's slcan reader failing on a line that is not ASCII
+    (line noise on the serial link), with the line dropped so that the next one reads.
+
+    python-can 4.6's ``slcanBus._read`` decodes its line buffer before clearing it and
+    wraps the ``UnicodeDecodeError`` in a ``CanOperationError``: the bus itself is fine, but
+    the bytes stay in ``_buffer`` and every later line fails on them too.
+    """
+    if not isinstance(err.__cause__, UnicodeDecodeError):
+        return False
+    pending = getattr(bus, "_buffer", None)
+    if not isinstance(pending, bytearray):  # pragma: no cover - another python-can
+        return False
+    pending.clear()
+    return True
+
+
 class CanSource:
     """Samples from a CAN bus or a CAN log, through a :class:`SampleAssembler`.
 
@@ -307,6 +324,9 @@ class CanSource:
             except (can.CanError, OSError) as err:
                 if self._closed.is_set():
                     return
+                if _undecodable_line(bus, err):
+                    self.frames.reject("malformed_frame")
+                    continue
                 self._drop_bus()
                 if not self.reconnect:
                     log.warning("CAN bus lost: %s; reconnect=0: ending the stream", err)

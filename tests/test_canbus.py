@@ -332,6 +332,23 @@ def test_slcan_garbled_lines_are_counted(device):
     assert source.stats.rejected == {"malformed_frame": 2, "truncated": 1, "remote_frame": 1}
 
 
+def test_slcan_line_noise_that_is_not_ascii_is_counted_and_the_bus_kept(device):
+    """A line with a byte that is not ASCII (python-can's slcan reader raises a
+    CanOperationError for it and keeps the bytes) is one malformed frame: the bus is not
+    dropped, even with reconnect=0, and every later frame is read."""
+    mapping = raw_mapping("int16mm")
+    frames = encoded(mapping, helix(10))
+    device.send(frames[:3])
+    device.send_raw(b"t310\xff\r")
+    device.send(frames[3:])
+    with open_url(slcan_url(device, "raw=int16mm&reconnect=0")) as source:
+        samples = list(source)
+    assert len(samples) == 10
+    assert source.stats.rejected == {"malformed_frame": 1}
+    assert source.frames.received == 11
+    assert source.stats.reconnects == 0
+
+
 def test_slcan_device_unplugged_and_replugged(device):
     mapping = raw_mapping("int16mm")
     points = helix(20)
