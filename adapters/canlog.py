@@ -17,9 +17,11 @@ given the lines before the file's first frame again (its header: ASC base and ti
 TRC version and columns, the CSV column line) and then the lines after the bad one.  A TRC
 frame line with too few columns, which python-can only logs, is counted the same way.  Lines
 python-can's parsers skip as not frames (comments, ASC events and lines that match none of its
-frame patterns) are not counted.  A fault python-can finds in a
-file's header (a TRC 2.x file without its column list), and any fault inside the binary formats
-(``.blf``, ``.db``, ``.mf4``), is an :class:`~mlsstream.errors.InputError` naming the file.
+frame patterns) are not counted.  A fault python-can finds in a file's header (a TRC 2.x file
+without its column list, or with it cut in two), any fault inside the binary formats (``.blf``,
+``.db``, ``.mf4``) and a damaged compressed file (a BLF block, a gzip file cut short) is an
+:class:`~mlsstream.errors.InputError` naming the file ("malformed CAN log" or "damaged CAN
+log"), raised after the frames before the fault.
 
 Pacing (:func:`paced`) uses absolute deadlines, ``start + (t_i - t_0) / speed``, so a late
 wake-up never accumulates drift; the clock and the sleep function are injectable for tests.
@@ -30,7 +32,9 @@ Requires the ``can`` extra (``mf4`` for ``.mf4`` files).
 from __future__ import annotations
 
 import gzip
+import struct
 import time
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
@@ -104,15 +108,35 @@ def read_log(
         raise AdapterUnavailableError(f"reading {path.suffix} CAN logs", "mf4") from err
     except ValueError as err:  # unknown suffix
         raise InputError(f"unsupported CAN log format: {err}", source=str(path)) from err
-    return _drain(reader)
+    return _drain(reader, path)
 
 
-def _drain(reader: can.MessageReader) -> Iterator[can.Message]:
+#: What python-can's parsers raise on a malformed line or header (a bad number, a missing
+#: column or key, a time out of range).
+PARSE_ERRORS = (ValueError, IndexError, KeyError, OverflowError)
+#: ... and what a damaged binary or compressed file raises (BLF's zlib blocks and structs,
+#: a gzip file cut short).
+DAMAGE_ERRORS = (struct.error, zlib.error, EOFError, gzip.BadGzipFile)
+
+
+def _drain(reader: can.MessageReader, path: Path) -> Iterator[can.Message]:
     with reader:
         try:
             yield from reader
-        except (ValueError, IndexError, UnicodeDecodeError) as err:  # python-can's parsers
-            raise InputError(f"malformed CAN log: {err}", source=str(reader.file)) from err
+        except DAMAGE_ERRORS as err:
+            raise InputError(f"damaged CAN log: {_why(err)}", source=str(path)) from err
+        except PARSE_ERRORS as err:  # UnicodeDecodeError is a ValueError
+            raise InputError(f"malformed CAN log: {_why(err)}", source=str(path)) from err
+
+
+def _why(err: BaseException) -> str:
+    """The error's text, with its type where the text alone says little (``KeyError: 'T'``)."""
+    text = str(err)
+    if isinstance(err, ValueError) and text:
+        return text
+    kind = type(err)
+    name = kind.__name__ if kind.__module__ in ("builtins", "gzip") else f"{kind.__module__}.{kind.__name__}"
+    return f"{name}: {text}"
 
 
 #: Lines kept of a text log's start before its first frame, to give again to a new reader:
@@ -198,12 +222,12 @@ def _text_log(
                 return
             except InputError:  # a line that is not UTF-8, without ``reject``
                 raise
-            except (ValueError, IndexError) as err:
+            except DAMAGE_ERRORS as err:  # the compressed file itself: no line to skip
+                raise InputError(f"damaged CAN log: {_why(err)}", source=str(path)) from err
+            except PARSE_ERRORS as err:
                 if lines.number == restarted_at:  # the preamble alone fails: not a line's fault
-                    raise InputError(
-                        f"malformed CAN log: {err}", source=str(path)
-                    ) from err
-                lines.bad("malformed_frame", f"not a frame python-can reads: {err}")
+                    raise InputError(f"malformed CAN log: {_why(err)}", source=str(path)) from err
+                lines.bad("malformed_frame", f"not a frame python-can reads: {_why(err)}")
                 restarted_at = lines.restart()
 
 

@@ -296,6 +296,41 @@ def test_a_fault_in_a_text_logs_header_is_an_input_error_naming_the_file(tmp_pat
     assert rejected == ["malformed_frame"] * 5
 
 
+def _flipped_blf(tmp_path, rng):
+    path = tmp_path / "damaged.blf"
+    with can.Logger(str(tmp_path / "clean.blf")) as writer:
+        for frame in irregular_frames(rng, 2000):
+            writer.on_message_received(frame)
+    data = bytearray((tmp_path / "clean.blf").read_bytes())
+    data[len(data) // 2] ^= 0xFF  # inside a zlib-compressed block of frames
+    path.write_bytes(bytes(data))
+    return path, r"damaged\.blf: damaged CAN log: zlib\.error"
+
+
+def _cut_gzip(tmp_path, rng):
+    data = gzip.compress(write_log(tmp_path / "clean.log", irregular_frames(rng, 500)).read_bytes())
+    path = tmp_path / "cut.log.gz"
+    path.write_bytes(data[: len(data) // 2])
+    return path, r"cut\.log\.gz: damaged CAN log: EOFError"
+
+
+def _split_trc_columns(tmp_path, rng):
+    text = write_log(tmp_path / "clean.trc", irregular_frames(rng, 5)).read_text()
+    path = tmp_path / "split.trc"
+    path.write_text(text.replace(",T,", ",\n;T,", 1))  # the column list cut in two
+    return path, r"split\.trc: malformed CAN log: KeyError"
+
+
+@pytest.mark.parametrize("damage", [_flipped_blf, _cut_gzip, _split_trc_columns])
+def test_a_damaged_log_file_is_an_input_error_naming_it(tmp_path, rng, damage):
+    """A damaged compressed block (BLF, gzip cut short) or a header python-can trips on with
+    an error other than ValueError (a TRC column list cut in two: KeyError) is an InputError
+    naming the file, not a traceback from inside python-can."""
+    path, message = damage(tmp_path, rng)
+    with pytest.raises(InputError, match=message):
+        list(open_url(f"log:{path}?raw=int16mm&speed=0"))
+
+
 def test_missing_or_unknown_log_is_input_error(tmp_path):
     with pytest.raises(InputError, match="CAN log not found"):
         open_url(f"log:{tmp_path / 'none.log'}?raw=int16mm")
