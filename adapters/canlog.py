@@ -23,8 +23,9 @@ without its column list, or with it cut in two), any fault inside the binary for
 :class:`~mlsstream.errors.InputError` naming the file ("malformed CAN log" or "damaged CAN
 log"), raised after the frames before the fault.
 
-Pacing (:func:`paced`) uses absolute deadlines, ``start + (t_i - t_0) / speed``, so a late
-wake-up never accumulates drift; the clock and the sleep function are injectable for tests.
+Pacing (:func:`paced`) is :func:`adapters.replay.paced`'s: absolute deadlines, ``start + (t_i -
+t_0) / speed``, so a late wake-up never accumulates drift, and one frame stamped far ahead of its
+neighbours is not waited for; the clock and the sleep function are injectable for tests.
 
 Requires the ``can`` extra (``mf4`` for ``.mf4`` files).
 """
@@ -38,6 +39,7 @@ import zlib
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
+from adapters import replay
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 
 try:
@@ -239,12 +241,14 @@ def paced(
     sleep: Callable[[float], None] = time.sleep,
     max_gap: float | None = None,
 ) -> Iterator[can.Message]:
-    """Yield messages no earlier than their recorded time, scaled by ``speed``.
+    """Yield messages no earlier than their recorded time, scaled by ``speed``
+    (:func:`adapters.replay.paced` on the frames' ``timestamp``).
 
     Parameters
     ----------
     messages : iterable of can.Message
-        Frames with ``timestamp`` in seconds (non-decreasing; a step back is replayed at once).
+        Frames with ``timestamp`` in seconds; a step back is replayed at once, and so is
+        one frame stamped far ahead of its neighbours.
     speed : float
         1 = original timing, 2 = twice as fast; 0 or ``inf`` = no waiting.
     clock, sleep : callables
@@ -268,30 +272,13 @@ def paced(
         raise ConfigError(f"max_gap must be positive seconds, got {max_gap}")
     if speed == 0 or speed == float("inf"):
         return iter(messages)
-    return _paced(iter(messages), speed, clock, sleep, max_gap)
+    return replay.paced(
+        messages, speed, clock=clock, sleep=sleep, max_gap=max_gap, time_of=_frame_time
+    )
 
 
-def _paced(
-    messages: Iterator[can.Message],
-    speed: float,
-    clock: Callable[[], float],
-    sleep: Callable[[float], None],
-    max_gap: float | None,
-) -> Iterator[can.Message]:
-    start = log_start = previous = None
-    shift = 0.0  # recorded time removed by max_gap
-    for msg in messages:
-        if start is None:
-            start, log_start, previous = clock(), msg.timestamp, msg.timestamp
-        gap = msg.timestamp - previous
-        if max_gap is not None and gap > max_gap:
-            shift += gap - max_gap
-        previous = msg.timestamp
-        deadline = start + (msg.timestamp - log_start - shift) / speed
-        delay = deadline - clock()
-        if delay > 0:
-            sleep(delay)
-        yield msg
+def _frame_time(message: can.Message) -> float:
+    return message.timestamp
 
 
 def send_log(messages: Iterable[can.Message], bus: can.BusABC) -> int:

@@ -31,7 +31,7 @@ Required extra
     None for CSV and TUM; ``c3d`` (ezc3d) for C3D files; ``serial`` for serial
     captures; ``can`` for CAN logs.
 
-Pacing uses absolute deadlines: sample ``i`` is released at
+Pacing (:func:`paced`) uses absolute deadlines: sample ``i`` is released at
 ``start + (t_i - t_0) / speed`` on the host's monotonic clock, so sleep
 overshoot never accumulates.  The clock and sleep are injectable for tests.
 """
@@ -43,12 +43,15 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import TypeVar
 from urllib.parse import parse_qsl
 
 from adapters.recordings import iter_recording
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
 from mlsstream.sources import SourceStats, check_tracker_name, parse_options
+
+T = TypeVar("T")
 
 
 def parse_speed(value: str | float) -> float:
@@ -72,23 +75,48 @@ def parse_speed(value: str | float) -> float:
     return speed
 
 
+#: The longest wait for one item (seconds): a recorded pause longer than a day, or a time
+#: stamped far ahead that the next item's does not vouch for, is not slept through.
+MAX_WAIT = 86400.0
+
+
+def _sample_time(sample: Sample) -> float:
+    return sample.t
+
+
 def paced(
-    samples: Iterable[Sample],
+    items: Iterable[T],
     speed: float = 1.0,
     *,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], object] = time.sleep,
-) -> Iterator[Sample]:
-    """Yield ``samples`` no earlier than their recorded offsets divided by ``speed``.
+    max_gap: float | None = None,
+    time_of: Callable[[T], float] = _sample_time,  # type: ignore[assignment]
+) -> Iterator[T]:
+    """Yield recorded ``items`` no earlier than their recorded offsets divided by ``speed``.
+
+    The one pacer of recordings, samples and CAN frames alike.  Item ``i`` waits for
+    ``start + (p_i - p_0 - shift) / speed`` on the monotonic clock (absolute deadlines:
+    sleep overshoot never accumulates), where its pacing time ``p_i`` is the earlier of
+    its time and the next item's, and never earlier than ``p_(i-1)``.  So a step back in
+    time is released at once, and one time stamped far ahead of both neighbours (a
+    corrupt stamp) is released with the next item instead of stalling the replay; a
+    non-finite time is not waited for.  Items are read one ahead: for recordings, not
+    for live streams.
 
     Parameters
     ----------
-    samples : iterable of Sample
-        In replay order; the first sample's ``t`` is time zero.
+    items : iterable
+        In replay order.
     speed : float
-        Playback factor; ``math.inf`` releases everything at once.
+        Playback factor (> 0); ``math.inf`` releases everything at once.
     clock, sleep
         Monotonic clock in seconds and a sleep function (injectable for tests).
+    max_gap : float, optional
+        Seconds: a longer recorded pause is shortened to it (``shift`` above).  A wait
+        is at most :data:`MAX_WAIT` in any case.
+    time_of : callable
+        An item's recorded time in seconds (default: a :class:`Sample`'s ``t``).
 
     Examples
     --------
@@ -102,18 +130,31 @@ def paced(
     [0.25, 0.25]
     """
     if speed == math.inf:
-        yield from samples
+        yield from items
         return
-    start: float | None = None
-    t0 = 0.0
-    for sample in samples:
-        if start is None:
-            start, t0 = clock(), sample.t
-        else:
-            delay = start + (sample.t - t0) / speed - clock()
+    start = first = previous = -math.inf
+    shift = 0.0  # recorded time removed by max_gap
+    rest = iter(items)
+    item = next(rest, _END)
+    while item is not _END:
+        ahead = next(rest, _END)
+        times = [time_of(item)] if ahead is _END else [time_of(item), time_of(ahead)]
+        finite = [x for x in times if math.isfinite(x)]
+        if finite:
+            pace = max(previous, min(finite))
+            if start == -math.inf:
+                start, first = clock(), pace
+            elif max_gap is not None and pace - previous > max_gap:
+                shift += pace - previous - max_gap
+            previous = pace
+            delay = start + (pace - first - shift) / speed - clock()
             if delay > 0:
-                sleep(delay)
-        yield sample
+                sleep(min(delay, MAX_WAIT))
+        yield item  # type: ignore[misc]
+        item = ahead
+
+
+_END = object()
 
 
 class RecordingSource:

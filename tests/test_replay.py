@@ -52,6 +52,28 @@ def test_paced_uses_absolute_deadlines_so_overshoot_does_not_accumulate():
     assert all(s == pytest.approx(0.006) for s in fake.sleeps[1:])
 
 
+def test_paced_releases_a_time_stamped_far_ahead_with_the_next_item():
+    """One corrupt time far ahead of both neighbours (1e300 s: time.sleep raised
+    OverflowError on it) or a NaN is not waited for, and the items after it keep the
+    recorded pacing from where it was."""
+    fake = FakeClock()
+    times = [5.0, 5.1, 1e300, 5.3, math.nan, 5.4]
+    out = list(paced(_rows(times), 1.0, clock=fake.clock, sleep=fake.sleep))
+    assert len(out) == 6
+    assert fake.sleeps == pytest.approx([0.1, 0.2, 0.1])  # to 5.1, 5.3 (with 1e300), 5.4
+    assert fake.now - 100.0 == pytest.approx(0.4)
+
+
+def test_paced_does_not_let_a_step_back_undo_a_shortened_gap():
+    """A time far behind (a step back) is released at once and does not become the time
+    the next gap is measured from: with max_gap the items after it keep their pacing."""
+    fake = FakeClock()
+    times = [0.0, 0.1, -1e9, 0.2, 10.2, 10.3]
+    list(paced(_rows(times), 1.0, clock=fake.clock, sleep=fake.sleep, max_gap=1.0))
+    assert fake.now - 100.0 == pytest.approx(0.3 + 1.0)  # 10 s of pause shortened to 1 s
+    assert max(fake.sleeps) == pytest.approx(1.0)
+
+
 def test_paced_at_max_speed_never_sleeps():
     fake = FakeClock()
     assert len(list(paced(_rows([0, 1, 2]), math.inf, clock=fake.clock, sleep=fake.sleep))) == 3
