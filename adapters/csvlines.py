@@ -45,6 +45,7 @@ from adapters.framing import (
 )
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
+from mlsstream.sources import check_tracker_name
 
 CHECKSUM_MODES = ("auto", "required", "off")
 _ID = re.compile(r"[A-Za-z0-9_.:\-]{1,32}")
@@ -256,7 +257,7 @@ class CsvDecoder:
             )
         self.units = units
         self.checksum = checksum
-        self.tracker = tracker
+        self.tracker = check_tracker_name(tracker)
         self.max_abs_m = max_abs_m
         self._framer = LineFramer(max_line)
         self._times = TimeGate()

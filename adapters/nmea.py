@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from adapters.framing import Decoded, RecordError, TimeGate, parse_float, parse_int
 from mlsstream.errors import AdapterUnavailableError, ConfigError
 from mlsstream.sample import Sample
+from mlsstream.sources import check_tracker_name
 
 try:
     import pynmea2
@@ -296,7 +297,7 @@ class NmeaDecoder:
         if max_line < 16:
             raise ConfigError(f"max_line must be at least 16, got {max_line}")
         self.qualities = None if qualities is None else frozenset(qualities)
-        self.tracker = tracker
+        self.tracker = check_tracker_name(tracker)
         self.max_line = max_line
         self.enu = LocalENU(None if origin is None else _check_origin(origin))
         self._times = TimeGate(absolute=True)  # UTC: a receiver's clock never restarts

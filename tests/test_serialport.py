@@ -46,6 +46,9 @@ def test_split_rule_ours_out_pyserials_stay():
         ("loop://?protocol=polhemus&items=2,99", ["items", "99"]),
         ("loop://?protocol=mavlink&messages=HEARTBEAT", ["messages", "LOCAL_POSITION_NED"]),
         ("loop://?protocol=nmea&origin=1,2", ["origin", "lat,lon,height"]),
+        # a CSV sink would refuse every sample of such a tracker
+        ("loop://?protocol=csv&tracker=left,hand", ["tracker", "1 to 32 letters", "'left,hand'"]),
+        ("loop://?protocol=nmea&tracker=%2C%2C", ["tracker", "1 to 32 letters", "',,'"]),
         ("loop://?parity=X", ["parity"]),
         ("loop://?stopbits=3", ["stopbits"]),
         ("loop://?backoff=-1", ["backoff", "positive"]),
