@@ -140,6 +140,12 @@ def _is_name(field: str) -> bool:
     return False
 
 
+def _is_header(line: bytes) -> bool:
+    """A column line: 3 to 5 fields, each a name, and no ``*`` checksum."""
+    fields = line.decode("ascii").split(",")
+    return b"*" not in line and 3 <= len(fields) <= 5 and all(_is_name(f) for f in fields)
+
+
 def _split_checksum(line: bytes, mode: str) -> bytes:
     star = line.rfind(b"*")
     if star < 0:
@@ -200,7 +206,8 @@ def parse_csv_line(
         return None
     if not stripped.isascii():
         raise RecordError("not_ascii")
-    body = _split_checksum(stripped, checksum)
+    # a header line carries no checksum, even with checksum=required
+    body = stripped if _is_header(stripped) else _split_checksum(stripped, checksum)
     fields = body.decode("ascii").split(",")
     n = len(fields)
     if n not in (3, 4, 5):

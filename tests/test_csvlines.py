@@ -120,6 +120,16 @@ def test_one_header_before_the_data_then_a_line_of_names_is_counted():
     assert out.rejects == ["unexpected_header"]
 
 
+def test_with_checksums_required_the_header_is_still_skipped_without_a_count():
+    """A header line carries no checksum: with checksum=required it is skipped as with
+    auto (it was counted as missing_checksum), and a data line without one still is."""
+    dec = CsvDecoder(checksum="required")
+    data = b"t,x,y,z\r\n" + format_line(0.1, (1, 2, 3), checksum=True) + b"0.2,1,2,3\r\n"
+    out = dec.feed(data, 0.0)
+    assert [s.t for s in out.samples] == [0.1]
+    assert out.rejects == ["missing_checksum"]
+
+
 def test_host_time_when_the_line_has_none_and_times_stay_increasing():
     dec = CsvDecoder()
     out = dec.feed(b"1,2,3\n,4,5,6\n7,8,9\n", 100.0)
