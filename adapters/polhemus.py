@@ -639,6 +639,7 @@ class PolhemusDecoder:
             if not line.strip():
                 continue
             if len(line) > want:  # resynchronise: the record is the line's tail
+                out.rejects.append("garbage")  # what came before it (a record cut short)
                 line = line[-want:]
             try:
                 rec = self._parse(line)

@@ -251,7 +251,12 @@ def test_fastrak_ascii_faults_counted():
     assert [s.x for s in out.samples] == pytest.approx(
         [round(0.01 * k / 0.0254, 2) * 0.0254 for k in range(20)]
     )
-    assert Counter(out.rejects) == Counter(r for _, r in bad)
+    # the junk in front of record 10 is cut off and counted; so is a record that lost its
+    # CRLF in front of the next one (a line longer than a record)
+    assert Counter(out.rejects) == Counter(r for _, r in bad) + Counter(garbage=1)
+    joined = decode_all(PolhemusDecoder(variant="fastrak-ascii"), [recs[0][:-2] + recs[1]])
+    assert [s.tracker for s in joined.samples] == ["2"]
+    assert joined.rejects == ["garbage"]
 
 
 # --------------------------------------------------------------------------- fuzzing
