@@ -19,7 +19,8 @@ reader resynchronises on the next ``$``.  Other sentence types are counted as
 * Position: east, north, up in metres about the first good fix (or ``origin=lat,lon,h``),
   through :class:`adapters.geodesy.LocalENU` (pymap3d).
 * Time: the sentence's UTC time of day in seconds, unwrapped across midnight
-  (the first day is day 0).
+  (the first day is day 0): a fix is put on the day that brings it nearest the last fix's
+  time plus the host time since, so hours without a fix (a night indoors) keep the days.
 
 Other rejections: ``line_too_long``, ``truncated`` (a ``$`` inside a sentence),
 ``not_ascii``, ``bad_field`` (a field that is not a number, hemisphere or time as
@@ -306,7 +307,8 @@ class NmeaDecoder:
         self._garbage = False
         self._quiet = False  # skipping the rest of a rejected over-long sentence
         self._day = 0
-        self._last_tod: float | None = None
+        self._last_tod: float | None = None  # of the last fix taken, with its host time
+        self._last_host = 0.0
         self._with_sep: bool | None = None
 
     @classmethod
@@ -386,10 +388,15 @@ class NmeaDecoder:
         if self._with_sep is not None and has_sep != self._with_sep:
             raise RecordError("inconsistent_geoid_separation")
         day = self._day
-        if self._last_tod is not None and fix.time_of_day < self._last_tod - 43_200.0:
-            day += 1  # midnight passed
+        if self._last_tod is not None:
+            # the day whose time is nearest the last fix's plus the host time since: a
+            # midnight passed (within 12 h of the last fix when no host time has passed)
+            # or whole days without a fix (a receiver indoors overnight)
+            elapsed = max(0.0, t_read - self._last_host)
+            ahead = self._last_tod + elapsed - fix.time_of_day
+            day = max(day, self._day + round(ahead / 86_400.0))
         t = self._times.device(self.tracker, day * 86_400.0 + fix.time_of_day, t_host=t_read)
-        self._day, self._last_tod = day, fix.time_of_day
+        self._day, self._last_tod, self._last_host = day, fix.time_of_day, t_read
         self._with_sep = has_sep
         position = self.enu.to_enu(fix.lat_deg, fix.lon_deg, fix.height_m)
         return Sample(t, position, self.tracker)

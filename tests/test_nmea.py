@@ -214,6 +214,20 @@ def test_time_unwraps_across_midnight_and_quality_gate():
     assert out.rejects == ["quality_excluded"]
 
 
+def test_the_day_after_a_night_without_a_fix_is_counted_from_the_host_time():
+    """14 h without a fix (no-fix sentences only, from 18:00 to 08:00): the next fixes are
+    the next day's, found from the host time since the last fix; by the time of day alone
+    (a drop of more than 12 h) they were taken for the same day and all rejected."""
+    fix = lambda tod, q=1: format_gga(tod, 48.0, 11.0, 500.0, quality=q)
+    dec = NmeaDecoder()
+    assert len(dec.feed(fix(64800) + fix(64801), 0.0).samples) == 2
+    night = b"".join(fix((64802 + k) % 86400, 0) for k in range(0, 50400, 600))
+    assert set(dec.feed(night, 100.0).rejects) == {"no_fix"}
+    out = dec.feed(fix(28800) + fix(28801) + fix(43200), 50400.0)
+    assert out.rejects == []
+    assert [s.t for s in out.samples] == pytest.approx([115200.0, 115201.0, 129600.0])
+
+
 def test_mixing_sentences_with_and_without_separation_is_refused():
     dec = NmeaDecoder()
     out = dec.feed(
