@@ -101,16 +101,32 @@ def read_log(
     if not path.is_file():
         raise InputError("CAN log not found", source=str(path))
     name = path.name.lower().removesuffix(".gz")
-    reader_type = TEXT_READERS.get(Path(name).suffix)
+    suffix = Path(name).suffix
+    reader_type = TEXT_READERS.get(suffix)
     if reader_type is not None:
-        return _text_log(path, reader_type, reject)
-    try:
-        reader = can.LogReader(path)
-    except ImportError as err:
-        raise AdapterUnavailableError(f"reading {path.suffix} CAN logs", "mf4") from err
-    except ValueError as err:  # unknown suffix
-        raise InputError(f"unsupported CAN log format: {err}", source=str(path)) from err
-    return _drain(reader, path)
+        frames = _text_log(path, reader_type, reject)
+    else:
+        try:
+            reader = can.LogReader(path)
+        except ImportError as err:
+            raise AdapterUnavailableError(f"reading {path.suffix} CAN logs", "mf4") from err
+        except ValueError as err:  # unknown suffix
+            raise InputError(f"unsupported CAN log format: {err}", source=str(path)) from err
+        frames = _drain(reader, path)
+    return _as_recorded(frames) if suffix in COUNTED_FROM_ZERO else frames
+
+
+#: Formats whose channels python-can's reader counts from 0 (``int(recorded) - 1``): Vector's
+#: ASC and BLF number them from 1, as CANalyzer shows them and as ``channel=N`` means them.
+COUNTED_FROM_ZERO = (".asc", ".blf")
+
+
+def _as_recorded(frames: Iterator[can.Message]) -> Iterator[can.Message]:
+    """The frames with the channel numbers of the file (python-can's plus one)."""
+    for message in frames:
+        if isinstance(message.channel, int):
+            message.channel += 1
+        yield message
 
 
 #: What python-can's parsers raise on a malformed line or header (a bad number, a missing

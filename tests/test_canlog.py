@@ -192,6 +192,29 @@ def test_channel_filter_counts_other_buses(tmp_path, rng):
     assert source.stats.rejected == {"other_channel": 10}
 
 
+def _two_bus_log(tmp_path, suffix, rng):
+    """A log of frames on python-can's channels 0 and 1, as its writer stores them."""
+    bus1 = irregular_frames(rng, 6, channel=0)
+    bus2 = irregular_frames(np.random.default_rng(3), 6, channel=1)
+    return bus2, write_log(
+        tmp_path / f"two{suffix}", sorted(bus1 + bus2, key=lambda f: f.timestamp)
+    )
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_vector_logs_keep_the_channel_numbers_they_record(tmp_path, rng, suffix):
+    """Vector's ASC and BLF number channels from 1 (python-can's writer stores its channel
+    1 as 2, and its reader gives 1 back): channel=2 keeps the frames the file records on
+    channel 2, as CANalyzer shows them."""
+    bus2, path = _two_bus_log(tmp_path, suffix, rng)
+    assert b" 2  310 " in path.read_bytes() or suffix == ".blf"
+    source = open_url(f"log:{path}?raw=int16mm&speed=0&channel=2")
+    times = [s.t for s in source]
+    expected = [f.timestamp for f in bus2]
+    assert np.diff(times) == pytest.approx(np.diff(expected), abs=2e-6)  # bus 2's intervals
+    assert source.stats.rejected == {"other_channel": 6}
+
+
 #: Per text format: how to spoil one frame's line so that python-can's parser fails on it.
 SPOIL = {
     ".log": lambda line: line.replace(b"#", b"#zz", 1),
