@@ -471,6 +471,17 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
             },
         )
         part["axes"].append(AxisSignal(axis, signal.name, scale))
+    for fid, extended, mux in parts:
+        muxed = [p for (f, e, m), p in parts.items() if (f, e) == (fid, extended) and m is not None]
+        if mux is None and muxed:  # every frame would feed the plain part, none the others
+            plain = parts[(fid, extended, None)]
+            raise ConfigError(
+                f"can.map: message {plain['message'].name!r} has axes "
+                f"{', '.join(a.axis for a in plain['axes'])} on plain signals and "
+                f"{', '.join(a.axis for q in muxed for a in q['axes'])} behind its multiplexer; "
+                "a frame feeds one part of a sample, so map all of its axes behind the "
+                "multiplexer or none"
+            )
 
     def parts_of(message: Message, signal: Any, where: str) -> list[dict[str, Any]]:
         hits = [

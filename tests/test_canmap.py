@@ -79,6 +79,29 @@ def test_mux_value_taken_from_dbc_when_omitted(tmp_path):
     assert sorted(p.mux for p in mapping.parts) == [0, 1, 2]  # z gave no mux: DBC says m2
 
 
+MIXED_MUX_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: TRK HOST
+BO_ 800 POS: 8 TRK
+ SG_ Sel M : 0|8@1+ (1,0) [0|1] "" HOST
+ SG_ X : 8|16@1- (0.001,0) [-32.768|32.767] "m" HOST
+ SG_ Y m0 : 24|16@1- (0.001,0) [-32.768|32.767] "m" HOST
+ SG_ Z m1 : 24|16@1- (0.001,0) [-32.768|32.767] "m" HOST
+"""
+
+
+def test_axes_on_plain_and_multiplexed_signals_of_one_message_are_refused(tmp_path):
+    """x on a plain signal, y and z behind the multiplexer of the same message: every frame
+    would feed the plain part and no sample would ever complete (all `incomplete`), so the
+    mapping is refused at load, naming the message and the axes."""
+    dbc = tmp_path / "mixed.dbc"
+    dbc.write_text(MIXED_MUX_DBC)
+    cfg = {a: {"message": "POS", "signal": a.upper()} for a in "xyz"}
+    with pytest.raises(ConfigError, match=r"'POS' has axes x on plain signals and y, z behind"):
+        mapping_from_dict(cfg, load_dbc(dbc))
+
+
 def test_encoded_bytes_match_protocols_doc(tmp_path):
     """The byte examples of protocols.md 4.11, through our encoder."""
     dbc, _toml = write_tracker_files(tmp_path, "split")
