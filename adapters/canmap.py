@@ -50,6 +50,15 @@ its DBC signal: ``axis value = physical DBC value * scale * scale_to_m``, where
 
 ``lat`` and ``lon`` are degrees times ``scale``; their unit is not checked.
 
+The device ``timestamp`` is converted to seconds the same way, by its signal's unit: ``s``,
+``ms``, ``us`` (or ``µs``) and ``ns`` give the factor, and a given ``scale`` must agree with it;
+without a unit ``scale`` (default 1) is seconds per DBC unit; any other unit needs ``scale``.
+An unsigned integer timestamp wraps (a 32-bit microsecond counter every 4295 s): a time that
+falls back by about the counter's period, as the frames' own times (the bus's receive times,
+or a log's recorded ones) since the last timestamp say, is unwrapped; one that falls back
+otherwise is a restarted device clock, re-based as the serial adapters do
+(:class:`adapters.framing.TimeGate`; one sample lost).
+
 Assembly
 --------
 Each mapped (message, multiplexer value) is a *part*.  A sample is emitted once every part has
@@ -82,7 +91,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from adapters.framing import UNITS_TO_M, RecordError, TimeGate, check_position
+from adapters.framing import CLOCK_RESTART_S, UNITS_TO_M, RecordError, TimeGate, check_position
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Sample
 from mlsstream.sources import SourceStats
@@ -204,6 +213,8 @@ class Part:
     valid: tuple[str, ...] = ()
     timestamp: str | None = None
     timestamp_scale: float = 1.0
+    #: Seconds after which the timestamp signal wraps (an unsigned integer counter), 0: never.
+    timestamp_period: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -389,6 +400,29 @@ def _metres_per_unit(
     return factor
 
 
+#: Seconds per DBC time unit (lower case).
+TIME_UNITS: dict[str, float] = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "ns": 1e-9}
+
+
+def _seconds_per_unit(signal: Any, scale: float | None, where: str) -> float:
+    """The factor from the timestamp signal's physical value to seconds (module docs, Units)."""
+    unit = (signal.unit or "").strip()
+    per_unit = TIME_UNITS.get(unit.lower())
+    if per_unit is not None:
+        if scale is not None and not math.isclose(scale, per_unit, rel_tol=1e-9):
+            raise ConfigError(
+                f"{where}.scale = {scale:g} s per unit contradicts the DBC unit {unit!r} of "
+                f"signal {signal.name!r} ({per_unit:g} s); leave it out to use the DBC unit"
+            )
+        return per_unit
+    if unit and scale is None:
+        raise ConfigError(
+            f"{where}: signal {signal.name!r} has the DBC unit {unit!r}, not a time unit "
+            f"({', '.join(TIME_UNITS)}); set {where}.scale to its seconds per unit"
+        )
+    return 1.0 if scale is None else scale
+
+
 def _ref_list(value: object) -> list[object]:
     return list(value) if isinstance(value, list) else [value]
 
@@ -510,9 +544,15 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
             p["valid"].append(signal.name)
     if "timestamp" in cfg:
         message, signal, table = _ref(db, cfg["timestamp"], "can.map.timestamp")
-        ts_scale = _number(table.get("scale", 1.0), "can.map.timestamp.scale", positive=True)
+        given = table.get("scale")
+        if given is not None:
+            given = _number(given, "can.map.timestamp.scale", positive=True)
+        ts_scale = _seconds_per_unit(signal, given, "can.map.timestamp")
+        wraps = not signal.is_float and not signal.is_signed
+        period = 2.0**signal.length * abs(signal.scale) * ts_scale if wraps else 0.0
         for p in parts_of(message, signal, "can.map.timestamp"):
             p["timestamp"], p["timestamp_scale"] = signal.name, ts_scale
+            p["timestamp_period"] = period
 
     origin = cfg.get("origin")
     if origin is not None:
@@ -543,6 +583,7 @@ def mapping_from_dict(cfg: Mapping[str, Any], db: Database, *, description: str 
             valid=tuple(p["valid"]),
             timestamp=p["timestamp"],
             timestamp_scale=p["timestamp_scale"],
+            timestamp_period=p.get("timestamp_period", 0.0),
         )
         for p in parts.values()
     )
@@ -761,7 +802,10 @@ class SampleAssembler:
         self._pending: _Pending | None = None
         self._last_counter: int | None = None
         self._uncounted = 0  # samples without a counter value since the last one with
-        self._times = TimeGate()
+        # a device clock may restart (the device rebooted): re-based as the serial adapters'
+        timed = any(part.timestamp is not None for part in mapping.parts)
+        self._times = TimeGate(restart_after=CLOCK_RESTART_S if timed else None)
+        self._clock_last: tuple[float, float] | None = None  # device time, its frame's time
         self._enu = None
         if mapping.geodetic:
             from adapters.geodesy import LocalENU
@@ -875,11 +919,29 @@ class SampleAssembler:
         if counter is not None:
             pend.counter, pend.counter_modulo = counter, part.counter_modulo
         if part.timestamp is not None:
-            pend.device_t = float(values[part.timestamp]) * part.timestamp_scale
+            pend.device_t = self._unwrapped(part, float(values[part.timestamp]), t)
         if len(pend.parts) < self._n_parts:
             return None
         self._pending = None
         return self._emit(pend)
+
+    def _unwrapped(self, part: Part, value: float, t_frame: float) -> float:
+        """The device time in seconds, with the wraps of its counter added: as many periods
+        as bring it to the last device time plus the frame time since, when they do to
+        within 1 % and 0.1 s (without frame times, to within half a period)."""
+        seconds = value * part.timestamp_scale
+        period, last = part.timestamp_period, self._clock_last
+        if period > 0.0 and last is not None and math.isfinite(seconds):
+            elapsed = t_frame - last[1] if math.isfinite(t_frame - last[1]) else 0.0
+            expected = last[0] + max(0.0, elapsed)
+            wraps = max(0, round((expected - seconds) / period))
+            if wraps and (
+                elapsed <= 0.0 or abs(seconds + wraps * period - expected) <= 0.01 * elapsed + 0.1
+            ):
+                seconds += wraps * period
+        if math.isfinite(seconds):
+            self._clock_last = (seconds, t_frame)
+        return seconds
 
     def _emit(self, pend: _Pending) -> Sample | None:
         t = pend.t if pend.device_t is None else pend.device_t
@@ -887,7 +949,7 @@ class SampleAssembler:
         v = pend.values
         try:
             self._check_range(v)
-            t = self._times.device(self.mapping.tracker, t)
+            t = self._times.device(self.mapping.tracker, t, t_host=pend.t)
         except RecordError as rej:  # out_of_range, non_finite or non_increasing_time
             self.samples.reject(rej.reason)
             return None

@@ -102,6 +102,61 @@ def test_axes_on_plain_and_multiplexed_signals_of_one_message_are_refused(tmp_pa
         mapping_from_dict(cfg, load_dbc(dbc))
 
 
+def _fd_mapping(tmp_path, **timestamp):
+    dbc, _toml = write_tracker_files(tmp_path, "fd")
+    cfg = {a: {"message": "TRK_POS_FD", "signal": a.upper()} for a in "xyz"}
+    cfg["timestamp"] = {"message": "TRK_POS_FD", "signal": "TimeUs", **timestamp}
+    return mapping_from_dict(cfg, load_dbc(dbc))
+
+
+def _fd_frame(us, t_frame):
+    return can.Message(
+        arbitration_id=787, is_extended_id=False, is_fd=True, timestamp=t_frame,
+        data=struct.pack("<fffI", 0.1, 0.2, 1.0, us % 2**32),
+    )  # fmt: skip
+
+
+def test_the_timestamp_signal_is_converted_by_its_dbc_unit(tmp_path):
+    """TimeUs is in "us": without a scale the device times are seconds (they were taken
+    as seconds a million times too large), a scale that contradicts the unit is refused."""
+    mapping = _fd_mapping(tmp_path)
+    assert mapping.parts[0].timestamp_scale == 1e-6
+    asm = SampleAssembler(mapping)
+    times = [asm.feed(_fd_frame(us, 0.0)).t for us in (1_000_000, 1_010_000, 1_020_000)]
+    assert times == pytest.approx([1.0, 1.01, 1.02])
+    assert _fd_mapping(tmp_path, scale=1e-6).parts[0].timestamp_scale == 1e-6
+    with pytest.raises(ConfigError, match=r"timestamp\.scale = 0\.001 s per unit contradicts"):
+        _fd_mapping(tmp_path, scale=1e-3)
+
+
+@pytest.mark.parametrize("frame_times", [True, False])
+def test_a_wrapping_microsecond_counter_keeps_the_times_increasing(tmp_path, frame_times):
+    """The uint32 microsecond counter wraps after 4294.967 s (71.6 min of device uptime):
+    the times run on across the wrap, judged by the frames' times when they have them,
+    else by the fall of about a period; every later sample was non_increasing_time."""
+    asm = SampleAssembler(_fd_mapping(tmp_path))
+    start = 2**32 - 100_000
+    out = [
+        asm.feed(_fd_frame(start + i * 10_000, 1000.0 + 0.01 * i if frame_times else 0.0))
+        for i in range(20)
+    ]
+    assert [s.t for s in out] == pytest.approx([(start + i * 10_000) * 1e-6 for i in range(20)])
+    assert asm.samples.rejected == {}
+
+
+def test_a_rebooted_device_clock_is_rebased_not_taken_for_a_wrap(tmp_path):
+    """At 3000 s of uptime (past half the counter's period) the device reboots and its clock
+    starts again 5 s later: the frames' times say it is no wrap; one sample is lost and the
+    next ones follow the last by the time the device was away, as with the serial trackers."""
+    asm = SampleAssembler(_fd_mapping(tmp_path))
+    before = [asm.feed(_fd_frame(3_000_000_000 + i * 10_000, 50.0 + 0.01 * i)) for i in range(3)]
+    after = [asm.feed(_fd_frame(500_000 + i * 10_000, 55.02 + 0.01 * i)) for i in range(4)]
+    assert [s.t for s in before] == pytest.approx([3000.0, 3000.01, 3000.02])
+    assert after[0] is None
+    assert [s.t for s in after[1:]] == pytest.approx([3005.03, 3005.04, 3005.05], abs=1e-6)
+    assert asm.samples.rejected == {"non_increasing_time": 1}
+
+
 def test_encoded_bytes_match_protocols_doc(tmp_path):
     """The byte examples of protocols.md 4.11, through our encoder."""
     dbc, _toml = write_tracker_files(tmp_path, "split")
