@@ -43,7 +43,8 @@ Formats (picked by ``format=`` or by the file name's ending):
 Readers never raise on a bad row: each is counted under a reason in the
 :class:`mlsstream.sources.SourceStats` passed in and skipped (``not_utf8``,
 ``not_csv`` (a row the CSV parser refuses, e.g. a field over 128 KiB), ``field_count``,
-``not_a_number``, ``not_finite``, ``time_not_increasing``).
+``not_a_number``, ``not_finite``, ``time_not_increasing``, ``bad_flags`` (a ``flags`` value
+that is negative or has bits no :class:`mlsstream.sample.Flag` has)).
 A text row holding bytes that are not UTF-8 is ``not_utf8``; the rows around
 it are read as usual.  A file that cannot be used at all (missing columns, a
 header row that is not UTF-8, unreadable) raises
@@ -130,6 +131,18 @@ def _pick(names: Sequence[str], wanted: Sequence[str]) -> int | None:
     return None
 
 
+#: Every flag bit mlsstream writes; a ``flags`` value with others is not one of its files.
+_ALL_FLAGS = sum(int(f) for f in Flag)
+
+
+def _flags(field: str) -> Flag | None:
+    """A ``flags`` field as written by mlsstream, or None when it is not a valid set of
+    flags (negative, or with unknown bits: ``-3`` read as ``Flag(-3)`` set MISSING and
+    turned a measured row into a gap).  Raises ValueError when it is not an integer."""
+    value = int(field)
+    return Flag(value) if value >= 0 and not value & ~_ALL_FLAGS else None
+
+
 def iter_csv(
     path: str | os.PathLike[str],
     *,
@@ -187,6 +200,8 @@ def iter_csv(
         if not ipos or (position_columns and len(ipos) != len(wanted)):
             raise InputError(f"no position columns {wanted} in header {header}", source=source)
         iid = _pick(names, [id_column.lower()] if id_column else ID_NAMES)
+        if id_column and iid is None:  # else every tracker's rows would be merged into one
+            raise InputError(f"no id column {id_column!r} in header {header}", source=source)
         iflags = _pick(names, ("flags",))
         width = len(names)
         monotonic = _Monotonic()
@@ -200,9 +215,12 @@ def iter_csv(
             try:
                 t = float(row[it])
                 coords = [float(row[i]) if row[i].strip() else NAN for i in ipos]
-                flags = Flag(int(row[iflags])) if iflags is not None else Flag(0)
+                flags = _flags(row[iflags]) if iflags is not None else Flag(0)
             except ValueError:
                 stats.reject("not_a_number")
+                continue
+            if flags is None:
+                stats.reject("bad_flags")
                 continue
             coords += [0.0] * (3 - len(coords))
             if not math.isfinite(t) or any(math.isinf(c) for c in coords):

@@ -80,6 +80,21 @@ def test_csv_bad_rows_are_counted_by_reason_and_skipped(tmp_path):
     assert stats.received == stats.good + sum(stats.rejected.values()) == 7
 
 
+def test_csv_flags_that_are_not_a_set_of_flags_are_counted_not_taken(tmp_path):
+    """A ``flags`` value that is negative or has bits mlsstream never writes is a bad row:
+    ``-3`` read as Flag(-3) set MISSING and turned a measured row into a gap."""
+    path = tmp_path / "flags.csv"
+    path.write_text(
+        "t,x,y,z,id,flags\n0.0,1,2,3,a,0\n0.1,1,2,3,a,-3\n0.2,1,2,3,a,99999\n0.3,1,2,3,a,66\n"
+    )
+    stats = SourceStats()
+    samples = read_recording(path, stats=stats)
+    assert [(s.t, s.flags) for s in samples] == [
+        (0.0, Flag(0)), (0.3, Flag.OUTLIER | Flag.SEGMENT_START)
+    ]
+    assert stats.rejected == {"bad_flags": 2}
+
+
 def test_csv_rows_that_are_not_utf8_are_counted_and_the_others_read_exactly(tmp_path):
     path = tmp_path / "latin1.csv"
     path.write_bytes(
@@ -136,6 +151,10 @@ def test_csv_missing_columns_is_one_input_error(tmp_path):
         read_recording(tmp_path / "absent.csv")
     with pytest.raises(ConfigError, match="must end in"):
         read_recording(tmp_path / "x.bin")
+    two = tmp_path / "two.csv"
+    two.write_text("t,x,y,z,hand\n0.0,1,2,3,left\n0.0,1,2,3,right\n")
+    with pytest.raises(InputError, match="no id column 'side'"):  # else both hands merged
+        read_recording(two, id_column="side")
 
 
 def test_tum_round_trip_and_reads_shared_file(tmp_path, rng, shared_data):
