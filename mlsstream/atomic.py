@@ -5,7 +5,8 @@ half-written one.  The one place of the project that does this:
 :func:`atomic_path` for code that writes a path itself (or hands it to a
 library), :func:`atomic_text_writer` for a text stream, :func:`temp_beside`
 and :func:`commit_temp` for writers that stay open (sinks, capture writers),
-and :func:`replace_symlink` for a link that must never be missing.
+and :func:`replace_symlink` for a link that must never be missing;
+:func:`check_target` refuses a path none of them could write, before the work.
 
 Files get the mode a plain ``open(path, "w")`` would give them (or keep the
 mode of the file they replace), not the private 0600 of a temporary file.
@@ -20,6 +21,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TextIO
 
+from mlsstream.errors import ConfigError
+
 
 def _new_file_mode(target: Path) -> int:
     """The mode a plain ``open(target, "w")`` would give (mkstemp makes files 0600)."""
@@ -29,6 +32,28 @@ def _new_file_mode(target: Path) -> int:
         umask = os.umask(0)
         os.umask(umask)
         return 0o666 & ~umask
+
+
+def check_target(path: str | os.PathLike[str], name: str) -> None:
+    """Refuse an output path that cannot be written, before any work is done.
+
+    Parameters
+    ----------
+    path : path-like
+        The file to be written (it may exist: it will be replaced).
+    name : str
+        How the user gave it (``-o``, ``--sink csv:``), for the message.
+
+    Raises
+    ------
+    ConfigError
+        ``path`` is a folder, or its folder does not exist.
+    """
+    target = Path(path)
+    if target.is_dir():
+        raise ConfigError(f"{name} {str(path)!r} is a folder, not a file")
+    if not target.parent.is_dir():
+        raise ConfigError(f"{name} {str(path)!r}: the folder {str(target.parent)!r} does not exist")
 
 
 def temp_beside(path: str | os.PathLike[str]) -> Path:

@@ -85,6 +85,23 @@ INTERVAL_HISTORY = 8
 LAG_TOLERANCE = 0.25
 
 
+#: The smallest bandwidth accepted, metres: a nanometre.  Far below any tracker's noise; a
+#: smaller one underflowed ``2 s**2`` to zero (1e-200 m gave a ZeroDivisionError).
+SMALLEST_BANDWIDTH = 1e-9
+#: The largest ring buffer accepted, samples per tracker (about 120 MB of state each).
+MAX_CAPACITY = 1_000_000
+
+
+def check_bandwidth(value: object, name: str = "bandwidth") -> float:
+    """``value`` as a bandwidth in metres, or a ConfigError naming ``name`` and the rule."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and value >= SMALLEST_BANDWIDTH):  # type: ignore[arg-type]
+        raise ConfigError(
+            f"{name} must be a number of metres >= {SMALLEST_BANDWIDTH:g}, got {value!r}"
+        )
+    return float(value)  # type: ignore[arg-type]
+
+
 def auto_limits(
     max_time_scale: float | None,
     max_gap: float | None,
@@ -188,7 +205,9 @@ class SmootherConfig:
                 f"min_time_scale ({self.min_time_scale}) must not exceed "
                 f"max_time_scale ({self.max_time_scale})"
             )
-        for name, unit in (("bandwidth", "metres"), ("time_scale", "seconds"), ("noise", "metres")):
+        if self.bandwidth is not None:
+            check_bandwidth(self.bandwidth)
+        for name, unit in (("time_scale", "seconds"), ("noise", "metres")):
             if getattr(self, name) is not None:
                 _positive(name, getattr(self, name), unit)
         if not (isinstance(self.lag, int | float) and math.isfinite(self.lag) and self.lag >= 0.0):
@@ -203,9 +222,14 @@ class SmootherConfig:
                 raise ConfigError(
                     f"{name} must be a whole number from 0 to {MAX_DEGREE}, got {v!r}"
                 )
-        if not isinstance(self.capacity, int) or self.capacity < 4:
+        if (
+            not isinstance(self.capacity, int)
+            or isinstance(self.capacity, bool)
+            or not 4 <= self.capacity <= MAX_CAPACITY
+        ):
             raise ConfigError(
-                f"capacity must be a whole number of samples >= 4, got {self.capacity!r}"
+                f"capacity must be a whole number of samples from 4 to {MAX_CAPACITY:,}, "
+                f"got {self.capacity!r}"
             )
 
     @property

@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
+from mlsstream.config import check_bandwidth
 from mlsstream.errors import ConfigError
 from mlsstream.mls import Solver, project
 from mlsstream.sample import Flag, FloatArray
@@ -109,10 +110,7 @@ def resolve_bandwidth(bandwidth: float | str, spacing: float) -> float:
                 f"bandwidth must be metres (e.g. 0.01) or a multiple of the "
                 f"median spacing (e.g. 4.5x), got {bandwidth!r}"
             ) from None
-    value = float(bandwidth)
-    if not (value > 0.0 and np.isfinite(value)):
-        raise ConfigError(f"bandwidth must be a positive number of metres, got {bandwidth!r}")
-    return value
+    return check_bandwidth(float(bandwidth))
 
 
 def _chain_neighbours(p: FloatArray, i: int, lo: int, hi: int, radius: float) -> npt.NDArray:

@@ -55,6 +55,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import minimize
 
+from mlsstream.config import check_bandwidth
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, FloatArray
 
@@ -414,9 +415,7 @@ def project(
     """
     p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     r = np.asarray(query, dtype=np.float64).reshape(3)
-    s = float(bandwidth)
-    if not s > 0.0 or not np.isfinite(s):
-        raise ConfigError(f"bandwidth must be a positive number of metres, got {bandwidth!r}")
+    s = check_bandwidth(bandwidth)
     if degree < 0 or time_degree < 0:
         raise ConfigError(f"degree and time_degree must be >= 0, got {degree}, {time_degree}")
     if solver not in ("fast", "powell"):

@@ -124,8 +124,13 @@ def test_bad_input_gets_one_line_naming_file_and_line_and_exit_2(
 @pytest.mark.parametrize(
     ("with_t", "flag", "value", "message"),
     [
-        (True, "--bandwidth", "0", "bandwidth must be a positive"),
-        (False, "--bandwidth", "0", "bandwidth must be a positive"),
+        (True, "--bandwidth", "0", "bandwidth must be a number of metres >= 1e-09"),
+        (False, "--bandwidth", "0", "bandwidth must be a number of metres >= 1e-09"),
+        # 2 s**2 underflowed to 0: a ZeroDivisionError (timed), LinAlgError (geometric)
+        (True, "--bandwidth", "1e-200", "bandwidth must be a number of metres >= 1e-09"),
+        (False, "--bandwidth", "1e-200", "bandwidth must be a number of metres >= 1e-09"),
+        (True, "--capacity", "100000000000000000000", "capacity must be a whole number"),
+        (True, "-o", "/nonexistent/out.csv", "the folder '/nonexistent' does not exist"),
         (False, "--bandwidth", "-3x", "bandwidth"),
         (True, "--bandwidth", "3x", "--bandwidth must be metres for timed smoothing"),
         (True, "--lag", "-1", "lag must be"),
@@ -195,3 +200,19 @@ def test_a_first_compile_is_announced_on_stderr_and_only_then(tmp_path, capsys, 
     code, _, err = run_cli(capsys, "smooth", src, "-o", str(tmp_path / "out.csv"))
     assert code == 0
     assert ("compiling the numeric kernel" in err) is not cached
+
+
+def test_a_bandwidth_from_the_config_file_serves_geometric_smoothing_as_the_flag_does(
+    tmp_path, capsys
+):
+    """``bandwidth`` in ``--config``'s [smoother] table means what ``--bandwidth`` means
+    for a file without a t column (it was refused: "--bandwidth need a t column")."""
+    src = circle_csv(tmp_path / "in.csv")
+    config = tmp_path / "bw.toml"
+    config.write_text("[smoother]\nbandwidth = 0.3\n")
+    by_flag, by_file = tmp_path / "flag.csv", tmp_path / "file.csv"
+    assert run_cli(capsys, "smooth", src, "-o", str(by_flag), "--bandwidth", "0.3")[0] == 0
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(by_file), "--config", str(config))
+    assert code == 0, err
+    assert "with bandwidth 0.3 m" in err
+    assert by_file.read_text() == by_flag.read_text()

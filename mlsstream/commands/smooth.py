@@ -14,6 +14,7 @@ import sys
 
 import numpy as np
 
+from mlsstream.atomic import check_target
 from mlsstream.commands.options import add_smoother_arguments, positive_int, smoother_params
 from mlsstream.config import MODES, SmootherConfig
 from mlsstream.csvio import PathTable, read_path_csv, write_path_csv
@@ -44,12 +45,15 @@ def _flags_column(flags: np.ndarray) -> dict[str, list[int]]:
 
 def _run_geometric(args: argparse.Namespace, table: PathTable, params: dict) -> int:
     degree = params.pop("degree", 2)
+    bandwidth = params.pop("bandwidth", "4.5x")  # from --config: the flag's meaning
+    if args.bandwidth is not None:
+        bandwidth = args.bandwidth
     if params:
         names = ", ".join("--" + k.replace("_", "-") for k in params)
         raise ConfigError(f"{names} need a t column (timed smoothing); this file has none")
     result = smooth(
         table.points,
-        bandwidth=args.bandwidth if args.bandwidth is not None else "4.5x",
+        bandwidth=bandwidth,
         degree=degree,
         ordered=not args.unordered,
         closed=args.closed,
@@ -160,6 +164,7 @@ def _limits_text(lim: dict | None) -> str:
 def run(args: argparse.Namespace) -> int:
     """Execute ``mlsstream smooth``."""
     params = smoother_params(args, skip=("bandwidth",))
+    check_target(args.output, "-o")  # before the smoothing, not after it
     table = read_path_csv(args.input)
     finite = int(np.count_nonzero(np.isfinite(table.points).all(axis=1)))
     if finite < 2:
