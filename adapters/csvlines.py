@@ -18,9 +18,16 @@ Wire format, one ASCII line per sample, ``\\n`` or ``\\r\\n`` terminated::
   status text such as ``ERR,NO,FIX``) is counted as ``unexpected_header``.  ``nan``
   and ``inf`` are numbers: a line of them is data, rejected as ``non_finite``.
 
+* The first data line of each connection is held until the next line of its tracker: the
+  port may have opened while a line was on the wire, and a line's tail looks like a line
+  (``56789,0.1,0.2,0.3`` from ``123.456789,0.1,0.2,0.3``).  It is a ``cut_line`` when the
+  next line's time does not follow it, or follows the tracker's last time from before a
+  reconnection while it does not, or when it has no time of its own (``x,y,z``) and the
+  next one has.  So a connection's first sample comes one line late.
+
 Rejected (and counted) lines: ``line_too_long``, ``not_ascii``, ``bad_field_count``,
 ``not_numeric``, ``non_finite``, ``out_of_range``, ``bad_id``, ``bad_checksum``,
-``missing_checksum`` (with ``checksum=required``), ``unexpected_header``,
+``missing_checksum`` (with ``checksum=required``), ``unexpected_header``, ``cut_line``,
 ``non_increasing_time`` (per tracker, device times only).
 
 Extra: none beyond ``serial`` for the port; the decoder itself is pure Python.
@@ -269,6 +276,9 @@ class CsvDecoder:
         self._framer = LineFramer(max_line)
         self._times = TimeGate()
         self._header_expected = True  # until the header or the first data line of a connection
+        # the first data line of a connection, held until the next one vouches for it
+        self._first = True
+        self._held: tuple[CsvRecord, bytes, float] | None = None
 
     OPTIONS = ("units", "checksum", "tracker", "max_line", "max_abs_m")
 
@@ -286,7 +296,14 @@ class CsvDecoder:
         return cls(**kw)
 
     def feed(self, data: bytes, t_read: float) -> Decoded:
-        """Consume bytes received at host time ``t_read``; return samples and rejections."""
+        """Consume bytes received at host time ``t_read``; return samples and rejections.
+
+        The first data line of a connection is held until the next one: the port may
+        have opened in the middle of a line, and a line's tail can look like a whole line
+        (``56789,0.1,0.2,0.3`` from ``123.456789,0.1,0.2,0.3``, or an ``x,y,z`` line from
+        a cut ``t``), whose time would then hold back every later line as
+        ``non_increasing_time`` (see :meth:`_cut`).
+        """
         lines, rejects = self._framer.push(data)
         out = Decoded(rejects=rejects)
         for line in lines:
@@ -298,29 +315,68 @@ class CsvDecoder:
                     max_abs_m=self.max_abs_m,
                     skip_header=False,
                 )
-                if rec is None:
-                    continue
-                self._header_expected = False
-                tracker = rec.tracker or self.tracker
-                if rec.t is None:
-                    t = self._times.host(tracker, t_read)
-                else:
-                    t = self._times.device(tracker, rec.t, t_host=t_read)
             except RecordError as rej:
                 if rej.reason == "unexpected_header" and self._header_expected:
                     self._header_expected = False  # the one header line of this connection
                 else:
                     out.rejects.append(rej.reason)
                 continue
-            out.samples.append(Sample(t, rec.position, tracker))
+            if rec is None:
+                continue
+            self._header_expected = False
+            if self._first:
+                self._first = False
+                self._held = (rec, line, t_read)
+                continue
+            if self._held is not None:
+                held, held_line, held_read = self._held
+                self._held = None
+                if self._cut(held, held_line, rec):
+                    out.rejects.append("cut_line")
+                else:
+                    self._take(held, held_read, out)
+            self._take(rec, t_read, out)
         return out
 
+    def _cut(self, first: CsvRecord, line: bytes, second: CsvRecord) -> bool:
+        """Whether the first data line of a connection is the tail of a cut line, judged
+        by the next one of its tracker: a time the next does not follow (it is later, or
+        before the tracker's last time while the next one follows that), or no time of its
+        own (three fields: ``x,y,z``) before a line with one."""
+        tracker = first.tracker or self.tracker
+        if (second.tracker or self.tracker) != tracker or second.t is None:
+            return False
+        if first.t is None:
+            return line.count(b",") == 2  # an empty t field (",x,y,z") is the device's own
+        last = self._times.last_device(tracker)
+        return second.t <= first.t or (last is not None and first.t <= last < second.t)
+
+    def _take(self, rec: CsvRecord, t_read: float, out: Decoded) -> None:
+        """Pass a record through the time gate into ``out`` (or its rejection)."""
+        tracker = rec.tracker or self.tracker
+        try:
+            if rec.t is None:
+                t = self._times.host(tracker, t_read)
+            else:
+                t = self._times.device(tracker, rec.t, t_host=t_read)
+        except RecordError as rej:
+            out.rejects.append(rej.reason)
+            return
+        out.samples.append(Sample(t, rec.position, tracker))
+
     def flush(self, t_read: float) -> Decoded:
-        """Drop a partial line (after a disconnect), expect a header line again and restart
-        the time gate (the device may have been reset)."""
+        """Drop a partial line (after a disconnect), give a held first line (nothing came to
+        contradict it), expect a header line again and restart the time gate (the device
+        may have been reset)."""
+        out = Decoded(rejects=self._framer.reset())
+        if self._held is not None:
+            held, _line, held_read = self._held
+            self._held = None
+            self._take(held, held_read, out)
         self._header_expected = True
+        self._first = True
         self._times.restart()
-        return Decoded(rejects=self._framer.reset())
+        return out
 
     def setup_commands(self) -> list[bytes]:
         """CSV devices need no set-up."""

@@ -306,6 +306,10 @@ class TimeGate:
             self._host[tracker] = t_host
         return out
 
+    def last_device(self, tracker: str) -> float | None:
+        """The device time of the tracker's last accepted sample (None: none yet)."""
+        return self._device.get(tracker)
+
     def _restarted(self, tracker: str, t: float, t_host: float | None) -> bool:
         """Whether the non-increasing device time ``t`` starts a new clock segment."""
         if tracker in self._fresh:

@@ -268,7 +268,7 @@ class SerialSource:
     Examples
     --------
     >>> src = SerialSource("loop://", "csv")
-    >>> src.write(b"0.5,1,2,3\\n")
+    >>> src.write(b"0.5,1,2,3\\n0.6,1,2,3\\n")  # a CSV connection's first line waits for the next
     >>> next(iter(src))
     Sample(t=0.5, position=(1.0, 2.0, 3.0), tracker='0', flags=<Flag: 0>)
     >>> src.close()

@@ -119,6 +119,7 @@ def test_registry_opens_a_loop_url():
         assert isinstance(src.decoder, CsvDecoder)
         assert src.decoder.scale == 0.001
         src.write(format_line(0.5, (0.001, 0.002, 0.003), units="mm"))
+        src.write(format_line(0.6, (0.001, 0.002, 0.003), units="mm"))  # vouches for the first
         sample = next(iter(src))
         assert sample.position == pytest.approx((0.001, 0.002, 0.003))
     finally:
@@ -258,7 +259,7 @@ def test_close_from_another_thread_stops_iteration(tmp_path):
     src = SerialSource(dev.path, "csv", on_open=dev.mark_host_ready)
     col = Collector(src)
     dev.wait_host_ready()
-    dev.write(format_line(1.0, (1, 2, 3)))
+    dev.write(format_line(1.0, (1, 2, 3)) + format_line(1.1, (1, 2, 3)))
     assert col.wait_count(1)
     assert col.stop() == col.items
     assert not src.is_open
@@ -268,7 +269,7 @@ def test_close_from_another_thread_stops_iteration(tmp_path):
 def test_one_consumer_at_a_time():
     src = SerialSource("loop://", "csv")
     first = iter(src)
-    src.write(b"1,2,3\n")
+    src.write(b"1,2,3\n4,5,6\n")
     next(first)
     with pytest.raises(RuntimeError, match="one consumer"):
         next(iter(src))
