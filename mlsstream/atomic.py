@@ -5,7 +5,8 @@ half-written one.  The one place of the project that does this:
 :func:`atomic_path` for code that writes a path itself (or hands it to a
 library), :func:`atomic_text_writer` for a text stream, :func:`temp_beside`
 and :func:`commit_temp` for writers that stay open (sinks, capture writers),
-and :func:`replace_symlink` for a link that must never be missing;
+:func:`commit_temp_new` for a file that must not replace anything, and
+:func:`replace_symlink` for a link that must never be missing;
 :func:`check_target` refuses a path none of them could write, before the work.
 
 Files get the mode a plain ``open(path, "w")`` would give them (or keep the
@@ -84,6 +85,37 @@ def commit_temp(temp: Path, path: str | os.PathLike[str]) -> None:
     """
     os.chmod(temp, _new_file_mode(Path(path)))
     os.replace(temp, path)
+
+
+def commit_temp_new(temp: Path, path: str | os.PathLike[str]) -> None:
+    """Give ``temp`` the usual file mode and move it to ``path``, which must not exist.
+
+    ``path`` appears complete or not at all, and a file that appeared there
+    meanwhile is never replaced (a check before :func:`commit_temp` could not
+    promise that).
+
+    Parameters
+    ----------
+    temp : Path
+        A finished temporary file from :func:`temp_beside`.
+    path : path-like
+        The target.
+
+    Raises
+    ------
+    FileExistsError
+        ``path`` exists; ``temp`` is left as it was.
+    """
+    os.chmod(temp, _new_file_mode(Path(path)))
+    try:
+        os.link(temp, path)  # fails if path exists: the one no-clobber rename POSIX offers
+    except FileExistsError:
+        raise
+    except OSError:  # no hard links here (FAT, some network shares): claim the name first
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        os.replace(temp, path)
+        return
+    os.unlink(temp)
 
 
 @contextlib.contextmanager

@@ -6,7 +6,13 @@ import os
 
 import pytest
 
-from mlsstream.atomic import atomic_path, atomic_text_writer, replace_symlink
+from mlsstream.atomic import (
+    atomic_path,
+    atomic_text_writer,
+    commit_temp_new,
+    replace_symlink,
+    temp_beside,
+)
 
 
 def _umask() -> int:
@@ -62,3 +68,19 @@ def test_replace_symlink_repoints_a_link(tmp_path):
     replace_symlink(link, second)
     assert link.read_text() == "b"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "dev"]
+
+
+def test_commit_temp_new_never_replaces_a_file(tmp_path):
+    target = tmp_path / "saved.csv"
+    temp = temp_beside(target)
+    temp.write_text("new\n")
+    target.write_text("theirs\n")
+    with pytest.raises(FileExistsError):
+        commit_temp_new(temp, target)
+    assert target.read_text() == "theirs\n"
+    assert temp.read_text() == "new\n"  # still there for the caller to put elsewhere
+    other = tmp_path / "saved.1.csv"
+    commit_temp_new(temp, other)
+    assert other.read_text() == "new\n"
+    assert other.stat().st_mode & 0o777 == 0o666 & ~_umask()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["saved.1.csv", "saved.csv"]
