@@ -235,6 +235,19 @@ def test_record_to_c3d_keeps_the_gaps(tmp_path):
     assert len(got) == 1440
 
 
+def test_record_refuses_a_tum_out_for_a_source_declaring_two_trackers(tmp_path, capsys):
+    """A replay declares its trackers: a TUM OUT (one trajectory) is refused in one line
+    before anything is read (it used to fail only after the whole capture, writing nothing)."""
+    out = tmp_path / "two.tum"
+    assert main(["record", f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max",
+                 str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [  # one line, no accounting: nothing was read
+        f"mlsstream record: error: OUT {str(out)!r}: TUM files hold one tracker, SOURCE gives 2: "
+        + "['left', 'right']; record to .csv or .c3d"]
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_status_line_is_written_when_asked(capsys):
     assert main(["run", f"replay:{HELIX}?speed=10", "--raw", "--sink", "stdout:",
                  "--status", "always"]) == 0
