@@ -248,6 +248,72 @@ def test_record_refuses_a_tum_out_for_a_source_declaring_two_trackers(tmp_path, 
     assert list(tmp_path.iterdir()) == []
 
 
+def test_record_saves_the_capture_as_csv_beside_an_out_it_cannot_write(tmp_path, capsys):
+    """Times off any frame grid cannot be a C3D file: the capture is saved as CSV at a free
+    name beside OUT (an existing OUT.csv is kept), the accounting printed, exit 2."""
+    pytest.importorskip("ezc3d")
+    from adapters.recordings import write_csv
+    from mlsstream.sample import Sample
+
+    jittered = [Sample(t, (t, 0.0, 1.0), "0") for t in (0.0, 0.01, 0.02, 0.035, 0.05)]
+    recording = tmp_path / "jittered.csv"
+    write_csv(recording, jittered)
+    out = tmp_path / "take.c3d"
+    taken = tmp_path / "take.c3d.csv"
+    taken.write_text("someone else's file\n")
+    assert main(["record", f"replay:{recording}?speed=max", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    saved = tmp_path / "take.c3d.1.csv"
+    assert err[-1] == (f"mlsstream record: error: {out} not written: C3D frames are uniform: "
+                       f"t=0.01 is not on the 80.0 Hz grid; the 5 captured samples are saved "
+                       f"in {saved}")
+    assert "received 5 = emitted 5 + rejected 0 + dropped 0" in "\n".join(err[:-1])
+    assert taken.read_text() == "someone else's file\n"
+    assert [(s.t, s.position, s.tracker, s.flags) for s in read_recording(saved)] == [
+        (s.t, s.position, s.tracker, s.flags) for s in jittered]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "jittered.csv", "take.c3d.1.csv", "take.c3d.csv"]  # no OUT, no temporary file
+
+
+def test_record_of_a_live_device_with_two_trackers_to_tum_keeps_the_capture(tmp_path, capsys):
+    """A serial device (a real pty) does not declare its trackers, so a second one is seen
+    only at the end: every captured sample is in OUT.csv, with its tracker id."""
+    pytest.importorskip("serial")
+    from adapters.emulate import PtyDevice, serial_encoder, serve_serial
+    from mlsstream.sample import Flag
+
+    samples = [s for s in read_recording(ROOT / "recordings" / "two_hands.csv")
+               if not s.flags & Flag.MISSING][:300]
+    device = PtyDevice()
+    stop = threading.Event()
+
+    def serve() -> None:
+        try:
+            serve_serial(samples, device, serial_encoder("csv"), speed=float("inf"), stop=stop,
+                         settle=0.3, reader_timeout=30)
+        finally:
+            device.close()  # the reader sees the device go away: the capture ends
+
+    server = threading.Thread(target=serve, daemon=True)
+    server.start()
+    out = tmp_path / "hands.tum"
+    try:
+        code = main(["record", f"serial:{device.path}?protocol=csv&reconnect=0", str(out)])
+    finally:
+        stop.set()
+        server.join(30)
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    saved = tmp_path / "hands.tum.csv"
+    assert err[-1] == (f"mlsstream record: error: {out} not written: TUM files hold one "
+                       f"tracker, got 2: ['left', 'right']; the 300 captured samples are saved "
+                       f"in {saved}")
+    assert "received 300 = emitted 300 + rejected 0 + dropped 0" in "\n".join(err[:-1])
+    assert [(s.t, s.position, s.tracker) for s in read_recording(saved)] == [
+        (s.t, s.position, s.tracker) for s in samples]
+    assert not out.exists()
+
+
 def test_status_line_is_written_when_asked(capsys):
     assert main(["run", f"replay:{HELIX}?speed=10", "--raw", "--sink", "stdout:",
                  "--status", "always"]) == 0

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import signal
 import sys
 import threading
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+from mlsstream.atomic import commit_temp_new, temp_beside
 from mlsstream.commands.options import positive_seconds
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import PassThroughSmoother, run, stop_after, stop_on_signals
@@ -37,7 +40,13 @@ def main(args: argparse.Namespace) -> int:
     with stop_after(stop, args.duration), stop_on_signals(stop) as received:
         stats = run(source, PassThroughSmoother(), [sink], stop=stop)
     if kind != "csv":
-        write_recording(args.out, kept)
+        try:
+            write_recording(args.out, kept)
+        except Exception as err:  # whatever failed, the capture is saved before it is reported
+            failure = keep_capture(args.out, kept, err)
+            if not args.quiet:
+                print(stats.summary(), file=sys.stderr)
+            raise failure from err
     if not args.quiet:
         print(stats.summary(), file=sys.stderr)
     return 130 if signal.SIGINT in received else 0
@@ -54,7 +63,8 @@ def check_trackers_fit(kind: str, out: str, source: Source) -> None:
         The OUT argument, for the message.
     source : Source
         The opened source; only its optional ``tracker_ids`` is looked at (a live
-        device that does not know its ids is found out at the end).
+        device that does not know its ids is found out at the end, see
+        :func:`keep_capture`).
 
     Raises
     ------
@@ -70,6 +80,66 @@ def check_trackers_fit(kind: str, out: str, source: Source) -> None:
     )
 
 
+def keep_capture(out: str, kept: Sequence[Sample], err: Exception) -> Exception:
+    """Save ``kept`` as CSV beside ``out`` (which could not be written); the error to raise.
+
+    Parameters
+    ----------
+    out : str
+        The recording that failed.
+    kept : sequence of Sample
+        Everything captured.
+    err : Exception
+        Why writing ``out`` failed.
+
+    Returns
+    -------
+    Exception
+        One line saying what failed and where the samples are: a ConfigError
+        (exit 2) when the samples do not fit the format, else a RuntimeError (exit 1).
+    """
+    reason = f"{out} not written: {err}"
+    try:
+        saved = save_csv_beside(Path(out), kept)
+    except OSError as save_err:
+        return RuntimeError(f"{reason}; saving the {len(kept)} captured samples failed too: "
+                            f"{save_err}")
+    text = f"{reason}; the {len(kept)} captured samples are saved in {saved}"
+    return ConfigError(text) if isinstance(err, ValueError) else RuntimeError(text)
+
+
+def save_csv_beside(out: Path, samples: Sequence[Sample]) -> Path:
+    """Write ``samples`` as a project CSV (ids and flags) at the first free name beside ``out``.
+
+    The names tried are ``OUT.csv``, ``OUT.1.csv``, ``OUT.2.csv``, ...; an
+    existing file is never replaced, and the file appears complete or not at all.
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    from adapters.recordings import write_csv
+
+    temp = temp_beside(out.with_name(out.name + ".csv"))
+    try:
+        write_csv(temp, samples, with_id=True, with_flags=True)
+        for candidate in _names_beside(out):
+            with contextlib.suppress(FileExistsError):
+                commit_temp_new(temp, candidate)
+                return candidate
+        raise AssertionError("unreachable: the names never run out")  # pragma: no cover
+    finally:
+        temp.unlink(missing_ok=True)
+
+
+def _names_beside(out: Path) -> Iterator[Path]:
+    """``OUT.csv``, then ``OUT.1.csv``, ``OUT.2.csv``, ..."""
+    yield out.with_name(out.name + ".csv")
+    for k in itertools.count(1):
+        yield out.with_name(f"{out.name}.{k}.csv")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``record`` command."""
     parser = subparsers.add_parser(
@@ -78,7 +148,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Capture the samples of a source (any `mlsstream run` SOURCE URL) into a "
         "recording file, unsmoothed. CSV is written as it arrives (temporary file, renamed "
         "at the end); TUM and C3D files are written at the end. A source that declares "
-        "more trackers than OUT holds (TUM: one) is refused before anything is read.",
+        "more trackers than OUT holds (TUM: one) is refused before anything is read; if "
+        "OUT still cannot be written at the end (several trackers, times off a C3D frame "
+        "grid), the capture is saved as CSV beside it (OUT.csv, or OUT.1.csv, ... if taken).",
     )
     parser.add_argument("source", metavar="SOURCE", help="source URL, e.g. serial:/dev/ttyACM0")
     parser.add_argument("out", metavar="OUT", help="recording file: .csv, .tum/.txt or .c3d")
