@@ -248,6 +248,18 @@ def test_record_refuses_a_tum_out_for_a_source_declaring_two_trackers(tmp_path, 
     assert list(tmp_path.iterdir()) == []
 
 
+def test_record_refuses_a_can_log_out_before_anything_is_read(tmp_path, capsys):
+    """A CAN log is written through a signal mapping record cannot be given: refused at
+    once (it used to fail after the whole capture)."""
+    out = tmp_path / "drive.log"
+    assert main(["record", f"replay:{HELIX}?speed=max", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [
+        "mlsstream record: error: OUT must end in .csv, .tum, .txt, .c3d or .mlscap (a CAN log "
+        + f"needs a signal mapping: write_recording(..., map=...)), got {str(out)!r}"]
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_record_saves_the_capture_as_csv_beside_an_out_it_cannot_write(tmp_path, capsys):
     """Times off any frame grid cannot be a C3D file: the capture is saved as CSV at a free
     name beside OUT (an existing OUT.csv is kept), the accounting printed, exit 2."""

@@ -25,6 +25,11 @@ def main(args: argparse.Namespace) -> int:
     from adapters.recordings import detect_format, write_recording
 
     kind = detect_format(args.out)
+    if kind == "can-log":  # its writer needs a signal mapping, which record has no flag for
+        raise ConfigError(
+            "OUT must end in .csv, .tum, .txt, .c3d or .mlscap (a CAN log needs a signal "
+            f"mapping: write_recording(..., map=...)), got {args.out!r}"
+        )
     if not Path(args.out).parent.is_dir():
         raise ConfigError(f"OUT folder {str(Path(args.out).parent)!r} does not exist")
     source = open_source(args.source)
@@ -153,7 +158,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "grid), the capture is saved as CSV beside it (OUT.csv, or OUT.1.csv, ... if taken).",
     )
     parser.add_argument("source", metavar="SOURCE", help="source URL, e.g. serial:/dev/ttyACM0")
-    parser.add_argument("out", metavar="OUT", help="recording file: .csv, .tum/.txt or .c3d")
+    parser.add_argument(
+        "out", metavar="OUT", help="recording file: .csv, .tum/.txt, .c3d or .mlscap"
+    )
     parser.add_argument(
         "--duration",
         type=positive_seconds,
