@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import socket
 import subprocess
@@ -299,6 +300,38 @@ def test_nmea_emulation_sends_at_most_one_fix_per_gga_time_step(tmp_path):
     times = sorted(r["t"] for r in done.records)
     assert len(times) == 200
     assert np.diff(times).min() > 0.009  # at most 100 fixes a second
+
+
+def test_emulation_summary_accounts_for_every_row_read(tmp_path):
+    """Rows the recording reader rejected are in the emulator's summary, by reason, so that
+    sent + gaps + rejected = rows read (they were left out: 'sent 240 ..., skipped 2 gaps').
+
+    Two passes (--loop 2): later passes count their samples again, as the replay does."""
+    lines = first_seconds(HELIX, 1.0, tmp_path).read_text().splitlines(keepends=True)
+    bad = ["0.0851,abc,0,1\n", "0.0852,1,2,3,4\n", "0.0853,,,\n"]  # not a number, 5 fields, gap
+    recording = tmp_path / "with_bad_rows.csv"
+    recording.write_text("".join(lines[:12] + bad + lines[12:]))  # 120 samples + 3 rows
+    done = emulate_then_run(
+        recording, "serial:csv", lambda path: f"serial:{path}?protocol=csv&reconnect=0",
+        emulator_args=["--loop", "2"],
+    )
+    assert done.emulator_code == 0, done.emulator_err
+    assert done.run_code == 0, done.run_err
+    summary = done.emulator_err.strip().splitlines()[-1]
+    assert re.fullmatch(
+        r"mlsstream emulate: read 244 rows: sent 240 samples \(240 records, \d+ bytes\), "
+        r"skipped 2 gaps, rejected 2 \(field_count 1, not_a_number 1\)", summary), summary
+    assert "received 240 = emitted 240 + rejected 0 + dropped 0" in done.run_err
+
+
+def test_emulation_summary_counts_what_was_left_out_and_not_sent(capsys):
+    """--tracker and an emulator that stops early (no reader): the summary still adds up."""
+    assert main(["emulate", str(TWO_HANDS), "--as", "serial:csv", "--tracker", "left",
+                 "--wait", "0.2"]) == 1
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "mlsstream emulate: read 1440 rows: sent 0 samples (0 records, 0 bytes), skipped 0 "
+        "gaps, rejected 0, left out 720 of other trackers, not sent 720 (stopped before the "
+        "end); no reader opened the device")
 
 
 def test_distinct_gga_times_keeps_the_first_sample_of_each_step_and_every_gap():

@@ -7,10 +7,15 @@ import math
 import signal
 import sys
 import threading
+from typing import TYPE_CHECKING
 
 from mlsstream.commands.options import non_negative_seconds, positive_int, positive_seconds
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import stop_on_signals
+
+if TYPE_CHECKING:  # the adapters are imported when a command runs
+    from adapters.emulate import EmulationStats
+    from mlsstream.sources import SourceStats
 
 EPILOG = """\
 targets:
@@ -53,6 +58,7 @@ def main(args: argparse.Namespace) -> int:
         )
     recording = RecordingSource(args.recording, speed=math.inf, loop=args.loop)
     samples = list(recording)
+    everything = len(samples)
     if args.tracker is not None:
         samples = [s for s in samples if s.tracker == args.tracker]
         if not samples:
@@ -63,16 +69,57 @@ def main(args: argparse.Namespace) -> int:
             stats = _serial(spec, samples, args, stop)
         else:
             stats = _can(spec, samples, args, stop)
-    _say(
-        args,
-        f"sent {stats.samples} samples ({stats.records} records, {stats.bytes} bytes), "
-        f"skipped {stats.skipped_gaps} gaps"
-        + (f", dropped {stats.dropped_times} repeating a time" if stats.dropped_times else "")
-        + "".join(f"; {e}" for e in stats.errors),
-    )
+    _say(args, account_line(stats, recording.stats, everything - len(samples)))
     if signal.SIGINT in received:
         return 130
     return 1 if stats.errors else 0
+
+
+def account_line(stats: EmulationStats, read: SourceStats, other_trackers: int = 0) -> str:
+    """What became of every row read from the recording, in one line that adds up.
+
+    Parameters
+    ----------
+    stats : EmulationStats
+        What the emulator sent, skipped (gaps) and dropped (repeated GGA times).
+    read : SourceStats
+        The recording's reader: every row read (later ``--loop`` passes count
+        their samples again, as the replay source does) and the rows it
+        rejected, by reason.
+    other_trackers : int
+        Samples left out by ``--tracker``.
+
+    Returns
+    -------
+    str
+        ``read N rows: sent ..., skipped ... gaps, rejected ... (by reason)``;
+        samples not sent because the emulator stopped early (a signal, no
+        reader, a failed write) are counted as ``not sent``, the errors follow.
+
+    Examples
+    --------
+    >>> from adapters.emulate import EmulationStats
+    >>> from mlsstream.sources import SourceStats
+    >>> read = SourceStats()
+    >>> for reason in (None, None, None, "not_a_number"):
+    ...     read.accept() if reason is None else read.reject(reason)
+    >>> account_line(EmulationStats(samples=2, skipped_gaps=1, records=2, bytes=40), read)
+    'read 4 rows: sent 2 samples (2 records, 40 bytes), skipped 1 gaps, rejected 1 (not_a_number 1)'
+    """
+    rejected = sum(read.rejected.values())
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(read.rejected.items()))
+    accounted = stats.samples + stats.skipped_gaps + stats.dropped_times + rejected + other_trackers
+    unsent = read.received - accounted  # the samples still to send when the emulator stopped
+    return (
+        f"read {read.received} rows: "
+        f"sent {stats.samples} samples ({stats.records} records, {stats.bytes} bytes), "
+        f"skipped {stats.skipped_gaps} gaps, rejected {rejected}"
+        + (f" ({reasons})" if reasons else "")
+        + (f", left out {other_trackers} of other trackers" if other_trackers else "")
+        + (f", dropped {stats.dropped_times} repeating a time" if stats.dropped_times else "")
+        + (f", not sent {unsent} (stopped before the end)" if unsent else "")
+        + "".join(f"; {e}" for e in stats.errors)
+    )
 
 
 def _say(args: argparse.Namespace, text: str) -> None:
