@@ -11,7 +11,7 @@ URL format
     ``trackers`` tracker id -> slot (``1`` .. ``8`` or ``head``), each tracker
                  id and each slot named at most once.  Without it, ids ``1`` ..
                  ``8`` and ``head`` keep their own slot and other ids take the
-                 free slots in order of appearance; samples of trackers beyond
+                 free slots from 8 downwards; samples of trackers beyond
                  the eighth are counted in ``unmapped``.
     ``double``   send 64-bit floats (``d``) instead of OSC's usual 32-bit ``f``.
 
@@ -177,7 +177,14 @@ class OscSink:
         self.unmapped: Counter[str] = Counter()
 
     def slot_of(self, tracker: str) -> str | None:
-        """The slot a tracker is sent to (assigned on first sight), or None when all are taken."""
+        """The slot a tracker is sent to (assigned on first sight), or None when all are taken.
+
+        Ids ``1`` .. ``8`` and ``head`` take their own slot; other ids (and a
+        numbered id whose slot is taken) take the highest free numbered slot.
+        Taken from the top, the slots of ids counted from 1 stay free whichever
+        id is seen first: ids ``1`` .. ``n`` and up to ``8 - n`` others all keep
+        their slots.
+        """
         slot = self.slots.get(tracker)
         if slot is not None:
             return slot
@@ -185,7 +192,7 @@ class OscSink:
         if tracker in (*SLOTS, "head") and tracker not in used:
             slot = tracker
         else:
-            free = [s for s in SLOTS if s not in used]
+            free = [s for s in reversed(SLOTS) if s not in used]
             if not free:
                 return None
             slot = free[0]

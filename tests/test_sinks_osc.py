@@ -83,14 +83,48 @@ def test_messages_and_bundles_reach_a_real_server(osc_server):
     sink.close()
     assert len(got) == 90
     assert sink.gaps == 1
-    assert sink.slots == {"hmd": "head", "3": "3", "a": "1"}
+    assert sink.slots == {"hmd": "head", "3": "3", "a": "8"}  # other ids: from slot 8 down
     assert got[0] == ("/tracking/trackers/head/position", (0.0, 1.5, 0.2))  # default axes x,z,y
     by_address = {}
     for address, args in got:
         by_address.setdefault(address, []).append(args)
-    assert sorted(by_address) == [f"/tracking/trackers/{s}/position" for s in ("1", "3", "head")]
-    assert [args[0] for args in by_address["/tracking/trackers/1/position"]] == [
+    assert sorted(by_address) == [f"/tracking/trackers/{s}/position" for s in ("3", "8", "head")]
+    assert [args[0] for args in by_address["/tracking/trackers/8/position"]] == [
         0.1 * i for i in range(30)]  # doubles: exact
+
+
+def test_numbered_ids_keep_their_slot_when_another_id_comes_first(osc_server, tmp_path, capsys):
+    """A replay with ids 0, 1, 2 (x = id) through `mlsstream run --raw --sink osc://`: 1 and 2
+    arrive on slots 1 and 2 (id 0, seen first, took slot 1 and moved them up one)."""
+    from adapters.recordings import write_csv
+    from mlsstream.cli import main
+
+    port, wait_for = osc_server
+    recording = tmp_path / "ids012.csv"
+    write_csv(recording, [Sample(0.01 * k, (float(i), 0.0, 1.0), str(i))
+                          for k in range(5) for i in (0, 1, 2)])
+    assert main(["run", f"replay:{recording}?speed=0", "--raw", "-q",
+                 "--sink", f"osc://127.0.0.1:{port}"]) == 0
+    got = wait_for(15)
+    assert len(got) == 15
+    x_by_address: dict[str, set[float]] = {}
+    for address, args in got:
+        x_by_address.setdefault(address, set()).add(args[0])  # OSC X is the sample's x
+    assert x_by_address == {"/tracking/trackers/1/position": {1.0},
+                            "/tracking/trackers/2/position": {2.0},
+                            "/tracking/trackers/8/position": {0.0}}
+
+
+def test_other_ids_never_take_the_slot_of_ids_counted_from_one(osc_server):
+    """Ids 1..3 and five other ids, others first: every numbered id keeps its slot."""
+    port, wait_for = osc_server
+    sink = open_url(f"//127.0.0.1:{port}")
+    for tracker in ("a", "b", "c", "d", "e", "3", "1", "2"):
+        sink.write(Sample(0.0, (0.0, 0.0, 0.0), tracker))
+    assert len(wait_for(8)) == 8
+    sink.close()
+    assert sink.slots == {"a": "8", "b": "7", "c": "6", "d": "5", "e": "4",
+                          "3": "3", "1": "1", "2": "2"}
 
 
 def test_more_than_eight_trackers_are_counted_not_sent(osc_server):
