@@ -10,9 +10,10 @@ Layout::
   whatever the sinks do.
 * One writer thread and one bounded queue per sink, so a slow or blocked
   sink never stalls the sources or the other sinks.
-* Every queue is bounded and drops its **oldest** entry when full; each drop
+* Every queue is bounded and drops its **oldest** sample when full; each drop
   is counted (input drops in :attr:`RunStats.dropped`, per-sink drops in
-  :attr:`SinkStats.dropped`).
+  :attr:`SinkStats.dropped`).  End markers are never dropped, so a run ends
+  when its sources end however hard another source floods the queue.
 * Several sources never share a tracker id silently: the smoother keeps one
   track per id, so two devices both calling their tracker ``0`` would be
   smoothed as one jumping track.  :func:`run` refuses such sources (see its
@@ -81,18 +82,25 @@ class PassThroughSmoother:
 
 
 class DropOldestQueue:
-    """A bounded FIFO that drops its oldest item when full, and counts the drops.
+    """A bounded FIFO that drops its oldest sample when full, and counts the drops.
 
     ``put`` never blocks; ``get_batch`` blocks up to ``timeout`` for at least
     one item and returns everything queued.  After :meth:`close`, ``put``
     refuses items (returns False and counts them in ``refused``).
+
+    Control items (end markers, ``put(item, counted=False)``) are never
+    dropped and take no room: the capacity bounds the samples only.  A
+    reader's end marker evicted by another source's flood would leave the
+    run waiting forever for that reader to finish.
     """
 
     def __init__(self, capacity: int) -> None:
         if capacity < 1:
             raise ValueError(f"queue capacity must be at least 1, got {capacity}")
         self.capacity = capacity
-        self._items: deque[Any] = deque()
+        # (is_control, item): the flag lets eviction skip control items
+        self._items: deque[tuple[bool, Any]] = deque()
+        self._samples = 0  # items that are not control items
         self._lock = threading.Lock()
         self._ready = threading.Condition(self._lock)
         self.dropped = 0
@@ -101,30 +109,44 @@ class DropOldestQueue:
         self.high_water = 0
 
     def put(self, item: Any, *, counted: bool = True) -> bool:
-        """Append ``item``; drop the oldest item first if full.  False if closed.
+        """Append ``item``; drop the oldest sample first if full.  False if closed.
 
-        ``counted=False`` marks a control item (an end marker) whose refusal
-        is not counted.
+        ``counted=False`` marks a control item (an end marker): it is never
+        dropped, never makes room by dropping a sample, and its refusal is
+        not counted.
         """
         with self._lock:
             if self.closed:
                 self.refused += counted
                 return False
-            if len(self._items) >= self.capacity:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
+            if counted:
+                if self._samples >= self.capacity:
+                    self._drop_oldest_sample()
+                self._samples += 1
+            self._items.append((not counted, item))
             self.high_water = max(self.high_water, len(self._items))
             self._ready.notify()
         return True
+
+    def _drop_oldest_sample(self) -> None:
+        """Remove the oldest non-control item (the lock is held; at least one exists)."""
+        if not self._items[0][0]:  # the usual case: no control item in front
+            self._items.popleft()
+        else:
+            # control items are few (one end marker per reader): a short scan
+            index = next(i for i, (control, _) in enumerate(self._items) if not control)
+            del self._items[index]
+        self._samples -= 1
+        self.dropped += 1
 
     def get_batch(self, timeout: float | None = None) -> list[Any]:
         """Everything queued, waiting up to ``timeout`` s for the first item ([] on timeout)."""
         with self._lock:
             if not self._items and not self.closed:
                 self._ready.wait(timeout)
-            items = list(self._items)
+            items = [item for _, item in self._items]
             self._items.clear()
+            self._samples = 0
             return items
 
     def close(self) -> None:

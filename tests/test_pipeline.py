@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+import time
 from collections import Counter, deque
 from pathlib import Path
 
@@ -276,6 +277,22 @@ def test_drop_oldest_queue():
     assert q.get_batch(1.0) == []
 
 
+def test_drop_oldest_queue_never_drops_a_control_item():
+    """A full queue makes room by dropping its oldest sample, never an end marker before it."""
+    done = object()
+    q = DropOldestQueue(2)
+    q.put(1)
+    q.put(done, counted=False)
+    for i in range(2, 6):
+        q.put(i)
+    assert q.dropped == 3
+    assert q.get_batch(0) == [done, 4, 5]
+    q.put(done, counted=False)  # a control item takes no room: the samples keep their two
+    q.put(6)
+    q.put(7)
+    assert (q.dropped, q.get_batch(0)) == (3, [done, 6, 7])
+
+
 def test_latency_histogram_quantiles_match_sorted_reference(rng):
     values = rng.lognormal(mean=-7, sigma=1.0, size=5000)
     h = LatencyHistogram()
@@ -382,6 +399,39 @@ def test_two_replays_with_their_own_tracker_ids_are_smoothed_apart():
     assert stats.received == stats.emitted == 1920
     assert stats.rejected == {}
     assert stats.balanced
+
+
+def test_a_source_that_ends_while_another_floods_the_queue_still_ends_the_run():
+    """Real replays: the short one ends while the long one keeps the input queue full.
+
+    Its end marker used to be dropped as the oldest entry of the full queue; the
+    run then waited for that source for ever and counted the marker as a sample.
+    """
+
+    class Slow(PassThrough):
+        def update(self, sample):
+            time.sleep(0.0002)  # slower than a speed=0 replay: the queue stays full
+            return sample
+
+    short = open_source(f"replay:{REACH}?speed=0&tracker=reach")
+    long = open_source(f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=0&loop=20")
+    got, result, stop = [], [], threading.Event()
+    runner = threading.Thread(
+        target=lambda: result.append(
+            run([short, long], Slow(), [CallbackSink(got.append)], stop=stop, queue_size=4)
+        )
+    )
+    runner.start()
+    runner.join(20)  # it takes well under a second
+    stop.set()  # only matters if the run hangs: then it ends, and the asserts say so
+    runner.join(30)
+    stats = result[0]
+    assert not stats.stopped  # it ended because its sources ended
+    assert stats.received == 720 + 20 * 1440
+    assert stats.pending == 0
+    assert stats.balanced
+    assert stats.dropped["input_queue_full"] > 0  # the queue really overflowed
+    assert stats.emitted == len(got) == stats.sinks[0].written
 
 
 def test_a_clash_seen_while_reading_stops_the_run_and_every_sample_is_accounted():
