@@ -46,6 +46,7 @@ from typing import Any, Protocol
 
 from mlsstream.errors import ConfigError
 from mlsstream.sample import FALLBACK_FLAGS, Sample
+from mlsstream.sinks import abort_sinks
 from mlsstream.smoother import describe_scales
 
 
@@ -440,6 +441,20 @@ def _write(sink: Any, queue: DropOldestQueue, stats: SinkStats, clock: Callable[
             stats.close_error = f"close: {type(err).__name__}: {err}"
 
 
+def _sink_queue_sizes(sink_queue_size: int | Sequence[int], sinks: Sequence[Any]) -> list[int]:
+    """One queue capacity per sink, from one number for all or a sequence of them."""
+    sizes = (
+        [sink_queue_size] * len(sinks)
+        if isinstance(sink_queue_size, int)
+        else list(sink_queue_size)
+    )
+    if len(sizes) != len(sinks):
+        raise ValueError(
+            f"sink_queue_size needs one size per sink ({len(sinks)}), got {len(sizes)}"
+        )
+    return sizes
+
+
 def _sink_name(sink: Any) -> str:
     return getattr(sink, "url", None) or type(sink).__name__
 
@@ -475,6 +490,8 @@ def run(
         (a mapping reason -> count), when present, is folded into the accounting.
     sinks : sequence of Sink
         Each gets its own queue and writer thread; each is closed at the end.
+        When the run fails before reading (a bad argument, clashing ids) they
+        are aborted instead (:func:`~mlsstream.sinks.abort_sinks`).
     stop : threading.Event, optional
         Set it to end the run cleanly (what was read is still smoothed and written).
     queue_size, sink_queue_size : int
@@ -514,8 +531,8 @@ def run(
 
         * When the sources declare their ids up front (a ``tracker_ids``
           attribute, as replayed recordings have), the clash is found before
-          anything is read: the sources and sinks are closed and nothing is
-          lost.
+          anything is read: the sources are closed, the sinks aborted (a csv
+          sink leaves an existing file as it was) and nothing is lost.
         * Otherwise an id belongs to the first source that yields it; the
           first sample of that id from another source stops the run as
           ``stop`` does (what was read is smoothed and written, every sink is
@@ -530,29 +547,25 @@ def run(
     stop = stop if stop is not None else threading.Event()
     stats = RunStats()
     started = clock()
-    inbox = DropOldestQueue(queue_size)
     counts = [[0] for _ in sources]
     errors: list[BaseException] = []
-    sizes = (
-        [sink_queue_size] * len(sinks)
-        if isinstance(sink_queue_size, int)
-        else list(sink_queue_size)
-    )
-    if len(sizes) != len(sinks):
-        raise ValueError(
-            f"sink_queue_size needs one size per sink ({len(sinks)}), got {len(sizes)}"
-        )
     shared = frozenset(shared_trackers)
     owner: dict[str, int] = {}  # tracker id -> index of the source that gives it
-    declared = _declared_clash(sources, owner, shared)
-    if declared is not None:
-        _close_quietly((*sources, *sinks))
-        tracker, first, second = declared
-        raise TrackerClashError(tracker, (first, sources[first]), (second, sources[second]))
+    try:
+        inbox = DropOldestQueue(queue_size)
+        sink_queues = [DropOldestQueue(size) for size in _sink_queue_sizes(sink_queue_size, sinks)]
+        declared = _declared_clash(sources, owner, shared)
+        if declared is not None:
+            tracker, first, second = declared
+            raise TrackerClashError(tracker, (first, sources[first]), (second, sources[second]))
+    except BaseException:
+        # Nothing was read: abort, not close, so a csv sink leaves an existing file as it was
+        _close_quietly(sources)
+        abort_sinks(sinks)
+        raise
     check_ids = len(sources) > 1
     clash: tuple[str, int, int] | None = None
     collisions = 0
-    sink_queues = [DropOldestQueue(size) for size in sizes]
     stats.sinks = [SinkStats(_sink_name(s)) for s in sinks]
     writers = [
         threading.Thread(

@@ -1,17 +1,19 @@
 """Sinks: where the pipeline writes smoothed samples, and the sink URL registry.
 
 A sink has ``write(sample)`` and ``close()``; it may also have ``flush()``
-(called when the pipeline's queue for it runs empty) and
-``write_many(samples)`` (called with every batch, when present).  Sinks are
-named by URL-like strings:
+(called when the pipeline's queue for it runs empty),
+``write_many(samples)`` (called with every batch, when present) and
+``abort()`` (called instead of ``close()`` when the run fails before it
+starts, see :func:`abort_sinks`: a file sink then leaves no output).  Sinks
+are named by URL-like strings:
 
 ``stdout:?format=csv`` or ``stdout:?format=jsonl`` (also ``-``)
     CSV rows ``t,x,y,z,id,flags`` with a header, or one JSON object per line.
 ``csv:PATH?flags=1``
     A project CSV file (``t,x,y,z,id[,flags]``).  Rows go to a temporary file
     beside ``PATH`` that is renamed onto ``PATH`` when the sink closes, so
-    ``PATH`` is either absent or complete and valid.  ``flags=0`` leaves out
-    the flags column.
+    ``PATH`` is either absent or complete and valid; a run that fails to
+    start leaves ``PATH`` as it was.  ``flags=0`` leaves out the flags column.
 ``udp://HOST:PORT`` (default ``127.0.0.1:9870``)
     One JSON datagram per sample (see :func:`format_json`).
 ``osc://HOST:PORT?...`` (default ``127.0.0.1:9000``), extra ``osc``
@@ -213,6 +215,20 @@ class CsvFileSink:
         handle.close()
         commit_temp(self.temp, self.path)
 
+    def abort(self) -> None:
+        """Give up the file: delete the temporary file; ``path`` stays as it was.  Idempotent.
+
+        For a run that fails before it starts (a bad second sink, clashing
+        tracker ids): closing would replace the user's file with a header-only one.
+        """
+        if self._file is None:
+            return
+        handle, self._file = self._file, None
+        with contextlib.suppress(OSError):
+            handle.close()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.temp)
+
 
 class UdpJsonSink:
     """Send each sample as one JSON datagram (:func:`format_json`) to ``host:port``.
@@ -363,15 +379,31 @@ def open_sink(url: str) -> Sink:
     return sink
 
 
+def abort_sinks(sinks: Sequence[object]) -> None:
+    """Abort sinks of a run that failed before it started; an error here is not the run's.
+
+    Calls each sink's ``abort()`` when it has one (a file sink deletes its
+    temporary file, so an existing output is left untouched), else ``close()``.
+
+    Parameters
+    ----------
+    sinks : sequence of Sink
+        Opened sinks that were never written to.
+    """
+    for sink in sinks:
+        finish = getattr(sink, "abort", None) or getattr(sink, "close", None)
+        if finish is not None:
+            with contextlib.suppress(Exception):
+                finish()
+
+
 def open_sinks(urls: Sequence[str]) -> list[Sink]:
-    """Open several sinks; closes the ones already open if a later one fails."""
+    """Open several sinks; aborts the ones already open if a later one fails."""
     opened: list[Sink] = []
     try:
         for url in urls:
             opened.append(open_sink(url))
     except BaseException:
-        for sink in opened:
-            with contextlib.suppress(Exception):
-                sink.close()
+        abort_sinks(opened)
         raise
     return opened

@@ -28,7 +28,7 @@ from mlsstream.pipeline import (
     stop_after,
 )
 from mlsstream.sample import Flag, Sample
-from mlsstream.sinks import CallbackSink
+from mlsstream.sinks import CallbackSink, CsvFileSink
 from mlsstream.sources import SourceStats, open_source
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -384,6 +384,16 @@ def test_two_replays_with_the_same_tracker_id_are_refused_before_reading():
     assert got == []
     assert closed == [1]
     assert a.position == b.position == 0  # nothing was read, so nothing is lost
+
+
+def test_a_clash_found_before_reading_leaves_an_existing_csv_file_untouched(tmp_path):
+    keep = tmp_path / "keep.csv"
+    keep.write_text("precious\n")
+    sources = [open_source(f"replay:{HELIX}?speed=0"), open_source(f"replay:{REACH}?speed=0")]
+    with pytest.raises(TrackerClashError):
+        run(sources, PassThrough(), [CsvFileSink(keep)])
+    assert keep.read_text() == "precious\n"
+    assert list(tmp_path.iterdir()) == [keep]  # and no temp file is left beside it
 
 
 def test_two_replays_with_their_own_tracker_ids_are_smoothed_apart():

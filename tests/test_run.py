@@ -356,6 +356,23 @@ def test_run_two_replays_needs_a_tracker_name_each(tmp_path, capsys):
     assert counts == {"helix": 1200, "reach": 720}
 
 
+@pytest.mark.parametrize(("second_source", "second_sink"), [
+    ([], ["--sink", "bogus:x"]),  # a bad second sink
+    ([f"replay:{ROOT / 'recordings' / 'reach_hold.csv'}?speed=0"], []),  # both tracker "0"
+])
+def test_a_run_that_fails_to_start_leaves_an_existing_csv_file_untouched(
+    tmp_path, capsys, second_source, second_sink
+):
+    """The csv sink was closed, so its header-only temp file replaced the user's file."""
+    keep = tmp_path / "keep.csv"
+    keep.write_text("precious\n")
+    assert main(["run", f"replay:{HELIX}?speed=0", *second_source, "--raw",
+                 "--sink", f"csv:{keep}", *second_sink]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert keep.read_text() == "precious\n"
+    assert list(tmp_path.iterdir()) == [keep]
+
+
 def test_a_clash_seen_while_reading_prints_the_accounting_then_the_error(tmp_path, capsys):
     """Two live CSV devices (real ptys) both send id-less lines: the run stops at the second
     device's first sample of tracker "0", prints what it did, then the one-line error."""

@@ -128,8 +128,30 @@ def test_a_bad_udp_port_is_reported_with_the_url_as_typed(url):
     assert repr(url) in str(exc.value)
 
 
-def test_open_sinks_closes_the_opened_ones_when_a_later_one_fails(tmp_path):
+def test_open_sinks_aborts_the_opened_ones_when_a_later_one_fails(tmp_path):
+    """A bad second sink: the csv sink opened first leaves neither a file nor a temp file."""
     with pytest.raises(ConfigError):
         open_sinks([f"csv:{tmp_path / 'a.csv'}", "nope:"])
-    assert (tmp_path / "a.csv").exists()  # closed (hence renamed), not left as a temp file
-    assert not list(tmp_path.glob(".a.csv.*"))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_failed_set_up_leaves_an_existing_csv_file_untouched(tmp_path):
+    """Closing the csv sink used to rename its header-only temp file onto the user's file."""
+    keep = tmp_path / "keep.csv"
+    keep.write_text("precious\n")
+    with pytest.raises(ConfigError):
+        open_sinks([f"csv:{keep}", "bogus:x"])
+    assert keep.read_text() == "precious\n"
+    assert list(tmp_path.iterdir()) == [keep]
+
+
+def test_csv_file_sink_abort_deletes_its_temp_file(tmp_path, rng):
+    keep = tmp_path / "keep.csv"
+    keep.write_text("precious\n")
+    sink = CsvFileSink(keep)
+    sink.write(_samples(rng)[0])
+    sink.abort()
+    sink.abort()  # idempotent
+    sink.close()  # and nothing is left to commit
+    assert keep.read_text() == "precious\n"
+    assert list(tmp_path.iterdir()) == [keep]
