@@ -226,7 +226,11 @@ class SinkStats:
     dropped: int = 0
     failed: Counter[str] = field(default_factory=Counter)
     latency: LatencyHistogram = field(default_factory=LatencyHistogram)
+    #: ``close()`` returned: the sink finished (a csv file is in place).
     closed: bool = False
+    #: ``close()`` raised: the sink did not finish (a csv file was not written).
+    close_failed: bool = False
+    #: What a failed ``flush()`` or ``close()`` said.
     close_error: str | None = None
 
     @property
@@ -272,6 +276,10 @@ class RunStats:
             merged.merge(s.latency)
         return merged
 
+    def close_failures(self) -> list[str]:
+        """One line per sink whose ``close()`` failed, e.g. ``sink csv:out.csv: close: ...``."""
+        return [f"sink {s.name}: {s.close_error}" for s in self.sinks if s.close_failed]
+
     @property
     def rate(self) -> float:
         """Emitted samples per second of run time."""
@@ -305,7 +313,7 @@ class RunStats:
         for s in self.sinks:
             extra = f", failed {reasons(s.failed)}" if s.failed else ""
             extra += f", {s.close_error}" if s.close_error else ""
-            extra += "" if s.closed else ", NOT CLOSED (still blocked)"
+            extra += "" if s.closed or s.close_failed else ", NOT CLOSED (still blocked)"
             lines.append(f"  sink {s.name}: written {s.written}, dropped {s.dropped}{extra}")
         return "\n".join(lines)
 
@@ -439,6 +447,7 @@ def _write(sink: Any, queue: DropOldestQueue, stats: SinkStats, clock: Callable[
             stats.closed = True
         except Exception as err:  # noqa: BLE001 - reported in SinkStats
             stats.close_error = f"close: {type(err).__name__}: {err}"
+            stats.close_failed = True
 
 
 def _sink_queue_sizes(sink_queue_size: int | Sequence[int], sinks: Sequence[Any]) -> list[int]:

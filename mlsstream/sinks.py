@@ -174,6 +174,8 @@ class CsvFileSink:
     syncs it to disk and renames it onto ``path``.  Until then ``path`` is
     untouched.  :meth:`flush` pushes rows to the operating system, so a
     crash loses at most the rows after the last flush (in the temporary file).
+    When :meth:`close` fails, or after :meth:`abort`, the temporary file is
+    deleted and ``path`` is left as it was.
 
     Parameters
     ----------
@@ -187,10 +189,17 @@ class CsvFileSink:
         self.path = Path(path)
         if not self.path.parent.is_dir():
             raise ConfigError(f"csv sink folder {str(self.path.parent)!r} does not exist")
+        if self.path.is_dir():  # found now, not by the rename at the end of the run
+            raise ConfigError(f"csv sink PATH must name a file, got the folder {str(self.path)!r}")
         self.with_flags = with_flags
         self.temp = temp_beside(self.path)
-        self._file: IO[str] | None = open(self.temp, "w", encoding="utf-8", newline="")  # noqa: SIM115
-        self._file.write(csv_header(with_id=True, with_flags=with_flags) + "\n")
+        self._file: IO[str] | None = None
+        try:
+            self._file = open(self.temp, "w", encoding="utf-8", newline="")  # noqa: SIM115
+            self._file.write(csv_header(with_id=True, with_flags=with_flags) + "\n")
+        except BaseException:
+            self._discard()
+            raise
         self.rows = 0
 
     def write(self, sample: Sample) -> None:
@@ -206,14 +215,26 @@ class CsvFileSink:
             self._file.flush()
 
     def close(self) -> None:
-        """Finish the file: flush, fsync and rename it onto ``path``.  Idempotent."""
+        """Finish the file: flush, fsync and rename it onto ``path``.  Idempotent.
+
+        Raises
+        ------
+        OSError
+            The file could not be finished (disk full, ``path`` became a
+            folder): the temporary file is deleted and ``path`` stays as it was.
+        """
         if self._file is None:
             return
-        handle, self._file = self._file, None
-        handle.flush()
-        os.fsync(handle.fileno())
-        handle.close()
-        commit_temp(self.temp, self.path)
+        handle = self._file
+        try:
+            handle.flush()
+            os.fsync(handle.fileno())
+            handle.close()
+            commit_temp(self.temp, self.path)
+        except BaseException:
+            self._discard()  # no stray temp file: the error says the output is missing
+            raise
+        self._file = None
 
     def abort(self) -> None:
         """Give up the file: delete the temporary file; ``path`` stays as it was.  Idempotent.
@@ -221,11 +242,15 @@ class CsvFileSink:
         For a run that fails before it starts (a bad second sink, clashing
         tracker ids): closing would replace the user's file with a header-only one.
         """
-        if self._file is None:
-            return
+        if self._file is not None:
+            self._discard()
+
+    def _discard(self) -> None:
+        """Close the temporary file if open, quietly, and delete it; ``path`` is not touched."""
         handle, self._file = self._file, None
-        with contextlib.suppress(OSError):
-            handle.close()
+        if handle is not None:
+            with contextlib.suppress(OSError):
+                handle.close()
         with contextlib.suppress(FileNotFoundError):
             os.unlink(self.temp)
 

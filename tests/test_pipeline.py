@@ -32,6 +32,8 @@ from mlsstream.sinks import CallbackSink, CsvFileSink
 from mlsstream.sources import SourceStats, open_source
 
 ROOT = Path(__file__).resolve().parents[1]
+HELIX = ROOT / "recordings" / "demo_helix.csv"
+REACH = ROOT / "recordings" / "reach_hold.csv"
 
 
 class PassThrough:
@@ -152,6 +154,23 @@ def test_blocked_sink_does_not_stall_the_source_and_its_drops_are_counted():
     assert blocked_stats.closed
     assert blocked_stats.written + blocked_stats.dropped == n
     assert len(slow) == blocked_stats.written
+
+
+def test_a_sink_that_fails_to_close_is_reported_as_such_not_as_blocked(tmp_path):
+    """A csv file whose rename fails: a close error, no temp file, not "still blocked"."""
+    path = tmp_path / "out.csv"
+    sink = CsvFileSink(path)
+    sink.url = f"csv:{path}"
+    path.mkdir()  # taken meanwhile: the rename at the end fails
+    stats = run(open_source(f"replay:{HELIX}?speed=0"), PassThrough(), [sink])
+    result = stats.sinks[0]
+    assert (result.closed, result.close_failed) == (False, True)
+    assert result.close_error.startswith("close: IsADirectoryError")
+    assert stats.close_failures() == [f"sink csv:{path}: {result.close_error}"]
+    summary = stats.summary()
+    assert "close: IsADirectoryError" in summary
+    assert "NOT CLOSED" not in summary
+    assert list(tmp_path.iterdir()) == [path]  # no temp file left beside it
 
 
 def test_slow_smoother_overflows_the_input_queue_drop_oldest_counted():
@@ -362,9 +381,6 @@ def test_stop_after_sets_the_event_unless_the_block_ends_first():
 
 
 # --------------------------------------------------------------------------- tracker ids
-
-HELIX = ROOT / "recordings" / "demo_helix.csv"
-REACH = ROOT / "recordings" / "reach_hold.csv"
 
 
 def test_two_replays_with_the_same_tracker_id_are_refused_before_reading():

@@ -70,6 +70,19 @@ def test_run_bad_arguments_are_one_line_and_exit_2(argv, message, capsys):
     assert message in err
 
 
+@pytest.mark.parametrize(("where", "message"), [
+    ("", "csv sink PATH must name a file, got the folder"),  # the run used to end with exit 0
+    ("missing/out.csv", "csv sink folder "),
+])
+def test_a_csv_path_that_cannot_be_a_file_is_refused_at_start(tmp_path, capsys, where, message):
+    assert main(["run", f"replay:{HELIX}?speed=0", "--raw", "--sink",
+                 f"csv:{tmp_path / where}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert message in err
+    assert list(tmp_path.iterdir()) == []  # no temp file either
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
@@ -170,6 +183,31 @@ def test_sigterm_loses_nothing_already_smoothed(tmp_path, signum, code):
     assert seen_t[:200] == [s.t for s in rows[:200]]
     seen_set = set(seen_t)
     assert seen_t == [s.t for s in rows if s.t in seen_set]
+
+
+@pytest.mark.parametrize("name", ["run", "record"])
+def test_a_csv_file_that_cannot_be_finished_fails_the_run(tmp_path, name):
+    """The rename at the end fails (PATH became a folder meanwhile): exit 1, no temp file."""
+    out = tmp_path / "out.csv"
+    where = ["--raw", "--sink", f"csv:{out}"] if name == "run" else [str(out)]
+    argv = [sys.executable, "-m", "mlsstream", name, f"replay:{HELIX}?speed=1&loop=100", *where,
+            "--duration", "1", "-q"]
+    proc = subprocess.Popen(argv, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not list(tmp_path.glob(".out.csv.*")) and time.monotonic() < deadline:
+            time.sleep(0.01)  # the sink is open (and the 1 s run about to start)
+        out.mkdir()
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, err
+    # even with -q, one line says which sink failed
+    assert re.search(rf"^mlsstream {name}: failed: sink csv:{re.escape(str(out))}: close: "
+                     r"IsADirectoryError", err, re.MULTILINE), err
+    assert list(tmp_path.iterdir()) == [out]  # no temp file left
+    assert list(out.iterdir()) == []
 
 
 def test_duration_stops_a_run(tmp_path, capsys):

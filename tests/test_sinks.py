@@ -67,6 +67,28 @@ def test_csv_file_sink_is_atomic_and_complete(tmp_path, rng):
         s.position for s in samples if not s.flags & Flag.MISSING]
 
 
+def test_csv_file_sink_refuses_a_folder_at_start(tmp_path):
+    """It used to fail only at the rename at the end, after the whole run."""
+    with pytest.raises(ConfigError, match="csv sink PATH must name a file, got the folder"):
+        CsvFileSink(tmp_path)
+    with pytest.raises(ConfigError, match=r"csv sink folder .* does not exist"):
+        CsvFileSink(tmp_path / "missing" / "out.csv")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_csv_file_sink_that_cannot_be_renamed_into_place_deletes_its_temp_file(tmp_path, rng):
+    path = tmp_path / "out.csv"
+    sink = CsvFileSink(path)
+    for s in _samples(rng):
+        sink.write(s)
+    path.mkdir()  # something took the name meanwhile: the rename must fail
+    with pytest.raises(IsADirectoryError):
+        sink.close()
+    sink.close()  # finished (unsuccessfully): nothing more to do
+    assert list(tmp_path.iterdir()) == [path]
+    assert list(path.iterdir()) == []
+
+
 def test_stdout_sink_csv_and_jsonl(rng):
     samples = _samples(rng, 3)
     text = io.StringIO()

@@ -41,6 +41,8 @@ def main(args: argparse.Namespace) -> int:
         raise
     kept: list[Sample] = []
     sink = CsvFileSink(args.out) if kind == "csv" else CallbackSink(kept.append)
+    if kind == "csv":
+        sink.url = f"csv:{args.out}"  # names the file in the accounting and in a close error
     stop = threading.Event()
     with stop_after(stop, args.duration), stop_on_signals(stop) as received:
         stats = run(source, PassThroughSmoother(), [sink], stop=stop)
@@ -54,6 +56,11 @@ def main(args: argparse.Namespace) -> int:
             raise failure from err
     if not args.quiet:
         print(stats.summary(), file=sys.stderr)
+    failures = stats.close_failures()
+    for line in failures:  # even with -q: the exit status alone would not say why
+        print(f"mlsstream record: failed: {line}", file=sys.stderr)
+    if failures:  # the csv recording was not written
+        return 1
     return 130 if signal.SIGINT in received else 0
 
 

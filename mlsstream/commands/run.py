@@ -51,7 +51,8 @@ sinks (--sink, repeatable; default stdout:):
 units: seconds and metres. SIGINT/SIGTERM stop cleanly: what was read is smoothed (for at
 most 2 s; a longer backlog is counted as unprocessed_at_stop), the fixed-lag tail is flushed,
 every sink is closed, and the accounting is printed on stderr (received = emitted +
-rejected + dropped). Exit 0, or 130 after Ctrl-C.
+rejected + dropped). Exit 0, 130 after Ctrl-C, or 1 when a sink could not be finished
+(e.g. a csv file that could not be renamed into place: PATH is then left as it was).
 """
 
 
@@ -137,6 +138,11 @@ def main(args: argparse.Namespace) -> int:
         printer.clear()
     if not args.quiet:
         print(stats.summary(), file=sys.stderr)
+    failures = stats.close_failures()
+    for line in failures:  # even with -q: the exit status alone would not say which sink
+        print(f"mlsstream run: failed: {line}", file=sys.stderr)
+    if failures:  # a sink's output is missing or incomplete: not a success
+        return 1
     return 130 if signal.SIGINT in received else 0
 
 
