@@ -20,7 +20,9 @@ Wire format
     ``/tracking/trackers/<1..8|head>/position`` with three floats X, Y, Z,
     world-space metres, +Y up.  A batch of samples goes out as one OSC bundle
     (time tag "immediately") of at most :data:`BUNDLE_LIMIT` messages.  Gaps
-    (NaN positions) are not sent; they are counted in ``gaps``.
+    (NaN positions) are not sent; they are counted in ``gaps``.  What is not
+    sent is reported to the pipeline in ``skipped`` (``gap``, ``unmapped``),
+    so the run's summary does not count it as written.
 
 Required extra
     ``osc`` (python-osc).
@@ -175,6 +177,11 @@ class OscSink:
         self.sent = 0
         self.gaps = 0
         self.unmapped: Counter[str] = Counter()
+
+    @property
+    def skipped(self) -> Counter[str]:
+        """Samples taken but not sent, by reason (``gap``, ``unmapped``), for the run's summary."""
+        return +Counter({"gap": self.gaps, "unmapped": self.unmapped.total()})
 
     def slot_of(self, tracker: str) -> str | None:
         """The slot a tracker is sent to (assigned on first sight), or None when all are taken.

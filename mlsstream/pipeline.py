@@ -27,9 +27,12 @@ Accounting: ``received == emitted + sum(rejected) + sum(dropped) + pending``,
 where ``received`` counts every record the sources saw (including the ones
 they rejected), ``rejected`` is by reason (source reasons and the smoother's),
 and ``pending`` is what the smoother still held at the end (0 after a
-flush).  Latency is measured from the moment a reader got the input sample
-that triggered an output to the moment a sink's ``write`` returned, on the
-host's monotonic clock.
+flush).  Each sink gets every emitted sample and accounts for it as
+written, dropped (its queue was full), failed (by error) or skipped (taken
+but not sent, by the sink's reason: see :class:`SinkStats`).  Latency is
+measured from the moment a reader got the input sample that triggered an
+output to the moment a sink's ``write`` returned, on the host's monotonic
+clock.
 """
 
 from __future__ import annotations
@@ -225,6 +228,8 @@ class SinkStats:
     written: int = 0
     dropped: int = 0
     failed: Counter[str] = field(default_factory=Counter)
+    #: Taken by the sink but not sent, by the sink's reason (its ``skipped`` counter).
+    skipped: Counter[str] = field(default_factory=Counter)
     latency: LatencyHistogram = field(default_factory=LatencyHistogram)
     #: ``close()`` returned: the sink finished (a csv file is in place).
     closed: bool = False
@@ -236,7 +241,9 @@ class SinkStats:
     @property
     def handed(self) -> int:
         """Samples given to this sink's queue."""
-        return self.written + self.dropped + sum(self.failed.values())
+        return (
+            self.written + self.dropped + sum(self.failed.values()) + sum(self.skipped.values())
+        )
 
 
 #: Trackers whose chosen scales the summary lists (the rest are counted).
@@ -311,7 +318,8 @@ class RunStats:
                 f"{lat.quantile(0.99) * 1e3:.3f} ms, max {lat.maximum * 1e3:.3f} ms"
             )
         for s in self.sinks:
-            extra = f", failed {reasons(s.failed)}" if s.failed else ""
+            extra = f", not sent: {reasons(s.skipped)}" if s.skipped else ""
+            extra += f", failed {reasons(s.failed)}" if s.failed else ""
             extra += f", {s.close_error}" if s.close_error else ""
             extra += "" if s.closed or s.close_failed else ", NOT CLOSED (still blocked)"
             lines.append(f"  sink {s.name}: written {s.written}, dropped {s.dropped}{extra}")
@@ -405,6 +413,21 @@ def _read(
         inbox.put(_DONE, counted=False)
 
 
+def _newly_skipped(sink: Any, stats: SinkStats) -> int:
+    """How many samples the sink skipped since the last call; copies its counts into ``stats``.
+
+    A sink may take samples it does not send (an OSC sink's gaps and trackers
+    beyond its slots) and count them, by reason, in a ``skipped`` Counter;
+    those are not written, so the summary must not say they were.
+    """
+    skipped = getattr(sink, "skipped", None)
+    if skipped is None:
+        return 0
+    before = sum(stats.skipped.values())
+    stats.skipped = Counter(skipped)
+    return sum(stats.skipped.values()) - before
+
+
 def _write(sink: Any, queue: DropOldestQueue, stats: SinkStats, clock: Callable[[], float]) -> None:
     """Writer thread: move samples from one sink's queue into the sink, then close it."""
     write_many = getattr(sink, "write_many", None)
@@ -419,19 +442,23 @@ def _write(sink: Any, queue: DropOldestQueue, stats: SinkStats, clock: Callable[
                 try:
                     write_many([sample for sample, _ in batch])
                 except Exception as err:  # noqa: BLE001 - a failing sink must not end the run
-                    stats.failed[type(err).__name__] += len(batch)
+                    if failed := len(batch) - _newly_skipped(sink, stats):
+                        stats.failed[type(err).__name__] += failed
                 else:
                     now = clock()
                     for _, arrived in batch:
                         stats.latency.add(now - arrived)
-                    stats.written += len(batch)
+                    stats.written += len(batch) - _newly_skipped(sink, stats)
             else:
                 for sample, arrived in batch:
                     try:
                         sink.write(sample)
                     except Exception as err:  # noqa: BLE001 - a failing sink must not end the run
-                        stats.failed[type(err).__name__] += 1
+                        if not _newly_skipped(sink, stats):
+                            stats.failed[type(err).__name__] += 1
                         continue
+                    if _newly_skipped(sink, stats):
+                        continue  # taken but not sent: counted in stats.skipped
                     stats.latency.add(clock() - arrived)
                     stats.written += 1
             if flush is not None and (done or not len(queue)):

@@ -2,10 +2,12 @@
 
 A sink has ``write(sample)`` and ``close()``; it may also have ``flush()``
 (called when the pipeline's queue for it runs empty),
-``write_many(samples)`` (called with every batch, when present) and
+``write_many(samples)`` (called with every batch, when present),
 ``abort()`` (called instead of ``close()`` when the run fails before it
-starts, see :func:`abort_sinks`: a file sink then leaves no output).  Sinks
-are named by URL-like strings:
+starts, see :func:`abort_sinks`: a file sink then leaves no output) and
+``skipped`` (a ``Counter`` of the samples it took but chose not to send, by
+reason, such as an OSC sink's gaps; the pipeline counts them apart from the
+written ones).  Sinks are named by URL-like strings:
 
 ``stdout:?format=csv`` or ``stdout:?format=jsonl`` (also ``-``)
     CSV rows ``t,x,y,z,id,flags`` with a header, or one JSON object per line.

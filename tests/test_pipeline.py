@@ -156,6 +156,36 @@ def test_blocked_sink_does_not_stall_the_source_and_its_drops_are_counted():
     assert len(slow) == blocked_stats.written
 
 
+def test_samples_a_sink_skips_are_counted_by_its_reason_not_as_written():
+    """A sink with ``write`` only (no ``write_many``) that does not send gaps."""
+
+    class SkipsGaps:
+        def __init__(self) -> None:
+            self.sent: list[Sample] = []
+            self.skipped: Counter[str] = Counter()
+
+        def write(self, sample: Sample) -> None:
+            if sample.is_finite:
+                self.sent.append(sample)
+            else:
+                self.skipped["gap"] += 1
+
+        def close(self) -> None:
+            pass
+
+    samples = _samples(100)
+    for i in (10, 11, 50):
+        samples[i] = Sample(samples[i].t, (float("nan"),) * 3, "0", Flag.MISSING)
+    sink = SkipsGaps()
+    stats = run(RecordingSource(samples, speed=float("inf")), PassThrough(), [sink])
+    result = stats.sinks[0]
+    assert (result.written, result.skipped) == (97, {"gap": 3})
+    assert result.written == len(sink.sent)
+    assert result.handed == stats.emitted == 100
+    assert result.latency.count == 97
+    assert "written 97, dropped 0, not sent: gap 3" in stats.summary()
+
+
 def test_a_sink_that_fails_to_close_is_reported_as_such_not_as_blocked(tmp_path):
     """A csv file whose rename fails: a close error, no temp file, not "still blocked"."""
     path = tmp_path / "out.csv"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import threading
+import time
 
 import pytest
 
@@ -13,6 +14,7 @@ from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_server import ThreadingOSCUDPServer
 
 from adapters.oscsink import OscSink, format_osc, open_url, parse_axes, parse_tracker_slots
+from mlsstream.cli import main
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, Sample
 
@@ -83,6 +85,7 @@ def test_messages_and_bundles_reach_a_real_server(osc_server):
     sink.close()
     assert len(got) == 90
     assert sink.gaps == 1
+    assert sink.skipped == {"gap": 1}  # what the pipeline reports as not sent
     assert sink.slots == {"hmd": "head", "3": "3", "a": "8"}  # other ids: from slot 8 down
     assert got[0] == ("/tracking/trackers/head/position", (0.0, 1.5, 0.2))  # default axes x,z,y
     by_address = {}
@@ -135,8 +138,34 @@ def test_more_than_eight_trackers_are_counted_not_sent(osc_server):
     assert len(wait_for(8)) == 8
     sink.close()
     assert dict(sink.unmapped) == {"m8": 1, "m9": 1}
+    assert sink.skipped == {"unmapped": 2}
 
 
 def test_a_bad_port_is_reported_with_the_url_as_typed():
     with pytest.raises(ConfigError, match=re.escape("got 'osc://127.0.0.1:notaport'")):
         open_url("//127.0.0.1:notaport")
+
+
+def test_a_run_counts_what_the_osc_sink_did_not_send_apart_from_what_it_wrote(
+    osc_server, tmp_path, capsys
+):
+    """10 trackers (2 beyond the 8 slots) x 20 samples and a gap: 160 sent, 41 not.
+
+    The summary used to say ``written 201``: the whole batch counted as sent.
+    """
+    port, wait_for = osc_server
+    rows = [f"{0.01 * i!r},{0.1 * k!r},0.0,1.0,T{k}" for i in range(20) for k in range(10)]
+    recording = tmp_path / "ten.csv"
+    recording.write_text("\n".join(["t,x,y,z,id", *rows, "0.2,nan,nan,nan,T0"]) + "\n")
+    assert main(["run", f"replay:{recording}?speed=0", "--raw",
+                 "--sink", f"osc://127.0.0.1:{port}"]) == 0
+    err = capsys.readouterr().err
+    assert "received 201 = emitted 201 + rejected 0 + dropped 0" in err
+    sink_line = f"sink osc://127.0.0.1:{port}: written 160, dropped 0, not sent: gap 1, unmapped 40"
+    assert sink_line in err
+    wait_for(160)
+    time.sleep(0.3)  # let anything more arrive: nothing should
+    got = wait_for(160)
+    assert len(got) == 160
+    assert {address for address, _ in got} == {
+        f"/tracking/trackers/{slot}/position" for slot in range(1, 9)}
