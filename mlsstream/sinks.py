@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import IO, Protocol, runtime_checkable
 from urllib.parse import urlsplit
 
-from mlsstream.atomic import commit_temp, temp_beside
+from mlsstream.atomic import check_target, commit_temp, temp_beside
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
 from mlsstream.sources import load_factory, parse_options, scheme_registry
@@ -189,10 +189,7 @@ class CsvFileSink:
 
     def __init__(self, path: str | os.PathLike[str], *, with_flags: bool = True) -> None:
         self.path = Path(path)
-        if not self.path.parent.is_dir():
-            raise ConfigError(f"csv sink folder {str(self.path.parent)!r} does not exist")
-        if self.path.is_dir():  # found now, not by the rename at the end of the run
-            raise ConfigError(f"csv sink PATH must name a file, got the folder {str(self.path)!r}")
+        check_target(self.path, "csv sink PATH")  # now, not by the rename at the end of the run
         self.with_flags = with_flags
         self.temp = temp_beside(self.path)
         self._file: IO[str] | None = None

@@ -71,15 +71,16 @@ def test_run_bad_arguments_are_one_line_and_exit_2(argv, message, capsys):
 
 
 @pytest.mark.parametrize(("where", "message"), [
-    ("", "csv sink PATH must name a file, got the folder"),  # the run used to end with exit 0
-    ("missing/out.csv", "csv sink folder "),
+    ("", "is a folder, not a file"),  # the run used to end with exit 0
+    ("missing/out.csv", "does not exist"),
 ])
 def test_a_csv_path_that_cannot_be_a_file_is_refused_at_start(tmp_path, capsys, where, message):
     assert main(["run", f"replay:{HELIX}?speed=0", "--raw", "--sink",
                  f"csv:{tmp_path / where}"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
-    assert message in err
+    assert err.startswith(f"mlsstream run: error: csv sink PATH '{tmp_path / where}'")
+    assert err.endswith(message)
     assert list(tmp_path.iterdir()) == []  # no temp file either
 
 

@@ -69,9 +69,9 @@ def test_csv_file_sink_is_atomic_and_complete(tmp_path, rng):
 
 def test_csv_file_sink_refuses_a_folder_at_start(tmp_path):
     """It used to fail only at the rename at the end, after the whole run."""
-    with pytest.raises(ConfigError, match="csv sink PATH must name a file, got the folder"):
+    with pytest.raises(ConfigError, match=r"^csv sink PATH '.*' is a folder, not a file$"):
         CsvFileSink(tmp_path)
-    with pytest.raises(ConfigError, match=r"csv sink folder .* does not exist"):
+    with pytest.raises(ConfigError, match=r"^csv sink PATH '.*': the folder '.*' does not exist$"):
         CsvFileSink(tmp_path / "missing" / "out.csv")
     assert list(tmp_path.iterdir()) == []
 
