@@ -91,7 +91,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from adapters.framing import CLOCK_RESTART_S, UNITS_TO_M, RecordError, TimeGate, check_position
+from adapters.framing import (
+    CLOCK_JUMP_S,
+    CLOCK_RESTART_S,
+    UNITS_TO_M,
+    RecordError,
+    TimeGate,
+    check_position,
+)
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Sample
 from mlsstream.sources import SourceStats
@@ -804,7 +811,10 @@ class SampleAssembler:
         self._uncounted = 0  # samples without a counter value since the last one with
         # a device clock may restart (the device rebooted): re-based as the serial adapters'
         timed = any(part.timestamp is not None for part in mapping.parts)
-        self._times = TimeGate(restart_after=CLOCK_RESTART_S if timed else None)
+        self._times = TimeGate(
+            restart_after=CLOCK_RESTART_S if timed else None,
+            jump_after=CLOCK_JUMP_S if timed else None,
+        )
         self._clock_last: tuple[float, float] | None = None  # device time, its frame's time
         self._enu = None
         if mapping.geodetic:

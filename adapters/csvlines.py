@@ -40,6 +40,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from adapters.framing import (
+    CLOCK_JUMP_S,
     Decoded,
     LineFramer,
     RecordError,
@@ -274,7 +275,7 @@ class CsvDecoder:
         self.tracker = check_tracker_name(tracker)
         self.max_abs_m = max_abs_m
         self._framer = LineFramer(max_line)
-        self._times = TimeGate()
+        self._times = TimeGate(jump_after=CLOCK_JUMP_S)
         self._header_expected = True  # until the header or the first data line of a connection
         # the first data line of a connection, held until the next one vouches for it
         self._first = True

@@ -183,6 +183,10 @@ class LineFramer:
 #: Seconds a device clock must jump back, confirmed by the next sample, to count as restarted
 #: within one connection (see :class:`TimeGate`).
 CLOCK_RESTART_S = 1.0
+#: Seconds a device time may run ahead of the host time since the last sample before it is
+#: taken for a corrupted time (unless the next one follows it; see :class:`TimeGate`).  A
+#: read holds at most a few hundred milliseconds of samples.
+CLOCK_JUMP_S = 1.0
 
 
 class TimeGate:
@@ -216,6 +220,12 @@ class TimeGate:
     real length (a smoother starts a new segment there).  Each re-basing counts one
     in :attr:`restarts`.
 
+    With ``jump_after`` set and host times given, a device time that runs ahead of the
+    last one by more than ``jump_after`` seconds beyond the host time since (1 % allowed)
+    is rejected as ``time_jump``, unless the tracker's next time follows it (the clock
+    was set forward): a corrupted time, which a record without a checksum may carry,
+    would otherwise be accepted and hold back every later time as non-increasing.
+
     Host timestamps (several samples stamped by one read) are nudged forward by the
     smallest float step instead, since the order is known to be right.
 
@@ -223,6 +233,8 @@ class TimeGate:
     ----------
     restart_after : float or None
         Seconds; None (default): within a connection, time going back is always rejected.
+    jump_after : float or None
+        Seconds; None (default): a time ahead is always taken.
     absolute : bool
         The device clock is absolute (GNSS UTC): it never restarts, so :meth:`restart`
         changes nothing and a time going back is always rejected (a fix sent again
@@ -246,14 +258,22 @@ class TimeGate:
     (605.0, 1)
     """
 
-    def __init__(self, restart_after: float | None = None, *, absolute: bool = False) -> None:
-        if restart_after is not None and not restart_after > 0:
-            raise ConfigError(
-                f"restart_after must be a positive number of seconds or None, got {restart_after}"
-            )
+    def __init__(
+        self,
+        restart_after: float | None = None,
+        *,
+        absolute: bool = False,
+        jump_after: float | None = None,
+    ) -> None:
+        for name, value in (("restart_after", restart_after), ("jump_after", jump_after)):
+            if value is not None and not value > 0:
+                raise ConfigError(
+                    f"{name} must be a positive number of seconds or None, got {value}"
+                )
         if absolute and restart_after is not None:
             raise ConfigError("an absolute clock never restarts: restart_after must be None")
         self.restart_after = restart_after
+        self.jump_after = jump_after
         self.absolute = absolute
         self.restarts = 0
         self._last: dict[str, float] = {}  # output time of the last sample
@@ -261,6 +281,7 @@ class TimeGate:
         self._host: dict[str, float] = {}  # host time of the last accepted device sample
         self._offset: dict[str, float] = {}  # output time - device time
         self._candidate: dict[str, float] = {}  # device time of a rejected candidate restart
+        self._jump: dict[str, tuple[float, float]] = {}  # a rejected jump ahead: device, host
         self._fresh: set[str] = set()  # trackers not seen yet on this connection
 
     def restart(self) -> None:
@@ -288,6 +309,8 @@ class TimeGate:
         """
         if not math.isfinite(t):
             raise RecordError("non_finite", f"time {t}")
+        if self.jump_after is not None and t_host is not None:
+            self._check_jump(tracker, t, t_host)
         last = self._last.get(tracker)
         out = t + self._offset.get(tracker, 0.0)
         if last is not None and out <= last:
@@ -305,6 +328,21 @@ class TimeGate:
         else:
             self._host[tracker] = t_host
         return out
+
+    def _check_jump(self, tracker: str, t: float, t_host: float) -> None:
+        """Raise ``time_jump`` for a device time far ahead of the host time since the
+        tracker's last one, unless it follows a rejected one (the clock was set forward)."""
+        assert self.jump_after is not None
+        last, host = self._device.get(tracker), self._host.get(tracker)
+        if last is None or host is None or t - last <= 1.01 * (t_host - host) + self.jump_after:
+            self._jump.pop(tracker, None)
+            return
+        before = self._jump.get(tracker)
+        self._jump[tracker] = (t, t_host)
+        if before is not None and 0.0 < t - before[0] <= 1.01 * (t_host - before[1]) + self.jump_after:
+            self._jump.pop(tracker, None)
+            return
+        raise RecordError("time_jump", f"{t} after {last} ({t_host - host:.3g} s later)")
 
     def last_device(self, tracker: str) -> float | None:
         """The device time of the tracker's last accepted sample (None: none yet)."""

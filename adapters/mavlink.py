@@ -56,6 +56,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 from adapters.framing import (
+    CLOCK_JUMP_S,
     CLOCK_RESTART_S,
     Decoded,
     RecordError,
@@ -193,7 +194,7 @@ class MavlinkDecoder:
         self.prefix = "" if tracker is None else check_tracker_name(tracker) + ":"
         self._buf = bytearray()
         self._region = RegionCounter()
-        self._times = TimeGate(restart_after=CLOCK_RESTART_S)
+        self._times = TimeGate(restart_after=CLOCK_RESTART_S, jump_after=CLOCK_JUMP_S)
 
     @classmethod
     def from_options(cls, options: Mapping[str, str]) -> MavlinkDecoder:

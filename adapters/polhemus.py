@@ -53,6 +53,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from adapters.framing import (
+    CLOCK_JUMP_S,
     CLOCK_RESTART_S,
     Decoded,
     LineFramer,
@@ -529,7 +530,7 @@ class PolhemusDecoder:
         self._payload = _payload_size(self.items, sizes)
         self._buf = bytearray()
         self._region = RegionCounter()
-        self._times = TimeGate(restart_after=CLOCK_RESTART_S)
+        self._times = TimeGate(restart_after=CLOCK_RESTART_S, jump_after=CLOCK_JUMP_S)
         self._stamp_wrap: dict[int, tuple[int, int]] = {}  # station -> (last raw, wraps)
         if variant == "liberty":
             self._start = re.compile(b"|".join(PREAMBLES))
@@ -594,9 +595,11 @@ class PolhemusDecoder:
                 last, wraps = self._stamp_wrap.get(rec.station, (rec.timestamp_ms, 0))
                 if rec.timestamp_ms < last and last - rec.timestamp_ms > 2**31:
                     wraps += 1
-                self._stamp_wrap[rec.station] = (rec.timestamp_ms, wraps)
                 stamp = (rec.timestamp_ms + wraps * 2**32) / 1000.0
                 t = self._times.device(tracker, stamp, t_host=t_read)
+                # only a time taken is the base of the next wrap test: a corrupted one
+                # (F1 records carry no checksum) made the next good one look like a wrap
+                self._stamp_wrap[rec.station] = (rec.timestamp_ms, wraps)
         except RecordError as rej:
             out.rejects.append(rej.reason)
             return

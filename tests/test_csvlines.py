@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from adapters.csvlines import CsvDecoder, format_line, parse_csv_line, xor_checksum
-from adapters.framing import RecordError, decode_all
+from adapters.framing import Decoded, RecordError, decode_all
 from adapters.serialport import open_url
 from tests.fakes import (
     feed_checking_finite,
@@ -235,6 +235,34 @@ def test_a_clock_that_really_restarted_with_the_connection_is_still_rebased():
     assert out.rejects == []
     assert [round(s.t - 120.09, 6) for s in out.samples] == [10.0, 10.01, 10.02]
     assert dec._times.restarts == 1
+
+
+def _fed_line_by_line(dec, times, host0=50.0, dt=0.01):
+    out = Decoded()
+    for k, line in enumerate(_csv_lines(times)):
+        out.extend(dec.feed(line, host0 + dt * k))
+    out.extend(dec.flush(host0 + dt * len(times)))
+    return out
+
+
+def test_a_corrupted_time_far_ahead_is_rejected_and_holds_nothing_back():
+    """A line without a checksum whose time lost a digit's worth (9123.46 for 123.46) runs
+    ahead of the host time by far more than a read's worth: it is a time_jump, and the lines
+    after it are taken (it used to be taken, and every later line was non_increasing_time)."""
+    times = [123.4 + 0.01 * k for k in range(10)]
+    times[4] += 9000.0
+    out = _fed_line_by_line(CsvDecoder(), times)
+    assert out.rejects == ["time_jump"]
+    assert [s.t for s in out.samples] == pytest.approx(times[:4] + times[5:])
+
+
+def test_a_device_clock_set_forward_costs_one_line():
+    """The same jump followed by lines that follow it (the device's clock was set forward):
+    the first of them is rejected, the next ones are taken."""
+    times = [123.4 + 0.01 * k for k in range(5)] + [5000.0 + 0.01 * k for k in range(5)]
+    out = _fed_line_by_line(CsvDecoder(), times)
+    assert out.rejects == ["time_jump"]
+    assert [s.t for s in out.samples] == pytest.approx(times[:5] + times[6:])
 
 
 def test_a_port_opened_in_the_middle_of_a_line_loses_that_line_only(tmp_path):

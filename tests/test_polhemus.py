@@ -231,6 +231,23 @@ def test_fastrak_binary_faults_counted(rng):
     assert Counter(out.rejects) == expected
 
 
+@pytest.mark.parametrize("corruption", [0xFF000000, 0x01000000])
+def test_a_corrupted_liberty_timestamp_is_rejected_and_shifts_nothing(corruption):
+    """F1 records carry no checksum: a timestamp with high bits set (+4278 s, +16.8 s) ran
+    ahead of the host time by far more than a read's worth; it was taken, and the next good
+    record looked like a wrap of the ms counter (+49.7 days for every later time) or a
+    restarted clock.  It is rejected as time_jump and the times after it are the device's."""
+    stamps = [1000 + 4 * k for k in range(8)]
+    stamps[3] |= corruption
+    dec = PolhemusDecoder()
+    out = decode_all(dec, [encode_liberty(1, (0, 0, 0), timestamp_ms=s) for s in stamps], 5.0)
+    assert [s.t for s in out.samples] == pytest.approx(
+        [(1000 + 4 * k) / 1e3 for k in range(8) if k != 3]
+    )
+    assert out.rejects == ["time_jump"]
+    assert dec._times.restarts == 0
+
+
 def test_fastrak_ascii_faults_counted():
     recs = [
         format_fastrak_ascii(1 + k % 2, (0.01 * k, 0.02, -0.03), euler_deg=(k, 0, 0))
