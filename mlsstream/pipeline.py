@@ -208,7 +208,8 @@ class LatencyHistogram:
         self.maximum = max(self.maximum, other.maximum)
 
     def quantile(self, q: float) -> float:
-        """The ``q`` quantile in seconds (bin centre); NaN when empty."""
+        """The ``q`` quantile in seconds (bin centre, never above the largest latency
+        seen); NaN when empty."""
         if not self.count:
             return math.nan
         rank = q * (self.count - 1)
@@ -216,7 +217,7 @@ class LatencyHistogram:
         for index, n in enumerate(self.counts):
             seen += n
             if seen > rank:
-                return self.LOW * 10 ** ((index + 0.5) / self.PER_DECADE)
+                return min(self.LOW * 10 ** ((index + 0.5) / self.PER_DECADE), self.maximum)
         return self.maximum
 
 

@@ -353,6 +353,15 @@ def test_latency_histogram_quantiles_match_sorted_reference(rng):
         assert h.quantile(q) == pytest.approx(reference, rel=0.02)
 
 
+def test_latency_quantiles_never_exceed_the_largest_latency():
+    """A bin's centre can lie above every value in it: one sample of 0.206 ms was reported
+    with a median of 0.207 ms, above its own maximum."""
+    h = LatencyHistogram()
+    h.add(0.000206)
+    assert h.quantile(0.5) <= h.maximum == 0.000206
+    assert h.quantile(0.99) <= h.maximum
+
+
 def test_status_line_shows_progress_rate_and_drops():
     stats = run(iter(_samples(50)), PassThrough(), [CallbackSink(lambda s: None)])
     line = status_line(stats, 0.5)

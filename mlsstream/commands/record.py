@@ -11,7 +11,7 @@ import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-from mlsstream.atomic import commit_temp_new, temp_beside
+from mlsstream.atomic import check_target, commit_temp_new, temp_beside
 from mlsstream.commands.options import positive_seconds
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import PassThroughSmoother, run, stop_after, stop_on_signals
@@ -30,8 +30,7 @@ def main(args: argparse.Namespace) -> int:
             "OUT must end in .csv, .tum, .txt, .c3d or .mlscap (a CAN log needs a signal "
             f"mapping: write_recording(..., map=...)), got {args.out!r}"
         )
-    if not Path(args.out).parent.is_dir():
-        raise ConfigError(f"OUT folder {str(Path(args.out).parent)!r} does not exist")
+    check_target(args.out, "OUT")
     source = open_source(args.source)
     try:
         check_trackers_fit(kind, args.out, source)
