@@ -38,6 +38,7 @@ import math
 import os
 import socket
 import sys
+from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO, Protocol, runtime_checkable
@@ -277,6 +278,11 @@ class UdpJsonSink:
             self.sent += 1
         except OSError:
             self.errors += 1
+
+    @property
+    def skipped(self) -> Counter[str]:
+        """Samples taken but not sent (``send_error``), for the run's summary."""
+        return +Counter({"send_error": self.errors})
 
     def close(self) -> None:
         """Close the socket."""

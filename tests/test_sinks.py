@@ -124,6 +124,19 @@ def test_udp_sink_sends_one_datagram_per_sample_on_loopback(rng):
     assert received == [format_json(s) for s in samples]
 
 
+def test_datagrams_the_os_refuses_are_not_counted_as_written(rng):
+    """Sends that fail (here the OS refuses every one: the socket is gone) are the sink's
+    ``send_error``; the run's summary shows them as not sent instead of written."""
+    from mlsstream.pipeline import PassThroughSmoother, run
+
+    sink = UdpJsonSink("127.0.0.1", 9)
+    sink._socket.close()  # sendto now fails with OSError (EBADF), as on a dead interface
+    stats = run(iter(_samples(rng, 20)), PassThroughSmoother(), [sink])
+    (line,) = stats.sinks
+    assert (line.written, line.skipped) == (0, {"send_error": 20})
+    assert "not sent: send_error 20" in stats.summary()
+
+
 def test_sink_urls():
     for url, address in (("udp:", ("127.0.0.1", 9870)),
                          ("udp://localhost:1234", ("localhost", 1234))):
