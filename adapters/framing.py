@@ -211,6 +211,9 @@ class TimeGate:
       new clock runs on), that next sample starts the new segment.  A single stray
       time never re-bases the stream; a reboot costs one sample.
 
+    A tracker's first device time after host-timed samples (a CSV device that sends
+    ``,x,y,z`` until its clock runs) starts a clock segment too.
+
     A new segment is re-based so that its first sample follows the last output time
     by the elapsed *host* time between the two samples (``t_host``, the host clock
     being the one clock spanning both segments), or, when host times are not given,
@@ -350,6 +353,8 @@ class TimeGate:
 
     def _restarted(self, tracker: str, t: float, t_host: float | None) -> bool:
         """Whether the non-increasing device time ``t`` starts a new clock segment."""
+        if tracker not in self._device:  # host times until now: the device's clock starts
+            return True
         if tracker in self._fresh:
             host = self._host.get(tracker)
             if t_host is None or host is None:

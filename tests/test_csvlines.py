@@ -265,6 +265,21 @@ def test_a_device_clock_set_forward_costs_one_line():
     assert [s.t for s in out.samples] == pytest.approx(times[:5] + times[6:])
 
 
+def test_device_times_after_host_timed_lines_start_a_clock_and_are_all_taken():
+    """A device that sends ,x,y,z (host time) until its clock starts: its first device times
+    (0.01 s...) are far below the host's (uptime, 4725 s) and were all non_increasing_time;
+    its clock starting is a new clock segment, after the host-timed samples."""
+    dec = CsvDecoder()
+    host_lines = b"".join(b",0.1,0.2,0.3\n" for _ in range(3))
+    out = dec.feed(host_lines, 4725.0)
+    out.extend(decode_all(dec, _csv_lines([0.01, 0.02, 0.03]), t_read=4725.1))
+    assert out.rejects == []
+    times = [s.t for s in out.samples]
+    assert len(times) == 6
+    assert all(b > a for a, b in itertools.pairwise(times))
+    assert times[3:] == pytest.approx([times[2] + 0.01, times[2] + 0.02, times[2] + 0.03])
+
+
 def test_a_port_opened_in_the_middle_of_a_line_loses_that_line_only(tmp_path):
     """The same on a real pty: the first bytes the host reads are the tail of a line."""
     import os
