@@ -96,17 +96,22 @@ class DropOldestQueue:
     dropped and take no room: the capacity bounds the samples only.  A
     reader's end marker evicted by another source's flood would leave the
     run waiting forever for that reader to finish.
+
+    With ``block``, a full queue makes ``put`` wait for room instead (until it
+    is closed): nothing is dropped, and the producer is slowed instead.
     """
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, *, block: bool = False) -> None:
         if capacity < 1:
             raise ValueError(f"queue capacity must be at least 1, got {capacity}")
         self.capacity = capacity
+        self.block = block
         # (is_control, item): the flag lets eviction skip control items
         self._items: deque[tuple[bool, Any]] = deque()
         self._samples = 0  # items that are not control items
         self._lock = threading.Lock()
         self._ready = threading.Condition(self._lock)
+        self._room = threading.Condition(self._lock)  # a blocking put waits on it
         self.dropped = 0
         self.refused = 0
         self.closed = False
@@ -120,6 +125,8 @@ class DropOldestQueue:
         not counted.
         """
         with self._lock:
+            while counted and self.block and self._samples >= self.capacity and not self.closed:
+                self._room.wait()
             if self.closed:
                 self.refused += counted
                 return False
@@ -151,13 +158,15 @@ class DropOldestQueue:
             items = [item for _, item in self._items]
             self._items.clear()
             self._samples = 0
+            self._room.notify_all()
             return items
 
     def close(self) -> None:
-        """Refuse further items and wake waiting readers."""
+        """Refuse further items and wake waiting readers and writers."""
         with self._lock:
             self.closed = True
             self._ready.notify_all()
+            self._room.notify_all()
 
     def __len__(self) -> int:
         with self._lock:
@@ -513,6 +522,7 @@ def run(
     close_timeout: float = 5.0,
     drain_timeout: float = 2.0,
     shared_trackers: Collection[str] = (),
+    lossless: bool = False,
 ) -> RunStats:
     """Run sources through a smoother into sinks until the sources end or ``stop`` is set.
 
@@ -551,6 +561,11 @@ def run(
     shared_trackers : collection of str
         Tracker ids that several sources may feed into one track, on purpose
         (default none: see Raises).
+    lossless : bool
+        Full queues make the readers (and the smoothing loop) wait instead of
+        dropping samples: for recording, where a sample lost is worse than a
+        slowed reader.  A live device read too slowly then loses bytes in the
+        operating system's buffer instead, uncounted; the default drops and counts.
 
     Returns
     -------
@@ -589,8 +604,11 @@ def run(
     shared = frozenset(shared_trackers)
     owner: dict[str, int] = {}  # tracker id -> index of the source that gives it
     try:
-        inbox = DropOldestQueue(queue_size)
-        sink_queues = [DropOldestQueue(size) for size in _sink_queue_sizes(sink_queue_size, sinks)]
+        inbox = DropOldestQueue(queue_size, block=lossless)
+        sink_queues = [
+            DropOldestQueue(size, block=lossless)
+            for size in _sink_queue_sizes(sink_queue_size, sinks)
+        ]
         declared = _declared_clash(sources, owner, shared)
         if declared is not None:
             tracker, first, second = declared

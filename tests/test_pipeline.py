@@ -342,6 +342,31 @@ def test_drop_oldest_queue_never_drops_a_control_item():
     assert (q.dropped, q.get_batch(0)) == (3, [done, 6, 7])
 
 
+def test_a_blocking_queue_waits_for_room_instead_of_dropping():
+    """block=True (run(lossless=True), for record): a put on a full queue waits until a
+    batch is taken, drops nothing, and is refused (counted) when the queue closes."""
+    import threading
+
+    q = DropOldestQueue(2, block=True)
+    assert q.put(1)
+    assert q.put(2)
+    done = threading.Event()
+    worker = threading.Thread(target=lambda: (q.put(3), done.set()), daemon=True)
+    worker.start()
+    assert not done.wait(0.2)  # full: the third put waits
+    assert q.get_batch(0) == [1, 2]
+    assert done.wait(5)
+    assert (q.get_batch(0), q.dropped) == ([3], 0)
+    q.put(4)
+    q.put(5)
+    late = threading.Thread(target=q.put, args=(6,), daemon=True)
+    late.start()
+    q.close()
+    late.join(5)
+    assert not late.is_alive()
+    assert q.refused == 1
+
+
 def test_latency_histogram_quantiles_match_sorted_reference(rng):
     values = rng.lognormal(mean=-7, sigma=1.0, size=5000)
     h = LatencyHistogram()

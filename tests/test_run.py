@@ -264,6 +264,18 @@ def test_record_captures_a_source_unsmoothed(tmp_path, capsys):
     assert [(s.t, s.tracker, s.flags) for s in got] == [(s.t, s.tracker, s.flags) for s in want]
 
 
+def test_record_of_a_file_replayed_as_fast_as_possible_keeps_every_sample(tmp_path, capsys):
+    """A replay at speed=max outruns the writer: the pipeline's full queues dropped three
+    quarters of a large file's samples and record still exited 0; a capture now slows the
+    source instead of dropping."""
+    out = tmp_path / "copy.csv"
+    src = f"replay:{ROOT / 'recordings' / 'demo_helix.csv'}?speed=max&loop=80"
+    assert main(["record", src, str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "received 96000 = emitted 96000 + rejected 0 + dropped 0" in err
+    assert len(read_recording(out)) == 96000
+
+
 def test_record_to_c3d_keeps_the_gaps(tmp_path):
     pytest.importorskip("ezc3d")
     out = tmp_path / "copy.c3d"

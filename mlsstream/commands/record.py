@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import itertools
+import math
 import signal
 import sys
 import threading
@@ -44,7 +45,13 @@ def main(args: argparse.Namespace) -> int:
         sink.url = f"csv:{args.out}"  # names the file in the accounting and in a close error
     stop = threading.Event()
     with stop_after(stop, args.duration), stop_on_signals(stop) as received:
-        stats = run(source, PassThroughSmoother(), [sink], stop=stop)
+        # a capture must not drop: full queues slow the source instead (a replayed file at
+        # speed=0 filled them at once and lost three quarters of its samples), and after a
+        # stop everything already read is written
+        stats = run(
+            source, PassThroughSmoother(), [sink], stop=stop, lossless=True,
+            drain_timeout=math.inf,
+        )  # fmt: skip
     if kind != "csv":
         try:
             write_recording(args.out, kept)
