@@ -63,7 +63,7 @@ from pathlib import Path
 import numpy as np
 
 from mlsstream.atomic import atomic_path
-from mlsstream.csvio import DECODE_ERRORS, csv_rows, header_names, undecodable
+from mlsstream.csvio import DECODE_ERRORS, TEXT_ENCODING, csv_rows, header_names, undecodable
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Flag, FloatArray, Sample
 from mlsstream.sinks import csv_header, format_csv_row, format_float
@@ -181,7 +181,7 @@ def iter_csv(
     if tracker is not None:
         check_tracker_name(tracker)
     source = str(path)
-    with open(path, newline="", encoding="utf-8", errors=DECODE_ERRORS) as handle:
+    with open(path, newline="", encoding=TEXT_ENCODING, errors=DECODE_ERRORS) as handle:
         numbered = csv_rows(handle, bad=lambda _line, _problem: stats.reject("not_csv"))
         line, header = next(numbered, (None, None))
         if header is None:
@@ -247,7 +247,7 @@ def iter_tum(
     stats = stats if stats is not None else SourceStats()
     check_tracker_name(tracker)
     monotonic = _Monotonic()
-    with open(path, encoding="utf-8", errors=DECODE_ERRORS) as handle:
+    with open(path, encoding=TEXT_ENCODING, errors=DECODE_ERRORS) as handle:
         for line in handle:
             fields = line.split()
             if not fields or fields[0].startswith("#"):

@@ -37,6 +37,10 @@ _COORDS = ("x", "y", "z")
 #: surrogate (U+DC80 .. U+DCFF), which valid UTF-8 never decodes to, so one bad row can
 #: be found (:func:`undecodable`) while every other row decodes exactly as with "strict".
 DECODE_ERRORS = "surrogateescape"
+#: The encoding text files are read with: UTF-8, and a byte-order mark at the start (as
+#: Excel's "CSV UTF-8" writes) is not part of the first header name (``'\ufefft'`` was no
+#: time column).
+TEXT_ENCODING = "utf-8-sig"
 _ESCAPED = re.compile("[\udc80-\udcff]")
 
 
@@ -165,7 +169,7 @@ def read_path_csv(path: str | os.PathLike[str]) -> PathTable:
     """
     source = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8", errors=DECODE_ERRORS)
+        text = Path(path).read_text(encoding=TEXT_ENCODING, errors=DECODE_ERRORS)
     except OSError as err:
         raise InputError(f"cannot read: {err.strerror}", source=source) from None
     header: list[str] | None = None

@@ -80,6 +80,17 @@ def test_csv_bad_rows_are_counted_by_reason_and_skipped(tmp_path):
     assert stats.received == stats.good + sum(stats.rejected.values()) == 7
 
 
+def test_a_csv_with_a_byte_order_mark_reads_its_time_column(tmp_path):
+    """Excel's "CSV UTF-8" starts the file with a byte-order mark: the recording reader
+    refused it (no time column '\\ufefft') and the path reader took it for untimed."""
+    from mlsstream.csvio import read_path_csv
+
+    path = tmp_path / "excel.csv"
+    path.write_bytes(b"\xef\xbb\xbft,x,y,z\r\n0,1,2,3\r\n0.1,1,2,3\r\n")
+    assert [s.t for s in read_recording(path)] == [0.0, 0.1]
+    assert read_path_csv(path).times.tolist() == [0.0, 0.1]
+
+
 def test_csv_flags_that_are_not_a_set_of_flags_are_counted_not_taken(tmp_path):
     """A ``flags`` value that is negative or has bits mlsstream never writes is a bad row:
     ``-3`` read as Flag(-3) set MISSING and turned a measured row into a gap."""
