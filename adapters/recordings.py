@@ -621,16 +621,27 @@ def write_can_log(
     mapping = mapping_from_options({k: str(v) for k, v in options.items()})
     frames = 0
     rows = [s for s in samples if not s.flags & Flag.MISSING]
+    no_fd = Path(path).name.lower().removesuffix(".gz").endswith(NO_FD_LOGS)
     with atomic_path(path) as temp:
         logger = can.Logger(str(temp))
         try:
             for i, s in enumerate(rows):
                 for frame in encode_sample(mapping, s, counter=i):
+                    if frame.is_fd and no_fd:
+                        raise ConfigError(
+                            f"{Path(path).name}: python-can's {Path(path).suffix} writer "
+                            "cannot log CAN FD frames (it drops them); use .log, .asc or .blf"
+                        )
                     logger.on_message_received(frame)
                     frames += 1
         finally:
             logger.stop()
     return frames
+
+
+#: Log endings whose python-can writer cannot hold CAN FD frames: TRCWriter only warns and
+#: writes nothing, so a float32 (FD) layout gave an empty file reported as written.
+NO_FD_LOGS = (".trc",)
 
 
 def write_recording(

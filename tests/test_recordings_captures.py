@@ -87,3 +87,17 @@ def test_can_log_raw_layout(tmp_path):
                                atol=0.0005 + 1e-12)  # 1 mm steps
     with pytest.raises(ConfigError, match="unknown"):
         read_recording(path, raw="int16mm", speed="1")
+
+
+def test_a_trc_log_of_can_fd_frames_is_refused_not_written_empty(tmp_path):
+    """python-can's TRC writer drops CAN FD frames with a warning: a float32 (FD) layout gave
+    a 0-byte file reported as written.  It is refused before anything is put in place."""
+    pytest.importorskip("can")
+    samples = read_recording(HELIX)[:5]
+    path = tmp_path / "fd.trc"
+    with pytest.raises(ConfigError, match=r"fd\.trc: python-can's \.trc writer cannot log CAN FD"):
+        write_recording(path, samples, raw="float32")
+    assert not path.exists()
+    assert list(tmp_path.iterdir()) == []  # no temporary file left either
+    write_recording(tmp_path / "classic.trc", samples, raw="int16mm")  # classic frames: fine
+    assert len(read_recording(tmp_path / "classic.trc", raw="int16mm")) == 5
