@@ -54,6 +54,7 @@ temporary file beside the target and ``os.replace`` it at the end.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from collections.abc import Iterable, Iterator, Sequence
@@ -68,6 +69,8 @@ from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Flag, FloatArray, Sample
 from mlsstream.sinks import csv_header, format_csv_row, format_float
 from mlsstream.sources import SourceStats, check_tracker_name
+
+log = logging.getLogger(__name__)
 
 #: File endings -> format names.
 FORMATS: dict[str, str] = {
@@ -347,6 +350,9 @@ def iter_serial_capture(
                           f"{protocol} (known: protocol, {', '.join(cls.OPTIONS)})")
     decoder = cls.from_options({k: str(v) for k, v in options.items()})
     capture = read_capture(path)
+    if capture.retimed:  # their bytes are kept: only the host times were damaged
+        log.warning("%s: %d records with a host time that is not finite or goes back "
+                    "were read at the previous record's time", path, capture.retimed)
     last = 0.0
 
     def account(decoded) -> list[Sample]:

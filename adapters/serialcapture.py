@@ -71,11 +71,15 @@ class Capture:
         The records, in order.
     truncated : bool
         The file ended inside a record (the partial record was dropped).
+    retimed : int
+        Records whose host time was not finite or went back (a damaged file): their
+        bytes are kept, at the previous record's time (0 for the first).
     """
 
     meta: dict[str, Any]
     chunks: list[Chunk] = field(default_factory=list)
     truncated: bool = False
+    retimed: int = 0
 
     @property
     def data(self) -> bytes:
@@ -191,6 +195,10 @@ def read_capture(path: str | Path) -> Capture:
         if len(raw) - off < n:
             cap.truncated = True
             break
+        last = cap.chunks[-1].t if cap.chunks else 0.0
+        if not (math.isfinite(t) and t >= last):  # a NaN host time became a sample time
+            t = last
+            cap.retimed += 1
         cap.chunks.append(Chunk(t, raw[off : off + n]))
         off += n
     return cap

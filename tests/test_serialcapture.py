@@ -215,3 +215,29 @@ def test_record_names_a_misspelt_pyserial_url_option(tmp_path):
     with pytest.raises(ConfigError, match=r"unknown serial option 'protocl'.*loop:// takes: logging"):
         record("loop://?protocl=csv", tmp_path / "x.mlscap", duration=0.1)
     assert not (tmp_path / "x.mlscap").exists()
+
+
+def test_records_with_damaged_host_times_keep_their_bytes_at_the_last_good_time(tmp_path):
+    """A NaN, infinite or backward record time (a damaged file) became the time of the
+    host-stamped samples decoded from it (t=nan in the output, nothing rejected); the bytes
+    are kept at the previous record's time, and the count is reported."""
+    path = tmp_path / "damaged.mlscap"
+    import json
+    import struct
+
+    stamps = [0.0, math.nan, 0.5, math.inf, 0.2, 0.7]
+    meta = json.dumps({"protocol": "csv"}).encode()
+    records = b"".join(
+        struct.pack("<dI", t, 6) + b"%d,2,3\n" % k for k, t in enumerate(stamps)
+    )  # written by hand: CaptureWriter refuses such times
+    path.write_bytes(MAGIC + struct.pack("<I", len(meta)) + meta + records)
+    capture = read_capture(path)
+    assert [c.t for c in capture.chunks] == [0.0, 0.0, 0.5, 0.5, 0.5, 0.7]
+    assert capture.retimed == 3
+    samples = decode_all(CsvDecoder(), [c.data for c in capture.chunks]).samples
+    assert len(samples) == 6
+    from adapters.recordings import read_recording
+
+    times = [s.t for s in read_recording(path, protocol="csv")]
+    assert len(times) == 6
+    assert all(math.isfinite(t) for t in times)
