@@ -318,8 +318,9 @@ def record(
     """Record what a live port sends into a capture file.
 
     Recording ends after ``duration`` seconds, after ``max_bytes``, when
-    ``stop`` is set, or when the port disappears; the file is written in all
-    these cases (atomically, on return).
+    ``stop`` is set, when the port disappears, or on Ctrl-C (KeyboardInterrupt,
+    raised again once the file is in place); the file is written in all these
+    cases (atomically).
 
     Parameters
     ----------
@@ -370,20 +371,26 @@ def record(
     t0 = clock()
     if on_open is not None:
         on_open()
+    interrupted: KeyboardInterrupt | None = None
     with ser, CaptureWriter(path, meta) as writer:
-        while not (stop is not None and stop.is_set()):
-            if duration is not None and clock() - t0 >= duration:
-                break
-            try:
-                data = ser.read(max(1, ser.in_waiting))
-            except (serial.SerialException, OSError):
-                break  # the device went away: keep what was recorded
-            if data:
-                t = max(clock() - t0, cap.chunks[-1].t if cap.chunks else 0.0)
-                writer.write(t, data)
-                cap.chunks.append(Chunk(t, data))
-                if max_bytes is not None and writer.bytes >= max_bytes:
+        try:
+            while not (stop is not None and stop.is_set()):
+                if duration is not None and clock() - t0 >= duration:
                     break
+                try:
+                    data = ser.read(max(1, ser.in_waiting))
+                except (serial.SerialException, OSError):
+                    break  # the device went away: keep what was recorded
+                if data:
+                    t = max(clock() - t0, cap.chunks[-1].t if cap.chunks else 0.0)
+                    writer.write(t, data)
+                    cap.chunks.append(Chunk(t, data))
+                    if max_bytes is not None and writer.bytes >= max_bytes:
+                        break
+        except KeyboardInterrupt as err:  # Ctrl-C ends a recording as stop does: keep it
+            interrupted = err
+    if interrupted is not None:
+        raise interrupted  # after the file is in place
     return cap
 
 

@@ -241,3 +241,32 @@ def test_records_with_damaged_host_times_keep_their_bytes_at_the_last_good_time(
     times = [s.t for s in read_recording(path, protocol="csv")]
     assert len(times) == 6
     assert all(math.isfinite(t) for t in times)
+
+
+def test_a_recording_stopped_by_ctrl_c_keeps_what_was_recorded(tmp_path):
+    """Ctrl-C (KeyboardInterrupt, here raised by the recorder's clock after some reads, as
+    the signal would between two) went through the writer's discard: nothing was left."""
+    lines = b"".join(format_line(0.01 * k, (k, 0, 0)) for k in range(200))
+    dev = PtyDevice(tmp_path, "ttyREC")
+    ready = threading.Event()
+    calls = [0]
+
+    def clock() -> float:
+        calls[0] += 1
+        if calls[0] > 3:  # t0, then two chunks read
+            raise KeyboardInterrupt
+        return 0.001 * calls[0]
+
+    path = tmp_path / "cut.mlscap"
+    feeder = threading.Thread(
+        target=lambda: (ready.wait(20), dev.write_split(lines, [50] * (len(lines) // 50 + 1))),
+        daemon=True,
+    )
+    feeder.start()
+    with pytest.raises(KeyboardInterrupt):
+        record(dev.path, path, on_open=ready.set, clock=clock, read_timeout=0.05)
+    feeder.join(20)
+    dev.unplug(drain=False)
+    kept = read_capture(path)
+    assert kept.data
+    assert lines.startswith(kept.data)
