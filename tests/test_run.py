@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import json
+import math
 import re
 import signal
 import socket
@@ -466,3 +467,28 @@ def test_a_clash_seen_while_reading_prints_the_accounting_then_the_error(tmp_pat
     summary = "\n".join(err[:-1])
     assert "tracker_collision" in summary
     assert re.search(r"received (\d+) = emitted (\d+) \+ rejected (\d+)", summary)
+
+
+@pytest.mark.parametrize("recording", ["demo_helix.csv", "two_hands.csv"])
+def test_demo_prints_finite_errors_that_smoothing_lowers(tmp_path, capsys, recording):
+    """``mlsstream demo`` (the README's first command) on the bundled recordings: every error
+    figure is a number, each mode is below the raw input, and the three outputs are written.
+    Two interleaved trackers gave NaN along/across figures and numpy warnings."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        code = main(["demo", "--recording", str(ROOT / "recordings" / recording),
+                     "--out", str(tmp_path)])
+    assert code == 0
+    rows = {}
+    for line in capsys.readouterr().out.splitlines():
+        parts = line.split()
+        if parts and parts[0] in ("raw", "offline", "fixed-lag", "causal"):
+            numbers = [float(x) for x in parts if re.fullmatch(r"-?\d+\.\d+|nan", x)]
+            rows[parts[0]] = numbers[-3:]
+    assert set(rows) == {"raw", "offline", "fixed-lag", "causal"}
+    assert all(math.isfinite(v) for row in rows.values() for v in row)
+    for mode in ("offline", "fixed-lag", "causal"):
+        assert rows[mode][0] < rows["raw"][0]
+        assert (tmp_path / f"{Path(recording).stem}_{mode}.csv").exists()

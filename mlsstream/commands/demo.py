@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -20,17 +21,33 @@ def _rms_mm(error: np.ndarray) -> float:
     return 1000.0 * float(np.sqrt(np.nanmean(np.sum(error**2, axis=1))))
 
 
-def _along_cross_mm(times: np.ndarray, truth: np.ndarray, out: np.ndarray) -> tuple[float, float]:
-    vel = np.gradient(truth, times, axis=0)
-    speed = np.linalg.norm(vel, axis=1)
-    moving = speed > 0.05
-    tangent = vel[moving] / speed[moving, None]
-    err = (out - truth)[moving]
-    along = np.sum(err * tangent, axis=1)
-    cross = err - along[:, None] * tangent
+def _along_cross_mm(
+    times: np.ndarray, truth: np.ndarray, out: np.ndarray, ids: np.ndarray | None
+) -> tuple[float, float]:
+    """RMS error along and across the true direction of motion (mm), over the moving
+    samples (faster than 5 cm/s) with a position, each tracker's velocity from its own rows
+    (interleaved trackers and gaps gave NaN and numpy warnings)."""
+    along_sq: list[np.ndarray] = []
+    cross_sq: list[np.ndarray] = []
+    for tracker in [None] if ids is None else list(dict.fromkeys(ids)):
+        rows = np.isfinite(truth).all(axis=1)
+        if tracker is not None:
+            rows &= np.asarray(ids) == tracker
+        if np.count_nonzero(rows) < 3:
+            continue
+        vel = np.gradient(truth[rows], times[rows], axis=0)
+        speed = np.linalg.norm(vel, axis=1)
+        err = out[rows] - truth[rows]
+        keep = (speed > 0.05) & np.isfinite(err).all(axis=1)
+        tangent = vel[keep] / speed[keep, None]
+        along = np.sum(err[keep] * tangent, axis=1)
+        along_sq.append(along**2)
+        cross_sq.append(np.sum((err[keep] - along[:, None] * tangent) ** 2, axis=1))
+    if not along_sq or not np.concatenate(along_sq).size:
+        return math.nan, math.nan
     return (
-        1000.0 * float(np.sqrt(np.mean(along**2))),
-        1000.0 * float(np.sqrt(np.mean(np.sum(cross**2, axis=1)))),
+        1000.0 * float(np.sqrt(np.mean(np.concatenate(along_sq)))),
+        1000.0 * float(np.sqrt(np.mean(np.concatenate(cross_sq)))),
     )
 
 
@@ -52,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     print(header)
     print("-" * len(header))
     if truth is not None:
-        a, c = _along_cross_mm(table.times, truth, table.points)
+        a, c = _along_cross_mm(table.times, truth, table.points, table.ids)
         print(f"{'raw input':<22}{_rms_mm(table.points - truth):>9.2f}{a:>10.2f}{c:>11.2f}")
     for mode, lag in (("offline", 0.0), ("fixed-lag", 0.05), ("causal", 0.0)):
         res = smooth_timed(table.times, table.points, trackers=table.ids, mode=mode, lag=lag)
@@ -66,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
             extra={"flags": [int(f) for f in res.flags]},
         )
         if truth is not None:
-            a, c = _along_cross_mm(table.times, truth, res.points)
+            a, c = _along_cross_mm(table.times, truth, res.points, table.ids)
             print(f"{name:<22}{_rms_mm(res.points - truth):>9.2f}{a:>10.2f}{c:>11.2f}   {target}")
         else:
             print(f"{name:<22}{'':>30}   {target}")
