@@ -93,6 +93,17 @@ class EmulationStats:
 # --------------------------------------------------------------------------- serial encoders
 
 
+#: Per protocol, the encoder options that its decoder reads with the same meaning, and the
+#: encoder's defaults for them: what a capture records to be read back as it was written
+#: (:func:`adapters.recordings.write_serial_capture`).
+ROUND_TRIP_OPTIONS: dict[str, dict[str, str]] = {
+    "csv": {"units": "m"},
+    "nmea": {"origin": "48,11,500"},
+    "polhemus": {"units": "in"},
+    "mavlink": {"enu": "1"},
+}
+
+
 def serial_encoder(protocol: str, options: dict[str, str] | None = None
                    ) -> Callable[[Sample, int], bytes]:
     """Return ``encode(sample, index) -> bytes`` for a serial protocol.
@@ -113,7 +124,7 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
     if protocol == "csv":
         from adapters.csvlines import format_line
 
-        units = options.pop("units", "m")
+        units = options.pop("units", ROUND_TRIP_OPTIONS["csv"]["units"])
         unit_scale(units)
         checksum = parse_bool("csv emulation checksum", options.pop("checksum", "0"))
         precision = _precision(options.pop("precision", "6"))
@@ -130,7 +141,7 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
 
         from adapters.nmea import format_gga
 
-        origin = _origin(options.pop("origin", "48,11,500"))
+        origin = _origin(options.pop("origin", ROUND_TRIP_OPTIONS["nmea"]["origin"]))
         _no_more(options, "nmea")
         trackers: set[str] = set()
 
@@ -146,7 +157,7 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
     if protocol == "polhemus":
         from adapters.polhemus import _check_units, encode_liberty
 
-        units = options.pop("units", "in")
+        units = options.pop("units", ROUND_TRIP_OPTIONS["polhemus"]["units"])
         _check_units(units)
         _no_more(options, "polhemus")
         stations: dict[str, int] = {}
@@ -161,7 +172,7 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
         from adapters.mavlink import MavlinkEncoder
 
         message = options.pop("message", "mocap")
-        enu = parse_bool("mavlink emulation enu", options.pop("enu", "1"))
+        enu = parse_bool("mavlink emulation enu", options.pop("enu", ROUND_TRIP_OPTIONS["mavlink"]["enu"]))
         _no_more(options, "mavlink")
         if message not in ("mocap", "local"):
             raise ConfigError(f"mavlink emulation message must be mocap or local, got {message!r}")

@@ -327,7 +327,7 @@ def iter_serial_capture(
     path: str | os.PathLike[str],
     *,
     stats: SourceStats | None = None,
-    protocol: str = "csv",
+    protocol: str | None = None,
     **options: object,
 ) -> Iterator[Sample]:
     """Yield the samples of a raw serial capture (``.mlscap``, :mod:`adapters.serialcapture`).
@@ -336,6 +336,9 @@ def iter_serial_capture(
     decoder of ``protocol`` (the same one ``serial:...?protocol=`` uses), so
     host-stamped protocols get the capture's times and device-stamped ones
     their own.  ``options`` are the protocol's options (``units``, ...).
+    ``protocol`` and the options default to those the capture records (a capture
+    written by :func:`write_serial_capture`), else ``csv`` (a live recording
+    names no protocol).
     ``tracker`` goes to the protocol's decoder, as for the ``serial:`` source
     (``csv``, ``nmea``: the id; ``polhemus``, ``mavlink``: a prefix, ``NAME:ID``).
     """
@@ -343,13 +346,18 @@ def iter_serial_capture(
     from adapters.serialport import decoder_class
 
     stats = stats if stats is not None else SourceStats()
+    capture = read_capture(path)
+    recorded = capture.meta.get("protocol")
+    if protocol is None or protocol == recorded:  # the recorded options, then the given ones
+        saved = capture.meta.get("options")
+        options = {**(saved if isinstance(saved, dict) else {}), **options}
+    protocol = protocol or (recorded if isinstance(recorded, str) else None) or "csv"
     cls = decoder_class(protocol)
     unknown = sorted(set(options) - set(cls.OPTIONS))
     if unknown:
         raise ConfigError(f"serial capture option {unknown[0]!r} is unknown for protocol "
                           f"{protocol} (known: protocol, {', '.join(cls.OPTIONS)})")
     decoder = cls.from_options({k: str(v) for k, v in options.items()})
-    capture = read_capture(path)
     if capture.retimed:  # their bytes are kept: only the host times were damaged
         log.warning("%s: %d records with a host time that is not finite or goes back "
                     "were read at the previous record's time", path, capture.retimed)
@@ -601,13 +609,25 @@ def write_serial_capture(
     from adapters.emulate import serial_encoder
     from adapters.serialcapture import Chunk, write_capture
 
-    encode = serial_encoder(protocol, {k: str(v) for k, v in options.items()})
+    given = {k: str(v) for k, v in options.items()}
+    encode = serial_encoder(protocol, given)
     rows = [s for s in samples if not s.flags & Flag.MISSING]
     t0 = rows[0].t if rows else 0.0
     chunks = [Chunk(s.t - t0, encode(s, i)) for i, s in enumerate(rows)]
     write_capture(path, chunks, meta={"protocol": protocol, "written_by": "mlsstream",
-                                      "options": {k: str(v) for k, v in options.items()}})
+                                      "options": _decoder_options(protocol, given)})
     return len(chunks)
+
+
+def _decoder_options(protocol: str, given: dict[str, str]) -> dict[str, str]:
+    """The decoder options that read a capture back as it was written (the encoder's
+    values of :data:`adapters.emulate.ROUND_TRIP_OPTIONS`): read back with the decoder's
+    own defaults, MAVLink's x and y were swapped and z negated, and NMEA positions moved
+    to the first fix."""
+    from adapters.emulate import ROUND_TRIP_OPTIONS
+
+    shared = ROUND_TRIP_OPTIONS.get(protocol, {})
+    return {k: given.get(k, default) for k, default in shared.items()}
 
 
 def write_can_log(

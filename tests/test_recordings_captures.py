@@ -101,3 +101,24 @@ def test_a_trc_log_of_can_fd_frames_is_refused_not_written_empty(tmp_path):
     assert list(tmp_path.iterdir()) == []  # no temporary file left either
     write_recording(tmp_path / "classic.trc", samples, raw="int16mm")  # classic frames: fine
     assert len(read_recording(tmp_path / "classic.trc", raw="int16mm")) == 5
+
+
+@pytest.mark.parametrize(("protocol", "tolerance"), [("mavlink", 1e-6), ("nmea", 1e-3), ("csv", 1e-6)])
+def test_a_written_serial_capture_reads_back_as_it_was_written(tmp_path, protocol, tolerance):
+    """A capture records its protocol and the options its decoder needs: read back without
+    any, a MAVLink capture was decoded as CSV (no samples), and with protocol=mavlink its x
+    and y were swapped and z negated (the encoder's enu=1 against the decoder's enu=0)."""
+    if protocol == "mavlink":
+        pytest.importorskip("pymavlink")
+    if protocol == "nmea":
+        pytest.importorskip("pynmea2")
+    samples = [s for s in read_recording(HELIX)[:60] if not s.flags & Flag.MISSING]
+    if protocol == "nmea":  # GGA times have 10 ms steps: one fix per step (120 Hz collide)
+        samples = samples[::2]
+    path = tmp_path / f"{protocol}.mlscap"
+    write_recording(path, samples, protocol=protocol)
+    back = read_recording(path)
+    assert len(back) == len(samples)
+    np.testing.assert_allclose(
+        [s.position for s in back], [s.position for s in samples], atol=tolerance
+    )
