@@ -29,7 +29,10 @@ Formats (picked by ``format=`` or by the file name's ending):
     Optical marker files.  Each marker label becomes a tracker id; frames are
     uniform at ``POINT:RATE``, so ``t = (first_frame + i) / rate``; ``POINT:UNITS``
     (``mm``, ``cm``, ``m``) is converted to metres.  Invalid (occluded) points,
-    residual < 0, become gaps: NaN positions with ``Flag.MISSING``.
+    residual < 0, become gaps: NaN positions with ``Flag.MISSING``.  Labels are
+    ``POINT:LABELS``, ``LABELS2``, ... (255 each); an unlabelled column is
+    ``marker<N>``.  Frames a cut-short file lacks (its header's frame range
+    says how many there were) are counted as ``truncated``, one per marker.
 ``serial-capture`` (``.mlscap``), extra ``serial``
     Raw serial bytes with arrival times (:mod:`adapters.serialcapture`),
     decoded by the protocol decoder the serial source uses
@@ -54,6 +57,7 @@ temporary file beside the target and ``os.replace`` it at the end.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import os
@@ -292,7 +296,11 @@ def iter_c3d(
     Occluded points (residual < 0, which ezc3d reads as NaN) are yielded as
     gaps with ``Flag.MISSING`` so that replay keeps the timing of each marker.
     Each marker label is the tracker id, prefixed ``NAME:LABEL`` when
-    ``tracker`` is given.
+    ``tracker`` is given.  Labels are ``POINT:LABELS`` then ``LABELS2``,
+    ``LABELS3``, ... (255 per parameter); a marker without one is named
+    ``marker<N>`` (1-based column).  A file cut short (fewer frames than its
+    header's first..last frame range) yields the frames it has and counts one
+    ``truncated`` rejection per marker of each missing frame.
     """
     stats = stats if stats is not None else SourceStats()
     if tracker is not None:
@@ -305,10 +313,10 @@ def iter_c3d(
         raise InputError(f"POINT:UNITS must be one of {sorted(_UNIT_TO_M)}, got {unit!r}",
                          source=str(path))
     scale = _UNIT_TO_M[unit]
-    labels = [str(label).strip() for label in point["LABELS"]["value"]]
+    points = np.asarray(c3d["data"]["points"][:3], dtype=np.float64) * scale  # (3, markers, frames)
+    labels = _c3d_labels(point, points.shape[1])
     if tracker is not None:
         labels = [f"{tracker}:{label}" for label in labels]
-    points = np.asarray(c3d["data"]["points"][:3], dtype=np.float64) * scale  # (3, markers, frames)
     residuals = np.asarray(c3d["data"]["meta_points"]["residuals"][0])
     first = int(c3d["header"]["points"]["first_frame"])
     invalid = (residuals < 0) | ~np.isfinite(points).all(axis=0)
@@ -321,6 +329,49 @@ def iter_c3d(
             else:
                 x, y, z = points[:, marker, frame].tolist()
                 yield Sample(t, (x, y, z), label)
+    promised = _c3d_header_frames(path)
+    # ezc3d resets its own header counts to the frames it found, so only the raw header
+    # still says how many frames the file was written with.
+    if missing := max(0, (promised or 0) - points.shape[2]) * len(labels):
+        stats.received += missing  # as ``missing`` stats.reject("truncated") calls would
+        stats.rejected["truncated"] += missing
+
+
+def _c3d_labels(point: dict, markers: int) -> list[str]:
+    """The labels of ``markers`` point columns: ``LABELS``, ``LABELS2``, ... joined.
+
+    A parameter holds at most 255 labels, so files with more markers continue
+    in ``LABELS2``, ``LABELS3``, ...; a column left without a label (or with
+    an empty one) is named ``marker<N>``, N counted from 1, so that it is
+    still replayed rather than silently dropped.
+    """
+    labels: list[str] = []
+    for k in itertools.count(1):
+        name = "LABELS" if k == 1 else f"LABELS{k}"
+        if name not in point:
+            break
+        labels += [str(label).strip() for label in point[name]["value"]]
+    return [labels[i] if i < len(labels) and labels[i] else f"marker{i + 1}"
+            for i in range(markers)]
+
+
+def _c3d_header_frames(path: str | os.PathLike[str]) -> int | None:
+    """The frame count the raw C3D header promises (last - first + 1), or None if unreadable.
+
+    Words 4 and 5 of the header are the 1-based first and last frame, in the
+    byte order of the processor type stored in the parameter section's 4th
+    byte (86: MIPS, big-endian; 84 Intel and 85 DEC: little-endian).
+    """
+    with open(path, "rb") as handle:
+        header = handle.read(512)
+        if len(header) < 10:
+            return None
+        handle.seek((header[0] - 1) * 512 + 3)
+        processor = handle.read(1)
+    order = "big" if processor == b"\x56" else "little"
+    first = int.from_bytes(header[6:8], order)
+    last = int.from_bytes(header[8:10], order)
+    return last - first + 1 if last >= first else None
 
 
 def iter_serial_capture(

@@ -310,3 +310,53 @@ def test_a_row_the_csv_parser_refuses_is_counted_and_the_rows_after_it_read(tmp_
     assert [(s.t, s.position) for s in samples] == [(0.0, (1.0, 2.0, 3.0)), (0.2, (4.0, 5.0, 6.0))]
     assert stats.rejected == {"not_csv": 1}
     assert stats.received == stats.good + 1
+
+
+def test_c3d_markers_beyond_255_are_read_from_labels2(tmp_path):
+    """A C3D parameter holds 255 labels; markers 256+ are named in LABELS2 and were dropped."""
+    pytest.importorskip("ezc3d")
+    import ezc3d
+
+    samples = [Sample(i / 100, (0.001 * k, 0.0, 0.0), f"m{k}") for i in range(3) for k in range(300)]
+    path = tmp_path / "big.c3d"
+    assert write_c3d(path, samples) == 3
+    point = ezc3d.c3d(str(path))["parameters"]["POINT"]
+    assert len(point["LABELS"]["value"]) + len(point["LABELS2"]["value"]) == 300
+    back = read_recording(path)
+    assert [(s.t, s.tracker) for s in back] == [(s.t, s.tracker) for s in samples]
+    np.testing.assert_allclose([s.position for s in back], [s.position for s in samples], atol=1e-7)
+
+
+def test_c3d_unlabelled_marker_is_named_by_its_column(tmp_path):
+    pytest.importorskip("ezc3d")
+    import ezc3d
+
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [100.0]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = ("a", "b", "")
+    c3d["parameters"]["POINT"]["UNITS"]["value"] = ["m"]
+    points = np.zeros((4, 3, 2))
+    points[3] = 1.0
+    c3d["data"]["points"] = points
+    c3d.write(str(tmp_path / "x.c3d"))
+    assert [s.tracker for s in read_recording(tmp_path / "x.c3d")] == ["a", "b", "marker3"] * 2
+
+
+def test_truncated_real_c3d_counts_its_missing_frames(tmp_path, shared_data):
+    """ezc3d reads a cut file quietly as fewer frames; the raw header says how many there were."""
+    pytest.importorskip("ezc3d")
+    whole_path = shared_data("ktk_optitrack") / "kinematics_tennis_serve.c3d"
+    whole = SourceStats()
+    samples = read_recording(whole_path, stats=whole)
+    assert whole.rejected == {}
+    assert whole.good == len(samples) == 1092 * 39
+    data = whole_path.read_bytes()
+    for size in (3000, 400_000):
+        cut = tmp_path / f"cut{size}.c3d"
+        cut.write_bytes(data[:size])
+        stats = SourceStats()
+        got = read_recording(cut, stats=stats)
+        assert stats.good == len(got) < len(samples)
+        assert stats.rejected["truncated"] == len(samples) - len(got)
+        assert stats.received == len(samples)
+        assert [(s.t, s.tracker) for s in got] == [(s.t, s.tracker) for s in samples[:len(got)]]
