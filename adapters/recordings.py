@@ -318,7 +318,7 @@ def iter_c3d(
     if tracker is not None:
         labels = [f"{tracker}:{label}" for label in labels]
     residuals = np.asarray(c3d["data"]["meta_points"]["residuals"][0])
-    first = int(c3d["header"]["points"]["first_frame"])
+    first = _c3d_first_frame(c3d)
     invalid = (residuals < 0) | ~np.isfinite(points).all(axis=0)
     for frame in range(points.shape[2]):
         t = (first + frame) / rate
@@ -353,6 +353,21 @@ def _c3d_labels(point: dict, markers: int) -> list[str]:
         labels += [str(label).strip() for label in point[name]["value"]]
     return [labels[i] if i < len(labels) and labels[i] else f"marker{i + 1}"
             for i in range(markers)]
+
+
+def _c3d_first_frame(c3d: object) -> int:
+    """The 0-based number of the file's first frame.
+
+    The header's first-frame word is 16-bit; the C3D convention for later
+    starts is ``TRIAL:ACTUAL_START_FIELD``, two unsigned 16-bit words (low,
+    high) of the 1-based frame, which wins when present.
+    """
+    trial = c3d["parameters"].get("TRIAL", {})  # type: ignore[index]
+    start = trial.get("ACTUAL_START_FIELD", {}).get("value", [])
+    if len(start) == 2:
+        low, high = (round(float(w)) & 0xFFFF for w in start)  # int16 words may read < 0
+        return low + (high << 16) - 1
+    return int(c3d["header"]["points"]["first_frame"])  # type: ignore[index]
 
 
 def _c3d_header_frames(path: str | os.PathLike[str]) -> int | None:
@@ -590,39 +605,39 @@ def write_c3d(
 ) -> int:
     """Write samples as a C3D marker file (metres), atomically; returns the frame count.
 
-    Trackers become marker labels in order of first appearance; frame ``k``
-    is at ``t0 + k / rate``.  Frames or markers without a sample, and gaps,
-    are written as invalid points (residual -1).
+    Trackers become marker labels in order of first appearance; frame ``k`` is
+    at ``k / rate``, and the file starts at frame ``k0 = round(t0 * rate)`` so
+    that times read back as written.  Frames or markers without a sample, and
+    gaps, are written as invalid points (residual -1).
 
     Parameters
     ----------
     rate : float, optional
-        Frame rate in Hz; default from the first tracker's mean interval
+        Frame rate in Hz; default from the first tracker's median interval
         (snapped to a whole number of Hz when within 0.01 %).
 
     Raises
     ------
     ConfigError
-        A sample does not fall on the frame grid (C3D frames are uniform).
+        A sample does not fall on the frame grid (C3D frames are uniform), or
+        a time is negative (C3D frame numbers start at 1).
     """
     rows = list(samples)
     if not rows:
         raise ConfigError("write_c3d needs at least one sample")
     tracks = split_tracks(rows)
     if rate is None:
-        first = next(iter(tracks.values())).times
-        if len(first) < 2:
-            raise ConfigError("rate must be given when the first tracker has a single sample")
-        rate = (len(first) - 1) / float(first[-1] - first[0])  # robust to rounded times
-        if abs(rate - round(rate)) < 1e-4 * rate:
-            rate = float(round(rate))
+        rate = _grid_rate(next(iter(tracks.values())).times)
     if not (math.isfinite(rate) and rate > 0):
         raise ConfigError(f"rate must be a positive number of Hz, got {rate}")
-    t0 = min(s.t for s in rows)
-    frames = [round((s.t - t0) * rate) for s in rows]
-    for s, k in zip(rows, frames, strict=True):
-        if abs((s.t - t0) * rate - k) > 1e-3:
+    numbers = [round(s.t * rate) for s in rows]
+    for s, k in zip(rows, numbers, strict=True):
+        if abs(s.t * rate - k) > 1e-3:
             raise ConfigError(f"C3D frames are uniform: t={s.t} is not on the {rate} Hz grid")
+    k0 = min(numbers)
+    if k0 < 0:
+        raise ConfigError(f"C3D frame numbers start at 1: t={min(s.t for s in rows)} is negative")
+    frames = [k - k0 for k in numbers]
     labels = list(tracks)
     column = {label: i for i, label in enumerate(labels)}
     points = np.full((4, len(labels), max(frames) + 1), np.nan)
@@ -639,9 +654,46 @@ def write_c3d(
     residuals = np.where(np.isnan(points[:1]), -1.0, 0.0)
     c3d["data"]["meta_points"]["residuals"] = residuals
     c3d["data"]["meta_points"]["camera_masks"] = np.zeros((7, len(labels), points.shape[2]), bool)
+    _set_first_frame(c3d, k0, points.shape[2])
     with atomic_path(path) as temp:
         c3d.write(str(temp))
     return points.shape[2]
+
+
+def _grid_rate(times: FloatArray) -> float:
+    """The frame rate of one tracker's sample times, robust to missing frames and rounding.
+
+    The median interval (a mean would make one missing sample of a 100 Hz
+    stream 98.99 Hz) gives the number of frame steps the recording spans;
+    steps over duration is then exact to the times' rounding.
+
+    Raises
+    ------
+    ConfigError
+        Fewer than two samples, or times that do not increase.
+    """
+    if len(times) < 2:
+        raise ConfigError("rate must be given when the first tracker has a single sample")
+    span = float(times[-1] - times[0])
+    step = float(np.median(np.diff(times)))
+    if not (step > 0 and span > 0):
+        raise ConfigError("rate must be given: the first tracker's times do not increase")
+    rate = round(span / step) / span
+    return float(round(rate)) if abs(rate - round(rate)) < 1e-4 * rate else rate
+
+
+def _set_first_frame(c3d: object, k0: int, count: int) -> None:
+    """Store the 0-based first frame ``k0`` of a file of ``count`` frames.
+
+    The header's first and last frame words are 16-bit (ezc3d wraps larger
+    values silently), so a later start, e.g. host times in seconds of uptime,
+    goes in ``TRIAL:ACTUAL_START_FIELD``, the C3D convention for it: the 1-based
+    frame as two unsigned 16-bit words, low then high (read by :func:`_c3d_first_frame`).
+    """
+    if k0 + count <= 0xFFFF:
+        c3d["header"]["points"]["first_frame"] = k0  # type: ignore[index]
+    else:
+        c3d.add_parameter("TRIAL", "ACTUAL_START_FIELD", [(k0 + 1) & 0xFFFF, (k0 + 1) >> 16])  # type: ignore[attr-defined]
 
 
 def write_serial_capture(

@@ -360,3 +360,25 @@ def test_truncated_real_c3d_counts_its_missing_frames(tmp_path, shared_data):
         assert stats.rejected["truncated"] == len(samples) - len(got)
         assert stats.received == len(samples)
         assert [(s.t, s.tracker) for s in got] == [(s.t, s.tracker) for s in samples[:len(got)]]
+
+
+@pytest.mark.parametrize("t0", [5.0, 4725.0])  # 4725 s at 100 Hz: frame 472500, past 16 bits
+def test_c3d_keeps_the_time_origin_and_a_missing_frame(tmp_path, t0):
+    """Frames were numbered from t0 with no first frame stored (5.0 read back as 0.0), and
+    the mean-interval rate made one missing sample of a 100 Hz stream 98.99 Hz, refused."""
+    pytest.importorskip("ezc3d")
+    samples = [Sample(t0 + i / 100, (0.1 * i, 0.2, 0.3), "L") for i in range(100) if i != 50]
+    path = tmp_path / "t0.c3d"
+    assert write_c3d(path, samples) == 100
+    back = read_recording(path)
+    assert len(back) == 100
+    np.testing.assert_allclose([s.t for s in back], [t0 + i / 100 for i in range(100)], atol=1e-9)
+    assert back[50].flags == Flag.MISSING
+    np.testing.assert_allclose([s.position for s in back[:50] + back[51:]],
+                               [s.position for s in samples], atol=1e-6)
+
+
+def test_c3d_negative_times_are_refused(tmp_path):
+    pytest.importorskip("ezc3d")
+    with pytest.raises(ConfigError, match="start at 1"):
+        write_c3d(tmp_path / "n.c3d", [Sample(-0.01, (0, 0, 0)), Sample(0.0, (0, 0, 0))])
