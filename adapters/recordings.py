@@ -61,6 +61,7 @@ import itertools
 import logging
 import math
 import os
+from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -771,6 +772,41 @@ def write_can_log(
 #: Log endings whose python-can writer cannot hold CAN FD frames: TRCWriter only warns and
 #: writes nothing, so a float32 (FD) layout gave an empty file reported as written.
 NO_FD_LOGS = (".trc",)
+
+
+#: Formats whose writers leave gaps out: they have no way to mark one.
+GAPLESS_FORMATS = frozenset({"tum", "serial-capture", "can-log"})
+
+
+class RecordingBuffer:
+    """Sink that keeps every sample for a writer called at the end (``mlsstream record``).
+
+    For a format in :data:`GAPLESS_FORMATS` it counts the gaps the writer will
+    leave out in ``skipped`` (reason ``gap``), which the pipeline subtracts
+    from ``written`` and reports as not sent, so the summary says what the
+    file will hold.
+
+    Examples
+    --------
+    >>> buffer = RecordingBuffer("tum")
+    >>> buffer.write(Sample(0.0, GAP, flags=Flag.MISSING))
+    >>> len(buffer.samples), dict(buffer.skipped)
+    (1, {'gap': 1})
+    """
+
+    def __init__(self, kind: str) -> None:
+        self.samples: list[Sample] = []
+        self.skipped: Counter[str] = Counter()
+        self.drops_gaps = kind in GAPLESS_FORMATS
+
+    def write(self, sample: Sample) -> None:
+        """Keep the sample; count it as skipped when it is a gap the format cannot hold."""
+        self.samples.append(sample)  # gaps too: a capture saved as CSV keeps them
+        if self.drops_gaps and sample.flags & Flag.MISSING:
+            self.skipped["gap"] += 1
+
+    def close(self) -> None:
+        """Nothing to release: the file is written from ``samples`` after the run."""
 
 
 def write_recording(

@@ -492,3 +492,20 @@ def test_demo_prints_finite_errors_that_smoothing_lowers(tmp_path, capsys, recor
     for mode in ("offline", "fixed-lag", "causal"):
         assert rows[mode][0] < rows["raw"][0]
         assert (tmp_path / f"{Path(recording).stem}_{mode}.csv").exists()
+
+
+@pytest.mark.parametrize("name", ["g.tum", "g.mlscap"])
+def test_record_to_a_format_without_gaps_does_not_count_the_gaps_as_written(tmp_path, name):
+    """TUM and serial captures cannot hold a gap; the summary said ``written 5`` for a
+    file of 3 samples.  The gaps are now reported as not sent."""
+    if name.endswith(".mlscap"):
+        pytest.importorskip("serial")
+    recording = tmp_path / "g.csv"
+    recording.write_text("t,x,y,z\n0,1,2,3\n0.01,nan,nan,nan\n0.02,1,2,3\n0.03,,,\n0.04,1,2,3\n")
+    out = tmp_path / name
+    done = subprocess.run([sys.executable, "-m", "mlsstream", "record",
+                           f"replay:{recording}?speed=0", str(out)],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT, check=True)
+    assert "written 3, dropped 0, not sent: gap 2" in done.stderr
+    options = {"protocol": "csv"} if name.endswith(".mlscap") else {}
+    assert [s.t for s in read_recording(out, **options)] == pytest.approx([0.0, 0.02, 0.04])

@@ -17,13 +17,13 @@ from mlsstream.commands.options import positive_seconds
 from mlsstream.errors import ConfigError
 from mlsstream.pipeline import PassThroughSmoother, run, stop_after, stop_on_signals
 from mlsstream.sample import Sample
-from mlsstream.sinks import CallbackSink, CsvFileSink
+from mlsstream.sinks import CsvFileSink
 from mlsstream.sources import Source, open_source
 
 
 def main(args: argparse.Namespace) -> int:
     """Record until the source ends, ``--duration`` passes, or SIGINT/SIGTERM."""
-    from adapters.recordings import detect_format, write_recording
+    from adapters.recordings import RecordingBuffer, detect_format, write_recording
 
     kind = detect_format(args.out)
     if kind == "can-log":  # its writer needs a signal mapping, which record has no flag for
@@ -39,8 +39,9 @@ def main(args: argparse.Namespace) -> int:
         with contextlib.suppress(Exception):
             source.close()
         raise
-    kept: list[Sample] = []
-    sink = CsvFileSink(args.out) if kind == "csv" else CallbackSink(kept.append)
+    buffer = RecordingBuffer(kind)  # counts the gaps a .tum or .mlscap leaves out as not sent
+    kept = buffer.samples
+    sink = CsvFileSink(args.out) if kind == "csv" else buffer
     if kind == "csv":
         sink.url = f"csv:{args.out}"  # names the file in the accounting and in a close error
     stop = threading.Event()
