@@ -19,7 +19,7 @@ import numpy.typing as npt
 from mlsstream.config import TIME_EPS, SmootherConfig
 from mlsstream.engines import Engine, get_engine
 from mlsstream.errors import ConfigError
-from mlsstream.sample import Flag, FloatArray
+from mlsstream.sample import Flag, FloatArray, as_points
 from mlsstream.smoother import StreamingSmoother, with_guess
 
 
@@ -60,7 +60,7 @@ class TimedResult:
 
 def _check_inputs(times, points, trackers):
     t = np.asarray(times, dtype=np.float64).reshape(-1)
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = as_points(points)
     if t.shape[0] != p.shape[0]:
         raise ConfigError(
             f"times and points must have the same length, got {t.shape[0]} and {p.shape[0]}"
@@ -243,12 +243,13 @@ def _bridge(tg, pg, t_missing, noise, cfg, impl: Engine):
     # The window: valid samples within the span, not crossing a segment break.
     lo = int(np.searchsorted(tg, t_missing - cfg.past_span, side="left"))
     hi = int(np.searchsorted(tg, t_missing + cfg.past_span, side="right"))
-    gaps = np.flatnonzero(np.diff(tg[lo:hi]) > cfg.max_gap + TIME_EPS)
+    # each break between tg[g] and tg[g + 1] (indices into tg: lo moves in the loop)
+    gaps = lo + np.flatnonzero(np.diff(tg[lo:hi]) > cfg.max_gap + TIME_EPS)
     for g in gaps:
-        if lo + g + 1 <= j - 1:
-            lo = lo + g + 1
-        elif lo + g >= j:
-            hi = lo + g + 1
+        if g + 1 <= j - 1:
+            lo = g + 1
+        elif g >= j:
+            hi = g + 1
             break
     if hi <= lo:  # no valid sample within the span (a fixed time scale shorter than the gap)
         return None
