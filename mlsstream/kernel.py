@@ -517,8 +517,8 @@ def _mls_weights(p, n, qx, qy, qz, two_s2, base, w):
         w[i] = sq
         if base[i] > 0.0:
             mn = min(mn, sq)
-    for i in range(n):
-        w[i] = math.exp(-(w[i] - mn) / two_s2) * base[i]
+    for i in range(n):  # a row left out (base 0) far closer than any measured one: exp = inf
+        w[i] = math.exp(-(w[i] - mn) / two_s2) * base[i] if base[i] > 0.0 else 0.0
 
 
 @_jit
@@ -2622,8 +2622,10 @@ def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
             track[_T_LAST] = t
             _push_pending(track, pend, t, flags | _F_MISSING, row)
             return _drain_track(track, pend, flat, settings, t, out, nout)
+        track[_T_LAST] = t  # its time is taken, as for a bridged one (smoother._reference_update)
         track[_T_UNREACHED] += 1
         return nout
+    flags &= ~_F_MISSING  # a position is a measurement, whatever its flags say
     if t - track[_T_LAST_REAL] > max_gap and track[_T_SIZE] > 0:
         nout = _drain_track(track, pend, flat, settings, np.inf, out, nout)
         track[_T_HEAD] = 0

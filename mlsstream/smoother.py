@@ -41,7 +41,7 @@ from mlsstream.config import INTERVAL_HISTORY, TIME_EPS, SmootherConfig
 from mlsstream.engines import get_engine
 from mlsstream.errors import ConfigError
 from mlsstream.ring import RingBuffer
-from mlsstream.sample import Flag, FloatArray, Sample, new_sample
+from mlsstream.sample import Flag, FloatArray, Sample, as_points, new_sample
 
 _FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 
@@ -76,7 +76,7 @@ class SmootherStats:
         )
 
 
-_REJECTIONS = ("non_finite_time", "non_increasing_time", "missing")
+_REJECTIONS = ("non_finite_time", "non_increasing_time", "missing", "reset")
 
 
 @dataclass
@@ -289,10 +289,15 @@ class StreamingSmoother:
         return SmootherStats.from_counts(total)
 
     def reset(self) -> None:
-        """Forget all trackers (pending samples are dropped without output)."""
+        """Forget all trackers; pending samples are dropped without output and counted as
+        rejected, ``reset`` (so that ``received`` still adds up)."""
+        dropped = self.pending
         if self._stream is not None:
             for track in self._compiled.values():
                 self._retired.update(self._stream.counters(track))
+            self._retired["reset"] += dropped
+        elif dropped:
+            self._stats.rejected["reset"] += dropped
         self._tracks.clear()
         self._compiled.clear()
 
@@ -339,11 +344,13 @@ class StreamingSmoother:
         track = self._compiled.get(tracker)
         if track is None:
             track = self._compiled[tracker] = stream.new_track()
-        x, y, z = sample.position
-        n, t0, x0, y0, z0, f0 = stream.feed(track, sample.t, x, y, z, int(sample.flags))
+        # floats, always: an int or float32 made numba compile a new kernel (6 s, live)
+        x, y, z = (float(v) for v in sample.position)
+        t = float(sample.t)
+        n, t0, x0, y0, z0, f0 = stream.feed(track, t, x, y, z, int(sample.flags))
         if n < 0:  # a long bridged dropout filled the pending queue
             track = self._compiled[tracker] = stream.grow(track)
-            n, t0, x0, y0, z0, f0 = stream.feed(track, sample.t, x, y, z, int(sample.flags))
+            n, t0, x0, y0, z0, f0 = stream.feed(track, t, x, y, z, int(sample.flags))
         if n <= 0:
             return []
         first = new_sample(t0, (x0, y0, z0), tracker, _flag(f0))
@@ -389,7 +396,7 @@ class StreamingSmoother:
             tracker's stream, counting every sample received).
         """
         t = np.ascontiguousarray(times, dtype=np.float64).reshape(-1)
-        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        p = np.ascontiguousarray(as_points(points))
         n = t.shape[0]
         if p.shape[0] != n:
             raise ConfigError(
@@ -476,8 +483,11 @@ class StreamingSmoother:
                 tr.pending.append((replace(sample, flags=sample.flags | Flag.MISSING), row))
                 self._drain(tr, t, out)
                 return out
+            tr.last_t = t  # its time is taken, as for a bridged one (and as smooth_timed counts)
             st.rejected["missing"] += 1
             return out
+        if sample.flags & Flag.MISSING:  # a position is a measurement, whatever its flags say
+            sample = replace(sample, flags=sample.flags & ~Flag.MISSING)
         if t - tr.last_real_t > max_gap and tr.ring.size:
             self._drain(tr, math.inf, out)
             tr.ring.clear()
