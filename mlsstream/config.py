@@ -88,6 +88,9 @@ LAG_TOLERANCE = 0.25
 #: The smallest bandwidth accepted, metres: a nanometre.  Far below any tracker's noise; a
 #: smaller one underflowed ``2 s**2`` to zero (1e-200 m gave a ZeroDivisionError).
 SMALLEST_BANDWIDTH = 1e-9
+#: The smallest noise level accepted, metres (a picometre): the corner test divides by its
+#: square, which underflowed to zero at 1e-200 m.
+SMALLEST_NOISE = 1e-12
 #: The largest ring buffer accepted, samples per tracker (about 120 MB of state each).
 MAX_CAPACITY = 1_000_000
 
@@ -207,10 +210,16 @@ class SmootherConfig:
             )
         if self.bandwidth is not None:
             check_bandwidth(self.bandwidth)
-        for name, unit in (("time_scale", "seconds"), ("noise", "metres")):
-            if getattr(self, name) is not None:
-                _positive(name, getattr(self, name), unit)
-        if not (isinstance(self.lag, int | float) and math.isfinite(self.lag) and self.lag >= 0.0):
+        if self.time_scale is not None:
+            _positive("time_scale", self.time_scale, "seconds")
+        if self.noise is not None:
+            _positive("noise", self.noise, "metres")
+            if self.noise < SMALLEST_NOISE:  # its square underflowed: a ZeroDivisionError
+                raise ConfigError(
+                    f"noise must be at least {SMALLEST_NOISE:g} metres, got {self.noise!r}"
+                )
+        lag_ok = isinstance(self.lag, int | float) and not isinstance(self.lag, bool)
+        if not (lag_ok and math.isfinite(self.lag) and self.lag >= 0.0):
             raise ConfigError(f"lag must be a non-negative number of seconds, got {self.lag!r}")
         if self.mode == "fixed-lag" and self.lag == 0.0:
             raise ConfigError("lag must be positive in fixed-lag mode (use mode=causal for 0)")

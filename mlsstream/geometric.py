@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from mlsstream.config import check_bandwidth
 from mlsstream.errors import ConfigError
 from mlsstream.mls import Solver, project
-from mlsstream.sample import Flag, FloatArray
+from mlsstream.sample import Flag, FloatArray, as_points
 
 #: Neighbourhood radius in bandwidths: weights beyond it are below exp(-4.5) = 1.1 %.
 DEFAULT_CUTOFF = 3.0
@@ -158,6 +158,12 @@ def _branch_labels(p: FloatArray, corner: int, members: npt.NDArray) -> npt.NDAr
 def _corner_indices_ordered(corners: Sequence[int], n: int) -> list[int]:
     out = set()
     for c in corners:
+        try:
+            whole = not isinstance(c, bool) and float(c).is_integer()
+        except (TypeError, ValueError):
+            whole = False
+        if not whole:
+            raise ConfigError(f"corner indices must be whole numbers, got {c!r}")
         ci = int(c)
         if not -n <= ci < n:
             raise ConfigError(f"corner index must be within 0..{n - 1}, got {c}")
@@ -213,10 +219,12 @@ def smooth(
     >>> bool(np.allclose(smooth(line, bandwidth=0.1).points, line))
     True
     """
-    p_all = np.array(points, dtype=np.float64, copy=True).reshape(-1, 3)
+    p_all = as_points(points).copy()
     n = p_all.shape[0]
     if not cutoff > 0.0:
         raise ConfigError(f"cutoff must be a positive number of bandwidths, got {cutoff!r}")
+    if isinstance(degree, bool) or not isinstance(degree, int | np.integer) or degree < 0:
+        raise ConfigError(f"degree must be a whole number >= 0, got {degree!r}")
     finite = np.isfinite(p_all).all(axis=1)
     idx = np.flatnonzero(finite)
     if idx.size < 2:
@@ -242,7 +250,9 @@ def smooth(
                     raise ConfigError(f"corner index {c} points at a row with no position")
                 corner_set.append(int(where[c]))
         else:
-            cpts = np.asarray(corners, dtype=np.float64).reshape(-1, 3)
+            cpts = as_points(corners, "corners")  # unordered: coordinates, not indices
+            if not np.isfinite(cpts).all():
+                raise ConfigError("corners must be finite x, y, z coordinates in metres")
             _, near = cKDTree(p).query(cpts)
             corner_set = sorted({int(k) for k in np.atleast_1d(near)})
 

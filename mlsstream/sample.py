@@ -16,6 +16,30 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float64]
 
 
+def as_points(points: npt.ArrayLike, name: str = "points") -> FloatArray:
+    """``points`` as a float64 (n, 3) array of metres (one point may be given as (3,)).
+
+    Raises
+    ------
+    ConfigError
+        Not numbers, or not three coordinates per row (a (n, 2) array was reshaped into
+        the wrong rows, or failed inside numpy).
+    """
+    from mlsstream.errors import ConfigError
+
+    try:
+        p = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be an (n, 3) array of numbers (metres)") from None
+    if p.shape == (3,):
+        p = p.reshape(1, 3)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ConfigError(
+            f"{name} must be an (n, 3) array of x, y, z in metres, got shape {p.shape}"
+        )
+    return p
+
+
 class Flag(enum.IntFlag):
     """What happened to a sample on its way through mlsstream.
 

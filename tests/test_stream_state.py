@@ -16,6 +16,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from mlsstream.config import SmootherConfig
 from mlsstream.errors import ConfigError
 from mlsstream.offline import smooth_timed
 from mlsstream.sample import Flag, Sample
@@ -193,6 +194,70 @@ def test_reset_keeps_the_counts_of_forgotten_trackers():
     assert sm.pending == 0
     assert sm.stats.received == 10
     assert sm.stats.emitted == 10 - held
+    assert sm.stats.rejected == {"reset": held}  # dropped by the reset, and counted
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_a_reset_counts_what_it_drops_in_both_engines(engine):
+    sm = StreamingSmoother(mode="fixed-lag", lag=0.05, engine=engine)
+    for i in range(20):
+        sm.update(Sample(i / 100, (i / 100, 0.0, 0.0)))
+    sm.reset()
+    st = sm.stats
+    assert st.rejected["reset"] == 5
+    assert st.received == st.emitted + sum(st.rejected.values()) + sm.pending
+
+
+@pytest.mark.parametrize("mode", ["offline", "causal", "fixed-lag"])
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_rows_behind_an_unbridged_dropout_are_rejected_in_every_mode(mode, engine):
+    """A missing row at 5 s (too far from any measured one to bridge), then rows at 0.00 ..
+    0.03 s: every mode rejects those rows as not increasing, as offline did; the streaming
+    modes smoothed them and flagged them REJECTED too, counting more rows than there were."""
+    t = np.array([5.0, 0.00, 0.01, 0.02, 0.03])
+    p = np.array([[np.nan] * 3] + [[0.01 * i, 0.0, 0.0] for i in range(4)])
+    r = smooth_timed(t, p, mode=mode, engine=engine)
+    assert r.flags.tolist() == [int(Flag.MISSING)] + [int(Flag.REJECTED)] * 4
+    assert np.isnan(r.points).all()
+    c = r.counts
+    assert c["emitted"] - c["interpolated"] + c["missing"] + c["rejected"] == 5
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_a_finite_position_flagged_missing_is_smoothed_as_a_measurement(engine):
+    """A file written by mlsstream smooth flags its bridged rows MISSING|INTERPOLATED, with
+    their finite estimate: replayed, such a row is a measurement, not a time to bridge."""
+    t = np.arange(100) / 100.0
+    p = np.column_stack([np.sin(3 * t), np.cos(3 * t), t])
+    outs = []
+    for flagged in (True, False):
+        sm = StreamingSmoother(mode="causal", engine=engine)
+        got = []
+        for i in range(100):
+            flags = Flag.MISSING | Flag.INTERPOLATED if flagged and i == 50 else Flag(0)
+            got += sm.update(Sample(t[i], tuple(p[i]), flags=flags))
+        outs.append(got)
+        assert sm.stats.interpolated == 0
+    assert [s.position for s in outs[0]] == [s.position for s in outs[1]]
+    assert not outs[0][50].flags & Flag.MISSING
+
+
+def test_samples_of_other_number_types_do_not_compile_a_new_kernel():
+    """An int or float32 position reached numba as its own type: a new specialisation was
+    compiled in the middle of the stream (about 6 s).  Such a sample gives float64's output."""
+    from mlsstream import kernel
+
+    sm = StreamingSmoother(mode="causal")
+    ref = StreamingSmoother(mode="causal")
+    for i in range(10):
+        ref.update(Sample(i / 100, (float(i), 2.0, 3.0)))
+    before = len(kernel._feed_one.signatures)
+    outs = []
+    for i in range(10):
+        value = np.float32(i) if i % 2 else int(i)
+        outs += sm.update(Sample(np.float32(i / 100) if i % 3 else i / 100, (value, 2, np.int32(3))))
+    assert len(kernel._feed_one.signatures) == before
+    assert len(outs) == 10
 
 
 def test_a_block_with_mismatched_lengths_names_the_rule():
@@ -347,3 +412,71 @@ def test_compiled_streaming_allocates_nothing_per_sample(mode, time_scale):
     assert np.any(block.flags & int(Flag.INTERPOLATED))
     assert streaming == 0
     assert offline > 0
+
+
+def test_a_bridged_sample_does_not_depend_on_a_segment_beyond_a_break():
+    """Offline, a dropout's bridging window stops at segment breaks: with two breaks before
+    it, the window was cut at the wrong indices and took in the earlier segment, so moving
+    that segment by 5 cm moved the bridged row."""
+    rng = np.random.default_rng(1)
+    a, b = np.arange(0, 0.105, 0.01), np.arange(0.36, 0.405, 0.01)
+    c = np.arange(0.66, 2.005, 0.01)
+    t = np.round(np.concatenate([a, b, c]), 6)
+    p = rng.normal(0, 1e-3, (t.size, 3))
+    k = int(np.flatnonzero(np.isclose(t, 0.70))[0])
+    p[k] = np.nan
+    bridged = []
+    for shift in (0.0, 0.05):
+        q = p.copy()
+        q[(t > 0.3) & (t < 0.5)] += [shift, 0.0, 0.0]
+        r = smooth_timed(t, q)
+        assert r.flags[k] & Flag.INTERPOLATED
+        bridged.append(r.points[k])
+    assert bridged[0] == pytest.approx(bridged[1], abs=1e-12)
+
+
+def test_engines_agree_on_a_bridge_far_from_any_measured_sample_at_a_small_bandwidth():
+    """The bridged guess is left out of the fits (weight 0), but at a 1 mm bandwidth it is so
+    much closer to the query than any measured sample that its Gaussian overflowed: inf * 0
+    gave NaN in the compiled engine, which then fell back to the straight line."""
+    t = np.array([0.0, 1.0, 4.0])
+    p = np.array([[0.0, 0.0, 0.0], [np.nan] * 3, [0.3, 0.0, 0.0]])
+    got = [smooth_timed(t, p, bandwidth=0.001, engine=e) for e in ("compiled", "reference")]
+    assert got[0].points[1] == pytest.approx(got[1].points[1], abs=1e-9)
+    assert got[0].flags.tolist() == got[1].flags.tolist()
+
+
+def _two_column_points():
+    t = np.arange(100) / 100.0
+    return t, np.column_stack([t, t])
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda: smooth_timed(*_two_column_points()), r"points must be an \(n, 3\) array"),
+        (lambda: StreamingSmoother().update_block(*_two_column_points()), r"\(n, 3\) array"),
+        (lambda: _geometric(ordered=False, corners=[0, 50]), r"corners must be an \(n, 3\)"),
+        (lambda: _geometric(ordered=False, corners=[[np.nan, 0, 0]]), "corners must be finite"),
+        (lambda: _geometric(corners=["a"]), "corner indices must be whole numbers"),
+        (lambda: _geometric(degree=2.5), "degree must be a whole number"),
+        (lambda: smooth_timed(*_line(50), noise=1e-200), "noise must be at least 1e-12"),
+        (lambda: SmootherConfig(lag=True), "lag must be a non-negative number"),
+    ],
+)
+def test_bad_arguments_are_one_config_error_naming_the_rule(call, message):
+    """Each of these escaped as a numpy, scipy, numba or Python error (a reshape into the
+    wrong rows, scipy's 'x must be finite', a ZeroDivisionError in the compiled kernel)."""
+    with pytest.raises(ConfigError, match=message):
+        call()
+
+
+def _line(n):
+    t = np.arange(n) / 100.0
+    return t, np.column_stack([t, t, t])
+
+
+def _geometric(**kw):
+    from mlsstream.geometric import smooth
+
+    return smooth(_line(100)[1], **kw)
