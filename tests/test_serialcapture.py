@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import pytest
 
@@ -245,10 +246,15 @@ def test_records_with_damaged_host_times_keep_their_bytes_at_the_last_good_time(
 
 def test_a_recording_stopped_by_ctrl_c_keeps_what_was_recorded(tmp_path):
     """Ctrl-C (KeyboardInterrupt, here raised by the recorder's clock after some reads, as
-    the signal would between two) went through the writer's discard: nothing was left."""
-    lines = b"".join(format_line(0.01 * k, (k, 0, 0)) for k in range(200))
+    the signal would between two) went through the writer's discard: nothing was left.
+
+    The device streams until the recorder is done (pyserial flushes the input just after it
+    opens the port, so bytes sent at once may be lost), and a stop 15 s on ends a run that
+    never sees data."""
+    line = format_line(0.5, (1, 0, 0))
     dev = PtyDevice(tmp_path, "ttyREC")
-    ready = threading.Event()
+    ready, done = threading.Event(), threading.Event()
+    stop = threading.Event()
     calls = [0]
 
     def clock() -> float:
@@ -257,16 +263,25 @@ def test_a_recording_stopped_by_ctrl_c_keeps_what_was_recorded(tmp_path):
             raise KeyboardInterrupt
         return 0.001 * calls[0]
 
+    def device() -> None:
+        ready.wait(20)
+        while not done.is_set():
+            dev.write(line)
+            time.sleep(0.005)
+
     path = tmp_path / "cut.mlscap"
-    feeder = threading.Thread(
-        target=lambda: (ready.wait(20), dev.write_split(lines, [50] * (len(lines) // 50 + 1))),
-        daemon=True,
-    )
+    feeder = threading.Thread(target=device, daemon=True)
     feeder.start()
-    with pytest.raises(KeyboardInterrupt):
-        record(dev.path, path, on_open=ready.set, clock=clock, read_timeout=0.05)
-    feeder.join(20)
-    dev.unplug(drain=False)
+    guard = threading.Timer(15.0, stop.set)
+    guard.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            record(dev.path, path, on_open=ready.set, clock=clock, read_timeout=0.05, stop=stop)
+    finally:
+        done.set()
+        guard.cancel()
+        feeder.join(20)
+        dev.unplug(drain=False)
     kept = read_capture(path)
     assert kept.data
-    assert lines.startswith(kept.data)
+    assert kept.data in line * (len(kept.data) // len(line) + 2)  # what the device sent
