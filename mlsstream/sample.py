@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from mlsstream.errors import ConfigError
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -25,8 +27,6 @@ def as_points(points: npt.ArrayLike, name: str = "points") -> FloatArray:
         Not numbers, or not three coordinates per row (a (n, 2) array was reshaped into
         the wrong rows, or failed inside numpy).
     """
-    from mlsstream.errors import ConfigError
-
     try:
         p = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError):
