@@ -42,6 +42,7 @@ import math
 import os
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import TypeVar
 from urllib.parse import parse_qsl
@@ -230,7 +231,10 @@ class RecordingSource:
             return
         times = [s.t for s in self.samples]
         span = max(times) - min(times)
-        step = span + (span / max(len(self.samples) - 1, 1) if span > 0 else 1.0)
+        # one sample interval after the end: of a tracker, not of all samples interleaved
+        # (two trackers gave a join of half their interval)
+        per_tracker = max(Counter(s.tracker for s in self.samples).values())
+        step = span + (span / max(per_tracker - 1, 1) if span > 0 else 1.0)
         for k in range(self.loop):
             shift = k * step
             for s in self.samples:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 from pathlib import Path
@@ -117,6 +118,17 @@ def test_loop_shifts_later_passes_so_time_keeps_increasing():
     times = [s.t for s in source]
     assert times == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8])
     assert source.stats.good == 9
+
+
+def test_a_looped_recording_of_two_trackers_joins_its_passes_at_their_interval():
+    """Two interleaved trackers at 100 Hz: the next pass starts one interval (10 ms) after
+    each tracker's last sample; the interval was taken over all samples (5 ms)."""
+    rows = [Sample(0.01 * k, (0.0, 0.0, 0.0), tr) for k in range(50) for tr in ("left", "right")]
+    replayed = list(RecordingSource(rows, speed=math.inf, loop=2))
+    for tracker in ("left", "right"):
+        times = [s.t for s in replayed if s.tracker == tracker]
+        assert len(times) == 100
+        assert [b - a for a, b in itertools.pairwise(times)] == pytest.approx([0.01] * 99)
 
 
 def test_looped_can_log_counts_samples_not_frames(tmp_path):
