@@ -345,7 +345,8 @@ class StreamingSmoother:
         if track is None:
             track = self._compiled[tracker] = stream.new_track()
         # floats, always: an int or float32 made numba compile a new kernel (6 s, live)
-        x, y, z = (float(v) for v in sample.position)
+        x, y, z = sample.position
+        x, y, z = float(x), float(y), float(z)  # no generator: this is the hot path
         t = float(sample.t)
         n, t0, x0, y0, z0, f0 = stream.feed(track, t, x, y, z, int(sample.flags))
         if n < 0:  # a long bridged dropout filled the pending queue
