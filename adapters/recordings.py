@@ -561,15 +561,20 @@ def write_csv(
     samples: Iterable[Sample],
     *,
     with_id: bool | None = None,
-    with_flags: bool = False,
+    with_flags: bool | None = None,
 ) -> int:
     """Write samples as a project CSV, atomically; returns the number of rows.
 
-    ``with_id=None`` writes the ``id`` column when any tracker is not ``"0"``.
+    ``with_id=None`` writes the ``id`` column when any tracker is not ``"0"``;
+    ``with_flags=None`` writes the ``flags`` column when any sample has a flag
+    (an ``OUTLIER`` or ``INTERPOLATED`` row read back without it would pass
+    for a measured sample).
     """
     rows = list(samples)
     if with_id is None:
         with_id = any(s.tracker != "0" for s in rows)
+    if with_flags is None:
+        with_flags = any(s.flags for s in rows)
     with atomic_path(path) as temp, open(temp, "w", encoding="utf-8", newline="") as out:
         out.write(csv_header(with_id=with_id, with_flags=with_flags) + "\n")
         out.writelines(format_csv_row(s, with_id=with_id, with_flags=with_flags) + "\n" for s in rows)

@@ -114,8 +114,9 @@ def make_one(
         noisy.append(samples(times, measured, tracker, hole))
         clean.append(samples(times, truth, tracker))
     with_id = len(motions) > 1
-    write_csv(out / f"{name}.csv", interleave(*noisy), with_id=with_id)
-    write_csv(out / f"{name}_truth.csv", interleave(*clean), with_id=with_id)
+    # As a tracker logs them: a gap is a row of NaN (read back as MISSING), no flags column.
+    write_csv(out / f"{name}.csv", interleave(*noisy), with_id=with_id, with_flags=False)
+    write_csv(out / f"{name}_truth.csv", interleave(*clean), with_id=with_id, with_flags=False)
 
 
 def make_all(out: Path) -> None:

@@ -40,7 +40,8 @@ def test_csv_round_trip_is_exact_and_keeps_ids_flags_and_gaps(tmp_path, rng):
     samples[7] = Sample(samples[7].t, GAP, samples[7].tracker, Flag.MISSING)
     samples[9] = Sample(samples[9].t, samples[9].position, samples[9].tracker, Flag.OUTLIER)
     path = tmp_path / "r.csv"
-    write_csv(path, samples, with_flags=True)
+    write_recording(path, samples)  # flagged samples: the flags column by default
+    assert path.read_text().splitlines()[0] == "t,x,y,z,id,flags"
     back = read_recording(path)
     assert len(back) == len(samples)
     for a, b in zip(samples, back, strict=True):
