@@ -33,6 +33,8 @@ Formats (picked by ``format=`` or by the file name's ending):
     ``POINT:LABELS``, ``LABELS2``, ... (255 each); an unlabelled column is
     ``marker<N>``.  Frames a cut-short file lacks (its header's frame range
     says how many there were) are counted as ``truncated``, one per marker.
+    At most 65535 frames: ezc3d reads no more, so a longer file is refused
+    with an InputError (not read short), and ``write_c3d`` refuses to write one.
 ``serial-capture`` (``.mlscap``), extra ``serial``
     Raw serial bytes with arrival times (:mod:`adapters.serialcapture`),
     decoded by the protocol decoder the serial source uses
@@ -65,6 +67,7 @@ from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -92,6 +95,7 @@ ID_NAMES = ("id", "tracker", "marker")
 NAN = float("nan")
 GAP = (NAN, NAN, NAN)
 
+_C3D_MAX_FRAMES = 0xFFFF  # the header's 16-bit frame words; ezc3d reads no more
 _UNIT_TO_M = {"m": 1.0, "meters": 1.0, "cm": 0.01, "mm": 0.001, "millimeters": 0.001}
 
 
@@ -320,6 +324,8 @@ def iter_c3d(
         labels = [f"{tracker}:{label}" for label in labels]
     residuals = np.asarray(c3d["data"]["meta_points"]["residuals"][0])
     first = _c3d_first_frame(c3d)
+    if points.shape[2] >= _C3D_MAX_FRAMES:
+        _check_c3d_frames_read(path, points.shape[2])
     invalid = (residuals < 0) | ~np.isfinite(points).all(axis=0)
     for frame in range(points.shape[2]):
         t = (first + frame) / rate
@@ -372,22 +378,69 @@ def _c3d_first_frame(c3d: object) -> int:
 
 
 def _c3d_header_frames(path: str | os.PathLike[str]) -> int | None:
-    """The frame count the raw C3D header promises (last - first + 1), or None if unreadable.
+    """The frame count the raw C3D header promises (last - first + 1), or None if unreadable."""
+    layout = _c3d_raw_layout(path)
+    return None if layout is None else layout.promised
 
-    Words 4 and 5 of the header are the 1-based first and last frame, in the
-    byte order of the processor type stored in the parameter section's 4th
-    byte (86: MIPS, big-endian; 84 Intel and 85 DEC: little-endian).
+
+class _C3dLayout(NamedTuple):
+    """What the raw C3D header says of the point data (see :func:`_c3d_raw_layout`)."""
+
+    promised: int | None  # last - first + 1 frames, None when last < first
+    frame_bytes: int  # bytes a frame of points and analog samples takes
+    data_bytes: int  # bytes of the file from the data section's start to its end
+
+
+def _c3d_raw_layout(path: str | os.PathLike[str]) -> _C3dLayout | None:
+    """The raw header's frame range and data layout, or None if unreadable.
+
+    Words 2 and 3 of the header are the point count and the analog samples a
+    frame; 4 and 5 the 1-based first and last frame; words 7-8 the scale (a
+    float, negative for float data); word 9 the data section's 512-byte block;
+    all in the byte order of the processor type stored in the parameter
+    section's 4th byte (86: MIPS, big-endian; 84 Intel and 85 DEC: little-endian).
     """
+    size = os.path.getsize(path)
     with open(path, "rb") as handle:
         header = handle.read(512)
-        if len(header) < 10:
+        if len(header) < 20:
             return None
         handle.seek((header[0] - 1) * 512 + 3)
         processor = handle.read(1)
     order = "big" if processor == b"\x56" else "little"
-    first = int.from_bytes(header[6:8], order)
-    last = int.from_bytes(header[8:10], order)
-    return last - first + 1 if last >= first else None
+
+    def word(k: int) -> int:  # 1-based 16-bit word k
+        return int.from_bytes(header[2 * k - 2 : 2 * k], order)
+
+    first, last = word(4), word(5)
+    # the scale's sign is all that matters here, and it is the same in every float format
+    sign_byte = header[12] if order == "big" else header[15]
+    if processor == b"\x55":  # DEC: the float's two words swapped
+        sign_byte = header[13]
+    value_bytes = 4 if sign_byte & 0x80 else 2
+    frame_bytes = value_bytes * (4 * word(2) + word(3))
+    return _C3dLayout(last - first + 1 if last >= first else None, frame_bytes,
+                      max(0, size - (word(9) - 1) * 512))
+
+
+def _check_c3d_frames_read(path: str | os.PathLike[str], read: int) -> None:
+    """Refuse a file that holds more frames than ezc3d read.
+
+    The header's last-frame word is 16-bit, and ezc3d 1.7 reads at most its
+    65535 frames, silently, even of a file it wrote itself.  The data's size
+    tells: a whole 512-byte block more than ``read`` frames take (the last
+    block is padded) means frames beyond them.
+    """
+    layout = _c3d_raw_layout(path)
+    if layout is None or layout.frame_bytes <= 0:
+        return
+    if layout.data_bytes - read * layout.frame_bytes >= 512:
+        held = -(-(layout.data_bytes - 511) // layout.frame_bytes)  # the last block padded
+        raise InputError(
+            f"the file holds at least {held} frames, but ezc3d reads only the first {read} "
+            f"(C3D's 16-bit frame count stops at {_C3D_MAX_FRAMES}); split it, or export CSV",
+            source=str(path),
+        )
 
 
 def iter_serial_capture(
@@ -625,8 +678,9 @@ def write_c3d(
     Raises
     ------
     ConfigError
-        A sample does not fall on the frame grid (C3D frames are uniform), or
-        a time is negative (C3D frame numbers start at 1).
+        A sample does not fall on the frame grid (C3D frames are uniform), a
+        time is negative (C3D frame numbers start at 1), or the samples span
+        more than 65535 frames (which ezc3d would not read back).
     """
     rows = list(samples)
     if not rows:
@@ -644,6 +698,11 @@ def write_c3d(
     if k0 < 0:
         raise ConfigError(f"C3D frame numbers start at 1: t={min(s.t for s in rows)} is negative")
     frames = [k - k0 for k in numbers]
+    if (count := max(frames) + 1) > _C3D_MAX_FRAMES:
+        raise ConfigError(
+            f"a C3D file holds at most {_C3D_MAX_FRAMES} frames here (its 16-bit frame count; "
+            f"ezc3d reads no more), got {count} at {rate} Hz: write CSV, or split the samples"
+        )
     labels = list(tracks)
     column = {label: i for i, label in enumerate(labels)}
     points = np.full((4, len(labels), max(frames) + 1), np.nan)

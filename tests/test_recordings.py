@@ -383,3 +383,27 @@ def test_c3d_negative_times_are_refused(tmp_path):
     pytest.importorskip("ezc3d")
     with pytest.raises(ConfigError, match="start at 1"):
         write_c3d(tmp_path / "n.c3d", [Sample(-0.01, (0, 0, 0)), Sample(0.0, (0, 0, 0))])
+
+
+def test_c3d_beyond_65535_frames_is_refused_not_read_short(tmp_path):
+    """ezc3d writes a 70,000-frame file whole but reads back its first 65535 frames only."""
+    pytest.importorskip("ezc3d")
+    import ezc3d
+
+    samples = [Sample(k / 1000.0, (k * 1e-3, 0.0, 1.0)) for k in range(70_000)]
+    with pytest.raises(ConfigError, match="at most 65535 frames"):
+        write_c3d(tmp_path / "long.c3d", samples, rate=1000.0)
+    assert not (tmp_path / "long.c3d").exists()
+    assert write_c3d(tmp_path / "full.c3d", samples[:65_535], rate=1000.0) == 65_535
+    assert len(read_recording(tmp_path / "full.c3d")) == 65_535  # the longest file is read whole
+
+    c3d = ezc3d.c3d()  # a longer file, as other software writes them
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [1000.0]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = ("a",)
+    points = np.zeros((4, 1, 70_000))
+    points[3] = 1.0
+    c3d["data"]["points"] = points
+    c3d.write(str(tmp_path / "long.c3d"))
+    assert ezc3d.c3d(str(tmp_path / "long.c3d"))["data"]["points"].shape[2] == 65_535
+    with pytest.raises(InputError, match=r"holds at least 699\d\d frames, but ezc3d reads only the first 65535"):
+        read_recording(tmp_path / "long.c3d")
