@@ -204,7 +204,8 @@ def parse_options(
     Raises
     ------
     ConfigError
-        An option is unknown, repeated, or its value does not convert.
+        The options are not ``key=value`` pairs, or an option is unknown,
+        repeated, or its value does not convert.
 
     Examples
     --------
@@ -212,8 +213,14 @@ def parse_options(
     ('walk.csv', {'speed': 2.0})
     """
     path, _, query = spec.partition("?")
+    try:
+        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError:  # a field without "=" ("?speed"): urllib's error, with a traceback
+        raise ConfigError(
+            f"{what} options must look like key=value&key=value, got {query!r}"
+        ) from None
     options: dict[str, Any] = {}
-    for key, value in parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)):
+    for key, value in pairs:
         if key not in allowed:
             known = ", ".join(sorted(allowed)) or "none"
             raise ConfigError(f"{what} option {key!r} is unknown (known: {known})")

@@ -176,6 +176,9 @@ def test_parse_options_converts_and_names_the_bad_option():
         parse_options("p.csv?loop=1&loop=2", {"loop": int})
     with pytest.raises(ConfigError, match="'speed' is unknown"):
         parse_options("p.csv?speed=1", {"loop": int}, what="thing")
+    for query in ("loop", "loop=1&", "&"):  # urllib's ValueError escaped as a traceback
+        with pytest.raises(ConfigError, match="thing options must look like key=value"):
+            parse_options(f"p.csv?{query}", {"loop": int}, what="thing")
 
 
 def test_replay_tracker_option_names_or_prefixes_the_recorded_ids():

@@ -62,6 +62,8 @@ def test_run_to_stdout_jsonl(capsys):
         (["run", f"replay:{HELIX}?speed=fast", "--raw"], "speed"),
         (["run", f"replay:{HELIX}", "--raw", "--sink", "tcp://x"], "sink must look like"),
         (["run", f"replay:{HELIX}", "--raw", "--sink", "udp://127.0.0.1:0"], "port"),
+        (["run", f"replay:{HELIX}?speed", "--raw"], "replay source options must look like"),
+        (["run", f"replay:{HELIX}", "--raw", "--sink", "csv:o.csv?flags"], "key=value"),
     ],
 )
 def test_run_bad_arguments_are_one_line_and_exit_2(argv, message, capsys):
