@@ -216,3 +216,28 @@ def test_a_bandwidth_from_the_config_file_serves_geometric_smoothing_as_the_flag
     assert code == 0, err
     assert "with bandwidth 0.3 m" in err
     assert by_file.read_text() == by_flag.read_text()
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"\xff\xfe[\x00s\x00", "not a TOML file (TOML is UTF-8 text)"),  # a UTF-16 save
+        (b"[smoother]\nlag = 0.05 # \xb5s\n", "not a TOML file (TOML is UTF-8 text)"),
+        (b"[smoother\n", "Expected ']'"),
+        (b"[smoother]\nlag = 1\nwobble = 2\n", "unknown [smoother] key(s) wobble"),
+    ],
+)
+def test_a_config_file_that_is_not_a_smoother_table_is_one_line_and_exit_2(
+    tmp_path, capsys, content, message
+):
+    """A --config file that is not UTF-8 ended in a UnicodeDecodeError traceback, exit 1."""
+    src = circle_csv(tmp_path / "in.csv", with_t=True)
+    config = tmp_path / "smoother.toml"
+    config.write_bytes(content)
+    out = tmp_path / "out.csv"
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(out), "--config", str(config))
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1
+    assert err.startswith(f"mlsstream smooth: error: --config {config}: ")
+    assert message in err
+    assert not out.exists()

@@ -109,6 +109,11 @@ def smoother_params(args: argparse.Namespace, *, skip: tuple[str, ...] = ()) -> 
                 table = tomllib.load(handle).get("smoother", {})
         except (OSError, tomllib.TOMLDecodeError) as err:
             raise ConfigError(f"--config {args.config}: {err}") from None
+        except UnicodeDecodeError as err:  # TOML is UTF-8; tomllib lets the codec's error out
+            raise ConfigError(
+                f"--config {args.config}: not a TOML file (TOML is UTF-8 text): {err.reason} "
+                f"at byte {err.start}"
+            ) from None
         if not isinstance(table, dict):
             raise ConfigError(f"--config {args.config}: [smoother] must be a table")
         unknown = sorted(set(table) - set(SMOOTHER_FLAGS))
