@@ -5,8 +5,8 @@ Each command lives in ``mlsstream/commands/<name>.py`` and provides
 This module only dispatches and maps exceptions to exit codes:
 
 * 0 success;
-* 1 a failure while running (device lost, disk full); one line on stderr,
-  the traceback with ``-v``;
+* 1 a failure while running (device lost, disk full), or an optional extra that
+  is not installed (the line names it); one line on stderr, the traceback with ``-v``;
 * 2 bad arguments or bad input (one line naming the parameter or the file and
   line, and the rule);
 * 130 interrupted by Ctrl-C after a clean shutdown.
@@ -20,7 +20,7 @@ import sys
 import traceback
 from collections.abc import Sequence
 
-from mlsstream.errors import ConfigError, InputError
+from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 
 #: Command modules, in the order ``--help`` lists them.
 COMMANDS = ("demo", "smooth", "run", "sources", "emulate", "record", "bench")
@@ -87,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"mlsstream {args.command}: interrupted", file=sys.stderr)
         return 130
-    except (OSError, RuntimeError) as err:
+    except (OSError, RuntimeError, AdapterUnavailableError) as err:
         print(f"mlsstream {args.command}: failed: {err}", file=sys.stderr)
         if args.verbose:
             traceback.print_exc()

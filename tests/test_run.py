@@ -511,3 +511,22 @@ def test_record_to_a_format_without_gaps_does_not_count_the_gaps_as_written(tmp_
     assert "written 3, dropped 0, not sent: gap 2" in done.stderr
     options = {"protocol": "csv"} if name.endswith(".mlscap") else {}
     assert [s.t for s in read_recording(out, **options)] == pytest.approx([0.0, 0.02, 0.04])
+
+
+def test_a_sink_whose_extra_is_missing_is_one_line_naming_the_extra(tmp_path, capsys, monkeypatch):
+    """python-osc missing: the AdapterUnavailableError (an ImportError) escaped main() as a
+    traceback; it is one line naming the extra, exit 1, and the csv sink opened before it
+    leaves its existing file as it was."""
+    for name in ("pythonosc", "pythonosc.osc_bundle_builder", "pythonosc.osc_message_builder",
+                 "pythonosc.udp_client"):
+        monkeypatch.setitem(sys.modules, name, None)  # import of it raises ImportError
+    kept = tmp_path / "kept.csv"
+    kept.write_text("old\n")
+    code = main(["run", f"replay:{HELIX}?speed=0", "--raw", "--sink", f"csv:{kept}",
+                 "--sink", "osc://127.0.0.1:9000"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1
+    assert err == ("mlsstream run: failed: the OSC sink needs the optional extra: "
+                   "pip install 'mlsstream[osc]'")
+    assert kept.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.csv"]
