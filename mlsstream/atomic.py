@@ -7,7 +7,8 @@ library), :func:`atomic_text_writer` for a text stream, :func:`temp_beside`
 and :func:`commit_temp` for writers that stay open (sinks, capture writers),
 :func:`commit_temp_new` for a file that must not replace anything, and
 :func:`replace_symlink` for a link that must never be missing;
-:func:`check_target` refuses a path none of them could write, before the work.
+:func:`check_target` refuses a path none of them could write, before the work
+(:func:`check_folder` an output folder that could not be made).
 
 Files get the mode a plain ``open(path, "w")`` would give them (or keep the
 mode of the file they replace), not the private 0600 of a temporary file.
@@ -55,6 +56,34 @@ def check_target(path: str | os.PathLike[str], name: str) -> None:
         raise ConfigError(f"{name} {str(path)!r} is a folder, not a file")
     if not target.parent.is_dir():
         raise ConfigError(f"{name} {str(path)!r}: the folder {str(target.parent)!r} does not exist")
+
+
+def check_folder(path: str | os.PathLike[str], name: str) -> None:
+    """Refuse an output folder that cannot be made, before any work is done.
+
+    Parameters
+    ----------
+    path : path-like
+        The folder to write into; it and its missing parents are made later
+        (``mkdir(parents=True, exist_ok=True)``).
+    name : str
+        How the user gave it (``--out``), for the message.
+
+    Raises
+    ------
+    ConfigError
+        ``path``, or the nearest of its parents that exists, is not a folder.
+    """
+    target = Path(path)
+    if target.exists() and not target.is_dir():
+        raise ConfigError(f"{name} {str(path)!r} is a file, not a folder")
+    for parent in target.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(
+                    f"{name} {str(path)!r}: {str(parent)!r} is a file, not a folder"
+                )
+            return
 
 
 def temp_beside(path: str | os.PathLike[str]) -> Path:

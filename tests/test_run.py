@@ -530,3 +530,30 @@ def test_a_sink_whose_extra_is_missing_is_one_line_naming_the_extra(tmp_path, ca
                    "pip install 'mlsstream[osc]'")
     assert kept.read_text() == "old\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.csv"]
+
+
+@pytest.mark.parametrize("command", [["demo"], ["bench", "--quick", "--no-real"],
+                                     ["bench", "--speed", "--quick"]])
+@pytest.mark.parametrize("where", ["taken", "taken/sub"])
+def test_an_out_folder_that_is_a_file_is_refused_before_the_work(
+    tmp_path, capsys, monkeypatch, command, where
+):
+    """``--out`` onto a file: demo failed at mkdir with "[Errno 17] File exists" (exit 1),
+    bench only after the whole benchmark had run (minutes); now one line, exit 2, at once."""
+    import mlsstream.bench
+    import mlsstream.bench.speed
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("the work ran before --out was checked")
+
+    monkeypatch.setattr(mlsstream.bench, "run", no_work)
+    monkeypatch.setattr(mlsstream.bench.speed, "run_speed", no_work)
+    monkeypatch.setattr("mlsstream.commands.demo.smooth_timed", no_work)
+    (tmp_path / "taken").write_text("mine\n")
+    out = tmp_path / where
+    assert main([*command, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"mlsstream {command[0]}: error: --out {str(out)!r}"
+                   + (" is a file, not a folder" if where == "taken"
+                      else f": {str(tmp_path / 'taken')!r} is a file, not a folder"))
+    assert (tmp_path / "taken").read_text() == "mine\n"

@@ -54,8 +54,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark; prints the table, then the report's path."""
+    from mlsstream.atomic import check_folder
     from mlsstream.bench import format_console
     from mlsstream.bench import run as run_bench
+
+    check_folder(args.out, "--out")  # before the benchmark, which takes minutes, not after it
 
     argv = ["mlsstream", "bench", "--out", args.out]
     for flag, on in (

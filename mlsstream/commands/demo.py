@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mlsstream.atomic import check_folder
 from mlsstream.csvio import read_path_csv, write_path_csv
 from mlsstream.errors import InputError
 from mlsstream.offline import smooth_timed
@@ -53,6 +54,7 @@ def _along_cross_mm(
 
 def run(args: argparse.Namespace) -> int:
     """Execute ``mlsstream demo``."""
+    check_folder(args.out, "--out")  # before the smoothing, not after it
     noisy_path = Path(args.recording)
     truth_path = noisy_path.with_name(noisy_path.stem + "_truth.csv")
     table = read_path_csv(noisy_path)
