@@ -10,6 +10,7 @@ import pytest
 
 from mlsstream.cli import main
 from mlsstream.csvio import read_path_csv
+from mlsstream.sample import Flag
 from tests.motions import noisy, reaches
 
 
@@ -241,3 +242,68 @@ def test_a_config_file_that_is_not_a_smoother_table_is_one_line_and_exit_2(
     assert err.startswith(f"mlsstream smooth: error: --config {config}: ")
     assert message in err
     assert not out.exists()
+
+
+def two_paths_csv(path, n=80):
+    """Two noisy circles 0.6 m apart, their rows interleaved as two trackers' are (no t)."""
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    a = noisy(np.column_stack([np.cos(th), np.sin(th), 0 * th]), 0.01, 1)
+    b = noisy(np.column_stack([0.6 + 0.5 * np.cos(th), 0.5 * np.sin(th), 0 * th]), 0.01, 2)
+    a[7] = np.nan
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["x", "y", "z", "id"])
+        for pa, pb in zip(a, b, strict=True):
+            w.writerow([*(repr(float(v)) for v in pa), "a"])
+            w.writerow([*(repr(float(v)) for v in pb), "b"])
+    return str(path), a, b
+
+
+@pytest.mark.parametrize(
+    ("flags", "corners_a", "corners_b"),
+    [
+        ([], None, None),
+        (["--closed", "--bandwidth", "3x"], None, None),
+        # file rows 20 and 41: row 10 of tracker a, row 20 of tracker b
+        (["--corners", "20,41"], [10], [20]),
+        (["--unordered", "--corners", "1,0,0;0.6,0.5,0"], [[1, 0, 0]], [[0.6, 0.5, 0]]),
+    ],
+)
+def test_geometric_smoothing_keeps_each_tracker_a_path_of_its_own(
+    tmp_path, capsys, flags, corners_a, corners_b
+):
+    """With an id column, --geometric smoothed the interleaved rows of all trackers as one
+    zigzag polyline (two hands 0.6 m apart: 79 mm RMS error against 2.6 mm raw); each
+    tracker is now the path that smoothing it alone gives."""
+    from mlsstream.geometric import smooth
+
+    src, a, b = two_paths_csv(tmp_path / "in.csv")
+    out = tmp_path / "out.csv"
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(out), *flags)
+    assert code == 0, err
+    assert "each of its 2 trackers as a path of its own" in err
+    table = read_path_csv(out)
+    assert table.ids == ["a", "b"] * len(a)
+    bandwidth = flags[flags.index("--bandwidth") + 1] if "--bandwidth" in flags else "4.5x"
+    for rows, path, corners in ((slice(0, None, 2), a, corners_a),
+                                (slice(1, None, 2), b, corners_b)):
+        alone = smooth(path, bandwidth=bandwidth, ordered="--unordered" not in flags,
+                       closed="--closed" in flags,
+                       corners=None if corners is None else np.array(corners) if
+                       "--unordered" in flags else corners)
+        np.testing.assert_array_equal(table.points[rows], alone.points)
+    written = np.loadtxt(out, delimiter=",", skiprows=1, usecols=4, dtype=int)
+    corner = int(Flag.CORNER)
+    assert np.count_nonzero(written & corner) == (0 if corners_a is None else 2)
+
+
+def test_geometric_smoothing_names_the_tracker_that_cannot_be_smoothed(tmp_path, capsys):
+    src = write(tmp_path / "in.csv", "x,y,z,id\n0,0,0,a\n1,0,0,a\n2,0,0,a\n5,5,0,b\n")
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(tmp_path / "o.csv"))
+    assert code == 2
+    assert err.strip() == ("mlsstream smooth: error: tracker 'b': need at least 2 finite "
+                           "points to smooth, got 1")
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(tmp_path / "o.csv"),
+                           "--corners", "4")
+    assert code == 2
+    assert "corner index must be within 0..3, got 4" in err

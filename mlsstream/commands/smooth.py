@@ -2,7 +2,8 @@
 
 With a ``t`` column the timed smoother runs in ``--mode offline`` (default),
 ``fixed-lag`` or ``causal``; without one (or with ``--geometric``) the
-paper's purely geometric MLS projection runs, with optional marked corners.
+paper's purely geometric MLS projection runs, with optional marked corners,
+each tracker of an ``id`` column as a path of its own.
 Its flags (``--corners``, ``--unordered``, ``--closed``, ``--solver``) are an
 error with timed smoothing, which has no use for them.
 """
@@ -13,6 +14,7 @@ import argparse
 import sys
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mlsstream.atomic import check_target
 from mlsstream.commands.options import add_smoother_arguments, positive_int, smoother_params
@@ -51,30 +53,91 @@ def _run_geometric(args: argparse.Namespace, table: PathTable, params: dict) -> 
     if params:
         names = ", ".join("--" + k.replace("_", "-") for k in params)
         raise ConfigError(f"{names} need a t column (timed smoothing); this file has none")
-    result = smooth(
-        table.points,
-        bandwidth=bandwidth,
-        degree=degree,
-        ordered=not args.unordered,
-        closed=args.closed,
-        corners=_corners(args.corners, args.unordered),
-        solver=args.solver,
-    )
+    corners = _corners(args.corners, args.unordered)
+    rows = _tracker_rows(table)
+    if len(rows) == 1:
+        results = [(None, next(iter(rows.values())), corners)]
+    else:  # each tracker is a path of its own: rows of two trackers are never neighbours
+        results = list(_corners_by_tracker(corners, rows, table.points, args.unordered))
+    points = np.full_like(table.points, np.nan)
+    flags = np.zeros(len(table.points), dtype=np.int64)
+    counts = {"missing": 0, "fallback": 0, "corners": 0}
+    scales = []
+    for tid, where, own_corners in results:
+        try:
+            result = smooth(
+                table.points[where],
+                bandwidth=bandwidth,
+                degree=degree,
+                ordered=not args.unordered,
+                closed=args.closed,
+                corners=own_corners,
+                solver=args.solver,
+            )
+        except ConfigError as err:
+            if tid is None:
+                raise
+            raise ConfigError(f"tracker {tid!r}: {err}") from None
+        points[where] = result.points
+        flags[where] = result.flags
+        counts = {k: v + result.counts[k] for k, v in counts.items()}
+        scales.append(
+            ("" if tid is None else f"tracker {tid}: ")
+            + f"bandwidth {result.bandwidth:.6g} m (median spacing {result.spacing:.6g} m)"
+        )
     write_path_csv(
         args.output,
-        result.points,
+        points,
         times=table.times,
         ids=table.ids,
-        extra=_flags_column(result.flags),
+        extra=_flags_column(flags),
     )
-    c = result.counts
+    c = counts
+    paths = "" if len(rows) == 1 else f", each of its {len(rows)} trackers as a path of its own"
     print(
-        f"smoothed {len(table.points)} rows of {table.source} geometrically ({c['missing']} "
-        f"missing, {c['fallback']} fallbacks, {c['corners']} corners) with bandwidth "
-        f"{result.bandwidth:.6g} m (median spacing {result.spacing:.6g} m) -> {args.output}",
+        f"smoothed {len(table.points)} rows of {table.source} geometrically{paths} "
+        f"({c['missing']} missing, {c['fallback']} fallbacks, {c['corners']} corners) with "
+        f"{'; '.join(scales)} -> {args.output}",
         file=sys.stderr,
     )
     return 0
+
+
+def _tracker_rows(table: PathTable) -> dict[str | None, np.ndarray]:
+    """The file rows of each tracker (the id column), in order of appearance; one path without."""
+    if table.ids is None:
+        return {None: np.arange(len(table.points))}
+    ids = np.asarray(table.ids, dtype=object)
+    return {tid: np.flatnonzero(ids == tid) for tid in dict.fromkeys(table.ids)}
+
+
+def _corners_by_tracker(corners, rows: dict, points: np.ndarray, unordered: bool):
+    """``(tracker, rows, corners)`` for each tracker, its corners given as ``smooth`` takes them.
+
+    Ordered corners are file row indices, made indices into the tracker's rows; unordered
+    ones are coordinates, each given to the tracker of the point nearest to it.
+    """
+    n = len(points)
+    if corners is None or len(corners) == 0:
+        for tid, where in rows.items():
+            yield tid, where, None
+        return
+    if unordered:
+        finite = np.flatnonzero(np.isfinite(points).all(axis=1))
+        if not np.isfinite(corners).all():
+            raise ConfigError("corners must be finite x, y, z coordinates in metres")
+        _, near = cKDTree(points[finite]).query(corners)
+        owner = finite[np.atleast_1d(near)]
+        for tid, where in rows.items():
+            mine = np.isin(owner, where)
+            yield tid, where, corners[mine] if mine.any() else None
+        return
+    outside = [c for c in corners if not 0 <= c < n]
+    if outside:
+        raise ConfigError(f"corner index must be within 0..{n - 1}, got {outside[0]}")
+    for tid, where in rows.items():
+        local = np.flatnonzero(np.isin(where, corners))
+        yield tid, where, [int(k) for k in local] or None
 
 
 def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
@@ -184,7 +247,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="smooth a recorded path file (CSV with header t?,x,y,z,id?)",
         description="Smooth a CSV path file. With a t column: timed smoothing in --mode offline "
         "(default), fixed-lag or causal (each row gets the value a live stream would emit for "
-        "it). Without one: the paper's geometric MLS projection. Output: the same rows in the "
+        "it). Without one: the paper's geometric MLS projection, each tracker (id) a path of its "
+        "own. Output: the same rows in the "
         "same order, with the same t and id columns, smoothed x,y,z and a flags column. "
         "Written atomically (temporary file, then rename).",
     )
