@@ -267,6 +267,15 @@ class UdpJsonSink:
             raise ConfigError(f"udp sink port must be 1..65535, got {port}")
         self.address = (host, port)
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        try:  # once: a name given to sendto() is looked up again for every datagram
+            found = socket.getaddrinfo(host, port, family, socket.SOCK_DGRAM)
+        except (socket.gaierror, UnicodeError) as err:
+            reason = getattr(err, "strerror", None) or str(err)
+            raise ConfigError(
+                f"udp sink host must be an address or a name that resolves, got {host!r} "
+                f"({reason})"
+            ) from None
+        self._target = found[0][4]
         self._socket = socket.socket(family, socket.SOCK_DGRAM)
         self.sent = 0
         self.errors = 0
@@ -274,7 +283,7 @@ class UdpJsonSink:
     def write(self, sample: Sample) -> None:
         """Send one datagram."""
         try:
-            self._socket.sendto(format_json(sample), self.address)
+            self._socket.sendto(format_json(sample), self._target)
             self.sent += 1
         except OSError:
             self.errors += 1

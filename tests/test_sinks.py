@@ -190,3 +190,34 @@ def test_csv_file_sink_abort_deletes_its_temp_file(tmp_path, rng):
     sink.close()  # and nothing is left to commit
     assert keep.read_text() == "precious\n"
     assert list(tmp_path.iterdir()) == [keep]
+
+
+def test_a_udp_host_that_does_not_resolve_is_refused_when_the_sink_opens():
+    """``udp://nonexistent.invalid:9870`` was accepted: every sendto() looked the name up
+    again (blocking the sink's writer), the run ended with the sink still blocked, 50 of
+    1200 samples counted and exit 0."""
+    with pytest.raises(ConfigError, match="udp sink host must be an address or a name that "
+                       "resolves, got 'nonexistent\\.invalid'"):
+        open_sink("udp://nonexistent.invalid:9870")
+
+
+def test_a_udp_host_name_is_looked_up_once_and_the_datagrams_arrive(rng, monkeypatch):
+    server = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    server.bind(("127.0.0.1", 0))
+    server.settimeout(10)
+    port = server.getsockname()[1]
+    lookups = []
+    real = socket.getaddrinfo
+    monkeypatch.setattr(socket, "getaddrinfo", lambda *a, **k: lookups.append(a) or real(*a, **k))
+    sink = open_sink(f"udp://localhost:{port}")
+    samples = _samples(rng, 5)
+    try:
+        for s in samples:
+            sink.write(s)
+        received = [server.recv(65536) for _ in samples]
+    finally:
+        sink.close()
+        server.close()
+    assert received == [format_json(s) for s in samples]
+    assert sink.address == ("localhost", port)
+    assert len(lookups) == 1
