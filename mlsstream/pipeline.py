@@ -294,8 +294,14 @@ class RunStats:
         return merged
 
     def close_failures(self) -> list[str]:
-        """One line per sink whose ``close()`` failed, e.g. ``sink csv:out.csv: close: ...``."""
-        return [f"sink {s.name}: {s.close_error}" for s in self.sinks if s.close_failed]
+        """One line per sink that did not finish: its ``close()`` failed (``sink csv:out.csv:
+        close: ...``), or its writer was still blocked when the run ended (its output may be
+        incomplete, and what it still holds is not counted)."""
+        return [
+            f"sink {s.name}: {s.close_error}" if s.close_failed
+            else f"sink {s.name}: not closed, its writer still blocked when the run ended"
+            for s in self.sinks if s.close_failed or not s.closed
+        ]
 
     @property
     def rate(self) -> float:
