@@ -147,8 +147,8 @@ def test_blocked_sink_does_not_stall_the_source_and_its_drops_are_counted():
     assert not blocked_stats.closed
     assert "dropped" in stats.summary()
     assert "NOT CLOSED" in stats.summary()
-    assert stats.close_failures() == [f"sink {blocked_stats.name}: not closed, its writer "
-                                      "still blocked when the run ended"]  # run exits 1
+    expected = f"sink {blocked_stats.name}: not closed, its writer still blocked when the run ended"
+    assert stats.close_failures() == [expected]  # so run exits 1
     release.set()
     for thread in threading.enumerate():
         if thread.name.startswith("sink-"):
