@@ -156,6 +156,15 @@ def test_bad_arguments_get_one_line_naming_the_parameter_and_exit_2(
     assert not out.exists()
 
 
+def test_timed_parameter_with_geometric_names_geometric_not_a_missing_t(tmp_path, capsys):
+    src = circle_csv(tmp_path / "in.csv", with_t=True)
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(tmp_path / "o.csv"), "--geometric",
+                           "--lag", "0.05")
+    assert code == 2
+    assert err.strip().endswith("--lag need a t column (timed smoothing); --geometric smooths "
+                                "without it")
+
+
 def test_usage_errors_exit_2(tmp_path, capsys):
     src = circle_csv(tmp_path / "in.csv", with_t=True)
     with pytest.raises(SystemExit) as exc:

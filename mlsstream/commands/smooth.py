@@ -52,7 +52,8 @@ def _run_geometric(args: argparse.Namespace, table: PathTable, params: dict) -> 
         bandwidth = args.bandwidth
     if params:
         names = ", ".join("--" + k.replace("_", "-") for k in params)
-        raise ConfigError(f"{names} need a t column (timed smoothing); this file has none")
+        why = "--geometric smooths without it" if table.times is not None else "this file has none"
+        raise ConfigError(f"{names} need a t column (timed smoothing); {why}")
     corners = _corners(args.corners, args.unordered)
     rows = _tracker_rows(table)
     if len(rows) == 1:
