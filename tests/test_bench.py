@@ -513,3 +513,25 @@ def test_a_fixed_lag_shortfall_says_whether_a_fixed_linear_filter_could_meet_it(
         assert "linear floor" not in behind[0]
     else:
         assert f"the linear floor at 50 ms is {floor:.3f} mm, the target {says}" in behind[0]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--jobs", "0"], "argument --jobs: must be a whole number, at least 1, got '0'"),
+        (["--jitter-ratio", "2"], "argument --jitter-ratio: must be a number in (0, 1), got '2'"),
+        (["--cases", "no such case"], "select (--cases) matches no case name"),
+    ],
+)
+def test_bad_bench_flags_are_one_line_naming_the_flag(tmp_path, capsys, args, message):
+    """They named the library's parameters (``jobs must be ...``)."""
+    from mlsstream.cli import main
+
+    try:
+        code = main(["bench", "--no-real", "--no-plots", "--out", str(tmp_path / "b"), *args])
+    except SystemExit as exc:  # argparse's own usage error
+        code = exc.code
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert message in err[-1]
+    assert not (tmp_path / "b").exists()

@@ -77,7 +77,7 @@ def run(
         quick, real=real, select=None if select is None else (lambda n: select in n)
     )
     if not cases:
-        raise ConfigError(f"select matches no case, got {select!r}")
+        raise ConfigError(f"select (--cases) matches no case name, got {select!r}")
     result = run_benchmark(
         quick=quick,
         cases=cases,

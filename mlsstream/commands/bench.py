@@ -9,6 +9,8 @@ import os
 import shlex
 import sys
 
+from mlsstream.commands.options import positive_int, ratio_below_one
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``bench`` command."""
@@ -32,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cases", metavar="TEXT", help="only cases whose name contains TEXT")
     p.add_argument(
         "--jobs",
-        type=int,
+        type=positive_int,
         default=min(2, os.cpu_count() or 1),
         metavar="N",
         help="worker processes running cases side by side (default: 2, or 1 on a single core)",
@@ -44,7 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--jitter-ratio",
-        type=float,
+        type=ratio_below_one,
         default=0.3,
         metavar="R",
         help="protocol (c) target jitter J_out/J_in, in (0, 1) (default 0.3)",

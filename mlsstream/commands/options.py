@@ -187,6 +187,14 @@ def non_negative_seconds(text: str) -> float:
     return value
 
 
+def ratio_below_one(text: str) -> float:
+    """argparse type: a number strictly between 0 and 1."""
+    value = _number(text)
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1), got {text!r}")
+    return value
+
+
 def _number(text: str) -> float:
     try:
         return float(text)
