@@ -35,7 +35,10 @@ SMOOTHER_HELP: dict[str, str] = {
         "largest automatic time scale, seconds (default: 0.25, or 15 sample intervals "
         "below 60 Hz)"
     ),
-    "degree": "polynomial degree of the cross-track fit, 0-4 (default 4 offline, else 2)",
+    "degree": (
+        "polynomial degree of the cross-track fit, 0-4 (default 4 offline, else 2; "
+        "geometric smoothing: any degree >= 0, default 2)"
+    ),
     "time_degree": (
         "polynomial degree of the along-track fit against time "
         "(default 4 offline, 3 fixed-lag, 2 causal)"
