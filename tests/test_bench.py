@@ -142,6 +142,26 @@ def test_oracle_finds_the_grid_minimum():
     assert best["q"] == min(errs, key=errs.get)
 
 
+@pytest.mark.parametrize("name", ["kalman-cv", "kalman-rts-50ms"])
+def test_kalman_oracle_grid_holds_the_optimum_of_a_slow_motion(name):
+    # A slow helix wants a process noise q below 0.01 m^2/s^3 (recordings too: the
+    # OptiTrack marker's causal optimum is near 2e-4); a grid starting at 0.01 put the
+    # oracle on its edge, 5 % above the filter's real best on this case.
+    c = cases.make_synthetic(cases.SyntheticSpec("helix", 120, 0.001, speed=0.3))
+    signal = methods.Signal.from_input(c.times, c.noisy)
+    kalman = next(m for m in methods.kalman_methods() if m.name == name)
+    grid = sorted(p["q"] for p in kalman.grid(signal))
+    best = runner.oracle(kalman, c, signal)
+    assert grid[0] < best["q"] < grid[-1]
+    dense = [{"q": float(q), "sigma": signal.sigma} for q in np.geomspace(1e-7, 1e7, 141)]
+    floor = min(
+        metrics.rmse(r.points, c.truth, runner._moving(c, r.points))
+        for r in kalman.runs(signal, dense)
+    )
+    got = kalman.run(signal, best).points
+    assert metrics.rmse(got, c.truth, runner._moving(c, got)) <= 1.01 * floor
+
+
 @pytest.mark.parametrize("name", ["one-euro", "kalman-cv", "sg-causal"])
 def test_matched_jitter_meets_the_target(name):
     c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, duration=5.0))

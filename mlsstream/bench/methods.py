@@ -265,8 +265,9 @@ def kalman_methods() -> list[Method]:
                 run=run,
                 run_many=many,
                 default=lambda s: {"q": 1.0, "sigma": s.sigma},
+                # 1e-4: slow motion and the recordings want q well below 0.01 m^2/s^3
                 grid=lambda s: [
-                    {"q": float(q), "sigma": s.sigma} for q in np.geomspace(1e-2, 1e5, 22)
+                    {"q": float(q), "sigma": s.sigma} for q in np.geomspace(1e-4, 1e5, 28)
                 ],
                 knob=Knob("q", bounds=lambda s: (1e-5, 1e8), others=lambda s: [{"sigma": s.sigma}]),
                 note="no library default: q = 1 m^2/s^3, R = (noise estimated from the input)^2; "
