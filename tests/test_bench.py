@@ -162,6 +162,25 @@ def test_kalman_oracle_grid_holds_the_optimum_of_a_slow_motion(name):
     assert metrics.rmse(got, c.truth, runner._moving(c, got)) <= 1.01 * floor
 
 
+def test_one_euro_oracle_grid_holds_the_optimum_mincutoff():
+    # With spikes the 1 euro filter's best is a high mincutoff (about 170 Hz): a grid
+    # ending at 30 Hz left the oracle on its edge, 5 % above the filter's best here.
+    c = cases.make_synthetic(cases.SyntheticSpec("reach", 120, 0.002, spikes=8))
+    signal = methods.Signal.from_input(c.times, c.noisy)
+    euro = methods.one_euro_method()
+    cutoffs = sorted({p["mincutoff"] for p in euro.grid(signal)})
+    best = runner.oracle(euro, c, signal)
+    assert cutoffs[0] < best["mincutoff"] < cutoffs[-1]
+    mc, be = np.meshgrid(np.geomspace(0.01, 3000.0, 60), [0.0, *np.geomspace(0.1, 1e5, 25)])
+    dense = [{"mincutoff": float(m), "beta": float(b)} for m, b in zip(mc.flat, be.flat, strict=True)]
+    floor = min(
+        metrics.rmse(r.points, c.truth, runner._moving(c, r.points))
+        for r in euro.runs(signal, dense)
+    )
+    got = euro.run(signal, best).points
+    assert metrics.rmse(got, c.truth, runner._moving(c, got)) <= 1.01 * floor
+
+
 @pytest.mark.parametrize("name", ["one-euro", "kalman-cv", "sg-causal"])
 def test_matched_jitter_meets_the_target(name):
     c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 120, 0.002, duration=5.0))

@@ -211,7 +211,8 @@ def one_euro_method() -> Method:
         default=lambda s: {"mincutoff": 1.0, "beta": 0.0, "dcutoff": 1.0},
         grid=lambda s: [
             {"mincutoff": float(m), "beta": b, "dcutoff": 1.0}
-            for m in np.geomspace(0.05, 30.0, 14)
+            # up to 300 Hz: with spikes or at 1 kHz the best mincutoff is above 30 Hz
+            for m in np.geomspace(0.05, 300.0, 19)
             for b in _BETAS
         ],
         knob=Knob(
