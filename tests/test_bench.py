@@ -574,3 +574,20 @@ def test_bad_bench_flags_are_one_line_naming_the_flag(tmp_path, capsys, args, me
     err = capsys.readouterr().err.strip().splitlines()
     assert message in err[-1]
     assert not (tmp_path / "b").exists()
+
+
+def test_the_spike_table_names_the_probe_cases_own_noise():
+    # Without the reach case (--cases) the probe falls back to the first case: the title
+    # said "2 mm noise" whatever that case's noise was.
+    c = cases.make_synthetic(cases.SyntheticSpec("lissajous", 60, 0.003, duration=3.5))
+    ms = [m for m in methods.registry(include_mlsstream=False) if m.name == "kalman-cv"]
+    result = runner.run_benchmark(cases=[c], methods=ms)
+    assert result.settings["spike_probe_case"] == c.name
+    title, _header, rows, *_ = next(
+        t for t in report.targets(result)["tables"] if t[0].startswith("One ")
+    )
+    assert f"One 5 cm spike on {c.name} (3 mm noise)" in title
+    row = next(r for r in result.rows if r.method == "kalman-cv" and r.protocol == "a")
+    assert [r[4] for r in rows if r[:2] == ["kalman-cv", "a"]] == [
+        report.fmt(row.leak_neighbours / cases.SPIKE_PROBE_AMPLITUDE, 4)
+    ]

@@ -620,7 +620,13 @@ def _marker_with_real_gaps(path: Path, seconds: float, rng, root: Path) -> Case 
     )
 
 
-def spike_probe(case: Case, *, amplitude: float = 0.05, seed: int = 7) -> tuple[FloatArray, int]:
+#: Amplitude of the spike-probe's single spike (:func:`spike_probe`), metres.
+SPIKE_PROBE_AMPLITUDE = 0.05
+
+
+def spike_probe(
+    case: Case, *, amplitude: float = SPIKE_PROBE_AMPLITUDE, seed: int = 7
+) -> tuple[FloatArray, int]:
     """The case's input with one extra spike of ``amplitude`` metres at a moving sample.
 
     Returns ``(spiked_input, index)``; the index is the moving sample nearest

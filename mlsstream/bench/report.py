@@ -22,6 +22,7 @@ import numpy as np
 import scipy
 
 from mlsstream.bench.bounds import SUPPORT
+from mlsstream.bench.cases import SPIKE_PROBE_AMPLITUDE
 from mlsstream.bench.runner import BenchResult, Row
 
 DASH = "—"
@@ -470,6 +471,8 @@ def targets(result: BenchResult) -> dict[str, Any]:
     # 4. single spike leakage
     rows = []
     probe = result.settings.get("spike_probe_case")
+    amp = SPIKE_PROBE_AMPLITUDE
+    noise = next((f"{c.sigma * MM:g}" for c in result.cases if c.name == probe), DASH)
     for r in result.rows:
         if r.case == probe and r.protocol in ("a", "b") and math.isfinite(r.leak):
             rows.append(
@@ -478,7 +481,7 @@ def targets(result: BenchResult) -> dict[str, Any]:
                     r.protocol,
                     fmt(r.leak, 2, MM),
                     fmt(r.leak_neighbours, 3, MM),
-                    fmt(r.leak_neighbours / 0.05, 4),
+                    fmt(r.leak_neighbours / amp, 4),
                     fmt(r.leak_beyond_loss, 3, MM),
                 ]
             )
@@ -496,7 +499,8 @@ def targets(result: BenchResult) -> dict[str, Any]:
     out["tables"].append(
         (
             (
-                f"One 5 cm spike on {probe} (2 mm noise): output shift; target for mlsstream: "
+                f"One {amp * 100:g} cm spike on {probe} ({noise} mm noise): output "
+                "shift; target for mlsstream: "
                 f"< {LEAK_LIMIT * MM:g} mm at the neighbours"
             ),
             [
