@@ -591,3 +591,34 @@ def test_the_spike_table_names_the_probe_cases_own_noise():
     assert [r[4] for r in rows if r[:2] == ["kalman-cv", "a"]] == [
         report.fmt(row.leak_neighbours / cases.SPIKE_PROBE_AMPLITUDE, 4)
     ]
+
+
+def test_causal_verdict_compares_only_settings_that_matched_the_jitter():
+    # At --jitter-ratio 0.05 mls-causal stopped at J/Jin 0.096 (matched: NO) and still
+    # counted as better than a 1 euro filter that did reach 0.05.
+    c = cases.make_synthetic(cases.SyntheticSpec("reach", 120, 0.002, duration=5.0))
+
+    def row(method, matched, lag, rmse, ratio):
+        return runner.Row(
+            c.name, method, "causal", "c", {}, lag=lag, rmse=rmse, matched=matched,
+            jitter_first_ratio=ratio,
+        )  # fmt: skip
+
+    rows = [
+        row("mls-causal", False, 0.002, 2e-3, 0.096),
+        row("one-euro", True, 0.3, 0.2, 0.05),
+        row("kalman-cv", True, 0.1, 0.1, 0.05),
+    ]
+    result = runner.BenchResult([c], methods.registry(quick=True), rows, {"jitter_ratio": 0.05})
+    tgt = report.targets(result)
+    table = next(t for t in tgt["tables"] if t[0].startswith("Causal at matched"))
+    assert [r[-1] for r in table[2]] == [report.UNMATCHED] * 2
+    line = next(x for x in tgt["lines"] if x.startswith("causal at matched jitter"))
+    assert "in 0/0 comparisons; 2 not compared" in line
+    behind = [b for b in tgt["behind"] if b.startswith("causal (c)")]
+    assert len(behind) == 2
+    assert all("mls-causal did not reach" in b for b in behind)
+    rows[0].matched = True  # both matched: the figures decide
+    tgt = report.targets(result)
+    table = next(t for t in tgt["tables"] if t[0].startswith("Causal at matched"))
+    assert [r[-1] for r in table[2]] == ["yes", "yes"]

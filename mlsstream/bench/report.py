@@ -26,6 +26,8 @@ from mlsstream.bench.cases import SPIKE_PROBE_AMPLITUDE
 from mlsstream.bench.runner import BenchResult, Row
 
 DASH = "—"
+#: Protocol (c) verdict when a side did not reach the target jitter: no comparison.
+UNMATCHED = "not matched"
 #: Issue 5 thresholds, applied to the figures of the run.
 FIXED_LAG_MARGIN = 1.15
 LEAK_LIMIT = 0.0005
@@ -426,6 +428,9 @@ def targets(result: BenchResult) -> dict[str, Any]:
                 continue
             ok_lag = mine is not None and abs(mine.lag) < abs(p.lag)
             ok_rmse = mine is not None and mine.rmse < p.rmse
+            # a comparison at matched jitter only when both reached the target
+            matched = mine is not None and bool(mine.matched) and bool(p.matched)
+            verdict = ("yes" if ok_lag and ok_rmse else "NO") if matched else UNMATCHED
             rows.append(
                 [
                     c.name,
@@ -435,10 +440,20 @@ def targets(result: BenchResult) -> dict[str, Any]:
                     fmt(p.rmse, 3, MM),
                     fmt(mine.lag if mine else None, 2, MS),
                     fmt(mine.rmse if mine else None, 3, MM),
-                    ("yes" if ok_lag and ok_rmse else "NO") if mine else DASH,
+                    verdict if mine else DASH,
                 ]
             )
-            if mine and not (ok_lag and ok_rmse):
+            if mine and not matched:
+                who = " and ".join(
+                    name for name, r in (("mls-causal", mine), (peer_name, p)) if not r.matched
+                )
+                out["behind"].append(
+                    f"causal (c) on {c.name} vs {peer_name}: not compared, {who} did not reach "
+                    f"the target jitter (J/Jin {fmt(mine.jitter_first_ratio, 3)} vs "
+                    f"{fmt(p.jitter_first_ratio, 3)}, target "
+                    f"{result.settings.get('jitter_ratio', math.nan):g})"
+                )
+            elif mine and not (ok_lag and ok_rmse):
                 out["behind"].append(
                     f"causal (c) on {c.name} vs {peer_name}: lag {mine.lag * MS:.2f} vs "
                     f"{p.lag * MS:.2f} ms, RMSE {mine.rmse * MM:.3f} vs {p.rmse * MM:.3f} mm"
@@ -447,7 +462,8 @@ def targets(result: BenchResult) -> dict[str, Any]:
         (
             (
                 "Causal at matched still jitter (protocol c): lower |lag| and lower moving RMSE than "
-                "each tuned peer"
+                f"each tuned peer ('{UNMATCHED}': one of the two did not reach the target jitter, "
+                "so there is no comparison)"
             ),
             [
                 "case",
@@ -464,8 +480,12 @@ def targets(result: BenchResult) -> dict[str, Any]:
     )
     if mls and rows:
         n_met = sum(r[-1] == "yes" for r in rows)
+        compared = [r for r in rows if r[-1] in ("yes", "NO")]
+        unmatched = len(rows) - len(compared)
         out["lines"].append(
-            f"causal at matched jitter: better in lag and RMSE in {n_met}/{len(rows)} comparisons"
+            f"causal at matched jitter: better in lag and RMSE in {n_met}/{len(compared)} "
+            "comparisons"
+            + (f"; {unmatched} not compared (target jitter not reached)" if unmatched else "")
         )
 
     # 4. single spike leakage
