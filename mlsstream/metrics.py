@@ -192,7 +192,7 @@ def corner_error(
         Sample indices of the true corners.
     half_width : int
         Position error is the maximum of ``||y - p||`` within ``+-half_width``
-        samples of any corner.
+        samples of any corner, over the output rows that are finite.
     fit_span : int, optional
         Samples on each side used to fit the incoming and outgoing
         directions (lines through ``[c - span, c]`` and ``[c, c + span]``);
@@ -207,7 +207,8 @@ def corner_error(
     for c in np.asarray(corners, dtype=int):
         lo, hi = max(0, c - half_width), min(n, c + half_width + 1)
         err = np.linalg.norm(y[lo:hi] - p[lo:hi], axis=1)
-        if np.all(np.isfinite(err)):
+        err = err[np.isfinite(err)]  # a missing output row, not the corner, is left out
+        if err.size:
             worst = float(np.nanmax([worst, err.max()]))
         a, b = c - span, c + span
         if a < 0 or b >= n:

@@ -90,6 +90,24 @@ def test_corner_error_position_and_angle():
     assert np.degrees(angle) == pytest.approx(10.0, abs=1e-6)
 
 
+def test_corner_error_keeps_a_corner_with_a_missing_output_row():
+    # One NaN row (a rejected sample) near a corner made that corner's whole window
+    # drop out of the maximum: a 1 cm error there vanished, and with one corner the
+    # method had no corner error at all.
+    s = np.linspace(0, 1, 21)
+    p = np.vstack([np.column_stack([s, 0 * s, 0 * s]),
+                   np.column_stack([1 + 0 * s[1:], s[1:], 0 * s[1:]])])  # fmt: skip
+    y = p.copy()
+    y[19:22, 2] = 0.01
+    y[23] = np.nan
+    worst, _ = metrics.corner_error(y, p, [20], half_width=5)
+    assert worst == pytest.approx(0.01)
+    two = np.vstack([p, p[-1] + p[1:] - p[0]])  # the same turn again at 60
+    y2 = np.vstack([y, p[-1] + p[1:] - p[0]])
+    worst, _ = metrics.corner_error(y2, two, [20, 60], half_width=5)
+    assert worst == pytest.approx(0.01)
+
+
 def test_gap_rmse_and_recovery_time():
     t = np.arange(100) / 100.0
     p = np.zeros((100, 3))
