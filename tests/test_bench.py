@@ -622,3 +622,18 @@ def test_causal_verdict_compares_only_settings_that_matched_the_jitter():
     tgt = report.targets(result)
     table = next(t for t in tgt["tables"] if t[0].startswith("Causal at matched"))
     assert [r[-1] for r in table[2]] == ["yes", "yes"]
+
+
+def test_the_speed_report_gives_the_window_of_the_run():
+    # The input line said "windows of at most 32 samples (capacity 32)" whatever window
+    # run_speed had been given.
+    from mlsstream.bench import speed
+
+    ticks = iter(range(10**6))
+    res = speed.run_speed(
+        samples=60, trackers=2, frames=3, window=16, automatic_samples=300, flop_queries=4,
+        clock=lambda: float(next(ticks)),
+    )  # fmt: skip
+    text = speed.render_speed(res, machine=report.machine_info(), command="t", date="d")
+    assert "windows of at most 16 samples (capacity 16)" in text
+    assert "at most 32" not in text

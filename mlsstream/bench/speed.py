@@ -43,6 +43,8 @@ class SpeedResult:
     rate: float
     samples: int
     one_euro: float
+    #: Ring capacity of the streaming and offline runs, samples (``window``).
+    window: int = 32
     streaming: dict[str, float] = field(default_factory=dict)
     #: Per mode: seconds per sample through update_block, blocks of ``block`` samples.
     blocks: dict[str, float] = field(default_factory=dict)
@@ -115,7 +117,10 @@ def run_speed(
             filters[2](z, ti)
 
     res = SpeedResult(
-        rate=rate, samples=samples, one_euro=fastest(one_euro, repeats, clock) / samples
+        rate=rate,
+        samples=samples,
+        one_euro=fastest(one_euro, repeats, clock) / samples,
+        window=window,
     )
     try:
         from mlsstream.offline import smooth_timed
@@ -260,8 +265,8 @@ def render_speed(res: SpeedResult, *, machine: dict[str, str], command: str, dat
             f"mlsstream commit {machine['commit']}"
         ),
         (
-            f"- Input: helix at {res.rate:g} Hz, {res.samples} samples, windows of at most 32 "
-            "samples (capacity 32)"
+            f"- Input: helix at {res.rate:g} Hz, {res.samples} samples, windows of at most "
+            f"{res.window} samples (capacity {res.window})"
         ),
         "",
         "| figure | value | target |",
