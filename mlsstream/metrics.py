@@ -57,15 +57,18 @@ def jitter(output: npt.ArrayLike, still: npt.ArrayLike) -> float:
         Filter output (or raw input, for J_in).
     still : (n,) array_like of bool
         Stationary samples.  Each contiguous run is one segment with its own
-        mean ``y_bar``; the squared deviations of all runs are pooled.
+        mean ``y_bar``; the squared deviations of all runs are pooled.  Output
+        rows that are not finite are left out of their run (which stays one
+        segment).
     """
     y = np.asarray(output, dtype=np.float64)
-    m = np.asarray(still, dtype=bool) & np.all(np.isfinite(y), axis=1)
+    finite = np.all(np.isfinite(y), axis=1)
     total, count = 0.0, 0
-    for a, b in _runs(m):
-        seg = y[a:b]
-        total += float(np.sum((seg - seg.mean(axis=0)) ** 2))
-        count += b - a
+    for a, b in _runs(np.asarray(still, dtype=bool)):
+        seg = y[a:b][finite[a:b]]  # missing output rows left out, the segment kept whole
+        if len(seg):
+            total += float(np.sum((seg - seg.mean(axis=0)) ** 2))
+            count += len(seg)
     return float(np.sqrt(total / count)) if count else float("nan")
 
 

@@ -90,6 +90,17 @@ def test_corner_error_position_and_angle():
     assert np.degrees(angle) == pytest.approx(10.0, abs=1e-6)
 
 
+def test_jitter_keeps_a_still_run_whole_around_a_missing_output_row():
+    # A NaN row inside a still run split it in two segments with their own means, so a
+    # drift across the run (a step of 1 mm here: jitter 0.5 mm) was measured as 0.
+    y = np.zeros((40, 3))
+    y[20:, 0] = 0.001
+    still = np.ones(40, dtype=bool)
+    assert metrics.jitter(y, still) == pytest.approx(0.0005)
+    y[20] = np.nan
+    assert metrics.jitter(y, still) == pytest.approx(0.0005, rel=0.02)
+
+
 def test_corner_error_keeps_a_corner_with_a_missing_output_row():
     # One NaN row (a rejected sample) near a corner made that corner's whole window
     # drop out of the maximum: a 1 cm error there vanished, and with one corner the
