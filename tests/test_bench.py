@@ -637,3 +637,21 @@ def test_the_speed_report_gives_the_window_of_the_run():
     text = speed.render_speed(res, machine=report.machine_info(), command="t", date="d")
     assert "windows of at most 16 samples (capacity 16)" in text
     assert "at most 32" not in text
+
+
+def test_the_first_still_run_is_measured_after_the_filters_warm_up():
+    """A causal Savitzky-Golay filter of 44 samples (0.73 s at 60 Hz) was measured from 0.3 s,
+    before its window had filled: J/Jin 0.343 against 0.296 in steady state, so the matched-
+    jitter protocol tuned it (and the Kalman filter) to twice the smoothing they needed."""
+    from mlsstream import peers
+
+    case = next(c for c in cases.build_cases(False, real=False, select=lambda n: "60hz" in n))
+    first = np.nonzero(case.still_first)[0]
+    assert case.lead_in == round(cases.LEAD_IN * case.rate) > 0
+    assert first[0] >= case.lead_in
+    assert not (case.still | case.moving | case.gap)[: case.lead_in].any()  # never scored
+    window = 44
+    steady = math.sqrt((4 * window - 2) / (window * (window + 1)))  # order-1 SG at its end
+    out = peers.savgol_lagged(case.noisy, window=window, order=1)
+    ratio = metrics.jitter(out, case.still_first) / metrics.jitter(case.noisy, case.still_first)
+    assert ratio == pytest.approx(steady, rel=0.08)

@@ -28,6 +28,11 @@ IntArray = npt.NDArray[np.intp]
 #: Margin (s) cut from each end of a hold before it counts as still: filters
 #: still settling after motion stops, or anticipating it, are not jitter.
 STILL_MARGIN = 0.3
+#: Seconds of still input before a synthetic case's opening hold, never scored: the
+#: filters' warm-up.  Without it the matched-jitter protocol measured the opening hold
+#: from 0.3 s, before a long causal window (44 samples at 60 Hz: 0.73 s) had filled,
+#: and tuned such peers to twice the smoothing (and error) they needed.
+LEAD_IN = 1.0
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,8 @@ class Case:
         Where the truth came from (generator or file).
     spec : SyntheticSpec or None
         The recipe of a synthetic case (None for a recording).
+    lead_in : int
+        Samples of still input at the start that no metric scores (:data:`LEAD_IN`).
     """
 
     name: str
@@ -80,6 +87,7 @@ class Case:
     tags: frozenset[str] = frozenset()
     source: str = ""
     spec: SyntheticSpec | None = None
+    lead_in: int = 0
 
     @property
     def n(self) -> int:
@@ -315,7 +323,8 @@ class SyntheticSpec:
 def make_synthetic(spec: SyntheticSpec) -> Case:
     """Build a synthetic case: hold, motion, hold (reaches hold in between too).
 
-    The holds last 1.5 s, or a quarter of the duration when that is shorter.
+    The holds last 1.5 s, or a quarter of the duration when that is shorter; before
+    them, :data:`LEAD_IN` seconds of still input that no metric scores.
     """
     rng = np.random.default_rng([spec.seed, int(spec.rate), int(spec.sigma * 1e6)])
     t = _sample_times(spec.rate, spec.duration, spec.time_jitter, rng)
@@ -361,6 +370,10 @@ def make_synthetic(spec: SyntheticSpec) -> Case:
         tags.add("gap")
     if spec.time_jitter:
         tags.add("time-jitter")
+    t, truth, noisy, masks, (corners, spikes) = _lead_in(
+        spec, t, truth, noisy, (still, moving, gap), (corners, spikes)
+    )
+    still, moving, gap = masks
     parts = [f"{spec.path} at {spec.rate:g} Hz", f"{spec.sigma * 1000:g} mm noise"]
     if spec.path in ("helix", "polygon"):
         parts[0] += f", {spec.speed:g} m/s"
@@ -387,6 +400,34 @@ def make_synthetic(spec: SyntheticSpec) -> Case:
         tags=frozenset(tags),
         source=f"mlsstream.bench.cases.{spec.path} (seed {spec.seed})",
         spec=spec,
+        lead_in=round(LEAD_IN * spec.rate),
+    )
+
+
+def _lead_in(
+    spec: SyntheticSpec,
+    t: FloatArray,
+    truth: FloatArray,
+    noisy: FloatArray,
+    masks: tuple[BoolArray, ...],
+    indices: tuple[IntArray, ...],
+) -> tuple[FloatArray, FloatArray, FloatArray, tuple[BoolArray, ...], tuple[IntArray, ...]]:
+    """Put :data:`LEAD_IN` seconds of still input (at the first true position) before a case.
+
+    Its noise comes from a generator of its own, so the rest of the case (truth, noise,
+    spikes, dropouts) is the same as without it; masks are False over it, indices shift.
+    """
+    k = round(LEAD_IN * spec.rate)
+    rng = np.random.default_rng([spec.seed, int(spec.rate), int(spec.sigma * 1e6), 1])
+    lead = np.repeat(truth[:1], k, axis=0)
+    times = np.concatenate([np.arange(k) / spec.rate, t + k / spec.rate])
+    pad = np.zeros(k, dtype=bool)
+    return (
+        times,
+        np.concatenate([lead, truth]),
+        np.concatenate([lead + rng.normal(0.0, spec.sigma, lead.shape), noisy]),
+        tuple(np.concatenate([pad, m]) for m in masks),
+        tuple(np.asarray(i, dtype=np.intp) + k for i in indices),
     )
 
 
@@ -630,12 +671,13 @@ def spike_probe(
     """The case's input with one extra spike of ``amplitude`` metres at a moving sample.
 
     Returns ``(spiked_input, index)``; the index is the moving sample nearest
-    the middle of the record that carries no other impairment.
+    the middle of the record after its lead-in that carries no other impairment.
     """
     rng = np.random.default_rng(seed)
     ok = case.moving & ~case.gap & ~case.spike_mask
     cand = np.nonzero(ok)[0]
-    idx = int(cand[np.argmin(np.abs(cand - case.n // 2))])
+    middle = case.lead_in + (case.n - case.lead_in) // 2
+    idx = int(cand[np.argmin(np.abs(cand - middle))])
     return add_spikes(case.noisy, np.array([idx]), amplitude, rng), idx
 
 
