@@ -752,13 +752,31 @@ def _set_first_frame(c3d: object, k0: int, count: int) -> None:
 
     The header's first and last frame words are 16-bit (ezc3d wraps larger
     values silently), so a later start, e.g. host times in seconds of uptime,
-    goes in ``TRIAL:ACTUAL_START_FIELD``, the C3D convention for it: the 1-based
-    frame as two unsigned 16-bit words, low then high (read by :func:`_c3d_first_frame`).
+    goes in ``TRIAL:ACTUAL_START_FIELD`` and ``ACTUAL_END_FIELD``, the C3D
+    convention for it: the 1-based first and last frame, each as two unsigned
+    16-bit words, low then high (read by :func:`_c3d_first_frame`).
     """
     if k0 + count <= 0xFFFF:
         c3d["header"]["points"]["first_frame"] = k0  # type: ignore[index]
-    else:
-        c3d.add_parameter("TRIAL", "ACTUAL_START_FIELD", [(k0 + 1) & 0xFFFF, (k0 + 1) >> 16])  # type: ignore[attr-defined]
+        return
+    for name, frame in (("ACTUAL_START_FIELD", k0 + 1), ("ACTUAL_END_FIELD", k0 + count)):
+        _add_int_parameter(c3d, "TRIAL", name, [frame & 0xFFFF, frame >> 16])
+
+
+def _add_int_parameter(c3d: object, group: str, name: str, values: list[int]) -> None:
+    """Add an integer parameter, as readers of the TRIAL fields expect.
+
+    ezc3d's ``add_parameter`` stores every list as floats, which other C3D
+    readers (py-c3d) fail on for these fields; its core API keeps the type.
+    """
+    core = getattr(_ezc3d(), "ezc3d", None)
+    storage = getattr(c3d, "_storage", None)
+    if core is None or not hasattr(core, "VecInt") or storage is None:  # pragma: no cover
+        c3d.add_parameter(group, name, values)  # type: ignore[attr-defined]
+        return
+    param = core.Parameter(name, "")
+    param.set(core.VecInt(values))
+    storage["parameters"].add_parameter(group, param)
 
 
 def write_serial_capture(

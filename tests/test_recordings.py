@@ -377,6 +377,13 @@ def test_c3d_keeps_the_time_origin_and_a_missing_frame(tmp_path, t0):
     assert back[50].flags == Flag.MISSING
     np.testing.assert_allclose([s.position for s in back[:50] + back[51:]],
                                [s.position for s in samples], atol=1e-6)
+    if t0 * 100 > 0xFFFF:  # the TRIAL fields, as integers (floats failed other readers)
+        import ezc3d
+
+        trial = ezc3d.c3d(str(path))["parameters"]["TRIAL"]
+        for name, frame in (("ACTUAL_START_FIELD", 472501), ("ACTUAL_END_FIELD", 472600)):
+            assert trial[name]["type"] == 2  # integer
+            assert trial[name]["value"].tolist() == [frame & 0xFFFF, frame >> 16]
 
 
 def test_c3d_negative_times_are_refused(tmp_path):
