@@ -876,10 +876,12 @@ class RecordingBuffer:
     (1, {'gap': 1})
     """
 
-    def __init__(self, kind: str) -> None:
+    def __init__(self, kind: str, url: str | None = None) -> None:
         self.samples: list[Sample] = []
         self.skipped: Counter[str] = Counter()
         self.drops_gaps = kind in GAPLESS_FORMATS
+        #: The name the run's accounting gives the sink (the file it is for).
+        self.url = url or f"{kind} recording"
 
     def write(self, sample: Sample) -> None:
         """Keep the sample; count it as skipped when it is a gap the format cannot hold."""

@@ -508,7 +508,7 @@ def test_record_to_a_format_without_gaps_does_not_count_the_gaps_as_written(tmp_
     done = subprocess.run([sys.executable, "-m", "mlsstream", "record",
                            f"replay:{recording}?speed=0", str(out)],
                           capture_output=True, text=True, timeout=120, cwd=ROOT, check=True)
-    assert "written 3, dropped 0, not sent: gap 2" in done.stderr
+    assert f"sink {out}: written 3, dropped 0, not sent: gap 2" in done.stderr  # named by OUT
     options = {"protocol": "csv"} if name.endswith(".mlscap") else {}
     assert [s.t for s in read_recording(out, **options)] == pytest.approx([0.0, 0.02, 0.04])
 

@@ -39,7 +39,7 @@ def main(args: argparse.Namespace) -> int:
         with contextlib.suppress(Exception):
             source.close()
         raise
-    buffer = RecordingBuffer(kind)  # counts the gaps a .tum or .mlscap leaves out as not sent
+    buffer = RecordingBuffer(kind, url=str(args.out))  # counts the gaps a .tum or .mlscap leaves out as not sent
     kept = buffer.samples
     sink = CsvFileSink(args.out) if kind == "csv" else buffer
     if kind == "csv":
