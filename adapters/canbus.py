@@ -527,6 +527,22 @@ def _bus_target(target: str, options: dict[str, str]) -> tuple[str, str, dict[st
     return interface, channel, bus_kwargs(options)
 
 
+def _is_count(value: object) -> bool:
+    return type(value) is int and value > 0
+
+
+#: Type rules of the named bus options (a typo such as ``bitrate=50O000`` was passed on,
+#: and a virtual bus, which ignores it, took it silently).
+_BUS_OPTION_RULES: dict[str, tuple[Callable[[object], bool], str]] = {
+    **dict.fromkeys(("bitrate", "data_bitrate", "tty_baudrate"),
+                    (_is_count, "a whole number of bit/s, at least 1")),
+    **dict.fromkeys(("fd", "listen_only", "receive_own_messages", "preserve_timestamps"),
+                    (lambda v: isinstance(v, bool) or v in (0, 1), "1/0, true/false, yes/no or on/off")),
+    "sleep_after_open": (lambda v: type(v) in (int, float) and 0 <= v < math.inf,
+                         "a number of seconds, 0 or more"),
+}
+
+
 def bus_kwargs(options: Mapping[str, str], names: Iterable[str] = BUS_OPTIONS) -> dict[str, Any]:
     """``can.Bus`` keyword arguments from URL options: those in ``names``, and ``bus.NAME=VALUE``.
 
@@ -539,6 +555,12 @@ def bus_kwargs(options: Mapping[str, str], names: Iterable[str] = BUS_OPTIONS) -
     """
     wanted = set(names)
     kwargs = {k: parse_bus_value(v) for k, v in options.items() if k in wanted}
+    for name, value in kwargs.items():
+        check, rule = _BUS_OPTION_RULES.get(name, (None, ""))
+        if check is _is_count and type(value) is float and value.is_integer():
+            kwargs[name] = value = int(value)  # 2.5e6 bit/s
+        if check is not None and not check(value):
+            raise ConfigError(f"{name} must be {rule}, got {options[name]!r}")
     kwargs.update(
         {k[len("bus.") :]: parse_bus_value(v) for k, v in options.items() if k.startswith("bus.")}
     )

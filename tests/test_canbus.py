@@ -18,7 +18,7 @@ pytest.importorskip("serial")
 import can
 from can.interfaces import virtual
 
-from adapters.canbus import CanSource, open_sender, open_url
+from adapters.canbus import CanSource, bus_kwargs, open_sender, open_url
 from adapters.canmap import encode_sample, load_mapping, raw_mapping
 from mlsstream.errors import ConfigError, SourceError
 from mlsstream.sample import Sample
@@ -251,12 +251,23 @@ def test_registry_opens_can_urls(vchannel):
         ("log:x.log?raw=int16mm&bitrate=5", "unknown CAN option 'bitrate'"),
         ("log:x.log?raw=int16mm&speed=-1", "speed must be >= 0"),
         ("virtual/x?raw=int16mm&raw=float32", "must not repeat"),
+        # a virtual bus ignores these, so a typo in them was taken silently
+        ("virtual/x?raw=int16mm&bitrate=abc", "bitrate must be a whole number of bit/s"),
+        ("virtual/x?raw=int16mm&bitrate=0", "bitrate must be a whole number of bit/s"),
+        ("virtual/x?raw=int16mm&data_bitrate=2.5", "data_bitrate must be a whole number"),
+        ("virtual/x?raw=int16mm&fd=maybe", "fd must be 1/0, true/false"),
+        ("virtual/x?raw=int16mm&sleep_after_open=-1", "sleep_after_open must be a number"),
     ],
 )
 def test_bad_urls_name_the_option(spec, fragment):
     with pytest.raises(ConfigError) as err:
         open_url(spec).close()
     assert fragment in str(err.value)
+
+
+def test_bus_bitrates_may_be_written_in_exponent_form():
+    assert bus_kwargs({"bitrate": "5e5", "data_bitrate": "2.5e6"}) == {
+        "bitrate": 500000, "data_bitrate": 2500000}
 
 
 def test_max_abs_m_option_rejects_far_positions(tmp_path):
