@@ -106,6 +106,17 @@ def test_stdout_sink_csv_and_jsonl(rng):
     assert [json.loads(line)["t"] for line in text.getvalue().splitlines()] == [s.t for s in samples]
 
 
+def _send_and_receive(sink, server, samples):
+    """Write ``samples`` to ``sink``; return the datagrams ``server`` got, then close both."""
+    try:
+        for s in samples:
+            sink.write(s)
+        return [server.recv(65536) for _ in samples]
+    finally:
+        sink.close()
+        server.close()
+
+
 def test_udp_sink_sends_one_datagram_per_sample_on_loopback(rng):
     server = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     server.bind(("127.0.0.1", 0))
@@ -114,13 +125,7 @@ def test_udp_sink_sends_one_datagram_per_sample_on_loopback(rng):
     sink = open_sink(f"udp://127.0.0.1:{port}")
     assert isinstance(sink, UdpJsonSink)
     samples = _samples(rng, 100)
-    try:
-        for s in samples:
-            sink.write(s)
-        received = [server.recv(65536) for _ in samples]
-    finally:
-        sink.close()
-        server.close()
+    received = _send_and_receive(sink, server, samples)
     assert received == [format_json(s) for s in samples]
 
 
@@ -211,13 +216,7 @@ def test_a_udp_host_name_is_looked_up_once_and_the_datagrams_arrive(rng, monkeyp
     monkeypatch.setattr(socket, "getaddrinfo", lambda *a, **k: lookups.append(a) or real(*a, **k))
     sink = open_sink(f"udp://localhost:{port}")
     samples = _samples(rng, 5)
-    try:
-        for s in samples:
-            sink.write(s)
-        received = [server.recv(65536) for _ in samples]
-    finally:
-        sink.close()
-        server.close()
+    received = _send_and_receive(sink, server, samples)
     assert received == [format_json(s) for s in samples]
     assert sink.address == ("localhost", port)
     assert len(lookups) == 1
