@@ -149,6 +149,17 @@ def test_identical_points_fall_back_to_their_mean():
     assert res.flags & Flag.FALLBACK_MEAN
 
 
+def test_the_gain_of_a_mean_fallback_is_the_noise_variance_of_the_weighted_mean():
+    """Identical points: the output is their weighted mean, whose 3-D noise variance is
+    ``3 sigma**2 sum(b**2) / sum(b)**2`` (all Gaussian weights are equal here)."""
+    pts = np.tile([1.0, 2.0, 3.0], (4, 1))
+    assert project(pts, [1.5, 2.0, 3.0], bandwidth=0.1).gain == pytest.approx(3.0 / 4)
+    b = np.array([1.0, 2.0, 0.5, 0.5])
+    res = project(pts, [1.5, 2.0, 3.0], bandwidth=0.1, weights=b)
+    assert res.flags & Flag.FALLBACK_MEAN
+    assert res.gain == pytest.approx(3.0 * np.sum(b**2) / np.sum(b) ** 2, rel=1e-12)
+
+
 def test_single_point_neighbourhood_returns_that_point():
     res = project([[0.0, 0.0, 0.0]], [0.01, 0.0, 0.0], bandwidth=0.1)
     np.testing.assert_array_equal(res.point, [0.0, 0.0, 0.0])
@@ -325,11 +336,14 @@ def test_time_end_at_or_after_the_query_changes_nothing(rng):
     tau = np.sort(rng.uniform(-0.1, 0.1, 30))
     pts = np.column_stack([tau, np.sin(5 * tau), tau**2]) + rng.normal(0, 0.001, (30, 3))
     kw = {"bandwidth": 0.05, "degree": 2, "times": tau, "query_time": 0.0, "time_degree": 2}
-    plain = project(pts, pts[15], **kw)
+    plain = project(pts, pts[15], bias_test=True, **kw)
+    assert plain.bias_gap > 0.0
     for end in (0.0, 0.05):
-        res = project(pts, pts[15], time_end=end, **kw)
+        res = project(pts, pts[15], time_end=end, bias_test=True, **kw)
         np.testing.assert_array_equal(res.point, plain.point)
         assert res.gain == plain.gain
+        # nothing is extrapolated, so the bias test is made as without time_end
+        assert (res.bias_shift, res.bias_gap) == (plain.bias_shift, plain.bias_gap)
 
 
 def test_the_gain_of_a_tangent_extrapolation_is_its_noise_variance(rng):
