@@ -414,21 +414,29 @@ def test_compiled_streaming_allocates_nothing_per_sample(mode, time_scale):
     assert offline > 0
 
 
-def test_a_bridged_sample_does_not_depend_on_a_segment_beyond_a_break():
+@pytest.mark.parametrize(
+    ("missing", "moved"),
+    [
+        (0.70, (0.3, 0.5)),  # two breaks before it, the earlier segment moved
+        (0.67, (0.3, 0.5)),  # the sample before it is the first of its segment
+        (0.39, (0.6, 2.1)),  # the sample after it is the last of its segment
+    ],
+)
+def test_a_bridged_sample_does_not_depend_on_a_segment_beyond_a_break(missing, moved):
     """Offline, a dropout's bridging window stops at segment breaks: with two breaks before
     it, the window was cut at the wrong indices and took in the earlier segment, so moving
-    that segment by 5 cm moved the bridged row."""
+    that segment by 5 cm moved the bridged row.  The same next to a break on either side."""
     rng = np.random.default_rng(1)
     a, b = np.arange(0, 0.105, 0.01), np.arange(0.36, 0.405, 0.01)
     c = np.arange(0.66, 2.005, 0.01)
     t = np.round(np.concatenate([a, b, c]), 6)
     p = rng.normal(0, 1e-3, (t.size, 3))
-    k = int(np.flatnonzero(np.isclose(t, 0.70))[0])
+    k = int(np.flatnonzero(np.isclose(t, missing))[0])
     p[k] = np.nan
     bridged = []
     for shift in (0.0, 0.05):
         q = p.copy()
-        q[(t > 0.3) & (t < 0.5)] += [shift, 0.0, 0.0]
+        q[(t > moved[0]) & (t < moved[1])] += [shift, 0.0, 0.0]
         r = smooth_timed(t, q)
         assert r.flags[k] & Flag.INTERPOLATED
         bridged.append(r.points[k])
