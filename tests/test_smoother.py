@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from mlsstream.bench.cases import make_synthetic, synthetic_specs
 from mlsstream.config import SmootherConfig
+from mlsstream.engines import get_engine
 from mlsstream.errors import ConfigError
 from mlsstream.local import (
     OFFLINE_SPREAD_BANDWIDTHS,
@@ -24,7 +25,7 @@ from mlsstream.local import (
 from mlsstream.offline import smooth_timed
 from mlsstream.peers import kalman_cv
 from mlsstream.ring import RingBuffer
-from mlsstream.sample import Flag, Sample
+from mlsstream.sample import FALLBACK_FLAGS, Flag, Sample
 from mlsstream.smoother import ScaleTally, StreamingSmoother
 from tests.motions import along_cross, helix, jitter, noisy, reaches, rms, still
 
@@ -443,6 +444,47 @@ def test_automatic_parameters_are_reported():
     chosen = res.params["chosen"]["0"]
     assert 0.0 < chosen["time_scale_min"] <= chosen["time_scale_max"] <= 0.25
     assert chosen["bandwidth_median"] > 0.0
+
+
+def test_offline_reports_the_interval_and_the_spread_of_the_scales_its_outputs_used():
+    """``params``: the tracker's interval is the median one (a dropped stretch of rows does
+    not move it), and ``chosen`` the median, least and largest time scale and the median
+    bandwidth of the outputs, as the engine's segment smoothing chose them."""
+    t, clean = reaches(count=2)
+    keep = np.ones(t.size, bool)
+    keep[100:106] = False  # a 50 ms hole, shorter than max_gap: one segment
+    t, pts = t[keep], noisy(clean, SIGMA, 8)[keep]
+    res = smooth_timed(t, pts)
+    assert res.counts["segments"] == 1
+    interval = float(np.median(np.diff(t)))
+    assert res.params["limits"]["0"]["interval"] == interval
+    assert interval < float(np.mean(np.diff(t)))
+    cfg = SmootherConfig(mode="offline").for_interval(interval)
+    noise = res.params["noise"]["0"]
+    out, _flags, scales, bws = get_engine("compiled").segment(t, pts, noise=noise, config=cfg)
+    np.testing.assert_array_equal(res.points, out)
+    chosen = res.params["chosen"]["0"]
+    assert chosen == {
+        "time_scale_median": float(np.median(scales)),
+        "time_scale_min": float(np.min(scales)),
+        "time_scale_max": float(np.max(scales)),
+        "bandwidth_median": float(np.median(bws)),
+    }
+    assert chosen["time_scale_min"] < chosen["time_scale_median"] < chosen["time_scale_max"]
+
+
+@pytest.mark.parametrize(("mode", "lag"), [("offline", 0.0), ("fixed-lag", 0.05), ("causal", 0.0)])
+def test_every_fallback_flagged_is_counted_in_every_mode(mode, lag):
+    """``counts["fallbacks"]`` is the number of rows flagged with a fallback: a reach, then
+    after a long gap a segment of three samples, too few for the local fits."""
+    t, clean = reaches(count=1)
+    pts = noisy(clean, SIGMA, 8)
+    t = np.r_[t, t[-1] + 2.0 + np.arange(3) / 120.0]
+    pts = np.vstack([pts, pts[-1] + np.outer(np.arange(3), [0.001, 0.0, 0.0])])
+    res = smooth_timed(t, pts, mode=mode, lag=lag)
+    fallbacks = int(np.count_nonzero(res.flags & int(FALLBACK_FLAGS)))
+    assert fallbacks >= 1
+    assert res.counts["fallbacks"] == fallbacks
 
 
 @pytest.mark.parametrize(("mode", "lag"), [("causal", 0.0), ("fixed-lag", 0.05)])
