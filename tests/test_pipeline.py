@@ -121,6 +121,16 @@ class Smoother:
         return []
 
 
+def test_outputs_flagged_with_a_fallback_are_counted():
+    samples = _samples(50)
+    for i, flag in ((3, Flag.FALLBACK_DEGREE), (4, Flag.FALLBACK_MEAN | Flag.SEGMENT_START),
+                    (20, Flag.FALLBACK_RAW), (30, Flag.CORNER)):
+        samples[i] = Sample(samples[i].t, samples[i].position, "0", flag)
+    stats = run(iter(samples), PassThrough(), [CallbackSink(lambda s: None)])
+    assert stats.fallbacks == 3
+    assert "fallbacks 3" in stats.summary()
+
+
 def test_smoother_rejections_balance():
     stats = run(iter(_samples(300)), Smoother(), [CallbackSink(lambda s: None)])
     assert stats.rejected == {"outlier": 100}
@@ -186,6 +196,86 @@ def test_samples_a_sink_skips_are_counted_by_its_reason_not_as_written():
     assert result.handed == stats.emitted == 100
     assert result.latency.count == 97
     assert "written 97, dropped 0, not sent: gap 3" in stats.summary()
+
+
+@pytest.mark.parametrize("many", [False, True])
+def test_a_sample_a_sink_counts_as_skipped_then_raises_on_is_not_also_failed(many):
+    """A sink that counts a gap as not sent and raises for it: the sample is skipped (by the
+    sink's reason), not failed as well, with ``write`` and with ``write_many`` alike."""
+
+    class Refuses:
+        def __init__(self) -> None:
+            self.skipped: Counter[str] = Counter()
+
+        def write(self, sample: Sample) -> None:
+            if not sample.is_finite:
+                self.skipped["gap"] += 1
+                raise ValueError("no position to send")
+            if sample.x > 0.09:
+                raise OSError("link down")
+
+        def close(self) -> None:
+            pass
+
+    class RefusesMany(Refuses):
+        def write_many(self, samples: list[Sample]) -> None:
+            errors = []
+            for sample in samples:
+                try:
+                    self.write(sample)
+                except (ValueError, OSError) as err:
+                    errors.append(err)
+            if errors:
+                raise errors[0]
+
+    samples = _samples(100)
+    for i in (10, 11, 50, 95):
+        samples[i] = Sample(samples[i].t, (float("nan"),) * 3, "0", Flag.MISSING)
+    sink = RefusesMany() if many else Refuses()
+    stats = run(RecordingSource(samples, speed=float("inf")), PassThrough(), [sink])
+    result = stats.sinks[0]
+    assert result.skipped == {"gap": 4}
+    assert result.handed == stats.emitted == 100
+    if many:  # a batch that raised is failed whole, less what the sink skipped in it
+        assert sum(result.failed.values()) == 100 - 4 - result.written
+    else:
+        assert (result.written, dict(result.failed)) == (88, {"OSError": 8})
+
+
+def test_a_sink_is_flushed_whenever_its_queue_runs_empty_not_only_at_the_end():
+    """A csv sink's promise: a crash loses at most the rows after the last flush.  The
+    writer flushes when it has emptied its queue, so a source that pauses is flushed
+    while the run goes on."""
+    flushed = threading.Event()
+    waited = []
+
+    class Flushes:
+        def __init__(self) -> None:
+            self.got: list[Sample] = []
+            self.flushed_at: list[int] = []
+
+        def write(self, sample: Sample) -> None:
+            self.got.append(sample)
+
+        def flush(self) -> None:
+            self.flushed_at.append(len(self.got))
+            if self.got:
+                flushed.set()
+
+        def close(self) -> None:
+            pass
+
+    def pausing():
+        samples = _samples(20)
+        yield from samples[:10]
+        waited.append(flushed.wait(10))  # a live source with nothing to say for a while
+        yield from samples[10:]
+
+    sink = Flushes()
+    stats = run(pausing(), PassThrough(), [sink])
+    assert waited == [True]
+    assert 0 < sink.flushed_at[0] < 20
+    assert sink.flushed_at[-1] == 20 == stats.sinks[0].written
 
 
 def test_a_sink_that_fails_to_close_is_reported_as_such_not_as_blocked(tmp_path):
@@ -378,6 +468,19 @@ def test_latency_histogram_quantiles_match_sorted_reference(rng):
     for q in (0.5, 0.9, 0.99):
         reference = ordered[round(q * (len(ordered) - 1))]
         assert h.quantile(q) == pytest.approx(reference, rel=0.02)
+
+
+def test_latency_histograms_merge_counts_and_maximum_and_give_the_middle_value():
+    a, b = LatencyHistogram(), LatencyHistogram()
+    for d in (0.001, 0.003):
+        a.add(d)
+    b.add(0.002)
+    a.merge(b)
+    assert (a.count, a.maximum) == (3, 0.003)
+    assert a.total == pytest.approx(0.006)
+    assert a.quantile(0.5) == pytest.approx(0.002, rel=0.01)
+    b.merge(a)
+    assert b.maximum == 0.003
 
 
 def test_latency_quantiles_never_exceed_the_largest_latency():
