@@ -487,6 +487,18 @@ def test_counter_skips_and_repeats(tmp_path):
     )
 
 
+def test_a_single_lost_sample_is_counted(tmp_path):
+    """A counter gap of one sample (the commonest loss) is counted, as longer ones are."""
+    dbc, toml = write_tracker_files(tmp_path, "counted")
+    mapping = load_mapping(toml, dbc)
+    frames = frames_for(mapping, helix(20), first_counter=250)
+    del frames[30:32]  # sample 15 lost
+    del frames[10:12]  # sample 5 lost
+    asm = SampleAssembler(mapping)
+    assert len(asm.feed_all(frames)) == 18
+    assert (asm.samples.counter_gaps, asm.samples.lost) == (2, 2)
+
+
 def test_counted_parts_pair_only_on_equal_counters(tmp_path):
     dbc, toml = write_tracker_files(tmp_path, "counted")
     mapping = load_mapping(toml, dbc)

@@ -145,6 +145,32 @@ def test_tum_rows_that_are_not_utf8_are_counted_and_the_others_read(tmp_path):
     assert stats.received == 3
 
 
+def test_tum_bad_rows_are_counted_by_reason_and_skipped(tmp_path):
+    path = tmp_path / "bad.tum"
+    path.write_text(
+        "0.0 1 2 3 0 0 0 1\n"
+        "0.1 1 2 3 0 0 0\n"  # 7 fields
+        "0.2 1 2 3 0 0 0 1 9\n"  # 9 fields
+        "0.3 1 2\n"  # 3 fields
+        "0.4 1 x 3\n"
+        "0.5 1 inf 3\n"
+        "nan 1 2 3\n"
+        "0.6 1 nan 3 0 0 0 1\n"
+        "0.7 1 2 3\n"
+        "0.7 1 2 4\n"  # its time again
+    )
+    stats = SourceStats()
+    samples = read_recording(path, stats=stats)
+    assert [(s.t, s.position) for s in samples] == [(0.0, (1.0, 2.0, 3.0)), (0.7, (1.0, 2.0, 3.0))]
+    assert stats.rejected == {
+        "field_count": 3,
+        "not_a_number": 1,
+        "not_finite": 3,
+        "time_not_increasing": 1,
+    }
+    assert stats.received == 10
+
+
 def test_csv_one_dimensional_columns(shared_data):
     path = shared_data("oneeuro") / "groundTruth.csv"
     if not path.exists():

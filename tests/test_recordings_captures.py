@@ -44,6 +44,18 @@ def test_serial_capture_replays_through_the_registry(tmp_path):
         read_recording(path, protocol="csv", colour="red")
 
 
+def test_a_cut_serial_capture_reads_its_whole_records_and_counts_the_cut_one(tmp_path):
+    samples = read_recording(HELIX)[:20]
+    path = tmp_path / "cut.mlscap"
+    write_recording(path, samples, protocol="csv")
+    path.write_bytes(path.read_bytes()[:-3])  # the last record loses its end
+    stats = SourceStats()
+    back = read_recording(path, stats=stats)
+    assert [s.t for s in back] == [s.t for s in samples[: len(back)]]
+    assert stats.rejected == {"capture_truncated": 1}
+    assert stats.received == stats.good + 1 == len(back) + 1
+
+
 def test_serial_capture_counts_a_corrupted_record(tmp_path):
     samples = read_recording(HELIX)[:20]
     path = tmp_path / "bad.mlscap"
