@@ -540,7 +540,9 @@ def run(
     smoother : Smoother
         Anything with ``update(sample)`` (returning None, a Sample or a list)
         and ``flush()``; called from the calling thread only.  ``smoother.stats.rejected``
-        (a mapping reason -> count), when present, is folded into the accounting.
+        (a mapping reason -> count), when present, is folded into the accounting, and
+        ``smoother.pending`` (the samples it holds back), when present, is counted as
+        pending: :attr:`RunStats.balanced` then checks the smoother's outputs too.
     sinks : sequence of Sink
         Each gets its own queue and writer thread; each is closed at the end.
         When the run fails before reading (a bad argument, clashing ids) they
@@ -655,9 +657,10 @@ def run(
             q.put(item)
 
     unprocessed = 0
+    smoothed_in = 0  # samples handed to smoother.update
 
     def process(batch: list[Any], deadline: float = math.inf) -> int:
-        nonlocal unprocessed, clash, collisions
+        nonlocal unprocessed, clash, collisions, smoothed_in
         finished = 0
         for item in batch:
             if item is _DONE:
@@ -675,6 +678,7 @@ def run(
                         clash = (sample.tracker, first, index)
                         stop.set()
                     continue
+            smoothed_in += 1
             out = smoother.update(sample)
             if out is None:
                 continue
@@ -715,15 +719,11 @@ def run(
         if callable(chosen):
             stats.chosen = chosen()
         # queued (not yet smoothed) samples count as pending too
-        stats.pending = (
-            yielded
-            - inbox.dropped
-            - inbox.refused
-            - unprocessed
-            - smoothed_out
-            - sum(smoother_rejected.values())
-            - collisions
-        )
+        queued = yielded - inbox.dropped - inbox.refused - unprocessed - collisions - smoothed_in
+        held = getattr(smoother, "pending", None)
+        if not isinstance(held, int):  # a smoother that does not say: what it kept, inferred
+            held = smoothed_in - smoothed_out - sum(smoother_rejected.values())
+        stats.pending = queued + held
         stats.seconds = clock() - started
         for q, st in zip(sink_queues, stats.sinks, strict=True):
             st.dropped = q.dropped

@@ -15,6 +15,7 @@ import time
 from collections import Counter, deque
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from adapters.replay import RecordingSource
@@ -135,6 +136,48 @@ def test_smoother_rejections_balance():
     stats = run(iter(_samples(300)), Smoother(), [CallbackSink(lambda s: None)])
     assert stats.rejected == {"outlier": 100}
     assert stats.emitted == 200
+    assert stats.balanced
+
+
+def test_a_smoother_that_loses_samples_unbalances_the_run():
+    """``balanced`` checks the smoother: one that says it holds nothing back but lost every
+    tenth sample (no output, no rejection) is reported UNBALANCED, not as pending 10."""
+
+    class Loses(Smoother):
+        pending = 0
+
+        def update(self, s):
+            self.n += 1
+            return None if self.n % 10 == 0 else s
+
+    stats = run(iter(_samples(100)), Loses(), [CallbackSink(lambda s: None)])
+    assert (stats.received, stats.emitted, stats.pending) == (100, 90, 0)
+    assert not stats.balanced
+    assert "(UNBALANCED)" in stats.summary()
+
+
+def test_a_fixed_lag_streaming_smoother_balances_at_every_status_and_at_the_end():
+    from mlsstream.smoother import StreamingSmoother
+
+    seen = []
+    samples = [
+        Sample(i / 120, (0.1 * np.cos(i / 50), 0.1 * np.sin(i / 50), 0.0)) for i in range(600)
+    ]
+    samples[100] = Sample(samples[99].t, (0.0, 0.0, 0.0))  # its time again: rejected
+    sm = StreamingSmoother(mode="fixed-lag", lag=0.05, time_scale=0.03)
+    stats = run(
+        RecordingSource(samples, speed=float("inf")),
+        sm,
+        [CallbackSink(lambda s: None)],
+        status=lambda st, _progress: seen.append((st.balanced, st.pending)),
+        status_interval=0.0,
+    )
+    assert seen
+    assert all(balanced for balanced, _ in seen)
+    assert any(pending > 0 for _, pending in seen[:-1])  # the lag held samples back
+    assert (stats.emitted, dict(stats.rejected), stats.pending) == (
+        599, {"non_increasing_time": 1}, 0
+    )
     assert stats.balanced
 
 
