@@ -316,10 +316,9 @@ def _ordered_neighbourhoods(p: FloatArray, radius: float, closed: bool, corners:
     bounds = sorted({0, m - 1, *corners})
 
     def nb(i: int) -> npt.NDArray:
-        k = int(np.searchsorted(bounds, i, side="right"))
-        lo = bounds[k - 1] if k > 0 else 0
-        hi = bounds[k] if k < len(bounds) else m - 1
-        return _chain_neighbours(p, i, lo, hi, radius)
+        # the piece [bounds[k - 1], bounds[k]] holding i; the last point ends the last piece
+        k = min(int(np.searchsorted(bounds, i, side="right")), len(bounds) - 1)
+        return _chain_neighbours(p, i, bounds[k - 1], bounds[k], radius)
 
     return nb
 

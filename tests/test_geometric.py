@@ -7,6 +7,7 @@ import pytest
 
 from mlsstream.errors import ConfigError
 from mlsstream.geometric import median_spacing, resolve_bandwidth, smooth
+from mlsstream.mls import project
 from mlsstream.sample import Flag
 
 
@@ -51,6 +52,52 @@ def test_fig3_noisy_circle_is_pulled_onto_the_circle(rng, ordered):
     out = smooth(noisy, bandwidth="4.5x", ordered=ordered, closed=ordered)
     assert radial_error(out.points) * 3 <= radial_error(noisy)
     assert out.counts == {"missing": 0, "fallback": 0, "corners": 0}
+
+
+def _ball_reference(points, bandwidth, cutoff=3.0):
+    """Each point projected against every point within ``cutoff`` bandwidths (the chain
+    neighbourhood, where the curve never comes back near itself)."""
+    return np.array([
+        project(points[np.linalg.norm(points - r, axis=1) <= cutoff * bandwidth], r,
+                bandwidth=bandwidth).point
+        for r in points
+    ])  # fmt: skip
+
+
+def test_every_point_of_an_open_polyline_is_smoothed_the_last_one_too(rng):
+    """The last point's piece of the chain was [n - 1, n - 1]: it was left raw and
+    flagged FALLBACK_MEAN, while the first point was smoothed."""
+    s = np.linspace(0.0, 1.0, 101)
+    clean = np.column_stack([s, 2 * s, 0.3 * s**2])
+    noisy = clean + rng.normal(0.0, 0.003, clean.shape)
+    out = smooth(noisy, bandwidth=0.05)
+    np.testing.assert_allclose(out.points, _ball_reference(noisy, 0.05), rtol=0, atol=1e-12)
+    assert out.counts == {"missing": 0, "fallback": 0, "corners": 0}
+    assert np.linalg.norm(out.points[-1] - noisy[-1]) > 0.0
+
+
+def test_a_small_closed_loop_takes_every_point_within_reach():
+    """A loop shorter than the reach: each neighbourhood wraps to the whole loop."""
+    rng = np.random.default_rng(3)
+    th = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+    loop = 0.1 * np.column_stack([np.cos(th), np.sin(th), 0 * th])
+    loop += rng.normal(0.0, 0.005, loop.shape)
+    out = smooth(loop, bandwidth=0.08, closed=True)
+    np.testing.assert_allclose(out.points, _ball_reference(loop, 0.08), rtol=0, atol=1e-12)
+
+
+def test_flags_and_fallback_count_of_a_line_and_a_lone_point():
+    """A noise-free line: every query lies on its line (FRAME_ARBITRARY, informational, is
+    not reported); a point beyond reach of the others falls back to itself, and is counted."""
+    s = np.linspace(0.0, 1.0, 51)
+    line = np.column_stack([s, 2 * s, -s])
+    out = smooth(line, bandwidth=0.05)
+    np.testing.assert_allclose(out.points, line, atol=1e-12)
+    assert not out.flags.any()
+    lone = smooth(np.vstack([line, [5.0, 5.0, 5.0]]), bandwidth=0.05)
+    assert lone.flags[-1] == int(Flag.FALLBACK_MEAN)
+    assert not lone.flags[:-1].any()
+    assert lone.counts["fallback"] == 1
 
 
 def test_fig5_space_curve_gets_smoother_as_the_bandwidth_grows(rng):
