@@ -28,3 +28,17 @@ def test_new_sample_is_frozen():
     s = new_sample(0.0, (1.0, 2.0, 3.0), "0", Flag(0))
     with pytest.raises(dataclasses.FrozenInstanceError):
         s.t = 1.0  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(
+    ("t", "position", "finite"),
+    [
+        (0.5, (0.1, 0.2, 0.3), True),
+        (float("nan"), (0.1, 0.2, 0.3), False),
+        (float("inf"), (0.1, 0.2, 0.3), False),
+        (0.5, (0.1, float("nan"), 0.3), False),
+        (0.5, (0.1, 0.2, float("-inf")), False),
+    ],
+)
+def test_a_sample_is_finite_only_with_a_finite_time_and_position(t, position, finite):
+    assert Sample(t, position).is_finite is finite

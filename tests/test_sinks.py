@@ -43,6 +43,12 @@ def test_format_json_round_trips_exactly_and_writes_gaps_as_null(rng):
             assert (record["x"], record["y"], record["z"]) == s.position
 
 
+def test_format_json_writes_infinite_coordinates_as_null_too():
+    """JSON has no inf: an infinite coordinate is null, as a gap's is, not a ValueError."""
+    record = json.loads(format_json(Sample(1.0, (float("inf"), 0.5, float("-inf")), "1")))
+    assert (record["x"], record["y"], record["z"]) == (None, 0.5, None)
+
+
 def test_format_csv_row_refuses_ids_that_break_the_format():
     with pytest.raises(ConfigError, match="tracker id"):
         format_csv_row(Sample(0.0, (0.0, 0.0, 0.0), "a,b"))
