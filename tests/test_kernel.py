@@ -53,9 +53,10 @@ def _window(kind: str, rng: np.random.Generator, n: int):
 
 
 def _config(rng: np.random.Generator) -> SmootherConfig:
-    # offline: cross-track fitted against time; fixed-lag: against the along-line coordinate
+    # offline and fixed-lag: cross-track fitted against time; causal: against the along-line
+    # coordinate
     return SmootherConfig(
-        mode=str(rng.choice(["offline", "offline", "fixed-lag"])),
+        mode=str(rng.choice(["offline", "offline", "fixed-lag", "causal"])),
         bandwidth=None if rng.random() < 0.7 else float(rng.uniform(0.005, 0.05)),
         time_scale=None if rng.random() < 0.6 else float(rng.uniform(0.01, 0.08)),
         smoothness=float(rng.choice([0.5, 1.0, 2.0])),
