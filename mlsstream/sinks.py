@@ -186,6 +186,11 @@ class CsvFileSink:
         The output file.
     with_flags : bool
         Write the ``flags`` column (default True).
+
+    Attributes
+    ----------
+    rows : int
+        Rows written so far (the header not counted).
     """
 
     def __init__(self, path: str | os.PathLike[str], *, with_flags: bool = True) -> None:

@@ -66,6 +66,7 @@ def test_csv_file_sink_is_atomic_and_complete(tmp_path, rng):
     assert len(temps) == 1
     sink.close()
     sink.close()  # idempotent
+    assert sink.rows == len(samples)
     assert not temps[0].exists()
     back = read_recording(path)
     assert [(s.t, s.tracker, s.flags) for s in back] == [(s.t, s.tracker, s.flags) for s in samples]
