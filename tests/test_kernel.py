@@ -9,6 +9,7 @@ bridged dropout built inside the compiled call.
 
 from __future__ import annotations
 
+import ast
 import os
 import shutil
 import subprocess
@@ -250,6 +251,25 @@ def test_fixed_time_scale_and_bandwidth_streaming_equals_the_reference(motion):
 def test_the_compiled_code_uses_the_current_tuning_constants():
     compiled, current = kernel.compiled_constants()
     assert compiled == current, "stale numba cache: delete mlsstream/__pycache__/kernel.*.nb[ic]"
+
+
+def test_every_constant_the_kernel_imports_is_checked_for_a_stale_cache():
+    """numba freezes each imported constant into the cached code; refresh_stale_cache only
+    sees those listed in _tuning, so one left out ran its old value after an edit."""
+    tree = ast.parse(Path(kernel.__file__).read_text())
+    imported = {
+        alias.asname or alias.name
+        for node in tree.body
+        if isinstance(node, ast.ImportFrom)
+        and node.module in ("mlsstream.config", "mlsstream.local", "mlsstream.mls")
+        for alias in node.names
+        if isinstance(getattr(kernel, alias.asname or alias.name), int | float | tuple)
+    }
+    tuning = next(
+        node for node in tree.body if isinstance(node, ast.FunctionDef) and node.name == "_tuning"
+    )
+    listed = {node.id for node in ast.walk(tuning) if isinstance(node, ast.Name)}
+    assert imported - listed == set()
 
 
 def test_a_cache_built_with_other_constants_is_recompiled_at_import(tmp_path):
