@@ -119,8 +119,12 @@ GAIN_MARGIN = 1.0 - 1e-9
 #: noise: its estimates are the same only up to rounding, and the tests' exact
 #: comparisons with zero (is the residual 0, do two estimates of one sample agree) came
 #: out either way in the two engines (a bridged sample with one measured neighbour was
-#: flagged FALLBACK_MEAN in one of them).  Real noise lies orders of magnitude above it.
-ROUNDING_NOISE = 1e-10
+#: flagged FALLBACK_MEAN in one of them).  Rounding is about 1e-16 of that coordinate, so
+#: 1e-12 leaves a wide margin and lies orders of magnitude below real noise even in
+#: Earth-centred coordinates (6 um at 6.4e6 m).  At 1e-10 it was 0.64 mm there, above the
+#: noise of a good GNSS fix: it replaced the noise estimate in every scale test, and the
+#: same track smoothed in ECEF came out up to 1.7 times noisier than in a local frame.
+ROUNDING_NOISE = 1e-12
 #: Causal mode (``config.bias_test``): a larger time scale must also pass the bias test
 #: at the query (:func:`bias_acceptance`): a fit of the along-track coordinate with one
 #: degree more in time must not move the estimate beyond its noise.  Its threshold is

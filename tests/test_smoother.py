@@ -244,6 +244,25 @@ def test_unix_epoch_timestamps_give_the_output_of_times_from_zero(mode, lag, eng
     assert epoch.counts == zero.counts
 
 
+@pytest.mark.parametrize(
+    ("mode", "engine"),
+    [("offline", "compiled"), ("fixed-lag", "compiled"), ("causal", "compiled"),
+     ("causal", "reference")],
+)  # fmt: skip
+def test_earth_centred_coordinates_give_the_output_of_a_local_frame(mode, engine):
+    """A GNSS track in ECEF (6.4e6 m from the origin) with 30 um noise: the scale tests'
+    rounding floor, a fraction of the largest coordinate, was 0.64 mm there and took
+    over from the noise estimate (causal RMSE 1.7 times the local frame's)."""
+    t = np.arange(300) / 100.0
+    clean = 2.0 * np.column_stack([np.cos(t), np.sin(t), 0.1 * t])
+    pts = clean + np.random.default_rng(0).normal(0.0, 3e-5, clean.shape)
+    origin = np.array([4.0e6, 3.0e6, 3.5e6])  # |origin| = 6.1e6 m
+    local = smooth_timed(t, pts, mode=mode, engine=engine)
+    ecef = smooth_timed(t, pts + origin, mode=mode, engine=engine)
+    np.testing.assert_allclose(ecef.points - origin, local.points, rtol=0, atol=1e-7)
+    np.testing.assert_array_equal(ecef.flags, local.flags)
+
+
 def test_a_gap_of_exactly_max_gap_is_bridged_whatever_the_time_origin():
     """0.25 s at 120 Hz is 30 intervals: a 29-sample dropout is just within max_gap."""
     t, clean = reaches(count=1)
