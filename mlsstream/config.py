@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, replace
 from typing import Literal
 
@@ -95,9 +96,20 @@ SMALLEST_NOISE = 1e-12
 MAX_CAPACITY = 1_000_000
 
 
+def is_number(value: object) -> bool:
+    """Whether ``value`` is a real number, not a bool: numpy's scalars count (``np.float32``
+    and ``np.int64`` are no subclasses of float and int)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def is_whole(value: object) -> bool:
+    """Whether ``value`` is an integer, not a bool (numpy's integers count)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 def check_bandwidth(value: object, name: str = "bandwidth") -> float:
     """``value`` as a bandwidth in metres, or a ConfigError naming ``name`` and the rule."""
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    ok = is_number(value)
     if not (ok and math.isfinite(value) and value >= SMALLEST_BANDWIDTH):  # type: ignore[arg-type]
         raise ConfigError(
             f"{name} must be a number of metres >= {SMALLEST_BANDWIDTH:g}, got {value!r}"
@@ -218,28 +230,29 @@ class SmootherConfig:
                 raise ConfigError(
                     f"noise must be at least {SMALLEST_NOISE:g} metres, got {self.noise!r}"
                 )
-        lag_ok = isinstance(self.lag, int | float) and not isinstance(self.lag, bool)
-        if not (lag_ok and math.isfinite(self.lag) and self.lag >= 0.0):
+        if not (is_number(self.lag) and math.isfinite(self.lag) and self.lag >= 0.0):
             raise ConfigError(f"lag must be a non-negative number of seconds, got {self.lag!r}")
         if self.mode == "fixed-lag" and self.lag == 0.0:
             raise ConfigError("lag must be positive in fixed-lag mode (use mode=causal for 0)")
         for name in ("degree", "time_degree"):
             v = getattr(self, name)
-            if v is not None and (
-                not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= MAX_DEGREE
-            ):
+            if v is not None and (not is_whole(v) or not 0 <= v <= MAX_DEGREE):
                 raise ConfigError(
                     f"{name} must be a whole number from 0 to {MAX_DEGREE}, got {v!r}"
                 )
-        if (
-            not isinstance(self.capacity, int)
-            or isinstance(self.capacity, bool)
-            or not 4 <= self.capacity <= MAX_CAPACITY
-        ):
+        if not is_whole(self.capacity) or not 4 <= self.capacity <= MAX_CAPACITY:
             raise ConfigError(
                 f"capacity must be a whole number of samples from 4 to {MAX_CAPACITY:,}, "
                 f"got {self.capacity!r}"
             )
+        # Stored as Python numbers: a numpy scalar would leak into the time arithmetic, and
+        # a float32 lag added to epoch seconds (1.7e9 + lag) rounds in float32.
+        for name in _FLOAT_FIELDS:
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, float(getattr(self, name)))
+        for name in ("degree", "time_degree", "capacity"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, int(getattr(self, name)))
 
     @property
     def effective_lag(self) -> float:
@@ -396,7 +409,12 @@ class SmootherConfig:
         return asdict(self)
 
 
+_FLOAT_FIELDS = (
+    "lag", "bandwidth", "time_scale", "smoothness", "min_time_scale", "max_time_scale",
+    "max_gap", "noise",
+)  # fmt: skip
+
+
 def _positive(name: str, value: object, unit: str) -> None:
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
-    if not (ok and math.isfinite(value) and value > 0.0):  # type: ignore[arg-type]
+    if not (is_number(value) and math.isfinite(value) and value > 0.0):  # type: ignore[arg-type]
         raise ConfigError(f"{name} must be a positive number {unit}, got {value!r}")

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 
-from mlsstream.config import TIME_EPS, SmootherConfig
+from mlsstream.config import TIME_EPS, SmootherConfig, is_whole
 from mlsstream.engines import Engine, get_engine
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, FloatArray, as_points
@@ -145,7 +145,7 @@ def smooth_timed(
     >>> bool(np.allclose(res.points, line))
     True
     """
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+    if workers is not None and (not is_whole(workers) or workers < 1):
         raise ConfigError(f"workers must be a whole number of threads >= 1, got {workers!r}")
     if config is None and "mode" not in params:
         params["mode"] = "offline"

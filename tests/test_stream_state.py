@@ -488,3 +488,28 @@ def _geometric(**kw):
     from mlsstream.geometric import smooth
 
     return smooth(_line(100)[1], **kw)
+
+
+def test_numpy_scalar_parameters_are_taken_as_python_numbers():
+    """A noise from np.std of float32 data, a capacity from np.int64 arithmetic: numpy's
+    scalars are no float or int subclasses, and each was refused with a message that
+    contradicted itself ("lag must be a non-negative number of seconds, got
+    np.float32(0.05)").  They are stored as Python numbers: a float32 lag added to epoch
+    seconds would round in float32."""
+    given = SmootherConfig(
+        lag=np.float32(0.05), bandwidth=np.float32(0.01), noise=np.float32(0.002),
+        smoothness=np.float64(2.0), degree=np.int64(2), time_degree=np.int32(3),
+        capacity=np.int64(64),
+    )  # fmt: skip
+    plain = SmootherConfig(
+        lag=float(np.float32(0.05)), bandwidth=float(np.float32(0.01)),
+        noise=float(np.float32(0.002)), smoothness=2.0, degree=2, time_degree=3, capacity=64,
+    )  # fmt: skip
+    assert given == plain
+    assert all(type(v) in (str, float, int) or v is None for v in given.as_dict().values())
+    t, p = _line(60)
+    for engine in ("compiled", "reference"):
+        a = smooth_timed(t + 1.7e9, p, config=given, engine=engine)
+        b = smooth_timed(t + 1.7e9, p, config=plain, engine=engine)
+        np.testing.assert_array_equal(a.points, b.points)
+    assert smooth_timed(t, p, workers=np.int64(2)).counts["emitted"] == 60
