@@ -57,7 +57,7 @@ from scipy.optimize import minimize
 
 from mlsstream.config import check_bandwidth
 from mlsstream.errors import ConfigError
-from mlsstream.sample import Flag, FloatArray
+from mlsstream.sample import Flag, FloatArray, as_points
 
 Solver = Literal["fast", "powell"]
 
@@ -413,8 +413,13 @@ def project(
     >>> bool(np.allclose(project(line, line[10], bandwidth=0.5).point, line[10]))
     True
     """
-    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
-    r = np.asarray(query, dtype=np.float64).reshape(3)
+    p = np.ascontiguousarray(as_points(points))
+    r = as_points(query, "query")
+    if r.shape[0] != 1:
+        raise ConfigError(f"query must be one point x, y, z in metres, got shape {r.shape}")
+    r = r[0]
+    if not (np.isfinite(p).all() and np.isfinite(r).all()):
+        raise ConfigError("points and query must be finite x, y, z coordinates in metres")
     s = check_bandwidth(bandwidth)
     if degree < 0 or time_degree < 0:
         raise ConfigError(f"degree and time_degree must be >= 0, got {degree}, {time_degree}")
@@ -422,6 +427,11 @@ def project(
         raise ConfigError(f"solver must be 'fast' or 'powell', got {solver!r}")
     base = None if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
     timed = times is not None and query_time is not None
+    for name, given in (("weights", base), ("times", times if timed else None)):
+        if given is not None and np.size(given) != p.shape[0]:
+            raise ConfigError(
+                f"{name} must have one value per point ({p.shape[0]}), got {np.size(given)}"
+            )
     # The time axis of the fits: 0 at the query, or (extrapolating) at the data's end,
     # where the fits are continued by their tangents; ``at`` is the query on it.
     tangent = timed and time_end is not None and time_end < query_time

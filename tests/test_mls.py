@@ -212,6 +212,30 @@ def test_bad_solver_is_a_config_error():
         project(np.zeros((3, 3)), np.zeros(3), bandwidth=1.0, solver="newton")
 
 
+_S = np.linspace(-1.0, 1.0, 12)
+_LINE = np.column_stack([_S, 2 * _S, 0 * _S])
+
+
+@pytest.mark.parametrize(
+    ("points", "query", "kw", "message"),
+    [
+        # 6 (x, y) rows were reshaped into 4 points of 3 and projected without a word
+        (_LINE[:6, :2], np.zeros(3), {}, r"points must be an \(n, 3\) array"),
+        (_LINE, np.zeros(2), {}, r"query must be an \(n, 3\) array"),
+        (_LINE, _LINE[:2], {}, "query must be one point"),
+        # numpy's "operands could not be broadcast together"
+        (_LINE, _LINE[5], {"weights": np.ones(5)}, r"weights must have one value per point \(12\)"),
+        (_LINE, _LINE[5], {"times": _S[:5], "query_time": 0.0}, "times must have one value"),
+        # numpy's LinAlgError "Eigenvalues did not converge"
+        (_LINE, [np.nan, 0.0, 0.0], {}, "must be finite"),
+        (np.vstack([_LINE, [[np.inf, 0.0, 0.0]]]), _LINE[5], {}, "must be finite"),
+    ],
+)
+def test_bad_points_query_weights_and_times_are_one_config_error(points, query, kw, message):
+    with pytest.raises(ConfigError, match=message):
+        project(points, query, bandwidth=0.5, **kw)
+
+
 # --- the space-time extension: along-track noise ------------------------------------------
 
 
