@@ -338,16 +338,21 @@ class StreamingSmoother:
     def update(self, sample: Sample) -> list[Sample]:
         """Add one sample; return the smoothed samples that became ready."""
         stream = self._stream
+        try:  # floats, always: an int or float32 made numba compile a new kernel (6 s, live)
+            x, y, z = sample.position
+            x, y, z = float(x), float(y), float(z)  # no generator: this is the hot path
+            t = float(sample.t)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"a sample needs a time and three coordinates (seconds, metres), got "
+                f"t={sample.t!r}, position={sample.position!r}"
+            ) from None
         if stream is None:
             return [s for s, _row in self._reference_update(sample, -1)]
         tracker = sample.tracker
         track = self._compiled.get(tracker)
         if track is None:
             track = self._compiled[tracker] = stream.new_track()
-        # floats, always: an int or float32 made numba compile a new kernel (6 s, live)
-        x, y, z = sample.position
-        x, y, z = float(x), float(y), float(z)  # no generator: this is the hot path
-        t = float(sample.t)
         n, t0, x0, y0, z0, f0 = stream.feed(track, t, x, y, z, int(sample.flags))
         if n < 0:  # a long bridged dropout filled the pending queue
             track = self._compiled[tracker] = stream.grow(track)

@@ -1039,3 +1039,15 @@ def test_offline_smooths_the_chosen_time_scales_over_time(monkeypatch):
     assert np.all(errors < 1.03 * old_errors)
     assert np.mean(jitters / old_jitters) < 1.0
     assert np.all(jitters < 1.1 * old_jitters)
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+@pytest.mark.parametrize("position", [(1.0, 2.0), None, ("a", 1.0, 2.0)])
+def test_a_sample_without_three_coordinates_is_one_config_error(engine, position):
+    """update() let numpy's or Python's unpacking error out (compiled), or took None and
+    text as a position (reference)."""
+    sm = StreamingSmoother(mode="causal", engine=engine)
+    with pytest.raises(ConfigError, match="a sample needs a time and three coordinates"):
+        sm.update(Sample(0.0, position))  # type: ignore[arg-type]
+    assert sm.stats.received == 0
+    assert [s.position for s in sm.update(Sample(0.1, (1, 2, 3)))] == [(1.0, 2.0, 3.0)]
