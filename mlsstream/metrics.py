@@ -86,6 +86,8 @@ def lag(
     parabola through the best shift and its two neighbours refines it; the
     result is converted to seconds with the median sample interval.  A
     negative value means the output leads the truth (overshoot, prediction).
+    A result of ``max_shift`` intervals (at the search's edge, not refined) is
+    a lower bound: the true lag may be longer.
 
     Examples
     --------
