@@ -120,7 +120,7 @@ def lag(
         denom = e0 - 2 * e1 + e2
         if denom > 0:
             shift += 0.5 * (e0 - e2) / denom
-    return shift * float(np.median(np.diff(t)))
+    return float(shift * np.median(np.diff(t)))
 
 
 def accel_error(
