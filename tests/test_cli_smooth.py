@@ -140,6 +140,8 @@ def test_bad_input_gets_one_line_naming_file_and_line_and_exit_2(
         (True, "--closed", None, "--closed applies to geometric smoothing (add --geometric)"),
         (True, "--unordered", None, "--unordered applies to geometric smoothing"),
         (True, "--solver", "powell", "--solver applies to geometric smoothing"),
+        # the default solver, named: ignored before, though a t column makes it an error
+        (True, "--solver", "fast", "--solver applies to geometric smoothing"),
     ],
 )
 def test_bad_arguments_get_one_line_naming_the_parameter_and_exit_2(

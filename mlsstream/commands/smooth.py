@@ -73,7 +73,7 @@ def _run_geometric(args: argparse.Namespace, table: PathTable, params: dict) -> 
                 ordered=not args.unordered,
                 closed=args.closed,
                 corners=own_corners,
-                solver=args.solver,
+                solver=args.solver or "fast",
             )
         except ConfigError as err:
             if tid is None:
@@ -148,7 +148,7 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
             ("--corners", bool(args.corners)),
             ("--unordered", args.unordered),
             ("--closed", args.closed),
-            ("--solver", args.solver != "fast"),
+            ("--solver", args.solver is not None),
         )
         if given
     ]
@@ -285,8 +285,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--solver",
         choices=("fast", "powell"),
-        default="fast",
-        help="geometric: reference-line solver (powell: the paper's, slow, reference)",
+        default=None,
+        help="geometric: reference-line solver (default fast; powell: the paper's, slow, "
+        "reference)",
     )
     p.add_argument(
         "--workers",
