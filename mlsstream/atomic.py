@@ -49,11 +49,18 @@ def check_target(path: str | os.PathLike[str], name: str) -> None:
     Raises
     ------
     ConfigError
-        ``path`` is a folder, or its folder does not exist.
+        ``path`` is a folder, or something else that is not a regular file (a
+        device such as ``/dev/null``, a pipe, a socket: the rename would replace
+        it with a file), or its folder does not exist.
     """
     target = Path(path)
     if target.is_dir():
         raise ConfigError(f"{name} {str(path)!r} is a folder, not a file")
+    if target.exists() and not target.is_file():
+        raise ConfigError(
+            f"{name} {str(path)!r} is not a regular file (a device, pipe or socket), which "
+            "the output, written to a temporary file and renamed, would replace"
+        )
     if not target.parent.is_dir():
         raise ConfigError(f"{name} {str(path)!r}: the folder {str(target.parent)!r} does not exist")
 

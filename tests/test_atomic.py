@@ -9,10 +9,12 @@ import pytest
 from mlsstream.atomic import (
     atomic_path,
     atomic_text_writer,
+    check_target,
     commit_temp_new,
     replace_symlink,
     temp_beside,
 )
+from mlsstream.errors import ConfigError
 
 
 def _umask() -> int:
@@ -84,3 +86,21 @@ def test_commit_temp_new_never_replaces_a_file(tmp_path):
     assert other.read_text() == "new\n"
     assert other.stat().st_mode & 0o777 == 0o666 & ~_umask()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["saved.1.csv", "saved.csv"]
+
+
+def test_check_target_refuses_a_path_that_is_not_a_regular_file(tmp_path):
+    # `-o /dev/stdout` or `--sink csv:/dev/null` used to pass, and the rename at the end
+    # replaced the device (as root) or failed after the work; a FIFO stands in for both
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match=r"^-o '.*pipe.csv' is not a regular file"):
+        check_target(fifo, "-o")
+    link = tmp_path / "link.csv"
+    link.symlink_to(fifo)
+    with pytest.raises(ConfigError, match="is not a regular file"):
+        check_target(link, "-o")
+    check_target(tmp_path / "new.csv", "-o")  # absent, or a file: fine
+    (tmp_path / "old.csv").write_text("x")
+    check_target(tmp_path / "old.csv", "-o")
+    assert fifo.exists()
+    assert not fifo.is_file()

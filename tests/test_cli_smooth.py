@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 
 import numpy as np
 import pytest
@@ -156,6 +157,20 @@ def test_bad_arguments_get_one_line_naming_the_parameter_and_exit_2(
     assert message in err
     assert len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_an_output_that_is_not_a_regular_file_is_refused_before_the_work(tmp_path, capsys):
+    # `-o /dev/stdout` (or /dev/null) passed the check; the rename at the end replaced the
+    # device with a file when run as root. A FIFO stands in for the device.
+    src = circle_csv(tmp_path / "in.csv", with_t=True)
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(fifo))
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1
+    assert f"-o '{fifo}' is not a regular file" in err
+    assert not fifo.is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv", "pipe.csv"]
 
 
 def test_timed_parameter_with_geometric_names_geometric_not_a_missing_t(tmp_path, capsys):
