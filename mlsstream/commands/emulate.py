@@ -215,7 +215,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("recording", metavar="RECORDING", help="a .csv, .tum/.txt or .c3d file")
+    parser.add_argument("recording", metavar="RECORDING", help="a .csv, .tum/.txt, .c3d or .mlscap file")
     parser.add_argument(
         "--as",
         dest="target",

@@ -163,10 +163,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``record`` command."""
     parser = subparsers.add_parser(
         "record",
-        help="capture a source, unsmoothed, into a recording (.csv, .tum, .c3d)",
+        help="capture a source, unsmoothed, into a recording (.csv, .tum, .c3d, .mlscap)",
         description="Capture the samples of a source (any `mlsstream run` SOURCE URL) into a "
         "recording file, unsmoothed. CSV is written as it arrives (temporary file, renamed "
-        "at the end); TUM and C3D files are written at the end. A source that declares "
+        "at the end); TUM, C3D and .mlscap files are written at the end. A source that declares "
         "more trackers than OUT holds (TUM: one) is refused before anything is read; if "
         "OUT still cannot be written at the end (several trackers, times off a C3D frame "
         "grid), the capture is saved as CSV beside it (OUT.csv, or OUT.1.csv, ... if taken).",
