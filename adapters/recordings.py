@@ -211,6 +211,13 @@ def iter_csv(
         ipos = [names.index(c) for c in wanted if c in names]
         if not ipos or (position_columns and len(ipos) != len(wanted)):
             raise InputError(f"no position columns {wanted} in header {header}", source=source)
+        # Named columns fill x, y, z in order; of the default x, y, z each fills its own
+        # axis, so that a file without y reads its z as z, not as y.
+        axes = (
+            list(range(len(ipos)))
+            if position_columns
+            else [axis for axis, c in enumerate(wanted) if c in names]
+        )
         iid = _pick(names, [id_column.lower()] if id_column else ID_NAMES)
         if id_column and iid is None:  # else every tracker's rows would be merged into one
             raise InputError(f"no id column {id_column!r} in header {header}", source=source)
@@ -226,7 +233,9 @@ def iter_csv(
                 continue
             try:
                 t = float(row[it])
-                coords = [float(row[i]) if row[i].strip() else NAN for i in ipos]
+                coords = [0.0, 0.0, 0.0]
+                for axis, i in zip(axes, ipos, strict=True):
+                    coords[axis] = float(row[i]) if row[i].strip() else NAN
                 flags = _flags(row[iflags]) if iflags is not None else Flag(0)
             except ValueError:
                 stats.reject("not_a_number")
@@ -234,7 +243,6 @@ def iter_csv(
             if flags is None:
                 stats.reject("bad_flags")
                 continue
-            coords += [0.0] * (3 - len(coords))
             if not math.isfinite(t) or any(math.isinf(c) for c in coords):
                 stats.reject("not_finite")
                 continue

@@ -180,6 +180,18 @@ def test_csv_one_dimensional_columns(shared_data):
     assert all(s.position[1:] == (0.0, 0.0) for s in samples)
 
 
+def test_csv_without_some_default_axis_keeps_the_others_on_their_own_axes(tmp_path):
+    # a t,x,z file was read with its z as y (and 0 as z): the found columns were packed
+    path = tmp_path / "xz.csv"
+    path.write_text("t,z,x\n0,5,1\n0.1,6,2\n0.2,,\n")
+    samples = read_recording(path)
+    assert [s.position for s in samples[:2]] == [(1.0, 0.0, 5.0), (2.0, 0.0, 6.0)]
+    assert samples[2].flags & Flag.MISSING
+    # named columns still fill x, y, z in the order given
+    named = read_recording(path, position_columns=("x", "z"))
+    assert [s.position for s in named[:2]] == [(1.0, 5.0, 0.0), (2.0, 6.0, 0.0)]
+
+
 def test_csv_missing_columns_is_one_input_error(tmp_path):
     path = tmp_path / "nope.csv"
     path.write_text("a,b\n1,2\n")
