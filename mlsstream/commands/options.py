@@ -63,6 +63,10 @@ def _field_types() -> dict[str, type]:
 SMOOTHER_FLAGS = _field_types()
 
 
+#: ``--degree`` of the streaming commands (``run``): no offline or geometric default there.
+STREAMING_DEGREE_HELP = "polynomial degree of the cross-track fit, 0-4 (default 2)"
+
+
 def add_smoother_arguments(
     parser: argparse.ArgumentParser,
     *,
@@ -98,7 +102,9 @@ def add_smoother_arguments(
                 type=kind,
                 default=None,
                 metavar=kind.__name__.upper(),
-                help=SMOOTHER_HELP.get(name, f"SmootherConfig.{name}"),
+                help=STREAMING_DEGREE_HELP
+                if name == "degree" and "offline" not in modes
+                else SMOOTHER_HELP.get(name, f"SmootherConfig.{name}"),
             )
     group.add_argument("--config", metavar="FILE", help="TOML file with a [smoother] table")
 
