@@ -334,6 +334,8 @@ def test_record_saves_the_capture_as_csv_beside_an_out_it_cannot_write(tmp_path,
                        f"t=0.01 is not on the 80.0 Hz grid; the 5 captured samples are saved "
                        f"in {saved}")
     assert "received 5 = emitted 5 + rejected 0 + dropped 0" in "\n".join(err[:-1])
+    # the summary said "sink take.c3d: written 5" for the file it then did not write
+    assert f"  sink {out} (NOT WRITTEN, see below): written 5, dropped 0" in err
     assert taken.read_text() == "someone else's file\n"
     assert [(s.t, s.position, s.tracker, s.flags) for s in read_recording(saved)] == [
         (s.t, s.position, s.tracker, s.flags) for s in jittered]

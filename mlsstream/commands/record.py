@@ -58,6 +58,8 @@ def main(args: argparse.Namespace) -> int:
             write_recording(args.out, kept)
         except Exception as err:  # whatever failed, the capture is saved before it is reported
             failure = keep_capture(args.out, kept, err)
+            # the buffer took every sample, but OUT does not hold them: say so in the summary
+            stats.sinks[0].name = f"{args.out} (NOT WRITTEN, see below)"
             if not args.quiet:
                 print(stats.summary(), file=sys.stderr)
             raise failure from err
