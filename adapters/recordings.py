@@ -208,16 +208,11 @@ def iter_csv(
         wanted = [c.lower() for c in position_columns] if position_columns else ["x", "y", "z"]
         if not 1 <= len(wanted) <= 3:
             raise ConfigError(f"position_columns must name 1 to 3 columns, got {len(wanted)}")
-        ipos = [names.index(c) for c in wanted if c in names]
-        if not ipos or (position_columns and len(ipos) != len(wanted)):
+        # (axis, column) pairs: each of x, y, z found fills its own axis, so that a file
+        # without y reads its z as z; named columns must all be found, so fill x, y, z in order
+        place = [(axis, names.index(c)) for axis, c in enumerate(wanted) if c in names]
+        if not place or (position_columns and len(place) != len(wanted)):
             raise InputError(f"no position columns {wanted} in header {header}", source=source)
-        # Named columns fill x, y, z in order; of the default x, y, z each fills its own
-        # axis, so that a file without y reads its z as z, not as y.
-        axes = (
-            list(range(len(ipos)))
-            if position_columns
-            else [axis for axis, c in enumerate(wanted) if c in names]
-        )
         iid = _pick(names, [id_column.lower()] if id_column else ID_NAMES)
         if id_column and iid is None:  # else every tracker's rows would be merged into one
             raise InputError(f"no id column {id_column!r} in header {header}", source=source)
@@ -234,7 +229,7 @@ def iter_csv(
             try:
                 t = float(row[it])
                 coords = [0.0, 0.0, 0.0]
-                for axis, i in zip(axes, ipos, strict=True):
+                for axis, i in place:
                     coords[axis] = float(row[i]) if row[i].strip() else NAN
                 flags = _flags(row[iflags]) if iflags is not None else Flag(0)
             except ValueError:
