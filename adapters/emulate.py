@@ -36,6 +36,14 @@ Targets (``mlsstream emulate RECORDING --as TARGET``)
         is in-process only; across processes use an interface both can open.
         Other bus options: ``bitrate``, ``fd``, ``bus.NAME=VALUE``.
 
+A CAN log (``.log``, ``.asc``, ``.blf``, ``.trc``, ``.mf4``) sent to a CAN target
+without a mapping is played as it was recorded: every frame as it is, at its
+recorded time (:func:`serve_can_frames`, what can-utils' ``canplayer`` does), so a
+reader decodes it with its own ``map=``.  Its frames lose their recorded channel
+(each goes out on the target bus); ``RECORDING?channel=N`` keeps one channel of a
+multi-bus log.  Decoded with ``RECORDING?map=...``, a CAN log can also be served
+as samples on any target.
+
 Pacing is the recording's (absolute deadlines, :func:`adapters.replay.paced`),
 scaled by ``speed``.  Gaps (``Flag.MISSING``) are not sent: an occluded
 tracker is silent, as a real one is.
@@ -52,13 +60,15 @@ for GGA, ``mavlink`` for MAVLink, ``can`` for CAN targets.
 from __future__ import annotations
 
 import contextlib
+import copy
 import errno
 import math
 import os
 import select
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -67,6 +77,7 @@ from adapters.ptys import open_raw_pty, open_raw_pty_pair, wait_drained
 from adapters.replay import paced
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, Sample
+from mlsstream.sources import SourceStats
 
 SERIAL_PROTOCOLS = ("csv", "nmea", "polhemus", "mavlink")
 
@@ -411,16 +422,18 @@ CAN_MAPPING_OPTIONS = ("map", "dbc", "raw", "id", "tracker")
 CAN_BUS_OPTIONS = ("bitrate", "data_bitrate", "fd")
 
 
-def parse_can_target(spec: str) -> tuple[str, str, Any, dict[str, Any]]:
+def parse_can_target(spec: str, *, mapped: bool = True) -> tuple[str, str, Any, dict[str, Any]]:
     """Split ``INTERFACE/CHANNEL?map=..&dbc=..`` (or ``raw=..``) into its parts.
 
     ``slcan?map=...`` (no channel) stands for an emulated SLCAN adapter on a
     pseudo-terminal (:class:`SlcanDevice`); its channel is then ``""``.
+    ``mapped=False``: the frames are sent as recorded (a CAN log), so the target
+    takes no mapping option and the mapping returned is None.
 
     Returns
     -------
     interface, channel : str
-    mapping : adapters.canmap.CanMapping
+    mapping : adapters.canmap.CanMapping or None
     bus_kwargs : dict
         For ``can.Bus`` (``bus.NAME=VALUE`` options become ``NAME=value``).
     """
@@ -438,7 +451,13 @@ def parse_can_target(spec: str) -> tuple[str, str, Any, dict[str, Any]]:
         if key not in CAN_MAPPING_OPTIONS + CAN_BUS_OPTIONS and not key.startswith("bus."):
             known = ", ".join(CAN_MAPPING_OPTIONS + CAN_BUS_OPTIONS)
             raise ConfigError(f"CAN emulation option {key!r} is unknown (known: {known}, bus.NAME)")
-    mapping = mapping_from_options({k: v for k, v in options.items() if k in CAN_MAPPING_OPTIONS})
+    given = {k: v for k, v in options.items() if k in CAN_MAPPING_OPTIONS}
+    if not mapped and given:
+        raise ConfigError(
+            f"CAN emulation option {next(iter(given))!r} does not apply to a CAN log: its "
+            "frames are sent as recorded (leave map, dbc, raw, id and tracker off the target)"
+        )
+    mapping = mapping_from_options(given) if mapped else None
     kwargs = bus_kwargs(options, CAN_BUS_OPTIONS)
     if interface == "virtual":
         kwargs.setdefault("preserve_timestamps", True)
@@ -470,6 +489,92 @@ def serve_can(
             stats.records += 1
             stats.bytes += len(frame.data)
         stats.samples += 1
+    stats.finished = clock()
+    return stats
+
+
+def read_log_frames(
+    path: str | os.PathLike[str], stats: SourceStats, *, channel: str | None = None
+) -> list[Any]:
+    """Every frame of a python-can log, read at once for :func:`serve_can_frames`.
+
+    A malformed line of a text log is counted in ``stats`` and skipped
+    (:func:`adapters.canlog.read_log`), as is a frame recorded on another channel
+    than ``channel`` (``other_channel``; compared as text, ``1`` matching ``1``).
+    The frames kept are counted as good and lose their recorded channel, so that
+    each goes out on the bus it is sent to.
+
+    Raises
+    ------
+    InputError
+        The file is missing, not a CAN log python-can reads, or damaged.
+    """
+    from adapters.canlog import read_log
+
+    frames = []
+    for message in read_log(path, reject=stats.reject):
+        if channel is not None and str(message.channel) != channel:
+            stats.reject("other_channel")
+            continue
+        stats.accept()
+        message.channel = None
+        frames.append(message)
+    return frames
+
+
+def looped_frames(frames: Sequence[Any], loop: int) -> Iterator[Any]:
+    """``frames`` ``loop`` times over, each later pass shifted in time by the log's span
+    plus one frame interval (of the most frequent frame id), so timestamps keep
+    increasing, as :class:`adapters.replay.RecordingSource` shifts its passes."""
+    if not frames:
+        return
+    times = [m.timestamp for m in frames]
+    span = max(times) - min(times)
+    per_id = max(Counter(m.arbitration_id for m in frames).values())
+    step = span + (span / max(per_id - 1, 1) if span > 0 else 1.0)
+    for k in range(loop):
+        for message in frames:
+            if k == 0:
+                yield message
+            else:
+                again = copy.copy(message)
+                again.timestamp = message.timestamp + k * step
+                yield again
+
+
+def serve_can_frames(
+    frames: Iterable[Any],
+    bus: Any,
+    *,
+    speed: float = 1.0,
+    stop: threading.Event | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], object] | None = None,
+) -> EmulationStats:
+    """Send recorded frames as they are, at their recorded pacing (``canplayer``'s job).
+
+    ``bus`` is a python-can bus or a :class:`SlcanDevice`.  A failed send ends the
+    emulation with the error in :attr:`EmulationStats.errors`; the frames sent are
+    ``records`` (``samples`` stays 0: no sample is decoded).
+    """
+    import can
+
+    from adapters.canlog import paced as paced_frames
+
+    stop = stop if stop is not None else threading.Event()
+    sleep = sleep if sleep is not None else stop.wait
+    stats = EmulationStats(started=clock())
+    rate = 0.0 if math.isinf(speed) else speed
+    for message in paced_frames(frames, rate, clock=clock, sleep=sleep):
+        if stop.is_set():
+            break
+        try:
+            bus.send(message, timeout=5.0)
+        except (can.CanError, OSError) as err:
+            stats.errors.append(f"sending frame {stats.records + 1} failed: {err}")
+            break
+        stats.records += 1
+        stats.bytes += len(message.data)
     stats.finished = clock()
     return stats
 

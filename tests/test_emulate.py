@@ -468,3 +468,207 @@ def test_two_processes_emulated_slcan_adapter_to_udp_equals_offline_smoothing(tm
     assert_matches(
         done.records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03)
     )
+
+
+# --------------------------------------------------------------------------- CAN logs
+
+
+def _helix_can_log(folder: Path, seconds: float = 4.0) -> tuple[Path, Path, Path, Path]:
+    """The helix's first seconds as a candump log of the micrometre CAN FD mapping, with a
+    frame recorded on another bus and a malformed line; returns (log, recording, dbc, map)."""
+    from adapters.recordings import write_can_log
+
+    dbc, mapping = write_mapping_files(folder, MICROMETRE_FD_DBC, MICROMETRE_FD_MAP)
+    recording = first_seconds(HELIX, seconds, folder)
+    log = folder / "helix.log"
+    write_can_log(log, read_recording(recording), map=mapping, dbc=dbc)
+    lines = log.read_text().splitlines()
+    t_other = lines[10].split(")")[0] + ")"
+    lines[10:10] = [f"{t_other} can1 123#DEADBEEF R", "(not a frame"]
+    log.write_text("\n".join(lines) + "\n")
+    return log, recording, dbc, mapping
+
+
+def _in_process_emulation(argv: list[str], channel: str) -> tuple[list, list[int]]:
+    """Run ``mlsstream emulate`` in a thread once a reader has joined the virtual
+    ``channel``; returns the frames that reader received and the exit code."""
+    import can
+
+    reader = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    codes: list[int] = []
+    sender = threading.Thread(target=lambda: codes.append(main(argv)))
+    sender.start()
+    got = []
+    try:
+        while sender.is_alive() or got[-1:] != [None]:
+            message = reader.recv(0.2)
+            if message is None and not sender.is_alive():
+                break
+            if message is not None:
+                got.append(message)
+    finally:
+        sender.join(60)
+        reader.shutdown()
+    return got, codes
+
+
+def test_a_can_log_is_sent_frame_by_frame_as_recorded(tmp_path, capsys):
+    """No mapping on the target: every frame of the kept channel goes out with its id, data,
+    FD flags and recorded timestamp, the second --loop pass one span and one frame interval
+    later; the malformed line and the other bus's frame are counted."""
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    from adapters.canlog import read_log
+
+    log, _, _, _ = _helix_can_log(tmp_path)
+    recorded = [m for m in read_log(log, reject=lambda reason: None) if m.channel == "vcan0"]
+    channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
+    argv = ["emulate", f"{log}?channel=vcan0", "--as", f"can:virtual/{channel}",
+            "--speed", "max", "--loop", "2"]  # fmt: skip
+    got, codes = _in_process_emulation(argv, channel)
+    assert codes == [0]
+    assert len(recorded) == 480
+    assert len(got) == 960
+    span = recorded[-1].timestamp - recorded[0].timestamp
+    step = span + span / 479
+    for k in range(2):
+        for sent, want in zip(got[480 * k : 480 * (k + 1)], recorded, strict=True):
+            assert (sent.arbitration_id, bytes(sent.data), sent.is_fd) == (
+                want.arbitration_id, bytes(want.data), want.is_fd)  # fmt: skip
+            assert sent.timestamp == pytest.approx(want.timestamp + k * step, abs=1e-6)
+    data = sum(len(m.data) for m in recorded)
+    assert (
+        f"read 482 frames: sent 960 frames ({2 * data} bytes) in 2 passes, rejected 1 "
+        "(malformed_frame 1), left out 1 of other channels" in capsys.readouterr().err
+    )
+
+
+def test_a_can_log_sent_as_recorded_smooths_as_the_recording_does(tmp_path):
+    """`mlsstream emulate drive.log --as can:virtual/..` read live by `mlsstream run` with the
+    mapping: the smoothed output equals offline smoothing of the recording the log holds."""
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    from can.interfaces import virtual
+
+    log, recording, dbc, mapping = _helix_can_log(tmp_path)
+    channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
+    udp = UdpCollector()
+    ready = threading.Event()
+    codes: list[int] = []
+
+    def emulate():
+        while not ready.wait(0.01):
+            if len(virtual.channels.get(channel, ())) >= 1:
+                ready.set()
+        argv = ["emulate", f"{log}?channel=vcan0", "--as", f"can:virtual/{channel}",
+                "--speed", "10", "-q"]  # fmt: skip
+        codes.append(main(argv))
+
+    sender = threading.Thread(target=emulate)
+    sender.start()
+    try:
+        code = main(["run", f"can:virtual/{channel}?map={mapping}&dbc={dbc}&idle_timeout=2",
+                     "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
+                     "--sink", f"udp://127.0.0.1:{udp.port}", "-q"])  # fmt: skip
+    finally:
+        ready.set()
+        sender.join(120)
+        records = udp.close()
+    assert codes == [0]
+    assert code == 0
+    assert len(records) == 480
+    assert_matches(records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03))
+
+
+def test_a_can_log_decoded_by_its_mapping_is_served_on_a_serial_device(tmp_path):
+    """RECORDING?map=..&dbc=..: the log's samples go to any target, here CSV lines on a pty
+    read by `mlsstream run` in another process."""
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    log, recording, dbc, mapping = _helix_can_log(tmp_path)
+    done = emulate_then_run(
+        f"{log}?map={mapping}&dbc={dbc}&channel=vcan0",
+        "serial:csv",
+        lambda path: f"serial:{path}?protocol=csv&reconnect=0",
+    )
+    assert done.emulator_code == 0, done.emulator_err
+    assert "read 482 rows: sent 480 samples (480 records, " in done.emulator_err
+    assert "rejected 2 (malformed_frame 1, other_channel 1)" in done.emulator_err
+    assert done.run_code == 0, done.run_err
+    assert_matches(
+        done.records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03)
+    )
+
+
+def test_looped_frames_shift_each_pass_by_the_span_and_one_interval():
+    import can
+
+    from adapters.emulate import looped_frames
+
+    frames = [can.Message(timestamp=t, arbitration_id=i) for t, i in
+              [(10.0, 1), (10.0, 2), (10.5, 1), (11.0, 1), (11.0, 2)]]  # fmt: skip
+    out = list(looped_frames(frames, 3))
+    step = 1.0 + 1.0 / 2  # span 1 s; id 1 has 3 frames: one interval 0.5 s
+    assert [m.timestamp for m in out] == [t + k * step for k in range(3) for t in
+                                          (10.0, 10.0, 10.5, 11.0, 11.0)]  # fmt: skip
+    assert [m.arbitration_id for m in out] == [1, 2, 1, 1, 2] * 3
+    assert [m.timestamp for m in frames] == [10.0, 10.0, 10.5, 11.0, 11.0]  # not moved
+
+
+@pytest.mark.parametrize(
+    ("recording", "target", "extra", "message"),
+    [
+        ("{log}?map={map}", "can:virtual/x", [],
+         "RECORDING option 'map' decodes a CAN log into samples, but the target names no mapping"),
+        ("{log}", "can:virtual/x", ["--tracker", "0"],
+         "--tracker selects decoded samples; a CAN log sent as recorded has none"),
+        ("{log}", "can:virtual/x?map={map}&dbc={dbc}", [],
+         "a CAN log is decoded into samples with its mapping: give RECORDING as PATH?map="),
+        ("{log}", "serial:csv", [], "a CAN log is decoded into samples with its mapping"),
+        ("{log}?speed=2", "can:virtual/x", [], "RECORDING option 'speed': give it as --speed"),
+        ("{log}?channel", "can:virtual/x", [], "RECORDING"),
+    ],
+)
+def test_can_log_emulation_errors_say_what_to_give(tmp_path, capsys, recording, target, extra,
+                                                   message):  # fmt: skip
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    log, _, dbc, mapping = _helix_can_log(tmp_path, seconds=0.5)
+    fill = {"log": log, "map": mapping, "dbc": dbc}
+    argv = ["emulate", recording.format(**fill), "--as", target.format(**fill), *extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_two_processes_a_can_log_played_on_an_emulated_slcan_adapter(tmp_path):
+    """`mlsstream emulate drive.log --as can:slcan` plays the log's classic frames through a
+    fake USB-CAN adapter on a pty; `mlsstream run can:slcan/PTY?map=..` decodes them (the
+    device timestamp signal keeps the recorded times) and smooths as offline does."""
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    from adapters.recordings import write_can_log
+
+    dbc, mapping = write_mapping_files(tmp_path, SLCAN_DBC, SLCAN_MAP)
+    recording = first_seconds(HELIX, 4.0, tmp_path)
+    log = tmp_path / "slcan.log"
+    assert write_can_log(log, read_recording(recording), map=mapping, dbc=dbc) == 960
+    done = emulate_then_run(
+        log,
+        "can:slcan",
+        lambda path: (
+            f"can:slcan/{path}?map={mapping}&dbc={dbc}&bitrate=500000&idle_timeout=1"
+            "&sleep_after_open=0"
+        ),
+        emulator_args=["--linger", "10"],
+        stop_emulator=True,
+    )
+    assert done.emulator_code == 0, done.emulator_err
+    assert "read 960 frames: sent 960 frames (" in done.emulator_err
+    assert done.run_code == 0, done.run_err
+    assert "emitted 480" in done.run_err
+    assert_matches(
+        done.records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03)
+    )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import threading
@@ -26,12 +27,16 @@ targets:
   can:slcan?map=MAP.toml&dbc=F.dbc            an SLCAN USB-CAN adapter on a pty (path on stdout)
   can:INTERFACE/CHANNEL?map=MAP.toml&dbc=F.dbc frames from a DBC mapping (as the can: source)
   can:INTERFACE/CHANNEL?raw=int16mm|float32    frames in a raw layout
+  can:INTERFACE/CHANNEL  or  can:slcan         a CAN log's frames as recorded (no mapping)
 For serial targets the first line on stdout is the device path to read, e.g.
   mlsstream run "serial:/dev/pts/5?protocol=csv&reconnect=0" --sink udp://127.0.0.1:9870
 The emulator waits for a reader to open the device, then sends at the recorded pacing
 (scaled by --speed) and closes the device at the end, which a reader sees as the device
 going away. python-can's virtual bus is in-process only: from the command line use an
 interface that both sides can open (socketcan, slcan, udp_multicast, ...).
+A CAN log sent to a target without map=/raw= is played frame by frame as recorded
+(canplayer); RECORDING?channel=N keeps one channel of a multi-bus log. Decoded with
+RECORDING?map=MAP.toml, it is served as samples on any target, like other recordings.
 """
 
 
@@ -56,7 +61,18 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--as must be serial:PROTOCOL?... or can:INTERFACE/CHANNEL?..., got {args.target!r}"
         )
-    recording = RecordingSource(args.recording, speed=math.inf, loop=args.loop)
+    path, options = recording_options(args.recording)
+    fmt = options.pop("format", None)
+    is_log = _is_can_log(path, fmt)
+    if is_log and kind == "can" and not _mapped(spec):
+        return _can_log(path, options, spec, args)
+    if is_log and not {"map", "raw"} & options.keys():
+        raise ConfigError(
+            "a CAN log is decoded into samples with its mapping: give RECORDING as "
+            "PATH?map=MAP.toml&dbc=F.dbc (or PATH?raw=int16mm); sent to a CAN target "
+            "without map= or raw=, its frames go out as recorded"
+        )
+    recording = RecordingSource(path, speed=math.inf, loop=args.loop, format=fmt, options=options)
     samples = list(recording)
     everything = len(samples)
     if args.tracker is not None:
@@ -73,6 +89,126 @@ def main(args: argparse.Namespace) -> int:
     if signal.SIGINT in received:
         return 130
     return 1 if stats.errors else 0
+
+
+def recording_options(text: str) -> tuple[str, dict[str, str]]:
+    """RECORDING as a path, or as ``PATH?NAME=VALUE&...``: the options of its reader, as
+    ``replay:`` takes them (``format``, ``tracker``, a CAN log's ``map``, ``dbc``,
+    ``raw``, ``channel``, a capture's ``protocol``, CSV columns, ...).  A file whose
+    name has a ``?`` is taken whole.
+
+    Examples
+    --------
+    >>> recording_options("drive.log?map=gnss.toml&channel=2")
+    ('drive.log', {'map': 'gnss.toml', 'channel': '2'})
+    """
+    from urllib.parse import parse_qsl
+
+    from mlsstream.sources import parse_options
+
+    if "?" not in text or os.path.exists(text):
+        return text, {}
+    path, _, query = text.partition("?")
+    for key in ("speed", "loop"):
+        if key in dict(parse_qsl(query, keep_blank_values=True)):
+            raise ConfigError(f"RECORDING option {key!r}: give it as --{key} to emulate")
+    names = [key for key, _ in parse_qsl(query, keep_blank_values=True)]
+    _, options = parse_options(text, dict.fromkeys(names, str), what="RECORDING")
+    if not path:
+        raise ConfigError(f"RECORDING needs a path before '?', got {text!r}")
+    return path, options
+
+
+def _is_can_log(path: str, fmt: str | None) -> bool:
+    from adapters.recordings import detect_format
+
+    return detect_format(path, fmt) == "can-log"
+
+
+def _mapped(spec: str) -> bool:
+    """Whether a CAN target names a mapping (its frames are then encoded from samples)."""
+    from urllib.parse import parse_qsl
+
+    from adapters.emulate import CAN_MAPPING_OPTIONS
+
+    query = spec.partition("?")[2]
+    return any(key in CAN_MAPPING_OPTIONS for key, _ in parse_qsl(query, keep_blank_values=True))
+
+
+def _can_log(path: str, options: dict[str, str], spec: str, args: argparse.Namespace) -> int:
+    """Send a CAN log's frames as they were recorded (no mapping on the target)."""
+    from adapters.canbus import open_bus
+    from adapters.emulate import (
+        looped_frames,
+        parse_can_target,
+        read_log_frames,
+        serve_can_frames,
+    )
+    from mlsstream.sources import SourceStats
+
+    for key in options:
+        if key != "channel":
+            raise ConfigError(
+                f"RECORDING option {key!r} decodes a CAN log into samples, but the target "
+                "names no mapping, so the log's frames are sent as recorded (give the "
+                "target map= or raw= to send the decoded samples instead)"
+            )
+    if args.tracker is not None:
+        raise ConfigError(
+            "--tracker selects decoded samples; a CAN log sent as recorded has none "
+            "(decode it with RECORDING?map=MAP.toml and give the target a map=)"
+        )
+    interface, channel, _, kwargs = parse_can_target(spec, mapped=False)
+    read = SourceStats()
+    frames = read_log_frames(path, read, channel=options.get("channel"))
+    stop = threading.Event()
+    with stop_on_signals(stop) as received:
+
+        def serve(bus) -> EmulationStats:
+            sequence = looped_frames(frames, args.loop)
+            return serve_can_frames(sequence, bus, speed=args.speed, stop=stop)
+
+        if not channel:
+            stats = _slcan_pty(serve, args, stop)
+        else:
+            bus = open_bus(interface, channel, None, **kwargs)
+            try:
+                _say(args, f"{path}: {len(frames)} frames as recorded on can {interface}/{channel}")
+                stats = serve(bus)
+            finally:
+                bus.shutdown()
+    _say(args, frames_account_line(stats, read, args.loop))
+    if signal.SIGINT in received:
+        return 130
+    return 1 if stats.errors else 0
+
+
+def frames_account_line(stats: EmulationStats, read: SourceStats, loop: int = 1) -> str:
+    """What became of every frame read from a CAN log sent as recorded, in one line.
+
+    Examples
+    --------
+    >>> from adapters.emulate import EmulationStats
+    >>> from mlsstream.sources import SourceStats
+    >>> read = SourceStats()
+    >>> for reason in (None, None, "malformed_frame", "other_channel"):
+    ...     read.accept() if reason is None else read.reject(reason)
+    >>> frames_account_line(EmulationStats(records=4, bytes=32), read, loop=2)
+    'read 4 frames: sent 4 frames (32 bytes) in 2 passes, rejected 1 (malformed_frame 1), left out 1 of other channels'
+    """
+    other = read.rejected.get("other_channel", 0)
+    bad = {k: v for k, v in read.rejected.items() if k != "other_channel"}
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(bad.items()))
+    unsent = read.good * loop - stats.records
+    return (
+        f"read {read.received} frames: sent {stats.records} frames ({stats.bytes} bytes)"
+        + (f" in {loop} passes" if loop > 1 else "")
+        + f", rejected {sum(bad.values())}"
+        + (f" ({reasons})" if reasons else "")
+        + (f", left out {other} of other channels" if other else "")
+        + (f", not sent {unsent} (stopped before the end)" if unsent else "")
+        + "".join(f"; {e}" for e in stats.errors)
+    )
 
 
 def account_line(stats: EmulationStats, read: SourceStats, other_trackers: int = 0) -> str:
@@ -172,7 +308,11 @@ def _can(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
     if len(trackers_of(samples)) > 1:
         raise ConfigError("a CAN mapping carries one tracker; choose one with --tracker ID")
     if not channel:
-        return _slcan_pty(samples, mapping, args, stop)
+        return _slcan_pty(
+            lambda device: serve_can(samples, device, mapping, speed=args.speed, stop=stop),
+            args,
+            stop,
+        )
     bus = open_bus(interface, channel, None, **kwargs)
     try:
         _say(args, f"{args.recording} on can {interface}/{channel}")
@@ -181,8 +321,10 @@ def _can(spec: str, samples, args: argparse.Namespace, stop: threading.Event):
         bus.shutdown()
 
 
-def _slcan_pty(samples, mapping, args: argparse.Namespace, stop: threading.Event):
-    from adapters.emulate import EmulationStats, SlcanDevice, serve_can
+def _slcan_pty(serve, args: argparse.Namespace, stop: threading.Event):
+    """An SLCAN adapter on a pty, its path on stdout; ``serve(device)`` sends once the host
+    has opened the channel."""
+    from adapters.emulate import EmulationStats, SlcanDevice
 
     device = SlcanDevice()
     try:
@@ -196,7 +338,7 @@ def _slcan_pty(samples, mapping, args: argparse.Namespace, stop: threading.Event
             stats = EmulationStats()
             stats.errors.append("no host opened the SLCAN channel")
             return stats
-        stats = serve_can(samples, device, mapping, speed=args.speed, stop=stop)
+        stats = serve(device)
         if not device.wait_consumed():
             stats.errors.append("the host did not read everything before the end")
         stop.wait(args.linger)
@@ -215,7 +357,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("recording", metavar="RECORDING", help="a .csv, .tum/.txt, .c3d or .mlscap file")
+    parser.add_argument(
+        "recording",
+        metavar="RECORDING",
+        help="a .csv, .tum/.txt, .c3d, .mlscap or CAN log (.log, .asc, .blf, .trc, .mf4) "
+        "file, optionally with its reader's options: PATH?map=MAP.toml&channel=2",
+    )
     parser.add_argument(
         "--as",
         dest="target",
