@@ -137,7 +137,8 @@ def test_bad_input_gets_one_line_naming_file_and_line_and_exit_2(
         (True, "--bandwidth", "3x", "--bandwidth must be metres for timed smoothing"),
         (True, "--lag", "-1", "lag must be"),
         (True, "--time-scale", "0", "time_scale must be a positive"),
-        (False, "--lag", "0.05", "--lag need a t column"),
+        (False, "--lag", "0.05", "--lag needs a t column"),
+        (False, "--workers", "2", "--workers needs a t column"),
         (True, "--closed", None, "--closed applies to geometric smoothing (add --geometric)"),
         (True, "--unordered", None, "--unordered applies to geometric smoothing"),
         (True, "--solver", "powell", "--solver applies to geometric smoothing"),
@@ -173,13 +174,34 @@ def test_an_output_that_is_not_a_regular_file_is_refused_before_the_work(tmp_pat
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv", "pipe.csv"]
 
 
+@pytest.mark.parametrize("mode", ["causal", "fixed-lag"])
+def test_workers_in_a_streaming_mode_is_refused_not_ignored(tmp_path, capsys, mode):
+    """The streaming modes run each tracker's samples in order, in one thread: --workers
+    was accepted and silently did nothing."""
+    src = circle_csv(tmp_path / "in.csv", with_t=True)
+    out = tmp_path / "out.csv"
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(out), "--mode", mode,
+                           "--workers", "2")  # fmt: skip
+    assert code == 2
+    assert err.strip().endswith(
+        f"--workers applies to offline smoothing; --mode {mode} smooths each tracker's "
+        "samples in order, as a live stream does"
+    )
+    assert not out.exists()
+    assert run_cli(capsys, "smooth", src, "-o", str(out), "--workers", "2")[0] == 0
+
+
 def test_timed_parameter_with_geometric_names_geometric_not_a_missing_t(tmp_path, capsys):
     src = circle_csv(tmp_path / "in.csv", with_t=True)
     code, _, err = run_cli(capsys, "smooth", src, "-o", str(tmp_path / "o.csv"), "--geometric",
                            "--lag", "0.05")
     assert code == 2
-    assert err.strip().endswith("--lag need a t column (timed smoothing); --geometric smooths "
+    assert err.strip().endswith("--lag needs a t column (timed smoothing); --geometric smooths "
                                 "without it")
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(tmp_path / "o.csv"), "--geometric",
+                           "--lag", "0.05", "--workers", "2")
+    assert code == 2
+    assert "--lag, --workers need a t column (timed smoothing)" in err
 
 
 def test_usage_errors_exit_2(tmp_path, capsys):

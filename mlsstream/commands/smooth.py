@@ -50,10 +50,13 @@ def _run_geometric(args: argparse.Namespace, table: PathTable, params: dict) -> 
     bandwidth = params.pop("bandwidth", "4.5x")  # from --config: the flag's meaning
     if args.bandwidth is not None:
         bandwidth = args.bandwidth
+    if args.workers is not None:
+        params["workers"] = args.workers  # named with the timed-only flags below
     if params:
         names = ", ".join("--" + k.replace("_", "-") for k in params)
         why = "--geometric smooths without it" if table.times is not None else "this file has none"
-        raise ConfigError(f"{names} need a t column (timed smoothing); {why}")
+        verb = "needs" if len(params) == 1 else "need"
+        raise ConfigError(f"{names} {verb} a t column (timed smoothing); {why}")
     corners = _corners(args.corners, args.unordered)
     rows = _tracker_rows(table)
     if len(rows) == 1:
@@ -167,6 +170,11 @@ def _run_timed(args: argparse.Namespace, table: PathTable, params: dict) -> int:
                 f"are for geometric smoothing), got {args.bandwidth!r}"
             ) from None
     params.setdefault("mode", "offline")
+    if args.workers is not None and params["mode"] != "offline":
+        raise ConfigError(
+            f"--workers applies to offline smoothing; --mode {params['mode']} smooths each "
+            "tracker's samples in order, as a live stream does"
+        )
     config = SmootherConfig(**params)
     res = smooth_timed(
         table.times, table.points, trackers=table.ids, config=config, workers=args.workers
