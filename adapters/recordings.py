@@ -59,12 +59,13 @@ temporary file beside the target and ``os.replace`` it at the end.
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import logging
 import math
 import os
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -552,13 +553,44 @@ def iter_recording(
         raise InputError("no such file", source=str(path))
     if kind == "csv" and isinstance(options.get("position_columns"), str):
         options["position_columns"] = str(options["position_columns"]).split(",")
-    readers = {"csv": iter_csv, "tum": iter_tum, "c3d": iter_c3d,
-               "serial-capture": iter_serial_capture, "can-log": iter_can_log}
-    try:
-        return readers[kind](path, stats=stats, **options)  # type: ignore[operator]
-    except TypeError as err:
-        raise ConfigError(f"{kind} recordings do not take these options: {sorted(options)} "
-                          f"({err})") from None
+    reader = _READERS[kind]
+    known = _option_names(reader)
+    if known is not None:
+        unknown = sorted(set(options) - set(known))
+        if unknown:
+            raise ConfigError(f"{kind} recording option {unknown[0]!r} is unknown "
+                              f"(known: {', '.join(known)})")
+    return reader(path, stats=stats, **options)  # type: ignore[operator]
+
+
+def reader_options(path: str | os.PathLike[str], format: str | None = None) -> list[str] | None:
+    """The options the reader of this recording takes (see :func:`iter_recording`), or
+    None for a format whose reader checks its own (serial captures: the protocol's).
+
+    Examples
+    --------
+    >>> reader_options("walk.tum")
+    ['tracker']
+    """
+    return _option_names(_READERS[detect_format(path, format)])
+
+
+def _option_names(reader: Callable[..., object]) -> list[str] | None:
+    """The keyword options a recording reader takes (not ``stats``), or None when it takes
+    any (``**options``: it checks them itself)."""
+    names = []
+    for name, param in inspect.signature(reader).parameters.items():
+        if param.kind is inspect.Parameter.VAR_KEYWORD:
+            return None
+        if param.kind is inspect.Parameter.KEYWORD_ONLY and name != "stats":
+            names.append(name)
+    return names
+
+
+_READERS: dict[str, Callable[..., Iterator[Sample]]] = {
+    "csv": iter_csv, "tum": iter_tum, "c3d": iter_c3d,
+    "serial-capture": iter_serial_capture, "can-log": iter_can_log,
+}  # fmt: skip
 
 
 def read_recording(

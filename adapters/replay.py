@@ -47,7 +47,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import TypeVar
 from urllib.parse import parse_qsl
 
-from adapters.recordings import iter_recording
+from adapters.recordings import iter_recording, reader_options
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Sample
 from mlsstream.sources import SourceStats, check_tracker_name, parse_options
@@ -263,6 +263,11 @@ def open_url(spec: str) -> RecordingSource:
     _, options = parse_options(spec, ours | dict.fromkeys(extra, str), what="replay source")
     if not path:
         raise ConfigError("replay source needs a path: replay:PATH?speed=1")
+    known = reader_options(path, options.get("format"))
+    unknown = [key for key in extra if known is not None and key not in known]
+    if unknown:
+        names = ", ".join([*ours, *(known or ())])
+        raise ConfigError(f"replay source option {unknown[0]!r} is unknown (known: {names})")
     if "tracker" in options:
         check_tracker_name(options["tracker"], what="replay source option tracker")
     return RecordingSource(

@@ -105,8 +105,15 @@ def test_replay_url_reads_the_recording_with_options():
 def test_replay_through_the_registry_and_errors():
     source = open_source(f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?speed=max")
     assert len(list(source)) == 1440
-    with pytest.raises(ConfigError, match="do not take these options"):
+    # named with the reader's options, not Python's "unexpected keyword argument" text
+    with pytest.raises(ConfigError) as err:
         open_source(f"replay:{ROOT / 'recordings' / 'two_hands.csv'}?sped=2")
+    assert str(err.value) == (
+        "replay source option 'sped' is unknown "
+        "(known: speed, format, loop, time_column, position_columns, id_column, tracker)"
+    )
+    with pytest.raises(ConfigError, match="replay source option 'map' is unknown"):
+        open_source(f"replay:{ROOT / 'recordings' / 'demo_helix.csv'}?format=tum&map=m.toml")
     with pytest.raises(InputError, match="no such file"):
         open_source("replay:/nonexistent/walk.csv")
     with pytest.raises(ConfigError, match="path"):
