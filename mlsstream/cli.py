@@ -8,7 +8,7 @@ This module only dispatches and maps exceptions to exit codes:
 * 1 a failure while running (device lost, disk full), or an optional extra that
   is not installed (the line names it); one line on stderr, the traceback with ``-v``;
 * 2 bad arguments or bad input (one line naming the parameter or the file and
-  line, and the rule);
+  line, and the rule), such as the first bad record of a ``strict=1`` source;
 * 130 interrupted by Ctrl-C after a clean shutdown.
 """
 
@@ -20,7 +20,7 @@ import sys
 import traceback
 from collections.abc import Sequence
 
-from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
+from mlsstream.errors import AdapterUnavailableError, ConfigError, FrameError, InputError
 
 #: Command modules, in the order ``--help`` lists them.
 COMMANDS = ("demo", "smooth", "run", "sources", "emulate", "record", "bench")
@@ -79,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _announce_first_compile()
     try:
         return int(args.func(args))
-    except (ConfigError, InputError) as err:
+    except (ConfigError, InputError, FrameError) as err:
         print(f"mlsstream {args.command}: error: {err}", file=sys.stderr)
         if args.verbose:
             traceback.print_exc()

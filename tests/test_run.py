@@ -559,3 +559,50 @@ def test_an_out_folder_that_is_a_file_is_refused_before_the_work(
                    + (" is a file, not a folder" if where == "taken"
                       else f": {str(tmp_path / 'taken')!r} is a file, not a folder"))
     assert (tmp_path / "taken").read_text() == "mine\n"
+
+
+@contextlib.contextmanager
+def _device_with_a_bad_record(samples, bad_index):
+    """A pty serial device sending ``samples`` as CSV lines, record ``bad_index`` garbled; it
+    goes away after the last one.  Yields its path."""
+    pytest.importorskip("serial")
+    from adapters.emulate import PtyDevice, serial_encoder, serve_serial
+
+    encode = serial_encoder("csv")
+    device = PtyDevice()
+    stop = threading.Event()
+
+    def serve() -> None:
+        try:
+            serve_serial(samples, device,
+                         lambda s, i: b"0.6,x,0,1\n" if i == bad_index else encode(s, i),
+                         speed=float("inf"), stop=stop, settle=0.3, reader_timeout=30)
+        finally:
+            device.close()
+
+    server = threading.Thread(target=serve, daemon=True)
+    server.start()
+    try:
+        yield device.path
+    finally:
+        stop.set()
+        server.join(30)
+
+
+def test_a_strict_source_that_rejects_a_record_is_one_line_and_exit_2(tmp_path, capsys):
+    """``strict=1`` raises FrameError at the first bad record: the run shuts down cleanly
+    (what was read is in the csv file) and says so in one line; it was a traceback."""
+    from mlsstream.sample import Sample
+
+    samples = [Sample(0.01 * i, (0.1 * i, 0.0, 1.0)) for i in range(100)]
+    out = tmp_path / "out.csv"
+    with _device_with_a_bad_record(samples, 60) as path:
+        code = main(["run", f"serial:{path}?protocol=csv&reconnect=0&strict=1", "--raw",
+                     "--sink", f"csv:{out}", "-q"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith(f"mlsstream run: error: {path}: rejected record (not_numeric); "), err
+    rows = read_recording(out)
+    assert len(rows) >= 60  # the read that held the bad record is delivered too
+    assert [s.t for s in rows[:60]] == pytest.approx([s.t for s in samples[:60]], abs=1e-9)
