@@ -606,3 +606,45 @@ def test_a_strict_source_that_rejects_a_record_is_one_line_and_exit_2(tmp_path, 
     rows = read_recording(out)
     assert len(rows) >= 60  # the read that held the bad record is delivered too
     assert [s.t for s in rows[:60]] == pytest.approx([s.t for s in samples[:60]], abs=1e-9)
+
+
+def test_a_source_failing_mid_record_still_writes_a_format_written_at_the_end(tmp_path, capsys):
+    """A .tum OUT is written from the capture at the end; a source that failed (here strict=1
+    at a bad record) made record raise before that, and every captured sample was lost."""
+    from mlsstream.sample import Sample
+
+    samples = [Sample(0.01 * i, (0.1 * i, 0.0, 1.0)) for i in range(100)]
+    out = tmp_path / "take.tum"
+    with _device_with_a_bad_record(samples, 60) as path:
+        code = main(["record", f"serial:{path}?protocol=csv&reconnect=0&strict=1", str(out)])
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2, err
+    assert err[-1].startswith(f"mlsstream record: error: {path}: rejected record"), err
+    rows = read_recording(out)
+    assert err[-2] == (f"mlsstream record: the {len(rows)} samples captured before the source "
+                       f"failed are in {out}")
+    assert len(rows) >= 60
+    assert [s.t for s in rows[:60]] == pytest.approx([s.t for s in samples[:60]], abs=1e-9)
+    assert [p.name for p in tmp_path.iterdir()] == ["take.tum"]  # no temporary file
+
+
+def test_a_source_failing_mid_record_into_an_out_that_cannot_hold_it_saves_csv(tmp_path, capsys):
+    """Two trackers from a device that then fails: the TUM OUT cannot hold them, so the capture
+    is saved beside it, said in one line, and the source's error is still the run's."""
+    from mlsstream.sample import Sample
+
+    samples = [Sample(0.01 * i, (0.1 * i, 0.0, 1.0), "ab"[i % 2]) for i in range(100)]
+    out = tmp_path / "take.tum"
+    with _device_with_a_bad_record(samples, 60) as path:
+        code = main(["record", f"serial:{path}?protocol=csv&reconnect=0&strict=1", str(out),
+                     "-q"])
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2, err
+    saved = tmp_path / "take.tum.csv"
+    rows = read_recording(saved)
+    assert len(err) == 2, err
+    assert err[0] == (f"mlsstream record: {out} not written: TUM files hold one tracker, got 2: "
+                      f"['a', 'b']; the {len(rows)} captured samples are saved in {saved}")
+    assert err[-1].startswith(f"mlsstream record: error: {path}: rejected record"), err
+    assert len(rows) >= 60
+    assert [p.name for p in tmp_path.iterdir()] == ["take.tum.csv"]

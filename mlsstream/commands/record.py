@@ -49,10 +49,18 @@ def main(args: argparse.Namespace) -> int:
         # a capture must not drop: full queues slow the source instead (a replayed file at
         # speed=0 filled them at once and lost three quarters of its samples), and after a
         # stop everything already read is written
-        stats = run(
-            source, PassThroughSmoother(), [sink], stop=stop, lossless=True,
-            drain_timeout=math.inf,
-        )  # fmt: skip
+        try:
+            stats = run(
+                source, PassThroughSmoother(), [sink], stop=stop, lossless=True,
+                drain_timeout=math.inf,
+            )  # fmt: skip
+        except Exception:
+            # the source failed (a device lost, a strict=1 rejection) after a clean shutdown:
+            # a csv sink is finished, and a format written at the end is written now, so that
+            # the capture is not lost with the error (it was: OUT never appeared)
+            if kind != "csv":
+                save_after_failure(args.out, kept, quiet=args.quiet)
+            raise
     if kind != "csv":
         try:
             write_recording(args.out, kept)
@@ -71,6 +79,34 @@ def main(args: argparse.Namespace) -> int:
     if failures:  # the csv recording was not written
         return 1
     return 130 if signal.SIGINT in received else 0
+
+
+def save_after_failure(out: str, kept: Sequence[Sample], *, quiet: bool = False) -> None:
+    """Write ``kept`` to ``out`` after the source failed; say on stderr where the samples are.
+
+    The source's error is the run's: a failure to write ``out`` here saves the
+    capture as CSV beside it (:func:`keep_capture`) and is reported in one line,
+    not raised.
+
+    Parameters
+    ----------
+    out : str
+        The OUT argument (a format written at the end: .tum, .c3d, .mlscap).
+    kept : sequence of Sample
+        Everything captured before the failure.
+    quiet : bool
+        Leave out the line saying that ``out`` was written (a failure is always said).
+    """
+    from adapters.recordings import write_recording
+
+    try:
+        write_recording(out, kept)
+    except Exception as err:  # noqa: BLE001 - reported; the source's error is raised after
+        print(f"mlsstream record: {keep_capture(out, kept, err)}", file=sys.stderr)
+        return
+    if not quiet:
+        print(f"mlsstream record: the {len(kept)} samples captured before the source failed "
+              f"are in {out}", file=sys.stderr)
 
 
 def check_trackers_fit(kind: str, out: str, source: Source) -> None:
