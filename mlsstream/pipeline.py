@@ -579,7 +579,8 @@ def run(
     -------
     RunStats
         The final accounting.  A source that failed (for example a device
-        that disappeared) has its error re-raised after the clean shutdown.
+        that disappeared) has its error re-raised after the clean shutdown;
+        so has a smoother that raised (every sink is still closed).
 
     Raises
     ------
@@ -759,21 +760,23 @@ def run(
         for r in readers:
             r.join(close_timeout)
         inbox.close()
-        # After a stop, smooth what is queued for at most drain_timeout seconds (a
-        # backlog behind a slow smoother could take minutes); the rest is counted.
-        deadline = clock() + drain_timeout if stats.stopped else math.inf
-        while len(inbox):
-            process(inbox.get_batch(0), deadline)
-        for out in smoother.flush():
-            emit(out, clock())
-        for q in sink_queues:
-            q.put(_DONE, counted=False)
-            q.close()
-        for w in writers:
-            w.join(close_timeout)
-        refresh()
-        if status is not None:
-            status(stats, progress())  # the final state, at least once
+        try:
+            # After a stop, smooth what is queued for at most drain_timeout seconds (a
+            # backlog behind a slow smoother could take minutes); the rest is counted.
+            deadline = clock() + drain_timeout if stats.stopped else math.inf
+            while len(inbox):
+                process(inbox.get_batch(0), deadline)
+            for out in smoother.flush():
+                emit(out, clock())
+        finally:  # even when the smoother raised: every sink is finished, no temp file is left
+            for q in sink_queues:
+                q.put(_DONE, counted=False)
+                q.close()
+            for w in writers:
+                w.join(close_timeout)
+            refresh()
+            if status is not None:
+                status(stats, progress())  # the final state, at least once
     if errors:
         raise errors[0]
     if clash is not None:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from adapters.recordings import read_recording
 from adapters.replay import RecordingSource
 from mlsstream.errors import SourceError
 from mlsstream.pipeline import (
@@ -424,6 +425,38 @@ def test_failing_source_shuts_down_cleanly_then_raises():
     assert len(got) == 100  # the tail was flushed and written before the error surfaced
     assert closed == [1]
     assert source.closed
+
+
+class Broken:
+    """A smoother that breaks at a sample and stays broken (its ``flush`` raises too)."""
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+        self.seen = 0
+
+    def update(self, sample: Sample) -> Sample:
+        self.seen += 1
+        if self.seen > self.at:
+            raise RuntimeError("smoother broke")
+        return sample
+
+    def flush(self) -> list[Sample]:
+        raise RuntimeError("smoother broke")
+
+
+def test_a_smoother_that_raises_still_finishes_every_sink(tmp_path):
+    """The shutdown went on only while the smoother cooperated: a failure in the drain or the
+    flush skipped the sinks' end, so a csv file was never written (its temporary file was
+    left) and the writer threads ran on."""
+    out = tmp_path / "out.csv"
+    closed = []
+    sinks = [CsvFileSink(out), CallbackSink(lambda s: None, on_close=lambda: closed.append(1))]
+    with pytest.raises(RuntimeError, match="smoother broke"):
+        run(iter(_samples(100)), Broken(50), sinks, close_timeout=30)
+    assert [p.name for p in tmp_path.iterdir()] == ["out.csv"]  # no temporary file
+    assert [s.t for s in read_recording(out)] == [s.t for s in _samples(50)]
+    assert closed == [1]
+    assert not [t for t in threading.enumerate() if t.name.startswith("sink-")]
 
 
 def test_failing_sink_is_counted_and_others_continue():
