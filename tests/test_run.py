@@ -648,3 +648,29 @@ def test_a_source_failing_mid_record_into_an_out_that_cannot_hold_it_saves_csv(t
     assert err[-1].startswith(f"mlsstream record: error: {path}: rejected record"), err
     assert len(rows) >= 60
     assert [p.name for p in tmp_path.iterdir()] == ["take.tum.csv"]
+
+
+def test_a_second_ctrl_c_while_record_writes_out_does_not_lose_the_capture(
+    tmp_path, capsys, monkeypatch
+):
+    """A .tum OUT is written after the run; the signal handlers ended with the run, so a
+    second Ctrl-C (the first stopped it) raised KeyboardInterrupt inside the writer: OUT was
+    not written and nothing was saved."""
+    from adapters import recordings
+
+    write = recordings.write_recording
+
+    def interrupted_write(*args, **kwargs):
+        signal.raise_signal(signal.SIGINT)  # Ctrl-C again while OUT is written
+        return write(*args, **kwargs)
+
+    monkeypatch.setattr(recordings, "write_recording", interrupted_write)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    out = tmp_path / "helix.tum"
+    try:
+        code = main(["record", f"replay:{HELIX}?speed=max", str(out), "-q"])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert code == 130, capsys.readouterr().err
+    assert len(read_recording(out)) == 1200
+    assert [p.name for p in tmp_path.iterdir()] == ["helix.tum"]

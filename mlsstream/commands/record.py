@@ -61,16 +61,18 @@ def main(args: argparse.Namespace) -> int:
             if kind != "csv":
                 save_after_failure(args.out, kept, quiet=args.quiet)
             raise
-    if kind != "csv":
-        try:
-            write_recording(args.out, kept)
-        except Exception as err:  # whatever failed, the capture is saved before it is reported
-            failure = keep_capture(args.out, kept, err)
-            # the buffer took every sample, but OUT does not hold them: say so in the summary
-            stats.sinks[0].name = f"{args.out} (NOT WRITTEN, see below)"
-            if not args.quiet:
-                print(stats.summary(), file=sys.stderr)
-            raise failure from err
+        # still under the handlers: a second Ctrl-C (the first one stopped the run) made a
+        # KeyboardInterrupt here, and the capture was lost with OUT not written
+        if kind != "csv":
+            try:
+                write_recording(args.out, kept)
+            except Exception as err:  # whatever failed, the capture is saved before it is reported
+                failure = keep_capture(args.out, kept, err)
+                # the buffer took every sample, but OUT does not hold them: say so in the summary
+                stats.sinks[0].name = f"{args.out} (NOT WRITTEN, see below)"
+                if not args.quiet:
+                    print(stats.summary(), file=sys.stderr)
+                raise failure from err
     if not args.quiet:
         print(stats.summary(), file=sys.stderr)
     failures = stats.close_failures()
