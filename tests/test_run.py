@@ -674,3 +674,32 @@ def test_a_second_ctrl_c_while_record_writes_out_does_not_lose_the_capture(
     assert code == 130, capsys.readouterr().err
     assert len(read_recording(out)) == 1200
     assert [p.name for p in tmp_path.iterdir()] == ["helix.tum"]
+
+
+TERM_WHILE_A_SINK_OPENS = """
+import signal, sys
+from mlsstream import sinks
+from mlsstream.cli import main
+
+def open_term(spec):  # a sink that takes a while to open (pylsl loads for 0.1 s): SIGTERM then
+    signal.raise_signal(signal.SIGTERM)
+    return sinks.CallbackSink(lambda sample: None)
+
+sinks.SINKS["term"] = "__main__:open_term"
+sys.exit(main(["run", sys.argv[1], "--raw", "--sink", "csv:" + sys.argv[2], "--sink", "term:"]))
+"""
+
+
+def test_sigterm_while_the_sinks_open_leaves_no_temporary_file(tmp_path):
+    """The handlers were set only when the run began: SIGTERM after the csv sink had made
+    its temporary file, while a later sink opened, killed the process and left it behind."""
+    out = tmp_path / "out.csv"
+    out.write_text("t,x,y,z\n0,1,2,3\n")
+    done = subprocess.run([sys.executable, "-c", TERM_WHILE_A_SINK_OPENS, f"replay:{HELIX}",
+                           str(out)], check=False, cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.splitlines()[-1] == (
+        "mlsstream run: stopped before the run began; nothing was read")
+    assert [p.name for p in tmp_path.iterdir()] == ["out.csv"]  # no temporary file
+    assert out.read_text() == "t,x,y,z\n0,1,2,3\n"  # left as it was

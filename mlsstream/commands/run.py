@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import signal
 import sys
 import threading
@@ -20,12 +19,13 @@ from mlsstream.errors import ConfigError
 from mlsstream.pipeline import (
     PassThroughSmoother,
     TrackerClashError,
+    _close_quietly,
     run,
     status_line,
     stop_after,
     stop_on_signals,
 )
-from mlsstream.sinks import open_sinks
+from mlsstream.sinks import abort_sinks, open_sinks
 from mlsstream.sources import open_source
 
 EPILOG = """\
@@ -109,33 +109,45 @@ def main(args: argparse.Namespace) -> int:
     try:
         for url in args.source:
             sources.append(open_source(url))
-        sinks = open_sinks(args.sink or ["stdout:"])
     except BaseException:
-        for src in sources:
-            with contextlib.suppress(Exception):
-                src.close()
+        _close_quietly(sources)
         raise
     stop = threading.Event()
     show = {"auto": sys.stderr.isatty(), "always": True, "never": False}[args.status]
     printer = StatusPrinter(sys.stderr, show and not args.quiet)
-    try:
-        with stop_after(stop, args.duration), stop_on_signals(stop) as received:
-            stats = run(
-                sources,
-                smoother,
-                sinks,
-                stop=stop,
-                queue_size=args.queue_size,
-                sink_queue_size=args.sink_queue_size,
-                status=printer,
-            )
-    except TrackerClashError as err:
-        printer.clear()
-        if err.stats is not None and not args.quiet:  # seen while reading: what was done
-            print(err.stats.summary(), file=sys.stderr)
-        raise
-    finally:
-        printer.clear()
+    # the handlers are set before the sinks open: a SIGTERM while a later sink opened (pylsl
+    # takes 0.1 s to load) killed the process and left a csv sink's temporary file behind
+    with stop_on_signals(stop) as received:
+        try:
+            sinks = open_sinks(args.sink or ["stdout:"])
+        except BaseException:
+            _close_quietly(sources)
+            raise
+        if stop.is_set():  # stopped before the run began: nothing read, every output as it was
+            _close_quietly(sources)
+            abort_sinks(sinks)
+            if not args.quiet:
+                print("mlsstream run: stopped before the run began; nothing was read",
+                      file=sys.stderr)
+            return 130 if signal.SIGINT in received else 0
+        try:
+            with stop_after(stop, args.duration):
+                stats = run(
+                    sources,
+                    smoother,
+                    sinks,
+                    stop=stop,
+                    queue_size=args.queue_size,
+                    sink_queue_size=args.sink_queue_size,
+                    status=printer,
+                )
+        except TrackerClashError as err:
+            printer.clear()
+            if err.stats is not None and not args.quiet:  # seen while reading: what was done
+                print(err.stats.summary(), file=sys.stderr)
+            raise
+        finally:
+            printer.clear()
     if not args.quiet:
         print(stats.summary(), file=sys.stderr)
     failures = stats.close_failures()
