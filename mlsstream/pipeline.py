@@ -757,18 +757,23 @@ def run(
         stats.stopped = stop.is_set()
         stop.set()
         _close_quietly(sources)
-        for r in readers:
-            r.join(close_timeout)
-        inbox.close()
+        # After a stop, smooth what is queued for at most drain_timeout seconds (a
+        # backlog behind a slow smoother could take minutes); the rest is counted.
+        deadline = clock() + drain_timeout if stats.stopped else math.inf
         try:
-            # After a stop, smooth what is queued for at most drain_timeout seconds (a
-            # backlog behind a slow smoother could take minutes); the rest is counted.
-            deadline = clock() + drain_timeout if stats.stopped else math.inf
+            for r in readers:
+                # take from the queue while waiting: a reader blocked on a full one (lossless)
+                # waited out close_timeout, then lost the sample it held (after_stop)
+                give_up = time.monotonic() + close_timeout
+                while r.is_alive() and (left := give_up - time.monotonic()) > 0:
+                    process(inbox.get_batch(min(left, 0.05)), deadline)
+            inbox.close()
             while len(inbox):
                 process(inbox.get_batch(0), deadline)
             for out in smoother.flush():
                 emit(out, clock())
         finally:  # even when the smoother raised: every sink is finished, no temp file is left
+            inbox.close()
             for q in sink_queues:
                 q.put(_DONE, counted=False)
                 q.close()

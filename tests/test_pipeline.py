@@ -482,6 +482,33 @@ def test_several_sources_are_merged():
     assert stats.balanced
 
 
+def test_a_lossless_run_stopped_while_its_reader_waits_for_room_loses_nothing():
+    """A reader blocked on the full input queue of a lossless run (a capture whose sink is
+    slower than its source) was left waiting while the shutdown joined it: the stop hung for
+    close_timeout, then the reader's sample was refused and counted as after_stop."""
+
+    def endless():
+        for i in itertools.count():
+            yield Sample(i * 1e-3, (0.0, 0.0, 1.0))
+
+    got = []
+
+    def slow(sample):
+        time.sleep(0.0005)
+        got.append(sample)
+
+    stop = threading.Event()
+    timer = threading.Timer(0.5, stop.set)
+    timer.start()
+    start = time.monotonic()
+    stats = run([endless()], PassThrough(), [CallbackSink(slow)], stop=stop, lossless=True,
+                drain_timeout=float("inf"), queue_size=50, sink_queue_size=50, close_timeout=20)
+    assert time.monotonic() - start < 15  # not close_timeout
+    assert stats.dropped == Counter()
+    assert stats.received == stats.emitted == len(got) > 0
+    assert [s.t for s in got] == [i * 1e-3 for i in range(len(got))]
+
+
 def test_drop_oldest_queue():
     q = DropOldestQueue(3)
     for i in range(5):
