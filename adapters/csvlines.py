@@ -23,7 +23,9 @@ Wire format, one ASCII line per sample, ``\\n`` or ``\\r\\n`` terminated::
   (``56789,0.1,0.2,0.3`` from ``123.456789,0.1,0.2,0.3``).  It is a ``cut_line`` when the
   next line's time does not follow it, or follows the tracker's last time from before a
   reconnection while it does not, or when it has no time of its own (``x,y,z``) and the
-  next one has.  So a connection's first sample comes one line late.
+  next one has.  So a connection's first sample comes one line of its tracker late; lines
+  of other trackers in between wait with it (in arrival order), up to
+  :data:`HELD_LINES_MAX` of them, after which it is taken unjudged.
 
 Rejected (and counted) lines: ``line_too_long``, ``not_ascii``, ``bad_field_count``,
 ``not_numeric``, ``non_finite``, ``out_of_range``, ``bad_id``, ``bad_checksum``,
@@ -59,6 +61,9 @@ CHECKSUM_MODES = ("auto", "required", "off")
 _ID = re.compile(r"[A-Za-z0-9_.:\-]{1,32}")
 _HEADER_FIELD = re.compile(r"[A-Za-z_][A-Za-z0-9_ ]*")
 _HEX = frozenset(b"0123456789abcdefABCDEF")
+#: Lines of other trackers that wait behind a connection's held first line (see the module
+#: docstring) before it is taken without its own tracker's next line to judge it.
+HELD_LINES_MAX = 64
 
 
 @dataclass(frozen=True, slots=True)
@@ -280,6 +285,7 @@ class CsvDecoder:
         # the first data line of a connection, held until the next one vouches for it
         self._first = True
         self._held: tuple[CsvRecord, bytes, float] | None = None
+        self._behind: list[tuple[CsvRecord, float]] = []  # other trackers' lines after it
 
     OPTIONS = ("units", "checksum", "tracker", "max_line", "max_abs_m")
 
@@ -299,8 +305,9 @@ class CsvDecoder:
     def feed(self, data: bytes, t_read: float) -> Decoded:
         """Consume bytes received at host time ``t_read``; return samples and rejections.
 
-        The first data line of a connection is held until the next one: the port may
-        have opened in the middle of a line, and a line's tail can look like a whole line
+        The first data line of a connection is held until the next line of its tracker
+        (other trackers' lines wait with it): the port may have opened in the middle of a
+        line, and a line's tail can look like a whole line
         (``56789,0.1,0.2,0.3`` from ``123.456789,0.1,0.2,0.3``, or an ``x,y,z`` line from
         a cut ``t``), whose time would then hold back every later line as
         ``non_increasing_time`` (see :meth:`_cut`).
@@ -330,31 +337,48 @@ class CsvDecoder:
                 self._held = (rec, line, t_read)
                 continue
             if self._held is not None:
-                held, held_line, held_read = self._held
-                self._held = None
-                if self._cut(held, held_line, rec):
-                    out.rejects.append("cut_line")
-                else:
-                    self._take(held, held_read, out)
+                mine = self._tracker(rec) == self._tracker(self._held[0])
+                if not mine and len(self._behind) < HELD_LINES_MAX:
+                    self._behind.append((rec, t_read))  # keeps the arrival order
+                    continue
+                self._release(rec if mine else None, out)
             self._take(rec, t_read, out)
         return out
+
+    def _release(self, judge: CsvRecord | None, out: Decoded) -> None:
+        """Take the held first line (or count it ``cut_line`` when its tracker's next line
+        ``judge`` shows it cut), then the lines that waited behind it."""
+        assert self._held is not None
+        held, held_line, held_read = self._held
+        self._held = None
+        if judge is not None and self._cut(held, held_line, judge):
+            out.rejects.append("cut_line")
+        else:
+            self._take(held, held_read, out)
+        for rec, t_read in self._behind:
+            self._take(rec, t_read, out)
+        self._behind.clear()
 
     def _cut(self, first: CsvRecord, line: bytes, second: CsvRecord) -> bool:
         """Whether the first data line of a connection is the tail of a cut line, judged
         by the next one of its tracker: a time the next does not follow (it is later, or
         before the tracker's last time while the next one follows that), or no time of its
         own (three fields: ``x,y,z``) before a line with one."""
-        tracker = first.tracker or self.tracker
-        if (second.tracker or self.tracker) != tracker or second.t is None:
+        tracker = self._tracker(first)
+        if second.t is None:
             return False
         if first.t is None:
             return line.count(b",") == 2  # an empty t field (",x,y,z") is the device's own
         last = self._times.last_device(tracker)
         return second.t <= first.t or (last is not None and first.t <= last < second.t)
 
+    def _tracker(self, rec: CsvRecord) -> str:
+        """The tracker a record belongs to (its id field, else the decoder's ``tracker``)."""
+        return rec.tracker or self.tracker
+
     def _take(self, rec: CsvRecord, t_read: float, out: Decoded) -> None:
         """Pass a record through the time gate into ``out`` (or its rejection)."""
-        tracker = rec.tracker or self.tracker
+        tracker = self._tracker(rec)
         try:
             if rec.t is None:
                 t = self._times.host(tracker, t_read)
@@ -367,13 +391,11 @@ class CsvDecoder:
 
     def flush(self, t_read: float) -> Decoded:
         """Drop a partial line (after a disconnect), give a held first line (nothing came to
-        contradict it), expect a header line again and restart the time gate (the device
-        may have been reset)."""
+        contradict it) and the lines behind it, expect a header line again and restart the
+        time gate (the device may have been reset)."""
         out = Decoded(rejects=self._framer.reset())
         if self._held is not None:
-            held, _line, held_read = self._held
-            self._held = None
-            self._take(held, held_read, out)
+            self._release(None, out)
         self._header_expected = True
         self._first = True
         self._times.restart()

@@ -214,6 +214,47 @@ def test_a_line_cut_by_the_port_opening_is_counted_and_holds_nothing_back(cut, w
     assert [s.t for s in out.samples] == pytest.approx([123.456789 + 0.01 * k for k in range(1, 50)])
 
 
+def test_a_cut_line_is_judged_by_its_own_trackers_next_line_when_trackers_interleave():
+    """Two trackers, the port opened inside tracker 1's line: the tail (t = 456789 s) was
+    released by tracker 2's next line and taken, after which every tracker-1 line was
+    non_increasing_time. It waits for tracker 1's next line, which shows it cut, and
+    tracker 2's line waits with it: the arrival order is kept."""
+    times = [123.456789 + 0.01 * k for k in range(20)]
+    lines = [
+        line
+        for t in times
+        for line in (
+            format_line(t, (0.1, 0.2, 0.3), "1"),
+            format_line(t + 0.005, (0.4, 0.5, 0.6), "2"),
+        )
+    ]
+    out = decode_all(CsvDecoder(), [lines[0][4:], *lines[1:]], t_read=4725.6)
+    assert out.rejects == ["cut_line"]
+    expected = [(t + 0.005 * (k % 2), str(1 + k % 2)) for t in times for k in (0, 1)][1:]
+    assert [s.tracker for s in out.samples] == [tracker for _, tracker in expected]
+    assert [s.t for s in out.samples] == pytest.approx([t for t, _ in expected])
+
+
+def test_lines_waiting_behind_a_held_first_line_are_bounded_and_all_given():
+    """A held first line whose tracker sends nothing more: the other tracker's lines wait
+    behind it only up to HELD_LINES_MAX, then all are taken, in arrival order; at the end
+    of the stream the waiting ones are given too."""
+    from adapters.csvlines import HELD_LINES_MAX
+
+    first = format_line(1.0, (0.1, 0.2, 0.3), "quiet")
+    others = [format_line(1.0 + 0.01 * k, (0.4, 0.5, 0.6), "busy") for k in range(1, 100)]
+    dec = CsvDecoder()
+    out = dec.feed(b"".join([first, *others[:HELD_LINES_MAX]]), 5.0)
+    assert out.samples == []
+    assert out.rejects == []
+    out.extend(dec.feed(b"".join(others[HELD_LINES_MAX:]), 5.1))
+    assert [s.tracker for s in out.samples] == ["quiet"] + ["busy"] * 99
+    assert [s.t for s in out.samples] == pytest.approx([1.0 + 0.01 * k for k in range(100)])
+    dec = CsvDecoder()
+    out = decode_all(dec, [first, *others[:3]])
+    assert [s.tracker for s in out.samples] == ["quiet", "busy", "busy", "busy"]
+
+
 def test_a_cut_line_after_a_reconnection_is_not_taken_for_a_restarted_clock():
     """After 10 s away the device is back mid-line: the tail's small time ("0.100000" of
     "130.100000") would pass for a board reset and re-base every later time by 130 s; the
