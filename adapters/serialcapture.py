@@ -364,7 +364,7 @@ def record(
         ser = serial.serial_for_url(port, baudrate=baudrate, timeout=read_timeout)
     except (serial.SerialException, OSError) as err:
         raise SourceError(f"cannot open serial port {port!r}: {err}") from err
-    except ValueError as err:
+    except (ValueError, OverflowError) as err:  # OverflowError: a baud rate beyond a C int
         raise ConfigError(f"serial port {port!r}: {err}") from err
     meta = {"port": port, "baudrate": baudrate, "format": "mlsstream serial capture 1"}
     cap = Capture(meta)

@@ -129,6 +129,8 @@ PYSERIAL_URL_OPTIONS: dict[str, tuple[str, ...]] = {
     "alt": ("class",),
     "cp2110": (),
 }
+#: Highest ``baudrate`` option: the termios baud-rate fields are C ints.
+BAUDRATE_MAX = 2**31 - 1
 #: Values of pyserial's ``logging`` URL option.
 PYSERIAL_LOGGING_LEVELS = ("debug", "info", "warning", "error")
 
@@ -340,7 +342,9 @@ class SerialSource:
             kwargs.setdefault("exclusive", True)
         try:
             port = serial.serial_for_url(self.port, **kwargs)
-        except (ValueError, KeyError) as err:  # KeyError: pyserial 3.5 loop:// on a bad option
+        # KeyError: pyserial 3.5 loop:// on a bad option; OverflowError: a baud rate beyond a
+        # C int on a device path (termios)
+        except (ValueError, KeyError, OverflowError) as err:
             raise ConfigError(f"serial port {self.port!r} refused by pyserial: {err!r}") from err
         try:
             for command in self.decoder.setup_commands():
@@ -524,6 +528,8 @@ def open_url(spec: str) -> SerialSource:
     kw: dict[str, Any] = {}
     if "baudrate" in ours:
         kw["baudrate"] = parse_int("baudrate", ours["baudrate"], minimum=1)
+        if kw["baudrate"] > BAUDRATE_MAX:
+            raise ConfigError(f"baudrate must be 1 to {BAUDRATE_MAX}, got {ours['baudrate']!r}")
     if "reconnect" in ours:
         kw["reconnect"] = parse_bool("reconnect", ours["reconnect"])
     for name in ("backoff", "backoff_max"):

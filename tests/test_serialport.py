@@ -40,6 +40,8 @@ def test_split_rule_ours_out_pyserials_stay():
         ("/dev/ttyUSB0?protocol=nmea&units=mm", ["units"]),  # a csv option on an nmea port
         ("loop://?protocol=xml", ["protocol", "csv, nmea"]),
         ("loop://?baudrate=fast", ["baudrate", "integer"]),
+        # beyond a C int: on a device path pyserial's termios call raised OverflowError
+        ("/dev/ttyUSB0?baudrate=99999999999", ["baudrate", "1 to 2147483647"]),
         ("loop://?units=furlong", ["units", "m, cm, mm, in"]),
         ("loop://?checksum=maybe", ["checksum", "auto"]),
         ("loop://?protocol=polhemus&variant=isotrak", ["variant", "liberty"]),
@@ -124,6 +126,22 @@ def test_registry_opens_a_loop_url():
         assert sample.position == pytest.approx((0.001, 0.002, 0.003))
     finally:
         src.close()
+
+
+def test_a_baud_rate_termios_cannot_hold_is_a_config_error_on_a_real_pty(tmp_path):
+    """pyserial's OverflowError from the termios call was a traceback (SerialSource made
+    directly, and the capture recorder); it is a ConfigError naming the port."""
+    from adapters.serialcapture import record
+
+    device = PtyDevice(tmp_path)
+    try:
+        with pytest.raises(ConfigError, match="refused by pyserial"):
+            SerialSource(str(device.link), "csv", baudrate=2**40)
+        with pytest.raises(ConfigError, match="ttyFAKE0"):
+            record(str(device.link), tmp_path / "x.mlscap", baudrate=2**40, duration=0.1)
+    finally:
+        device.close()
+    assert not (tmp_path / "x.mlscap").exists()
 
 
 def test_missing_port_is_a_source_error(tmp_path):
