@@ -641,14 +641,15 @@ class PolhemusDecoder:
         for line in lines:
             if not line.strip():
                 continue
-            if len(line) > want:  # resynchronise: the record is the line's tail
-                out.rejects.append("garbage")  # what came before it (a record cut short)
-                line = line[-want:]
+            longer = len(line) > want  # resynchronise: a record is the line's tail
             try:
-                rec = self._parse(line)
+                rec = self._parse(line[-want:] if longer else line)
             except RecordError as rej:
-                out.rejects.append(rej.reason)
+                # a line longer than a record with none at its end is one bad line
+                out.rejects.append("bad_length" if longer else rej.reason)
                 continue
+            if longer:
+                out.rejects.append("garbage")  # what came before it (a record cut short)
             self._emit(rec, t_read, out)
         return out
 

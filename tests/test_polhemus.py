@@ -276,6 +276,17 @@ def test_fastrak_ascii_faults_counted():
     assert joined.rejects == ["garbage"]
 
 
+def test_fastrak_ascii_line_longer_than_a_record_with_none_at_its_end_counts_once():
+    """A line protocol rejects each bad line once: a long line of text (a device message,
+    line noise) was counted twice, garbage for its head and bad_station for its tail; a
+    record cut short in front of a whole one is still garbage plus the record."""
+    rec = format_fastrak_ascii(1, (0.1, 0.2, 0.3))
+    noise = b"ERROR: command not recognised, see manual page 57 for the list\r\n"
+    out = decode_all(PolhemusDecoder(variant="fastrak-ascii"), [noise, rec[:20] + rec, noise])
+    assert len(out.samples) == 1
+    assert out.rejects == ["bad_length", "garbage", "bad_length"]
+
+
 # --------------------------------------------------------------------------- fuzzing
 
 
