@@ -27,10 +27,17 @@ Wire format, one ASCII line per sample, ``\\n`` or ``\\r\\n`` terminated::
   of other trackers in between wait with it (in arrival order), up to
   :data:`HELD_LINES_MAX` of them, after which it is taken unjudged.
 
+* A device time that jumps back by more than ``framing.CLOCK_RESTART_S`` (1 s) within a
+  connection, confirmed by the tracker's next line, is a restarted clock (a board reset
+  by its watchdog or brown-out behind a USB-serial bridge, whose port stays open): that
+  next line starts a new clock segment, re-based onto the host clock, and the first is
+  rejected (``non_increasing_time``).  A single stray time is rejected alone.  See
+  :class:`adapters.framing.TimeGate`.
+
 Rejected (and counted) lines: ``line_too_long``, ``not_ascii``, ``bad_field_count``,
 ``not_numeric``, ``non_finite``, ``out_of_range``, ``bad_id``, ``bad_checksum``,
 ``missing_checksum`` (with ``checksum=required``), ``unexpected_header``, ``cut_line``,
-``non_increasing_time`` (per tracker, device times only).
+``non_increasing_time`` (per tracker, device times only), ``time_jump``.
 
 Extra: none beyond ``serial`` for the port; the decoder itself is pure Python.
 """
@@ -43,6 +50,7 @@ from dataclasses import dataclass
 
 from adapters.framing import (
     CLOCK_JUMP_S,
+    CLOCK_RESTART_S,
     Decoded,
     LineFramer,
     RecordError,
@@ -280,7 +288,8 @@ class CsvDecoder:
         self.tracker = check_tracker_name(tracker)
         self.max_abs_m = max_abs_m
         self._framer = LineFramer(max_line)
-        self._times = TimeGate(jump_after=CLOCK_JUMP_S)
+        # a board reset by its watchdog behind a USB-serial bridge keeps the port open
+        self._times = TimeGate(restart_after=CLOCK_RESTART_S, jump_after=CLOCK_JUMP_S)
         self._header_expected = True  # until the header or the first data line of a connection
         # the first data line of a connection, held until the next one vouches for it
         self._first = True

@@ -278,6 +278,56 @@ def test_a_clock_that_really_restarted_with_the_connection_is_still_rebased():
     assert dec._times.restarts == 1
 
 
+def test_a_board_reset_with_the_port_open_costs_one_line_on_a_real_pty():
+    """A microcontroller behind a USB-serial bridge resets (watchdog, brown-out): the port
+    stays open and its clock starts again at 0.01 s. Every later line was rejected as
+    non_increasing_time, so the live stream was dead until the port was reopened; the
+    first line after the reset is rejected, the next ones are re-based after the old."""
+    import os
+    import threading
+    import time
+
+    from adapters.ptys import open_raw_pty
+    from adapters.serialport import SerialSource
+
+    master, path = open_raw_pty()
+    ready = threading.Event()
+    before = [100.0 + 0.01 * k for k in range(40)]
+    after = [0.01 + 0.01 * k for k in range(60)]
+
+    def device() -> None:
+        ready.wait(5)
+        time.sleep(0.2)  # past pyserial's flush of the input at open
+        for t in before + after:
+            os.write(master, format_line(t, (0.1, 0.2, 0.3)))
+            time.sleep(0.002)
+        time.sleep(0.3)
+        os.close(master)
+
+    threading.Thread(target=device, daemon=True).start()
+    src = SerialSource(path, "csv", reconnect=False, on_open=ready.set)
+    times = [s.t for s in src]
+    assert src.stats.rejected == {"non_increasing_time": 1}
+    assert src.stats.clock_restarts == 1
+    assert len(times) == len(before) + len(after) - 1
+    assert times[: len(before)] == before
+    assert all(b > a for a, b in itertools.pairwise(times))
+    # the new segment keeps the device's own spacing
+    assert [b - a for a, b in itertools.pairwise(times[len(before) :])] == pytest.approx(
+        [0.01] * (len(after) - 2)
+    )
+
+
+def test_a_single_stray_time_far_back_is_rejected_alone():
+    """One line from the past (a glitch, no checksum) is not a restart: it is rejected and
+    the lines after it keep their own times."""
+    times = [100.0 + 0.01 * k for k in range(10)]
+    lines = _csv_lines(times[:5]) + _csv_lines([3.0]) + _csv_lines(times[5:])
+    out = decode_all(CsvDecoder(), lines, t_read=50.0)
+    assert out.rejects == ["non_increasing_time"]
+    assert [s.t for s in out.samples] == times
+
+
 def _fed_line_by_line(dec, times, host0=50.0, dt=0.01):
     out = Decoded()
     for k, line in enumerate(_csv_lines(times)):
