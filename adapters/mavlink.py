@@ -318,7 +318,10 @@ def write_tlog(path: str | Path, records: Iterable[tuple[float, bytes]]) -> None
 def tlog_chunks(path: str | Path) -> list[Chunk]:
     """Read a ``.tlog`` into chunks (one frame each, ``t`` = seconds since the first record).
 
-    A record cut short at the end of the file is dropped.
+    A record cut short at the end of the file is dropped.  Chunk times never go back (as in
+    a capture file, :func:`adapters.serialcapture.read_capture`): a record stamped before
+    the previous one (the logger's clock stepped back, a damaged stamp) keeps its frame, at
+    the previous record's time.
 
     Raises
     ------
@@ -341,6 +344,9 @@ def tlog_chunks(path: str | Path) -> list[Chunk]:
         if len(raw) - start < flen:
             break
         t0 = usec if t0 is None else t0
-        chunks.append(Chunk((usec - t0) / 1e6, raw[start : start + flen]))
+        t = (usec - t0) / 1e6
+        if chunks and t < chunks[-1].t:
+            t = chunks[-1].t
+        chunks.append(Chunk(t, raw[start : start + flen]))
         off = start + flen
     return chunks

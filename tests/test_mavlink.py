@@ -298,11 +298,38 @@ def test_tlog_round_trip_read_by_pymavlink_and_replayed(tmp_path):
     assert [t for t, _ in stamps] == pytest.approx([t for t, f in records if f[7] == 32], abs=1e-5)
     chunks = tlog_chunks(path)
     assert [c.data for c in chunks] == [f for _, f in records]
-    assert [c.t for c in chunks] == pytest.approx([t - t0 for t, _ in records], abs=1e-6)
+    # the heartbeat is stamped 10 ms after the frame behind it, which is put at its time
+    stamped = list(itertools.accumulate((t - t0 for t, _ in records), max))
+    assert [c.t for c in chunks] == pytest.approx(stamped, abs=1e-6)
     src = CaptureSource(Capture({"port": str(path)}, chunks), MavlinkDecoder(enu=True))
     samples = list(src)
     assert [s.position for s in samples] == [(0.5, k, 1.0) for k in range(20)]
     assert src.stats.rejected == {"unused_message": 1}
+
+
+def test_a_tlog_whose_clock_stepped_back_keeps_its_times_non_decreasing(tmp_path):
+    """The logger's clock stepped back 5 s mid-flight (an NTP correction): the chunk times
+    went negative, so writing them to a capture file raised ValueError and decoding them
+    offline lost a frame as time_jump. Each record keeps its frame, never before the last."""
+    from adapters.mavlink import tlog_chunks, write_tlog
+    from adapters.serialcapture import CaptureSource, read_capture, write_capture
+
+    enc = MavlinkEncoder()
+    records = [
+        (
+            1.7e9 + 0.1 * k - (5.0 if k >= 5 else 0.0),
+            enc.local_position_ned(1000 + 100 * k, (k, 0, 0)),
+        )
+        for k in range(10)
+    ]
+    write_tlog(tmp_path / "flight.tlog", records)
+    chunks = tlog_chunks(tmp_path / "flight.tlog")
+    assert [c.data for c in chunks] == [f for _, f in records]
+    assert all(b.t >= a.t for a, b in itertools.pairwise(chunks))
+    write_capture(tmp_path / "flight.mlscap", chunks)
+    src = CaptureSource(read_capture(tmp_path / "flight.mlscap"), MavlinkDecoder())
+    assert [s.x for s in src] == list(range(10))
+    assert not src.stats.rejected
 
 
 def test_a_tracker_name_keeps_two_links_of_one_system_apart():
