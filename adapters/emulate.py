@@ -474,7 +474,14 @@ def serve_can(
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], object] | None = None,
 ) -> EmulationStats:
-    """Send every sample as the frames its mapping describes, at recorded pacing."""
+    """Send every sample as the frames its mapping describes, at recorded pacing.
+
+    A failed send ends the emulation with the error in :attr:`EmulationStats.errors`
+    (as :func:`serve_can_frames` does); the sample whose frames were not all sent is
+    not counted as sent.
+    """
+    import can
+
     from adapters.canmap import encode_sample
 
     stop = stop if stop is not None else threading.Event()
@@ -484,10 +491,14 @@ def serve_can(
         if stop.is_set():
             break
         frames = encode_sample(mapping, sample, counter=index)
-        for frame in frames:
-            bus.send(frame, timeout=5.0)
-            stats.records += 1
-            stats.bytes += len(frame.data)
+        try:
+            for frame in frames:
+                bus.send(frame, timeout=5.0)
+                stats.records += 1
+                stats.bytes += len(frame.data)
+        except (can.CanError, OSError) as err:
+            stats.errors.append(f"sending sample {stats.samples + 1} failed: {err}")
+            break
         stats.samples += 1
     stats.finished = clock()
     return stats

@@ -392,6 +392,27 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
     assert_matches(records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03))
 
 
+def test_a_failed_can_send_ends_the_emulation_with_the_summary_not_a_traceback(capsys):
+    """A reader whose queue is full makes the virtual bus's send fail (after its 5 s
+    timeout): the emulation stops with exit 1, and the summary counts the samples not sent
+    and names the failure (it was a CanOperationError traceback and no summary)."""
+    can = pytest.importorskip("can")
+    channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
+    reader = can.Bus(interface="virtual", channel=channel, rx_queue_size=3)  # never read
+    try:
+        code = main(["emulate", str(HELIX), "--as", f"can:virtual/{channel}?raw=int16mm",
+                     "--speed", "max"])  # fmt: skip
+    finally:
+        reader.shutdown()
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1] == (
+        "mlsstream emulate: read 1200 rows: sent 3 samples (3 records, 24 bytes), skipped 0 "
+        "gaps, rejected 0, not sent 1197 (stopped before the end); sending sample 4 failed: "
+        "Could not send message to one or more recipients")
+
+
 def test_nmea_emulation_round_trips_positions_about_the_first_fix():
     pytest.importorskip("pynmea2")
     pytest.importorskip("pymap3d")
