@@ -278,12 +278,35 @@ class PtyDevice:
             stop.wait(poll)
         return False
 
-    def write(self, data: bytes) -> None:
-        """Write all of ``data`` to the master (blocks while the pty buffer is full)."""
+    def write(self, data: bytes, stop: threading.Event | None = None, poll: float = 0.05) -> bool:
+        """Write all of ``data`` to the master; False when ``stop`` was set first.
+
+        While the pty's buffer is full (the reader is not reading) it waits, ``stop``
+        ending the wait (a blocking write ignored SIGINT for as long as the reader did
+        not read).
+
+        Raises
+        ------
+        OSError
+            ``EIO`` when the reader closes the device while the buffer is full (the
+            rest could never be read; the write used to block for ever).
+        """
         view = memoryview(data)
         while view:
-            written = os.write(self.master, view)
-            view = view[written:]
+            if stop is not None and stop.is_set():
+                return False
+            if not select.select([], [self.master], [], poll)[1]:
+                if not self.reader_present():
+                    raise OSError(errno.EIO, "the reader closed the device")
+                continue
+            os.set_blocking(self.master, False)  # a blocking write waits for all of it
+            try:
+                view = view[os.write(self.master, view):]
+            except BlockingIOError:
+                pass
+            finally:
+                os.set_blocking(self.master, True)
+        return True
 
     def wait_consumed(self, timeout: float = 10.0, poll: float = 0.01,
                       quiet: float = 0.25) -> bool:
@@ -356,7 +379,8 @@ def serve_serial(
             break
         record = encode(sample, index)
         try:
-            device.write(record)
+            if not device.write(record, stop):
+                break
         except OSError as err:
             stats.errors.append(f"write failed: {err}")
             break
@@ -364,7 +388,7 @@ def serve_serial(
         stats.samples += 1
         stats.records += 1
         stats.bytes += len(record)
-    if not device.wait_consumed():
+    if not stats.errors and not device.wait_consumed():  # a failed write: nobody to read it
         stats.errors.append("the reader did not read everything before the end")
     stats.finished = clock()
     return stats

@@ -9,6 +9,7 @@ recording in the same mode to 1e-9 m.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -223,6 +224,62 @@ def test_two_processes_emulated_serial_device_to_udp_equals_offline_smoothing(tm
     assert_matches(
         done.records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03)
     )
+
+
+def _stalled_serial_emulation(close_reader: bool) -> tuple[EmulationStats | None, int]:
+    """serve_serial of many CSV lines to a reader that opens the pty and never reads; the
+    reader closes it after 1 s, or ``stop`` is set (what SIGINT does).  Returns the stats
+    (None when serve_serial was still blocked 15 s later) and the samples offered."""
+    import os
+
+    from mlsstream.sample import Sample
+
+    samples = [Sample(k * 1e-3, (k * 1e-4, 0.5, 1.0)) for k in range(20000)]
+    device = PtyDevice()
+    stop = threading.Event()
+    served: list[EmulationStats] = []
+    reader = os.open(device.path, os.O_RDWR | os.O_NOCTTY)
+    sender = threading.Thread(target=lambda: served.append(serve_serial(
+        samples, device, serial_encoder("csv"), speed=math.inf, stop=stop, settle=0)))
+    sender.start()
+    try:
+        stop.wait(1.0)  # the pty's buffer is full by now
+        if close_reader:
+            os.close(reader)
+        else:
+            stop.set()
+        sender.join(15)
+        return (served[0] if served else None), len(samples)
+    finally:
+        stop.set()
+        if sender.is_alive():  # unblock the old blocking write: drain the pty until it ends
+            drain = reader if not close_reader else os.open(device.path, os.O_RDWR | os.O_NOCTTY)
+            os.set_blocking(drain, False)
+            while sender.is_alive():
+                with contextlib.suppress(BlockingIOError):
+                    os.read(drain, 65536)
+            os.close(drain)
+        if not close_reader:
+            os.close(reader)
+        device.close()
+
+
+def test_serial_emulation_ends_when_the_reader_closes_the_device_unread():
+    """A reader that goes away while the pty's buffer is full: the write fails at once with
+    the reason, and the summary counts the rest as not sent (the write blocked for ever)."""
+    stats, offered = _stalled_serial_emulation(close_reader=True)
+    assert stats is not None, "serve_serial still blocked 15 s after the reader left"
+    assert stats.errors == ["write failed: [Errno 5] the reader closed the device"]
+    assert 0 < stats.samples < offered
+
+
+def test_serial_emulation_stops_on_a_signal_while_the_reader_does_not_read():
+    """``stop`` (SIGINT/SIGTERM) ends a write that waits for a reader that does not read,
+    instead of being ignored until the reader reads again."""
+    stats, offered = _stalled_serial_emulation(close_reader=False)
+    assert stats is not None, "serve_serial still blocked 15 s after stop was set"
+    assert 0 < stats.samples < offered
+    assert stats.errors == ["the reader did not read everything before the end"]
 
 
 def test_polhemus_emulation_delivers_every_station():
