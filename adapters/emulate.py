@@ -694,13 +694,36 @@ class SlcanDevice:
                 return False
         return False
 
-    def send(self, message: Any, timeout: float | None = None) -> None:
-        """Write one frame as an SLCAN line (like ``can.BusABC.send``)."""
+    def send(self, message: Any, timeout: float | None = None, poll: float = 0.05) -> None:
+        """Write one frame as an SLCAN line (like ``can.BusABC.send``).
+
+        Raises
+        ------
+        OSError
+            The host has closed the channel (``C``, as python-can's ``slcan`` sends on
+            shutdown): an adapter sends no frames then, and nobody would read them; or,
+            as ``TimeoutError``, the host has not read for ``timeout`` seconds while the
+            pty's buffer is full.  (The device holds the pty's slave open itself, so a
+            blocking write waited for ever, deaf to SIGINT, once the host had gone.)
+        """
         line = slcan_line(message)
-        with self._lock:
-            view = memoryview(line)
-            while view:
-                view = view[os.write(self.master, view):]
+        deadline = None if timeout is None else time.monotonic() + timeout
+        view = memoryview(line)
+        while view:
+            if not self.opened.is_set():
+                raise OSError(errno.ENOTCONN, "the host closed the SLCAN channel")
+            if not select.select([], [self.master], [], poll)[1]:
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"the host read nothing for {timeout:g} s")
+                continue
+            with self._lock:
+                os.set_blocking(self.master, False)  # a blocking write waits for all of it
+                try:
+                    view = view[os.write(self.master, view):]
+                except BlockingIOError:
+                    pass
+                finally:
+                    os.set_blocking(self.master, True)
 
     def wait_consumed(self, timeout: float = 10.0, quiet: float = 0.25) -> bool:
         """Wait until the host has read every line (the slave's queue stays empty ``quiet`` s)."""

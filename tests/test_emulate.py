@@ -678,6 +678,64 @@ def test_a_can_log_decoded_by_its_mapping_is_served_on_a_serial_device(tmp_path)
     )
 
 
+def _slcan_host_goes_quiet(shut_down: bool) -> tuple[EmulationStats | None, int]:
+    """serve_can_frames of many frames on an emulated SLCAN adapter whose python-can host
+    reads a few and then shuts down (or, ``shut_down=False``, stops reading).  Returns the
+    stats (None when the emulator was still blocked 15 s later) and the frames offered."""
+    import os
+
+    can = pytest.importorskip("can")
+    from adapters.emulate import SlcanDevice, serve_can_frames
+
+    frames = [can.Message(timestamp=k * 1e-3, arbitration_id=0x100, data=bytes(8),
+                          is_extended_id=False) for k in range(5000)]  # fmt: skip
+    device = SlcanDevice()
+    stop = threading.Event()
+    served: list[EmulationStats] = []
+    host = can.Bus(interface="slcan", channel=device.path, bitrate=500000, sleep_after_open=0)
+    sender = threading.Thread(target=lambda: served.append(
+        serve_can_frames(frames, device, speed=math.inf, stop=stop)))
+    try:
+        assert device.wait_open(stop, timeout=10)
+        sender.start()
+        assert all(host.recv(5) is not None for _ in range(10))
+        if shut_down:
+            host.shutdown()  # sends C: the channel is closed
+        sender.join(15)
+        return (served[0] if served else None), len(frames)
+    finally:
+        stop.set()
+        os.set_blocking(device.slave, False)
+        while sender.is_alive():  # unblock an old blocking write: drain the pty
+            with contextlib.suppress(BlockingIOError):
+                os.read(device.slave, 65536)
+        if not shut_down:
+            host.shutdown()
+        device.shutdown()
+
+
+def test_a_can_log_on_slcan_ends_when_the_host_closes_the_channel():
+    """python-can's slcan host shuts down mid-log: the next send fails with the reason and
+    the rest is not sent (the adapter held its own pty open, so it wrote on, then blocked
+    for ever, deaf to SIGINT, once the pty buffer was full)."""
+    stats, offered = _slcan_host_goes_quiet(shut_down=True)
+    assert stats is not None, "the emulator was still blocked 15 s after the host left"
+    assert 10 <= stats.records < offered
+    assert stats.errors == [
+        f"sending frame {stats.records + 1} failed: [Errno 107] the host closed the SLCAN channel"
+    ]
+
+
+def test_a_can_log_on_slcan_gives_up_when_the_host_stops_reading():
+    """A host that keeps the channel open and reads nothing: send honours its 5 s timeout."""
+    stats, offered = _slcan_host_goes_quiet(shut_down=False)
+    assert stats is not None, "the emulator was still blocked 15 s after the host stalled"
+    assert 10 <= stats.records < offered
+    assert stats.errors == [
+        f"sending frame {stats.records + 1} failed: the host read nothing for 5 s"
+    ]
+
+
 def test_looped_frames_shift_each_pass_by_the_span_and_one_interval():
     import can
 

@@ -339,7 +339,7 @@ def _slcan_pty(serve, args: argparse.Namespace, stop: threading.Event):
             stats.errors.append("no host opened the SLCAN channel")
             return stats
         stats = serve(device)
-        if not device.wait_consumed():
+        if not stats.errors and not device.wait_consumed():  # a failed send: the host is gone
             stats.errors.append("the host did not read everything before the end")
         stop.wait(args.linger)
         return stats
