@@ -18,7 +18,8 @@ Targets (``mlsstream emulate RECORDING --as TARGET``)
         trackers become stations 1, 2, ... in order of first appearance.
     ``serial:mavlink?message=mocap|local&enu=1``
         MAVLink 2 ``ATT_POS_MOCAP`` (time in microseconds, default) or
-        ``LOCAL_POSITION_NED`` (milliseconds) frames
+        ``LOCAL_POSITION_NED`` (milliseconds, modulo 2**32 as a ``time_boot_ms``
+        wraps: a recording stamped with Unix times is sent modulo 49.7 days) frames
         (:class:`adapters.mavlink.MavlinkEncoder`); ``enu=1`` (default) takes
         the recording as east-north-up and sends NED, so a reader with
         ``enu=1`` gets the recording's frame back.  Trackers become systems 1, 2, ...
@@ -196,8 +197,8 @@ def serial_encoder(protocol: str, options: dict[str, str] | None = None
                 encoder = encoders[sample.tracker] = MavlinkEncoder(system=len(encoders) + 1)
             x, y, z = sample.position
             ned = (y, x, -z) if enu else (x, y, z)
-            if message == "local":
-                return encoder.local_position_ned(round(sample.t * 1e3), ned)
+            if message == "local":  # time since boot, uint32 ms: wraps as an autopilot's does
+                return encoder.local_position_ned(round(sample.t * 1e3) & 0xFFFFFFFF, ned)
             return encoder.att_pos_mocap(round(sample.t * 1e6), ned)
 
         return encode_mavlink

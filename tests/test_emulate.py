@@ -495,6 +495,23 @@ def test_mavlink_emulation_round_trips_through_the_mavlink_decoder():
         np.testing.assert_allclose(have.position, want.position, atol=1e-6)  # float32
 
 
+def test_mavlink_local_emulation_sends_unix_times_as_a_wrapping_time_boot_ms():
+    """LOCAL_POSITION_NED carries uint32 milliseconds: a recording stamped with Unix times
+    (TUM RGB-D ground truth) is sent modulo 2**32 ms, as an autopilot's counter wraps, with
+    its intervals kept (it was a struct.error traceback at the first sample)."""
+    pytest.importorskip("pymavlink")
+    from adapters.serialport import decoder_class
+    from mlsstream.sample import Sample
+
+    times = [1305031098.6659 + 0.01 * k for k in range(5)]
+    encode = serial_encoder("mavlink", {"message": "local"})
+    wire = b"".join(encode(Sample(t, (1.0, 2.0, 3.0)), k) for k, t in enumerate(times))
+    decoded = decoder_class("mavlink").from_options({"enu": "1"}).feed(wire, 0.0)
+    assert decoded.rejects == []
+    assert [s.t for s in decoded.samples] == [(round(t * 1e3) % 2**32) / 1e3 for t in times]
+    assert all(s.position == pytest.approx((1.0, 2.0, 3.0)) for s in decoded.samples)
+
+
 SLCAN_DBC = """VERSION ""
 NS_ :
 BS_:
