@@ -535,8 +535,10 @@ def read_log_frames(
     """Every frame of a python-can log, read at once for :func:`serve_can_frames`.
 
     A malformed line of a text log is counted in ``stats`` and skipped
-    (:func:`adapters.canlog.read_log`), as is a frame recorded on another channel
-    than ``channel`` (``other_channel``; compared as text, ``1`` matching ``1``).
+    (:func:`adapters.canlog.read_log`), as are an error frame (``error_frame``: a
+    controller reports those, it does not send them, and SLCAN has no line for one) and
+    a frame recorded on another channel than ``channel`` (``other_channel``; compared
+    as text, ``1`` matching ``1``).
     The frames kept are counted as good and lose their recorded channel, so that
     each goes out on the bus it is sent to.
 
@@ -549,6 +551,9 @@ def read_log_frames(
 
     frames = []
     for message in read_log(path, reject=stats.reject):
+        if message.is_error_frame:  # a bus reports errors, nothing sends them (SLCAN has none)
+            stats.reject("error_frame")
+            continue
         if channel is not None and str(message.channel) != channel:
             stats.reject("other_channel")
             continue

@@ -825,3 +825,44 @@ def test_two_processes_a_can_log_played_on_an_emulated_slcan_adapter(tmp_path):
     assert_matches(
         done.records, offline_expectation(recording, "fixed-lag", 0.05, time_scale=0.03)
     )
+
+
+def test_error_frames_of_a_can_log_are_counted_not_sent(tmp_path):
+    """A candump error frame (CAN_ERR_FLAG) went out on can:slcan as a data frame with id 0;
+    a controller reports errors, it does not send them."""
+    pytest.importorskip("can")
+    from adapters.emulate import read_log_frames
+    from mlsstream.sources import SourceStats
+
+    log = tmp_path / "errors.log"
+    log.write_text(
+        "(1.000000) vcan0 310#0102\n"
+        "(1.010000) vcan0 20000080#0000000000000000\n"
+        "(1.020000) vcan0 310#0304\n"
+    )
+    stats = SourceStats()
+    frames = read_log_frames(log, stats, channel="vcan0")
+    assert [bytes(m.data) for m in frames] == [b"\x01\x02", b"\x03\x04"]
+    assert not any(m.is_error_frame for m in frames)
+    assert (stats.received, stats.good, dict(stats.rejected)) == (3, 2, {"error_frame": 1})
+
+
+def test_a_missing_recording_is_named_before_its_format_is_questioned(tmp_path, capsys):
+    missing = tmp_path / "drive.log"
+    assert main(["emulate", str(missing), "--as", "serial:csv"]) == 2
+    err = capsys.readouterr().err
+    assert "no such file" in err
+    assert str(missing) in err
+    assert "mapping" not in err
+
+
+def test_mavlink_mocap_refuses_negative_times_before_advertising_a_device(tmp_path, capsys):
+    """time_usec is unsigned: a recording from t = -1 s died with a struct.error traceback at
+    its first sample, after the device path had been printed for a reader."""
+    recording = tmp_path / "early.csv"
+    recording.write_text("t,x,y,z\n" + "".join(f"{-1 + i / 100:.2f},0,0,{i}\n" for i in range(5)))
+    assert main(["emulate", str(recording), "--as", "serial:mavlink"]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""  # no device advertised
+    assert "serial:mavlink?message=mocap sends times from 0" in err
+    assert "this recording starts at -1 s" in err

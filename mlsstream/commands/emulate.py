@@ -11,7 +11,7 @@ import threading
 from typing import TYPE_CHECKING
 
 from mlsstream.commands.options import non_negative_seconds, positive_int, positive_seconds
-from mlsstream.errors import ConfigError
+from mlsstream.errors import ConfigError, InputError
 from mlsstream.pipeline import stop_on_signals
 
 if TYPE_CHECKING:  # the adapters are imported when a command runs
@@ -62,6 +62,8 @@ def main(args: argparse.Namespace) -> int:
             f"--as must be serial:PROTOCOL?... or can:INTERFACE/CHANNEL?..., got {args.target!r}"
         )
     path, options = recording_options(args.recording)
+    if not os.path.isfile(path):  # before any question of its format's options
+        raise InputError("no such file", source=path)
     fmt = options.pop("format", None)
     is_log = _is_can_log(path, fmt)
     if is_log and kind == "can" and not _mapped(spec):
@@ -276,6 +278,13 @@ def _serial(spec: str, samples, args: argparse.Namespace, stop: threading.Event)
 
     names = ("units", "checksum", "precision", "origin", "message", "enu")
     protocol, options = parse_options(spec, dict.fromkeys(names, str), what="serial emulation")
+    if protocol == "mavlink" and options.get("message", "mocap") == "mocap":
+        early = min((s.t for s in samples), default=0.0)
+        if early < 0.0:  # time_usec is unsigned: struct.error after the device was advertised
+            raise ConfigError(
+                f"serial:mavlink?message=mocap sends times from 0 (time_usec is unsigned); "
+                f"this recording starts at {early:g} s (message=local wraps its 32-bit ms)"
+            )
     encode = serial_encoder(protocol, options)
     dropped = 0
     if protocol == "nmea":
