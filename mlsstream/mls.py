@@ -57,7 +57,7 @@ from scipy.optimize import minimize
 
 from mlsstream.config import check_bandwidth
 from mlsstream.errors import ConfigError
-from mlsstream.sample import Flag, FloatArray, as_points
+from mlsstream.sample import Flag, FloatArray, as_points, as_times
 
 Solver = Literal["fast", "powell"]
 
@@ -437,7 +437,7 @@ def project(
     tangent = timed and time_end is not None and time_end < query_time
     origin = time_end if tangent else query_time
     at = query_time - origin if tangent else 0.0
-    tau = None if not timed else np.asarray(times, dtype=np.float64).reshape(-1) - origin
+    tau = None if not timed else as_times(times) - origin
 
     if base is not None:
         keep = base > 0.0

@@ -19,7 +19,7 @@ import numpy.typing as npt
 from mlsstream.config import TIME_EPS, SmootherConfig, is_whole
 from mlsstream.engines import Engine, get_engine
 from mlsstream.errors import ConfigError
-from mlsstream.sample import Flag, FloatArray, as_points
+from mlsstream.sample import Flag, FloatArray, as_points, as_times
 from mlsstream.smoother import StreamingSmoother, with_guess
 
 
@@ -59,7 +59,7 @@ class TimedResult:
 
 
 def _check_inputs(times, points, trackers):
-    t = np.asarray(times, dtype=np.float64).reshape(-1)
+    t = as_times(times)
     p = as_points(points)
     if t.shape[0] != p.shape[0]:
         raise ConfigError(

@@ -40,6 +40,28 @@ def as_points(points: npt.ArrayLike, name: str = "points") -> FloatArray:
     return p
 
 
+def as_times(times: npt.ArrayLike, name: str = "times") -> FloatArray:
+    """``times`` as a float64 (n,) array of seconds (any shape is flattened).
+
+    Raises
+    ------
+    ConfigError
+        Not numbers, or numpy datetimes or durations: converted as they are,
+        their counts of the dtype's unit (nanoseconds from pandas) were taken
+        for seconds.
+    """
+    try:
+        a = np.asarray(times)
+        if a.dtype.kind not in "mM":
+            return np.asarray(a, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be an (n,) array of numbers (seconds)") from None
+    raise ConfigError(
+        f"{name} must be numbers of seconds, got {a.dtype} values "
+        f"(convert them: (t - t[0]) / np.timedelta64(1, 's'))"
+    )
+
+
 class Flag(enum.IntFlag):
     """What happened to a sample on its way through mlsstream.
 

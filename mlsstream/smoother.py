@@ -41,7 +41,7 @@ from mlsstream.config import INTERVAL_HISTORY, TIME_EPS, SmootherConfig
 from mlsstream.engines import get_engine
 from mlsstream.errors import ConfigError
 from mlsstream.ring import RingBuffer
-from mlsstream.sample import Flag, FloatArray, Sample, as_points, new_sample
+from mlsstream.sample import Flag, FloatArray, Sample, as_points, as_times, new_sample
 
 _FALLBACKS = int(Flag.FALLBACK_DEGREE | Flag.FALLBACK_MEAN | Flag.FALLBACK_RAW)
 
@@ -401,7 +401,7 @@ class StreamingSmoother:
             Ids returned with each output (default: the sample's index in its
             tracker's stream, counting every sample received).
         """
-        t = np.ascontiguousarray(times, dtype=np.float64).reshape(-1)
+        t = np.ascontiguousarray(as_times(times))
         p = np.ascontiguousarray(as_points(points))
         n = t.shape[0]
         if p.shape[0] != n:

@@ -479,6 +479,46 @@ def test_bad_arguments_are_one_config_error_naming_the_rule(call, message):
         call()
 
 
+def _stamped(n):
+    t0 = np.datetime64("2024-01-01T00:00:00", "ns")
+    return t0 + (np.arange(n) * 1e7).astype("timedelta64[ns]")
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: smooth_timed(_stamped(50), _line(50)[1]),
+        lambda: smooth_timed(_stamped(50) - _stamped(1)[0], _line(50)[1], mode="causal"),
+        lambda: StreamingSmoother().update_block(_stamped(50), _line(50)[1]),
+        lambda: _project(times=_stamped(50)),
+    ],
+)
+def test_datetimes_are_refused_as_times(call):
+    """numpy converted datetime64 and timedelta64 times to their counts of nanoseconds,
+    which were smoothed as seconds (a 100 Hz stream as one sample every 10 million
+    seconds: the fixed lag then reached no later sample, twice the error, silently)."""
+    with pytest.raises(ConfigError, match=r"times must be numbers of seconds, got .*64\[ns\]"):
+        call()
+
+
+def test_times_that_are_not_numbers_are_a_config_error_naming_them():
+    """They escaped as numpy's 'could not convert string to float', naming nothing."""
+    for call in (
+        lambda: smooth_timed(["a"] * 50, _line(50)[1]),
+        lambda: StreamingSmoother().update_block(["a"] * 50, _line(50)[1]),
+        lambda: _project(times=["a"] * 50),
+    ):
+        with pytest.raises(ConfigError, match=r"times must be an \(n,\) array of numbers"):
+            call()
+
+
+def _project(**kw):
+    from mlsstream.mls import project
+
+    t, p = _line(50)
+    return project(p, p[25], bandwidth=0.1, **{"times": t, "query_time": t[25], **kw})
+
+
 def _line(n):
     t = np.arange(n) / 100.0
     return t, np.column_stack([t, t, t])
