@@ -49,13 +49,14 @@ vanish), so an unbounded search is never correct.
 
 from __future__ import annotations
 
+import math
 from typing import Literal, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 from scipy.optimize import minimize
 
-from mlsstream.config import check_bandwidth
+from mlsstream.config import check_bandwidth, is_number
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, FloatArray, as_points, as_times
 
@@ -432,12 +433,20 @@ def project(
             raise ConfigError(
                 f"{name} must have one value per point ({p.shape[0]}), got {np.size(given)}"
             )
+    seconds = None
+    if timed:  # a NaN time gave a finite point, and a wrong one
+        for name, value in (("query_time", query_time), ("time_end", time_end)):
+            if value is not None and not (is_number(value) and math.isfinite(value)):
+                raise ConfigError(f"{name} must be a finite number of seconds, got {value!r}")
+        seconds = as_times(times)
+        if not np.isfinite(seconds).all():
+            raise ConfigError("times must be finite numbers of seconds, got NaN or inf")
     # The time axis of the fits: 0 at the query, or (extrapolating) at the data's end,
     # where the fits are continued by their tangents; ``at`` is the query on it.
     tangent = timed and time_end is not None and time_end < query_time
     origin = time_end if tangent else query_time
     at = query_time - origin if tangent else 0.0
-    tau = None if not timed else as_times(times) - origin
+    tau = None if seconds is None else seconds - origin
 
     if base is not None:
         keep = base > 0.0

@@ -229,6 +229,22 @@ _LINE = np.column_stack([_S, 2 * _S, 0 * _S])
         # numpy's LinAlgError "Eigenvalues did not converge"
         (_LINE, [np.nan, 0.0, 0.0], {}, "must be finite"),
         (np.vstack([_LINE, [[np.inf, 0.0, 0.0]]]), _LINE[5], {}, "must be finite"),
+        # a NaN time, or a NaN query time, gave a finite point, and a wrong one
+        (
+            _LINE,
+            _LINE[5],
+            {"times": np.where(_S > 0.5, np.nan, _S), "query_time": _S[5]},
+            "times must be finite numbers of seconds",
+        ),
+        (_LINE, _LINE[5], {"times": _S, "query_time": np.nan}, "query_time must be a finite"),
+        (
+            _LINE,
+            _LINE[5],
+            {"times": _S, "query_time": _S[5], "time_end": np.nan},
+            "time_end must be a finite",
+        ),
+        # numpy's UFuncTypeError "ufunc 'subtract' did not contain a loop"
+        (_LINE, _LINE[5], {"times": _S, "query_time": "0.1"}, "query_time must be a finite"),
     ],
 )
 def test_bad_points_query_weights_and_times_are_one_config_error(points, query, kw, message):
