@@ -56,7 +56,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import minimize
 
-from mlsstream.config import check_bandwidth, is_number
+from mlsstream.config import check_bandwidth, is_number, is_whole
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, FloatArray, as_points, as_times
 
@@ -364,7 +364,7 @@ def project(
     degree : int
         Degree of the cross-track polynomials ``v(t), w(t)`` (the paper: 2).
     weights : (n,) array_like, optional
-        Extra non-negative weights multiplying the Gaussian ones (time
+        Extra finite, non-negative weights multiplying the Gaussian ones (time
         kernels, robust weights).  A point with weight 0 takes no part.
     times : (n,) array_like, optional
         Timestamps of ``points`` in seconds.  With ``query_time`` they turn on
@@ -422,11 +422,25 @@ def project(
     if not (np.isfinite(p).all() and np.isfinite(r).all()):
         raise ConfigError("points and query must be finite x, y, z coordinates in metres")
     s = check_bandwidth(bandwidth)
-    if degree < 0 or time_degree < 0:
-        raise ConfigError(f"degree and time_degree must be >= 0, got {degree}, {time_degree}")
+    # (a degree of 1.5 escaped as a TypeError from range(), max_iter=0 gave the weighted
+    # mean flagged FALLBACK_MEAN, an infinite weight numpy's LinAlgError)
+    for name, value, least in (("degree", degree, 0), ("time_degree", time_degree, 0),
+                               ("max_iter", max_iter, 1)):  # fmt: skip
+        if not (is_whole(value) and value >= least):
+            raise ConfigError(f"{name} must be a whole number >= {least}, got {value!r}")
+    if not (is_number(tol) and tol >= 0.0):
+        raise ConfigError(f"tol must be a non-negative number of bandwidths, got {tol!r}")
     if solver not in ("fast", "powell"):
         raise ConfigError(f"solver must be 'fast' or 'powell', got {solver!r}")
-    base = None if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    base = None
+    if weights is not None:
+        try:
+            base = np.asarray(weights, dtype=np.float64).reshape(-1)
+            valid = bool(np.isfinite(base).all() and (base >= 0.0).all())
+        except (TypeError, ValueError):
+            valid = False
+        if not valid:
+            raise ConfigError("weights must be finite non-negative numbers")
     timed = times is not None and query_time is not None
     for name, given in (("weights", base), ("times", times if timed else None)):
         if given is not None and np.size(given) != p.shape[0]:

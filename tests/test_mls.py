@@ -252,6 +252,26 @@ def test_bad_points_query_weights_and_times_are_one_config_error(points, query, 
         project(points, query, bandwidth=0.5, **kw)
 
 
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        # TypeErrors from range() and from comparing a str with an int
+        ({"degree": 1.5}, "degree must be a whole number >= 0, got 1.5"),
+        ({"degree": "2"}, "degree must be a whole number >= 0"),
+        ({"time_degree": 1.5, "times": _S, "query_time": 0.0}, "time_degree must be a whole"),
+        # the weighted mean, flagged FALLBACK_MEAN, as if every point coincided
+        ({"max_iter": 0}, "max_iter must be a whole number >= 1"),
+        ({"tol": float("nan")}, "tol must be a non-negative number"),
+        # numpy's LinAlgError; a negative weight was dropped as if it were 0
+        ({"weights": np.full(12, np.inf)}, "weights must be finite non-negative"),
+        ({"weights": -np.ones(12)}, "weights must be finite non-negative"),
+    ],
+)
+def test_bad_degrees_iterations_and_weights_are_one_config_error(kw, message):
+    with pytest.raises(ConfigError, match=message):
+        project(_LINE, _LINE[5], bandwidth=0.5, **kw)
+
+
 # --- the space-time extension: along-track noise ------------------------------------------
 
 
