@@ -9,6 +9,7 @@ reaches across a corner, and the corner points stay where they are.
 
 from __future__ import annotations
 
+import contextlib
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -17,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from mlsstream.config import check_bandwidth
+from mlsstream.config import check_bandwidth, is_number
 from mlsstream.errors import ConfigError
 from mlsstream.mls import Solver, project
 from mlsstream.sample import Flag, FloatArray, as_points
@@ -103,14 +104,14 @@ def resolve_bandwidth(bandwidth: float | str, spacing: float) -> float:
                     "but the points have zero spacing"
                 )
             return round(k * spacing, 15)
-        try:
+        with contextlib.suppress(ValueError):  # not a number: refused below
             bandwidth = float(bandwidth)
-        except ValueError:
-            raise ConfigError(
-                f"bandwidth must be metres (e.g. 0.01) or a multiple of the "
-                f"median spacing (e.g. 4.5x), got {bandwidth!r}"
-            ) from None
-    return check_bandwidth(float(bandwidth))
+    if is_number(bandwidth):  # (None or a list escaped as float()'s TypeError)
+        return check_bandwidth(bandwidth)
+    raise ConfigError(
+        f"bandwidth must be metres (e.g. 0.01) or a multiple of the "
+        f"median spacing (e.g. 4.5x), got {bandwidth!r}"
+    )
 
 
 def _chain_neighbours(p: FloatArray, i: int, lo: int, hi: int, radius: float) -> npt.NDArray:
@@ -221,8 +222,12 @@ def smooth(
     """
     p_all = as_points(points).copy()
     n = p_all.shape[0]
-    if not cutoff > 0.0:
+    if not (is_number(cutoff) and cutoff > 0.0):
         raise ConfigError(f"cutoff must be a positive number of bandwidths, got {cutoff!r}")
+    if corners is not None and np.ndim(corners) == 0:  # (len() of it was a TypeError)
+        raise ConfigError(
+            f"corners must be a sequence of row indices or an (n, 3) array, got {corners!r}"
+        )
     if isinstance(degree, bool) or not isinstance(degree, int | np.integer) or degree < 0:
         raise ConfigError(f"degree must be a whole number >= 0, got {degree!r}")
     finite = np.isfinite(p_all).all(axis=1)

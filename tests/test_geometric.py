@@ -191,6 +191,26 @@ def test_bandwidth_multiples_and_errors():
             resolve_bandwidth(bad, 0.01)
 
 
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        # float()'s TypeError: "argument must be a string or a real number, not 'NoneType'"
+        ({"bandwidth": None}, r"bandwidth must be metres .* or a multiple"),
+        ({"bandwidth": [0.01]}, r"bandwidth must be metres .* or a multiple"),
+        # "'>' not supported between instances of 'str' and 'float'"
+        ({"cutoff": "3"}, "cutoff must be a positive number of bandwidths"),
+        ({"cutoff": None}, "cutoff must be a positive number of bandwidths"),
+        # "object of type 'int' has no len()"
+        ({"corners": 5}, "corners must be a sequence of row indices"),
+        ({"corners": np.int64(5), "ordered": False}, "corners must be a sequence"),
+    ],
+)
+def test_arguments_of_the_wrong_type_are_one_config_error(kw, message):
+    s = np.linspace(0.0, 1.0, 50)
+    with pytest.raises(ConfigError, match=message):
+        smooth(np.column_stack([s, s * s, 0 * s]), **kw)
+
+
 def test_too_few_points_is_a_config_error():
     with pytest.raises(ConfigError, match="at least 2"):
         smooth([[0.0, 0.0, 0.0]], bandwidth=0.1)
