@@ -256,9 +256,9 @@ class StreamingSmoother:
     ) -> None:
         self._impl = get_engine(engine)
         self.engine = engine
+        if config is not None and not isinstance(config, SmootherConfig):
+            raise ConfigError(f"config must be a SmootherConfig, got {type(config).__name__}")
         base = config or SmootherConfig()
-        if base.mode == "offline" and "mode" not in params:
-            params["mode"] = "fixed-lag"
         self.config = replace(base, **params) if params else base  # type: ignore[arg-type]
         if self.config.mode == "offline":
             raise ConfigError(

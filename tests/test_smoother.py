@@ -588,6 +588,16 @@ def test_streaming_refuses_offline_mode():
         StreamingSmoother(mode="offline")
 
 
+def test_streaming_refuses_an_offline_config_and_what_is_no_config():
+    """An offline config was silently run in fixed-lag mode (50 ms late, stream degrees),
+    and a dict of parameters failed on ``.mode`` with an AttributeError."""
+    with pytest.raises(ConfigError, match="mode must be causal or fixed-lag for streaming"):
+        StreamingSmoother(SmootherConfig(mode="offline"))
+    with pytest.raises(ConfigError, match="config must be a SmootherConfig, got dict"):
+        StreamingSmoother({"mode": "causal"})  # type: ignore[arg-type]
+    assert StreamingSmoother(SmootherConfig(mode="offline"), mode="causal").config.mode == "causal"
+
+
 # --- spikes and dropouts ---------------------------------------------------------------------
 
 
