@@ -347,16 +347,22 @@ class StreamingSmoother:
                 f"a sample needs a time and three coordinates (seconds, metres), got "
                 f"t={sample.t!r}, position={sample.position!r}"
             ) from None
+        try:
+            flags = int(sample.flags)
+        except (TypeError, ValueError):  # (None escaped as int()'s TypeError)
+            raise ConfigError(f"a sample's flags must be a Flag, got {sample.flags!r}") from None
         if stream is None:
+            if type(sample.flags) is not Flag:  # the reference engine combines them as flags
+                sample = replace(sample, flags=_flag(flags))
             return [s for s, _row in self._reference_update(sample, -1)]
         tracker = sample.tracker
         track = self._compiled.get(tracker)
         if track is None:
             track = self._compiled[tracker] = stream.new_track()
-        n, t0, x0, y0, z0, f0 = stream.feed(track, t, x, y, z, int(sample.flags))
+        n, t0, x0, y0, z0, f0 = stream.feed(track, t, x, y, z, flags)
         if n < 0:  # a long bridged dropout filled the pending queue
             track = self._compiled[tracker] = stream.grow(track)
-            n, t0, x0, y0, z0, f0 = stream.feed(track, t, x, y, z, int(sample.flags))
+            n, t0, x0, y0, z0, f0 = stream.feed(track, t, x, y, z, flags)
         if n <= 0:
             return []
         first = new_sample(t0, (x0, y0, z0), tracker, _flag(f0))
@@ -408,8 +414,12 @@ class StreamingSmoother:
             raise ConfigError(
                 f"times and points must have the same length, got {n} and {p.shape[0]}"
             )
-        fl = np.zeros(n, np.int64) if flags is None else np.asarray(flags, np.int64).reshape(-1)
-        ids = np.full(n, -1.0) if rows is None else np.asarray(rows, np.float64).reshape(-1)
+        try:  # (text escaped as numpy's "invalid literal for int()", naming neither)
+            fl = np.zeros(n, np.int64) if flags is None else np.asarray(flags, np.int64)
+            ids = np.full(n, -1.0) if rows is None else np.asarray(rows, np.float64)
+        except (TypeError, ValueError):
+            raise ConfigError("flags and rows must be whole numbers, one per sample") from None
+        fl, ids = fl.reshape(-1), ids.reshape(-1)
         if fl.shape[0] != n or ids.shape[0] != n:
             raise ConfigError(f"flags and rows must have one value per sample ({n})")
         stream = self._stream

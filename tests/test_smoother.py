@@ -1061,3 +1061,21 @@ def test_a_sample_without_three_coordinates_is_one_config_error(engine, position
         sm.update(Sample(0.0, position))  # type: ignore[arg-type]
     assert sm.stats.received == 0
     assert [s.position for s in sm.update(Sample(0.1, (1, 2, 3)))] == [(1.0, 2.0, 3.0)]
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_flags_and_rows_that_are_not_numbers_are_one_config_error(engine):
+    """A sample's flags of None escaped as int()'s TypeError (compiled) or as '|' between
+    None and a Flag (reference, at its output); text in a block's flags or rows as numpy's
+    'invalid literal for int()'."""
+    sm = StreamingSmoother(mode="causal", engine=engine)
+    with pytest.raises(ConfigError, match="a sample's flags must be a Flag, got None"):
+        sm.update(Sample(0.0, (0.0, 0.0, 0.0), flags=None))  # type: ignore[arg-type]
+    for kw in ({"flags": ["x"]}, {"rows": ["x"]}):
+        with pytest.raises(ConfigError, match="flags and rows must be whole numbers"):
+            sm.update_block([0.0], [[0.0, 0.0, 0.0]], **kw)
+    assert sm.stats.received == 0
+    out = sm.update(Sample(0.1, (1, 2, 3), flags=int(Flag.CORNER)))  # type: ignore[arg-type]
+    assert [(s.position, s.flags) for s in out] == [
+        ((1.0, 2.0, 3.0), Flag.CORNER | Flag.SEGMENT_START)
+    ]
