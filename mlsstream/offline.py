@@ -30,13 +30,15 @@ class TimedResult:
     Attributes
     ----------
     points : (n, 3) ndarray
-        Smoothed positions, metres; NaN for rows that were missing or rejected.
+        Smoothed positions, metres; NaN for rows that were rejected, or missing and
+        not bridged.
     flags : (n,) ndarray of int
         :class:`~mlsstream.sample.Flag` values per row (``MISSING``,
         ``REJECTED``, ``SEGMENT_START``, fallbacks, ...).
     params : dict
-        The effective parameters, with automatic choices filled in
-        (``bandwidth`` per tracker in metres, ``noise`` per tracker in metres,
+        The parameters (:meth:`SmootherConfig.as_dict`: None where automatic),
+        with the automatic choices beside them: offline ``noise`` per tracker in
+        metres (streaming: the parameter, each window estimates its own),
         ``limits`` per tracker: its sample interval, ``max_time_scale`` and
         ``max_gap`` in seconds; streaming: at the end of the recording;
         ``chosen`` per tracker: the time scales and bandwidths the outputs used,
