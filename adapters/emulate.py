@@ -349,6 +349,11 @@ class PtyDevice:
             os.close(self.master)
 
 
+#: Seconds a stopped serial emulation (a signal) still gives its reader to read what was
+#: written, before it reports the rest unread and closes the device.
+STOPPED_DRAIN = 1.0
+
+
 def serve_serial(
     samples: Iterable[Sample],
     device: PtyDevice,
@@ -389,7 +394,8 @@ def serve_serial(
         stats.samples += 1
         stats.records += 1
         stats.bytes += len(record)
-    if not stats.errors and not device.wait_consumed():  # a failed write: nobody to read it
+    # a failed write: nobody to read it; after a stop (Ctrl-C) the reader gets a moment, not 10 s
+    if not stats.errors and not device.wait_consumed(timeout=STOPPED_DRAIN if stop.is_set() else 10.0):
         stats.errors.append("the reader did not read everything before the end")
     stats.finished = clock()
     return stats
