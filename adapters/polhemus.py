@@ -36,7 +36,8 @@ non-finite or implausible position counts once.  Rejections:
 record's error/status byte was set), ``non_increasing_time``, ``garbage``,
 ``truncated``, ``line_too_long``.
 
-Time: the Liberty timestamp item (ms, unwrapped past 2**32) when in the list,
+Time: the Liberty timestamp item (ms, unwrapped past 2**32: a step back to a count
+about as far ahead, past the wrap, as the host clock went) when in the list,
 otherwise the host read time.  A restarted timestamp (the device was reset: after
 a reconnection, or a jump back of more than ``framing.CLOCK_RESTART_S`` = 1 s
 confirmed by the next record) is re-based instead of being rejected for ever; see
@@ -531,7 +532,8 @@ class PolhemusDecoder:
         self._buf = bytearray()
         self._region = RegionCounter()
         self._times = TimeGate(restart_after=CLOCK_RESTART_S, jump_after=CLOCK_JUMP_S)
-        self._stamp_wrap: dict[int, tuple[int, int]] = {}  # station -> (last raw, wraps)
+        # station -> (last raw ms, wraps, host time of that record)
+        self._stamp_wrap: dict[int, tuple[int, int, float]] = {}
         if variant == "liberty":
             self._start = re.compile(b"|".join(PREAMBLES))
             self._frame_len = 8 + self._payload
@@ -592,14 +594,19 @@ class PolhemusDecoder:
             if rec.timestamp_ms is None:
                 t = self._times.host(tracker, t_read)
             else:
-                last, wraps = self._stamp_wrap.get(rec.station, (rec.timestamp_ms, 0))
-                if rec.timestamp_ms < last and last - rec.timestamp_ms > 2**31:
+                last, wraps, t_last = self._stamp_wrap.get(
+                    rec.station, (rec.timestamp_ms, 0, t_read)
+                )
+                # a wrap steps forward about as far as the host clock went; a device reset
+                # (also from above 2**31 ms, 24.8 days up) steps back, for the gate to re-base
+                step = (rec.timestamp_ms + 2**32 - last) / 1000.0
+                if rec.timestamp_ms < last and step <= t_read - t_last + CLOCK_JUMP_S:
                     wraps += 1
                 stamp = (rec.timestamp_ms + wraps * 2**32) / 1000.0
                 t = self._times.device(tracker, stamp, t_host=t_read)
                 # only a time taken is the base of the next wrap test: a corrupted one
                 # (F1 records carry no checksum) made the next good one look like a wrap
-                self._stamp_wrap[rec.station] = (rec.timestamp_ms, wraps)
+                self._stamp_wrap[rec.station] = (rec.timestamp_ms, wraps, t_read)
         except RecordError as rej:
             out.rejects.append(rej.reason)
             return
@@ -661,6 +668,7 @@ class PolhemusDecoder:
         reset before the next stream (:meth:`adapters.framing.TimeGate.restart`).
         """
         self._times.restart()
+        self._stamp_wrap.clear()  # a new connection: its counter is no wrap of the last one
         if self.variant == "fastrak-ascii":
             return Decoded(rejects=self._lines.reset())
         partial = bool(self._buf) and self._start.match(self._buf) is not None

@@ -441,3 +441,38 @@ def test_a_tracker_name_keeps_the_stations_of_two_units_apart():
     assert ids == ["1", "left_unit:1"]
     with pytest.raises(ConfigError, match="tracker"):
         PolhemusDecoder.from_options({"tracker": "a b"})
+
+
+def test_a_device_reset_after_24_days_up_is_no_wrap_of_the_ms_counter():
+    """Raw timestamps above 2**31 ms, then a reset to 0: the step back was taken for a wrap
+    (last - new > 2**31), every later time 49.7 days (2**32 ms) ahead and one record lost
+    as time_jump.  A wrap steps forward about as far as the host clock went; a reset is a
+    restart for the time gate, within a connection and after a reconnection."""
+    up = 2**31 + 1000
+    before = [up + 4 * k for k in range(5)]
+    after = [4 * k for k in range(1, 8)]
+    # within a connection: one read per record, host time advancing 4 ms a record
+    dec = PolhemusDecoder()
+    times, rejects = [], []
+    for i, stamp in enumerate(before + after):
+        out = dec.feed(encode_liberty(1, (0, 0, 0), timestamp_ms=stamp), 100.0 + 0.004 * i)
+        times += [s.t for s in out.samples]
+        rejects += out.rejects
+    assert rejects == ["non_increasing_time"]  # the first time after the reset: a candidate
+    assert len(times) == 11
+    assert all(b > a for a, b in itertools.pairwise(times))
+    assert times[-1] - times[0] < 1.0  # re-based on the host clock, not 2**32 ms ahead
+    # after a reconnection (flush): the counter starts afresh
+    dec = PolhemusDecoder()
+    first = dec.feed(b"".join(encode_liberty(1, (0, 0, 0), timestamp_ms=s) for s in before), 10.0)
+    dec.flush(11.0)
+    again = dec.feed(b"".join(encode_liberty(1, (0, 0, 0), timestamp_ms=s) for s in after), 12.0)
+    assert again.rejects == []
+    t = [s.t for s in first.samples + again.samples]
+    assert all(b > a for a, b in itertools.pairwise(t))
+    assert t[-1] - t[0] < 10.0
+    # a true wrap stays one: 2**32 - 4 then 0, 4 ms of host time apart
+    dec = PolhemusDecoder()
+    wrap = [dec.feed(encode_liberty(1, (0, 0, 0), timestamp_ms=s), 5.0 + 0.004 * i).samples[0].t
+            for i, s in enumerate((2**32 - 4, 0, 4))]  # fmt: skip
+    assert wrap == [(2**32 - 4) / 1e3, 2**32 / 1e3, (2**32 + 4) / 1e3]
