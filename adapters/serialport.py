@@ -45,8 +45,9 @@ strict          raise FrameError at the first rejected record              0
 Protocol options: ``csv`` (:mod:`adapters.csvlines`) ``units, checksum, tracker,
 max_line, max_abs_m``; ``nmea`` (:mod:`adapters.nmea`) ``quality, origin,
 tracker, max_line``; ``polhemus`` (:mod:`adapters.polhemus`) ``variant, units,
-items, stations, setup, max_abs_m``; ``mavlink`` (:mod:`adapters.mavlink`)
-``enu, messages, max_abs_m``.
+items, stations, setup, tracker, max_abs_m``; ``mavlink`` (:mod:`adapters.mavlink`)
+``enu, messages, tracker, max_abs_m`` (``tracker=NAME`` prefixes the stations' and
+systems' ids, ``NAME:1``).
 
 Behaviour: reads whatever bytes have arrived, stamps them with
 ``time.monotonic()`` at read time (the host time samples without a device
