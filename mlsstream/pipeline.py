@@ -579,8 +579,9 @@ def run(
     -------
     RunStats
         The final accounting.  A source that failed (for example a device
-        that disappeared) has its error re-raised after the clean shutdown;
-        so has a smoother that raised (every sink is still closed).
+        that disappeared) has its error re-raised after the clean shutdown,
+        with the accounting as its ``run_stats`` attribute; so has a smoother
+        that raised (every sink is still closed).
 
     Raises
     ------
@@ -782,7 +783,9 @@ def run(
             refresh()
             if status is not None:
                 status(stats, progress())  # the final state, at least once
-    if errors:
+    if errors:  # a source failed: what the run did until then goes with its error
+        with contextlib.suppress(AttributeError):  # (an exception type with __slots__)
+            errors[0].run_stats = stats
         raise errors[0]
     if clash is not None:
         tracker, first, second = clash

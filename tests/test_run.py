@@ -608,6 +608,25 @@ def test_a_strict_source_that_rejects_a_record_is_one_line_and_exit_2(tmp_path, 
     assert [s.t for s in rows[:60]] == pytest.approx([s.t for s in samples[:60]], abs=1e-9)
 
 
+def test_a_source_failing_mid_run_prints_the_accounting_before_its_error(tmp_path, capsys):
+    """Without -q the run's summary comes first (what was read, emitted, sent to each sink),
+    then the error line; only the error line was printed, and the counts were lost."""
+    from mlsstream.sample import Sample
+
+    samples = [Sample(0.01 * i, (0.1 * i, 0.0, 1.0)) for i in range(100)]
+    out = tmp_path / "out.csv"
+    with _device_with_a_bad_record(samples, 60) as path:
+        code = main(["run", f"serial:{path}?protocol=csv&reconnect=0&strict=1", "--raw",
+                     "--sink", f"csv:{out}", "--status", "never"])  # fmt: skip
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2, err
+    assert err[-1].startswith(f"mlsstream run: error: {path}: rejected record (not_numeric)")
+    rows = len(read_recording(out))
+    assert err[0] == f"received {rows + 1} = emitted {rows} + rejected 1 + dropped 0", err
+    assert err[1] == "  rejected by reason: not_numeric 1"
+    assert any(line.strip().startswith(f"sink csv:{out}: written {rows}") for line in err), err
+
+
 def test_a_source_failing_mid_record_still_writes_a_format_written_at_the_end(tmp_path, capsys):
     """A .tum OUT is written from the capture at the end; a source that failed (here strict=1
     at a bad record) made record raise before that, and every captured sample was lost."""

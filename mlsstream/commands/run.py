@@ -146,6 +146,12 @@ def main(args: argparse.Namespace) -> int:
             if err.stats is not None and not args.quiet:  # seen while reading: what was done
                 print(err.stats.summary(), file=sys.stderr)
             raise
+        except Exception as err:  # a source failed: its accounting, then its error line
+            printer.clear()
+            done = getattr(err, "run_stats", None)
+            if done is not None and not args.quiet:
+                print(done.summary(), file=sys.stderr)
+            raise
         finally:
             printer.clear()
     if not args.quiet:
