@@ -125,9 +125,16 @@ class LslSink:
         self._outlet(sample.tracker).push_sample(values, sample.t + offset)
 
     def write_many(self, samples: Sequence[Sample]) -> None:
-        """Push a batch (one ``push_sample`` each; outlets buffer internally)."""
-        for sample in samples:
-            self.write(sample)
+        """Push a batch (one ``push_sample`` each; outlets buffer internally).
+
+        A push that fails raises with ``written``: the samples pushed before it.
+        """
+        for index, sample in enumerate(samples):
+            try:
+                self.write(sample)
+            except Exception as err:
+                err.written = index  # type: ignore[attr-defined]
+                raise
 
     def close(self) -> None:
         """Destroy the outlets."""

@@ -228,13 +228,22 @@ class OscSink:
             self.sent += 1
 
     def write_many(self, samples: Sequence[Sample]) -> None:
-        """Send a batch as bundles of at most :data:`BUNDLE_LIMIT` messages."""
+        """Send a batch as bundles of at most :data:`BUNDLE_LIMIT` messages.
+
+        A send that fails raises with ``written``: the samples of the earlier bundles, which
+        went out (the run counts only the rest as failed).
+        """
         messages = [m for m in (self._build(s) for s in samples) if m is not None]
         for start in range(0, len(messages), BUNDLE_LIMIT):
             bundle = self._bundle(self._immediately)
             for message in messages[start:start + BUNDLE_LIMIT]:
                 bundle.add_content(message)
-            self.client.send(bundle.build())
+            try:
+                self.client.send(bundle.build())
+            except Exception as err:
+                self.sent += start
+                err.written = start  # type: ignore[attr-defined]
+                raise
         self.sent += len(messages)
 
     def close(self) -> None:

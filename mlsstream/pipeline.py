@@ -458,7 +458,11 @@ def _write(sink: Any, queue: DropOldestQueue, stats: SinkStats, clock: Callable[
                 try:
                     write_many([sample for sample, _ in batch])
                 except Exception as err:  # noqa: BLE001 - a failing sink must not end the run
-                    if failed := len(batch) - _newly_skipped(sink, stats):
+                    # the samples a sink says went out before the failure (``err.written``)
+                    sent = getattr(err, "written", 0)
+                    sent = sent if isinstance(sent, int) and 0 <= sent <= len(batch) else 0
+                    stats.written += sent
+                    if failed := len(batch) - _newly_skipped(sink, stats) - sent:
                         stats.failed[type(err).__name__] += failed
                 else:
                     now = clock()

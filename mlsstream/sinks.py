@@ -2,7 +2,9 @@
 
 A sink has ``write(sample)`` and ``close()``; it may also have ``flush()``
 (called when the pipeline's queue for it runs empty),
-``write_many(samples)`` (called with every batch, when present),
+``write_many(samples)`` (called with every batch, when present; an error it
+raises may carry ``written``, the samples of the batch that went out before it,
+which the pipeline counts as written and not as failed),
 ``abort()`` (called instead of ``close()`` when the run fails before it
 starts, see :func:`abort_sinks`: a file sink then leaves no output) and
 ``skipped`` (a ``Counter`` of the samples it took but chose not to send, by

@@ -128,3 +128,34 @@ def test_lsl_trackers_on_unrelated_clocks_each_get_their_own_offset(tmp_path):
         assert result["before"][tracker] - 1e-6 <= first <= result["after"] + 1e-6, (tracker, stamps)
         steps = [b - a for a, b in itertools.pairwise(stamps)]
         assert steps == pytest.approx([0.01] * 9, abs=1e-6)  # each keeps its source intervals
+
+
+def test_a_push_that_fails_mid_batch_counts_only_the_unpushed_samples_as_failed():
+    """write_many raises with ``written``: the samples pushed before the failure, which the
+    run counts as written (the whole batch was counted as failed).  The outlet is a stand-in
+    whose third push fails (liblsl's push cannot be made to fail on demand); no stream is
+    created, so nothing is announced on the network."""
+    from adapters.lslsink import LslSink
+    from mlsstream.pipeline import PassThroughSmoother, run
+    from mlsstream.sample import Sample
+
+    class ThirdPushFails:
+        def __init__(self) -> None:
+            self.pushed: list[float] = []
+
+        def push_sample(self, values, timestamp) -> None:
+            if len(self.pushed) == 2:
+                raise RuntimeError("push failed")
+            self.pushed.append(timestamp)
+
+    sink = LslSink("mlsstream-test")
+    outlet = sink.outlets["0"] = ThirdPushFails()
+    samples = [Sample(0.01 * i, (0.1, 0.2, 0.3)) for i in range(10)]
+    with pytest.raises(RuntimeError) as err:
+        sink.write_many(samples)
+    assert err.value.written == 2
+    outlet.pushed.clear()
+    stats = run([samples], PassThroughSmoother(), [sink], sink_queue_size=100)
+    (s,) = stats.sinks
+    assert s.written == len(outlet.pushed) == 2  # every later push fails: the same outlet
+    assert s.failed == {"RuntimeError": 8}

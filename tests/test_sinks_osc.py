@@ -169,3 +169,42 @@ def test_a_run_counts_what_the_osc_sink_did_not_send_apart_from_what_it_wrote(
     assert len(got) == 160
     assert {address for address, _ in got} == {
         f"/tracking/trackers/{slot}/position" for slot in range(1, 9)}
+
+
+def test_a_send_that_fails_mid_batch_counts_only_the_unsent_samples_as_failed(osc_server):
+    """A batch of 60 goes out as bundles of 24; the second send fails.  The whole batch was
+    counted as failed, though the first bundle's 24 samples had reached the server.
+
+    The failure is injected (a real client whose second ``send`` raises ENOBUFS): a UDP send
+    on loopback cannot be made to fail on demand.
+    """
+    import errno
+
+    from pythonosc.udp_client import UDPClient
+
+    from mlsstream.pipeline import PassThroughSmoother, run
+
+    port, wait_for = osc_server
+
+    class SecondSendFails(UDPClient):
+        calls = 0
+
+        def send(self, content):
+            SecondSendFails.calls += 1
+            if SecondSendFails.calls == 2:
+                raise OSError(errno.ENOBUFS, "No buffer space available")
+            super().send(content)
+
+    sink = OscSink("127.0.0.1", port)
+    sink.close()  # its own client's socket; the sink closes the one given it
+    sink.client = SecondSendFails("127.0.0.1", port)
+    samples = [Sample(0.01 * i, (0.1, 0.2, 0.3)) for i in range(60)]
+    stats = run([samples], PassThroughSmoother(), [sink], sink_queue_size=100)
+    (s,) = stats.sinks
+    # one batch of 60 (the queue held them all), or more batches when the writer was quick
+    assert s.written + sum(s.failed.values()) == 60
+    assert s.failed == {"OSError": 60 - s.written}
+    assert 24 <= s.written < 60
+    got = wait_for(s.written)
+    time.sleep(0.3)
+    assert len(got) == s.written
