@@ -866,3 +866,18 @@ def test_mavlink_mocap_refuses_negative_times_before_advertising_a_device(tmp_pa
     assert out == ""  # no device advertised
     assert "serial:mavlink?message=mocap sends times from 0" in err
     assert "this recording starts at -1 s" in err
+
+
+def test_a_recording_with_nothing_to_send_advertises_no_device(tmp_path, capsys):
+    """Every row rejected (or a gap): the emulator printed a device path and waited for a
+    reader it had nothing to give."""
+    recording = tmp_path / "bad.csv"
+    recording.write_text("t,x,y,z\n0.0,a,b,c\n0.1,nan,nan,nan\n")
+    assert main(["emulate", str(recording), "--as", "serial:csv", "--wait", "30"]) == 1
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert err.strip().splitlines()[-1] == (
+        "mlsstream emulate: read 2 rows: sent 0 samples (0 records, 0 bytes), skipped 1 gaps, "
+        "rejected 1 (not_a_number 1); nothing to send: the recording has no sample with a "
+        "position"
+    )

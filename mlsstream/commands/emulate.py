@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 from mlsstream.commands.options import non_negative_seconds, positive_int, positive_seconds
 from mlsstream.errors import ConfigError, InputError
 from mlsstream.pipeline import stop_on_signals
+from mlsstream.sample import Flag
 
 if TYPE_CHECKING:  # the adapters are imported when a command runs
     from adapters.emulate import EmulationStats
@@ -81,6 +82,13 @@ def main(args: argparse.Namespace) -> int:
         samples = [s for s in samples if s.tracker == args.tracker]
         if not samples:
             raise ConfigError(f"--tracker {args.tracker!r} has no samples in {args.recording}")
+    if not any(not (s.flags & Flag.MISSING) for s in samples):  # no device for nothing
+        from adapters.emulate import EmulationStats
+
+        stats = EmulationStats(skipped_gaps=len(samples))
+        stats.errors.append("nothing to send: the recording has no sample with a position")
+        _say(args, account_line(stats, recording.stats))
+        return 1
     stop = threading.Event()
     with stop_on_signals(stop) as received:
         if kind == "serial":
