@@ -274,12 +274,17 @@ def test_a_bandwidth_from_the_config_file_serves_geometric_smoothing_as_the_flag
         (b"[smoother]\nlag = 0.05 # \xb5s\n", "not a TOML file (TOML is UTF-8 text)"),
         (b"[smoother\n", "Expected ']'"),
         (b"[smoother]\nlag = 1\nwobble = 2\n", "unknown [smoother] key(s) wobble"),
+        # settings outside the [smoother] table were ignored: smoothed offline, exit 0
+        (b'mode = "causal"\n', "unknown key(s) or table(s) mode; the smoother settings go"),
+        (b'[smother]\nmode = "causal"\n', "unknown key(s) or table(s) smother;"),
+        (b'lag = 0.1\n[smoother]\nmode = "causal"\n', "unknown key(s) or table(s) lag;"),
     ],
 )
 def test_a_config_file_that_is_not_a_smoother_table_is_one_line_and_exit_2(
     tmp_path, capsys, content, message
 ):
-    """A --config file that is not UTF-8 ended in a UnicodeDecodeError traceback, exit 1."""
+    """A --config file that is not UTF-8 ended in a UnicodeDecodeError traceback, exit 1;
+    one with settings beside its [smoother] table was used without them."""
     src = circle_csv(tmp_path / "in.csv", with_t=True)
     config = tmp_path / "smoother.toml"
     config.write_bytes(content)

@@ -115,7 +115,7 @@ def smoother_params(args: argparse.Namespace, *, skip: tuple[str, ...] = ()) -> 
     if getattr(args, "config", None) is not None:
         try:
             with open(args.config, "rb") as handle:
-                table = tomllib.load(handle).get("smoother", {})
+                document = tomllib.load(handle)
         except (OSError, tomllib.TOMLDecodeError) as err:
             raise ConfigError(f"--config {args.config}: {err}") from None
         except UnicodeDecodeError as err:  # TOML is UTF-8; tomllib lets the codec's error out
@@ -123,6 +123,15 @@ def smoother_params(args: argparse.Namespace, *, skip: tuple[str, ...] = ()) -> 
                 f"--config {args.config}: not a TOML file (TOML is UTF-8 text): {err.reason} "
                 f"at byte {err.start}"
             ) from None
+        # the file holds the [smoother] table only: settings beside it (a misspelt table
+        # name, keys above the table's header) were ignored without a word
+        others = sorted(set(document) - {"smoother"})
+        if others:
+            raise ConfigError(
+                f"--config {args.config}: unknown key(s) or table(s) {', '.join(others)}; "
+                "the smoother settings go in a [smoother] table"
+            )
+        table = document.get("smoother", {})
         if not isinstance(table, dict):
             raise ConfigError(f"--config {args.config}: [smoother] must be a table")
         unknown = sorted(set(table) - set(SMOOTHER_FLAGS))
