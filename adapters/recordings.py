@@ -97,6 +97,7 @@ NAN = float("nan")
 GAP = (NAN, NAN, NAN)
 
 _C3D_MAX_FRAMES = 0xFFFF  # the header's 16-bit frame words; ezc3d reads no more
+_C3D_MAX_FRAME_NUMBER = 0xFFFFFFFF  # TRIAL:ACTUAL_START_FIELD/END_FIELD: two 16-bit words
 _UNIT_TO_M = {"m": 1.0, "meters": 1.0, "cm": 0.01, "mm": 0.001, "millimeters": 0.001}
 
 
@@ -714,8 +715,10 @@ def write_c3d(
     ------
     ConfigError
         A sample does not fall on the frame grid (C3D frames are uniform), a
-        time is negative (C3D frame numbers start at 1), or the samples span
-        more than 65535 frames (which ezc3d would not read back).
+        time is negative (C3D frame numbers start at 1), the samples span
+        more than 65535 frames (which ezc3d would not read back), or the last
+        frame number is beyond 4294967295 (the two 16-bit words of
+        ``TRIAL:ACTUAL_END_FIELD``; Unix-epoch seconds at 100 Hz are).
     """
     rows = list(samples)
     if not rows:
@@ -737,6 +740,12 @@ def write_c3d(
         raise ConfigError(
             f"a C3D file holds at most {_C3D_MAX_FRAMES} frames here (its 16-bit frame count; "
             f"ezc3d reads no more), got {count} at {rate} Hz: write CSV, or split the samples"
+        )
+    if k0 + count > _C3D_MAX_FRAME_NUMBER:  # the TRIAL fields' two words wrapped silently
+        raise ConfigError(
+            f"C3D frame numbers stop at {_C3D_MAX_FRAME_NUMBER} (two 16-bit words): "
+            f"t={min(s.t for s in rows)} is frame {k0 + 1} at {rate} Hz (Unix-epoch times?); "
+            "write CSV, or shift the times"
         )
     labels = list(tracks)
     column = {label: i for i, label in enumerate(labels)}

@@ -430,6 +430,22 @@ def test_c3d_negative_times_are_refused(tmp_path):
         write_c3d(tmp_path / "n.c3d", [Sample(-0.01, (0, 0, 0)), Sample(0.0, (0, 0, 0))])
 
 
+@pytest.mark.parametrize(("t0", "rate"), [(1.7e9, 100.0), (4294967.295, 1000.0)])
+def test_c3d_frame_numbers_beyond_32_bits_are_refused(tmp_path, t0, rate):
+    """Unix-epoch times at 100 Hz (frame 1.7e11) wrapped in the two 16-bit words of the
+    TRIAL fields: written without a word, they read back 1.7e9 s -> 24962754.56 s."""
+    pytest.importorskip("ezc3d")
+    k0 = round(t0 * rate)
+    samples = [Sample((k0 + i) / rate, (0.1 * i, 0.2, 0.3), "L") for i in range(10)]
+    path = tmp_path / "epoch.c3d"
+    with pytest.raises(ConfigError, match="C3D frame numbers stop at 4294967295"):
+        write_c3d(path, samples, rate=rate)
+    assert not path.exists()
+    last = [Sample((0xFFFFFFFF - 10 + i) / 1000.0, (0.1 * i, 0.2, 0.3), "L") for i in range(10)]
+    assert write_c3d(path, last, rate=1000.0) == 10  # the last frame numbers that fit
+    assert [s.t for s in read_recording(path)] == [s.t for s in last]
+
+
 def test_c3d_beyond_65535_frames_is_refused_not_read_short(tmp_path):
     """ezc3d writes a 70,000-frame file whole but reads back its first 65535 frames only."""
     pytest.importorskip("ezc3d")
