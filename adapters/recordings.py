@@ -835,6 +835,12 @@ def write_serial_capture(
     Each sample becomes one chunk (its record, from :func:`adapters.emulate.serial_encoder`)
     at ``t - t0``; gaps are left out.  ``options`` are the encoder's (``units``, ...).
     Returns the number of chunks.
+
+    Raises
+    ------
+    ConfigError
+        ``protocol`` is ``csv`` and a tracker id is not one a csv line carries
+        (1 to 32 letters, digits or ``_.:-``; see :mod:`adapters.csvlines`).
     """
     from adapters.emulate import serial_encoder
     from adapters.serialcapture import Chunk, write_capture
@@ -842,6 +848,9 @@ def write_serial_capture(
     given = {k: str(v) for k, v in options.items()}
     encode = serial_encoder(protocol, given)
     rows = [s for s in samples if not s.flags & Flag.MISSING]
+    if protocol == "csv":  # other ids were written, then refused on reading as bad_id
+        for tracker in dict.fromkeys(s.tracker for s in rows if s.tracker != "0"):
+            check_tracker_name(tracker, what="a csv serial capture's tracker id")
     t0 = rows[0].t if rows else 0.0
     chunks = [Chunk(s.t - t0, encode(s, i)) for i, s in enumerate(rows)]
     write_capture(path, chunks, meta={"protocol": protocol, "written_by": "mlsstream",

@@ -134,3 +134,31 @@ def test_a_written_serial_capture_reads_back_as_it_was_written(tmp_path, protoco
     np.testing.assert_allclose(
         [s.position for s in back], [s.position for s in samples], atol=tolerance
     )
+
+
+@pytest.mark.parametrize("tracker", ["Rigid Body 1", "hand,left", "β", "x" * 33])
+def test_a_csv_capture_refuses_a_tracker_id_its_lines_cannot_carry(tmp_path, capsys, tracker):
+    """Such ids were written, then every sample of them was refused on reading as bad_id:
+    ``mlsstream record ... OUT.mlscap`` exited 0 with a capture that lost them (and a
+    non-ASCII id escaped as a UnicodeEncodeError)."""
+    from mlsstream.cli import main
+    from mlsstream.sample import Sample
+    from mlsstream.sinks import format_csv_row
+
+    samples = [Sample(i / 100, (0.1 * i, 0.2, 0.3), name)
+               for i in range(5) for name in ("ok", tracker)]
+    path = tmp_path / "ids.mlscap"
+    with pytest.raises(ConfigError, match="csv serial capture's tracker id must be 1 to 32"):
+        write_recording(path, samples, protocol="csv")
+    assert list(tmp_path.iterdir()) == []  # neither the capture nor a temporary file
+    if "," in tracker:
+        return  # the project CSV cannot hold it either: no replay of it to record
+    source = tmp_path / "in.csv"
+    source.write_text("t,x,y,z,id\n" + "".join(format_csv_row(s) + "\n" for s in samples))
+    code = main(["record", "-q", f"replay:{source}?speed=0", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "csv serial capture's tracker id" in err
+    assert "saved in" in err
+    assert not path.exists()  # the capture is kept as CSV beside it, whole
+    assert len(read_recording(tmp_path / "ids.mlscap.csv")) == len(samples)
