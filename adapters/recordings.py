@@ -833,7 +833,8 @@ def write_serial_capture(
     """Write samples as the raw serial capture a device speaking ``protocol`` would produce.
 
     Each sample becomes one chunk (its record, from :func:`adapters.emulate.serial_encoder`)
-    at ``t - t0``; gaps are left out.  ``options`` are the encoder's (``units``, ...).
+    at ``t - t0``, or at the chunk before it where that is later (a sample time that goes
+    back, as across trackers; the record holds the sample's time); gaps are left out.  ``options`` are the encoder's (``units``, ...).
     Returns the number of chunks.
 
     Raises
@@ -851,8 +852,15 @@ def write_serial_capture(
     if protocol == "csv":  # other ids were written, then refused on reading as bad_id
         for tracker in dict.fromkeys(s.tracker for s in rows if s.tracker != "0"):
             check_tracker_name(tracker, what="a csv serial capture's tracker id")
+    # arrival times never go back, while sample times may across trackers (a file grouped
+    # by tracker, trackers on clocks of their own): the write failed there ("t must be
+    # non-decreasing").  Every protocol's record carries its own time, so the chunk times
+    # only pace a replay.
     t0 = rows[0].t if rows else 0.0
-    chunks = [Chunk(s.t - t0, encode(s, i)) for i, s in enumerate(rows)]
+    chunks, arrival = [], 0.0
+    for i, s in enumerate(rows):
+        arrival = max(arrival, s.t - t0)
+        chunks.append(Chunk(arrival, encode(s, i)))
     write_capture(path, chunks, meta={"protocol": protocol, "written_by": "mlsstream",
                                       "options": _decoder_options(protocol, given)})
     return len(chunks)

@@ -162,3 +162,32 @@ def test_a_csv_capture_refuses_a_tracker_id_its_lines_cannot_carry(tmp_path, cap
     assert "saved in" in err
     assert not path.exists()  # the capture is kept as CSV beside it, whole
     assert len(read_recording(tmp_path / "ids.mlscap.csv")) == len(samples)
+
+
+def test_a_capture_of_sample_times_that_go_back_across_trackers_reads_back_whole(
+    tmp_path, capsys
+):
+    """A file grouped by tracker (or trackers on clocks of their own) failed to write: the
+    chunk times went back ("t must be finite and non-decreasing, got 0.0 after 0.02"), and
+    ``mlsstream record`` saved CSV beside OUT instead, exit 2."""
+    from mlsstream.cli import main
+    from mlsstream.sample import Sample
+
+    samples = [Sample(5.0 + i / 100, (0.125 * i, 0.25, 0.5), "a") for i in range(5)]
+    samples += [Sample(2.0 + i / 100, (0.25, 0.125 * i, 0.5), "b") for i in range(5)]
+    samples += [Sample(5.001, (1.0, 2.0, 3.0), "c")]
+    path = tmp_path / "grouped.mlscap"
+    assert write_recording(path, samples, protocol="csv") is None
+    stats = SourceStats()
+    back = read_recording(path, stats=stats)
+    assert [(s.t, s.position, s.tracker) for s in back] == [
+        (s.t, s.position, s.tracker) for s in samples]
+    assert stats.good == len(samples)
+    assert not stats.rejected
+    source = tmp_path / "grouped.csv"
+    write_recording(source, samples)
+    recorded = tmp_path / "recorded.mlscap"
+    code = main(["record", "-q", f"replay:{source}?speed=0", str(recorded)])
+    assert code == 0, capsys.readouterr().err
+    assert [(s.t, s.tracker) for s in read_recording(recorded)] == [
+        (s.t, s.tracker) for s in samples]
