@@ -83,18 +83,24 @@ def csv_header(*, with_id: bool, with_flags: bool) -> str:
 def format_csv_row(sample: Sample, *, with_id: bool = True, with_flags: bool = False) -> str:
     """One project-CSV row (no newline); gaps are written as ``nan``.
 
+    A tracker id holding a comma or a double quote is quoted as CSV quotes a field (it
+    reads back as it was with any CSV reader); one holding a newline is refused.
+
     Examples
     --------
     >>> format_csv_row(Sample(1.5, (0.25, 0.0, -1.0), "hand"), with_flags=True)
     '1.5,0.25,0.0,-1.0,hand,0'
+    >>> format_csv_row(Sample(1.5, (0.25, 0.0, -1.0), 'Rigid Body "1", left'))
+    '1.5,0.25,0.0,-1.0,"Rigid Body ""1"", left"'
     """
     fields = [format_float(sample.t), *(format_float(c) for c in sample.position)]
     if with_id:
-        if any(ch in sample.tracker for ch in ',"\n\r'):
-            raise ConfigError(
-                f"tracker id must not contain commas, quotes or newlines, got {sample.tracker!r}"
-            )
-        fields.append(sample.tracker)
+        tracker = sample.tracker
+        if "\n" in tracker or "\r" in tracker:
+            raise ConfigError(f"tracker id must not contain newlines, got {tracker!r}")
+        if "," in tracker or '"' in tracker:  # such samples were refused: lost from a csv file
+            tracker = '"' + tracker.replace('"', '""') + '"'
+        fields.append(tracker)
     if with_flags:
         fields.append(str(int(sample.flags)))
     return ",".join(fields)

@@ -343,6 +343,49 @@ def test_record_saves_the_capture_as_csv_beside_an_out_it_cannot_write(tmp_path,
         "jittered.csv", "take.c3d.1.csv", "take.c3d.csv"]  # no OUT, no temporary file
 
 
+@pytest.mark.parametrize("out_name", ["ids.csv", "ids.c3d"])
+def test_record_keeps_tracker_ids_with_commas_and_quotes(tmp_path, capsys, out_name):
+    """A CSV id such as "Rigid Body, 1" (quoted) was refused by the project CSV writer: a
+    .csv OUT lost its samples ("failed ConfigError 2", exit 0), and the CSV a .c3d OUT that
+    could not be written is saved to failed too: the whole capture lost, one line naming
+    neither OUT nor the loss.  Such ids are now quoted as CSV quotes a field."""
+    if out_name.endswith(".c3d"):
+        pytest.importorskip("ezc3d")
+    from mlsstream.sample import Sample
+
+    names = ('Rigid Body, 1', 'say "hi"', "plain")
+    times = (0.0, 0.01, 0.025)  # off any frame grid: a .c3d OUT is saved as CSV beside it
+    samples = [Sample(t, (t, 0.5, 1.0), name) for t in times for name in names]
+    recording = tmp_path / "in.csv"
+    recording.write_text("t,x,y,z,id\n" + "".join(
+        f'{s.t!r},{s.x!r},{s.y!r},{s.z!r},"{s.tracker.replace(chr(34), 2 * chr(34))}"\n'
+        for s in samples))
+    assert [s.tracker for s in read_recording(recording)] == [s.tracker for s in samples]
+    out = tmp_path / out_name
+    code = main(["record", "-q", f"replay:{recording}?speed=max", str(out)])
+    err = capsys.readouterr().err
+    kept = out if out_name.endswith(".csv") else tmp_path / f"{out_name}.csv"
+    assert code == (0 if kept == out else 2), err
+    assert [(s.t, s.position, s.tracker) for s in read_recording(kept)] == [
+        (s.t, s.position, s.tracker) for s in samples]
+
+
+def test_record_says_so_when_the_csv_beside_out_cannot_hold_the_capture(tmp_path, capsys):
+    """A tracker id with a newline cannot be a CSV row: the ConfigError of the CSV beside
+    OUT escaped alone, naming neither OUT nor the samples lost."""
+    pytest.importorskip("ezc3d")
+    recording = tmp_path / "in.csv"
+    recording.write_text('t,x,y,z,id\n0.0,0,0,1,"two\nlines"\n0.01,0,0,1,"two\nlines"\n'
+                         '0.025,0,0,1,"two\nlines"\n')
+    out = tmp_path / "nl.c3d"
+    assert main(["record", "-q", f"replay:{recording}?speed=max", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [(f"mlsstream record: failed: {out} not written: C3D frames are uniform: "
+                   "t=0.01 is not on the 80.0 Hz grid; saving the 3 captured samples failed "
+                   "too: tracker id must not contain newlines, got 'two\\nlines'")]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv"]
+
+
 def test_record_of_a_live_device_with_two_trackers_to_tum_keeps_the_capture(tmp_path, capsys):
     """A serial device (a real pty) does not declare its trackers, so a second one is seen
     only at the end: every captured sample is in OUT.csv, with its tracker id."""

@@ -49,9 +49,16 @@ def test_format_json_writes_infinite_coordinates_as_null_too():
     assert (record["x"], record["y"], record["z"]) == (None, 0.5, None)
 
 
-def test_format_csv_row_refuses_ids_that_break_the_format():
-    with pytest.raises(ConfigError, match="tracker id"):
-        format_csv_row(Sample(0.0, (0.0, 0.0, 0.0), "a,b"))
+def test_format_csv_row_quotes_ids_with_commas_and_refuses_newlines():
+    """Ids with a comma or a quote were refused: their samples lost from a csv file."""
+    import csv
+
+    for tracker in ("a,b", 'say "hi"', '"', "a, b, c"):
+        row = format_csv_row(Sample(0.0, (0.0, 0.0, 0.0), tracker), with_flags=True)
+        assert next(csv.reader([row])) == ["0.0", "0.0", "0.0", "0.0", tracker, "0"]
+    for tracker in ("a\nb", "a\rb"):
+        with pytest.raises(ConfigError, match="tracker id must not contain newlines"):
+            format_csv_row(Sample(0.0, (0.0, 0.0, 0.0), tracker))
 
 
 def test_csv_file_sink_is_atomic_and_complete(tmp_path, rng):

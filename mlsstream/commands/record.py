@@ -160,7 +160,7 @@ def keep_capture(out: str, kept: Sequence[Sample], err: Exception) -> Exception:
     reason = f"{out} not written: {err}"
     try:
         saved = save_csv_beside(Path(out), kept)
-    except OSError as save_err:
+    except (OSError, ValueError) as save_err:  # a ConfigError (a tracker id) said nothing of out
         return RuntimeError(f"{reason}; saving the {len(kept)} captured samples failed too: "
                             f"{save_err}")
     text = f"{reason}; the {len(kept)} captured samples are saved in {saved}"
