@@ -9,7 +9,8 @@ Contract
   sample (an occluded marker): it is carried through, never smoothed, never a
   neighbour, and counted.
 * Anything else that is not a finite number (text, ``inf``, a NaN in only
-  some coordinates, a NaN or empty ``t``), and a row that is not UTF-8 text,
+  some coordinates, a NaN or empty ``t``), a row that is not UTF-8 text, and
+  a row with more or fewer fields than the header (an id's unquoted comma),
   is bad input: :class:`InputError` naming the file, the line and the problem.
 """
 
@@ -195,9 +196,12 @@ def read_path_csv(path: str | os.PathLike[str]) -> PathTable:
                 )
             col = {name: header.index(name) for name in (*_COORDS, "t", "id") if name in header}
             continue
-        if len(fields) < len(header):
+        if len(fields) != len(header):  # more: an id's unquoted comma merged two trackers
+            comma = " (quote a field that holds a comma)" if len(fields) > len(header) else ""
             raise InputError(
-                f"expected {len(header)} fields, got {len(fields)}", source=source, line=line
+                f"expected {len(header)} fields, got {len(fields)}{comma}",
+                source=source,
+                line=line,
             )
         raw = [fields[col[c]].strip() for c in _COORDS]
         if all(v == "" for v in raw):

@@ -105,6 +105,10 @@ BAD = [
     ("t,x,y,z\n0,1,2,3\nnan,1,2,3\n", "'t' must be a finite number", 3),
     ("x,y,z\n1,2,3\n", "too few points", None),
     ("x,y,z\n1,2\n", "expected 3 fields", 2),
+    # an unquoted comma in an id: read as id 'left', 'left,hand' and 'left,foot' were one
+    # tracker (half the rows rejected as non-increasing time), exit 0
+    ("t,x,y,z,id\n0,1,2,3,left,hand\n0,5,2,3,left,foot\n",
+     "expected 5 fields, got 6 (quote a field that holds a comma)", 2),
 ]
 
 
