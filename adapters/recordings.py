@@ -823,6 +823,11 @@ def _add_int_parameter(c3d: object, group: str, name: str, values: list[int]) ->
     storage["parameters"].add_parameter(group, param)
 
 
+#: Decimals of the csv lines of a capture written from samples (``precision``): metres and
+#: seconds to 1e-9, as the project's other round trips.
+CAPTURE_CSV_PRECISION = 9
+
+
 def write_serial_capture(
     path: str | os.PathLike[str],
     samples: Iterable[Sample],
@@ -834,7 +839,8 @@ def write_serial_capture(
 
     Each sample becomes one chunk (its record, from :func:`adapters.emulate.serial_encoder`)
     at ``t - t0``, or at the chunk before it where that is later (a sample time that goes
-    back, as across trackers; the record holds the sample's time); gaps are left out.  ``options`` are the encoder's (``units``, ...).
+    back, as across trackers; the record holds the sample's time); gaps are left out.  ``options`` are the encoder's (``units``, ...);
+    csv lines carry :data:`CAPTURE_CSV_PRECISION` decimals unless ``precision`` is given.
     Returns the number of chunks.
 
     Raises
@@ -847,6 +853,8 @@ def write_serial_capture(
     from adapters.serialcapture import Chunk, write_capture
 
     given = {k: str(v) for k, v in options.items()}
+    if protocol == "csv":  # to 1 nm and 1 ns: the emulator's device-like 6 decimals lost digits
+        given.setdefault("precision", str(CAPTURE_CSV_PRECISION))
     encode = serial_encoder(protocol, given)
     rows = [s for s in samples if not s.flags & Flag.MISSING]
     if protocol == "csv":  # other ids were written, then refused on reading as bad_id

@@ -11,7 +11,7 @@ pytest.importorskip("serial")
 
 from adapters.recordings import read_recording, write_recording
 from mlsstream.errors import ConfigError
-from mlsstream.sample import Flag
+from mlsstream.sample import Flag, Sample
 from mlsstream.sources import SourceStats, open_source
 from tests.canfixtures import MICROMETRE_FD_DBC, MICROMETRE_FD_MAP, write_mapping_files
 
@@ -134,6 +134,21 @@ def test_a_written_serial_capture_reads_back_as_it_was_written(tmp_path, protoco
     np.testing.assert_allclose(
         [s.position for s in back], [s.position for s in samples], atol=tolerance
     )
+
+
+def test_a_csv_capture_keeps_positions_and_times_to_a_nanometre_and_a_nanosecond(tmp_path):
+    """The csv lines of a capture carried the emulator's 6 decimals: 0.0010001 s came back as
+    0.001 s and positions were rounded to 1 um, although a capture reads back as written."""
+    samples = [Sample(0.0010001 * i, (0.1234567891, -0.5 + 3e-9 * i, 1.0)) for i in range(50)]
+    path = tmp_path / "fine.mlscap"
+    write_recording(path, samples, protocol="csv")
+    back = read_recording(path)
+    np.testing.assert_allclose([s.t for s in back], [s.t for s in samples], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        [s.position for s in back], [s.position for s in samples], rtol=0, atol=1e-9
+    )
+    write_recording(path, samples, protocol="csv", precision=3)  # a given precision is kept
+    assert read_recording(path)[1].t == 0.001
 
 
 @pytest.mark.parametrize("tracker", ["Rigid Body 1", "hand,left", "β", "x" * 33])
