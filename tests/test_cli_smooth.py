@@ -364,3 +364,22 @@ def test_geometric_smoothing_names_the_tracker_that_cannot_be_smoothed(tmp_path,
                            "--corners", "4")
     assert code == 2
     assert "corner index must be within 0..3, got 4" in err
+
+
+def test_an_error_about_a_config_setting_names_the_config_file_not_a_flag(tmp_path, capsys):
+    """mode = "offline" in --config: the errors said "--mode ...", a flag never given."""
+    config = tmp_path / "off.toml"
+    config.write_text('[smoother]\nmode = "offline"\n')
+    src = circle_csv(tmp_path / "in.csv", with_t=False)
+    code, _, err = run_cli(capsys, "smooth", src, "-o", str(tmp_path / "o.csv"),
+                           "--config", str(config))  # fmt: skip
+    assert code == 2
+    assert err.strip().endswith(
+        f"mode in --config {config} needs a t column (timed smoothing); this file has none"
+    )
+    code, _, err = run_cli(capsys, "run", f"replay:{src}", "--config", str(config))
+    assert code == 2
+    assert err.strip().endswith(
+        f"mode in --config {config} must be causal or fixed-lag for a live run (offline: use "
+        "smooth)"
+    )

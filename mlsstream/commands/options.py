@@ -109,6 +109,15 @@ def add_smoother_arguments(
     group.add_argument("--config", metavar="FILE", help="TOML file with a [smoother] table")
 
 
+def named(args: argparse.Namespace, name: str) -> str:
+    """How the user gave smoother setting ``name``: its flag (``--time-scale``), or, when
+    the flag was not given, the key of the ``--config`` file (``time_scale in --config
+    F``), so that an error names what the user wrote."""
+    if getattr(args, name, None) is None and getattr(args, "config", None) is not None:
+        return f"{name} in --config {args.config}"
+    return "--" + name.replace("_", "-")
+
+
 def smoother_params(args: argparse.Namespace, *, skip: tuple[str, ...] = ()) -> dict[str, Any]:
     """Smoother keywords: the ``[smoother]`` table of ``--config``, then the flags."""
     params: dict[str, Any] = {}

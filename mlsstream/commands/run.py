@@ -10,6 +10,7 @@ from typing import Any
 
 from mlsstream.commands.options import (
     add_smoother_arguments,
+    named,
     positive_int,
     positive_seconds,
     smoother_params,
@@ -62,7 +63,10 @@ def build_smoother(args: argparse.Namespace) -> Any:
         return PassThroughSmoother()
     params = smoother_params(args)
     if params.get("mode") == "offline":
-        raise ConfigError("--mode must be causal or fixed-lag for a live run (offline: use smooth)")
+        raise ConfigError(
+            f"{named(args, 'mode')} must be causal or fixed-lag for a live run "
+            "(offline: use smooth)"
+        )
     try:
         from mlsstream.smoother import StreamingSmoother
     except ModuleNotFoundError as err:

@@ -17,7 +17,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mlsstream.atomic import check_target
-from mlsstream.commands.options import add_smoother_arguments, positive_int, smoother_params
+from mlsstream.commands.options import (
+    add_smoother_arguments,
+    named,
+    positive_int,
+    smoother_params,
+)
 from mlsstream.config import MODES, SmootherConfig
 from mlsstream.csvio import PathTable, read_path_csv, write_path_csv
 from mlsstream.errors import ConfigError, InputError
@@ -53,7 +58,7 @@ def _run_geometric(args: argparse.Namespace, table: PathTable, params: dict) -> 
     if args.workers is not None:
         params["workers"] = args.workers  # named with the timed-only flags below
     if params:
-        names = ", ".join("--" + k.replace("_", "-") for k in params)
+        names = ", ".join(named(args, k) for k in params)
         why = "--geometric smooths without it" if table.times is not None else "this file has none"
         verb = "needs" if len(params) == 1 else "need"
         raise ConfigError(f"{names} {verb} a t column (timed smoothing); {why}")
