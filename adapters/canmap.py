@@ -179,8 +179,8 @@ def load_dbc(path: str | Path) -> Database:
     try:
         db.add_dbc_string(text)
         return db
-    except ValueError as err:
-        if "unused" not in str(err):
+    except Exception as err:  # textparser.ParseError (not a ValueError) for a syntax error
+        if not (isinstance(err, ValueError) and "unused" in str(err)):
             raise InputError(f"cannot parse DBC: {err}", source=str(path)) from err
     cleaned, dropped = _drop_orphan_value_lines(text)
     log.warning("%s: ignored %d VAL_/SIG_VALTYPE_ lines naming undefined signals", path, dropped)

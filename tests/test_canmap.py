@@ -881,3 +881,15 @@ BO_ 1281 GPS_ALT: 8 Vector__XXX
     )
     with pytest.raises(ConfigError, match="needs origin"):
         encode_sample(no_origin, Sample(0.0, (0.0, 0.0, 0.0)))
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["", "not a DBC at all\n", TRACKER_DBC.replace(" SG_ X : 0|32@1- (1,0)", " SG_ X : 0|")],
+    ids=["empty", "not-dbc", "signal-cut-short"],
+)
+def test_a_dbc_that_does_not_parse_is_an_input_error_naming_the_file(tmp_path, text):
+    dbc = tmp_path / "broken.dbc"
+    dbc.write_text(text, encoding="ascii")
+    with pytest.raises(InputError, match=r"broken\.dbc: cannot parse DBC"):
+        load_dbc(dbc)
