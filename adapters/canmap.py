@@ -154,8 +154,21 @@ def _drop_orphan_value_lines(text: str) -> tuple[str, int]:
     return "".join(kept), dropped
 
 
+def _dbc_text(raw: bytes) -> str:
+    """A DBC file's text: UTF-8 when it is valid UTF-8, else cp1252 (what Vector's tools
+    write), a byte that cp1252 leaves undefined (as in a GBK comment) replaced."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("cp1252", errors="replace")
+
+
 def load_dbc(path: str | Path) -> Database:
     """Load a DBC (or any cantools format) leniently, without editing the file.
+
+    A ``.dbc`` file is read as UTF-8 when it is valid UTF-8, else as cp1252, so that a
+    ``µs`` unit reads as ``µs`` in either encoding and a comment in another encoding never
+    stops the load.
 
     cantools 45 refuses DBC files whose ``VAL_`` or ``SIG_VALTYPE_`` lines name a signal that
     is not defined (cantools/cantools#661), even with ``strict=False``; such lines are dropped
@@ -174,7 +187,7 @@ def load_dbc(path: str | Path) -> Database:
             return cantools.database.load_file(str(path), strict=False)
         except Exception as err:  # cantools raises many types for unparsable files
             raise InputError(f"cannot load CAN database: {err}", source=str(path)) from err
-    text = path.read_bytes().decode("cp1252")
+    text = _dbc_text(path.read_bytes())
     db = Database(strict=False)
     try:
         db.add_dbc_string(text)

@@ -893,3 +893,26 @@ def test_a_dbc_that_does_not_parse_is_an_input_error_naming_the_file(tmp_path, t
     dbc.write_text(text, encoding="ascii")
     with pytest.raises(InputError, match=r"broken\.dbc: cannot parse DBC"):
         load_dbc(dbc)
+
+
+@pytest.mark.parametrize("encoding", ["utf-8", "cp1252"])
+def test_a_dbc_in_utf8_or_cp1252_loads_and_keeps_its_micro_unit(tmp_path, encoding):
+    """A UTF-8 DBC with a CJK comment stopped the load with UnicodeDecodeError (a byte
+    cp1252 leaves undefined), and its "µs" unit was read as "Âµs", not a time unit."""
+    text = TRACKER_DBC.replace('"us" HOST', '"µs" HOST')
+    if encoding == "utf-8":
+        text += 'CM_ SG_ 785 PosZ "高度 位置";\n'
+    dbc, toml = write_mapping_files(tmp_path, "", MAPS["fd"].replace(", scale = 1e-6", ""))
+    dbc.write_bytes(text.encode(encoding))
+    db = load_dbc(dbc)
+    assert db.get_message_by_name("TRK_POS_FD").get_signal_by_name("TimeUs").unit == "µs"
+    mapping = load_mapping(toml, dbc)
+    assert mapping.parts[0].timestamp_scale == 1e-6
+    frame = encode_sample(mapping, Sample(12.5, (0.1, 0.2, 0.3)))[0]
+    assert SampleAssembler(mapping).feed(frame).t == pytest.approx(12.5)
+
+
+def test_a_dbc_comment_in_neither_utf8_nor_cp1252_does_not_stop_the_load(tmp_path):
+    dbc = tmp_path / "gbk.dbc"
+    dbc.write_bytes((TRACKER_DBC + 'CM_ SG_ 785 PosZ "實際高度";\n').encode("gbk"))
+    assert load_dbc(dbc).get_message_by_name("TRK_POS_Z").frame_id == 785
