@@ -641,6 +641,8 @@ def load_mapping(map_path: str | Path, dbc_path: str | Path | None = None) -> Ca
         raise InputError("mapping file not found", source=str(map_path))
     try:
         doc = tomllib.loads(map_path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:  # TOML is UTF-8 by definition
+        raise InputError(f"not UTF-8 text, as TOML must be: {err}", source=str(map_path)) from err
     except tomllib.TOMLDecodeError as err:
         raise InputError(f"invalid TOML: {err}", source=str(map_path)) from err
     can_table = doc.get("can") if isinstance(doc.get("can"), dict) else {}

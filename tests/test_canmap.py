@@ -916,3 +916,10 @@ def test_a_dbc_comment_in_neither_utf8_nor_cp1252_does_not_stop_the_load(tmp_pat
     dbc = tmp_path / "gbk.dbc"
     dbc.write_bytes((TRACKER_DBC + 'CM_ SG_ 785 PosZ "實際高度";\n').encode("gbk"))
     assert load_dbc(dbc).get_message_by_name("TRK_POS_Z").frame_id == 785
+
+
+def test_a_mapping_file_that_is_not_utf8_is_an_input_error_naming_it(tmp_path):
+    dbc, toml = write_tracker_files(tmp_path, "split")
+    toml.write_bytes(b"# caf\xe9 (latin-1)\n" + toml.read_bytes())
+    with pytest.raises(InputError, match=r"split\.toml: not UTF-8 text"):
+        load_mapping(toml, dbc)
