@@ -63,7 +63,11 @@ Assembly
 --------
 Each mapped (message, multiplexer value) is a *part*.  A sample is emitted once every part has
 arrived: matched by counter value when every part carries a counter, otherwise within
-``window`` seconds of the first part.  A sample that never completes is counted ``incomplete``.
+``window`` seconds of the first part.  Matched by counter, the frames of several samples may
+interleave (the next sample's XY frame before this one's Z frame, as CAN arbitration sends
+them), up to :data:`MAX_OPEN` samples at once; a sample still missing a part when a newer
+sample's frame of that part's id arrives has lost it (a node sends one id in order).  A
+sample that never completes is counted ``incomplete``.
 Its time is the device ``timestamp`` signal when mapped, else the timestamp of its first frame.
 A complete sample is then rejected as ``out_of_range`` (a coordinate beyond ``max_abs_m``
 metres, as in the serial adapters, or a latitude/longitude beyond +-90/+-180 degrees),
@@ -117,6 +121,10 @@ GEODETIC_AXES = ("lat", "lon", "alt")
 
 #: Default largest plausible coordinate in metres (the ``max_abs_m`` of the serial adapters).
 MAX_ABS_M = 1e5
+
+#: Most samples of a counted mapping assembled at once, their frames interleaved (fewer
+#: with a counter of fewer than 16 values: half of them); beyond it the oldest is incomplete.
+MAX_OPEN = 8
 
 #: Raw layout names accepted by :func:`raw_mapping`, with their default frame ids.
 RAW_LAYOUTS = {"int16mm": 0x310, "float32": 0x313}
@@ -733,8 +741,10 @@ class SampleCounts:
     emitted : int
         Samples returned.
     incomplete : int
-        Samples abandoned because a part never arrived (counter changed, window expired,
-        a part repeated before completion, or the stream ended).
+        Samples abandoned because a part never arrived (a newer sample's frame of that
+        part's id arrived, a newer sample completed, more than :data:`MAX_OPEN` samples
+        waited, the window expired, a part repeated before completion without a counter,
+        or the stream ended).
     non_increasing_time : int
         Complete samples dropped because their time did not increase.
     non_finite : int
@@ -821,7 +831,18 @@ class SampleAssembler:
             self._by_id.setdefault(key, (msg, []))[1].append((i, part))
         self._counted = mapping.counted
         self._n_parts = len(mapping.parts)
-        self._pending: _Pending | None = None
+        # samples being assembled, oldest first, by counter value (None: window pairing)
+        self._open: dict[int | None, _Pending] = {}
+        #: per part, the parts carried by the same frame id (itself included)
+        self._same_id = [
+            {j for j, q in enumerate(mapping.parts) if (q.frame_id, q.extended) == key}
+            for key in ((p.frame_id, p.extended) for p in mapping.parts)
+        ]
+        self._max_open = (
+            max(1, min(MAX_OPEN, min(p.counter_modulo for p in mapping.parts) // 2))
+            if self._counted
+            else 1
+        )
         self._last_counter: int | None = None
         self._uncounted = 0  # samples without a counter value since the last one with
         # a device clock may restart (the device rebooted): re-based as the serial adapters'
@@ -925,19 +946,11 @@ class SampleAssembler:
         if counter is not None and counter == self._last_counter:
             self.frames.reject("counter_repeat")
             return None
-        pend = self._pending
-        if pend is not None:
-            if self._counted:
-                if counter != pend.counter:
-                    self._abandon()
-                elif index in pend.parts:
-                    self.frames.reject("counter_repeat")
-                    return None
-            elif t - pend.t > self.mapping.window or index in pend.parts:
-                self._abandon()
-        if self._pending is None:
-            self._pending = _Pending(t=t, counter=counter)
-        pend = self._pending
+        key = counter if self._counted else None
+        pend = self._join(index, key, t)
+        if pend is None:
+            self.frames.reject("counter_repeat")
+            return None
         self.frames.accept()
         pend.parts.add(index)
         pend.values.update(coords)
@@ -947,8 +960,47 @@ class SampleAssembler:
             pend.device_t = self._unwrapped(part, float(values[part.timestamp]), t)
         if len(pend.parts) < self._n_parts:
             return None
-        self._pending = None
+        # a sample opened before this one or older cannot complete after it (per-id order;
+        # opened before but not older: the device's counter restarted)
+        before = list(self._open).index(key)
+        for i, other in enumerate(list(self._open)):
+            if other != key and (i < before or self._older(other, key, part)):
+                self._abandon(other)
+        del self._open[key]
         return self._emit(pend)
+
+    @staticmethod
+    def _older(counter: int | None, than: int | None, part: Part) -> bool:
+        """Whether ``counter`` is up to half the counter's range before ``than``."""
+        if counter is None or than is None:
+            return False
+        return 0 < (than - counter) % part.counter_modulo < part.counter_modulo / 2
+
+    def _join(self, index: int, key: int | None, t: float) -> _Pending | None:
+        """The sample being assembled that part ``index`` joins (opened when new), or None
+        when that sample has the part already.  ``key`` is the counter value (counted
+        mappings) or None (pairing in ``window``)."""
+        opened = self._open
+        if key is None:
+            pend = opened.get(None)
+            if pend is not None and (t - pend.t > self.mapping.window or index in pend.parts):
+                self._abandon(None)
+            return opened.setdefault(None, _Pending(t=t, counter=None))
+        pend = opened.get(key)
+        if pend is not None and index in pend.parts:
+            return None
+        # One node sends the frames of one id in order: an older sample still missing a
+        # part of this frame's id when a newer sample's frame of that id arrives has lost it.
+        same_id, part = self._same_id[index], self.mapping.parts[index]
+        for other in [
+            k for k, p in opened.items() if self._older(k, key, part) and not same_id <= p.parts
+        ]:
+            self._abandon(other)
+        if pend is None:
+            if len(opened) >= self._max_open:
+                self._abandon(next(iter(opened)))  # the oldest
+            pend = opened[key] = _Pending(t=t, counter=key)
+        return pend
 
     def _unwrapped(self, part: Part, value: float, t_frame: float) -> float:
         """The device time in seconds, with the wraps of its counter added: as many periods
@@ -1011,16 +1063,15 @@ class SampleAssembler:
         self._last_counter = pend.counter
         self._uncounted = 0
 
-    def _abandon(self) -> None:
-        pend, self._pending = self._pending, None
+    def _abandon(self, key: int | None) -> None:
+        pend = self._open.pop(key)
         self.samples.reject("incomplete")
-        if pend is not None:
-            self._sequence(pend)
+        self._sequence(pend)
 
     def flush(self) -> None:
-        """End of stream: count a pending partial sample as incomplete."""
-        if self._pending is not None:
-            self._abandon()
+        """End of stream: count every sample still being assembled as incomplete."""
+        for key in list(self._open):
+            self._abandon(key)
 
     def feed_all(self, frames: Iterable[can.Message]) -> list[Sample]:
         """Feed many frames and flush; return the samples (convenience for tests and logs)."""

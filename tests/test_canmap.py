@@ -923,3 +923,50 @@ def test_a_mapping_file_that_is_not_utf8_is_an_input_error_naming_it(tmp_path):
     toml.write_bytes(b"# caf\xe9 (latin-1)\n" + toml.read_bytes())
     with pytest.raises(InputError, match=r"split\.toml: not UTF-8 text"):
         load_mapping(toml, dbc)
+
+
+def test_counted_parts_of_interleaved_samples_are_paired_by_counter(tmp_path, rng):
+    """A sample's frames need not all arrive before the next sample's: CAN arbitration sends
+    the XY frame (id 788) of sample i+1 before the Z frame (789) of sample i when both wait.
+    Matched by counter value, every sample whose frames arrived is emitted (1 in 5 were, the
+    rest counted incomplete and counter_repeat); one with a frame lost is incomplete, one
+    with both lost is lost.  Reference: count the frames that arrived per sample."""
+    dbc, toml = write_tracker_files(tmp_path, "counted")
+    mapping = load_mapping(toml, dbc)
+    points = helix(300)
+    parts = [frames_for(mapping, [p], first_counter=i) for i, p in enumerate(points)]
+    arrived = [[rng.random() > 0.1 for _ in range(2)] for _ in points]
+    arrived[-1] = [True, True]  # a loss at the very end is not detectable as lost
+    order = []  # XY0, XY1, Z0, XY2, Z1, ...: each Z one sample late
+    for i in range(len(points)):
+        order.append((i, 0))
+        if i:
+            order.append((i - 1, 1))
+    order.append((len(points) - 1, 1))
+    frames = [parts[i][k] for i, k in order if arrived[i][k]]
+    asm = SampleAssembler(mapping)
+    samples = asm.feed_all(frames)
+    complete = [i for i, a in enumerate(arrived) if all(a)]
+    assert [s.t for s in samples] == pytest.approx([points[i][0] for i in complete])
+    for s, i in zip(samples, complete, strict=True):
+        assert s.position == pytest.approx(points[i][1], abs=1e-3)
+    assert asm.samples.incomplete == sum(sum(a) == 1 for a in arrived)
+    assert asm.samples.lost == sum(not any(a) for a in arrived)
+    assert asm.frames.rejected == {}
+    assert asm.stats.received == len(points) - asm.samples.lost
+
+
+def test_samples_of_a_counted_mapping_missing_a_part_forever_stay_bounded(tmp_path):
+    """A part that never arrives leaves at most MAX_OPEN samples waiting; all count."""
+    from adapters.canmap import MAX_OPEN
+
+    dbc, toml = write_tracker_files(tmp_path, "counted")
+    mapping = load_mapping(toml, dbc)
+    xy_only = [f for i, f in enumerate(frames_for(mapping, helix(100))) if i % 2 == 0]
+    asm = SampleAssembler(mapping)
+    for frame in xy_only:
+        assert asm.feed(frame) is None
+        assert len(asm._open) <= MAX_OPEN
+    asm.flush()
+    assert asm.samples.incomplete == 100
+    assert (asm.samples.counter_gaps, asm.samples.lost) == (0, 0)
