@@ -590,6 +590,8 @@ def open_url(spec: str, **inject: Any) -> CanSource:
     if time_source not in ("auto", "frame", "host"):
         raise ConfigError(f"time must be 'auto', 'frame' or 'host', got {time_source!r}")
     idle_timeout = _float(options, "idle_timeout")
+    filters = _flag(options, "filters", True)  # checked for logs too, where they do nothing
+    reconnect = _flag(options, "reconnect", True)
     common = {
         "time_source": "frame" if time_source == "auto" else time_source,
         "idle_timeout": idle_timeout,
@@ -616,8 +618,6 @@ def open_url(spec: str, **inject: Any) -> CanSource:
     interface, channel, kwargs = _bus_target(target, options)
     if time_source == "auto":
         common["time_source"] = "host" if interface in SOFTWARE_STAMPED else "frame"
-    filters = _flag(options, "filters", True)
-    reconnect = _flag(options, "reconnect", True)
     return CanSource(
         mapping,
         open_bus=lambda: open_bus(interface, channel, mapping, filters=filters, **kwargs),

@@ -250,6 +250,9 @@ def test_registry_opens_can_urls(vchannel):
         ("nosuchiface/0?raw=int16mm", "CAN interface 'nosuchiface'"),
         ("log:x.log?raw=int16mm&bitrate=5", "unknown CAN option 'bitrate'"),
         ("log:x.log?raw=int16mm&speed=-1", "speed must be >= 0"),
+        # a log has no bus to filter or reopen, so these were never read, and a typo passed
+        ("log:x.log?raw=int16mm&filters=7", "filters must be 0 or 1"),
+        ("log:x.log?raw=int16mm&reconnect=maybe", "reconnect must be 0 or 1"),
         ("virtual/x?raw=int16mm&raw=float32", "must not repeat"),
         # a virtual bus ignores these, so a typo in them was taken silently
         ("virtual/x?raw=int16mm&bitrate=abc", "bitrate must be a whole number of bit/s"),
