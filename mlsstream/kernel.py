@@ -2624,7 +2624,8 @@ def _feed(track, flat, settings, t, x, y, z, flags, row, out, nout):
             return _drain_track(track, pend, flat, settings, t, out, nout)
         track[_T_LAST] = t  # its time is taken, as for a bridged one (smoother._reference_update)
         track[_T_UNREACHED] += 1
-        return nout
+        # still a sample lag after the pending ones (as smoother._reference_update)
+        return _drain_track(track, pend, flat, settings, t, out, nout)
     flags &= ~_F_MISSING  # a position is a measurement, whatever its flags say
     if t - track[_T_LAST_REAL] > max_gap and track[_T_SIZE] > 0:
         nout = _drain_track(track, pend, flat, settings, np.inf, out, nout)

@@ -501,6 +501,9 @@ class StreamingSmoother:
                 return out
             tr.last_t = t  # its time is taken, as for a bridged one (and as smooth_timed counts)
             st.rejected["missing"] += 1
+            # It is still a sample lag after the pending ones: a tracker that lost tracking
+            # (no-fix samples for minutes) must not hold its last outputs until it is back.
+            self._drain(tr, t, out)
             return out
         if sample.flags & Flag.MISSING:  # a position is a measurement, whatever its flags say
             sample = replace(sample, flags=sample.flags & ~Flag.MISSING)

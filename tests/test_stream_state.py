@@ -223,6 +223,32 @@ def test_rows_behind_an_unbridged_dropout_are_rejected_in_every_mode(mode, engin
     assert c["emitted"] - c["interpolated"] + c["missing"] + c["rejected"] == 5
 
 
+@pytest.mark.parametrize("lag", [0.05, 0.5])
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_no_fix_samples_beyond_max_gap_release_the_lagged_outputs(lag, engine):
+    """A tracker that loses tracking and sends no-fix (NaN) samples for a minute: they are
+    samples ``lag`` after the held-back ones, and release them as they arrive, as the
+    outputs a flush gives.  Those beyond ``max_gap`` released nothing, so the last lag's
+    outputs (0.25 s of measurements with a 0.5 s lag) waited until tracking came back, or
+    the end of the run."""
+    t = np.concatenate([np.arange(200) / 100.0, 2.0 + np.arange(6000) / 100.0])
+    p = np.column_stack([np.sin(t), np.cos(t), 0.1 * t])
+    p[200:] = np.nan
+    sm = StreamingSmoother(mode="fixed-lag", lag=lag, engine=engine)
+    live = []
+    for i in range(t.size):
+        for out in sm.update(Sample(t[i], tuple(p[i]))):
+            assert t[i] - out.t <= lag + 0.01 + 1e-9  # on time, to one interval
+            live.append(out)
+    assert sm.pending == 0
+    assert sm.flush() == []
+    batch = StreamingSmoother(mode="fixed-lag", lag=lag, engine=engine)
+    ends = [batch.update_block(t, p), batch.flush_block()]
+    assert [(s.t, s.position, s.flags) for s in live] == [
+        (s.t, s.position, s.flags) for block in ends for s in block.samples()
+    ]
+
+
 @pytest.mark.parametrize("engine", ["compiled", "reference"])
 def test_a_finite_position_flagged_missing_is_smoothed_as_a_measurement(engine):
     """A file written by mlsstream smooth flags its bridged rows MISSING|INTERPOLATED, with
