@@ -36,6 +36,26 @@ def _new_file_mode(target: Path) -> int:
         return 0o666 & ~umask
 
 
+def _names_a_descriptor(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path``, through its symlinks, names an open file descriptor.
+
+    ``/dev/stdout``, ``/dev/fd/N`` and ``/proc/self/fd/N`` lead into ``/proc``;
+    the descriptor's own link then names whatever it has open, a regular file
+    when the shell redirected it to one, so that the file test passes and the
+    rename replaces the link (``/dev/stdout`` itself, as root).
+    """
+    current = os.path.abspath(path)
+    for _ in range(40):  # the kernel's limit on nested symlinks
+        parent = os.path.realpath(os.path.dirname(current))
+        if parent == "/proc" or parent.startswith("/proc/"):
+            return True
+        leaf = os.path.join(parent, os.path.basename(current))
+        if not os.path.islink(leaf):
+            return False
+        current = os.path.abspath(os.path.join(parent, os.readlink(leaf)))
+    return False
+
+
 def check_target(path: str | os.PathLike[str], name: str) -> None:
     """Refuse an output path that cannot be written, before any work is done.
 
@@ -51,11 +71,17 @@ def check_target(path: str | os.PathLike[str], name: str) -> None:
     ConfigError
         ``path`` is a folder, or something else that is not a regular file (a
         device such as ``/dev/null``, a pipe, a socket: the rename would replace
-        it with a file), or its folder does not exist.
+        it with a file), or a file descriptor such as ``/dev/stdout`` (whatever it
+        has open), or its folder does not exist.
     """
     target = Path(path)
     if target.is_dir():
         raise ConfigError(f"{name} {str(path)!r} is a folder, not a file")
+    if _names_a_descriptor(path):
+        raise ConfigError(
+            f"{name} {str(path)!r} is a file descriptor (such as /dev/stdout), not a file, "
+            "which the output, written to a temporary file and renamed, would replace"
+        )
     if target.exists() and not target.is_file():
         raise ConfigError(
             f"{name} {str(path)!r} is not a regular file (a device, pipe or socket), which "

@@ -104,3 +104,23 @@ def test_check_target_refuses_a_path_that_is_not_a_regular_file(tmp_path):
     check_target(tmp_path / "old.csv", "-o")
     assert fifo.exists()
     assert not fifo.is_file()
+
+
+def test_check_target_refuses_a_descriptor_that_has_a_regular_file_open(tmp_path):
+    # `mlsstream smooth IN.csv -o /dev/stdout > out.csv` passed: /dev/stdout leads through
+    # /proc/self/fd/1 to out.csv, a regular file, and the rename at the end replaced the
+    # /dev/stdout symlink itself with the output (as root). A link of our own to a
+    # descriptor open on a regular file stands in for /dev/stdout.
+    redirected = tmp_path / "redirected.csv"
+    with open(redirected, "w") as f:
+        link = tmp_path / "stdout"
+        link.symlink_to(f"/proc/self/fd/{f.fileno()}")
+        assert link.is_file()  # what let it through
+        for path in (link, f"/dev/fd/{f.fileno()}", f"/proc/self/fd/{f.fileno()}"):
+            with pytest.raises(ConfigError, match=r"is a file descriptor \(such as /dev/stdout\)"):
+                check_target(path, "-o")
+    assert link.is_symlink()
+    real = tmp_path / "real.csv"
+    real.write_text("x")
+    (tmp_path / "alias.csv").symlink_to(real)
+    check_target(tmp_path / "alias.csv", "-o")  # a link to a file is not a descriptor
