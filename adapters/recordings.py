@@ -463,7 +463,8 @@ def iter_serial_capture(
     their own.  ``options`` are the protocol's options (``units``, ...).
     ``protocol`` and the options default to those the capture records (a capture
     written by :func:`write_serial_capture`), else ``csv`` (a live recording
-    names no protocol).
+    names no protocol); a written capture read with another ``protocol`` is a
+    :class:`ConfigError`.
     ``tracker`` goes to the protocol's decoder, as for the ``serial:`` source
     (``csv``, ``nmea``: the id; ``polhemus``, ``mavlink``: a prefix, ``NAME:ID``).
     """
@@ -473,6 +474,11 @@ def iter_serial_capture(
     stats = stats if stats is not None else SourceStats()
     capture = read_capture(path)
     recorded = capture.meta.get("protocol")
+    if (protocol is not None and capture.meta.get("written_by") == "mlsstream"
+            and isinstance(recorded, str) and protocol != recorded):
+        # its bytes are that protocol's encoding: another decoder finds no record in them
+        raise ConfigError(f"{path}: this capture was written in protocol {recorded} "
+                          f"(by mlsstream), not {protocol}; leave protocol= out to read it")
     if protocol is None or protocol == recorded:  # the recorded options, then the given ones
         saved = capture.meta.get("options")
         options = {**(saved if isinstance(saved, dict) else {}), **options}

@@ -206,3 +206,24 @@ def test_a_capture_of_sample_times_that_go_back_across_trackers_reads_back_whole
     assert code == 0, capsys.readouterr().err
     assert [(s.t, s.tracker) for s in read_recording(recorded)] == [
         (s.t, s.tracker) for s in samples]
+
+
+def test_a_written_capture_read_with_another_protocol_is_refused_not_read_empty(tmp_path, capsys):
+    """`mlsstream record SOURCE walk.mlscap` writes a csv capture; replayed as the README's
+    `replay:walk.mlscap?protocol=nmea` it gave no sample, one `garbage` rejection and exit 0
+    (the nmea decoder found no GGA sentence in csv lines)."""
+    from mlsstream.cli import main
+
+    path = tmp_path / "walk.mlscap"
+    assert main(["record", "-q", f"replay:{HELIX}?speed=0", str(path)]) == 0
+    capsys.readouterr()
+    code = main(["run", "-q", "--raw", f"replay:{path}?protocol=nmea&speed=0"])
+    out, err = capsys.readouterr()
+    assert code == 2
+    assert err.strip().splitlines() == [(
+        f"mlsstream run: error: {path}: this capture was written in protocol csv (by "
+        "mlsstream), not nmea; leave protocol= out to read it")]
+    assert out == ""
+    with pytest.raises(ConfigError, match="written in protocol csv"):
+        read_recording(path, protocol="mavlink")
+    assert len(read_recording(path, protocol="csv")) == len(read_recording(path)) == 1200
