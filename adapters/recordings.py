@@ -73,7 +73,16 @@ from typing import NamedTuple
 import numpy as np
 
 from mlsstream.atomic import atomic_path
-from mlsstream.csvio import DECODE_ERRORS, TEXT_ENCODING, csv_rows, header_names, undecodable
+from mlsstream.csvio import (
+    DECODE_ERRORS,
+    ID_NAMES,
+    TEXT_ENCODING,
+    TIME_NAMES,
+    csv_rows,
+    first_named,
+    header_names,
+    undecodable,
+)
 from mlsstream.errors import AdapterUnavailableError, ConfigError, InputError
 from mlsstream.sample import Flag, FloatArray, Sample
 from mlsstream.sinks import csv_header, format_csv_row, format_float
@@ -91,8 +100,6 @@ FORMATS: dict[str, str] = {
 #: Reader options of the CAN log format (as the ``can:log:`` source takes them).
 CAN_LOG_OPTIONS = ("map", "dbc", "raw", "id", "tracker", "window", "channel", "max_gap", "time")
 
-TIME_NAMES = ("t", "time", "timestamp")
-ID_NAMES = ("id", "tracker", "marker")
 NAN = float("nan")
 GAP = (NAN, NAN, NAN)
 
@@ -136,13 +143,6 @@ def _make_sample(t: float, xyz: tuple[float, float, float], tracker: str, flags:
     if any(math.isnan(c) for c in xyz):
         return Sample(t, GAP, tracker, flags | Flag.MISSING)
     return Sample(t, xyz, tracker, flags)
-
-
-def _pick(names: Sequence[str], wanted: Sequence[str]) -> int | None:
-    for name in wanted:
-        if name in names:
-            return names.index(name)
-    return None
 
 
 #: Every flag bit mlsstream writes; a ``flags`` value with others is not one of its files.
@@ -204,7 +204,7 @@ def iter_csv(
             raise InputError("the header row is not UTF-8 text", source=source, line=line)
         rows = (fields for _, fields in numbered)
         names = header_names(header)
-        it = _pick(names, [time_column.lower()] if time_column else TIME_NAMES)
+        it = first_named(names, [time_column.lower()] if time_column else TIME_NAMES)
         if it is None:
             raise InputError(f"no time column (t, time or timestamp) in header {header}", source=source)
         wanted = [c.lower() for c in position_columns] if position_columns else ["x", "y", "z"]
@@ -215,10 +215,10 @@ def iter_csv(
         place = [(axis, names.index(c)) for axis, c in enumerate(wanted) if c in names]
         if not place or (position_columns and len(place) != len(wanted)):
             raise InputError(f"no position columns {wanted} in header {header}", source=source)
-        iid = _pick(names, [id_column.lower()] if id_column else ID_NAMES)
+        iid = first_named(names, [id_column.lower()] if id_column else ID_NAMES)
         if id_column and iid is None:  # else every tracker's rows would be merged into one
             raise InputError(f"no id column {id_column!r} in header {header}", source=source)
-        iflags = _pick(names, ("flags",))
+        iflags = first_named(names, ("flags",))
         width = len(names)
         monotonic = _Monotonic()
         for row in rows:

@@ -3,8 +3,10 @@
 Contract
 --------
 * A header row naming the columns; ``x``, ``y``, ``z`` are required (metres),
-  ``t`` (seconds) and ``id`` (tracker) are optional; other columns are
-  ignored.  Lines starting with ``#`` are comments.
+  ``t`` (seconds) and ``id`` (tracker) are optional, also named as the
+  recordings reader takes them (:data:`TIME_NAMES`: ``time``, ``timestamp``;
+  :data:`ID_NAMES`: ``tracker``, ``marker``); other columns are ignored.
+  Lines starting with ``#`` are comments.
 * A row whose three coordinates are all ``nan`` (or all empty) is a missing
   sample (an occluded marker): it is carried through, never smoothed, never a
   neighbour, and counted.
@@ -33,6 +35,18 @@ from mlsstream.errors import InputError
 from mlsstream.sample import FloatArray
 
 _COORDS = ("x", "y", "z")
+#: Header names of the time column, in order of preference (matched in lower case).
+TIME_NAMES = ("t", "time", "timestamp")
+#: Header names of the tracker id column, in order of preference.
+ID_NAMES = ("id", "tracker", "marker")
+
+
+def first_named(names: Sequence[str], wanted: Sequence[str]) -> int | None:
+    """Index in ``names`` of the first of ``wanted`` that it holds, or None."""
+    for name in wanted:
+        if name in names:
+            return names.index(name)
+    return None
 
 #: The ``errors=`` text files are read with: each byte that is not UTF-8 becomes a lone
 #: surrogate (U+DC80 .. U+DCFF), which valid UTF-8 never decodes to, so one bad row can
@@ -194,7 +208,11 @@ def read_path_csv(path: str | os.PathLike[str]) -> PathTable:
                     source=source,
                     line=line,
                 )
-            col = {name: header.index(name) for name in (*_COORDS, "t", "id") if name in header}
+            col = {name: header.index(name) for name in _COORDS}
+            # a 'time' column was ignored: the file was smoothed geometrically, times dropped
+            for key, names in (("t", TIME_NAMES), ("id", ID_NAMES)):
+                if (index := first_named(header, names)) is not None:
+                    col[key] = index
             continue
         if len(fields) != len(header):  # more: an id's unquoted comma merged two trackers
             comma = " (quote a field that holds a comma)" if len(fields) > len(header) else ""
@@ -218,10 +236,10 @@ def read_path_csv(path: str | os.PathLike[str]) -> PathTable:
             if any(math.isinf(v) for v in xyz):
                 raise InputError("coordinate is infinite", source=source, line=line)
         if "t" in col:
-            t = _number(fields[col["t"]], "t", source, line)
+            t = _number(fields[col["t"]], header[col["t"]], source, line)
             if not math.isfinite(t):
                 raise InputError(
-                    f"column 't' must be a finite number of seconds, got {t}",
+                    f"column {header[col['t']]!r} must be a finite number of seconds, got {t}",
                     source=source,
                     line=line,
                 )

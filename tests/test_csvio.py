@@ -82,3 +82,20 @@ def test_strict_reader_names_the_line_the_csv_parser_refuses(tmp_path):
     path.write_text("x,y,z\n1,2,3\n" + "9" * 200_000 + ",2,3\n")
     with pytest.raises(InputError, match=r"long\.csv:3: not a CSV row: field larger"):
         read_path_csv(path)
+
+
+@pytest.mark.parametrize(("time", "tracker"), [("time", "tracker"), ("Timestamp", "marker")])
+def test_time_and_id_columns_are_found_by_the_names_the_recordings_reader_takes(
+    tmp_path, time, tracker
+):
+    """A 'time,x,y,z' file was read as having no time column: `mlsstream smooth` smoothed it
+    geometrically without a word and dropped the times from its output."""
+    path = tmp_path / "p.csv"
+    path.write_text(f"{time},x,y,z,{tracker}\n0.0,1,2,3,a\n0.5,4,5,6,b\n")
+    table = read_path_csv(path)
+    assert table.times is not None
+    assert table.times.tolist() == [0.0, 0.5]
+    assert table.ids == ["a", "b"]
+    path.write_text(f"{time},x,y,z\n0.0,1,2,3\nnan,4,5,6\n")
+    with pytest.raises(InputError, match=f"column '{time.lower()}' must be a finite number"):
+        read_path_csv(path)
