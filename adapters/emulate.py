@@ -300,13 +300,7 @@ class PtyDevice:
                 if not self.reader_present():
                     raise OSError(errno.EIO, "the reader closed the device")
                 continue
-            os.set_blocking(self.master, False)  # a blocking write waits for all of it
-            try:
-                view = view[os.write(self.master, view):]
-            except BlockingIOError:
-                pass
-            finally:
-                os.set_blocking(self.master, True)
+            view = _write_some(self.master, view)
         return True
 
     def wait_consumed(self, timeout: float = 10.0, poll: float = 0.01,
@@ -729,13 +723,7 @@ class SlcanDevice:
                     raise TimeoutError(f"the host read nothing for {timeout:g} s")
                 continue
             with self._lock:
-                os.set_blocking(self.master, False)  # a blocking write waits for all of it
-                try:
-                    view = view[os.write(self.master, view):]
-                except BlockingIOError:
-                    pass
-                finally:
-                    os.set_blocking(self.master, True)
+                view = _write_some(self.master, view)
 
     def wait_consumed(self, timeout: float = 10.0, quiet: float = 0.25) -> bool:
         """Wait until the host has read every line (the slave's queue stays empty ``quiet`` s)."""
@@ -748,6 +736,18 @@ class SlcanDevice:
         for fd in (self.master, self.slave):
             with contextlib.suppress(OSError):
                 os.close(fd)
+
+
+def _write_some(fd: int, view: memoryview) -> memoryview:
+    """Write what ``fd`` takes now of ``view`` (select said it is writable) and return the
+    rest: a blocking write would wait for all of it, deaf to a stop."""
+    os.set_blocking(fd, False)
+    try:
+        return view[os.write(fd, view) :]
+    except BlockingIOError:
+        return view
+    finally:
+        os.set_blocking(fd, True)
 
 
 def trackers_of(samples: Sequence[Sample]) -> list[str]:

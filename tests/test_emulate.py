@@ -408,20 +408,16 @@ def test_distinct_gga_times_keeps_the_first_sample_of_each_step_and_every_gap():
 
 # --------------------------------------------------------------------------- CAN
 
-def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
-    """`mlsstream emulate --as can:virtual/..` and `mlsstream run can:virtual/..` in one process.
-
-    Positions travel as int32 micrometres in one CAN FD frame (the recording
-    is rounded to 1 um), the time as the frame timestamp.
-    """
-    pytest.importorskip("can")
-    pytest.importorskip("cantools")
+def emulate_then_run_in_process(
+    recording: str, target: str, channel: str, source: str
+) -> tuple[list[int], int, list[dict]]:
+    """``mlsstream emulate RECORDING --as TARGET`` (in a thread, once the reader's bus has
+    joined the virtual ``channel``) and ``mlsstream run SOURCE`` smoothing in fixed-lag
+    mode (lag 0.05 s, time scale 0.03) into a UDP sink on 127.0.0.1, in one process
+    (python-can's virtual bus does not cross processes).  Returns the emulator's exit
+    codes, the run's and the UDP records."""
     from can.interfaces import virtual
 
-    dbc, mapping = write_mapping_files(tmp_path, MICROMETRE_FD_DBC, MICROMETRE_FD_MAP)
-    recording = first_seconds(HELIX, 4.0, tmp_path)
-    channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
-    target = f"can:virtual/{channel}?map={mapping}&dbc={dbc}"
     udp = UdpCollector()
     ready = threading.Event()
     codes: list[int] = []
@@ -431,18 +427,37 @@ def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
         while not ready.wait(0.01):
             if len(virtual.channels.get(channel, ())) >= 1:
                 ready.set()
-        codes.append(main(["emulate", str(recording), "--as", target, "--speed", "10", "-q"]))
+        codes.append(main(["emulate", recording, "--as", target, "--speed", "10", "-q"]))
 
     sender = threading.Thread(target=emulate)
     sender.start()
     try:
-        code = main(["run", f"can:virtual/{channel}?map={mapping}&dbc={dbc}&idle_timeout=2",
-                     "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
-                     "--sink", f"udp://127.0.0.1:{udp.port}", "-q"])
+        code = main(["run", source, "--mode", "fixed-lag", "--lag", "0.05", "--time-scale",
+                     "0.03", "--sink", f"udp://127.0.0.1:{udp.port}", "-q"])  # fmt: skip
     finally:
         ready.set()
         sender.join(120)
         records = udp.close()
+    return codes, code, records
+
+
+def test_emulated_can_bus_to_udp_equals_offline_smoothing(tmp_path):
+    """`mlsstream emulate --as can:virtual/..` and `mlsstream run can:virtual/..` in one process.
+
+    Positions travel as int32 micrometres in one CAN FD frame (the recording
+    is rounded to 1 um), the time as the frame timestamp.
+    """
+    pytest.importorskip("can")
+    pytest.importorskip("cantools")
+    dbc, mapping = write_mapping_files(tmp_path, MICROMETRE_FD_DBC, MICROMETRE_FD_MAP)
+    recording = first_seconds(HELIX, 4.0, tmp_path)
+    channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
+    codes, code, records = emulate_then_run_in_process(
+        str(recording),
+        f"can:virtual/{channel}?map={mapping}&dbc={dbc}",
+        channel,
+        f"can:virtual/{channel}?map={mapping}&dbc={dbc}&idle_timeout=2",
+    )
     assert codes == [0]
     assert code == 0
     assert len(records) == 480
@@ -643,32 +658,14 @@ def test_a_can_log_sent_as_recorded_smooths_as_the_recording_does(tmp_path):
     mapping: the smoothed output equals offline smoothing of the recording the log holds."""
     pytest.importorskip("can")
     pytest.importorskip("cantools")
-    from can.interfaces import virtual
-
     log, recording, dbc, mapping = _helix_can_log(tmp_path)
     channel = f"mlsstream-test-{uuid.uuid4().hex[:8]}"
-    udp = UdpCollector()
-    ready = threading.Event()
-    codes: list[int] = []
-
-    def emulate():
-        while not ready.wait(0.01):
-            if len(virtual.channels.get(channel, ())) >= 1:
-                ready.set()
-        argv = ["emulate", f"{log}?channel=vcan0", "--as", f"can:virtual/{channel}",
-                "--speed", "10", "-q"]  # fmt: skip
-        codes.append(main(argv))
-
-    sender = threading.Thread(target=emulate)
-    sender.start()
-    try:
-        code = main(["run", f"can:virtual/{channel}?map={mapping}&dbc={dbc}&idle_timeout=2",
-                     "--mode", "fixed-lag", "--lag", "0.05", "--time-scale", "0.03",
-                     "--sink", f"udp://127.0.0.1:{udp.port}", "-q"])  # fmt: skip
-    finally:
-        ready.set()
-        sender.join(120)
-        records = udp.close()
+    codes, code, records = emulate_then_run_in_process(
+        f"{log}?channel=vcan0",
+        f"can:virtual/{channel}",
+        channel,
+        f"can:virtual/{channel}?map={mapping}&dbc={dbc}&idle_timeout=2",
+    )
     assert codes == [0]
     assert code == 0
     assert len(records) == 480
