@@ -119,15 +119,23 @@ def check_folder(path: str | os.PathLike[str], name: str) -> None:
             return
 
 
+def _through_link(path: str | os.PathLike[str]) -> Path:
+    """The file a write to ``path`` lands in: the one a symlink names (``out.csv ->
+    /data/run42.csv`` writes run42.csv and keeps the link; the rename replaced the link
+    itself with a new file and left run42.csv as it was), else ``path``."""
+    return Path(os.path.realpath(path)) if os.path.islink(path) else Path(path)
+
+
 def temp_beside(path: str | os.PathLike[str]) -> Path:
-    """Create an empty temporary file next to ``path`` (same ending) and return its path.
+    """Create an empty temporary file next to ``path`` (same ending) and return its path;
+    next to the file a symlink ``path`` names.
 
     Parameters
     ----------
     path : path-like
         The file that :func:`commit_temp` will later replace.
     """
-    target = Path(path)
+    target = _through_link(path)
     fd, temp = tempfile.mkstemp(
         dir=target.parent, prefix=f".{target.name}.", suffix=f".tmp{target.suffix}"
     )
@@ -143,10 +151,11 @@ def commit_temp(temp: Path, path: str | os.PathLike[str]) -> None:
     temp : Path
         A finished temporary file from :func:`temp_beside`.
     path : path-like
-        The target; replaced in one step.
+        The target; replaced in one step (a symlink's file, the link kept).
     """
-    os.chmod(temp, _new_file_mode(Path(path)))
-    os.replace(temp, path)
+    target = _through_link(path)
+    os.chmod(temp, _new_file_mode(target))
+    os.replace(temp, target)
 
 
 def commit_temp_new(temp: Path, path: str | os.PathLike[str]) -> None:

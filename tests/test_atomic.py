@@ -124,3 +124,26 @@ def test_check_target_refuses_a_descriptor_that_has_a_regular_file_open(tmp_path
     real.write_text("x")
     (tmp_path / "alias.csv").symlink_to(real)
     check_target(tmp_path / "alias.csv", "-o")  # a link to a file is not a descriptor
+
+
+def test_an_output_named_by_a_symlink_is_written_through_it(tmp_path):
+    """``-o out.csv`` with ``out.csv -> runs/run42.csv``: the rename replaced the link itself
+    with a new file and left run42.csv as it was."""
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    real = runs / "run42.csv"
+    real.write_text("old\n")
+    link = tmp_path / "out.csv"
+    link.symlink_to(real)
+    with atomic_text_writer(link) as f:
+        f.write("new\n")
+    assert link.is_symlink()
+    assert real.read_text() == "new\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.csv", "runs"]
+    assert [p.name for p in runs.iterdir()] == ["run42.csv"]  # no temporary file left
+    dangling = tmp_path / "next.csv"  # a link to a file still to be written
+    dangling.symlink_to(runs / "run43.csv")
+    with atomic_text_writer(dangling) as f:
+        f.write("first\n")
+    assert dangling.is_symlink()
+    assert (runs / "run43.csv").read_text() == "first\n"
