@@ -68,14 +68,13 @@ import os
 import select
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from adapters.framing import parse_bool, unit_scale
 from adapters.ptys import open_raw_pty, open_raw_pty_pair, wait_drained
-from adapters.replay import paced
+from adapters.replay import loop_shift, paced
 from mlsstream.errors import ConfigError
 from mlsstream.sample import Flag, Sample
 from mlsstream.sources import SourceStats
@@ -569,10 +568,7 @@ def looped_frames(frames: Sequence[Any], loop: int) -> Iterator[Any]:
     increasing, as :class:`adapters.replay.RecordingSource` shifts its passes."""
     if not frames:
         return
-    times = [m.timestamp for m in frames]
-    span = max(times) - min(times)
-    per_id = max(Counter(m.arbitration_id for m in frames).values())
-    step = span + (span / max(per_id - 1, 1) if span > 0 else 1.0)
+    step = loop_shift([m.timestamp for m in frames], [m.arbitration_id for m in frames])
     for k in range(loop):
         for message in frames:
             if k == 0:

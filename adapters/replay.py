@@ -158,6 +158,24 @@ def paced(
 _END = object()
 
 
+def loop_shift(times: Sequence[float], keys: Sequence[object]) -> float:
+    """Seconds by which each later pass of a looped replay is shifted: the recording's span
+    plus one interval of the most frequent key (a tracker, a CAN frame id), so that the
+    next pass starts one interval after the end; 1 s for a recording of one instant.
+
+    One interval of a key, not of all items interleaved: two trackers gave a join of half
+    their interval.
+
+    Examples
+    --------
+    >>> loop_shift([0.0, 0.0, 0.5, 1.0, 1.0], ["a", "b", "a", "a", "b"])
+    1.5
+    """
+    span = max(times) - min(times)
+    per_key = max(Counter(keys).values())
+    return span + (span / max(per_key - 1, 1) if span > 0 else 1.0)
+
+
 class RecordingSource:
     """A recording served as a live source (iterable of samples, ``stats``, ``close()``).
 
@@ -229,12 +247,7 @@ class RecordingSource:
     def _passes(self) -> Iterator[Sample]:
         if not self.samples:
             return
-        times = [s.t for s in self.samples]
-        span = max(times) - min(times)
-        # one sample interval after the end: of a tracker, not of all samples interleaved
-        # (two trackers gave a join of half their interval)
-        per_tracker = max(Counter(s.tracker for s in self.samples).values())
-        step = span + (span / max(per_tracker - 1, 1) if span > 0 else 1.0)
+        step = loop_shift([s.t for s in self.samples], [s.tracker for s in self.samples])
         for k in range(self.loop):
             shift = k * step
             for s in self.samples:

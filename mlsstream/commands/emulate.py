@@ -119,10 +119,10 @@ def recording_options(text: str) -> tuple[str, dict[str, str]]:
     if "?" not in text or os.path.exists(text):
         return text, {}
     path, _, query = text.partition("?")
-    for key in ("speed", "loop"):
-        if key in dict(parse_qsl(query, keep_blank_values=True)):
-            raise ConfigError(f"RECORDING option {key!r}: give it as --{key} to emulate")
     names = [key for key, _ in parse_qsl(query, keep_blank_values=True)]
+    for key in ("speed", "loop"):
+        if key in names:
+            raise ConfigError(f"RECORDING option {key!r}: give it as --{key} to emulate")
     _, options = parse_options(text, dict.fromkeys(names, str), what="RECORDING")
     if not path:
         raise ConfigError(f"RECORDING needs a path before '?', got {text!r}")
