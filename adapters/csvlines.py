@@ -350,17 +350,17 @@ class CsvDecoder:
                 if not mine and len(self._behind) < HELD_LINES_MAX:
                     self._behind.append((rec, t_read))  # keeps the arrival order
                     continue
-                self._release(rec if mine else None, out)
+                self._release(rec if mine else None, out, t_read)
             self._take(rec, t_read, out)
         return out
 
-    def _release(self, judge: CsvRecord | None, out: Decoded) -> None:
+    def _release(self, judge: CsvRecord | None, out: Decoded, judge_read: float = 0.0) -> None:
         """Take the held first line (or count it ``cut_line`` when its tracker's next line
-        ``judge`` shows it cut), then the lines that waited behind it."""
+        ``judge``, read at ``judge_read``, shows it cut), then the lines that waited."""
         assert self._held is not None
         held, held_line, held_read = self._held
         self._held = None
-        if judge is not None and self._cut(held, held_line, judge):
+        if judge is not None and self._cut(held, held_line, judge, judge_read - held_read):
             out.rejects.append("cut_line")
         else:
             self._take(held, held_read, out)
@@ -368,18 +368,22 @@ class CsvDecoder:
             self._take(rec, t_read, out)
         self._behind.clear()
 
-    def _cut(self, first: CsvRecord, line: bytes, second: CsvRecord) -> bool:
+    def _cut(self, first: CsvRecord, line: bytes, second: CsvRecord, elapsed: float) -> bool:
         """Whether the first data line of a connection is the tail of a cut line, judged
-        by the next one of its tracker: a time the next does not follow (it is later, or
-        before the tracker's last time while the next one follows that), or no time of its
-        own (three fields: ``x,y,z``) before a line with one."""
+        by the next one of its tracker (read ``elapsed`` host seconds later): a time the
+        next does not follow (it is later, or before the tracker's last time while the next
+        one follows that), one the next runs ahead of by more than the host clock allows
+        (``.020000`` or ``0000`` cut from ``1.020000``: the time gate then refused the good
+        next line as ``time_jump`` and kept the cut one), or no time of its own (three
+        fields: ``x,y,z``) before a line with one."""
         tracker = self._tracker(first)
         if second.t is None:
             return False
         if first.t is None:
             return line.count(b",") == 2  # an empty t field (",x,y,z") is the device's own
         last = self._times.last_device(tracker)
-        return second.t <= first.t or (last is not None and first.t <= last < second.t)
+        ahead = second.t - first.t > 1.01 * max(elapsed, 0.0) + CLOCK_JUMP_S  # the gate's rule
+        return second.t <= first.t or ahead or (last is not None and first.t <= last < second.t)
 
     def _tracker(self, rec: CsvRecord) -> str:
         """The tracker a record belongs to (its id field, else the decoder's ``tracker``)."""

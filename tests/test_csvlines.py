@@ -470,3 +470,21 @@ def test_pty_header_after_each_reconnect_is_skipped_a_mid_stream_one_counted(tmp
     assert src.stats.reconnects == 1
     assert src.stats.rejected == Counter(unexpected_header=1, non_finite=1)
     assert src.stats.received == 22
+
+
+@pytest.mark.parametrize("cut", [1, 4, 5, 7])
+def test_a_cut_first_line_whose_time_falls_short_is_cut_not_the_good_line_after_it(cut):
+    """The port opened inside '1.020000,1102.000000,...': its tail '.020000,1102...' (or
+    '0000,1102...') reads as t = 0.02 (or 0) with the right x.  The next line, 1 s ahead
+    of it on a host clock that moved 0.1 ms, was refused as time_jump and the cut line kept
+    (test_device_sending_before_the_port_opens failed so, once in a while)."""
+    decoder = CsvDecoder()
+    line = format_line(1.02, (1102, 0, 0))
+    out = decoder.feed(line[cut:], 100.0)
+    got, rejects = list(out.samples), list(out.rejects)
+    for k in range(103, 110):
+        more = decoder.feed(format_line(0.01 * k, (1000 + k, 0, 0)), 100.0 + 1e-4 * (k - 102))
+        got += more.samples
+        rejects += more.rejects
+    assert [round(s.position[0]) - 1000 for s in got] == list(range(103, 110))
+    assert rejects == ["cut_line"]
